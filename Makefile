@@ -1,0 +1,32 @@
+# Two commands on a fresh machine: `make demo` and `make test`. Everything else is built on them.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+DEMO_OUT ?= runs/demo
+
+.PHONY: demo test install check-data clean-demo
+
+# The stamp is remade whenever pyproject.toml changes, so a new dependency installs itself.
+$(VENV)/.installed: pyproject.toml
+	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "dreamnav-jax needs Python >= 3.11; found " + sys.version.split()[0] + " (set PYTHON=...)")'
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	@touch $@
+
+install: $(VENV)/.installed
+
+demo: install
+	$(VENV)/bin/dreamnav demo --out $(DEMO_OUT)
+
+# pytest exits 5 when it collects no test (e.g. a -k filter that matches nothing): say so and pass.
+test: install
+	$(PY) -m pytest -q $(PYTEST_ARGS); rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests"; exit 0; fi; \
+	exit $$rc
+
+check-data: install
+	$(VENV)/bin/dreamnav check-data $(DATA)
+
+clean-demo:
+	rm -rf $(DEMO_OUT)

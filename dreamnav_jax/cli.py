@@ -1,0 +1,167 @@
+"""The `dreamnav` command (also `python -m dreamnav_jax`). Heavy imports happen inside each command."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from dreamnav_jax.errors import UserError
+
+
+def _cmd_check_data(args) -> int:
+    from dreamnav_jax.data.check import check_data, format_report
+
+    reports = check_data(args.root, args.split or None, images=not args.no_images, progress=not args.quiet)
+    print(format_report(reports))
+    n_errors = sum(len(r.errors) for r in reports)
+    if n_errors:
+        print(f"\n{n_errors} error(s) in {args.root}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _cmd_index(args) -> int:
+    from dreamnav_jax.data.pairuav import index_cache_path, load_index
+
+    index = load_index(args.root, args.split, rebuild=args.rebuild, progress=not args.quiet)
+    print(f"{args.split}: {len(index)} pairs, {len(index.buildings)} buildings, {len(index.images)} images, "
+          f"{'labelled' if index.labelled else 'unlabelled'}; cached in {index_cache_path(args.root, args.split)}")
+    return 0
+
+
+def _expected_lines(args) -> int | None:
+    from dreamnav_jax.submit import OFFICIAL_TEST_PAIRS
+
+    if args.expected_lines is not None:
+        return args.expected_lines
+    if args.data is not None:
+        from dreamnav_jax.data.pairuav import load_index
+
+        return len(load_index(args.data, args.split, progress=not args.quiet))
+    return OFFICIAL_TEST_PAIRS
+
+
+def _cmd_submit(args) -> int:
+    from dreamnav_jax import submit
+
+    if args.check is not None:
+        expected = _expected_lines(args)
+        heading, _, warnings = submit.read_submission(args.check, expected_lines=expected)
+        for w in warnings:
+            print(f"warning: {w}")
+        print(f"{args.check}: valid, {len(heading)} predictions")
+        return 0
+    if args.pred is None or args.data is None or args.out is None:
+        raise UserError("dreamnav submit: give --pred, --data and --out to write a submission, or --check ZIP to validate one")
+    from dreamnav_jax.data.pairuav import load_index
+    from dreamnav_jax.predictions import align, load_predictions
+
+    index = load_index(args.data, args.split, progress=not args.quiet)
+    heading, range_m = align(load_predictions(args.pred), index, source=str(args.pred))
+    out = submit.write_submission(args.out, heading, range_m)
+    _, _, warnings = submit.read_submission(out, expected_lines=len(index))
+    for w in warnings:
+        print(f"warning: {w}")
+    print(f"wrote {out}: {len(index)} lines in the sorted order of {Path(args.data) / args.split}")
+    return 0
+
+
+def _cmd_score(args) -> int:
+    import numpy as np
+
+    from dreamnav_jax import metrics, submit
+    from dreamnav_jax.data.pairuav import load_index, load_labels
+    from dreamnav_jax.predictions import align, load_predictions
+
+    if (args.pred is None) == (args.submission is None):
+        raise UserError("dreamnav score: give exactly one of --pred FILE.npz or --submission FILE.zip")
+    index = load_index(args.data, args.split, progress=not args.quiet)
+    gt, source_frame = load_labels(index)
+    if args.pred is not None:
+        heading, range_m = align(load_predictions(args.pred), index, source=str(args.pred))
+        name = Path(args.pred).name
+    else:
+        heading, range_m, _ = submit.read_submission(args.submission, expected_lines=len(index))
+        name = Path(args.submission).name
+    summary = metrics.summarize(np.stack([heading, range_m], axis=1), gt, source_frame)
+    print(metrics.metrics_table({name: summary}))
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    from dreamnav_jax.demo import run_demo
+
+    run_demo(Path(args.out), progress=not args.quiet)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dreamnav",
+        description="DreamNav in JAX: tools for the PairUAV benchmark (data checks, indexing, scoring, submission).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def add(name, func, help_text, description):
+        p = sub.add_parser(name, help=help_text, description=description)
+        p.add_argument("--quiet", action="store_true", help="no progress bars")
+        p.set_defaults(func=func)
+        return p
+
+    p = add("check-data", _cmd_check_data, "check a PairUAV data root and report every problem",
+            "Counts buildings, images and pairs of every split (S/ beside S_tour/) of ROOT, and reports missing "
+            "or unreadable images, JSON that does not parse, image paths outside the data root, labels out of "
+            "range, and labels that disagree with the protocol's closed form. Exits 1 if it found errors.")
+    p.add_argument("root", type=Path, help="data root holding e.g. train/ and train_tour/")
+    p.add_argument("--split", action="append", help="check only this split (repeatable); default: all found")
+    p.add_argument("--no-images", action="store_true", help="skip decoding the images (faster)")
+
+    p = add("index", _cmd_index, "build (or reuse) the cached pair index of a split",
+            "Parses every pair file of a split once into a compact array index cached in ROOT/.dreamnav/ "
+            "(or the user cache if ROOT is read-only); later runs reuse it until a folder of the split changes.")
+    p.add_argument("root", type=Path)
+    p.add_argument("--split", default="train")
+    p.add_argument("--rebuild", action="store_true", help="ignore the cache and parse everything again")
+
+    p = add("submit", _cmd_submit, "write or validate a benchmark submission zip",
+            "Writes result.txt (one 'heading range' line per test pair, in the sorted test-JSON order) into a "
+            "zip from a predictions .npz, or with --check validates an existing zip: only result.txt at its root, "
+            "the line count, every line two finite numbers.")
+    p.add_argument("--pred", type=Path, help="predictions .npz (keys, heading_deg, range_m)")
+    p.add_argument("--data", type=Path, help="data root holding the test split")
+    p.add_argument("--split", default="test")
+    p.add_argument("--out", type=Path, help="submission zip to write")
+    p.add_argument("--check", type=Path, metavar="ZIP", help="validate this submission instead of writing one")
+    p.add_argument("--expected-lines", type=int, help="line count for --check (default: the split's pairs "
+                   "with --data, else the official 2,773,116)")
+
+    p = add("score", _cmd_score, "score predictions or a submission against a labelled split",
+            "Prints MAE_R, MAE_H, AVG, SR (polar and 3-D) and the challenge score of predictions against the "
+            "split's labels, or against ROOT/<split>_key.npz for a synthetic masked test split.")
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--split", default="test")
+    p.add_argument("--pred", type=Path, help="predictions .npz")
+    p.add_argument("--submission", type=Path, help="submission zip")
+
+    p = add("demo", _cmd_demo, "run the main job end to end on a small example it makes itself",
+            "Makes a small data set in the PairUAV layout (reused on later runs), checks it, scores the "
+            "baselines on held-out buildings, and writes, validates and scores a submission for its test split.")
+    p.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder (default runs/demo)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Data: the PairUAV format (`pairuav`), its checker (`check`) and, later, the synthetic world and loaders."""

@@ -1,0 +1,139 @@
+"""`dreamnav check-data`: everything that is wrong with a PairUAV data root, in one report."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from dreamnav_jax import geometry
+from dreamnav_jax.data.pairuav import ERROR_KINDS, WARNING_KINDS, PairIndex, Problem, find_splits, scan_split
+from dreamnav_jax.errors import DataError
+
+
+@dataclasses.dataclass
+class SplitReport:
+    split: str
+    buildings: int
+    images: int
+    pairs: int
+    labelled_pairs: int
+    image_sizes: Counter  # (width, height) -> count of decoded images
+    problems: list[Problem]
+
+    @property
+    def errors(self) -> list[Problem]:
+        return [p for p in self.problems if p.kind in ERROR_KINDS]
+
+
+def _read_image_size(path: Path) -> tuple[str, tuple[int, int] | None]:
+    """('ok', (w, h)), ('image_missing', None) or ('image_unreadable', None)."""
+    import cv2
+
+    if not path.is_file():
+        return "image_missing", None
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        return "image_unreadable", None
+    return "ok", (image.shape[1], image.shape[0])
+
+
+def _check_images(index: PairIndex, progress: bool) -> tuple[list[Problem], Counter]:
+    """Decodes every image the pairs reference (OpenCV releases the GIL, so threads run in parallel)."""
+    used = np.unique(np.concatenate([index.image_a, index.image_b]))
+    paths = [index.image_path(int(i)) for i in used]
+    problems, sizes = [], Counter()
+    with ThreadPoolExecutor(max_workers=max(2, os.cpu_count() or 1)) as pool:
+        results = pool.map(_read_image_size, paths)
+        for path, (status, size) in tqdm(zip(paths, results), total=len(paths), desc=f"images {index.split}",
+                                         unit="img", disable=not progress, leave=False):
+            rel = path.relative_to(index.root).as_posix()
+            if status == "ok":
+                sizes[size] += 1
+            elif status == "image_missing":
+                problems.append(Problem(status, rel, "is referenced by a pair file but does not exist"))
+            else:
+                problems.append(Problem(status, rel, "cannot be decoded (corrupt or not an image)"))
+    return problems, sizes
+
+
+def _check_labels(index: PairIndex) -> list[Problem]:
+    """Labels of pairs whose frames are known (`image-NN` names in one folder) against the closed form."""
+    same_folder = np.array([os.path.dirname(p) for p in index.images.tolist()], dtype=str)
+    known = ((index.frame_a > 0) & (index.frame_b > 0) & np.isfinite(index.heading_deg)
+             & (same_folder[index.image_a] == same_folder[index.image_b]))
+    rows = np.flatnonzero(known)
+    heading, range_m = geometry.pair_label(index.frame_a[rows].astype(np.int64), index.frame_b[rows].astype(np.int64))
+    wrong = (np.abs(geometry.wrap180(index.heading_deg[rows] - heading)) > 1e-3) | (np.abs(index.range_m[rows] - range_m) > 1e-3)
+    problems = []
+    for i, h, r in zip(rows[wrong].tolist(), heading[wrong].tolist(), range_m[wrong].tolist()):
+        rel = index.json_path(i).relative_to(index.root).as_posix()
+        problems.append(Problem("label_mismatch", rel,
+                                f"frames {index.frame_a[i]}->{index.frame_b[i]} give ({h:g} deg, {r:g} m), "
+                                f"the file says ({index.heading_deg[i]:g} deg, {index.range_m[i]:g} m)"))
+    return problems
+
+
+def _check_completeness(index: PairIndex) -> list[Problem]:
+    """A building should hold every ordered pair of its images (54 x 54 = 2,916 for a full orbit)."""
+    n_buildings, n_images_total = len(index.buildings), max(len(index.images), 1)
+    pairs_per_building = np.bincount(index.building, minlength=n_buildings)
+    building_image = np.unique(np.concatenate([index.building.astype(np.int64) * n_images_total + index.image_a,
+                                               index.building.astype(np.int64) * n_images_total + index.image_b]))
+    images_per_building = np.bincount(building_image // n_images_total, minlength=n_buildings)
+    problems = []
+    for b in np.flatnonzero((pairs_per_building > 0) & (pairs_per_building != images_per_building ** 2)).tolist():
+        n_images = int(images_per_building[b])
+        problems.append(Problem("incomplete_building", f"{index.split}/{index.buildings[b]}",
+                                f"{pairs_per_building[b]} pairs over {n_images} images, expected {n_images ** 2}"))
+    return problems
+
+
+def check_split(root: str | os.PathLike, split: str, *, images: bool = True, progress: bool = True) -> SplitReport:
+    index, problems = scan_split(root, split, progress=progress)
+    sizes: Counter = Counter()
+    if images:
+        image_problems, sizes = _check_images(index, progress)
+        problems += image_problems
+    problems += _check_labels(index) + _check_completeness(index)
+    used_images = len(np.unique(np.concatenate([index.image_a, index.image_b]))) if len(index) else 0
+    return SplitReport(split=split, buildings=len(np.unique(index.building)), images=used_images, pairs=len(index),
+                       labelled_pairs=int(np.isfinite(index.heading_deg).sum()), image_sizes=sizes, problems=problems)
+
+
+def check_data(root: str | os.PathLike, splits: list[str] | None = None, *, images: bool = True,
+               progress: bool = True) -> list[SplitReport]:
+    """Checks every split of a data root (or the named ones). Raises DataError if there is nothing to check."""
+    root = Path(root)
+    if not root.is_dir():
+        raise DataError(f"data root {root} {'is not a folder' if root.exists() else 'does not exist'}")
+    splits = splits or find_splits(root)
+    if not splits:
+        raise DataError(f"{root}: no PairUAV split found (a split S is a folder S/ of pair JSON files "
+                        f"beside a folder S_tour/ of images, e.g. train/ and train_tour/)")
+    return [check_split(root, s, images=images, progress=progress) for s in splits]
+
+
+def format_report(reports: list[SplitReport], examples: int = 3) -> str:
+    lines = [f"{'split':<12}{'buildings':>10}{'images':>10}{'pairs':>12}{'labelled':>12}  image sizes"]
+    for r in reports:
+        sizes = ", ".join(f"{w}x{h} ({n})" for (w, h), n in r.image_sizes.most_common(3)) or "-"
+        lines.append(f"{r.split:<12}{r.buildings:>10}{r.images:>10}{r.pairs:>12}{r.labelled_pairs:>12}  {sizes}")
+    problems = [p for r in reports for p in r.problems]
+    if not problems:
+        lines.append("\nno problems found")
+        return "\n".join(lines)
+    lines.append(f"\n{'problem':<20}{'count':>8}  what, and first examples")
+    counts = Counter(p.kind for p in problems)
+    for kind in [*ERROR_KINDS, *WARNING_KINDS]:
+        if counts[kind]:
+            level = "error" if kind in ERROR_KINDS else "warning"
+            lines.append(f"{kind:<20}{counts[kind]:>8}  {level}: {ERROR_KINDS.get(kind) or WARNING_KINDS[kind]}")
+            for p in [p for p in problems if p.kind == kind][:examples]:
+                lines.append(f"{'':<30}{p.path}: {p.message}")
+    return "\n".join(lines)

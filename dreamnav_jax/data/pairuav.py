@@ -1,0 +1,551 @@
+"""The PairUAV on-disk format: reading it (labelled and unlabelled), writing it, and a cached pair index.
+
+Layout, as the benchmark ships it (a split `S` is a pair folder `S/` beside an image folder `S_tour/`):
+
+    <root>/train_tour/<building>/image-01.jpeg … image-54.jpeg
+    <root>/train/<building>/<AA>_<BB>.json        {"image_a", "image_b", "heading_num", "range_num"}
+    <root>/test_tour/<12-char id>.webp
+    <root>/test/<group>/<id>.json                  {"image_a", "image_b"}   (no labels)
+
+Image paths inside a pair file are relative to the split's tour folder. Two million JSON files are
+parsed once into a `PairIndex` of flat arrays, cached in `<root>/.dreamnav/` (or in the user cache
+when the data root is read-only) and rebuilt when a folder of the split changes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import posixpath
+import re
+import string
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Iterable, Mapping, NamedTuple
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from dreamnav_jax import geometry
+from dreamnav_jax.errors import DataError
+from dreamnav_jax.fileio import atomic_path, save_npz_atomic
+
+TOUR_SUFFIX = "_tour"
+INDEX_VERSION = 1
+_FRAME_NAME = re.compile(r"^image-(\d{1,2})\.[A-Za-z0-9]+$")
+_PARALLEL_MIN_FILES = 50_000  # below this, worker start-up costs more than it saves
+
+
+# ----------------------------------------------------------------------------------------------------
+# Problems found while reading
+
+
+class Problem(NamedTuple):
+    kind: str  # one of PROBLEM_KINDS
+    path: str  # the offending file, relative to the data root
+    message: str
+
+
+ERROR_KINDS = {
+    "json_parse": "JSON that does not parse",
+    "json_schema": "JSON without the PairUAV fields",
+    "path_escape": "image path outside the data root",
+    "label_range": "label outside [-180, 180] deg or [-132, 132] m",
+    "label_mismatch": "label disagrees with the protocol's closed form",
+    "image_missing": "image file missing",
+    "image_unreadable": "image file unreadable",
+    "no_pairs": "split folder without pair files",
+}
+WARNING_KINDS = {
+    "incomplete_building": "building without all ordered pairs of its frames",
+    "mixed_labels": "split with labelled and unlabelled pairs",
+}
+
+
+def summarize_problems(problems: list[Problem], limit: int = 5) -> str:
+    lines = [f"  {p.path}: {p.message}" for p in problems[:limit]]
+    if len(problems) > limit:
+        lines.append(f"  … and {len(problems) - limit} more")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------------
+# The index
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PairIndex:
+    """Every pair of one split as flat arrays, in the sorted pair-file order (group, then file id).
+
+    N pairs, B buildings (pair folders), I images:
+      buildings   (B,) str    pair folder of each building, relative to `<root>/<split>` ('' for top level)
+      images      (I,) str    image paths relative to `<root>/<split>_tour`
+      building    (N,) int32  index into `buildings`
+      pair_name   (N,) bytes  pair file stem (`01_02`, or a test id)
+      image_a/b   (N,) int32  index into `images`
+      frame_a/b   (N,) int8   1..54 when the image is named `image-NN.*`, else 0
+      heading_deg (N,) float32, range_m (N,) float32: the labels, NaN when unlabelled
+    """
+
+    root: Path
+    split: str
+    buildings: np.ndarray
+    images: np.ndarray
+    building: np.ndarray
+    pair_name: np.ndarray
+    image_a: np.ndarray
+    image_b: np.ndarray
+    frame_a: np.ndarray
+    frame_b: np.ndarray
+    heading_deg: np.ndarray
+    range_m: np.ndarray
+    fingerprint: str
+
+    _PAIR_FIELDS = ("building", "pair_name", "image_a", "image_b", "frame_a", "frame_b", "heading_deg", "range_m")
+
+    def __len__(self) -> int:
+        return len(self.building)
+
+    @property
+    def pair_dir(self) -> Path:
+        return self.root / self.split
+
+    @property
+    def tour_dir(self) -> Path:
+        return self.root / (self.split + TOUR_SUFFIX)
+
+    @property
+    def labelled(self) -> bool:
+        return len(self) > 0 and bool(np.all(np.isfinite(self.heading_deg)))
+
+    @property
+    def keys(self) -> np.ndarray:
+        """(N,) bytes `<building>/<pair_name>`: a pair's identity, used to align predictions."""
+        groups = np.char.encode(self.buildings.astype(str), "utf-8")
+        return np.char.add(np.char.add(groups[self.building], b"/"), self.pair_name)
+
+    def json_path(self, i: int) -> Path:
+        name = self.pair_name[i].decode("utf-8") + ".json"
+        return self.pair_dir / self.buildings[self.building[i]] / name
+
+    def image_path(self, image: int) -> Path:
+        return self.tour_dir / self.images[image]
+
+    def select(self, which) -> "PairIndex":
+        """A sub-index of the pairs picked by a boolean mask or integer indices (tables kept whole)."""
+        picked = {f: getattr(self, f)[which] for f in self._PAIR_FIELDS}
+        return dataclasses.replace(self, **picked)
+
+    def select_buildings(self, names: Iterable[str]) -> "PairIndex":
+        wanted = set(names)
+        unknown = wanted - set(self.buildings.tolist())
+        if unknown:
+            raise DataError(f"{self.pair_dir}: no building(s) {sorted(unknown)[:5]}")
+        keep = np.isin(self.buildings, sorted(wanted))
+        return self.select(keep[self.building])
+
+    def building_names(self) -> list[str]:
+        """Names of the buildings that have pairs in this (sub-)index, in index order."""
+        return self.buildings[np.unique(self.building)].tolist()
+
+    def save(self, path: str | os.PathLike) -> None:
+        arrays = {f: getattr(self, f) for f in self._PAIR_FIELDS}
+        save_npz_atomic(path, version=np.int64(INDEX_VERSION), split=np.str_(self.split),
+                        fingerprint=np.str_(self.fingerprint), buildings=self.buildings, images=self.images, **arrays)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, root: str | os.PathLike) -> "PairIndex":
+        with np.load(path, allow_pickle=False) as z:
+            if int(z["version"]) != INDEX_VERSION:
+                raise ValueError(f"index version {int(z['version'])}, expected {INDEX_VERSION}")
+            fields = {f: z[f] for f in ("buildings", "images", *cls._PAIR_FIELDS)}
+            return cls(root=Path(root), split=str(z["split"]), fingerprint=str(z["fingerprint"]), **fields)
+
+
+def natural_key(text: str) -> tuple:
+    """Sort key that orders digit runs as numbers: group `2` before `10`, `01_02` before `01_10`."""
+    parts = re.split(r"(\d+)", text)
+    return tuple(int(p) if i % 2 else p for i, p in enumerate(parts))
+
+
+def find_splits(root: str | os.PathLike) -> list[str]:
+    """Split names `S` with both `<root>/S/` and `<root>/S_tour/` folders, sorted."""
+    root = Path(root)
+    return sorted(
+        p.name for p in root.iterdir()
+        if p.is_dir() and not p.name.startswith(".") and (root / (p.name + TOUR_SUFFIX)).is_dir()
+    )
+
+
+def _check_split_dirs(root: Path, split: str) -> None:
+    if not root.exists():
+        raise DataError(f"data root {root} does not exist")
+    if not root.is_dir():
+        raise DataError(f"data root {root} is not a folder")
+    for folder in (root / split, root / (split + TOUR_SUFFIX)):
+        if not folder.is_dir():
+            found = find_splits(root)
+            hint = f"splits found there: {', '.join(found)}" if found else (
+                "no split found there (a split S is a folder S/ of pair JSON files beside a folder S_tour/ of images)")
+            raise DataError(f"{root}: no folder {folder.name}/ for split {split!r}; {hint}")
+
+
+def _walk_pair_dir(pair_dir: Path) -> tuple[str, list[tuple[str, list[str]]]]:
+    """Fingerprint of a pair folder (its sub-folders and their mtimes) and its JSON files by group.
+
+    A folder's mtime changes when a file in it is added, removed or renamed (editors and our writer
+    replace files by rename), so the fingerprint costs one pass over the folder listing, not a stat per file.
+    """
+    digest = hashlib.sha1(f"pairuav-index-v{INDEX_VERSION}".encode())
+    groups = []
+    for dirpath, dirnames, filenames in os.walk(pair_dir):
+        dirnames[:] = sorted((d for d in dirnames if not d.startswith(".")), key=natural_key)
+        rel = os.path.relpath(dirpath, pair_dir)
+        rel = "" if rel == "." else rel.replace(os.sep, "/")
+        digest.update(f"{rel}\0{os.stat(dirpath).st_mtime_ns}\0".encode())
+        stems = [f[:-5] for f in filenames if f.endswith(".json") and not f.startswith(".")]
+        if stems:
+            groups.append((rel, sorted(stems, key=natural_key)))
+    return digest.hexdigest(), sorted(groups, key=lambda g: natural_key(g[0]))
+
+
+def clean_relative_path(path: str) -> str | None:
+    """The normalised POSIX form of a relative path, or None if it is absolute or leaves its folder."""
+    path = path.replace("\\", "/")
+    if path.startswith("/") or re.match(r"^[A-Za-z]:", path):
+        return None
+    norm = posixpath.normpath(path)
+    if norm == ".." or norm.startswith("../") or norm == ".":
+        return None
+    return norm
+
+
+def _as_label(value) -> float | None:
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, (int, float)):
+        return float(value)
+    if isinstance(value, str):  # lenient: a label written as a numeric string
+        try:
+            return float(value)
+        except ValueError:
+            return None
+    return None
+
+
+def _parse_group(args) -> tuple[list, list[Problem]]:
+    """Parses the pair files of one group. Returns rows (stem, image_a, image_b, heading, range) and problems."""
+    root, split, group, stems = args
+    rows, problems = [], []
+    folder = Path(root) / split / group
+    for stem in stems:
+        rel = posixpath.join(split, group, stem + ".json")
+        try:
+            with open(folder / (stem + ".json"), "rb") as f:
+                obj = json.loads(f.read())
+        except (OSError, ValueError) as e:
+            problems.append(Problem("json_parse", rel, f"does not parse as JSON ({e})"))
+            continue
+        if not isinstance(obj, dict):
+            problems.append(Problem("json_schema", rel, f"holds a {type(obj).__name__}, not an object"))
+            continue
+        images, bad = [], False
+        for key in ("image_a", "image_b"):
+            value = obj.get(key)
+            if not isinstance(value, str) or not value:
+                problems.append(Problem("json_schema", rel, f"has no string field {key!r}"))
+                bad = True
+                continue
+            clean = clean_relative_path(value)
+            if clean is None:
+                problems.append(Problem("path_escape", rel, f"{key} {value!r} is outside {split}{TOUR_SUFFIX}/"))
+                bad = True
+            images.append(clean)
+        has_h, has_r = "heading_num" in obj, "range_num" in obj
+        if has_h != has_r:
+            present, missing = ("heading_num", "range_num") if has_h else ("range_num", "heading_num")
+            problems.append(Problem("json_schema", rel, f"has {present} but no {missing}"))
+            continue
+        heading, range_ = float("nan"), float("nan")
+        if has_h:
+            heading, range_ = _as_label(obj["heading_num"]), _as_label(obj["range_num"])
+            if heading is None or range_ is None:
+                problems.append(Problem("json_schema", rel, "heading_num and range_num must be numbers"))
+                continue
+            if not (abs(heading) <= geometry.MAX_ABS_HEADING_DEG and abs(range_) <= geometry.MAX_ABS_RANGE_M):
+                problems.append(Problem(
+                    "label_range", rel,
+                    f"label (heading_num={heading:g}, range_num={range_:g}) outside [-180, 180] deg x [-132, 132] m"))
+                continue
+        if not bad:
+            rows.append((stem, images[0], images[1], heading, range_))
+    return rows, problems
+
+
+def frame_of(image_path: str) -> int:
+    """The 1-based frame of an image named `image-NN.*` (1..54), else 0."""
+    m = _FRAME_NAME.match(posixpath.basename(image_path))
+    frame = int(m.group(1)) if m else 0
+    return frame if 1 <= frame <= geometry.NUM_FRAMES else 0
+
+
+def scan_split(root: str | os.PathLike, split: str, *, progress: bool = True) -> tuple[PairIndex, list[Problem]]:
+    """Parses every pair file of a split. Returns the index of the well-formed pairs and all problems found."""
+    root = Path(root)
+    _check_split_dirs(root, split)
+    fingerprint, groups = _walk_pair_dir(root / split)
+    jobs = [(str(root), split, group, stems) for group, stems in groups]
+    n_files = sum(len(s) for _, _, _, s in jobs)
+    bar = tqdm(total=n_files, desc=f"indexing {split}", unit="pair", disable=not progress, leave=False)
+    if n_files >= _PARALLEL_MIN_FILES and (os.cpu_count() or 1) > 1:
+        with ProcessPoolExecutor() as pool:
+            results = []
+            for job, result in zip(jobs, pool.map(_parse_group, jobs, chunksize=4)):
+                results.append(result)
+                bar.update(len(job[3]))
+    else:
+        results = []
+        for job in jobs:
+            results.append(_parse_group(job))
+            bar.update(len(job[3]))
+    bar.close()
+
+    problems = [p for _, probs in results for p in probs]
+    if not jobs:
+        problems.append(Problem("no_pairs", f"{split}/", "holds no pair .json files"))
+    image_ids: dict[str, int] = {}
+    cols: dict[str, list] = {k: [] for k in ("building", "stem", "a", "b", "h", "r")}
+    for b, (rows, _) in enumerate(results):
+        for stem, a, bimg, h, r in rows:
+            cols["building"].append(b)
+            cols["stem"].append(stem.encode("utf-8"))
+            cols["a"].append(image_ids.setdefault(a, len(image_ids)))
+            cols["b"].append(image_ids.setdefault(bimg, len(image_ids)))
+            cols["h"].append(h)
+            cols["r"].append(r)
+    images = np.array(list(image_ids), dtype=str) if image_ids else np.zeros((0,), dtype="<U1")
+    frames = np.array([frame_of(p) for p in images.tolist()], dtype=np.int8)
+    image_a = np.array(cols["a"], dtype=np.int32)
+    image_b = np.array(cols["b"], dtype=np.int32)
+    index = PairIndex(
+        root=root, split=split,
+        buildings=np.array([g for g, _ in groups], dtype=str) if groups else np.zeros((0,), dtype="<U1"),
+        images=images,
+        building=np.array(cols["building"], dtype=np.int32),
+        pair_name=np.array(cols["stem"], dtype=bytes) if cols["stem"] else np.zeros((0,), dtype="S1"),
+        image_a=image_a, image_b=image_b,
+        frame_a=frames[image_a] if len(frames) else np.zeros((0,), np.int8),
+        frame_b=frames[image_b] if len(frames) else np.zeros((0,), np.int8),
+        heading_deg=np.array(cols["h"], dtype=np.float32),
+        range_m=np.array(cols["r"], dtype=np.float32),
+        fingerprint=fingerprint,
+    )
+    labelled = np.isfinite(index.heading_deg)
+    if labelled.any() and not labelled.all():
+        problems.append(Problem("mixed_labels", f"{split}/",
+                                f"{int(labelled.sum())} labelled and {int((~labelled).sum())} unlabelled pairs"))
+    return index, problems
+
+
+def index_cache_path(root: str | os.PathLike, split: str) -> Path:
+    """`<root>/.dreamnav/index-<split>.npz`, or a per-root file in the user cache when the root is read-only."""
+    root = Path(root).resolve()
+    local = root / ".dreamnav"
+    if os.access(root, os.W_OK) and (not local.exists() or os.access(local, os.W_OK)):
+        return local / f"index-{split}.npz"
+    cache_home = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
+    tag = hashlib.sha1(str(root).encode()).hexdigest()[:16]
+    return cache_home / "dreamnav" / tag / f"index-{split}.npz"
+
+
+def load_index(root: str | os.PathLike, split: str, *, rebuild: bool = False, progress: bool = True) -> PairIndex:
+    """The pair index of a split, from the cache when the split has not changed since it was built.
+
+    Raises DataError, naming the files, if any pair file is malformed; `dreamnav check-data` lists them all.
+    """
+    root = Path(root)
+    _check_split_dirs(root, split)
+    cache = index_cache_path(root, split)
+    if not rebuild and cache.exists():
+        fingerprint, _ = _walk_pair_dir(root / split)
+        try:
+            index = PairIndex.load(cache, root)
+            if index.fingerprint == fingerprint and index.split == split:
+                return index
+        except (OSError, ValueError, KeyError):
+            pass  # a stale or corrupt cache is rebuilt below
+    index, problems = scan_split(root, split, progress=progress)
+    errors = [p for p in problems if p.kind in ERROR_KINDS]
+    if errors:
+        raise DataError(
+            f"{len(errors)} problem(s) in {root / split}:\n{summarize_problems(errors)}\n"
+            f"run `dreamnav check-data {root}` for the full report")
+    index.save(cache)
+    return index
+
+
+def load_labels(index: PairIndex) -> tuple[np.ndarray, np.ndarray]:
+    """`(labels (N, 2) of (heading_deg, range_m), source frames (N,))` of an index.
+
+    From the pair files when the split is labelled, else from `<root>/<split>_key.npz`, the answer key
+    that `write_masked_test` leaves beside a synthetic masked test split.
+    """
+    if index.labelled:
+        return np.stack([index.heading_deg, index.range_m], axis=1), index.frame_a
+    key_path = index.root / f"{index.split}_key.npz"
+    if not key_path.is_file():
+        raise DataError(f"split {index.split!r} of {index.root} has no labels and no answer key {key_path.name}")
+    with np.load(key_path, allow_pickle=False) as key:
+        if len(key["heading_deg"]) != len(index):
+            raise DataError(f"{key_path} has {len(key['heading_deg'])} rows, the split has {len(index)} pairs")
+        return np.stack([key["heading_deg"], key["range_m"]], axis=1), key["frame_a"]
+
+
+# ----------------------------------------------------------------------------------------------------
+# Splits
+
+
+def split_by_building(index: PairIndex, *, val_buildings: int = 70, seed: int | None = None) -> tuple[PairIndex, PairIndex]:
+    """(train, validation) indices over disjoint whole buildings.
+
+    The default holds out the last `val_buildings` buildings in sorted order (the common practice on
+    PairUAV: the last 70 of the 701); with a `seed`, a random set of that size instead.
+    """
+    names = index.building_names()
+    if not 0 < val_buildings < len(names):
+        raise DataError(f"val_buildings={val_buildings} must lie in 1..{len(names) - 1} ({len(names)} buildings in {index.split})")
+    if seed is None:
+        held_out = names[-val_buildings:]
+    else:
+        held_out = np.random.default_rng(seed).choice(names, size=val_buildings, replace=False).tolist()
+    is_val = np.isin(index.buildings, held_out)[index.building]
+    return index.select(~is_val), index.select(is_val)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Images
+
+
+def load_image(path: str | os.PathLike) -> np.ndarray:
+    """An image file as RGB uint8 (H, W, 3). Raises DataError naming the file if it cannot be decoded."""
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"image {path} does not exist")
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise DataError(f"image {path} cannot be decoded (corrupt or not an image)")
+    return bgr[..., ::-1].copy()
+
+
+def write_image(path: str | os.PathLike, rgb: np.ndarray, *, quality: int = 95) -> None:
+    """Writes RGB uint8 (H, W, 3) in the format the suffix names (.jpeg, .jpg, .png, .webp)."""
+    import cv2
+
+    rgb = np.asarray(rgb)
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"image for {path} must be uint8 (H, W, 3), got {rgb.dtype} {rgb.shape}")
+    suffix = Path(path).suffix.lower()
+    params = {".jpeg": [cv2.IMWRITE_JPEG_QUALITY, quality], ".jpg": [cv2.IMWRITE_JPEG_QUALITY, quality],
+              ".webp": [cv2.IMWRITE_WEBP_QUALITY, quality]}.get(suffix, [])
+    ok, buf = cv2.imencode(suffix, rgb[..., ::-1], params)
+    if not ok:
+        raise ValueError(f"cannot encode an image as {suffix!r} for {path}")
+    Path(path).write_bytes(buf.tobytes())
+
+
+# ----------------------------------------------------------------------------------------------------
+# Writing the layout
+
+
+def _label_json(heading_deg: float, range_m: float) -> dict:
+    as_num = lambda x: int(x) if float(x).is_integer() else float(x)  # noqa: E731  16, not 16.0
+    return {"heading_num": as_num(heading_deg), "range_num": as_num(range_m)}
+
+
+def building_complete(root: str | os.PathLike, split: str, building_id: str) -> bool:
+    """True when `write_building` finished this building (its pair folder is written last)."""
+    return (Path(root) / split / building_id).is_dir()
+
+
+def write_building(root: str | os.PathLike, split: str, building_id: str, frames: Mapping[int, np.ndarray],
+                   *, ext: str = ".jpeg", quality: int = 95) -> None:
+    """Writes one building in the labelled (train) layout: its frames and all ordered pairs of them.
+
+    `frames` maps 1-based frame numbers to RGB uint8 images. Labels come from `geometry.pair_label`.
+    Each folder is written under a temporary name and renamed when complete, the pair folder last, so
+    an interrupted run leaves no half-written building (and `building_complete` tells a finished one).
+    """
+    root = Path(root)
+    if building_complete(root, split, building_id):
+        raise FileExistsError(f"{root / split / building_id} exists already")
+    numbers = sorted(int(f) for f in frames)
+    with atomic_path(root / (split + TOUR_SUFFIX) / building_id, is_dir=True) as tour:
+        for f in numbers:
+            write_image(tour / f"image-{f:02d}{ext}", frames[f], quality=quality)
+    frame_a, frame_b = geometry.ordered_frame_pairs(numbers)
+    heading, range_m = geometry.pair_label(frame_a, frame_b)
+    with atomic_path(root / split / building_id, is_dir=True) as pairs:
+        for a, b, h, r in zip(frame_a.tolist(), frame_b.tolist(), heading.tolist(), range_m.tolist()):
+            record = {"image_a": f"{building_id}/image-{a:02d}{ext}", "image_b": f"{building_id}/image-{b:02d}{ext}",
+                      **_label_json(h, r)}
+            (pairs / f"{a:02d}_{b:02d}.json").write_text(json.dumps(record))
+
+
+def _masked_ids(rng: np.random.Generator, n: int, length: int = 12) -> list[str]:
+    alphabet = np.array(list(string.ascii_letters + string.digits))
+    ids: set[str] = set()
+    out = []
+    while len(out) < n:
+        name = "".join(rng.choice(alphabet, size=length))
+        if name not in ids:
+            ids.add(name)
+            out.append(name)
+    return out
+
+
+def write_masked_test(root: str | os.PathLike, buildings: Iterable[tuple[str, Mapping[int, np.ndarray]]],
+                      *, seed: int, split: str = "test", ext: str = ".webp", quality: int = 90) -> Path:
+    """Writes the name-masked test layout, and the answers in `<root>/<split>_key.npz`.
+
+    Images go to `<split>_tour/<12-char id><ext>`, one group per building numbered from 1, and each
+    pair to `<split>/<group>/<id>.json` without labels; pair ids are unique over the split and their
+    order inside a group is shuffled, so file order reveals nothing. The key file holds, in the sorted
+    pair-file order: heading_deg, range_m, frame_a, frame_b and the building of every pair.
+    Both folders are written under temporary names and renamed when complete.
+    """
+    root = Path(root)
+    for existing in (root / split, root / (split + TOUR_SUFFIX)):
+        if existing.exists():
+            raise FileExistsError(f"{existing} exists already; remove it to write a new masked test split")
+    rng = np.random.default_rng(seed)
+    key: dict[str, list] = {k: [] for k in ("heading_deg", "range_m", "frame_a", "frame_b", "building")}
+    next_id = 1
+    with atomic_path(root / (split + TOUR_SUFFIX), is_dir=True) as tour, atomic_path(root / split, is_dir=True) as pairs:
+        for group, (building_id, frames) in enumerate(buildings, start=1):
+            numbers = sorted(int(f) for f in frames)
+            names = dict(zip(numbers, _masked_ids(rng, len(numbers))))
+            for f in numbers:
+                write_image(tour / f"{names[f]}{ext}", frames[f], quality=quality)
+            frame_a, frame_b = geometry.ordered_frame_pairs(numbers)
+            heading, range_m = geometry.pair_label(frame_a, frame_b)
+            order = rng.permutation(len(frame_a))  # pair j of the group gets id next_id + j
+            (pairs / str(group)).mkdir()
+            for j, p in enumerate(order.tolist()):
+                a, b = int(frame_a[p]), int(frame_b[p])
+                record = {"image_a": f"{names[a]}{ext}", "image_b": f"{names[b]}{ext}",
+                          "group_id": group, "json_id": next_id + j}
+                (pairs / str(group) / f"{next_id + j}.json").write_text(json.dumps(record))
+                key["heading_deg"].append(heading[p])
+                key["range_m"].append(range_m[p])
+                key["frame_a"].append(a)
+                key["frame_b"].append(b)
+                key["building"].append(building_id)
+            next_id += len(order)
+        save_npz_atomic(root / f"{split}_key.npz", heading_deg=np.array(key["heading_deg"], np.float32),
+                        range_m=np.array(key["range_m"], np.float32), frame_a=np.array(key["frame_a"], np.int8),
+                        frame_b=np.array(key["frame_b"], np.int8), building=np.array(key["building"], dtype=str))
+    return root / f"{split}_key.npz"

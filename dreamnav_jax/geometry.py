@@ -1,0 +1,182 @@
+"""The PairUAV capture protocol: orbit steps, labels, camera poses and actions.
+
+University-1652 drone views are 54 frames on a descending helical orbit around one building, the
+camera aimed at it. Frame `f` (1-based) is at orbit step `k = frame_step(f)`; at step `k` the orbit
+state is azimuth `4·k` degrees and distance `256 − 0.5·k` metres. A pair's label is the change of
+azimuth (wrapped) and the change of distance between the two frames (`../shared/pairuav-protocol.md`).
+
+World frame: x east, y north, z up, metres; the aim point (the target building) is the origin.
+Azimuth is measured counter-clockwise from +x seen from above, so a positive heading moves the
+camera counter-clockwise around the target. Camera frame (OpenCV): x right, y down, z forward.
+
+Every function takes numpy or JAX arrays (or Python numbers) and broadcasts. With numpy inputs it
+computes in numpy (exact integers, and bad frames raise `ValueError`); with JAX inputs, or inside
+`jax.jit`/`jax.vmap`, it computes in `jax.numpy`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+NUM_FRAMES = 54
+AZIMUTH_DEG_PER_STEP = 4.0
+START_DISTANCE_M = 256.0
+DISTANCE_M_PER_STEP = 0.5
+PITCH_DEG = 45.0  # below the horizon, fixed for every frame
+HFOV_DEG = 60.0  # not published; a reasonable constant for the synthetic stand-in
+# What the orbit "distance" means. The public reconstruction reads it as the slant distance from the
+# camera to the aim point; University-1652 speaks of altitude. This is the one place to change it.
+DISTANCE_MODEL = "slant"  # "slant" | "altitude"
+
+MAX_ABS_HEADING_DEG = 180.0
+MAX_ABS_RANGE_M = DISTANCE_M_PER_STEP * (5 * (NUM_FRAMES - 2) + 4)  # 132 m: frame 1 to frame 54
+
+
+def _xp(*xs):
+    """jax.numpy if any input is a JAX array (tracers included), else numpy."""
+    return jnp if any(isinstance(x, jax.Array) for x in xs) else np
+
+
+def _check_frames(frame, name: str) -> np.ndarray:
+    frame = np.asarray(frame)
+    if frame.dtype.kind not in "iu":
+        if frame.dtype.kind != "f" or not np.all(frame == np.round(frame)):
+            raise ValueError(f"{name} must hold integer frame numbers 1..{NUM_FRAMES}; got {frame!r}")
+        frame = frame.astype(np.int64)
+    bad = (frame < 1) | (frame > NUM_FRAMES)
+    if np.any(bad):
+        raise ValueError(f"{name} must lie in 1..{NUM_FRAMES}; got {np.asarray(frame)[bad].ravel()[:5].tolist()}")
+    return frame
+
+
+def frame_step(frame):
+    """Orbit step of a 1-based frame: 0 for frame 1, then `4 + 5·(f − 2)`: 0, 4, 9, 14, …, 264.
+
+    Args: frame: int array (...), values in 1..54.
+    Returns: int array (...).
+    """
+    xp = _xp(frame)
+    if xp is np:
+        frame = _check_frames(frame, "frame")
+    return xp.where(frame == 1, 0, 4 + 5 * (frame - 2))
+
+
+def step_state(step):
+    """Orbit state at a (possibly fractional) step: `(azimuth_deg, distance_m)`, azimuth unwrapped."""
+    xp = _xp(step)
+    step = xp.asarray(step)
+    return AZIMUTH_DEG_PER_STEP * step, START_DISTANCE_M - DISTANCE_M_PER_STEP * step
+
+
+def orbit_state(frame):
+    """`(azimuth_deg, distance_m)` of a frame. Azimuth is unwrapped (0 … 1056°, about 2.9 turns)."""
+    return step_state(frame_step(frame))
+
+
+def wrap180(angle_deg):
+    """Wraps degrees into [−180, 180], as an odd function: ±180 keeps the sign of its input.
+
+    wrap180(190) = −170, wrap180(180) = 180, wrap180(−180) = −180, wrap180(540) = 180. Being odd,
+    it keeps `label(b, a) = −label(a, b)` exact, and both −180 and +180 occur, as in the published labels.
+    """
+    xp = _xp(angle_deg)
+    a = xp.asarray(angle_deg)
+    r = a - 360.0 * xp.floor((a + 180.0) / 360.0)
+    # XLA may divide by multiplying with 1/360, which is off by an ulp on the boundaries: clean up with
+    # exact comparisons instead of trusting the floor.
+    r = xp.where(r >= 180.0, r - 360.0, r)
+    r = xp.where(r < -180.0, r + 360.0, r)
+    return xp.where((r == -180.0) & (a > 0), 180.0, r)
+
+
+def pair_label(frame_a, frame_b):
+    """The benchmark label of the ordered pair (source `a`, target `b`): `(heading_deg, range_m)`.
+
+    With `D = frame_step(b) − frame_step(a)`: heading = wrap180(4·D) in [−180, 180] degrees, and
+    range = −0.5·D in [−132, 132] metres, negative when the target is later (lower, closer) in the flight.
+    """
+    xp = _xp(frame_a, frame_b)
+    d_step = frame_step(frame_b) - frame_step(frame_a)
+    return wrap180(AZIMUTH_DEG_PER_STEP * d_step), -DISTANCE_M_PER_STEP * xp.asarray(d_step)
+
+
+def ordered_frame_pairs(frames=None):
+    """All ordered pairs of `frames` (default 1..54), self-pairs included, source-major.
+
+    Returns: (frame_a, frame_b), int arrays (F·F,), in the order of the `<AA>_<BB>.json` files.
+    """
+    frames = np.arange(1, NUM_FRAMES + 1) if frames is None else _check_frames(frames, "frames")
+    frame_a, frame_b = np.meshgrid(frames, frames, indexing="ij")
+    return frame_a.ravel(), frame_b.ravel()
+
+
+def apply_action(state, heading_deg, range_m):
+    """Moves an orbit state by an action: azimuth + heading, distance + range.
+
+    Args: state: `(azimuth_deg, distance_m)`, arrays (...); heading_deg, range_m: arrays (...).
+    Returns: the new `(azimuth_deg, distance_m)`, azimuth unwrapped (not reduced mod 360).
+    `apply_action(orbit_state(a), *pair_label(a, b))` lands on frame b's position exactly. The distance
+    is not clipped: a range that overshoots the aim point gives a negative distance, which the caller
+    must treat as it sees fit.
+    """
+    azimuth_deg, distance_m = state
+    return azimuth_deg + heading_deg, distance_m + range_m
+
+
+def camera_position(azimuth_deg, distance_m):
+    """3-D camera position (..., 3) in metres for an orbit state, aim point at the origin."""
+    xp = _xp(azimuth_deg, distance_m)
+    az = xp.deg2rad(xp.asarray(azimuth_deg, dtype=float) if xp is np else azimuth_deg)
+    distance_m = xp.asarray(distance_m)
+    pitch = np.deg2rad(PITCH_DEG)
+    if DISTANCE_MODEL == "slant":
+        height_m, horizontal_m = distance_m * np.sin(pitch), distance_m * np.cos(pitch)
+    elif DISTANCE_MODEL == "altitude":
+        height_m, horizontal_m = distance_m, distance_m / np.tan(pitch)
+    else:
+        raise ValueError(f"DISTANCE_MODEL must be 'slant' or 'altitude', not {DISTANCE_MODEL!r}")
+    az, height_m, horizontal_m = xp.broadcast_arrays(az, height_m, horizontal_m)
+    return xp.stack([horizontal_m * xp.cos(az), horizontal_m * xp.sin(az), height_m], axis=-1)
+
+
+def look_at(position, target=(0.0, 0.0, 0.0)):
+    """World-from-camera rotation (..., 3, 3) of a camera at `position` (..., 3) aimed at `target`.
+
+    Columns are the camera's x (right), y (down) and z (forward) axes in world coordinates; the camera
+    has no roll (its x axis is horizontal). Undefined when looking straight down.
+    """
+    xp = _xp(position, target)
+    position, target = xp.asarray(position, dtype=float), xp.asarray(target, dtype=float)
+    forward = target - position
+    forward = forward / xp.linalg.norm(forward, axis=-1, keepdims=True)
+    up = xp.asarray([0.0, 0.0, 1.0])
+    right = xp.cross(forward, up)
+    right = right / xp.linalg.norm(right, axis=-1, keepdims=True)
+    down = xp.cross(forward, right)
+    return xp.stack([right, down, forward], axis=-1)
+
+
+def camera_pose(azimuth_deg, distance_m):
+    """`(position (..., 3), world_from_camera (..., 3, 3))` of an orbit state: pitch 45°, aimed at the origin."""
+    position = camera_position(azimuth_deg, distance_m)
+    return position, look_at(position)
+
+
+def camera_intrinsics(width_px: int, height_px: int, hfov_deg: float = HFOV_DEG) -> np.ndarray:
+    """Pinhole matrix K (3, 3) with the principal point at the image centre and square pixels."""
+    focal_px = 0.5 * width_px / np.tan(np.deg2rad(hfov_deg) / 2)
+    return np.array([[focal_px, 0.0, width_px / 2], [0.0, focal_px, height_px / 2], [0.0, 0.0, 1.0]])
+
+
+def project(points_world, position, world_from_camera, intrinsics):
+    """Pixel coordinates (..., 2) and depth (...,) of world points (..., 3) seen by a camera.
+
+    Pixel (0, 0) is the top-left corner of the top-left pixel, so the image centre is (W/2, H/2).
+    """
+    xp = _xp(points_world, position, world_from_camera)
+    camera = xp.einsum("...ji,...j->...i", world_from_camera, points_world - position)
+    depth = camera[..., 2]
+    pixel = xp.einsum("ij,...j->...i", xp.asarray(intrinsics), camera)
+    return pixel[..., :2] / pixel[..., 2:3], depth

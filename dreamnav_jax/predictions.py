@@ -1,0 +1,77 @@
+"""The predictions file: what every evaluator writes and `dreamnav submit` / `dreamnav score` read.
+
+An `.npz` with `heading_deg` (N,) and `range_m` (N,) float32, `keys` (N,) bytes naming each pair
+(`<building>/<pair file stem>`, see `PairIndex.keys`), and the `split` they belong to. Keys make the
+file independent of row order: `align` puts predictions into any index's order and says what is missing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+import numpy as np
+
+from dreamnav_jax.data.pairuav import PairIndex
+from dreamnav_jax.errors import UserError
+from dreamnav_jax.fileio import save_npz_atomic
+
+
+@dataclasses.dataclass(frozen=True)
+class Predictions:
+    heading_deg: np.ndarray  # (N,) float32
+    range_m: np.ndarray  # (N,) float32
+    keys: np.ndarray  # (N,) bytes
+    split: str
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+
+def save_predictions(path: str | os.PathLike, index: PairIndex, heading_deg, range_m) -> None:
+    """Writes predictions for every pair of `index`, in its order (N = len(index))."""
+    heading_deg, range_m = np.asarray(heading_deg, np.float32), np.asarray(range_m, np.float32)
+    if heading_deg.shape != (len(index),) or range_m.shape != (len(index),):
+        raise ValueError(f"need ({len(index)},) predictions for {index.split}, got {heading_deg.shape} and {range_m.shape}")
+    save_npz_atomic(path, heading_deg=heading_deg, range_m=range_m, keys=index.keys, split=np.str_(index.split))
+
+
+def load_predictions(path: str | os.PathLike) -> Predictions:
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"predictions file {path} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = {"heading_deg", "range_m", "keys", "split"} - set(z.files)
+            if missing:
+                raise UserError(f"predictions file {path} lacks array(s) {sorted(missing)}")
+            pred = Predictions(z["heading_deg"].astype(np.float32), z["range_m"].astype(np.float32),
+                               z["keys"].astype(bytes), str(z["split"]))
+    except (OSError, ValueError) as e:
+        raise UserError(f"predictions file {path} is not a readable .npz ({e})") from None
+    if not (pred.heading_deg.shape == pred.range_m.shape == pred.keys.shape) or pred.keys.ndim != 1:
+        raise UserError(f"predictions file {path}: heading_deg, range_m and keys must be 1-D of one length")
+    return pred
+
+
+def align(pred: Predictions, index: PairIndex, *, source: str = "predictions") -> tuple[np.ndarray, np.ndarray]:
+    """Predictions reordered to `index` order: `(heading_deg (N,), range_m (N,))`.
+
+    Raises UserError if a pair of the index has no prediction, or a key appears twice.
+    """
+    keys = index.keys
+    order = np.argsort(pred.keys, kind="stable")
+    sorted_keys = pred.keys[order]
+    if len(sorted_keys) > 1 and np.any(sorted_keys[1:] == sorted_keys[:-1]):
+        dup = sorted_keys[1:][sorted_keys[1:] == sorted_keys[:-1]][0].decode()
+        raise UserError(f"{source}: pair {dup!r} predicted more than once")
+    pos = np.searchsorted(sorted_keys, keys)
+    pos = np.minimum(pos, max(len(sorted_keys) - 1, 0))
+    found = (sorted_keys[pos] == keys) if len(sorted_keys) else np.zeros(len(keys), bool)
+    if not np.all(found):
+        missing = keys[~found]
+        raise UserError(f"{source}: no prediction for {len(missing)} of the {len(keys)} pairs of "
+                        f"{index.split} (first: {missing[0].decode()!r}); were they made for split {pred.split!r}?")
+    rows = order[pos]  # predictions for pairs outside the index (e.g. a larger split) are ignored
+    return pred.heading_deg[rows], pred.range_m[rows]

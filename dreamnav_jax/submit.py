@@ -1,0 +1,104 @@
+"""Benchmark submissions: `result.txt` in the sorted test-pair order, zipped, and their validation.
+
+The zip's root holds only `result.txt`: one line per test pair, `heading range` separated by a space
+(a comma is accepted too), in the order of the test JSON files sorted by (group, file id) as integers,
+which is `PairIndex` order. The official test split has 2,773,116 pairs.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+import re
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from dreamnav_jax import geometry
+from dreamnav_jax.errors import UserError
+from dreamnav_jax.fileio import atomic_path
+
+OFFICIAL_TEST_PAIRS = 2_773_116
+RESULT_NAME = "result.txt"
+_SEPARATOR = re.compile(r"[ ,]+")
+
+
+class SubmissionError(UserError):
+    """A submission file that the benchmark would reject."""
+
+
+def format_result(heading_deg, range_m) -> str:
+    """The text of result.txt for predictions (N,), one `heading range` line each."""
+    heading_deg, range_m = np.asarray(heading_deg, np.float64), np.asarray(range_m, np.float64)
+    if heading_deg.shape != range_m.shape or heading_deg.ndim != 1:
+        raise ValueError(f"heading_deg and range_m must be (N,) of one length; got {heading_deg.shape}, {range_m.shape}")
+    if not (np.all(np.isfinite(heading_deg)) and np.all(np.isfinite(range_m))):
+        bad = int(np.flatnonzero(~(np.isfinite(heading_deg) & np.isfinite(range_m)))[0])
+        raise SubmissionError(f"prediction {bad} (line {bad + 1}) is not finite: {heading_deg[bad]} {range_m[bad]}")
+    lines = np.char.add(np.char.add(np.char.mod("%.4f", heading_deg), " "), np.char.mod("%.4f", range_m))
+    return "\n".join(lines.tolist()) + "\n"
+
+
+def write_submission(path: str | os.PathLike, heading_deg, range_m) -> Path:
+    """Writes the submission zip (only result.txt at its root) atomically; returns its path."""
+    text = format_result(heading_deg, range_m)
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as z:
+            z.writestr(RESULT_NAME, text)
+    return path
+
+
+def read_submission(path: str | os.PathLike, expected_lines: int | None = OFFICIAL_TEST_PAIRS):
+    """Reads and validates a submission zip.
+
+    Returns: `(heading_deg (N,), range_m (N,), warnings)`. Raises SubmissionError naming the file and
+    what is wrong: not a zip, anything but result.txt at its root, a wrong line count, a line that does
+    not parse as two numbers, a value that is not finite.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise SubmissionError(f"submission {path} does not exist")
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = [n for n in z.namelist() if not n.endswith("/")]
+            if names != [RESULT_NAME]:
+                raise SubmissionError(f"{path}: the zip's root must hold only {RESULT_NAME}; it holds {names[:5]}")
+            raw = z.read(RESULT_NAME)
+    except zipfile.BadZipFile as e:
+        raise SubmissionError(f"{path} is not a zip file ({e})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise SubmissionError(f"{path}: {RESULT_NAME} is not UTF-8 text") from None
+    lines = text.splitlines()
+    if expected_lines is not None and len(lines) != expected_lines:
+        raise SubmissionError(f"{path}: {RESULT_NAME} has {len(lines)} lines, expected {expected_lines} (one per test pair)")
+    values = np.empty((len(lines), 2), np.float64)
+    bad = []
+    for i, line in enumerate(lines):
+        parts = _SEPARATOR.split(line.strip())
+        try:
+            if len(parts) != 2:
+                raise ValueError
+            h, r = float(parts[0]), float(parts[1])
+            if not (math.isfinite(h) and math.isfinite(r)):
+                raise ValueError
+            values[i] = h, r
+        except ValueError:
+            bad.append(f"line {i + 1}: {line[:60]!r}")
+            if len(bad) >= 5:
+                break
+    if bad:
+        raise SubmissionError(f"{path}: {RESULT_NAME} lines that are not two finite numbers "
+                              f"'heading range':\n  " + "\n  ".join(bad))
+    warnings = []
+    out_h = int(np.sum(np.abs(values[:, 0]) > geometry.MAX_ABS_HEADING_DEG))
+    out_r = int(np.sum(np.abs(values[:, 1]) > geometry.MAX_ABS_RANGE_M))
+    if out_h:
+        warnings.append(f"{out_h} heading(s) outside [-180, 180] deg (scored after wrapping)")
+    if out_r:
+        warnings.append(f"{out_r} range(s) outside [-132, 132] m, where no label lies")
+    return values[:, 0], values[:, 1], warnings
