@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import multiprocessing
 import os
 import posixpath
 import re
@@ -300,7 +301,8 @@ def scan_split(root: str | os.PathLike, split: str, *, progress: bool = True) ->
     n_files = sum(len(s) for _, _, _, s in jobs)
     bar = tqdm(total=n_files, desc=f"indexing {split}", unit="pair", disable=not progress, leave=False)
     if n_files >= _PARALLEL_MIN_FILES and (os.cpu_count() or 1) > 1:
-        with ProcessPoolExecutor() as pool:
+        # spawn, not fork: forking a process that has started JAX's threads can deadlock
+        with ProcessPoolExecutor(mp_context=multiprocessing.get_context("spawn")) as pool:
             results = []
             for job, result in zip(jobs, pool.map(_parse_group, jobs, chunksize=4)):
                 results.append(result)

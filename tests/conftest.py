@@ -1,0 +1,35 @@
+"""Shared fixtures: small data sets in the PairUAV layout, written once per session where read-only."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dreamnav_jax.data import pairuav
+from dreamnav_jax.data.placeholder import placeholder_frames
+
+
+def colour_frames(frames, size_px: int = 16) -> dict[int, np.ndarray]:
+    """Frames of one flat colour each (grey level 4·f), so a decoded image tells which frame it was."""
+    return {f: np.full((size_px, size_px, 3), 4 * f, np.uint8) for f in frames}
+
+
+def frame_from_colour(image: np.ndarray) -> int:
+    return int(round(float(image.mean()) / 4))
+
+
+@pytest.fixture(scope="session")
+def full_root(tmp_path_factory):
+    """Read-only for tests: 3 full train buildings (54 frames, 2,916 pairs each) and a masked test split of 2."""
+    root = tmp_path_factory.mktemp("pairuav_full")
+    for b in range(3):
+        pairuav.write_building(root, "train", f"{b + 1:04d}", placeholder_frames(b, 16))
+    pairuav.write_masked_test(root, [(f"t{b}", colour_frames(range(1, 55))) for b in range(2)], seed=0)
+    return root
+
+
+@pytest.fixture
+def small_root(tmp_path):
+    """A fresh, writable root per test: one train building of frames 1..3 (9 pairs)."""
+    pairuav.write_building(tmp_path, "train", "0001", colour_frames([1, 2, 3]))
+    return tmp_path

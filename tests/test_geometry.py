@@ -1,0 +1,137 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dreamnav_jax import geometry as g
+
+
+def test_frame_step_hand_values():
+    assert g.frame_step(1) == 0  # frame 1 is only 4 steps before frame 2
+    assert g.frame_step(2) == 4
+    assert g.frame_step(3) == 9
+    assert g.frame_step(54) == 264
+    steps = g.frame_step(np.arange(1, 55))
+    assert np.all(np.diff(steps)[1:] == 5)
+
+
+@pytest.mark.parametrize("bad", [0, 55, -1, 1.5])
+def test_frame_step_rejects_bad_frames(bad):
+    with pytest.raises(ValueError, match="frame"):
+        g.frame_step(bad)
+
+
+def test_orbit_state():
+    assert g.orbit_state(1) == (0.0, 256.0)
+    assert g.orbit_state(2) == (16.0, 254.0)
+    assert g.orbit_state(54) == (1056.0, 124.0)
+
+
+@pytest.mark.parametrize("a,b,heading,range_m", [
+    (1, 1, 0.0, 0.0),
+    (1, 2, 16.0, -2.0),       # frame 1: a gap of 4 steps
+    (2, 1, -16.0, 2.0),
+    (2, 3, 20.0, -2.5),
+    (2, 11, 180.0, -22.5),    # D = 45: exactly +180
+    (11, 2, -180.0, 22.5),    # and -180 the other way
+    (2, 29, 180.0, -67.5),    # D = 135: 540 deg wraps to +180
+    (1, 38, 16.0, -92.0),     # D = 184: 736 deg wraps to 16
+    (1, 54, -24.0, -132.0),   # the largest range
+    (54, 1, 24.0, 132.0),
+])
+def test_pair_label_hand_worked(a, b, heading, range_m):
+    h, r = g.pair_label(a, b)
+    assert (float(h), float(r)) == (heading, range_m)
+
+
+def test_pair_label_over_all_pairs():
+    fa, fb = g.ordered_frame_pairs()
+    assert len(fa) == 2916
+    h, r = g.pair_label(fa, fb)
+    d = g.frame_step(fb) - g.frame_step(fa)
+    assert len(np.unique(d)) == 211
+    assert np.all(np.abs(h) <= 180) and np.all(np.abs(r) <= 132)
+    assert {-180.0, 180.0} <= set(h.tolist())
+    assert np.all(h % 4 == 0) and np.all((2 * r) % 1 == 0)
+    # swapping a pair negates both
+    h_swap, r_swap = g.pair_label(fb, fa)
+    np.testing.assert_array_equal(h_swap, -h)
+    np.testing.assert_array_equal(r_swap, -r)
+
+
+def test_wrap180():
+    x = np.array([0, 190, -190, 180, -180, 540, -540, 360, 720, 179.5, -179.5, 1056])
+    expected = np.array([0, -170, 170, 180, -180, 180, -180, 0, 0, 179.5, -179.5, -24])
+    np.testing.assert_array_equal(g.wrap180(x), expected)
+    np.testing.assert_array_equal(jax.jit(g.wrap180)(jnp.asarray(x, jnp.float32)), expected)
+    y = np.linspace(-2000, 2000, 4001)
+    np.testing.assert_array_equal(g.wrap180(-y), -g.wrap180(y))
+    assert np.all(np.abs(g.wrap180(y)) <= 180)
+    np.testing.assert_allclose(np.cos(np.deg2rad(g.wrap180(y))), np.cos(np.deg2rad(y)), atol=1e-9)
+
+
+def test_pair_label_jit_and_vmap_match_numpy():
+    fa, fb = g.ordered_frame_pairs()
+    h, r = g.pair_label(fa, fb)
+    hj, rj = jax.jit(g.pair_label)(jnp.asarray(fa), jnp.asarray(fb))
+    np.testing.assert_array_equal(np.asarray(hj), h)
+    np.testing.assert_array_equal(np.asarray(rj), r)
+    hv, rv = jax.vmap(g.pair_label)(jnp.asarray(fa), jnp.asarray(fb))
+    np.testing.assert_array_equal(np.asarray(hv), h)
+    np.testing.assert_array_equal(np.asarray(rv), r)
+
+
+def test_camera_pose_follows_the_protocol():
+    az, dist = g.orbit_state(np.arange(1, 55))
+    pos, rot = g.camera_pose(az, dist)
+    assert pos.shape == (54, 3) and rot.shape == (54, 3, 3)
+    np.testing.assert_allclose(np.linalg.norm(pos, axis=-1), dist)  # slant distance to the aim point
+    np.testing.assert_allclose(pos[:, 2], dist * np.sin(np.deg2rad(45)))
+    forward, right = rot[..., 2], rot[..., 0]
+    np.testing.assert_allclose(forward, -pos / dist[:, None], atol=1e-12)  # aimed at the target
+    np.testing.assert_allclose(np.rad2deg(np.arcsin(-forward[:, 2])), 45.0)  # pitch 45 below the horizon
+    np.testing.assert_allclose(right[:, 2], 0, atol=1e-12)  # no roll
+    np.testing.assert_allclose(np.einsum("nji,njk->nik", rot, rot), np.broadcast_to(np.eye(3), (54, 3, 3)), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(rot), 1.0)
+    # azimuth 0 puts the camera east of the target, 90 north of it
+    np.testing.assert_allclose(g.camera_position(0.0, 100.0), [70.71067812, 0, 70.71067812])
+    np.testing.assert_allclose(g.camera_position(90.0, 100.0), [0, 70.71067812, 70.71067812], atol=1e-9)
+
+
+def test_target_projects_to_image_centre_and_down_is_down():
+    K = g.camera_intrinsics(256, 256)
+    for frame in (1, 17, 54):
+        pos, rot = g.camera_pose(*g.orbit_state(frame))
+        pixel, depth = g.project(np.zeros(3), pos, rot, K)
+        np.testing.assert_allclose(pixel, [128, 128], atol=1e-9)
+        assert depth > 0
+        # a point nearer the camera on the ground appears lower in the image (larger y)
+        nearer = 0.3 * np.array([pos[0], pos[1], 0.0])
+        pixel_near, _ = g.project(nearer, pos, rot, K)
+        assert pixel_near[1] > 128
+
+
+def test_apply_action_lands_on_the_target_frame():
+    fa, fb = g.ordered_frame_pairs()
+    h, r = g.pair_label(fa, fb)
+    az, dist = g.apply_action(g.orbit_state(fa), h, r)
+    az_b, dist_b = g.orbit_state(fb)
+    np.testing.assert_allclose(dist, dist_b)
+    np.testing.assert_allclose(g.camera_position(az, dist), g.camera_position(az_b, dist_b), atol=1e-9)
+
+
+def test_camera_pose_under_jit_and_vmap():
+    az, dist = np.array([0.0, 90.0, 1056.0]), np.array([256.0, 200.0, 124.0])
+    pos, rot = g.camera_pose(az, dist)
+    pos_j, rot_j = jax.jit(jax.vmap(g.camera_pose))(jnp.asarray(az), jnp.asarray(dist))
+    np.testing.assert_allclose(np.asarray(pos_j), pos, rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(np.asarray(rot_j), rot, atol=1e-5)
+
+
+def test_altitude_distance_model(monkeypatch):
+    monkeypatch.setattr(g, "DISTANCE_MODEL", "altitude")
+    pos = g.camera_position(0.0, 150.0)
+    np.testing.assert_allclose(pos, [150.0, 0.0, 150.0])  # pitch 45: as far out as it is high
+    monkeypatch.setattr(g, "DISTANCE_MODEL", "bogus")
+    with pytest.raises(ValueError, match="DISTANCE_MODEL"):
+        g.camera_position(0.0, 150.0)
