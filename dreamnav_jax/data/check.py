@@ -12,7 +12,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from dreamnav_jax import geometry
-from dreamnav_jax.data.pairuav import ERROR_KINDS, WARNING_KINDS, PairIndex, Problem, find_splits, scan_split
+from dreamnav_jax.data.pairuav import (ERROR_KINDS, WARNING_KINDS, PairIndex, Problem, find_splits, index_cache_path,
+                                       scan_split)
 from dreamnav_jax.errors import DataError
 
 
@@ -96,6 +97,8 @@ def _check_completeness(index: PairIndex) -> list[Problem]:
 
 def check_split(root: str | os.PathLike, split: str, *, images: bool = True, progress: bool = True) -> SplitReport:
     index, problems = scan_split(root, split, progress=progress)
+    if not any(p.kind in ERROR_KINDS for p in problems):
+        index.save(index_cache_path(root, split))  # the parse is the expensive part: let load_index reuse it
     sizes: Counter = Counter()
     if images:
         image_problems, sizes = _check_images(index, progress)

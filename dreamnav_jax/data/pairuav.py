@@ -193,23 +193,37 @@ def _check_split_dirs(root: Path, split: str) -> None:
             raise DataError(f"{root}: no folder {folder.name}/ for split {split!r}; {hint}")
 
 
-def _walk_pair_dir(pair_dir: Path) -> tuple[str, list[tuple[str, list[str]]]]:
-    """Fingerprint of a pair folder (its sub-folders and their mtimes) and its JSON files by group.
+def _fingerprint(pair_dir: Path) -> str:
+    """A hash of the folders under a pair folder and their mtimes: it changes when a pair file is
+    added, removed or renamed (editors and our writer replace files by rename), without a stat per file.
 
-    A folder's mtime changes when a file in it is added, removed or renamed (editors and our writer
-    replace files by rename), so the fingerprint costs one pass over the folder listing, not a stat per file.
+    A folder whose link count is 2 has no sub-folders (POSIX file systems count `.` and each child's
+    `..`), so only folders that may have sub-folders are listed: the 2,916 files of a building are never read.
     """
+    entries, stack = [], [pair_dir]
+    while stack:
+        folder = stack.pop()
+        st = os.stat(folder)
+        rel = folder.relative_to(pair_dir).as_posix()
+        entries.append(f"{rel}\0{st.st_mtime_ns}")
+        if st.st_nlink != 2:  # sub-folders possible (or a file system that does not count links)
+            with os.scandir(folder) as it:
+                stack.extend(Path(e.path) for e in it if e.is_dir(follow_symlinks=False) and not e.name.startswith("."))
     digest = hashlib.sha1(f"pairuav-index-v{INDEX_VERSION}".encode())
+    digest.update("\n".join(sorted(entries)).encode())
+    return digest.hexdigest()
+
+
+def _list_groups(pair_dir: Path) -> list[tuple[str, list[str]]]:
+    """The JSON file stems of each group folder under a pair folder, both in natural order."""
     groups = []
     for dirpath, dirnames, filenames in os.walk(pair_dir):
-        dirnames[:] = sorted((d for d in dirnames if not d.startswith(".")), key=natural_key)
-        rel = os.path.relpath(dirpath, pair_dir)
-        rel = "" if rel == "." else rel.replace(os.sep, "/")
-        digest.update(f"{rel}\0{os.stat(dirpath).st_mtime_ns}\0".encode())
+        dirnames[:] = [d for d in dirnames if not d.startswith(".")]
+        rel = Path(dirpath).relative_to(pair_dir).as_posix()
         stems = [f[:-5] for f in filenames if f.endswith(".json") and not f.startswith(".")]
         if stems:
-            groups.append((rel, sorted(stems, key=natural_key)))
-    return digest.hexdigest(), sorted(groups, key=lambda g: natural_key(g[0]))
+            groups.append(("" if rel == "." else rel, sorted(stems, key=natural_key)))
+    return sorted(groups, key=lambda g: natural_key(g[0]))
 
 
 def clean_relative_path(path: str) -> str | None:
@@ -296,7 +310,8 @@ def scan_split(root: str | os.PathLike, split: str, *, progress: bool = True) ->
     """Parses every pair file of a split. Returns the index of the well-formed pairs and all problems found."""
     root = Path(root)
     _check_split_dirs(root, split)
-    fingerprint, groups = _walk_pair_dir(root / split)
+    fingerprint = _fingerprint(root / split)  # before listing: a change made during the scan shows next time
+    groups = _list_groups(root / split)
     jobs = [(str(root), split, group, stems) for group, stems in groups]
     n_files = sum(len(s) for _, _, _, s in jobs)
     bar = tqdm(total=n_files, desc=f"indexing {split}", unit="pair", disable=not progress, leave=False)
@@ -371,7 +386,7 @@ def load_index(root: str | os.PathLike, split: str, *, rebuild: bool = False, pr
     _check_split_dirs(root, split)
     cache = index_cache_path(root, split)
     if not rebuild and cache.exists():
-        fingerprint, _ = _walk_pair_dir(root / split)
+        fingerprint = _fingerprint(root / split)
         try:
             index = PairIndex.load(cache, root)
             if index.fingerprint == fingerprint and index.split == split:
