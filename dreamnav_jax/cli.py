@@ -89,6 +89,24 @@ def _cmd_score(args) -> int:
     return 0
 
 
+def _cmd_synth(args) -> int:
+    from dreamnav_jax.data.synth import world
+
+    if args.montage is not None:
+        style = args.style if args.style != "mix" else world.styles_for(args.split, "mix")[0]
+        path = world.write_montage(args.montage, seed=args.seed, style=style, size_px=args.size,
+                                   supersample=args.supersample)
+        print(f"wrote {path}")
+        return 0
+    if args.out is None:
+        raise UserError("dreamnav synth: give --out DIR to write a data set, or --montage FILE.png")
+    counts = world.synth_split(args.out, buildings=args.buildings, split=args.split, style=args.style, seed=args.seed,
+                               size_px=args.size, supersample=args.supersample, masked=args.masked,
+                               progress=not args.quiet)
+    print(f"{args.out}: {counts['written']} building(s) rendered, {counts['skipped']} already there")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from dreamnav_jax.demo import run_demo
 
@@ -143,6 +161,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="test")
     p.add_argument("--pred", type=Path, help="predictions .npz")
     p.add_argument("--submission", type=Path, help="submission zip")
+
+    p = add("synth", _cmd_synth, "render a synthetic PairUAV split (or a montage of one building)",
+            "Generates procedural campus scenes, renders the 54 orbit frames of each with the JAX ray caster and "
+            "writes them in the PairUAV layout with all 2,916 labelled pairs per building and a scene.json "
+            "(seed, style) per building. A re-run skips finished buildings. --masked also writes the benchmark's "
+            "name-masked test layout (labelled copy in SPLIT_labelled/, answers in SPLIT_key.npz). "
+            "--montage FILE.png instead draws frames 1, 10, 20, 30, 40, 54 and a map of one building's scene.")
+    p.add_argument("--out", type=Path, help="data root to write into")
+    p.add_argument("--buildings", type=int, default=20)
+    p.add_argument("--split", default="train", help="split folder name (default train); 'test*' splits draw "
+                   "from the unseen test styles under --style mix")
+    p.add_argument("--style", default="mix", help="mix (the split's own campuses), or one of: redbrick, modern, "
+                   "garden, desert")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--size", type=int, default=256, help="image side in pixels (256 for CPU work, 512 like the real data)")
+    p.add_argument("--supersample", type=int, default=1, help="k x k rays per pixel (anti-aliasing, k^2 the cost)")
+    p.add_argument("--masked", action="store_true", help="also write the name-masked test layout")
+    p.add_argument("--montage", type=Path, metavar="FILE.png", help="write a montage of building --seed instead")
 
     p = add("demo", _cmd_demo, "run the main job end to end on a small example it makes itself",
             "Makes a small data set in the PairUAV layout (reused on later runs), checks it, scores the "

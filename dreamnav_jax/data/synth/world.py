@@ -1,0 +1,174 @@
+"""`dreamnav synth`: synthetic buildings rendered along the capture protocol, written as PairUAV data.
+
+Each building is a procedural scene (`scene.generate_scene`) seen from the 54 orbit frames. The split
+is written in the labelled layout, one building at a time (each one atomically, so a re-run skips the
+finished ones), with `scene.json` beside its images so that any view can be rendered again. With
+`masked=True` the labelled split goes to `<split>_labelled/` and the benchmark's name-masked layout is
+made from it in `<split>/` (with the answer key `<split>_key.npz`).
+"""
+
+from __future__ import annotations
+
+import json
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dreamnav_jax import geometry
+from dreamnav_jax.data import pairuav
+from dreamnav_jax.data.synth.render import render_orbit, to_uint8
+from dreamnav_jax.data.synth.scene import SPLIT_STYLES, STYLES, Scene, SceneConfig, generate_scene
+from dreamnav_jax.errors import UserError
+from dreamnav_jax.fileio import write_text_atomic
+
+GENERATOR_VERSION = 1
+SCENE_FILE = "scene.json"
+FRAMES_PER_CALL = 18  # poses rendered in one vmapped call: big enough to fill the cores, small in memory
+
+
+def building_id(seed: int, b: int) -> str:
+    return f"{seed}-{b + 1:04d}"
+
+
+def scene_seed(seed: int, b: int) -> int:
+    """The scene seed of building b of a split made with `seed`: distinct for every (seed, b)."""
+    return int(np.random.SeedSequence([seed, b]).generate_state(1)[0])
+
+
+def styles_for(split: str, style: str) -> tuple[str, ...]:
+    """The styles buildings are drawn from: one named style, or 'mix' (the split's own set of campuses)."""
+    if style == "mix":
+        return SPLIT_STYLES["test" if split.startswith("test") else "train"]
+    if style not in STYLES:
+        raise UserError(f"--style {style!r} is not one of: mix, {', '.join(STYLES)}")
+    return (style,)
+
+
+def to_device(scene: Scene) -> Scene:
+    return jax.tree.map(jnp.asarray, scene)
+
+
+def render_frames(scene: Scene, frames, size_px: int, supersample: int = 1) -> dict[int, np.ndarray]:
+    """{frame: RGB uint8 (size_px, size_px, 3)} for orbit frames of a scene."""
+    frames = [int(f) for f in frames]
+    scene = to_device(scene)
+    out = {}
+    for i in range(0, len(frames), FRAMES_PER_CALL):
+        chunk = frames[i:i + FRAMES_PER_CALL]
+        chunk_padded = chunk + [chunk[-1]] * (FRAMES_PER_CALL - len(chunk))  # one compiled batch shape
+        azimuth, distance = geometry.orbit_state(np.array(chunk_padded))
+        images = to_uint8(render_orbit(scene, azimuth, distance, size_px=size_px, supersample=supersample))
+        out.update(zip(chunk, images[: len(chunk)]))
+    return out
+
+
+def scene_record(seed: int, style: str, config: SceneConfig, size_px: int, supersample: int) -> dict:
+    return {"generator_version": GENERATOR_VERSION, "seed": seed, "style": style, "size_px": size_px,
+            "supersample": supersample, "extent_m": config.extent_m, "cell_m": config.cell_m}
+
+
+def load_scene(path: str | Path) -> tuple[Scene, dict]:
+    """The scene of a written building again, from its `scene.json`: `(scene, record)`."""
+    path = Path(path)
+    try:
+        record = json.loads(path.read_text())
+        config = SceneConfig(extent_m=record["extent_m"], cell_m=record["cell_m"])
+        return generate_scene(record["seed"], record["style"], config), record
+    except (OSError, ValueError, KeyError) as e:
+        raise UserError(f"{path} is not a readable scene file ({e})") from None
+
+
+def synth_split(out: str | Path, *, buildings: int, split: str = "train", style: str = "mix", seed: int = 0,
+                size_px: int = 256, supersample: int = 1, masked: bool = False, config: SceneConfig = SceneConfig(),
+                progress: bool = True) -> dict:
+    """Renders and writes a split; returns counts {'written', 'skipped'}. Re-runs skip finished buildings."""
+    from tqdm.auto import tqdm
+
+    if buildings < 1:
+        raise UserError(f"--buildings must be at least 1, not {buildings}")
+    if size_px < 16:
+        raise UserError(f"--size must be at least 16 px, not {size_px}")
+    out = Path(out)
+    labelled_split = f"{split}_labelled" if masked else split
+    if masked and (out / split).exists():
+        raise UserError(f"{out / split} exists already; remove it (and {split}_tour/) to write a new masked split")
+    palette = styles_for(split, style)
+    rng = np.random.default_rng(seed)
+    plan = [(b, building_id(seed, b), scene_seed(seed, b), str(palette[rng.integers(len(palette))]))
+            for b in range(buildings)]
+    todo = [p for p in plan if not pairuav.building_complete(out, labelled_split, p[1])]
+
+    def write(bid, frames, record):
+        pairuav.write_building(out, labelled_split, bid, frames)
+        write_text_atomic(out / (labelled_split + pairuav.TOUR_SUFFIX) / bid / SCENE_FILE, json.dumps(record, indent=1))
+
+    # Rendering keeps JAX busy on the main thread while a writer thread encodes and writes the last building.
+    with ThreadPoolExecutor(max_workers=1) as writer:
+        pending = None
+        for b, bid, s_seed, s_style in tqdm(todo, desc=f"synth {labelled_split}", unit="building", disable=not progress):
+            frames = render_frames(generate_scene(s_seed, s_style, config), range(1, geometry.NUM_FRAMES + 1),
+                                   size_px, supersample)
+            if pending is not None:
+                pending.result()
+            pending = writer.submit(write, bid, frames, scene_record(s_seed, s_style, config, size_px, supersample))
+        if pending is not None:
+            pending.result()
+
+    if masked:
+        tour = out / (labelled_split + pairuav.TOUR_SUFFIX)
+        stream = ((bid, {f: pairuav.load_image(tour / bid / f"image-{f:02d}.jpeg") for f in range(1, geometry.NUM_FRAMES + 1)})
+                  for _, bid, _, _ in plan)
+        pairuav.write_masked_test(out, stream, seed=seed, split=split)
+    return {"written": len(todo), "skipped": len(plan) - len(todo)}
+
+
+def write_montage(path: str | Path, *, seed: int, style: str, size_px: int = 256, supersample: int = 1,
+                  frames=(1, 10, 20, 30, 40, 54), config: SceneConfig = SceneConfig()) -> Path:
+    """A PNG of one building: the listed orbit frames and a top-down map with the orbit drawn on it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from dreamnav_jax.fileio import atomic_path
+
+    if style not in STYLES:
+        raise UserError(f"--style {style!r} is not one of: {', '.join(STYLES)}")
+    scene = generate_scene(seed, style, config)
+    images = render_frames(scene, frames, size_px, supersample)
+    fig, axes = plt.subplots(2, 4, figsize=(16, 8.4))
+    for ax, f in zip(axes.ravel()[:6], frames):
+        azimuth, distance = geometry.orbit_state(f)
+        ax.imshow(images[f])
+        ax.set_title(f"frame {f}: azimuth {float(azimuth) % 360:.0f} deg, {float(distance):.1f} m")
+        ax.axvline(size_px / 2, color="w", lw=0.5, alpha=0.5)
+        ax.axhline(size_px / 2, color="w", lw=0.5, alpha=0.5)
+    # top-down map: x east to the right, y north up; relief from the heights
+    half = config.extent_m / 2
+    relief = np.clip(1.0 - 0.6 * (scene.height_m < scene.shadow_m - 0.05)[..., None], 0, 1)
+    extent = (-half, half, -half, half)
+    for ax, zoom in zip(axes.ravel()[6:], (half, 200.0)):
+        ax.imshow(np.transpose(scene.top_rgb * relief, (1, 0, 2)), origin="lower", extent=extent)
+        steps = np.linspace(0, geometry.frame_step(geometry.NUM_FRAMES), 400)
+        position = geometry.camera_position(*geometry.step_state(steps))
+        ax.plot(position[:, 0], position[:, 1], color="yellow", lw=1)
+        marks = geometry.camera_position(*geometry.orbit_state(np.array(frames)))
+        ax.scatter(marks[:, 0], marks[:, 1], color="red", s=12, zorder=3)
+        for f, (x, y, _) in zip(frames, marks):
+            ax.annotate(str(f), (x, y), color="white", fontsize=8, xytext=(3, 3), textcoords="offset points")
+        ax.set_xlim(-zoom, zoom)
+        ax.set_ylim(-zoom, zoom)
+        ax.set_title("scene from above, orbit in yellow" if zoom == half else "the orbit, closer")
+    for ax in axes.ravel():
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle(f"synthetic building: style {style}, seed {seed}")
+    fig.tight_layout()
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=80)
+    plt.close(fig)
+    return path
