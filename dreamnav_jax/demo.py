@@ -1,12 +1,13 @@
-"""`make demo`: the main job, end to end, on a small example it makes itself.
+"""`make demo`: the main job, end to end, on a small synthetic data set it makes itself.
 
-Today (the foundation) it makes a small PairUAV-layout data set, checks it, scores simple baselines
-on held-out buildings, and writes, validates and scores a submission for the masked test split.
-Later stages (synthetic renderer, Stage I, Stage II) plug in here.
+It renders a small synthetic PairUAV data set (train campuses, and a masked test split from unseen
+campuses), checks it, scores training-free baselines on held-out buildings, and writes, validates and
+scores a submission for the masked test split. Stage I and Stage II plug in here as they land.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -15,28 +16,27 @@ import numpy as np
 
 from dreamnav_jax import geometry, metrics, submit
 from dreamnav_jax.data import check, pairuav
-from dreamnav_jax.data.placeholder import placeholder_frames
+from dreamnav_jax.data.synth import world
 from dreamnav_jax.fileio import write_text_atomic
 from dreamnav_jax.predictions import align, load_predictions, save_predictions
 
-TRAIN_BUILDINGS = 8
-VAL_BUILDINGS = 2
-TEST_BUILDINGS = 2
-IMAGE_SIZE_PX = 64
-SEED = 0
+@dataclasses.dataclass(frozen=True)
+class DemoConfig:
+    train_buildings: int = 8
+    val_buildings: int = 2  # held out of the training buildings
+    test_buildings: int = 2
+    size_px: int = 128
+    seed: int = 0
+    test_seed: int = 1
 
 
-def make_demo_data(data_root: Path, progress: bool = True) -> None:
-    """Writes the demo data set into `data_root`, skipping what a previous run finished."""
-    from tqdm.auto import tqdm
-
-    for b in tqdm(range(TRAIN_BUILDINGS), desc="demo data: train", disable=not progress, leave=False):
-        building_id = f"{b + 1:04d}"
-        if not pairuav.building_complete(data_root, "train", building_id):
-            pairuav.write_building(data_root, "train", building_id, placeholder_frames(SEED + b, IMAGE_SIZE_PX))
-    if not (data_root / "test").is_dir():
-        test = ((f"t{b + 1:03d}", placeholder_frames(10_000 + SEED + b, IMAGE_SIZE_PX)) for b in range(TEST_BUILDINGS))
-        pairuav.write_masked_test(data_root, test, seed=SEED)
+def make_demo_data(data_root: Path, config: DemoConfig, progress: bool = True) -> None:
+    """Renders the demo data set into `data_root`, skipping what a previous run finished."""
+    world.synth_split(data_root, buildings=config.train_buildings, split="train", seed=config.seed,
+                      size_px=config.size_px, progress=progress)
+    if not (data_root / "test").is_dir():  # the masked split is written whole, from test_labelled/
+        world.synth_split(data_root, buildings=config.test_buildings, split="test", seed=config.test_seed,
+                          size_px=config.size_px, masked=True, progress=progress)
 
 
 def baselines(n: int, seed: int) -> dict[str, np.ndarray]:
@@ -52,12 +52,13 @@ def baselines(n: int, seed: int) -> dict[str, np.ndarray]:
     }
 
 
-def run_demo(out: Path, progress: bool = True) -> dict:
+def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True) -> dict:
     start = time.perf_counter()
     data_root = out / "data"
-    print(f"[1/4] demo data set in {data_root} ({TRAIN_BUILDINGS} train + {TEST_BUILDINGS} test buildings, "
-          f"{IMAGE_SIZE_PX} px placeholder frames)")
-    make_demo_data(data_root, progress)
+    print(f"[1/4] synthetic data set in {data_root}: {config.train_buildings} train buildings (campus styles "
+          f"{', '.join(world.styles_for('train', 'mix'))}), {config.test_buildings} masked test buildings (unseen "
+          f"styles {', '.join(world.styles_for('test', 'mix'))}), {config.size_px} px; reused if already there")
+    make_demo_data(data_root, config, progress)
 
     print("[2/4] check-data")
     reports = check.check_data(data_root, progress=progress)
@@ -65,16 +66,16 @@ def run_demo(out: Path, progress: bool = True) -> dict:
     if any(r.errors for r in reports):
         raise RuntimeError("the demo data set failed its own check")
 
-    print(f"\n[3/4] baselines on {VAL_BUILDINGS} held-out training buildings")
+    print(f"\n[3/4] baselines on {config.val_buildings} held-out training buildings")
     _, val = pairuav.split_by_building(pairuav.load_index(data_root, "train", progress=progress),
-                                           val_buildings=VAL_BUILDINGS)
+                                       val_buildings=config.val_buildings)
     gt, source_frame = pairuav.load_labels(val)
-    rows = {name: metrics.summarize(pred, gt, source_frame) for name, pred in baselines(len(val), SEED).items()}
+    rows = {name: metrics.summarize(pred, gt, source_frame) for name, pred in baselines(len(val), config.seed).items()}
     print(metrics.metrics_table(rows))
 
     print("\n[4/4] submission for the masked test split (no-motion baseline)")
     test = pairuav.load_index(data_root, "test", progress=progress)
-    pred = baselines(len(test), SEED)["no motion (0, 0)"]
+    pred = baselines(len(test), config.seed)["no motion (0, 0)"]
     pred_path, zip_path = out / "test_predictions.npz", out / "submission.zip"
     save_predictions(pred_path, test, pred[:, 0], pred[:, 1])
     heading, range_m = align(load_predictions(pred_path), test)

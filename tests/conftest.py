@@ -6,7 +6,12 @@ import numpy as np
 import pytest
 
 from dreamnav_jax.data import pairuav
-from dreamnav_jax.data.placeholder import placeholder_frames
+
+
+def noise_frames(seed: int, size_px: int = 16) -> dict[int, np.ndarray]:
+    """54 frames of random pixels: cheap stand-ins where only the layout matters."""
+    rng = np.random.default_rng(seed)
+    return {f: rng.integers(0, 256, (size_px, size_px, 3), dtype=np.uint8) for f in range(1, 55)}
 
 
 def colour_frames(frames, size_px: int = 16) -> dict[int, np.ndarray]:
@@ -23,7 +28,7 @@ def full_root(tmp_path_factory):
     """Read-only for tests: 3 full train buildings (54 frames, 2,916 pairs each) and a masked test split of 2."""
     root = tmp_path_factory.mktemp("pairuav_full")
     for b in range(3):
-        pairuav.write_building(root, "train", f"{b + 1:04d}", placeholder_frames(b, 16))
+        pairuav.write_building(root, "train", f"{b + 1:04d}", noise_frames(b))
     pairuav.write_masked_test(root, [(f"t{b}", colour_frames(range(1, 55))) for b in range(2)], seed=0)
     return root
 

@@ -1,3 +1,4 @@
+import json
 import subprocess
 import sys
 
@@ -37,9 +38,22 @@ def test_index_command(full_root, capsys):
 
 
 def test_demo_runs_and_reuses_its_data(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path), "--quiet"]) == 0
+    from dreamnav_jax.demo import DemoConfig, run_demo
+
+    config = DemoConfig(train_buildings=3, val_buildings=1, test_buildings=1, size_px=32)
+    run_demo(tmp_path, config, progress=False)
     out = capsys.readouterr().out
     assert "no problems found" in out and "no motion" in out and (tmp_path / "submission.zip").is_file()
-    stamp = (tmp_path / "data/train/0001").stat().st_mtime_ns
-    assert main(["demo", "--out", str(tmp_path), "--quiet"]) == 0
-    assert (tmp_path / "data/train/0001").stat().st_mtime_ns == stamp
+    assert json.loads((tmp_path / "metrics.json").read_text())["validation"]["no motion (0, 0)"]["n"] == 2916
+    stamp = (tmp_path / "data/train/0-0001").stat().st_mtime_ns
+    run_demo(tmp_path, config, progress=False)
+    assert (tmp_path / "data/train/0-0001").stat().st_mtime_ns == stamp
+
+
+def test_demo_command_is_wired(monkeypatch):
+    import dreamnav_jax.demo
+
+    seen = {}
+    monkeypatch.setattr(dreamnav_jax.demo, "run_demo", lambda out, progress=True: seen.update(out=out))
+    assert main(["demo", "--out", "somewhere", "--quiet"]) == 0
+    assert str(seen["out"]) == "somewhere"

@@ -157,3 +157,14 @@ def test_bad_synth_arguments(tmp_path):
 
 def test_to_uint8_rounds():
     assert to_uint8(jnp.array([0.0, 0.5, 1.0, 1.5])).tolist() == [0, 128, 255, 255]
+
+
+def test_empty_space_skipping_changes_nothing():
+    scene = jax.tree.map(jnp.asarray, generate_scene(4, "modern", SMALL))
+    position, rotation = geometry.camera_pose(*geometry.orbit_state(30))
+    from dreamnav_jax.data.synth.render import render
+
+    every_cell = render(scene, position, rotation, size_px=32, tile_cells=1)
+    skipping = render(scene, position, rotation, size_px=32, tile_cells=8)
+    np.testing.assert_array_equal(np.asarray(skipping), np.asarray(every_cell))
+    assert float(jnp.std(skipping)) > 0.02  # a real picture, not a blank

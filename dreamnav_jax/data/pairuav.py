@@ -541,7 +541,8 @@ def write_masked_test(root: str | os.PathLike, buildings: Iterable[tuple[str, Ma
     rng = np.random.default_rng(seed)
     key: dict[str, list] = {k: [] for k in ("heading_deg", "range_m", "frame_a", "frame_b", "building")}
     next_id = 1
-    with atomic_path(root / (split + TOUR_SUFFIX), is_dir=True) as tour, atomic_path(root / split, is_dir=True) as pairs:
+    # the pair folder is renamed into place last: its presence means the split is complete
+    with atomic_path(root / split, is_dir=True) as pairs, atomic_path(root / (split + TOUR_SUFFIX), is_dir=True) as tour:
         for group, (building_id, frames) in enumerate(buildings, start=1):
             numbers = sorted(int(f) for f in frames)
             names = dict(zip(numbers, _masked_ids(rng, len(numbers))))

@@ -25,7 +25,8 @@ SUN = 0.78
 FLOOR_M = 3.5  # storey height of the window rows
 WINDOW_BAY_M = 3.0
 HAZE_M = 2200.0  # distance at which haze has covered 1 − 1/e of a surface's colour
-MAX_STEPS = 768  # grid cells a ray may cross below the tallest top (enough for 15° grazing rays)
+MAX_STEPS = 768  # steps a ray may take below the tallest top (enough for 15° grazing rays, cell by cell)
+TILE_CELLS = 8  # side of the tiles that empty-space skipping jumps over
 
 
 def camera_rays(world_from_camera, size_px: int, hfov_deg: float = geometry.HFOV_DEG):
@@ -46,54 +47,91 @@ def _hash01(ix, iy, salt: int):
     return (h & jnp.uint32(0xFFFF)).astype(jnp.float32) / 65536.0
 
 
-def _traverse(scene: Scene, origin, direction, max_steps: int):
+def _traverse(scene: Scene, origin, direction, max_steps: int, tile_cells: int):
     """First hit of each ray (R,) on the height field.
+
+    A 2-D DDA over the grid's cells, with empty-space skipping: where the ray leaves its tile of
+    `tile_cells` × `tile_cells` cells above the tile's tallest top, it jumps to the next tile in one
+    step. The result is the same as stepping every cell (`tile_cells=1`), in several times fewer steps.
 
     Returns: t (R,) distance along the ray, kind (R,) int32 (0 top, 1 wall facing ∓x, 2 wall facing ∓y,
     3 no hit within max_steps), cell (R, 2) the hit cell, front (R, 2) the open cell the ray came from.
     """
     n = scene.height_m.shape[0]
     cell = scene.cell_m
+    n_tiles = -(-n // tile_cells)
+    padded = jnp.pad(scene.height_m, ((0, n_tiles * tile_cells - n),) * 2)
+    tile_max = padded.reshape(n_tiles, tile_cells, n_tiles, tile_cells).max(axis=(1, 3))
     dx, dy, dz = direction[:, 0], direction[:, 1], direction[:, 2]
-    top = jnp.max(scene.height_m) + 1e-3
-    t_start = jnp.where(origin[2] > top, (top - origin[2]) / jnp.minimum(dz, -1e-9), 0.0)
-    gx = (origin[0] + t_start * dx - scene.origin_m[0]) / cell
-    gy = (origin[1] + t_start * dy - scene.origin_m[1]) / cell
-    ix, iy = jnp.floor(gx).astype(jnp.int32), jnp.floor(gy).astype(jnp.int32)
     sx, sy = jnp.where(dx >= 0, 1, -1), jnp.where(dy >= 0, 1, -1)
-    safe_dx = jnp.where(jnp.abs(dx) < 1e-12, 1e-12, jnp.abs(dx))
-    safe_dy = jnp.where(jnp.abs(dy) < 1e-12, 1e-12, jnp.abs(dy))
-    next_x = jnp.where(sx > 0, ix + 1 - gx, gx - ix) * cell
-    next_y = jnp.where(sy > 0, iy + 1 - gy, gy - iy) * cell
+    dz_down = jnp.minimum(dz, -1e-9)
+
+    def boundary_t(i, step, o, d, grid_origin):
+        """t where the ray crosses the far boundary (in its direction) of cell (or tile-edge) index i."""
+        boundary = (i + (step > 0)) * cell + grid_origin
+        return jnp.where(jnp.abs(d) < 1e-12, 1e30, (boundary - o) / jnp.where(jnp.abs(d) < 1e-12, 1.0, d))
+
+    def lookup(table, i, j, size):
+        inside = (i >= 0) & (j >= 0) & (i < size) & (j < size)
+        return jnp.where(inside, table[jnp.clip(i, 0, size - 1), jnp.clip(j, 0, size - 1)], 0.0)
+
+    top = jnp.max(scene.height_m) + 1e-3
+    t_start = jnp.where(origin[2] > top, (top - origin[2]) / dz_down, 0.0)
+    ix = jnp.floor((origin[0] + t_start * dx - scene.origin_m[0]) / cell).astype(jnp.int32)
+    iy = jnp.floor((origin[1] + t_start * dy - scene.origin_m[1]) / cell).astype(jnp.int32)
     state = dict(
         ix=ix, iy=iy, t_enter=t_start,
-        t_max_x=t_start + next_x / safe_dx, t_max_y=t_start + next_y / safe_dy,
+        t_max_x=boundary_t(ix, sx, origin[0], dx, scene.origin_m[0]),
+        t_max_y=boundary_t(iy, sy, origin[1], dy, scene.origin_m[1]),
         axis=jnp.full(ix.shape, -1, jnp.int32),  # the axis of the last step: how the ray entered its cell
         done=dz >= 0,  # rays that never come down see the sky
         t_hit=jnp.zeros_like(dx), kind=jnp.full(ix.shape, 3, jnp.int32),
         hit_ix=ix, hit_iy=iy, front_ix=ix, front_iy=iy, step=jnp.int32(0),
     )
-    delta_x, delta_y = cell / safe_dx, cell / safe_dy
-
-    def height_at(ix, iy):
-        inside = (ix >= 0) & (iy >= 0) & (ix < n) & (iy < n)
-        return jnp.where(inside, scene.height_m[jnp.clip(ix, 0, n - 1), jnp.clip(iy, 0, n - 1)], 0.0)
+    delta_x = jnp.where(jnp.abs(dx) < 1e-12, 1e30, cell / jnp.maximum(jnp.abs(dx), 1e-12))
+    delta_y = jnp.where(jnp.abs(dy) < 1e-12, 1e30, cell / jnp.maximum(jnp.abs(dy), 1e-12))
 
     def body(s):
-        h = height_at(s["ix"], s["iy"])
+        # the tile of the current cell, and where the ray leaves it
+        tx, ty = jnp.floor_divide(s["ix"], tile_cells), jnp.floor_divide(s["iy"], tile_cells)
+        tile_exit_x = boundary_t(tx * tile_cells + jnp.where(sx > 0, tile_cells - 1, 0), sx, origin[0], dx, scene.origin_m[0])
+        tile_exit_y = boundary_t(ty * tile_cells + jnp.where(sy > 0, tile_cells - 1, 0), sy, origin[1], dy, scene.origin_m[1])
+        tile_exit_t = jnp.minimum(tile_exit_x, tile_exit_y)
+        skip = (origin[2] + tile_exit_t * dz > lookup(tile_max, tx, ty, n_tiles)) & ~s["done"]
+        # the jump: into the first cell of the neighbouring tile, through the face it crosses
+        leave_x = tile_exit_x < tile_exit_y
+        jump_ix = jnp.where(leave_x, jnp.where(sx > 0, (tx + 1) * tile_cells, tx * tile_cells - 1),
+                            jnp.clip(jnp.floor((origin[0] + tile_exit_t * dx - scene.origin_m[0]) / cell).astype(jnp.int32),
+                                     tx * tile_cells, tx * tile_cells + tile_cells - 1))
+        jump_iy = jnp.where(~leave_x, jnp.where(sy > 0, (ty + 1) * tile_cells, ty * tile_cells - 1),
+                            jnp.clip(jnp.floor((origin[1] + tile_exit_t * dy - scene.origin_m[1]) / cell).astype(jnp.int32),
+                                     ty * tile_cells, ty * tile_cells + tile_cells - 1))
+
+        # the fine step: test the current cell, then move to the next one
+        h = lookup(scene.height_m, s["ix"], s["iy"], n)
         t_exit = jnp.minimum(s["t_max_x"], s["t_max_y"])
         z_enter = origin[2] + s["t_enter"] * dz
-        z_exit = origin[2] + t_exit * dz
-        hit = (z_exit <= h) & ~s["done"]
+        hit = (origin[2] + t_exit * dz <= h) & ~s["done"] & ~skip
         through_wall = (z_enter < h) & (s["axis"] >= 0)
-        t_here = jnp.where(through_wall, s["t_enter"], (h - origin[2]) / jnp.minimum(dz, -1e-9))
+        t_here = jnp.where(through_wall, s["t_enter"], (h - origin[2]) / dz_down)
         front_ix = jnp.where(s["axis"] == 0, s["ix"] - sx, s["ix"])
         front_iy = jnp.where(s["axis"] == 1, s["iy"] - sy, s["iy"])
         step_x = s["t_max_x"] < s["t_max_y"]
+        fine_ix = s["ix"] + jnp.where(step_x, sx, 0)
+        fine_iy = s["iy"] + jnp.where(step_x, 0, sy)
+
+        new_ix, new_iy = jnp.where(skip, jump_ix, fine_ix), jnp.where(skip, jump_iy, fine_iy)
+        moved = ~s["done"] & ~hit
+        keep = lambda new, old: jnp.where(moved, new, old)  # noqa: E731  finished rays stay put
         return dict(
-            ix=s["ix"] + jnp.where(step_x, sx, 0), iy=s["iy"] + jnp.where(step_x, 0, sy), t_enter=t_exit,
-            t_max_x=s["t_max_x"] + jnp.where(step_x, delta_x, 0.0), t_max_y=s["t_max_y"] + jnp.where(step_x, 0.0, delta_y),
-            axis=jnp.where(step_x, 0, 1), done=s["done"] | hit,
+            ix=keep(new_ix, s["ix"]), iy=keep(new_iy, s["iy"]),
+            t_enter=keep(jnp.where(skip, tile_exit_t, t_exit), s["t_enter"]),
+            t_max_x=keep(jnp.where(skip | step_x, boundary_t(new_ix, sx, origin[0], dx, scene.origin_m[0]), s["t_max_x"]),
+                         s["t_max_x"]),
+            t_max_y=keep(jnp.where(skip | ~step_x, boundary_t(new_iy, sy, origin[1], dy, scene.origin_m[1]), s["t_max_y"]),
+                         s["t_max_y"]),
+            axis=keep(jnp.where(skip, jnp.where(leave_x, 0, 1), jnp.where(step_x, 0, 1)), s["axis"]),
+            done=s["done"] | hit,
             t_hit=jnp.where(hit, t_here, s["t_hit"]),
             kind=jnp.where(hit, jnp.where(through_wall, s["axis"] + 1, 0), s["kind"]),
             hit_ix=jnp.where(hit, s["ix"], s["hit_ix"]), hit_iy=jnp.where(hit, s["iy"], s["hit_iy"]),
@@ -154,9 +192,9 @@ def _shade(scene: Scene, origin, direction, t, kind, cell_idx, front_idx):
     return jnp.clip(jnp.where(sky[:, None], sky_colour, colour), 0.0, 1.0)
 
 
-@functools.partial(jax.jit, static_argnames=("size_px", "hfov_deg", "supersample", "max_steps"))
+@functools.partial(jax.jit, static_argnames=("size_px", "hfov_deg", "supersample", "max_steps", "tile_cells"))
 def render(scene: Scene, position, world_from_camera, *, size_px: int = 256, hfov_deg: float = geometry.HFOV_DEG,
-           supersample: int = 1, max_steps: int = MAX_STEPS):
+           supersample: int = 1, max_steps: int = MAX_STEPS, tile_cells: int = TILE_CELLS):
     """The image (size_px, size_px, 3) float32 in [0, 1] seen by a camera at `position` (3,) metres with
     rotation `world_from_camera` (3, 3) (columns: camera x right, y down, z forward in world axes).
 
@@ -166,7 +204,7 @@ def render(scene: Scene, position, world_from_camera, *, size_px: int = 256, hfo
     side = size_px * supersample
     direction = camera_rays(world_from_camera, side, hfov_deg).reshape(-1, 3)
     position = jnp.asarray(position, jnp.float32)
-    hits = _traverse(scene, position, direction, max_steps)
+    hits = _traverse(scene, position, direction, max_steps, tile_cells)
     image = _shade(scene, position, direction, *hits).reshape(side, side, 3)
     if supersample > 1:
         image = image.reshape(size_px, supersample, size_px, supersample, 3).mean(axis=(1, 3))

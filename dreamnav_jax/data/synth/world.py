@@ -139,7 +139,7 @@ def write_montage(path: str | Path, *, seed: int, style: str, size_px: int = 256
         raise UserError(f"--style {style!r} is not one of: {', '.join(STYLES)}")
     scene = generate_scene(seed, style, config)
     images = render_frames(scene, frames, size_px, supersample)
-    fig, axes = plt.subplots(2, 4, figsize=(16, 8.4))
+    fig, axes = plt.subplots(2, 4, figsize=(16, 9))
     for ax, f in zip(axes.ravel()[:6], frames):
         azimuth, distance = geometry.orbit_state(f)
         ax.imshow(images[f])
