@@ -168,3 +168,16 @@ def test_empty_space_skipping_changes_nothing():
     skipping = render(scene, position, rotation, size_px=32, tile_cells=8)
     np.testing.assert_array_equal(np.asarray(skipping), np.asarray(every_cell))
     assert float(jnp.std(skipping)) > 0.02  # a real picture, not a blank
+
+
+def test_off_orbit_pose_sees_what_it_looks_at():
+    from dreamnav_jax.data.synth.render import render
+
+    aim = np.array([10.0, -5.0, 0.0])
+    position = np.array([-40.0, 60.0, 80.0])
+    rotation = geometry.look_at(position, aim)
+    image = render(jax.tree.map(jnp.asarray, flat_scene(marker_centre_m=aim[:2])), jnp.asarray(position),
+                   jnp.asarray(rotation, jnp.float32), size_px=SIZE, supersample=2)
+    (centroid, area), = bright_pixels(image[None])
+    assert area > 4
+    np.testing.assert_allclose(centroid, [SIZE / 2, SIZE / 2], atol=0.3)
