@@ -1,0 +1,126 @@
+"""Matching, splatting (eq. 1) and dual-cue fusion (eq. 2), and the features they start from."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dreamnav_jax import cues, features
+from dreamnav_jax.data import pairuav
+
+
+def test_splat_matches_direct_evaluation_of_eq1():
+    rng = np.random.default_rng(0)
+    points = rng.uniform([0, 0], [32, 24], (40, 2)).astype(np.float32)
+    disp = rng.normal(0, 5, (40, 2)).astype(np.float32)
+    weights = rng.uniform(0, 1, 40).astype(np.float32)
+    weights[::4] = 0.0  # dropped matches
+    got = jax.jit(cues.splat_displacements, static_argnames=("height", "width", "sigma_px"))(
+        points, disp, weights, height=24, width=32, sigma_px=3.0)
+    want = cues.splat_displacements_reference(points, disp, weights, 24, 32, sigma_px=3.0)
+    assert got.shape == (24, 32, 2)
+    np.testing.assert_allclose(np.asarray(got), want, atol=2e-4, rtol=1e-4)
+
+
+def test_pure_translation_gives_a_constant_field():
+    ys, xs = np.mgrid[2:24:3, 2:32:3]
+    points = np.stack([xs.ravel(), ys.ravel()], -1).astype(np.float32) + 0.3
+    disp = np.tile(np.array([[4.0, -2.5]], np.float32), (len(points), 1))
+    field = np.asarray(cues.splat_displacements(points, disp, np.ones(len(points), np.float32), 24, 32, sigma_px=3.0))
+    np.testing.assert_allclose(field, np.broadcast_to([4.0, -2.5], field.shape), rtol=1e-3)
+    # a field far from any match shrinks to zero, as eq. 1 intends
+    lonely = np.asarray(cues.splat_displacements(points[:1], disp[:1], np.ones(1, np.float32), 24, 32, sigma_px=1.0))
+    assert np.abs(lonely[-1, -1]).max() < 1e-3 and np.abs(lonely[2, 2] - [4.0, -2.5]).max() < 1e-2
+
+
+def test_zero_weights_give_zero_field():
+    field = cues.splat_displacements(jnp.ones((5, 2)), jnp.ones((5, 2)), jnp.zeros(5), 8, 8, sigma_px=2.0)
+    assert float(jnp.abs(field).max()) == 0.0
+
+
+def test_mutual_nn_with_ratio_test():
+    rng = np.random.default_rng(1)
+    a = rng.integers(0, 256, (12, 128)).astype(np.uint8)
+    perm = rng.permutation(12)
+    b = np.clip(a[perm].astype(int) + rng.integers(-3, 4, (12, 128)), 0, 255).astype(np.uint8)
+    b[11] = b[10]  # make b's last two slots identical: whatever matches them is ambiguous
+    valid_a, valid_b = np.ones(12, bool), np.ones(12, bool)
+    valid_a[0] = False  # a padding slot never matches
+    index, confidence, matched = cues.match_mutual_nn(a, valid_a, b, valid_b, ratio=0.9)
+    index, confidence, matched = map(np.asarray, (index, confidence, matched))
+    inverse = np.argsort(perm)
+    ambiguous = set(perm[[10, 11]].tolist())
+    for i in range(12):
+        if i == 0 or i in ambiguous:
+            assert not matched[i]
+        else:
+            assert matched[i] and index[i] == inverse[i] and 0.1 < confidence[i] <= 1.0
+    assert np.all(confidence[~matched] == 0)
+
+
+def test_dual_cue_of_a_shifted_image(rendered_image):
+    """A rendered view and the same view shifted by (5, 3) px: D-hat is (5/W, 3/H) where matched."""
+    dx, dy, size = 5, 3, 96
+    src = rendered_image[10:10 + size, 10:10 + size]
+    tgt = rendered_image[10 - dy:10 - dy + size, 10 - dx:10 - dx + size]  # content moves by (+dx, +dy)
+    config = features.FeatureConfig(max_keypoints=256)
+    f_src, f_tgt = features.extract_padded(src, config), features.extract_padded(tgt, config)
+    assert f_src[3].sum() > 40
+    x = cues.pair_dual_cue(src, f_src[0], f_src[1], f_src[3], f_tgt[0], f_tgt[1], f_tgt[3],
+                           config=cues.CueConfig(sigma_px=4.0))
+    assert x.shape == (size, size, 5)
+    np.testing.assert_allclose(np.asarray(x[..., :3]), src / 127.5 - 1, atol=1e-6)
+    index, confidence, matched = cues.match_mutual_nn(f_src[1], f_src[3], f_tgt[1], f_tgt[3])
+    shift = np.asarray(f_tgt[0])[np.asarray(index)] - np.asarray(f_src[0])
+    good = np.asarray(matched) & (np.asarray(confidence) > 0.2)
+    assert good.sum() > 20
+    assert np.median(np.abs(shift[good] - [dx, dy]), axis=0).max() < 0.5  # SIFT sub-pixel positions
+    # near the matched source keypoints the field equals the shift, normalised by the image size
+    rows = np.clip(np.asarray(f_src[0])[good][:, 1].astype(int), 0, size - 1)
+    cols = np.clip(np.asarray(f_src[0])[good][:, 0].astype(int), 0, size - 1)
+    field = np.asarray(x[rows, cols, 3:])
+    np.testing.assert_allclose(np.median(field, axis=0), [dx / size, dy / size], atol=0.2 / size)
+
+
+def test_batched_dual_cue_and_feature_resolution():
+    rng = np.random.default_rng(2)
+    kp = rng.uniform(0, 64, (2, 30, 2)).astype(np.float32)
+    desc = rng.integers(0, 256, (2, 30, 128)).astype(np.uint8)
+    valid = np.ones((2, 30), bool)
+    images = rng.integers(0, 256, (2, 32, 32, 3)).astype(np.uint8)
+    # features taken on 64 px images, the model sees 32 px: identical descriptors match, shift halves
+    x = cues.dual_cue_batch(images, kp, desc, valid, kp + np.array([8.0, 0.0], np.float32), desc, valid,
+                            config=cues.CueConfig(sigma_px=3.0), feature_size_px=jnp.array([64.0, 64.0]))
+    assert x.shape == (2, 32, 32, 5)
+    dx_hat = np.asarray(x[..., 3])
+    assert dx_hat.max() <= 4.0 / 32 + 1e-6  # eps only ever shrinks the field
+    assert np.median(dx_hat) == pytest.approx(4.0 / 32, rel=1e-3)
+    np.testing.assert_allclose(np.asarray(x[..., 4]), 0.0, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def rendered_image():
+    from dreamnav_jax.data.synth import world
+    from dreamnav_jax.data.synth.scene import SceneConfig, generate_scene
+
+    return world.render_frames(generate_scene(0, "redbrick", SceneConfig(extent_m=256)), [40], 128)[40]
+
+
+def test_feature_cache(tmp_path, rendered_image, monkeypatch):
+    pairuav.write_building(tmp_path, "train", "0001", {1: rendered_image, 2: rendered_image[:, ::-1].copy()})
+    index = pairuav.load_index(tmp_path, "train", progress=False)
+    config = features.FeatureConfig(max_keypoints=64)
+    feats = features.load_features(index, config, progress=False)
+    assert feats.keypoints_px.shape == (2, 64, 2) and feats.descriptors.shape == (2, 64, 128)
+    assert feats.valid.sum(1).min() > 10 and feats.image_size_px.tolist() == [[128, 128], [128, 128]]
+    assert np.all(np.diff(feats.scores[0][feats.valid[0]]) <= 0)
+    assert np.all(feats.keypoints_px[~feats.valid] == 0)
+
+    def no_extraction(*a, **k):
+        raise AssertionError("features extracted again although nothing changed")
+
+    monkeypatch.setattr(features, "extract_images", no_extraction)
+    again = features.load_features(index, config, progress=False)
+    np.testing.assert_array_equal(again.descriptors, feats.descriptors)
+    with pytest.raises(AssertionError, match="again"):  # another config is another cache
+        features.load_features(index, features.FeatureConfig(max_keypoints=32), progress=False)
