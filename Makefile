@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 DEMO_OUT ?= runs/demo
 
-.PHONY: demo test install check-data clean-demo
+.PHONY: demo test install check-data clean-demo demo-data train-coarse eval-coarse
 
 # The stamp is remade whenever pyproject.toml changes, so a new dependency installs itself.
 $(VENV)/.installed: pyproject.toml
@@ -24,6 +24,19 @@ test: install
 	$(PY) -m pytest -q $(PYTEST_ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests"; exit 0; fi; \
 	exit $$rc
+
+# Stage I on an experiment config (default: the CPU-sized synthetic demo, whose data `demo-data` renders).
+CONFIG ?= experiments/synth_demo.py
+SPLIT  ?= test
+
+demo-data: install
+	$(VENV)/bin/dreamnav demo --out $(DEMO_OUT) --data-only
+
+train-coarse: demo-data
+	$(VENV)/bin/dreamnav train-coarse --config $(CONFIG)
+
+eval-coarse: install
+	$(VENV)/bin/dreamnav eval-coarse --config $(CONFIG) --split $(SPLIT)
 
 check-data: install
 	$(VENV)/bin/dreamnav check-data $(DATA)

@@ -107,6 +107,33 @@ def _cmd_synth(args) -> int:
     return 0
 
 
+def _experiment(args):
+    from dreamnav_jax.evaluate import load_experiment
+
+    config = load_experiment(args.config, data_root=None if args.data is None else str(args.data), steps=args.steps)
+    workdir = args.workdir or Path("runs") / config.name
+    return config, workdir
+
+
+def _cmd_train_coarse(args) -> int:
+    from dreamnav_jax import metrics
+    from dreamnav_jax.train import train
+
+    config, workdir = _experiment(args)
+    result = train(config, workdir, progress=not args.quiet)
+    print(metrics.metrics_table({f"{config.name} (validation subset)": result}))
+    print(f"wrote {workdir}/log.jsonl, {workdir}/curves.png and checkpoints in {workdir}/checkpoints")
+    return 0
+
+
+def _cmd_eval_coarse(args) -> int:
+    from dreamnav_jax.evaluate import evaluate
+
+    config, workdir = _experiment(args)
+    evaluate(config, workdir, args.split, progress=not args.quiet)
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from dreamnav_jax.demo import run_demo
 
@@ -179,6 +206,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--supersample", type=int, default=1, help="k x k rays per pixel (anti-aliasing, k^2 the cost)")
     p.add_argument("--masked", action="store_true", help="also write the name-masked test layout")
     p.add_argument("--montage", type=Path, metavar="FILE.png", help="write a montage of building --seed instead")
+
+    for name, func, help_text, description in (
+        ("train-coarse", _cmd_train_coarse, "train Stage I (dual-cue ViT) or an ablation, resuming if interrupted",
+         "Trains the coarse pose estimator of an experiment config (experiments/*.py, a get_config() each) "
+         "with AdamW and a warm-up + cosine schedule; checkpoints with orbax and resumes from the newest one; "
+         "validates on held-out buildings; writes log.jsonl and curves.png into the workdir."),
+        ("eval-coarse", _cmd_eval_coarse, "evaluate a trained Stage I run on a split",
+         "Predicts every pair of a split with the newest checkpoint, prints the metrics table, writes the "
+         "predictions, and for an unlabelled split the submission zip.")):
+        p = add(name, func, help_text, description)
+        p.add_argument("--config", type=Path, required=True, help="experiment file, e.g. experiments/synth_demo.py")
+        p.add_argument("--workdir", type=Path, help="run folder (default runs/<config name>)")
+        p.add_argument("--data", type=Path, help="data root (default: the config's)")
+        p.add_argument("--steps", type=int, help="training steps (default: the config's)")
+        if name == "eval-coarse":
+            p.add_argument("--split", default="val", help="val (held-out training buildings), or a split folder "
+                           "such as test_labelled or test")
 
     p = add("demo", _cmd_demo, "run the main job end to end on a small example it makes itself",
             "Makes a small data set in the PairUAV layout (reused on later runs), checks it, scores the "

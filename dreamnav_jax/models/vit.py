@@ -18,8 +18,8 @@ from flax import nnx
 
 from dreamnav_jax.errors import UserError
 
-# width, depth, heads, mlp dim; "mu" is ours, small enough to train on a CPU in minutes
-VARIANTS = {"mu": (96, 4, 4, 384), "Ti": (192, 12, 3, 768), "S": (384, 12, 6, 1536), "B": (768, 12, 12, 3072)}
+# width, depth, heads, mlp dim; "mu" (a CPU run of minutes) and "nano" (tests) are ours
+VARIANTS = {"nano": (32, 2, 2, 64), "mu": (96, 4, 4, 384), "Ti": (192, 12, 3, 768), "S": (384, 12, 6, 1536), "B": (768, 12, 12, 3072)}
 
 
 @dataclasses.dataclass(frozen=True)

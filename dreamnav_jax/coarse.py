@@ -1,0 +1,116 @@
+"""Stage I: the coarse pose estimator as pure functions of (params, batch).
+
+`CoarseConfig` picks the input (the dual-cue tensor, or the RGB pair of the paper's baseline), the
+backbone (ViT or ResNet) and the angle loss (trig, eq. 5, or plain), so that every ablation row is a
+config. `make_functions` returns the jitted `predict` and `train_step` over the params pytree, from a
+model split once into graphdef and params (the Flax NNX functional style).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import nnx
+
+from dreamnav_jax import cues, losses
+from dreamnav_jax.errors import UserError
+from dreamnav_jax.models.resnet import ResNet, ResNetConfig
+from dreamnav_jax.models.vit import ViT, ViTConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class CoarseConfig:
+    inputs: str = "dual_cue"  # "dual_cue": source RGB + D-hat (5 ch); "rgb_pair": source ‖ target (6 ch)
+    backbone: str = "vit"  # "vit" | "resnet"
+    angle_loss: str = "trig"  # "trig" (eq. 5, heading from atan2) | "plain" (heading/180 regressed directly)
+    image_px: int = 128  # model input side; images are resized to it by the loader
+    vit: ViTConfig = ViTConfig(variant="mu", patch_px=16, image_px=128)
+    resnet: ResNetConfig = ResNetConfig()
+    cues: cues.CueConfig = cues.CueConfig()
+    rot_weight: float = 1.0  # λ of eq. 6
+    range_scale_m: float = losses.RANGE_SCALE_M  # γ of eq. 4
+
+    def __post_init__(self):
+        for field, allowed in (("inputs", ("dual_cue", "rgb_pair")), ("backbone", ("vit", "resnet")),
+                               ("angle_loss", ("trig", "plain"))):
+            if getattr(self, field) not in allowed:
+                raise UserError(f"CoarseConfig.{field}={getattr(self, field)!r} is not one of {allowed}")
+
+    @property
+    def in_channels(self) -> int:
+        return 5 if self.inputs == "dual_cue" else 6
+
+
+def build_model(config: CoarseConfig, seed: int = 0) -> nnx.Module:
+    rngs = nnx.Rngs(seed)
+    if config.backbone == "vit":
+        return ViT(dataclasses.replace(config.vit, in_channels=config.in_channels, image_px=config.image_px,
+                                       outputs=3), rngs)
+    return ResNet(dataclasses.replace(config.resnet, in_channels=config.in_channels, outputs=3), rngs)
+
+
+def model_inputs(config: CoarseConfig, batch: dict, feature_size_px=None):
+    """The network's input (B, H, W, C) from a loader batch (`data.loader.PairSource` keys)."""
+    if config.inputs == "rgb_pair":
+        pair = jnp.concatenate([batch["src_rgb"], batch["tgt_rgb"]], axis=-1)
+        return jnp.asarray(pair, jnp.float32) / 127.5 - 1.0
+    return cues.dual_cue_batch(batch["src_rgb"], batch["kp_src"], batch["desc_src"], batch["valid_src"],
+                               batch["kp_tgt"], batch["desc_tgt"], batch["valid_tgt"], config=config.cues,
+                               feature_size_px=feature_size_px)
+
+
+def outputs_to_pose(config: CoarseConfig, outputs):
+    """(heading_deg (B,), range_m (B,)) from the head's outputs (B, 3)."""
+    range_m = losses.inverse_log_range(outputs[:, 0], config.range_scale_m)
+    if config.angle_loss == "trig":
+        return losses.heading_from_trig(outputs[:, 1], outputs[:, 2]), range_m
+    return 180.0 * outputs[:, 1], range_m
+
+
+def loss_fn(config: CoarseConfig, outputs, heading_deg, range_m, weight):
+    """Weighted mean of eq. 6 (or its plain-angle ablation); weight (B,) masks padding."""
+    l_dist = losses.range_loss(outputs[:, 0], range_m, config.range_scale_m)
+    if config.angle_loss == "trig":
+        l_rot = losses.trig_loss(outputs[:, 1], outputs[:, 2], heading_deg)
+    else:
+        l_rot = losses.plain_angle_loss(180.0 * outputs[:, 1], heading_deg)
+    total = jnp.sum(weight * (l_dist + config.rot_weight * l_rot)) / jnp.maximum(jnp.sum(weight), 1.0)
+    parts = {"loss_range": jnp.sum(weight * l_dist) / jnp.maximum(jnp.sum(weight), 1.0),
+             "loss_rot": jnp.sum(weight * l_rot) / jnp.maximum(jnp.sum(weight), 1.0)}
+    return total, parts
+
+
+class CoarseFunctions(NamedTuple):
+    predict: Callable  # (params, batch) -> (heading_deg (B,), range_m (B,))
+    train_step: Callable  # (params, opt_state, batch) -> (params, opt_state, metrics)
+
+
+def make_functions(config: CoarseConfig, graphdef, optimizer: optax.GradientTransformation,
+                   feature_size_px=None) -> CoarseFunctions:
+    """The jitted pure functions of Stage I for a model split into `graphdef` and params."""
+
+    def forward(params, batch):
+        return nnx.merge(graphdef, params)(model_inputs(config, batch, feature_size_px))
+
+    @jax.jit
+    def predict(params, batch):
+        return outputs_to_pose(config, forward(params, batch))
+
+    @jax.jit
+    def train_step(params, opt_state, batch):
+        weight = batch.get("weight", jnp.ones_like(batch["heading_deg"]))
+
+        def objective(p):
+            outputs = forward(p, batch)
+            return loss_fn(config, outputs, batch["heading_deg"], batch["range_m"], weight)
+
+        (loss, parts), grads = jax.value_and_grad(objective, has_aux=True)(params)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        params = optax.apply_updates(params, updates)
+        return params, opt_state, {"loss": loss, "grad_norm": optax.tree.norm(grads), **parts}
+
+    return CoarseFunctions(predict, train_step)

@@ -1,0 +1,110 @@
+"""The input pipeline of both stages: pairs → batches of images, features and labels.
+
+Images are decoded once per split and size into a memory-mapped uint8 array cached next to the
+index (`image_cache`), so a batch is a gather: no JPEG decoding on the hot path, and Stage II asks the
+same function for its own resolution. Batches come from a grain `MapDataset` (shuffled, repeated,
+random-access by step, so a resumed run reads exactly the batches it would have) with thread prefetch.
+Everything heavier (matching, splatting) happens inside the jitted step.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import grain
+import numpy as np
+
+from dreamnav_jax.data.pairuav import PairIndex, index_cache_path, load_image
+from dreamnav_jax.features import Features
+from dreamnav_jax.fileio import atomic_path
+
+
+def image_cache_path(index: PairIndex, size_px: int) -> Path:
+    return index_cache_path(index.root, index.split).with_name(f"images-{index.split}-{size_px}px.npy")
+
+
+def image_cache(index: PairIndex, size_px: int, *, progress: bool = True) -> np.ndarray:
+    """Every image of `index.images`, resized to (size_px, size_px): a read-only memmap (I, S, S, 3) uint8.
+
+    Built once (decode and resize in threads) and rebuilt if the image list changes.
+    """
+    import cv2
+    from tqdm.auto import tqdm
+
+    path = image_cache_path(index, size_px)
+    digest_path = path.with_suffix(".sha1")
+    digest = hashlib.sha1("\n".join(index.images.tolist()).encode()).hexdigest()
+    if path.exists() and digest_path.exists() and digest_path.read_text() == digest:
+        return np.load(path, mmap_mode="r")
+
+    def load(i):
+        image = load_image(index.image_path(i))
+        if image.shape[:2] != (size_px, size_px):
+            interpolation = cv2.INTER_AREA if image.shape[0] > size_px else cv2.INTER_LINEAR
+            image = cv2.resize(image, (size_px, size_px), interpolation=interpolation)
+        return i, image
+
+    with atomic_path(path) as tmp:
+        array = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=(len(index.images), size_px, size_px, 3))
+        with ThreadPoolExecutor(max_workers=max(2, os.cpu_count() or 1)) as pool:
+            for i, image in tqdm(pool.map(load, range(len(index.images))), total=len(index.images),
+                                 desc=f"images {index.split} {size_px}px", unit="img", disable=not progress, leave=False):
+                array[i] = image
+        array.flush()
+        del array
+    digest_path.write_text(digest)
+    return np.load(path, mmap_mode="r")
+
+
+class PairSource:
+    """Random access to pair i of an index as a dict of arrays (a grain data source).
+
+    Keys: src_rgb, tgt_rgb (S, S, 3) uint8; with features also kp_src, desc_src, valid_src, kp_tgt,
+    desc_tgt, valid_tgt; and heading_deg, range_m (NaN when unlabelled), source_frame, row (the index row).
+    """
+
+    def __init__(self, index: PairIndex, images: np.ndarray, features: Features | None = None):
+        self.index, self.images, self.features = index, images, features
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i: int) -> dict:
+        a, b = int(self.index.image_a[i]), int(self.index.image_b[i])
+        item = {"src_rgb": np.asarray(self.images[a]), "tgt_rgb": np.asarray(self.images[b]),
+                "heading_deg": self.index.heading_deg[i], "range_m": self.index.range_m[i],
+                "source_frame": self.index.frame_a[i].astype(np.int32), "row": np.int64(i)}
+        if self.features is not None:
+            f = self.features
+            item.update(kp_src=f.keypoints_px[a], desc_src=f.descriptors[a], valid_src=f.valid[a],
+                        kp_tgt=f.keypoints_px[b], desc_tgt=f.descriptors[b], valid_tgt=f.valid[b])
+        return item
+
+
+def train_batches(source: PairSource, batch_size: int, *, seed: int, start_step: int = 0, prefetch: int = 4):
+    """An endless iterator of shuffled batches, epoch after epoch, starting at batch `start_step`.
+
+    Batch k is a pure function of (seed, k), so a run resumed at step k continues with the very batches
+    the interrupted run would have read.
+    """
+    if len(source) < batch_size:
+        raise ValueError(f"{len(source)} pairs cannot fill one batch of {batch_size}")
+    dataset = grain.MapDataset.source(source).shuffle(seed=seed).repeat().batch(batch_size, drop_remainder=True)
+    options = grain.ReadOptions(num_threads=2, prefetch_buffer_size=prefetch)
+    return iter(dataset[start_step:].to_iter_dataset(options))
+
+
+def eval_batches(source: PairSource, batch_size: int, rows: np.ndarray | None = None):
+    """Batches over `rows` (default all pairs) in order; the last batch is padded by repeating its last
+    pair, with `weight` 0 on the padding so metrics can drop it."""
+    rows = np.arange(len(source)) if rows is None else np.asarray(rows)
+    for start in range(0, len(rows), batch_size):
+        chunk = rows[start:start + batch_size]
+        padded = np.concatenate([chunk, np.repeat(chunk[-1:], batch_size - len(chunk))])
+        items = [source[int(i)] for i in padded]
+        batch = {k: np.stack([it[k] for it in items]) for k in items[0]}
+        batch["weight"] = (np.arange(batch_size) < len(chunk)).astype(np.float32)
+        yield batch

@@ -1,0 +1,72 @@
+"""Evaluation of a trained Stage I run: predictions for a split, the metrics table, a submission.
+
+    dreamnav eval-coarse --config experiments/synth_demo.py --split val|test_labelled|test
+
+`val` is the held-out buildings of the training split. Predictions go to
+`<workdir>/predictions-<split>.npz`; labelled splits (or a synthetic masked split with its key) get
+`<workdir>/metrics-<split>.json`; an unlabelled split also gets `<workdir>/submission-<split>.zip`.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+
+from dreamnav_jax import metrics, submit
+from dreamnav_jax.data import loader, pairuav
+from dreamnav_jax.errors import DataError, UserError
+from dreamnav_jax.fileio import write_text_atomic
+from dreamnav_jax.predictions import save_predictions
+from dreamnav_jax.train import TrainConfig, load_data, load_trained, predict_rows
+
+
+def load_experiment(path: str | Path, **overrides) -> TrainConfig:
+    """The TrainConfig of an experiment file (a module with `get_config()`), with fields overridden."""
+    import dataclasses
+
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"experiment config {path} does not exist")
+    spec = importlib.util.spec_from_file_location(f"experiment_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    try:
+        spec.loader.exec_module(module)
+    except Exception as e:  # a user's config file: say which file broke, and how
+        raise UserError(f"experiment config {path} failed to load: {type(e).__name__}: {e}") from None
+    if not hasattr(module, "get_config"):
+        raise UserError(f"experiment config {path} defines no get_config()")
+    config = module.get_config()
+    unknown = set(overrides) - {f.name for f in dataclasses.fields(config)}
+    if unknown:
+        raise UserError(f"unknown config field(s) {sorted(unknown)} for {path}")
+    return dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
+
+
+def evaluate(config: TrainConfig, workdir: str | Path, split: str = "val", *, progress: bool = True) -> dict | None:
+    """Predicts every pair of `split` with the newest checkpoint; returns its metrics (None if unlabelled)."""
+    workdir = Path(workdir)
+    if split == "val":
+        data = load_data(config, progress=progress)
+        index = data.val
+    else:
+        data = load_data(config, progress=progress, split=split)
+        index = data.index
+    fns, params = load_trained(config, workdir, data.feature_size_px)
+    source = loader.PairSource(index, data.images, data.features)
+    pred = predict_rows(fns, params, source, np.arange(len(index)), config.batch_size)
+    save_predictions(workdir / f"predictions-{split}.npz", index, pred[:, 0], pred[:, 1])
+    try:
+        gt, source_frame = pairuav.load_labels(index)
+    except DataError:
+        zip_path = submit.write_submission(workdir / f"submission-{split}.zip", pred[:, 0], pred[:, 1])
+        print(f"{split} is unlabelled: wrote {zip_path} ({len(index)} lines)")
+        return None
+    result = metrics.summarize(pred, gt, source_frame)
+    write_text_atomic(workdir / f"metrics-{split}.json", json.dumps(result, indent=2))
+    print(metrics.metrics_table({f"{config.name} on {split}": result}))
+    if not index.labelled:  # a synthetic masked split: also the submission the benchmark would take
+        submit.write_submission(workdir / f"submission-{split}.zip", pred[:, 0], pred[:, 1])
+    return result

@@ -1,0 +1,32 @@
+"""Stage I on the real PairUAV data, on a GPU: ViT-S/16 at 224 px on the dual-cue tensor.
+
+    dreamnav train-coarse --config experiments/pairuav_vit_s.py --data /data/pairUAV
+
+Holds out the last 70 training buildings (common practice). Start from AugReg weights by loading a
+local big_vision .npz with `dreamnav_jax.models.vit.load_big_vision_npz` (not wired into the CLI yet).
+"""
+
+from dreamnav_jax.coarse import CoarseConfig
+from dreamnav_jax.cues import CueConfig
+from dreamnav_jax.features import FeatureConfig
+from dreamnav_jax.models.vit import ViTConfig
+from dreamnav_jax.train import TrainConfig
+
+
+def get_config(data_root: str = "/data/pairUAV") -> TrainConfig:
+    return TrainConfig(
+        name="pairuav_vit_s",
+        data_root=data_root,
+        coarse=CoarseConfig(inputs="dual_cue", backbone="vit", angle_loss="trig", image_px=224,
+                            vit=ViTConfig(variant="S", patch_px=16), cues=CueConfig(sigma_px=8.0)),
+        features=FeatureConfig(max_keypoints=1024),
+        val_buildings=70,
+        batch_size=128,
+        steps=60_000,
+        learning_rate=3e-4,
+        warmup_steps=2_000,
+        weight_decay=0.05,
+        eval_every=2_000,
+        checkpoint_every=2_000,
+        val_pairs=16_384,
+    )

@@ -1,0 +1,19 @@
+"""Ablation row (a), the paper's baseline: a ResNet on the RGB pair (source ‖ target), plain angle loss."""
+
+import dataclasses
+from pathlib import Path
+
+from dreamnav_jax.coarse import CoarseConfig
+from dreamnav_jax.evaluate import load_experiment
+from dreamnav_jax.models.resnet import ResNetConfig
+from dreamnav_jax.train import TrainConfig
+
+ANGLE_LOSS = "plain"
+
+
+def get_config(data_root: str = "runs/demo/data") -> TrainConfig:
+    base = load_experiment(Path(__file__).with_name("synth_demo.py"), data_root=data_root)
+    return dataclasses.replace(
+        base, name=f"synth_rgb_resnet_{ANGLE_LOSS}",
+        coarse=CoarseConfig(inputs="rgb_pair", backbone="resnet", angle_loss=ANGLE_LOSS, image_px=base.coarse.image_px,
+                            resnet=ResNetConfig(widths=(16, 32, 64, 128), blocks=(2, 2, 2, 2), groups=8)))

@@ -1,0 +1,111 @@
+"""Stage I end to end on a tiny synthetic split: the loss falls, a resumed run equals an uninterrupted one,
+evaluation writes predictions, metrics and a submission."""
+
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from dreamnav_jax.coarse import CoarseConfig
+from dreamnav_jax.cues import CueConfig
+from dreamnav_jax.data.synth import world
+from dreamnav_jax.data.synth.scene import SceneConfig
+from dreamnav_jax.evaluate import evaluate, load_experiment
+from dreamnav_jax.features import FeatureConfig
+from dreamnav_jax.models.resnet import ResNetConfig
+from dreamnav_jax.models.vit import ViTConfig
+from dreamnav_jax.train import TrainConfig, restore_latest, train, _checkpoint_manager, init_state
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny_synth")
+    world.synth_split(root, buildings=3, split="train", size_px=64, config=SceneConfig(extent_m=128), progress=False)
+    world.synth_split(root, buildings=1, split="test", size_px=64, masked=True, seed=1,
+                      config=SceneConfig(extent_m=128), progress=False)
+    return root
+
+
+def tiny_config(root, **changes) -> TrainConfig:
+    config = TrainConfig(
+        name="tiny", data_root=str(root),
+        coarse=CoarseConfig(image_px=32, vit=ViTConfig(variant="nano", patch_px=8), cues=CueConfig(sigma_px=3.0)),
+        features=FeatureConfig(max_keypoints=64), val_buildings=1, batch_size=8, steps=6, learning_rate=3e-3,
+        warmup_steps=2, log_every=1, eval_every=3, checkpoint_every=3, val_pairs=32)
+    return dataclasses.replace(config, **changes)
+
+
+def params_of(config, workdir):
+    graphdef, params, optimizer, opt_state = init_state(config)
+    return restore_latest(_checkpoint_manager(workdir, config), params, opt_state)
+
+
+def test_resumed_run_equals_uninterrupted_run(tiny_root, tmp_path):
+    config = tiny_config(tiny_root)
+    train(config, tmp_path / "straight", progress=False)
+    train(dataclasses.replace(config, steps=3), tmp_path / "interrupted", progress=False)  # "killed" at step 3
+    train(config, tmp_path / "interrupted", progress=False)
+    a, _, step_a = params_of(config, tmp_path / "straight")
+    b, _, step_b = params_of(config, tmp_path / "interrupted")
+    assert step_a == step_b == 6
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+    log = [json.loads(line) for line in (tmp_path / "interrupted" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log if r["kind"] == "train"] == [1, 2, 3, 4, 5, 6]
+    assert (tmp_path / "straight" / "curves.png").stat().st_size > 1000
+    train_records = [r for r in log if r["kind"] == "train"]
+    assert all(0 <= r["data_wait_fraction"] <= 1 for r in train_records)
+
+
+def test_train_step_overfits_one_batch(tiny_root):
+    import jax.numpy as jnp
+
+    from dreamnav_jax import coarse
+    from dreamnav_jax.data import loader
+    from dreamnav_jax.train import load_data
+
+    config = tiny_config(tiny_root, steps=60, warmup_steps=1)
+    data = load_data(config, progress=False)
+    graphdef, params, optimizer, opt_state = init_state(config)
+    fns = coarse.make_functions(config.coarse, graphdef, optimizer, data.feature_size_px)
+    batch = next(loader.train_batches(loader.PairSource(data.train, data.images, data.features), 8, seed=0))
+    batch = {k: jnp.asarray(v) for k, v in batch.items() if k != "row"}
+    losses = []
+    for _ in range(60):
+        params, opt_state, m = fns.train_step(params, opt_state, batch)
+        losses.append(float(m["loss"]))
+    assert np.isfinite(losses).all()
+    assert np.mean(losses[-5:]) < 0.3 * losses[0]
+
+
+def test_evaluation_writes_everything(tiny_root, tmp_path):
+    config = tiny_config(tiny_root, steps=3)
+    train(config, tmp_path, progress=False)
+    metrics = evaluate(config, tmp_path, "test", progress=False)  # masked, scored with its key
+    assert metrics["n"] == 2916 and (tmp_path / "submission-test.zip").is_file()
+    assert json.loads((tmp_path / "metrics-test.json").read_text())["mae_heading_deg"] == metrics["mae_heading_deg"]
+    assert (tmp_path / "predictions-test.npz").is_file()
+    val = evaluate(config, tmp_path, "val", progress=False)
+    assert val["n"] == 2916  # the held-out building
+
+
+def test_rgb_resnet_ablation_runs(tiny_root, tmp_path):
+    config = tiny_config(tiny_root, steps=2, eval_every=2, checkpoint_every=2, coarse=CoarseConfig(
+        inputs="rgb_pair", backbone="resnet", angle_loss="plain", image_px=32,
+        resnet=ResNetConfig(widths=(8, 16), blocks=(1, 1), groups=4)))
+    result = train(config, tmp_path, progress=False)
+    assert result["n"] == 32 and np.isfinite(result["mae_heading_deg"])
+
+
+def test_experiment_files_load(tmp_path):
+    config = load_experiment("experiments/synth_demo.py", steps=5)
+    assert config.steps == 5 and config.coarse.inputs == "dual_cue"
+    (tmp_path / "broken.py").write_text("def get_config(:\n")
+    from dreamnav_jax.errors import UserError
+
+    with pytest.raises(UserError, match="broken.py failed to load"):
+        load_experiment(tmp_path / "broken.py")
+    with pytest.raises(UserError, match="unknown config field"):
+        load_experiment("experiments/synth_demo.py", bogus=1)
