@@ -134,6 +134,14 @@ def _cmd_eval_coarse(args) -> int:
     return 0
 
 
+def _cmd_eval_geometric(args) -> int:
+    from dreamnav_jax.evaluate import evaluate_geometric
+
+    config, _ = _experiment(args)
+    evaluate_geometric(config, args.workdir or Path("runs") / "geometric", args.split, progress=not args.quiet)
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from dreamnav_jax.demo import run_demo
 
@@ -214,13 +222,17 @@ def build_parser() -> argparse.ArgumentParser:
          "validates on held-out buildings; writes log.jsonl and curves.png into the workdir."),
         ("eval-coarse", _cmd_eval_coarse, "evaluate a trained Stage I run on a split",
          "Predicts every pair of a split with the newest checkpoint, prints the metrics table, writes the "
-         "predictions, and for an unlabelled split the submission zip.")):
+         "predictions, and for an unlabelled split the submission zip."),
+        ("eval-geometric", _cmd_eval_geometric, "evaluate the training-free geometric baseline on a split",
+         "Fits the ground-plane homography between the two views with OpenCV (RANSAC, on the config's cached "
+         "SIFT matches) and predicts the label of the orbit frame pair whose model homography is nearest. "
+         "Writes into runs/geometric unless --workdir is given.")):
         p = add(name, func, help_text, description)
         p.add_argument("--config", type=Path, required=True, help="experiment file, e.g. experiments/synth_demo.py")
         p.add_argument("--workdir", type=Path, help="run folder (default runs/<config name>)")
         p.add_argument("--data", type=Path, help="data root (default: the config's)")
         p.add_argument("--steps", type=int, help="training steps (default: the config's)")
-        if name == "eval-coarse":
+        if name != "train-coarse":
             p.add_argument("--split", default="val", help="val (held-out training buildings), or a split folder "
                            "such as test_labelled or test")
 

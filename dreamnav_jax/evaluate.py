@@ -45,18 +45,18 @@ def load_experiment(path: str | Path, **overrides) -> TrainConfig:
     return dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
 
 
-def evaluate(config: TrainConfig, workdir: str | Path, split: str = "val", *, progress: bool = True) -> dict | None:
-    """Predicts every pair of `split` with the newest checkpoint; returns its metrics (None if unlabelled)."""
-    workdir = Path(workdir)
+def _split_data(config: TrainConfig, split: str, progress: bool):
+    """(data, index) of a split name: 'val' is the held-out buildings of the training split."""
     if split == "val":
         data = load_data(config, progress=progress)
-        index = data.val
-    else:
-        data = load_data(config, progress=progress, split=split)
-        index = data.index
-    fns, params = load_trained(config, workdir, data.feature_size_px)
-    source = loader.PairSource(index, data.images, data.features)
-    pred = predict_rows(fns, params, source, np.arange(len(index)), config.batch_size)
+        return data, data.val
+    data = load_data(config, progress=progress, split=split)
+    return data, data.index
+
+
+def report(name: str, workdir: Path, split: str, index, pred: np.ndarray) -> dict | None:
+    """Saves predictions (N, 2) for a split; prints and saves metrics, or writes the submission."""
+    workdir.mkdir(parents=True, exist_ok=True)
     save_predictions(workdir / f"predictions-{split}.npz", index, pred[:, 0], pred[:, 1])
     try:
         gt, source_frame = pairuav.load_labels(index)
@@ -66,7 +66,31 @@ def evaluate(config: TrainConfig, workdir: str | Path, split: str = "val", *, pr
         return None
     result = metrics.summarize(pred, gt, source_frame)
     write_text_atomic(workdir / f"metrics-{split}.json", json.dumps(result, indent=2))
-    print(metrics.metrics_table({f"{config.name} on {split}": result}))
+    print(metrics.metrics_table({f"{name} on {split}": result}))
     if not index.labelled:  # a synthetic masked split: also the submission the benchmark would take
         submit.write_submission(workdir / f"submission-{split}.zip", pred[:, 0], pred[:, 1])
     return result
+
+
+def evaluate(config: TrainConfig, workdir: str | Path, split: str = "val", *, progress: bool = True) -> dict | None:
+    """Predicts every pair of `split` with the newest checkpoint; returns its metrics (None if unlabelled)."""
+    workdir = Path(workdir)
+    data, index = _split_data(config, split, progress)
+    fns, params = load_trained(config, workdir, data.feature_size_px)
+    source = loader.PairSource(index, data.images, data.features)
+    pred = predict_rows(fns, params, source, np.arange(len(index)), config.batch_size)
+    return report(config.name, workdir, split, index, pred)
+
+
+def evaluate_geometric(config: TrainConfig, workdir: str | Path, split: str = "val", *,
+                       progress: bool = True) -> dict | None:
+    """The training-free geometric baseline (`geometric.py`) on a split, from the config's features."""
+    import dataclasses
+
+    from dreamnav_jax import geometric
+
+    config = dataclasses.replace(config, coarse=dataclasses.replace(config.coarse, inputs="dual_cue"))
+    data, index = _split_data(config, split, progress)
+    pred, failed = geometric.predict_pairs(index, data.features, config.coarse.cues, progress=progress)
+    print(f"geometric baseline: no homography for {failed:.1%} of the pairs (predicted as no motion)")
+    return report("geometric", Path(workdir), split, index, pred)

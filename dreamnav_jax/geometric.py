@@ -1,0 +1,105 @@
+"""A classical geometric baseline with no training: OpenCV homography → the nearest orbit pose pair.
+
+From the same matches Stage I uses (cached SIFT features, mutual nearest neighbours with the ratio
+test, in JAX), OpenCV fits the ground-plane homography between the two views with RANSAC. The orbit
+model predicts that homography exactly for every pair of orbit frames (a, b): the plane z = 0 seen
+from the two camera poses. The prediction is the label of the frame pair whose model homography moves
+a grid of image points closest to where the fitted one moves them.
+
+It leans on the capture protocol as a strong competitor should: the camera's field of view (60° in
+the synthetic world; not published for the real renders, so an argument), the orbit's distances, and
+the lattice of legal labels. Pairs with too few matches for a homography fall back to "no motion".
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dreamnav_jax import geometry
+
+MIN_MATCHES = 8
+
+
+def orbit_homographies(width_px: int, height_px: int, hfov_deg: float = geometry.HFOV_DEG):
+    """Ground-plane homographies (2916, 3, 3) from frame a's image to frame b's, for every ordered pair.
+
+    Only the relative azimuth matters (the plane is symmetric about the aim point), so frame a sits at
+    azimuth 0 and frame b at the pair's heading. Returns (frame_a (2916,), frame_b (2916,), H).
+    """
+    frame_a, frame_b = geometry.ordered_frame_pairs()
+    heading, _ = geometry.pair_label(frame_a, frame_b)
+    K = geometry.camera_intrinsics(width_px, height_px, hfov_deg)
+
+    def plane_to_image(azimuth_deg, distance_m):
+        position, rotation = geometry.camera_pose(azimuth_deg, distance_m)  # (N, 3), (N, 3, 3)
+        basis = np.zeros(position.shape[:-1] + (3, 3))
+        basis[..., 0, 0] = basis[..., 1, 1] = 1.0  # columns: e_x, e_y, −C (plane point (x, y, 1))
+        basis[..., :, 2] = -position
+        return K @ np.swapaxes(rotation, -1, -2) @ basis
+
+    m_a = plane_to_image(np.zeros_like(heading), geometry.orbit_state(frame_a)[1])
+    m_b = plane_to_image(heading, geometry.orbit_state(frame_b)[1])
+    return frame_a, frame_b, m_b @ np.linalg.inv(m_a)
+
+
+def _apply(H, points):
+    """points (G, 2) through homographies (..., 3, 3) → (..., G, 2)."""
+    homogeneous = np.concatenate([points, np.ones((len(points), 1))], axis=1)
+    mapped = np.einsum("...ij,gj->...gi", H, homogeneous)
+    return mapped[..., :2] / np.where(np.abs(mapped[..., 2:]) < 1e-9, 1e-9, mapped[..., 2:])
+
+
+class GeometricBaseline:
+    """Predicts (heading_deg, range_m) of a pair from its matched keypoints."""
+
+    def __init__(self, width_px: int, height_px: int, hfov_deg: float = geometry.HFOV_DEG, ransac_px: float | None = None):
+        self.frame_a, self.frame_b, self.model_h = orbit_homographies(width_px, height_px, hfov_deg)
+        heading, range_m = geometry.pair_label(self.frame_a, self.frame_b)
+        self.labels = np.stack([heading, range_m], axis=1)
+        # where the scene is: a grid over the central part of the image, where the ground dominates
+        u = np.linspace(0.2, 0.8, 7)
+        self.grid = np.stack(np.meshgrid(u * width_px, u * height_px), -1).reshape(-1, 2)
+        self.model_grid = _apply(self.model_h, self.grid)  # (2916, G, 2)
+        self.ransac_px = ransac_px if ransac_px is not None else 0.015 * max(width_px, height_px)
+
+    def predict(self, points_src, points_tgt):
+        """points (M, 2) matched pixel positions → ((heading_deg, range_m), ok: whether a fit was found)."""
+        import cv2
+
+        if len(points_src) < MIN_MATCHES:
+            return np.zeros(2), False
+        H, inliers = cv2.findHomography(points_src.astype(np.float64), points_tgt.astype(np.float64),
+                                        cv2.RANSAC, self.ransac_px)
+        if H is None or inliers is None or int(inliers.sum()) < MIN_MATCHES:
+            return np.zeros(2), False
+        fitted = _apply(H, self.grid)  # (G, 2)
+        cost = np.median(np.linalg.norm(self.model_grid - fitted[None], axis=-1), axis=-1)
+        return self.labels[int(np.argmin(cost))], True
+
+
+def predict_pairs(index, features, cue_config, rows=None, *, batch_size: int = 256, progress: bool = True):
+    """Predictions (N, 2) for `rows` of a PairIndex, and the fraction of pairs without a fit."""
+    import jax
+    import jax.numpy as jnp
+    from tqdm.auto import tqdm
+
+    from dreamnav_jax.cues import match_mutual_nn
+
+    rows = np.arange(len(index)) if rows is None else np.asarray(rows)
+    width, height = (int(v) for v in np.unique(features.image_size_px, axis=0)[0])
+    baseline = GeometricBaseline(width, height)
+    match = jax.jit(jax.vmap(lambda da, va, db, vb: match_mutual_nn(da, va, db, vb, ratio=cue_config.ratio)))
+    out, failed = np.zeros((len(rows), 2)), 0
+    for start in tqdm(range(0, len(rows), batch_size), desc="geometric baseline", disable=not progress, leave=False):
+        chunk = rows[start:start + batch_size]
+        a, b = index.image_a[chunk], index.image_b[chunk]
+        idx, confidence, matched = (np.asarray(x) for x in match(
+            jnp.asarray(features.descriptors[a]), jnp.asarray(features.valid[a]),
+            jnp.asarray(features.descriptors[b]), jnp.asarray(features.valid[b])))
+        keep = matched & (confidence > cue_config.tau)
+        for j in range(len(chunk)):
+            src = features.keypoints_px[a[j]][keep[j]]
+            tgt = features.keypoints_px[b[j]][idx[j][keep[j]]]
+            out[start + j], ok = baseline.predict(src, tgt)
+            failed += not ok
+    return out, failed / max(len(rows), 1)
