@@ -26,17 +26,19 @@ test: install
 	exit $$rc
 
 # Stage I on an experiment config (default: the CPU-sized synthetic demo, whose data `demo-data` renders).
-CONFIG ?= experiments/synth_demo.py
-SPLIT  ?= test
+# The workdir defaults to the one `make demo` uses, so the two share checkpoints.
+CONFIG  ?= experiments/synth_demo.py
+SPLIT   ?= test
+WORKDIR ?= $(DEMO_OUT)/$(notdir $(basename $(CONFIG)))
 
 demo-data: install
 	$(VENV)/bin/dreamnav demo --out $(DEMO_OUT) --data-only
 
 train-coarse: demo-data
-	$(VENV)/bin/dreamnav train-coarse --config $(CONFIG)
+	$(VENV)/bin/dreamnav train-coarse --config $(CONFIG) --workdir $(WORKDIR)
 
 eval-coarse: install
-	$(VENV)/bin/dreamnav eval-coarse --config $(CONFIG) --split $(SPLIT)
+	$(VENV)/bin/dreamnav eval-coarse --config $(CONFIG) --split $(SPLIT) --workdir $(WORKDIR)
 
 check-data: install
 	$(VENV)/bin/dreamnav check-data $(DATA)

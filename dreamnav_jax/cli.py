@@ -143,8 +143,12 @@ def _cmd_eval_geometric(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    from dreamnav_jax.demo import run_demo
+    from dreamnav_jax.demo import DemoConfig, make_demo_data, run_demo
 
+    if args.data_only:
+        make_demo_data(Path(args.out) / "data", DemoConfig(), progress=not args.quiet)
+        print(f"demo data set in {Path(args.out) / 'data'}")
+        return 0
     run_demo(Path(args.out), progress=not args.quiet)
     return 0
 
@@ -237,9 +241,11 @@ def build_parser() -> argparse.ArgumentParser:
                            "such as test_labelled or test")
 
     p = add("demo", _cmd_demo, "run the main job end to end on a small example it makes itself",
-            "Makes a small data set in the PairUAV layout (reused on later runs), checks it, scores the "
-            "baselines on held-out buildings, and writes, validates and scores a submission for its test split.")
+            "Renders a small synthetic data set in the PairUAV layout (reused on later runs), checks it, trains "
+            "Stage I and the ablation rows, evaluates them, the geometric baseline and the training-free baselines "
+            "on the unseen masked test split, prints the table, and writes a submission from Stage I.")
     p.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder (default runs/demo)")
+    p.add_argument("--data-only", action="store_true", help="only render the demo data set (for make train-coarse)")
     return parser
 
 

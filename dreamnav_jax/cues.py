@@ -38,15 +38,19 @@ def match_mutual_nn(desc_a, valid_a, desc_b, valid_b, *, ratio: float = 0.9):
     Returns (index_in_b (K,) int32, confidence (K,) float32 = 1 − d1/d2 in [0, 1], matched (K,) bool).
     """
     da, db = normalize_descriptors(desc_a), normalize_descriptors(desc_b)
-    distance = jnp.sqrt(jnp.maximum(2.0 - 2.0 * da @ db.T, 0.0))  # (K, M), unit vectors
-    distance = jnp.where(valid_a[:, None] & valid_b[None, :], distance, jnp.inf)
-    neg_two, idx_two = jax.lax.top_k(-distance, 2)
-    best, second = -neg_two[:, 0], -neg_two[:, 1]
-    index_in_b = idx_two[:, 0]
-    best_in_a = jnp.argmin(distance, axis=0)  # (M,)
-    mutual = best_in_a[index_in_b] == jnp.arange(distance.shape[0])
-    ratio_ab = jnp.where(jnp.isfinite(second), best / jnp.maximum(second, 1e-12), 0.0)
-    matched = valid_a & jnp.isfinite(best) & mutual & (ratio_ab < ratio)
+    # Similarities, reduced with max/argmax: XLA's CPU backend turns a sliced top_k into a full sort,
+    # which made matching 10x slower than this.
+    similarity = jnp.where(valid_a[:, None] & valid_b[None, :], da @ db.T, -jnp.inf)  # (K, M)
+    index_in_b = jnp.argmax(similarity, axis=1)
+    best_sim = jnp.max(similarity, axis=1)
+    columns = jnp.arange(similarity.shape[1])
+    second_sim = jnp.max(jnp.where(columns[None, :] == index_in_b[:, None], -jnp.inf, similarity), axis=1)
+    to_distance = lambda sim: jnp.sqrt(jnp.maximum(2.0 - 2.0 * sim, 0.0))  # noqa: E731  unit vectors
+    best, second = to_distance(best_sim), to_distance(second_sim)
+    best_in_a = jnp.argmax(similarity, axis=0)  # (M,)
+    mutual = best_in_a[index_in_b] == jnp.arange(similarity.shape[0])
+    ratio_ab = jnp.where(jnp.isfinite(second_sim), best / jnp.maximum(second, 1e-12), 0.0)
+    matched = valid_a & jnp.isfinite(best_sim) & mutual & (ratio_ab < ratio)
     confidence = jnp.where(matched, jnp.clip(1.0 - ratio_ab, 0.0, 1.0), 0.0)
     return index_in_b.astype(jnp.int32), confidence, matched
 

@@ -1,14 +1,16 @@
 """`make demo`: the main job, end to end, on a small synthetic data set it makes itself.
 
-It renders a small synthetic PairUAV data set (train campuses, and a masked test split from unseen
-campuses), checks it, scores training-free baselines on held-out buildings, and writes, validates and
-scores a submission for the masked test split. Stage I and Stage II plug in here as they land.
+generate (synthetic train campuses, and a masked test split of unseen campuses) → check-data →
+features → train Stage I and the trained ablation rows → evaluate every row, the geometric baseline
+and the training-free baselines on the unseen test scenes → the table → a submission from Stage I,
+validated and scored. Each step reuses what an earlier run finished (data, caches, checkpoints).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -18,7 +20,14 @@ from dreamnav_jax import geometry, metrics, submit
 from dreamnav_jax.data import check, pairuav
 from dreamnav_jax.data.synth import world
 from dreamnav_jax.fileio import write_text_atomic
-from dreamnav_jax.predictions import align, load_predictions, save_predictions
+
+EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
+# the ablation table, in the paper's order: (row, experiment file)
+ROWS = (("(a) RGB ResNet, plain angle", "synth_rgb_resnet_plain.py"),
+        ("(b) RGB ResNet, trig", "synth_rgb_resnet_trig.py"),
+        ("(c) dual-cue ViT, trig = Stage I", "synth_demo.py"))
+STAGE_I = "synth_demo.py"
+
 
 @dataclasses.dataclass(frozen=True)
 class DemoConfig:
@@ -28,6 +37,8 @@ class DemoConfig:
     size_px: int = 128
     seed: int = 0
     test_seed: int = 1
+    rows: tuple = ROWS
+    train_steps: int | None = None  # None: each experiment's own
 
 
 def make_demo_data(data_root: Path, config: DemoConfig, progress: bool = True) -> None:
@@ -53,39 +64,54 @@ def baselines(n: int, seed: int) -> dict[str, np.ndarray]:
 
 
 def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True) -> dict:
+    from dreamnav_jax.evaluate import evaluate, evaluate_geometric, load_experiment
+    from dreamnav_jax.train import train
+
     start = time.perf_counter()
     data_root = out / "data"
-    print(f"[1/4] synthetic data set in {data_root}: {config.train_buildings} train buildings (campus styles "
+    print(f"[1/5] synthetic data set in {data_root}: {config.train_buildings} train buildings (campus styles "
           f"{', '.join(world.styles_for('train', 'mix'))}), {config.test_buildings} masked test buildings (unseen "
           f"styles {', '.join(world.styles_for('test', 'mix'))}), {config.size_px} px; reused if already there")
     make_demo_data(data_root, config, progress)
 
-    print("[2/4] check-data")
+    print("[2/5] check-data")
     reports = check.check_data(data_root, progress=progress)
     print(check.format_report(reports))
     if any(r.errors for r in reports):
         raise RuntimeError("the demo data set failed its own check")
 
-    print(f"\n[3/4] baselines on {config.val_buildings} held-out training buildings")
-    _, val = pairuav.split_by_building(pairuav.load_index(data_root, "train", progress=progress),
-                                       val_buildings=config.val_buildings)
-    gt, source_frame = pairuav.load_labels(val)
-    rows = {name: metrics.summarize(pred, gt, source_frame) for name, pred in baselines(len(val), config.seed).items()}
-    print(metrics.metrics_table(rows))
-
-    print("\n[4/4] submission for the masked test split (no-motion baseline)")
     test = pairuav.load_index(data_root, "test", progress=progress)
-    pred = baselines(len(test), config.seed)["no motion (0, 0)"]
-    pred_path, zip_path = out / "test_predictions.npz", out / "submission.zip"
-    save_predictions(pred_path, test, pred[:, 0], pred[:, 1])
-    heading, range_m = align(load_predictions(pred_path), test)
-    submit.write_submission(zip_path, heading, range_m)
-    sub_h, sub_r, _ = submit.read_submission(zip_path, expected_lines=len(test))
-    test_gt, test_frames = pairuav.load_labels(test)
-    test_metrics = metrics.summarize(np.stack([sub_h, sub_r], axis=1), test_gt, test_frames)
-    print(metrics.metrics_table({"submission (no motion)": test_metrics}))
+    gt, source_frame = pairuav.load_labels(test)
+    table = {name: metrics.summarize(pred, gt, source_frame) for name, pred in baselines(len(test), config.seed).items()}
+    print(f"\n[3/5] features, then training ({len(config.rows)} rows; checkpoints in {out}/<experiment>)")
+    experiments = {}
+    for name, filename in config.rows:
+        experiment = load_experiment(EXPERIMENTS / filename, data_root=str(data_root), steps=config.train_steps,
+                                     val_buildings=config.val_buildings)
+        experiments[filename] = experiment
+        t = time.perf_counter()
+        train(experiment, out / experiment.name, progress=progress)
+        print(f"  {name}: {experiment.name}, {experiment.steps} steps ({time.perf_counter() - t:.0f} s)")
 
-    result = {"validation": rows, "test_submission": test_metrics, "seconds": time.perf_counter() - start}
+    print("\n[4/5] evaluation on the masked test split (unseen campuses), scored with its answer key")
+    for name, filename in config.rows:
+        experiment = experiments[filename]
+        table[name] = evaluate(experiment, out / experiment.name, "test", progress=progress)
+    table["(d) geometric, no training"] = evaluate_geometric(experiments[STAGE_I], out / "geometric", "test",
+                                                             progress=progress)
+    print("\nthe table (test split, %d pairs):" % len(test))
+    print(metrics.metrics_table(table))
+
+    print("\n[5/5] submission from Stage I")
+    stage_i = experiments[STAGE_I]
+    zip_path = out / "submission.zip"
+    shutil.copyfile(out / stage_i.name / "submission-test.zip", zip_path)
+    sub_h, sub_r, _ = submit.read_submission(zip_path, expected_lines=len(test))
+    scored = metrics.summarize(np.stack([sub_h, sub_r], axis=1), gt, source_frame)
+    print(f"{zip_path}: valid, {len(sub_h)} lines; MAE_H {scored['mae_heading_deg']:.2f} deg, "
+          f"MAE_R {scored['mae_range_m']:.2f} m")
+
+    result = {"test": table, "seconds": time.perf_counter() - start}
     write_text_atomic(out / "metrics.json", json.dumps(result, indent=2))
-    print(f"\nwrote {out / 'metrics.json'}, {pred_path}, {zip_path} ({result['seconds']:.1f} s)")
+    print(f"\nwrote {out / 'metrics.json'} and {zip_path}; runs in {out}/<experiment>/ ({result['seconds']:.0f} s)")
     return result

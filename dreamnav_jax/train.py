@@ -216,6 +216,8 @@ def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) ->
 
             manager.save(step + 1, args=ocp.args.StandardSave({"params": params, "opt_state": opt_state}))
     manager.wait_until_finished()
+    if not last_val:  # nothing left to train: report where the finished run stands
+        last_val = validate(fns, params, data, val_rows, config.batch_size)
     if log_path.exists():
         plot_curves(log_path, workdir / "curves.png")
     return last_val
