@@ -86,7 +86,7 @@ def make_optimizer(config: TrainConfig, params) -> optax.GradientTransformation:
                        optax.adamw(schedule, weight_decay=config.weight_decay, mask=decay_mask))
 
 
-def _checkpoint_manager(workdir: Path, config: TrainConfig):
+def _checkpoint_manager(workdir: Path):
     import orbax.checkpoint as ocp
 
     options = ocp.CheckpointManagerOptions(max_to_keep=2, create=True)
@@ -173,7 +173,7 @@ def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) ->
     data = load_data(config, progress=progress)
     graphdef, params, optimizer, opt_state = init_state(config)
     fns = coarse.make_functions(config.coarse, graphdef, optimizer, data.feature_size_px)
-    manager = _checkpoint_manager(workdir, config)
+    manager = _checkpoint_manager(workdir)
     start = 0
     restored = restore_latest(manager, params, opt_state)
     if restored is not None:
@@ -227,7 +227,7 @@ def load_trained(config: TrainConfig, workdir: str | Path, feature_size_px=None)
     """(functions, params) of the newest checkpoint in a workdir, for evaluation."""
     workdir = Path(workdir)
     graphdef, params, optimizer, opt_state = init_state(config)
-    manager = _checkpoint_manager(workdir, config)
+    manager = _checkpoint_manager(workdir)
     restored = restore_latest(manager, params, opt_state)
     if restored is None:
         raise UserError(f"no checkpoint in {workdir / 'checkpoints'}; train first (dreamnav train-coarse)")

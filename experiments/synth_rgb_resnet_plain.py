@@ -16,4 +16,4 @@ def get_config(data_root: str = "runs/demo/data") -> TrainConfig:
     return dataclasses.replace(
         base, name=f"synth_rgb_resnet_{ANGLE_LOSS}",
         coarse=CoarseConfig(inputs="rgb_pair", backbone="resnet", angle_loss=ANGLE_LOSS, image_px=base.coarse.image_px,
-                            resnet=ResNetConfig(widths=(16, 32, 64, 128), blocks=(2, 2, 2, 2), groups=8)))
+                            resnet=ResNetConfig(widths=(8, 16, 32, 64), blocks=(2, 2, 2, 2), groups=4)))

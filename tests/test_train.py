@@ -39,7 +39,7 @@ def tiny_config(root, **changes) -> TrainConfig:
 
 def params_of(config, workdir):
     graphdef, params, optimizer, opt_state = init_state(config)
-    return restore_latest(_checkpoint_manager(workdir, config), params, opt_state)
+    return restore_latest(_checkpoint_manager(workdir), params, opt_state)
 
 
 def test_resumed_run_equals_uninterrupted_run(tiny_root, tmp_path):
