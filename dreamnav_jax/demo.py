@@ -34,7 +34,7 @@ class DemoConfig:
     train_buildings: int = 8
     val_buildings: int = 2  # held out of the training buildings
     test_buildings: int = 2
-    size_px: int = 128
+    size_px: int = 256  # rendered size; the models see 128 px, SIFT matches better at 256
     seed: int = 0
     test_seed: int = 1
     rows: tuple = ROWS
