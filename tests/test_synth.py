@@ -127,6 +127,10 @@ def test_synth_split_writes_checkable_resumable_data(tmp_path):
     assert world.synth_split(tmp_path, buildings=3, split="train", size_px=32, config=SMALL, progress=False) == \
         {"written": 1, "skipped": 2}
     assert (tmp_path / "train" / bid).stat().st_mtime_ns == stamp
+    from dreamnav_jax.errors import UserError
+
+    with pytest.raises(UserError, match="rendered at 32 px, not 48"):  # no silent mix of sizes
+        world.synth_split(tmp_path, buildings=3, split="train", size_px=48, config=SMALL, progress=False)
     # any view can be rendered again from scene.json
     scene, record = world.load_scene(tmp_path / "train_tour" / bid / "scene.json")
     again = world.render_frames(scene, [7], 32)[7]

@@ -100,6 +100,13 @@ def synth_split(out: str | Path, *, buildings: int, split: str = "train", style:
     plan = [(b, building_id(seed, b), scene_seed(seed, b), str(palette[rng.integers(len(palette))]))
             for b in range(buildings)]
     todo = [p for p in plan if not pairuav.building_complete(out, labelled_split, p[1])]
+    finished = [bid for _, bid, _, _ in plan if pairuav.building_complete(out, labelled_split, bid)]
+    if finished:  # resuming: a split must not mix image sizes
+        scene_file = out / (labelled_split + pairuav.TOUR_SUFFIX) / finished[0] / SCENE_FILE
+        written_px = json.loads(scene_file.read_text()).get("size_px") if scene_file.is_file() else size_px
+        if written_px != size_px:
+            raise UserError(f"{out / labelled_split} was rendered at {written_px} px, not {size_px}; "
+                            f"use --size {written_px}, or remove the split to render it again")
 
     def write(bid, frames, record):
         pairuav.write_building(out, labelled_split, bid, frames)
