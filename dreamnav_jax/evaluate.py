@@ -45,12 +45,12 @@ def load_experiment(path: str | Path, **overrides) -> TrainConfig:
     return dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
 
 
-def _split_data(config: TrainConfig, split: str, progress: bool):
+def _split_data(config: TrainConfig, split: str, progress: bool, images: bool = True):
     """(data, index) of a split name: 'val' is the held-out buildings of the training split."""
     if split == "val":
-        data = load_data(config, progress=progress)
+        data = load_data(config, progress=progress, images=images)
         return data, data.val
-    data = load_data(config, progress=progress, split=split)
+    data = load_data(config, progress=progress, split=split, images=images)
     return data, data.index
 
 
@@ -90,7 +90,7 @@ def evaluate_geometric(config: TrainConfig, workdir: str | Path, split: str = "v
     from dreamnav_jax import geometric
 
     config = dataclasses.replace(config, coarse=dataclasses.replace(config.coarse, inputs="dual_cue"))
-    data, index = _split_data(config, split, progress)
+    data, index = _split_data(config, split, progress, images=False)  # features only
     pred, failed = geometric.predict_pairs(index, data.features, config.coarse.cues, progress=progress)
     print(f"geometric baseline: no homography for {failed:.1%} of the pairs (predicted as no motion)")
     return report("geometric", Path(workdir), split, index, pred)

@@ -55,18 +55,19 @@ class Data:
     index: pairuav.PairIndex
     train: pairuav.PairIndex
     val: pairuav.PairIndex
-    images: np.ndarray
+    images: np.ndarray | None  # None when a caller needs features only
     features: object
     feature_size_px: object
 
 
-def load_data(config: TrainConfig, *, progress: bool = True, split: str | None = None) -> Data:
+def load_data(config: TrainConfig, *, progress: bool = True, split: str | None = None, images: bool = True) -> Data:
+    """The data of a run; `split` picks another split than the training one (all of it, no held-out part)."""
     index = pairuav.load_index(config.data_root, split or config.train_split, progress=progress)
     if split is None:
         train, val = pairuav.split_by_building(index, val_buildings=config.val_buildings)
     else:
         train, val = index, index
-    images = loader.image_cache(index, config.coarse.image_px, progress=progress)
+    images = loader.image_cache(index, config.coarse.image_px, progress=progress) if images else None
     features, feature_size = None, None
     if config.coarse.inputs == "dual_cue":
         features = load_features(index, config.features, progress=progress)
