@@ -185,3 +185,10 @@ def test_off_orbit_pose_sees_what_it_looks_at():
     (centroid, area), = bright_pixels(image[None])
     assert area > 4
     np.testing.assert_allclose(centroid, [SIZE / 2, SIZE / 2], atol=0.3)
+
+
+def test_texture_hash_varies_on_negative_coordinates():
+    from dreamnav_jax.data.synth.render import _hash01
+
+    values = _hash01(jnp.arange(-20.0, 0.0), jnp.full(20, -7.0), 1)
+    assert len(np.unique(np.asarray(values))) > 15  # grain everywhere, not only where x, y > 0

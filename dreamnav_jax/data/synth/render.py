@@ -41,7 +41,9 @@ def camera_rays(world_from_camera, size_px: int, hfov_deg: float = geometry.HFOV
 
 def _hash01(ix, iy, salt: int):
     """A deterministic pseudo-random number in [0, 1) per integer lattice point."""
-    h = ix.astype(jnp.uint32) * jnp.uint32(73856093) ^ iy.astype(jnp.uint32) * jnp.uint32(19349663) ^ jnp.uint32(salt)
+    # via int32: a negative float cast straight to uint32 saturates to 0, flattening half the world
+    as_bits = lambda v: v.astype(jnp.int32).astype(jnp.uint32)  # noqa: E731
+    h = as_bits(ix) * jnp.uint32(73856093) ^ as_bits(iy) * jnp.uint32(19349663) ^ jnp.uint32(salt)
     h = (h ^ (h >> 13)) * jnp.uint32(1274126177)
     h = h ^ (h >> 16)
     return (h & jnp.uint32(0xFFFF)).astype(jnp.float32) / 65536.0
