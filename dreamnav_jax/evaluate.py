@@ -45,13 +45,12 @@ def load_experiment(path: str | Path, **overrides) -> TrainConfig:
     return dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
 
 
-def _split_data(config: TrainConfig, split: str, progress: bool, images: bool = True):
-    """(data, index) of a split name: 'val' is the held-out buildings of the training split."""
-    if split == "val":
-        data = load_data(config, progress=progress, images=images)
-        return data, data.val
-    data = load_data(config, progress=progress, split=split, images=images)
-    return data, data.index
+def _split_data(config: TrainConfig, split: str, progress: bool, **what):
+    """(data, index) of a split name: 'val' is the held-out buildings of the training split.
+
+    `what`: load_data's `images` / `features` switches."""
+    data = load_data(config, progress=progress, split=None if split == "val" else split, **what)
+    return data, data.val if split == "val" else data.index
 
 
 def report(name: str, workdir: Path, split: str, index, pred: np.ndarray) -> dict | None:
@@ -85,12 +84,9 @@ def evaluate(config: TrainConfig, workdir: str | Path, split: str = "val", *, pr
 def evaluate_geometric(config: TrainConfig, workdir: str | Path, split: str = "val", *,
                        progress: bool = True) -> dict | None:
     """The training-free geometric baseline (`geometric.py`) on a split, from the config's features."""
-    import dataclasses
-
     from dreamnav_jax import geometric
 
-    config = dataclasses.replace(config, coarse=dataclasses.replace(config.coarse, inputs="dual_cue"))
-    data, index = _split_data(config, split, progress, images=False)  # features only
+    data, index = _split_data(config, split, progress, images=False, features=True)
     pred, failed = geometric.predict_pairs(index, data.features, config.coarse.cues, progress=progress)
     print(f"geometric baseline: no homography for {failed:.1%} of the pairs (predicted as no motion)")
     return report("geometric", Path(workdir), split, index, pred)

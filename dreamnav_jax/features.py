@@ -113,7 +113,7 @@ def load_features(index: PairIndex, config: FeatureConfig = FeatureConfig(), *, 
     different config makes it stale, and it is rebuilt.
     """
     path = features_cache_path(index, config)
-    images_digest = hashlib.sha1("\n".join(index.images.tolist()).encode()).hexdigest()
+    images_digest = index.images_digest
     if path.exists():
         try:
             with np.load(path, allow_pickle=False) as z:

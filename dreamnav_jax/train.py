@@ -60,16 +60,21 @@ class Data:
     feature_size_px: object
 
 
-def load_data(config: TrainConfig, *, progress: bool = True, split: str | None = None, images: bool = True) -> Data:
-    """The data of a run; `split` picks another split than the training one (all of it, no held-out part)."""
+def load_data(config: TrainConfig, *, progress: bool = True, split: str | None = None, images: bool = True,
+              features: bool | None = None) -> Data:
+    """The data of a run; `split` picks another split than the training one (all of it, no held-out part).
+
+    `features` defaults to what the config's inputs need; `images=False` skips the image cache.
+    """
     index = pairuav.load_index(config.data_root, split or config.train_split, progress=progress)
     if split is None:
         train, val = pairuav.split_by_building(index, val_buildings=config.val_buildings)
     else:
         train, val = index, index
     images = loader.image_cache(index, config.coarse.image_px, progress=progress) if images else None
+    need_features = config.coarse.inputs == "dual_cue" if features is None else features
     features, feature_size = None, None
-    if config.coarse.inputs == "dual_cue":
+    if need_features:
         features = load_features(index, config.features, progress=progress)
         sizes = np.unique(features.image_size_px, axis=0)
         if len(sizes) != 1:

@@ -9,7 +9,6 @@ Everything heavier (matching, splatting) happens inside the jitted step.
 
 from __future__ import annotations
 
-import hashlib
 import os
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -36,7 +35,7 @@ def image_cache(index: PairIndex, size_px: int, *, progress: bool = True) -> np.
 
     path = image_cache_path(index, size_px)
     digest_path = path.with_suffix(".sha1")
-    digest = hashlib.sha1("\n".join(index.images.tolist()).encode()).hexdigest()
+    digest = index.images_digest
     if path.exists() and digest_path.exists() and digest_path.read_text() == digest:
         return np.load(path, mmap_mode="r")
 

@@ -122,6 +122,11 @@ class PairIndex:
         return len(self) > 0 and bool(np.all(np.isfinite(self.heading_deg)))
 
     @property
+    def images_digest(self) -> str:
+        """A hash of the image list: caches keyed by image row (features, resized images) check it."""
+        return hashlib.sha1("\n".join(self.images.tolist()).encode()).hexdigest()
+
+    @property
     def keys(self) -> np.ndarray:
         """(N,) bytes `<building>/<pair_name>`: a pair's identity, used to align predictions."""
         groups = np.char.encode(self.buildings.astype(str), "utf-8")
