@@ -186,6 +186,9 @@ def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) ->
         params, opt_state, start = restored
         print(f"resumed from the checkpoint of step {start} in {workdir / 'checkpoints'}")
     log_path = workdir / "log.jsonl"
+    if log_path.exists():  # a run killed after its last checkpoint logged steps it will now redo
+        kept = [line for line in log_path.read_text().splitlines() if line.strip() and json.loads(line)["step"] <= start]
+        write_text_atomic(log_path, "".join(line + "\n" for line in kept))
     rng = np.random.default_rng(config.seed)
     val_rows = np.sort(rng.choice(len(data.val), size=min(config.val_pairs, len(data.val)), replace=False))
     source = loader.PairSource(data.train, data.images, data.features)
@@ -193,7 +196,7 @@ def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) ->
 
     last_val: dict = {}
     wait_s = step_s = 0.0
-    window_start = time.perf_counter()
+    window_steps, window_start = 0, time.perf_counter()
     bar = tqdm(range(start, config.steps), initial=start, total=config.steps, desc=config.name, disable=not progress)
     for step in bar:
         t0 = time.perf_counter()
@@ -203,20 +206,20 @@ def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) ->
         params, opt_state, m = fns.train_step(params, opt_state, batch)
         jax.block_until_ready(m)  # so that step time and data wait are measured apart
         t2 = time.perf_counter()
-        wait_s, step_s = wait_s + (t1 - t0), step_s + (t2 - t1)
+        wait_s, step_s, window_steps = wait_s + (t1 - t0), step_s + (t2 - t1), window_steps + 1
         if (step + 1) % config.log_every == 0 or step + 1 == config.steps:
             m = {k: float(v) for k, v in m.items()}
             elapsed = time.perf_counter() - window_start
             _append_log(log_path, {"kind": "train", "step": step + 1, **m, "seconds": elapsed,
-                                   "images_per_s": config.log_every * config.batch_size / max(elapsed, 1e-9),
+                                   "images_per_s": window_steps * config.batch_size / max(elapsed, 1e-9),
                                    "data_wait_fraction": wait_s / max(wait_s + step_s, 1e-9)})
             bar.set_postfix(loss=f"{m['loss']:.3f}")
             wait_s = step_s = 0.0
-            window_start = time.perf_counter()
+            window_steps, window_start = 0, time.perf_counter()
         if (step + 1) % config.eval_every == 0 or step + 1 == config.steps:
             last_val = validate(fns, params, data, val_rows, config.batch_size)
             _append_log(log_path, {"kind": "val", "step": step + 1, **last_val})
-            window_start = time.perf_counter()
+            window_steps, window_start = 0, time.perf_counter()
         if (step + 1) % config.checkpoint_every == 0 or step + 1 == config.steps:
             import orbax.checkpoint as ocp
 

@@ -46,6 +46,8 @@ def test_resumed_run_equals_uninterrupted_run(tiny_root, tmp_path):
     config = tiny_config(tiny_root)
     train(config, tmp_path / "straight", progress=False)
     train(dataclasses.replace(config, steps=3), tmp_path / "interrupted", progress=False)  # "killed" at step 3
+    with open(tmp_path / "interrupted" / "log.jsonl", "a") as log:  # ...after logging a step it never saved
+        log.write(json.dumps({"kind": "train", "step": 4, "loss": 9.0}) + "\n")
     train(config, tmp_path / "interrupted", progress=False)
     a, _, step_a = params_of(config, tmp_path / "straight")
     b, _, step_b = params_of(config, tmp_path / "interrupted")
