@@ -59,7 +59,10 @@ def frame_step(frame):
     """
     xp = _xp(frame)
     if xp is np:
-        frame = _check_frames(frame, "frame")
+        frame = _check_frames(frame, "frame").astype(np.int64)
+    else:
+        frame = jnp.asarray(frame, jnp.int32)
+    # widened first: steps reach 264, which a small integer type (an index's int8 frames) would wrap
     return xp.where(frame == 1, 0, 4 + 5 * (frame - 2))
 
 

@@ -15,6 +15,15 @@ def test_frame_step_hand_values():
     assert np.all(np.diff(steps)[1:] == 5)
 
 
+def test_frame_step_of_small_integer_types_does_not_wrap():
+    # a PairIndex stores frames as int8; 4 + 5·52 = 264 does not fit in it
+    frames = np.arange(1, 55)
+    expected = g.frame_step(frames)
+    for dtype in (np.int8, np.uint8, np.int16):
+        np.testing.assert_array_equal(g.frame_step(frames.astype(dtype)), expected)
+        np.testing.assert_array_equal(np.asarray(jax.jit(g.frame_step)(jnp.asarray(frames, dtype))), expected)
+
+
 @pytest.mark.parametrize("bad", [0, 55, -1, 1.5])
 def test_frame_step_rejects_bad_frames(bad):
     with pytest.raises(ValueError, match="frame"):

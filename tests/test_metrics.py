@@ -48,6 +48,12 @@ def test_3d_success_from_the_orbit_model():
     assert m["sr_3d"] == 0.0 and m["terminal_error_3d_m"] == pytest.approx(10.0)
 
 
+def test_3d_error_with_int8_source_frames_as_an_index_stores_them():
+    frames = np.array([50, 54, 54, 53])
+    np.testing.assert_allclose(metrics.terminal_error_3d_m(PRED, GT, frames.astype(np.int8)),
+                               metrics.terminal_error_3d_m(PRED, GT, frames))
+
+
 def test_jit_matches_numpy():
     frames = np.array([1, 5, 20, 54])
     expected = metrics.summarize(PRED, GT, frames)
