@@ -73,6 +73,11 @@ def main():
     t_cv = best_of(opencv_pairs)
     print(f"matching K={K}: JAX {B / t_match:,.0f} pairs/s, OpenCV BFMatcher {B / t_cv:,.0f} pairs/s: "
           f"{t_cv / t_match:.1f}x")
+    # the bound on any matcher of this design: the descriptor-similarity matrix product alone
+    similarity = jax.jit(jax.vmap(lambda a, b: cues.normalize_descriptors(a) @ cues.normalize_descriptors(b).T))
+    jax.block_until_ready(similarity(args_j[0], args_j[2]))
+    t_sim = best_of(lambda: jax.block_until_ready(similarity(args_j[0], args_j[2])))
+    print(f"  of which the similarity product alone: {B / t_sim:,.0f} pairs/s ({t_cv / t_sim:.1f}x OpenCV)")
 
     # the training step, on synthetic inputs of the demo config's shapes
     from flax import nnx
@@ -96,7 +101,8 @@ def main():
              "valid_src": jnp.ones((B, k), bool), "valid_tgt": jnp.ones((B, k), bool),
              "heading_deg": jnp.asarray(rng.uniform(-180, 180, B), jnp.float32),
              "range_m": jnp.asarray(rng.uniform(-132, 132, B), jnp.float32)}
-    compiled = fns.train_step.lower(params, opt_state, batch).compile()
+    key = jax.random.key(0)
+    compiled = fns.train_step.lower(params, opt_state, batch, key).compile()
     cost = compiled.cost_analysis()
     flops = (cost[0] if isinstance(cost, list) else cost).get("flops", float("nan"))
     state = (params, opt_state)
@@ -104,7 +110,7 @@ def main():
     def steps(n=5):
         nonlocal state
         for _ in range(n):
-            p, o, m = fns.train_step(*state, batch)
+            p, o, m = fns.train_step(*state, batch, key)
             state = (p, o)
         jax.block_until_ready(m)
 

@@ -31,6 +31,12 @@ class CoarseConfig:
     vit: ViTConfig = ViTConfig(variant="mu", patch_px=16, image_px=128)
     resnet: ResNetConfig = ResNetConfig()
     cues: cues.CueConfig = cues.CueConfig()
+    # Colour augmentation of the images during training (the same draw for both images of a pair; the
+    # displacement field is untouched). Unseen test campuses differ from the training ones in colour
+    # and texture, and without it a model leans on the source image's appearance.
+    colour_jitter: float = 0.0  # brightness ±strength·128, contrast and saturation ×(1 ± strength); 0 = off
+    grey_prob: float = 0.0  # chance of a grey image
+    channel_shuffle: bool = False  # a random permutation of R, G, B
     rot_weight: float = 1.0  # λ of eq. 6
     range_scale_m: float = losses.RANGE_SCALE_M  # γ of eq. 4
 
@@ -51,6 +57,39 @@ def build_model(config: CoarseConfig, seed: int = 0) -> nnx.Module:
         return ViT(dataclasses.replace(config.vit, in_channels=config.in_channels, image_px=config.image_px,
                                        outputs=3), rngs)
     return ResNet(dataclasses.replace(config.resnet, in_channels=config.in_channels, outputs=3), rngs)
+
+
+def jitter_colours(key, images, *, strength: float, grey_prob: float, channel_shuffle: bool):
+    """Random colour changes per leading index: images (B, ..., H, W, 3) in [0, 255] → float32, same shape.
+
+    Every image under one index b (e.g. the source and target of pair b) gets the same draw.
+    """
+    images = jnp.asarray(images, jnp.float32)
+    batch = images.shape[0]
+    per_pair = (batch,) + (1,) * (images.ndim - 1)
+    k_perm, k_b, k_c, k_s, k_g = jax.random.split(key, 5)
+    if channel_shuffle:
+        order = jax.vmap(lambda k: jax.random.permutation(k, 3))(jax.random.split(k_perm, batch))  # (B, 3)
+        images = jnp.take_along_axis(images, order.reshape(per_pair[:-1] + (3,)), axis=-1)
+    uniform = lambda k, lo, hi: jax.random.uniform(k, per_pair, minval=lo, maxval=hi)  # noqa: E731
+    grey = jnp.mean(images, axis=-1, keepdims=True)
+    images = grey + uniform(k_s, 1 - strength, 1 + strength) * (images - grey)  # saturation
+    mean = jnp.mean(images, axis=tuple(range(1, images.ndim)), keepdims=True)
+    images = mean + uniform(k_c, 1 - strength, 1 + strength) * (images - mean)  # contrast
+    images = images + uniform(k_b, -strength, strength) * 128.0  # brightness
+    to_grey = jax.random.uniform(k_g, per_pair) < grey_prob
+    images = jnp.where(to_grey, jnp.mean(images, axis=-1, keepdims=True), images)
+    return jnp.clip(images, 0.0, 255.0)
+
+
+def augment(config: CoarseConfig, key, batch: dict) -> dict:
+    """The batch with its images colour-jittered (`jitter_colours`), or unchanged when augmentation is off."""
+    if config.colour_jitter == 0 and config.grey_prob == 0 and not config.channel_shuffle:
+        return batch
+    pair = jnp.stack([batch["src_rgb"], batch["tgt_rgb"]], axis=1)  # (B, 2, H, W, 3)
+    pair = jitter_colours(key, pair, strength=config.colour_jitter, grey_prob=config.grey_prob,
+                          channel_shuffle=config.channel_shuffle)
+    return {**batch, "src_rgb": pair[:, 0], "tgt_rgb": pair[:, 1]}
 
 
 def model_inputs(config: CoarseConfig, batch: dict, feature_size_px=None):
@@ -86,7 +125,7 @@ def loss_fn(config: CoarseConfig, outputs, heading_deg, range_m, weight):
 
 class CoarseFunctions(NamedTuple):
     predict: Callable  # (params, batch) -> (heading_deg (B,), range_m (B,))
-    train_step: Callable  # (params, opt_state, batch) -> (params, opt_state, metrics)
+    train_step: Callable  # (params, opt_state, batch, key) -> (params, opt_state, metrics)
 
 
 def make_functions(config: CoarseConfig, graphdef, optimizer: optax.GradientTransformation,
@@ -101,8 +140,10 @@ def make_functions(config: CoarseConfig, graphdef, optimizer: optax.GradientTran
         return outputs_to_pose(config, forward(params, batch))
 
     @jax.jit
-    def train_step(params, opt_state, batch):
+    def train_step(params, opt_state, batch, key):
+        """One optimiser step; `key` draws the step's augmentation (fold the step number into a seed)."""
         weight = batch.get("weight", jnp.ones_like(batch["heading_deg"]))
+        batch = augment(config, key, batch)
 
         def objective(p):
             outputs = forward(p, batch)

@@ -13,6 +13,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dreamnav_jax.errors import UserError
+
 
 @dataclasses.dataclass(frozen=True)
 class CueConfig:
@@ -21,6 +23,17 @@ class CueConfig:
     sigma_px: float = 8.0  # Gaussian bandwidth of eq. 1, in pixels of the output grid
     eps: float = 1e-3  # ε of eq. 1
     displacement_scale: float = 1.0  # λ of eq. 2
+    # Geometric verification of the matches before splatting. SuperGlue's confidences already reject
+    # most outliers; SIFT's ratio test does not, so far pairs splat mostly wrong matches. "homography"
+    # keeps the largest set of matches that one homography explains (RANSAC in JAX, `verify_homography`).
+    verify: str = "none"  # "none" (the paper's pipeline) | "homography"
+    verify_px: float = 4.0  # inlier threshold, in pixels of the images the features came from
+    verify_min_inliers: int = 8  # fewer consistent matches than this: no match is kept
+    verify_hypotheses: int = 256
+
+    def __post_init__(self):
+        if self.verify not in ("none", "homography"):
+            raise UserError(f"CueConfig.verify={self.verify!r} is not one of ('none', 'homography')")
 
 
 def normalize_descriptors(descriptors):
@@ -53,6 +66,74 @@ def match_mutual_nn(desc_a, valid_a, desc_b, valid_b, *, ratio: float = 0.9):
     matched = valid_a & jnp.isfinite(best_sim) & mutual & (ratio_ab < ratio)
     confidence = jnp.where(matched, jnp.clip(1.0 - ratio_ab, 0.0, 1.0), 0.0)
     return index_in_b.astype(jnp.int32), confidence, matched
+
+
+def _square_to_quad(quad):
+    """The homography (3, 3) taking the unit square's corners (0,0), (1,0), (1,1), (0,1) to quad (4, 2).
+
+    Closed form (Heckbert 1989): elementwise arithmetic only, no linear solve, so thousands of
+    hypotheses vectorise cheaply. Degenerate quads give non-finite entries.
+    """
+    x, y = quad[:, 0], quad[:, 1]
+    dx1, dx2, dx3 = x[1] - x[2], x[3] - x[2], x[0] - x[1] + x[2] - x[3]
+    dy1, dy2, dy3 = y[1] - y[2], y[3] - y[2], y[0] - y[1] + y[2] - y[3]
+    den = dx1 * dy2 - dx2 * dy1
+    g = (dx3 * dy2 - dx2 * dy3) / den
+    h = (dx1 * dy3 - dx3 * dy1) / den
+    return jnp.array([[x[1] - x[0] + g * x[1], x[3] - x[0] + h * x[3], x[0]],
+                      [y[1] - y[0] + g * y[1], y[3] - y[0] + h * y[3], y[0]],
+                      [g, h, 1.0]])
+
+
+def _adjugate3(m):
+    """The adjugate of a 3×3 matrix: its inverse times its determinant (enough for a homography)."""
+    c = lambda i, j: m[(i + 1) % 3, (j + 1) % 3] * m[(i + 2) % 3, (j + 2) % 3] - m[(i + 1) % 3, (j + 2) % 3] * m[(i + 2) % 3, (j + 1) % 3]  # noqa: E731
+    return jnp.array([[c(j, i) for j in range(3)] for i in range(3)])
+
+
+def homography_from_4(src, dst):
+    """The homography (3, 3), up to scale, that maps 4 points src (4, 2) onto dst (4, 2).
+
+    Non-finite or singular when three of the points are collinear."""
+    return _square_to_quad(dst) @ _adjugate3(_square_to_quad(src))
+
+
+def apply_homography(H, points):
+    """points (K, 2) through H (..., 3, 3) → (..., K, 2)."""
+    mapped = jnp.einsum("...ij,kj->...ki", H[..., :, :2], points) + H[..., None, :, 2]
+    return mapped[..., :2] / mapped[..., 2:]
+
+
+def _hypothesis_table(num_hypotheses: int, pool: int) -> np.ndarray:
+    """Fixed 4-subsets (num_hypotheses, 4) of range(pool), drawn once: deterministic and pure."""
+    rng = np.random.default_rng(0)
+    return np.stack([rng.choice(pool, 4, replace=False) for _ in range(num_hypotheses)]).astype(np.int32)
+
+
+def verify_homography(points_src_px, points_tgt_px, weights, *, threshold_px: float, min_inliers: int,
+                      num_hypotheses: int = 256, pool: int = 48):
+    """RANSAC in JAX: the weights (K,) of the matches one homography explains, the others set to 0.
+
+    Hypotheses are fixed 4-subsets of the `pool` most confident matches (a deterministic, PROSAC-like
+    sampling, so training and evaluation see the same field for a pair); the winner is the hypothesis
+    with the most matches within `threshold_px`. With fewer than `min_inliers` inliers, every weight is 0.
+    points (K, 2) in pixels, weights (K,) with 0 for dropped matches → weights (K,).
+    """
+    pool = min(pool, weights.shape[0])
+    order = jnp.argsort(-weights)[:pool]
+    chosen = order[jnp.asarray(_hypothesis_table(num_hypotheses, pool))]  # (N, 4) match indices
+    # conditioning: solve in coordinates of about unit size
+    centre = jnp.mean(points_src_px, axis=0)
+    scale = 1.0 / jnp.maximum(jnp.std(points_src_px), 1.0)
+    src, tgt = (points_src_px - centre) * scale, (points_tgt_px - centre) * scale
+    H = jax.vmap(homography_from_4)(src[chosen], tgt[chosen])  # (N, 3, 3)
+    error_px = jnp.linalg.norm(apply_homography(H, src) - tgt[None], axis=-1) / scale  # (N, K)
+    usable = jnp.all(weights[chosen] > 0, axis=1) & jnp.all(jnp.isfinite(H), axis=(1, 2))
+    inliers = (error_px < threshold_px) & (weights > 0)[None] & usable[:, None]
+    counts = jnp.sum(inliers, axis=1)
+    best = jnp.argmax(counts)
+    keep = inliers[best] & (counts[best] >= min_inliers)
+    return jnp.where(keep, weights, 0.0)
 
 
 def splat_displacements(points_px, displacements_px, weights, height: int, width: int, *, sigma_px: float,
@@ -111,8 +192,12 @@ def pair_dual_cue(source_rgb, kp_src, desc_src, valid_src, kp_tgt, desc_tgt, val
                   config: CueConfig = CueConfig(), feature_size_px=None):
     """Match one pair's padded features and fuse them with the source image: X (H, W, 5)."""
     index_in_tgt, confidence, _ = match_mutual_nn(desc_src, valid_src, desc_tgt, valid_tgt, ratio=config.ratio)
-    return dual_cue(source_rgb, kp_src, kp_tgt[index_in_tgt], confidence, config=config,
-                    feature_size_px=feature_size_px)
+    matched_tgt = kp_tgt[index_in_tgt]
+    if config.verify == "homography":
+        confidence = verify_homography(kp_src, matched_tgt, jnp.where(confidence > config.tau, confidence, 0.0),
+                                       threshold_px=config.verify_px, min_inliers=config.verify_min_inliers,
+                                       num_hypotheses=config.verify_hypotheses)
+    return dual_cue(source_rgb, kp_src, matched_tgt, confidence, config=config, feature_size_px=feature_size_px)
 
 
 def dual_cue_batch(source_rgb, kp_src, desc_src, valid_src, kp_tgt, desc_tgt, valid_tgt, *,

@@ -46,6 +46,9 @@ class TrainConfig:
     eval_every: int = 100
     checkpoint_every: int = 100
     val_pairs: int = 1024  # a fixed random subset of the validation pairs, for speed
+    # a local big_vision / AugReg ViT .npz to start from (ViT backbone only; `models.vit.load_big_vision_npz`
+    # widens its RGB patch embedding to the dual-cue channels). Read when a run starts, not on resume.
+    init_from: str | None = None
 
 
 @dataclasses.dataclass
@@ -99,9 +102,19 @@ def _checkpoint_manager(workdir: Path):
     return ocp.CheckpointManager((workdir / "checkpoints").absolute(), options=options)
 
 
-def init_state(config: TrainConfig):
-    """(graphdef, params, optimizer, opt_state) of a fresh model."""
-    graphdef, params = nnx.split(coarse.build_model(config.coarse, config.seed))
+def init_state(config: TrainConfig, *, pretrained: bool = False):
+    """(graphdef, params, optimizer, opt_state) of a fresh model; `pretrained` loads `config.init_from`."""
+    model = coarse.build_model(config.coarse, config.seed)
+    if pretrained and config.init_from:
+        if config.coarse.backbone != "vit":
+            raise UserError(f"init_from={config.init_from!r} holds ViT weights, but the backbone is {config.coarse.backbone!r}")
+        from dreamnav_jax.models.vit import load_big_vision_npz
+
+        report = load_big_vision_npz(model, config.init_from)
+        print(f"initialised from {config.init_from}: {report['loaded']} arrays"
+              + (f", widened {report['widened']}" if report["widened"] else "")
+              + (f", resized {report['resized']}" if report["resized"] else ""))
+    graphdef, params = nnx.split(model)
     optimizer = make_optimizer(config, params)
     return graphdef, params, optimizer, optimizer.init(params)
 
@@ -177,9 +190,9 @@ def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) ->
     workdir.mkdir(parents=True, exist_ok=True)
     write_text_atomic(workdir / "config.txt", repr(config) + "\n")
     data = load_data(config, progress=progress)
-    graphdef, params, optimizer, opt_state = init_state(config)
-    fns = coarse.make_functions(config.coarse, graphdef, optimizer, data.feature_size_px)
     manager = _checkpoint_manager(workdir)
+    graphdef, params, optimizer, opt_state = init_state(config, pretrained=manager.latest_step() is None)
+    fns = coarse.make_functions(config.coarse, graphdef, optimizer, data.feature_size_px)
     start = 0
     restored = restore_latest(manager, params, opt_state)
     if restored is not None:
@@ -193,6 +206,7 @@ def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) ->
     val_rows = np.sort(rng.choice(len(data.val), size=min(config.val_pairs, len(data.val)), replace=False))
     source = loader.PairSource(data.train, data.images, data.features)
     batches = loader.train_batches(source, config.batch_size, seed=config.seed, start_step=start)
+    augment_key = jax.random.key(config.seed)  # step k's augmentation is a function of (seed, k), as its batch is
 
     last_val: dict = {}
     wait_s = step_s = 0.0
@@ -203,7 +217,7 @@ def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) ->
         batch = next(batches)
         batch = {k: jnp.asarray(v) for k, v in batch.items() if k not in ("row",)}
         t1 = time.perf_counter()
-        params, opt_state, m = fns.train_step(params, opt_state, batch)
+        params, opt_state, m = fns.train_step(params, opt_state, batch, jax.random.fold_in(augment_key, step))
         jax.block_until_ready(m)  # so that step time and data wait are measured apart
         t2 = time.perf_counter()
         wait_s, step_s, window_steps = wait_s + (t1 - t0), step_s + (t2 - t1), window_steps + 1

@@ -2,8 +2,9 @@
 
     dreamnav train-coarse --config experiments/pairuav_vit_s.py --data /data/pairUAV
 
-Holds out the last 70 training buildings (common practice). Start from AugReg weights by loading a
-local big_vision .npz with `dreamnav_jax.models.vit.load_big_vision_npz` (not wired into the CLI yet).
+Holds out the last 70 training buildings (common practice). To start from AugReg ViT-S/16 weights,
+point `init_from` at a local big_vision .npz (nothing is downloaded): its RGB patch embedding is widened
+to the 5 dual-cue channels, the displacement channels starting at zero.
 """
 
 from dreamnav_jax.coarse import CoarseConfig
@@ -29,4 +30,5 @@ def get_config(data_root: str = "/data/pairUAV") -> TrainConfig:
         eval_every=2_000,
         checkpoint_every=2_000,
         val_pairs=16_384,
+        init_from=None,  # e.g. "/weights/augreg_S_16_224.npz"
     )

@@ -12,8 +12,10 @@ def get_config(data_root: str = "runs/demo/data") -> TrainConfig:
         name="synth_demo",
         data_root=data_root,
         coarse=CoarseConfig(inputs="dual_cue", backbone="vit", angle_loss="trig", image_px=128,
-                            vit=ViTConfig(variant="mu", patch_px=16), cues=CueConfig(sigma_px=6.0)),
-        features=FeatureConfig(max_keypoints=256),
+                            vit=ViTConfig(variant="mu", patch_px=16), cues=CueConfig(sigma_px=6.0),
+                            # without it the model reads range off the source's look, which unseen campuses change
+                            colour_jitter=0.3, grey_prob=0.2, channel_shuffle=True),
+        features=FeatureConfig(max_keypoints=512),
         val_buildings=2,
         batch_size=32,
         steps=800,

@@ -58,6 +58,43 @@ def test_mutual_nn_with_ratio_test():
     assert np.all(confidence[~matched] == 0)
 
 
+def _project(H, points):
+    h = np.concatenate([points, np.ones((len(points), 1))], 1) @ H.T
+    return h[:, :2] / h[:, 2:]
+
+
+def test_homography_from_four_points():
+    rng = np.random.default_rng(1)
+    H = np.array([[1.1, 0.2, 5.0], [-0.1, 0.9, -3.0], [1e-3, 2e-3, 1.0]])
+    src = rng.uniform(0, 64, (4, 2))
+    got = np.asarray(cues.homography_from_4(jnp.asarray(src, jnp.float32), jnp.asarray(_project(H, src), jnp.float32)))
+    probe = rng.uniform(0, 64, (20, 2))
+    np.testing.assert_allclose(_project(got, probe), _project(H, probe), atol=2e-3)
+    collinear = np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0], [0.0, 5.0]], np.float32)
+    degenerate = np.asarray(cues.homography_from_4(collinear, collinear + 1))
+    assert not np.all(np.isfinite(degenerate)) or abs(np.linalg.det(degenerate)) < 1e-6
+
+
+def test_verify_homography_keeps_the_inliers_of_one_homography():
+    rng = np.random.default_rng(0)
+    H = np.array([[0.9, -0.3, 20.0], [0.3, 0.9, -10.0], [5e-4, -3e-4, 1.0]])  # rotation, zoom and perspective
+    src = rng.uniform(0, 128, (96, 2))
+    tgt = _project(H, src)
+    outlier = rng.random(96) < 0.6
+    tgt[outlier] = rng.uniform(0, 128, (outlier.sum(), 2))
+    weights = rng.uniform(0.3, 1.0, 96).astype(np.float32)
+    weights[-6:] = 0.0  # unmatched slots stay unmatched
+    verify = jax.jit(cues.verify_homography, static_argnames=("threshold_px", "min_inliers"))
+    kept = np.asarray(verify(src.astype(np.float32), tgt.astype(np.float32), weights, threshold_px=2.0, min_inliers=8))
+    good = ~outlier & (weights > 0)
+    assert np.mean(kept[good] > 0) > 0.9
+    assert np.all(kept[~good] == 0)
+    np.testing.assert_array_equal(kept[kept > 0], weights[kept > 0])  # kept matches keep their confidence
+    # too few consistent matches: nothing is kept
+    few = np.asarray(verify(src.astype(np.float32), tgt.astype(np.float32), weights, threshold_px=2.0, min_inliers=60))
+    assert np.all(few == 0)
+
+
 def test_dual_cue_of_a_shifted_image(rendered_image):
     """A rendered view and the same view shifted by (5, 3) px: D-hat is (5/W, 3/H) where matched."""
     dx, dy, size = 5, 3, 96

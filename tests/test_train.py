@@ -43,7 +43,8 @@ def params_of(config, workdir):
 
 
 def test_resumed_run_equals_uninterrupted_run(tiny_root, tmp_path):
-    config = tiny_config(tiny_root)
+    config = tiny_config(tiny_root)  # with augmentation, whose draws must resume too
+    config = dataclasses.replace(config, coarse=dataclasses.replace(config.coarse, colour_jitter=0.3, channel_shuffle=True))
     train(config, tmp_path / "straight", progress=False)
     train(dataclasses.replace(config, steps=3), tmp_path / "interrupted", progress=False)  # "killed" at step 3
     with open(tmp_path / "interrupted" / "log.jsonl", "a") as log:  # ...after logging a step it never saved
@@ -75,8 +76,8 @@ def test_train_step_overfits_one_batch(tiny_root):
     batch = next(loader.train_batches(loader.PairSource(data.train, data.images, data.features), 8, seed=0))
     batch = {k: jnp.asarray(v) for k, v in batch.items() if k != "row"}
     losses = []
-    for _ in range(60):
-        params, opt_state, m = fns.train_step(params, opt_state, batch)
+    for step in range(60):
+        params, opt_state, m = fns.train_step(params, opt_state, batch, jax.random.key(step))
         losses.append(float(m["loss"]))
     assert np.isfinite(losses).all()
     assert np.mean(losses[-5:]) < 0.3 * losses[0]
@@ -111,3 +112,54 @@ def test_experiment_files_load(tmp_path):
         load_experiment(tmp_path / "broken.py")
     with pytest.raises(UserError, match="unknown config field"):
         load_experiment("experiments/synth_demo.py", bogus=1)
+
+
+def test_colour_jitter_draws_once_per_pair_and_leaves_the_field_alone():
+    from dreamnav_jax import coarse
+
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, (4, 8, 8, 3)).astype(np.uint8)
+    pair = np.stack([image, image], axis=1)  # source == target
+    kwargs = dict(strength=0.4, grey_prob=0.5, channel_shuffle=True)
+    out = np.asarray(coarse.jitter_colours(jax.random.key(1), pair, **kwargs))
+    assert out.shape == pair.shape and out.min() >= 0 and out.max() <= 255
+    np.testing.assert_array_equal(out[:, 0], out[:, 1])  # one draw for both images of a pair
+    assert not np.allclose(out, pair)  # it does change colours
+    np.testing.assert_array_equal(out, np.asarray(coarse.jitter_colours(jax.random.key(1), pair, **kwargs)))
+    identity = coarse.jitter_colours(jax.random.key(1), pair, strength=0.0, grey_prob=0.0, channel_shuffle=False)
+    np.testing.assert_allclose(np.asarray(identity), pair, atol=1e-4)
+    shuffled = np.asarray(coarse.jitter_colours(jax.random.key(2), pair, strength=0.0, grey_prob=0.0, channel_shuffle=True))
+    np.testing.assert_allclose(np.sort(shuffled, axis=-1), np.sort(pair, axis=-1), atol=1e-4)  # a permutation
+    # augmentation touches the images only: the dual-cue field channels are computed from features
+    config = CoarseConfig(colour_jitter=0.4, grey_prob=0.5, channel_shuffle=True)
+    batch = {"src_rgb": image, "tgt_rgb": image, "kp_src": np.zeros((4, 3, 2))}
+    augmented = coarse.augment(config, jax.random.key(3), batch)
+    assert augmented["kp_src"] is batch["kp_src"] and augmented["src_rgb"].shape == image.shape
+    assert coarse.augment(CoarseConfig(), jax.random.key(3), batch) is batch
+
+
+def test_init_from_big_vision_weights(tiny_root, tmp_path):
+    from flax import nnx
+
+    from dreamnav_jax.errors import UserError
+    from dreamnav_jax.models import vit
+
+    config = tiny_config(tiny_root)
+    rgb = vit.ViT(dataclasses.replace(config.coarse.vit, image_px=32, in_channels=3, outputs=7), nnx.Rngs(5))
+    vit.export_big_vision_npz(rgb, tmp_path / "augreg.npz")
+    config = dataclasses.replace(config, init_from=str(tmp_path / "augreg.npz"))
+    _, params, _, _ = init_state(config, pretrained=True)
+    _, fresh, _, _ = init_state(config)
+    with np.load(tmp_path / "augreg.npz") as z:
+        block = z["Transformer/encoderblock_0/MlpBlock_0/Dense_0/kernel"]
+        embedding = z["embedding/kernel"]
+    ours = params["Transformer"]["blocks"][0]["MlpBlock_0"]["Dense_0"]["kernel"]
+    np.testing.assert_array_equal(np.asarray(getattr(ours, "get_value", lambda: ours)()), block)
+    kernel = params["embedding"]["kernel"]
+    kernel = np.asarray(getattr(kernel, "get_value", lambda: kernel)())
+    np.testing.assert_array_equal(kernel[:, :, :3], embedding)  # RGB copied
+    assert np.all(kernel[:, :, 3:] == 0)  # displacement channels start at zero
+    fresh_block = fresh["Transformer"]["blocks"][0]["MlpBlock_0"]["Dense_0"]["kernel"]
+    assert not np.array_equal(np.asarray(getattr(fresh_block, "get_value", lambda: fresh_block)()), block)
+    with pytest.raises(UserError, match="backbone"):
+        init_state(dataclasses.replace(config, coarse=dataclasses.replace(config.coarse, backbone="resnet")), pretrained=True)
