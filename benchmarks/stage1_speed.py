@@ -97,7 +97,8 @@ def main():
              "tgt_rgb": jnp.asarray(rng.integers(0, 256, (B, 128, 128, 3)), jnp.uint8),
              "kp_src": jnp.asarray(rng.uniform(0, 256, (B, k, 2)), jnp.float32),
              "kp_tgt": jnp.asarray(rng.uniform(0, 256, (B, k, 2)), jnp.float32),
-             "desc_src": jnp.asarray(desc_a[:, :k]), "desc_tgt": jnp.asarray(desc_b[:, :k]),
+             "desc_src": jnp.asarray(rng.integers(0, 256, (B, k, 128)), jnp.uint8),
+             "desc_tgt": jnp.asarray(rng.integers(0, 256, (B, k, 128)), jnp.uint8),
              "valid_src": jnp.ones((B, k), bool), "valid_tgt": jnp.ones((B, k), bool),
              "heading_deg": jnp.asarray(rng.uniform(-180, 180, B), jnp.float32),
              "range_m": jnp.asarray(rng.uniform(-132, 132, B), jnp.float32)}
