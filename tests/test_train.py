@@ -153,13 +153,11 @@ def test_init_from_big_vision_weights(tiny_root, tmp_path):
     with np.load(tmp_path / "augreg.npz") as z:
         block = z["Transformer/encoderblock_0/MlpBlock_0/Dense_0/kernel"]
         embedding = z["embedding/kernel"]
-    ours = params["Transformer"]["blocks"][0]["MlpBlock_0"]["Dense_0"]["kernel"]
-    np.testing.assert_array_equal(np.asarray(getattr(ours, "get_value", lambda: ours)()), block)
-    kernel = params["embedding"]["kernel"]
-    kernel = np.asarray(getattr(kernel, "get_value", lambda: kernel)())
+    value = lambda tree: np.asarray(getattr(tree, "get_value", lambda: tree)())  # noqa: E731  Param or array
+    np.testing.assert_array_equal(value(params["Transformer"]["blocks"][0]["MlpBlock_0"]["Dense_0"]["kernel"]), block)
+    kernel = value(params["embedding"]["kernel"])
     np.testing.assert_array_equal(kernel[:, :, :3], embedding)  # RGB copied
     assert np.all(kernel[:, :, 3:] == 0)  # displacement channels start at zero
-    fresh_block = fresh["Transformer"]["blocks"][0]["MlpBlock_0"]["Dense_0"]["kernel"]
-    assert not np.array_equal(np.asarray(getattr(fresh_block, "get_value", lambda: fresh_block)()), block)
+    assert not np.array_equal(value(fresh["Transformer"]["blocks"][0]["MlpBlock_0"]["Dense_0"]["kernel"]), block)
     with pytest.raises(UserError, match="backbone"):
         init_state(dataclasses.replace(config, coarse=dataclasses.replace(config.coarse, backbone="resnet")), pretrained=True)
