@@ -127,10 +127,12 @@ def _cmd_train_coarse(args) -> int:
 
 
 def _cmd_eval_coarse(args) -> int:
-    from dreamnav_jax.evaluate import evaluate
+    from dreamnav_jax.evaluate import evaluate, evaluate_snapped
 
     config, workdir = _experiment(args)
     evaluate(config, workdir, args.split, progress=not args.quiet)
+    if args.snap:
+        evaluate_snapped(config, workdir, args.split, progress=not args.quiet)
     return 0
 
 
@@ -239,6 +241,10 @@ def build_parser() -> argparse.ArgumentParser:
         if name != "train-coarse":
             p.add_argument("--split", default="val", help="val (held-out training buildings), or a split folder "
                            "such as test_labelled or test")
+        if name == "eval-coarse":
+            p.add_argument("--snap", action="store_true",
+                           help="also report the predictions snapped to the protocol's label lattice, heading and "
+                           "range weighted by the run's last validation MAEs (files with a -snapped suffix)")
 
     p = add("demo", _cmd_demo, "run the main job end to end on a small example it makes itself",
             "Renders a small synthetic data set in the PairUAV layout (reused on later runs), checks it, trains "

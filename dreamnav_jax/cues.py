@@ -28,12 +28,17 @@ class CueConfig:
     # keeps the largest set of matches that one homography explains (RANSAC in JAX, `verify_homography`).
     verify: str = "none"  # "none" (the paper's pipeline) | "homography"
     verify_px: float = 4.0  # inlier threshold, in pixels of the images the features came from
-    verify_min_inliers: int = 8  # fewer consistent matches than this: no match is kept
+    verify_min_inliers: int = 8  # fewer consistent matches than this: the pair has no verified model
+    # what a pair without a verified model splats: "drop" (an empty field) or "keep" (all its matches, as
+    # without verification, so the few true matches among the outliers still reach the model)
+    verify_fallback: str = "drop"
     verify_hypotheses: int = 256
 
     def __post_init__(self):
         if self.verify not in ("none", "homography"):
             raise UserError(f"CueConfig.verify={self.verify!r} is not one of ('none', 'homography')")
+        if self.verify_fallback not in ("drop", "keep"):
+            raise UserError(f"CueConfig.verify_fallback={self.verify_fallback!r} is not one of ('drop', 'keep')")
 
 
 def normalize_descriptors(descriptors):
@@ -111,12 +116,13 @@ def _hypothesis_table(num_hypotheses: int, pool: int) -> np.ndarray:
 
 
 def verify_homography(points_src_px, points_tgt_px, weights, *, threshold_px: float, min_inliers: int,
-                      num_hypotheses: int = 256, pool: int = 48):
+                      num_hypotheses: int = 256, pool: int = 48, fallback: str = "drop"):
     """RANSAC in JAX: the weights (K,) of the matches one homography explains, the others set to 0.
 
     Hypotheses are fixed 4-subsets of the `pool` most confident matches (a deterministic, PROSAC-like
     sampling, so training and evaluation see the same field for a pair); the winner is the hypothesis
-    with the most matches within `threshold_px`. With fewer than `min_inliers` inliers, every weight is 0.
+    with the most matches within `threshold_px`. With fewer than `min_inliers` inliers, every weight is 0
+    (`fallback="drop"`) or every weight is returned unchanged (`fallback="keep"`).
     points (K, 2) in pixels, weights (K,) with 0 for dropped matches → weights (K,).
     """
     pool = min(pool, weights.shape[0])
@@ -132,7 +138,8 @@ def verify_homography(points_src_px, points_tgt_px, weights, *, threshold_px: fl
     inliers = (error_px < threshold_px) & (weights > 0)[None] & usable[:, None]
     counts = jnp.sum(inliers, axis=1)
     best = jnp.argmax(counts)
-    keep = inliers[best] & (counts[best] >= min_inliers)
+    verified = counts[best] >= min_inliers
+    keep = jnp.where(verified, inliers[best], fallback == "keep")
     return jnp.where(keep, weights, 0.0)
 
 
@@ -196,7 +203,7 @@ def pair_dual_cue(source_rgb, kp_src, desc_src, valid_src, kp_tgt, desc_tgt, val
     if config.verify == "homography":
         confidence = verify_homography(kp_src, matched_tgt, jnp.where(confidence > config.tau, confidence, 0.0),
                                        threshold_px=config.verify_px, min_inliers=config.verify_min_inliers,
-                                       num_hypotheses=config.verify_hypotheses)
+                                       num_hypotheses=config.verify_hypotheses, fallback=config.verify_fallback)
     return dual_cue(source_rgb, kp_src, matched_tgt, confidence, config=config, feature_size_px=feature_size_px)
 
 

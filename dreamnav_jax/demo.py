@@ -2,8 +2,9 @@
 
 generate (synthetic train campuses, and a masked test split of unseen campuses) → check-data →
 features → train Stage I and the trained ablation rows → evaluate every row, the geometric baseline
-and the training-free baselines on the unseen test scenes → the table → a submission from Stage I,
-validated and scored. Each step reuses what an earlier run finished (data, caches, checkpoints).
+and the training-free baselines on the unseen test scenes, and the trained rows once more snapped to the
+protocol's label lattice (`+ snap`, not in the paper) → the table → a submission from Stage I (unsnapped,
+the paper's method), validated and scored. Each step reuses what an earlier run finished (data, caches, checkpoints).
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ def baselines(n: int, seed: int) -> dict[str, np.ndarray]:
 
 
 def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True) -> dict:
-    from dreamnav_jax.evaluate import evaluate, evaluate_geometric, load_experiment
+    from dreamnav_jax.evaluate import evaluate, evaluate_geometric, evaluate_snapped, load_experiment
     from dreamnav_jax.train import train
 
     start = time.perf_counter()
@@ -99,6 +100,9 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
         table[name] = evaluate(experiment, out / experiment.name, "test", progress=progress)
     table["(d) geometric, no training"] = evaluate_geometric(experiments[STAGE_I], out / "geometric", "test",
                                                              progress=progress)
+    for name, filename in config.rows:  # (d) is on the lattice already
+        experiment = experiments[filename]
+        table[f"{name} + snap"] = evaluate_snapped(experiment, out / experiment.name, "test", progress=progress)
     print("\nthe table (test split, %d pairs):" % len(test))
     print(metrics.metrics_table(table))
 

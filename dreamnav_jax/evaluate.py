@@ -5,6 +5,9 @@
 `val` is the held-out buildings of the training split. Predictions go to
 `<workdir>/predictions-<split>.npz`; labelled splits (or a synthetic masked split with its key) get
 `<workdir>/metrics-<split>.json`; an unlabelled split also gets `<workdir>/submission-<split>.zip`.
+With `--snap`, the same predictions snapped to the protocol's label lattice (`geometry.snap_to_lattice`,
+weighted by the run's last validation MAE_H and MAE_R) are reported too, in the same files with a
+`-snapped` suffix on the split.
 """
 
 from __future__ import annotations
@@ -15,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from dreamnav_jax import metrics, submit
+from dreamnav_jax import geometry, metrics, submit
 from dreamnav_jax.data import loader, pairuav
 from dreamnav_jax.errors import DataError, UserError
 from dreamnav_jax.fileio import write_text_atomic
-from dreamnav_jax.predictions import save_predictions
+from dreamnav_jax.predictions import align, load_predictions, save_predictions
 from dreamnav_jax.train import TrainConfig, load_data, load_trained, predict_rows
 
 
@@ -53,9 +56,12 @@ def _split_data(config: TrainConfig, split: str, progress: bool, **what):
     return data, data.val if split == "val" else data.index
 
 
-def report(name: str, workdir: Path, split: str, index, pred: np.ndarray) -> dict | None:
-    """Saves predictions (N, 2) for a split; prints and saves metrics, or writes the submission."""
+def report(name: str, workdir: Path, split: str, index, pred: np.ndarray, *, suffix: str = "") -> dict | None:
+    """Saves predictions (N, 2) for a split; prints and saves metrics, or writes the submission.
+
+    Files are named after `split + suffix`, e.g. `predictions-test-snapped.npz`."""
     workdir.mkdir(parents=True, exist_ok=True)
+    split_name, split = split, split + suffix
     save_predictions(workdir / f"predictions-{split}.npz", index, pred[:, 0], pred[:, 1])
     try:
         gt, source_frame = pairuav.load_labels(index)
@@ -65,10 +71,36 @@ def report(name: str, workdir: Path, split: str, index, pred: np.ndarray) -> dic
         return None
     result = metrics.summarize(pred, gt, source_frame)
     write_text_atomic(workdir / f"metrics-{split}.json", json.dumps(result, indent=2))
-    print(metrics.metrics_table({f"{name} on {split}": result}))
+    print(metrics.metrics_table({f"{name} on {split_name}": result}))
     if not index.labelled:  # a synthetic masked split: also the submission the benchmark would take
         submit.write_submission(workdir / f"submission-{split}.zip", pred[:, 0], pred[:, 1])
     return result
+
+
+def last_validation(workdir: str | Path) -> dict:
+    """The newest validation record of a run's `log.jsonl` (step, MAE_H, MAE_R, ...)."""
+    log_path = Path(workdir) / "log.jsonl"
+    if not log_path.is_file():
+        raise UserError(f"{log_path} does not exist: the run has no validation record (train it first)")
+    records = []
+    for number, line in enumerate(log_path.read_text().splitlines(), 1):
+        try:
+            record = json.loads(line) if line.strip() else {}
+        except json.JSONDecodeError:
+            raise UserError(f"{log_path}, line {number}: not JSON") from None
+        if record.get("kind") == "val":
+            records.append(record)
+    if not records:
+        raise UserError(f"{log_path} holds no validation record (a run validates every eval_every steps)")
+    return max(records, key=lambda r: r["step"])
+
+
+def snap(pred: np.ndarray, validation: dict) -> np.ndarray:
+    """Predictions (N, 2) snapped to the label lattice, the two cues weighted by a validation record's MAEs."""
+    heading_deg, range_m = geometry.snap_to_lattice(
+        pred[:, 0], pred[:, 1], heading_sigma_deg=max(validation["mae_heading_deg"], 1e-3),
+        range_sigma_m=max(validation["mae_range_m"], 1e-3))
+    return np.stack([heading_deg, range_m], axis=1)
 
 
 def evaluate(config: TrainConfig, workdir: str | Path, split: str = "val", *, progress: bool = True) -> dict | None:
@@ -79,6 +111,20 @@ def evaluate(config: TrainConfig, workdir: str | Path, split: str = "val", *, pr
     source = loader.PairSource(index, data.images, data.features)
     pred = predict_rows(fns, params, source, np.arange(len(index)), config.batch_size)
     return report(config.name, workdir, split, index, pred)
+
+
+def evaluate_snapped(config: TrainConfig, workdir: str | Path, split: str = "val", *,
+                     progress: bool = True) -> dict | None:
+    """The predictions `evaluate` saved for a split, snapped to the label lattice (`snap`) and reported
+    with a `-snapped` suffix; the cues are weighted by the run's last validation MAEs."""
+    workdir = Path(workdir)
+    validation = last_validation(workdir)
+    _, index = _split_data(config, split, progress, images=False, features=False)
+    heading_deg, range_m = align(load_predictions(workdir / f"predictions-{split}.npz"), index)
+    print(f"snapped to the label lattice, weighted by the validation MAEs of step {validation['step']} "
+          f"({validation['mae_heading_deg']:.1f} deg, {validation['mae_range_m']:.1f} m)")
+    pred = snap(np.stack([heading_deg, range_m], axis=1), validation)
+    return report(f"{config.name} snapped", workdir, split, index, pred, suffix="-snapped")
 
 
 def evaluate_geometric(config: TrainConfig, workdir: str | Path, split: str = "val", *,

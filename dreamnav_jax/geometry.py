@@ -115,6 +115,32 @@ def ordered_frame_pairs(frames=None):
     return frame_a.ravel(), frame_b.ravel()
 
 
+def legal_step_differences() -> np.ndarray:
+    """The 211 distinct step differences `D = step(b) − step(a)` of the frame pairs, sorted: int (211,)."""
+    frame_a, frame_b = ordered_frame_pairs()
+    return np.unique(frame_step(frame_b) - frame_step(frame_a))
+
+
+def snap_to_lattice(heading_deg, range_m, *, heading_sigma_deg, range_sigma_m):
+    """The legal label nearest to a prediction: `(heading_deg, range_m)` of the best step difference D.
+
+    Every label is `pair_label` of some D (`legal_step_differences`), so heading and range are one
+    number seen twice: heading fixes D modulo a turn (90 steps), range fixes it to ±2·σ_r. The snap takes
+    the D of least `(wrap180(4·D − heading) / σ_h)² + ((−0.5·D − range) / σ_r)²`, the maximum-likelihood
+    D under independent Gaussian errors; only the ratio of the two sigmas matters, and a model's
+    validation MAE_H and MAE_R are a sound choice. This is a decoding of the benchmark protocol, not
+    part of the paper; it is exact for any data captured on the protocol's orbit (the real PairUAV too).
+    Args: heading_deg, range_m: arrays (...), numpy or JAX (jit-safe). Returns: the snapped pair, (...) each.
+    """
+    xp = _xp(heading_deg, range_m)
+    d_step = xp.asarray(legal_step_differences(), dtype=xp.float32)
+    heading_deg, range_m = xp.asarray(heading_deg)[..., None], xp.asarray(range_m)[..., None]
+    cost = ((wrap180(AZIMUTH_DEG_PER_STEP * d_step - heading_deg) / heading_sigma_deg) ** 2
+            + ((-DISTANCE_M_PER_STEP * d_step - range_m) / range_sigma_m) ** 2)
+    best = d_step[xp.argmin(cost, axis=-1)]
+    return wrap180(AZIMUTH_DEG_PER_STEP * best), -DISTANCE_M_PER_STEP * best
+
+
 def apply_action(state, heading_deg, range_m):
     """Moves an orbit state by an action: azimuth + heading, distance + range.
 

@@ -45,7 +45,8 @@ def test_demo_runs_and_reuses_its_data(tmp_path, capsys):
     result = run_demo(tmp_path, config, progress=False)
     out = capsys.readouterr().out
     assert "no problems found" in out and "(d) geometric" in out and (tmp_path / "submission.zip").is_file()
-    assert set(result["test"]) == {"no motion (0, 0)", "random legal label", "(c) Stage I", "(d) geometric, no training"}
+    assert set(result["test"]) == {"no motion (0, 0)", "random legal label", "(c) Stage I", "(d) geometric, no training",
+                                   "(c) Stage I + snap"}
     assert json.loads((tmp_path / "metrics.json").read_text())["test"]["(c) Stage I"]["n"] == 2916
     stamp = (tmp_path / "data/train/0-0001").stat().st_mtime_ns
     run_demo(tmp_path, config, progress=False)  # everything reused: data, caches, the finished checkpoint

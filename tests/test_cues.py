@@ -84,7 +84,7 @@ def test_verify_homography_keeps_the_inliers_of_one_homography():
     tgt[outlier] = rng.uniform(0, 128, (outlier.sum(), 2))
     weights = rng.uniform(0.3, 1.0, 96).astype(np.float32)
     weights[-6:] = 0.0  # unmatched slots stay unmatched
-    verify = jax.jit(cues.verify_homography, static_argnames=("threshold_px", "min_inliers"))
+    verify = jax.jit(cues.verify_homography, static_argnames=("threshold_px", "min_inliers", "fallback"))
     kept = np.asarray(verify(src.astype(np.float32), tgt.astype(np.float32), weights, threshold_px=2.0, min_inliers=8))
     good = ~outlier & (weights > 0)
     assert np.mean(kept[good] > 0) > 0.9
@@ -93,6 +93,13 @@ def test_verify_homography_keeps_the_inliers_of_one_homography():
     # too few consistent matches: nothing is kept
     few = np.asarray(verify(src.astype(np.float32), tgt.astype(np.float32), weights, threshold_px=2.0, min_inliers=60))
     assert np.all(few == 0)
+    # ... unless the unverified pair keeps its matches as they are
+    kept_all = verify(src.astype(np.float32), tgt.astype(np.float32), weights, threshold_px=2.0, min_inliers=60,
+                      fallback="keep")
+    np.testing.assert_array_equal(np.asarray(kept_all), weights)
+    verified = verify(src.astype(np.float32), tgt.astype(np.float32), weights, threshold_px=2.0, min_inliers=8,
+                      fallback="keep")
+    np.testing.assert_array_equal(np.asarray(verified), kept)
 
 
 def test_dual_cue_of_a_shifted_image(rendered_image):

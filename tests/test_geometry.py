@@ -90,6 +90,33 @@ def test_pair_label_jit_and_vmap_match_numpy():
     np.testing.assert_array_equal(np.asarray(rv), r)
 
 
+def test_legal_step_differences():
+    d_step = g.legal_step_differences()
+    assert d_step.size == 211  # the protocol's count
+    np.testing.assert_array_equal(d_step, -d_step[::-1])  # swapping a pair negates D
+    assert d_step.max() == 264 and 1 not in d_step and 4 in d_step and 5 in d_step
+
+
+def test_snap_to_lattice_recovers_labels_and_uses_both_cues():
+    frame_a, frame_b = g.ordered_frame_pairs()
+    heading, range_m = g.pair_label(frame_a, frame_b)
+    rng = np.random.default_rng(0)
+    noisy_h = heading + rng.uniform(-1.5, 1.5, heading.shape)
+    noisy_r = range_m + rng.uniform(-0.2, 0.2, range_m.shape)
+    snap = jax.jit(lambda h, r: g.snap_to_lattice(h, r, heading_sigma_deg=30.0, range_sigma_m=10.0))
+    for got_h, got_r in (g.snap_to_lattice(noisy_h, noisy_r, heading_sigma_deg=30.0, range_sigma_m=10.0),
+                         snap(jnp.asarray(noisy_h, jnp.float32), jnp.asarray(noisy_r, jnp.float32))):
+        np.testing.assert_array_equal(np.asarray(got_r), range_m)
+        np.testing.assert_array_equal(np.asarray(got_h), heading)
+    # D = 20 is (80°, −10 m). A heading read right and a range 8 m off: the heading pulls the range back,
+    # because D = 20 ± 90 (a turn away) would cost 45 m of range.
+    h, r = g.snap_to_lattice(np.array([81.0]), np.array([-18.0]), heading_sigma_deg=20.0, range_sigma_m=20.0)
+    assert (h[0], r[0]) == (80.0, -10.0)
+    # the range decides which turn: (80°, −55 m) is D = 110, one turn on from D = 20
+    h, r = g.snap_to_lattice(np.array([81.0]), np.array([-54.0]), heading_sigma_deg=20.0, range_sigma_m=20.0)
+    assert (h[0], r[0]) == (80.0, -55.0)
+
+
 def test_camera_pose_follows_the_protocol():
     az, dist = g.orbit_state(np.arange(1, 55))
     pos, rot = g.camera_pose(az, dist)

@@ -8,11 +8,13 @@ import jax
 import numpy as np
 import pytest
 
+from dreamnav_jax import geometry
 from dreamnav_jax.coarse import CoarseConfig
 from dreamnav_jax.cues import CueConfig
 from dreamnav_jax.data.synth import world
 from dreamnav_jax.data.synth.scene import SceneConfig
-from dreamnav_jax.evaluate import evaluate, load_experiment
+from dreamnav_jax.errors import UserError
+from dreamnav_jax.evaluate import evaluate, evaluate_snapped, load_experiment
 from dreamnav_jax.features import FeatureConfig
 from dreamnav_jax.models.resnet import ResNetConfig
 from dreamnav_jax.models.vit import ViTConfig
@@ -92,6 +94,16 @@ def test_evaluation_writes_everything(tiny_root, tmp_path):
     assert (tmp_path / "predictions-test.npz").is_file()
     val = evaluate(config, tmp_path, "val", progress=False)
     assert val["n"] == 2916  # the held-out building
+    snapped = evaluate_snapped(config, tmp_path, "test", progress=False)
+    assert snapped["n"] == 2916 and (tmp_path / "submission-test-snapped.zip").is_file()
+    with np.load(tmp_path / "predictions-test-snapped.npz") as z, np.load(tmp_path / "predictions-test.npz") as raw:
+        np.testing.assert_array_equal(z["keys"], raw["keys"])
+        d_step = -2 * z["range_m"]  # every snapped prediction is a legal label
+        assert np.isin(d_step, geometry.legal_step_differences()).all()
+        np.testing.assert_allclose(z["heading_deg"], geometry.wrap180(4.0 * d_step))
+    (tmp_path / "log.jsonl").unlink()
+    with pytest.raises(UserError, match="log.jsonl does not exist"):
+        evaluate_snapped(config, tmp_path, "test", progress=False)
 
 
 def test_rgb_resnet_ablation_runs(tiny_root, tmp_path):
