@@ -61,19 +61,19 @@ def report(name: str, workdir: Path, split: str, index, pred: np.ndarray, *, suf
 
     Files are named after `split + suffix`, e.g. `predictions-test-snapped.npz`."""
     workdir.mkdir(parents=True, exist_ok=True)
-    split_name, split = split, split + suffix
-    save_predictions(workdir / f"predictions-{split}.npz", index, pred[:, 0], pred[:, 1])
+    stem = split + suffix
+    save_predictions(workdir / f"predictions-{stem}.npz", index, pred[:, 0], pred[:, 1])
     try:
         gt, source_frame = pairuav.load_labels(index)
     except DataError:
-        zip_path = submit.write_submission(workdir / f"submission-{split}.zip", pred[:, 0], pred[:, 1])
+        zip_path = submit.write_submission(workdir / f"submission-{stem}.zip", pred[:, 0], pred[:, 1])
         print(f"{split} is unlabelled: wrote {zip_path} ({len(index)} lines)")
         return None
     result = metrics.summarize(pred, gt, source_frame)
-    write_text_atomic(workdir / f"metrics-{split}.json", json.dumps(result, indent=2))
-    print(metrics.metrics_table({f"{name} on {split_name}": result}))
+    write_text_atomic(workdir / f"metrics-{stem}.json", json.dumps(result, indent=2))
+    print(metrics.metrics_table({f"{name} on {split}": result}))
     if not index.labelled:  # a synthetic masked split: also the submission the benchmark would take
-        submit.write_submission(workdir / f"submission-{split}.zip", pred[:, 0], pred[:, 1])
+        submit.write_submission(workdir / f"submission-{stem}.zip", pred[:, 0], pred[:, 1])
     return result
 
 

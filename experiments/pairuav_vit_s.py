@@ -19,7 +19,9 @@ def get_config(data_root: str = "/data/pairUAV") -> TrainConfig:
         name="pairuav_vit_s",
         data_root=data_root,
         coarse=CoarseConfig(inputs="dual_cue", backbone="vit", angle_loss="trig", image_px=224,
-                            vit=ViTConfig(variant="S", patch_px=16), cues=CueConfig(sigma_px=8.0)),
+                            vit=ViTConfig(variant="S", patch_px=16),
+                            # as in synth_demo.py, where it helped on validation; not yet run on the real data
+                            cues=CueConfig(sigma_px=8.0, verify="homography", verify_fallback="keep")),
         features=FeatureConfig(max_keypoints=1024),
         val_buildings=70,
         batch_size=128,
