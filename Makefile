@@ -30,6 +30,7 @@ test: install
 CONFIG  ?= experiments/synth_demo.py
 SPLIT   ?= test
 WORKDIR ?= $(DEMO_OUT)/$(notdir $(basename $(CONFIG)))
+EVAL_ARGS ?=
 
 demo-data: install
 	$(VENV)/bin/dreamnav demo --out $(DEMO_OUT) --data-only
@@ -38,7 +39,7 @@ train-coarse: demo-data
 	$(VENV)/bin/dreamnav train-coarse --config $(CONFIG) --workdir $(WORKDIR)
 
 eval-coarse: install
-	$(VENV)/bin/dreamnav eval-coarse --config $(CONFIG) --split $(SPLIT) --workdir $(WORKDIR)
+	$(VENV)/bin/dreamnav eval-coarse --config $(CONFIG) --split $(SPLIT) --workdir $(WORKDIR) $(EVAL_ARGS)
 
 check-data: install
 	$(VENV)/bin/dreamnav check-data $(DATA)
