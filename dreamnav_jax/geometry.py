@@ -130,7 +130,8 @@ def snap_to_lattice(heading_deg, range_m, *, heading_sigma_deg, range_sigma_m):
     D under independent Gaussian errors; only the ratio of the two sigmas matters, and a model's
     validation MAE_H and MAE_R are a sound choice. This is a decoding of the benchmark protocol, not
     part of the paper; it is exact for any data captured on the protocol's orbit (the real PairUAV too).
-    Args: heading_deg, range_m: arrays (...), numpy or JAX (jit-safe). Returns: the snapped pair, (...) each.
+    Args: heading_deg, range_m: arrays (...), numpy or JAX (jit-safe). Returns: the snapped pair, (...) each;
+    NaN where the prediction is not finite.
     """
     xp = _xp(heading_deg, range_m)
     d_step = xp.asarray(legal_step_differences(), dtype=xp.float32)
@@ -138,6 +139,8 @@ def snap_to_lattice(heading_deg, range_m, *, heading_sigma_deg, range_sigma_m):
     cost = ((wrap180(AZIMUTH_DEG_PER_STEP * d_step - heading_deg) / heading_sigma_deg) ** 2
             + ((-DISTANCE_M_PER_STEP * d_step - range_m) / range_sigma_m) ** 2)
     best = d_step[xp.argmin(cost, axis=-1)]
+    # argmin would turn a NaN prediction into the first lattice point; a NaN stays NaN
+    best = xp.where(xp.isfinite(heading_deg[..., 0]) & xp.isfinite(range_m[..., 0]), best, xp.nan)
     return wrap180(AZIMUTH_DEG_PER_STEP * best), -DISTANCE_M_PER_STEP * best
 
 

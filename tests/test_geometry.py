@@ -115,6 +115,8 @@ def test_snap_to_lattice_recovers_labels_and_uses_both_cues():
     # the range decides which turn: (80°, −55 m) is D = 110, one turn on from D = 20
     h, r = g.snap_to_lattice(np.array([81.0]), np.array([-54.0]), heading_sigma_deg=20.0, range_sigma_m=20.0)
     assert (h[0], r[0]) == (80.0, -55.0)
+    h, r = g.snap_to_lattice(np.array([np.nan, 10.0]), np.array([3.0, np.inf]), heading_sigma_deg=20.0, range_sigma_m=20.0)
+    assert np.isnan(h).all() and np.isnan(r).all()  # not silently the first lattice point
 
 
 def test_camera_pose_follows_the_protocol():
