@@ -125,6 +125,8 @@ def verify_homography(points_src_px, points_tgt_px, weights, *, threshold_px: fl
     (`fallback="drop"`) or every weight is returned unchanged (`fallback="keep"`).
     points (K, 2) in pixels, weights (K,) with 0 for dropped matches → weights (K,).
     """
+    if fallback not in ("drop", "keep"):
+        raise ValueError(f"verify_homography: fallback={fallback!r} is not one of ('drop', 'keep')")
     pool = min(pool, weights.shape[0])
     order = jnp.argsort(-weights)[:pool]
     chosen = order[jnp.asarray(_hypothesis_table(num_hypotheses, pool))]  # (N, 4) match indices

@@ -95,12 +95,22 @@ def last_validation(workdir: str | Path) -> dict:
     return max(records, key=lambda r: r["step"])
 
 
-def snap(pred: np.ndarray, validation: dict) -> np.ndarray:
-    """Predictions (N, 2) snapped to the label lattice, the two cues weighted by a validation record's MAEs."""
-    heading_deg, range_m = geometry.snap_to_lattice(
-        pred[:, 0], pred[:, 1], heading_sigma_deg=max(validation["mae_heading_deg"], 1e-3),
-        range_sigma_m=max(validation["mae_range_m"], 1e-3))
-    return np.stack([heading_deg, range_m], axis=1)
+def snap_predictions(pred: np.ndarray, validation: dict, *, chunk_rows: int = 65_536) -> np.ndarray:
+    """Predictions (N, 2) snapped to the label lattice, the two cues weighted by a validation record's MAEs.
+
+    In chunks, since the snap's cost matrix is (rows, 211): the real test split has 2.8 M pairs."""
+    sigmas = {key: validation.get(key) for key in ("mae_heading_deg", "mae_range_m")}
+    if not all(isinstance(v, (int, float)) and np.isfinite(v) and v > 0 for v in sigmas.values()):
+        raise UserError(f"the validation record of step {validation.get('step')} has MAEs {sigmas}; snapping "
+                        "needs both finite and positive")
+    out = np.empty((len(pred), 2), np.float32)
+    for start in range(0, len(pred), chunk_rows):
+        rows = slice(start, start + chunk_rows)
+        heading_deg, range_m = geometry.snap_to_lattice(
+            pred[rows, 0], pred[rows, 1], heading_sigma_deg=sigmas["mae_heading_deg"],
+            range_sigma_m=sigmas["mae_range_m"])
+        out[rows] = np.stack([heading_deg, range_m], axis=1)
+    return out
 
 
 def evaluate(config: TrainConfig, workdir: str | Path, split: str = "val", *, progress: bool = True) -> dict | None:
@@ -115,7 +125,7 @@ def evaluate(config: TrainConfig, workdir: str | Path, split: str = "val", *, pr
 
 def evaluate_snapped(config: TrainConfig, workdir: str | Path, split: str = "val", *,
                      progress: bool = True) -> dict | None:
-    """The predictions `evaluate` saved for a split, snapped to the label lattice (`snap`) and reported
+    """The predictions `evaluate` saved for a split, snapped to the label lattice (`snap_predictions`) and reported
     with a `-snapped` suffix; the cues are weighted by the run's last validation MAEs."""
     workdir = Path(workdir)
     validation = last_validation(workdir)
@@ -123,7 +133,7 @@ def evaluate_snapped(config: TrainConfig, workdir: str | Path, split: str = "val
     heading_deg, range_m = align(load_predictions(workdir / f"predictions-{split}.npz"), index)
     print(f"snapped to the label lattice, weighted by the validation MAEs of step {validation['step']} "
           f"({validation['mae_heading_deg']:.1f} deg, {validation['mae_range_m']:.1f} m)")
-    pred = snap(np.stack([heading_deg, range_m], axis=1), validation)
+    pred = snap_predictions(np.stack([heading_deg, range_m], axis=1), validation)
     return report(f"{config.name} snapped", workdir, split, index, pred, suffix="-snapped")
 
 

@@ -125,11 +125,12 @@ def snap_to_lattice(heading_deg, range_m, *, heading_sigma_deg, range_sigma_m):
     """The legal label nearest to a prediction: `(heading_deg, range_m)` of the best step difference D.
 
     Every label is `pair_label` of some D (`legal_step_differences`), so heading and range are one
-    number seen twice: heading fixes D modulo a turn (90 steps), range fixes it to ±2·σ_r. The snap takes
-    the D of least `(wrap180(4·D − heading) / σ_h)² + ((−0.5·D − range) / σ_r)²`, the maximum-likelihood
-    D under independent Gaussian errors; only the ratio of the two sigmas matters, and a model's
-    validation MAE_H and MAE_R are a sound choice. This is a decoding of the benchmark protocol, not
-    part of the paper; it is exact for any data captured on the protocol's orbit (the real PairUAV too).
+    number seen twice: heading fixes D modulo a turn (90 steps), and range gives D = −2·range to within
+    about ±2·σ_r steps, so it picks the turn. The snap takes the D of least
+    `(wrap180(4·D − heading) / σ_h)² + ((−0.5·D − range) / σ_r)²`, the maximum-likelihood D under
+    independent Gaussian errors. Only the ratio of the sigmas matters (both finite and positive); a
+    model's validation MAE_H and MAE_R are a sound choice. This is a decoding of the benchmark protocol,
+    not part of the paper, exact for any data captured on the protocol's orbit (the real PairUAV too).
     Args: heading_deg, range_m: arrays (...), numpy or JAX (jit-safe). Returns: the snapped pair, (...) each;
     NaN where the prediction is not finite.
     """

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import time
 from pathlib import Path
 
@@ -182,15 +183,35 @@ def plot_curves(log_path: Path, out_path: Path) -> None:
     plt.close(fig)
 
 
+# what a resumed run may change: how long it trains, where the data lives, how often it logs and saves
+RESUMABLE_FIELDS = ("steps", "data_root", "log_every", "eval_every", "checkpoint_every", "val_pairs")
+
+
+def check_same_run(config: TrainConfig, workdir: Path, latest_step: int | None) -> None:
+    """Refuses to resume checkpoints that another config made (`config.txt` holds the run's config)."""
+    old_path = workdir / "config.txt"
+    if latest_step is None or not old_path.is_file():
+        return
+    field = "|".join(RESUMABLE_FIELDS)
+    normal = lambda text: re.sub(rf"\b({field})=('[^']*'|\d+)", r"\1=…", text.strip())  # noqa: E731
+    old, new = normal(old_path.read_text()), normal(repr(config))
+    if old != new:
+        differ = [token for token in old.split(", ") if token not in new.split(", ")][:4]
+        raise UserError(f"{workdir} holds checkpoints (step {latest_step}) of another config; resuming them under "
+                        f"this one would mix two recipes. The run's config differs in: {'; '.join(differ)}. "
+                        f"Train into another workdir, or delete {workdir}.")
+
+
 def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) -> dict:
     """Trains (or resumes) Stage I; returns the last validation metrics."""
     from tqdm.auto import tqdm
 
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
+    manager = _checkpoint_manager(workdir)
+    check_same_run(config, workdir, manager.latest_step())
     write_text_atomic(workdir / "config.txt", repr(config) + "\n")
     data = load_data(config, progress=progress)
-    manager = _checkpoint_manager(workdir)
     graphdef, params, optimizer, opt_state = init_state(config, pretrained=manager.latest_step() is None)
     fns = coarse.make_functions(config.coarse, graphdef, optimizer, data.feature_size_px)
     start = 0

@@ -1,4 +1,4 @@
-"""Stage I on the demo's synthetic data, sized for a CPU run of about ten minutes (`make train-coarse`)."""
+"""Stage I on the demo's synthetic data, sized for a CPU run of about 12 minutes (`make train-coarse`)."""
 
 from dreamnav_jax.coarse import CoarseConfig
 from dreamnav_jax.cues import CueConfig

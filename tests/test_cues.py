@@ -7,6 +7,7 @@ import pytest
 
 from dreamnav_jax import cues, features
 from dreamnav_jax.data import pairuav
+from dreamnav_jax.errors import UserError
 
 
 def test_splat_matches_direct_evaluation_of_eq1():
@@ -140,6 +141,30 @@ def test_batched_dual_cue_and_feature_resolution():
     assert dx_hat.max() <= 4.0 / 32 + 1e-6  # eps only ever shrinks the field
     assert np.median(dx_hat) == pytest.approx(4.0 / 32, rel=1e-3)
     np.testing.assert_allclose(np.asarray(x[..., 4]), 0.0, atol=1e-6)
+
+
+def test_verification_fallback_reaches_the_field():
+    """A pair no homography explains: "keep" splats the raw matches (the unverified field), "drop" nothing."""
+    rng = np.random.default_rng(3)
+    kp_src = rng.uniform(0, 64, (30, 2)).astype(np.float32)
+    kp_tgt = rng.uniform(0, 64, (30, 2)).astype(np.float32)  # random displacements: no common homography
+    desc = rng.integers(0, 256, (30, 128)).astype(np.uint8)
+    valid = np.ones(30, bool)
+    image = rng.integers(0, 256, (32, 32, 3)).astype(np.uint8)
+    args = (image, kp_src, desc, valid, kp_tgt, desc, valid)
+    common = dict(sigma_px=3.0, verify_min_inliers=25)
+    plain = cues.pair_dual_cue(*args, config=cues.CueConfig(sigma_px=3.0), feature_size_px=jnp.array([64.0, 64.0]))
+    keep = cues.pair_dual_cue(*args, config=cues.CueConfig(verify="homography", verify_fallback="keep", **common),
+                              feature_size_px=jnp.array([64.0, 64.0]))
+    drop = cues.pair_dual_cue(*args, config=cues.CueConfig(verify="homography", **common),
+                              feature_size_px=jnp.array([64.0, 64.0]))
+    assert np.abs(np.asarray(plain[..., 3:])).max() > 0.01
+    np.testing.assert_array_equal(np.asarray(keep), np.asarray(plain))
+    np.testing.assert_array_equal(np.asarray(drop[..., 3:]), 0.0)
+    with pytest.raises(UserError, match="verify_fallback"):
+        cues.CueConfig(verify_fallback="Keep")
+    with pytest.raises(ValueError, match="fallback"):
+        cues.verify_homography(kp_src, kp_tgt, np.ones(30, np.float32), threshold_px=2.0, min_inliers=8, fallback="Keep")
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ from dreamnav_jax.cues import CueConfig
 from dreamnav_jax.data.synth import world
 from dreamnav_jax.data.synth.scene import SceneConfig
 from dreamnav_jax.errors import UserError
-from dreamnav_jax.evaluate import evaluate, evaluate_snapped, load_experiment
+from dreamnav_jax.evaluate import evaluate, evaluate_snapped, last_validation, load_experiment, snap_predictions
 from dreamnav_jax.features import FeatureConfig
 from dreamnav_jax.models.resnet import ResNetConfig
 from dreamnav_jax.models.vit import ViTConfig
@@ -64,6 +64,15 @@ def test_resumed_run_equals_uninterrupted_run(tiny_root, tmp_path):
     assert all(0 <= r["data_wait_fraction"] <= 1 for r in train_records)
 
 
+def test_a_run_resumes_only_its_own_config(tiny_root, tmp_path):
+    config = tiny_config(tiny_root, steps=3)
+    train(config, tmp_path, progress=False)
+    train(dataclasses.replace(config, steps=4, eval_every=2), tmp_path, progress=False)  # extending a run is fine
+    with pytest.raises(UserError, match=r"another config.*learning_rate=0\.003"):
+        train(dataclasses.replace(config, steps=5, learning_rate=1e-2), tmp_path, progress=False)
+    assert "learning_rate=0.003" in (tmp_path / "config.txt").read_text()  # the run's record is kept
+
+
 def test_train_step_overfits_one_batch(tiny_root):
     import jax.numpy as jnp
 
@@ -101,6 +110,16 @@ def test_evaluation_writes_everything(tiny_root, tmp_path):
         d_step = -2 * z["range_m"]  # every snapped prediction is a legal label
         assert np.isin(d_step, geometry.legal_step_differences()).all()
         np.testing.assert_allclose(z["heading_deg"], geometry.wrap180(4.0 * d_step))
+        # ...and the one the run's validation MAEs pick
+        validation = last_validation(tmp_path)
+        want = geometry.snap_to_lattice(raw["heading_deg"], raw["range_m"], heading_sigma_deg=validation["mae_heading_deg"],
+                                        range_sigma_m=validation["mae_range_m"])
+        np.testing.assert_array_equal(z["heading_deg"], want[0])
+        np.testing.assert_array_equal(z["range_m"], want[1])
+        chunked = snap_predictions(np.stack([raw["heading_deg"], raw["range_m"]], 1), validation, chunk_rows=1000)
+        np.testing.assert_array_equal(chunked, np.stack([z["heading_deg"], z["range_m"]], 1))
+    with pytest.raises(UserError, match="finite and positive"):
+        snap_predictions(np.zeros((3, 2)), {"step": 3, "mae_heading_deg": float("nan"), "mae_range_m": 1.0})
     (tmp_path / "log.jsonl").unlink()
     with pytest.raises(UserError, match="log.jsonl does not exist"):
         evaluate_snapped(config, tmp_path, "test", progress=False)
