@@ -228,7 +228,8 @@ def build_parser() -> argparse.ArgumentParser:
          "validates on held-out buildings; writes log.jsonl and curves.png into the workdir."),
         ("eval-coarse", _cmd_eval_coarse, "evaluate a trained Stage I run on a split",
          "Predicts every pair of a split with the newest checkpoint, prints the metrics table, writes the "
-         "predictions, and for an unlabelled split the submission zip."),
+         "predictions, and for an unlabelled split the submission zip; with --snap, again snapped to the "
+         "protocol's label lattice."),
         ("eval-geometric", _cmd_eval_geometric, "evaluate the training-free geometric baseline on a split",
          "Fits the ground-plane homography between the two views with OpenCV (RANSAC, on the config's cached "
          "SIFT matches) and predicts the label of the orbit frame pair whose model homography is nearest. "
