@@ -23,7 +23,7 @@ from dreamnav_jax.data import loader, pairuav
 from dreamnav_jax.errors import DataError, UserError
 from dreamnav_jax.fileio import write_text_atomic
 from dreamnav_jax.predictions import align, load_predictions, save_predictions
-from dreamnav_jax.train import TrainConfig, load_data, load_trained, predict_rows
+from dreamnav_jax.train import TrainConfig, last_validation, load_data, load_trained, predict_rows
 
 
 def load_experiment(path: str | Path, **overrides) -> TrainConfig:
@@ -75,24 +75,6 @@ def report(name: str, workdir: Path, split: str, index, pred: np.ndarray, *, suf
     if not index.labelled:  # a synthetic masked split: also the submission the benchmark would take
         submit.write_submission(workdir / f"submission-{stem}.zip", pred[:, 0], pred[:, 1])
     return result
-
-
-def last_validation(workdir: str | Path) -> dict:
-    """The newest validation record of a run's `log.jsonl` (step, MAE_H, MAE_R, ...)."""
-    log_path = Path(workdir) / "log.jsonl"
-    if not log_path.is_file():
-        raise UserError(f"{log_path} does not exist: the run has no validation record (train it first)")
-    records = []
-    for number, line in enumerate(log_path.read_text().splitlines(), 1):
-        try:
-            record = json.loads(line) if line.strip() else {}
-        except json.JSONDecodeError:
-            raise UserError(f"{log_path}, line {number}: not JSON") from None
-        if record.get("kind") == "val":
-            records.append(record)
-    if not records:
-        raise UserError(f"{log_path} holds no validation record (a run validates every eval_every steps)")
-    return max(records, key=lambda r: r["step"])
 
 
 def snap_predictions(pred: np.ndarray, validation: dict, *, chunk_rows: int = 65_536) -> np.ndarray:

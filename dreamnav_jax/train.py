@@ -154,13 +154,37 @@ def _append_log(path: Path, record: dict) -> None:
         f.write(json.dumps(record) + "\n")
 
 
+def read_log(log_path: Path) -> list[dict]:
+    """The records of a run's `log.jsonl`, in order; a line that is not JSON is a UserError naming it."""
+    records = []
+    for number, line in enumerate(log_path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            raise UserError(f"{log_path}, line {number}: not JSON") from None
+    return records
+
+
+def last_validation(workdir: str | Path) -> dict:
+    """The newest validation record of a run's `log.jsonl` (step, MAE_H, MAE_R, ...)."""
+    log_path = Path(workdir) / "log.jsonl"
+    if not log_path.is_file():
+        raise UserError(f"{log_path} does not exist: the run has no validation record (train it first)")
+    records = [r for r in read_log(log_path) if r.get("kind") == "val"]
+    if not records:
+        raise UserError(f"{log_path} holds no validation record (a run validates every eval_every steps)")
+    return max(records, key=lambda r: r["step"])
+
+
 def plot_curves(log_path: Path, out_path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    records = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()]
+    records = read_log(log_path)
     train = [r for r in records if r.get("kind") == "train"]
     val = [r for r in records if r.get("kind") == "val"]
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
@@ -209,10 +233,11 @@ def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) ->
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     manager = _checkpoint_manager(workdir)
-    check_same_run(config, workdir, manager.latest_step())
+    latest_step = manager.latest_step()
+    check_same_run(config, workdir, latest_step)
     write_text_atomic(workdir / "config.txt", repr(config) + "\n")
     data = load_data(config, progress=progress)
-    graphdef, params, optimizer, opt_state = init_state(config, pretrained=manager.latest_step() is None)
+    graphdef, params, optimizer, opt_state = init_state(config, pretrained=latest_step is None)
     fns = coarse.make_functions(config.coarse, graphdef, optimizer, data.feature_size_px)
     start = 0
     restored = restore_latest(manager, params, opt_state)

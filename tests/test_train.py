@@ -14,11 +14,11 @@ from dreamnav_jax.cues import CueConfig
 from dreamnav_jax.data.synth import world
 from dreamnav_jax.data.synth.scene import SceneConfig
 from dreamnav_jax.errors import UserError
-from dreamnav_jax.evaluate import evaluate, evaluate_snapped, last_validation, load_experiment, snap_predictions
+from dreamnav_jax.evaluate import evaluate, evaluate_snapped, load_experiment, snap_predictions
 from dreamnav_jax.features import FeatureConfig
 from dreamnav_jax.models.resnet import ResNetConfig
 from dreamnav_jax.models.vit import ViTConfig
-from dreamnav_jax.train import TrainConfig, restore_latest, train, _checkpoint_manager, init_state
+from dreamnav_jax.train import TrainConfig, last_validation, restore_latest, train, _checkpoint_manager, init_state
 
 
 @pytest.fixture(scope="module")
