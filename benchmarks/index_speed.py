@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dreamnav_jax.data import pairuav
+from dreamnav_jax.pairuav import dataset
 
 
 def main():
@@ -26,19 +26,19 @@ def main():
         frames = {f: np.zeros((8, 8, 3), np.uint8) for f in range(1, 55)}
         t = time.perf_counter()
         for b in range(args.buildings):
-            pairuav.write_building(root, "train", f"{b:04d}", frames)
+            dataset.write_building(root, "train", f"{b:04d}", frames)
         write_s = time.perf_counter() - t
         n = args.buildings * 2916
         t = time.perf_counter()
-        index = pairuav.load_index(root, "train", progress=False)
+        index = dataset.load_index(root, "train", progress=False)
         cold_s = time.perf_counter() - t
         t = time.perf_counter()
-        pairuav.load_index(root, "train", progress=False)
+        dataset.load_index(root, "train", progress=False)
         warm_s = time.perf_counter() - t
         t = time.perf_counter()
-        pairuav._fingerprint(root / "train")
+        dataset._fingerprint(root / "train")
         walk_s = time.perf_counter() - t
-        size_mb = pairuav.index_cache_path(root, "train").stat().st_size / 1e6
+        size_mb = dataset.index_cache_path(root, "train").stat().st_size / 1e6
         assert len(index) == n
         print(f"{n} pairs: write {write_s:.1f} s; cold build {cold_s:.2f} s ({n / cold_s:,.0f} pairs/s); "
               f"cached load {warm_s:.3f} s (fingerprint alone {walk_s:.3f} s); cache {size_mb:.1f} MB "

@@ -11,11 +11,16 @@
 
 import argparse
 import dataclasses
+import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from oracles import splat_displacements_reference  # noqa: E402
 
 
 def best_of(fn, repeats=3):
@@ -33,7 +38,7 @@ def main():
     parser.add_argument("--size", type=int, default=128)
     parser.add_argument("--keypoints", type=int, default=256)
     args = parser.parse_args()
-    from dreamnav_jax import cues
+    from dreamnav_jax.coarse import cues
 
     rng = np.random.default_rng(0)
     B, S, K = args.batch, args.size, args.keypoints
@@ -46,7 +51,7 @@ def main():
     splat(jp, jd, jw).block_until_ready()
     t_jax = best_of(lambda: splat(jp, jd, jw).block_until_ready())
     n_ref = 4
-    t_ref = best_of(lambda: [cues.splat_displacements_reference(points[i], disp[i], weights[i], S, S, sigma_px=6.0)
+    t_ref = best_of(lambda: [splat_displacements_reference(points[i], disp[i], weights[i], S, S, sigma_px=6.0)
                              for i in range(n_ref)], repeats=2) / n_ref
     print(f"splatting {S}x{S}, K={K}: JAX {B / t_jax:,.0f} pairs/s, NumPy eq. 1 {1 / t_ref:,.1f} pairs/s: "
           f"{t_ref * B / t_jax:.0f}x")
@@ -80,17 +85,13 @@ def main():
     print(f"  of which the similarity product alone: {B / t_sim:,.0f} pairs/s ({t_cv / t_sim:.1f}x OpenCV)")
 
     # the training step, on synthetic inputs of the demo config's shapes
-    from flax import nnx
-
-    from dreamnav_jax import coarse
-    from dreamnav_jax.evaluate import load_experiment
-    from dreamnav_jax.train import make_optimizer
+    from dreamnav_jax.coarse import model as coarse
+    from dreamnav_jax.coarse.train import init_state
+    from dreamnav_jax.config import load_experiment
 
     config = load_experiment("experiments/synth_demo.py")
     config = dataclasses.replace(config, batch_size=B)
-    graphdef, params = nnx.split(coarse.build_model(config.coarse))
-    optimizer = make_optimizer(config, params)
-    opt_state = optimizer.init(params)
+    graphdef, params, optimizer, opt_state = init_state(config)
     fns = coarse.make_functions(config.coarse, graphdef, optimizer, jnp.array([256.0, 256.0]))
     k = config.features.max_keypoints
     batch = {"src_rgb": jnp.asarray(rng.integers(0, 256, (B, 128, 128, 3)), jnp.uint8),

@@ -14,10 +14,10 @@ import time
 
 import numpy as np
 
-from dreamnav_jax import geometry
-from dreamnav_jax.data.synth import world
-from dreamnav_jax.data.synth.render import render_orbit
-from dreamnav_jax.data.synth.scene import generate_scene
+from dreamnav_jax.pairuav import geometry
+from dreamnav_jax.synth import world
+from dreamnav_jax.synth.render import render_orbit
+from dreamnav_jax.synth.scene import generate_scene
 
 
 def main():

@@ -1,12 +1,40 @@
 """dreamnav-jax: DreamNav (coarse-to-fine visual servoing for last-meter UAV navigation) in JAX.
 
-Modules:
-  geometry      the PairUAV capture protocol: orbit steps, labels, camera poses, actions
-  data.pairuav  the PairUAV on-disk format: reader, writer, cached pair index, splits
-  metrics       MAE_H, MAE_R, AVG, SR (polar and 3-D), challenge relative errors
-  predictions   the predictions file every evaluator writes and `submit` reads
-  submit        result.txt / submission zip writing and validation
-  cli           the `dreamnav` command
+The folders follow the data flow; nothing imports from a folder further down this list:
+
+  errors, fileio  user errors; atomic writes and checked reads
+  pairuav/        the benchmark: geometry (the capture protocol), dataset (the on-disk format, index,
+                  splits), check (check-data), metrics, predictions, submit
+  synth/          the synthetic PairUAV world: scene, render (a JAX ray caster), world (writes the format)
+  data/           images (the memmapped cache, pixel ranges), features (SIFT once per image), loader
+  models/         Flax NNX networks: vit, resnet
+  config, training  experiment files (load, dotted overrides, JSON records); the generic training
+                  machinery (parameter rules, checkpoints, resume, log.jsonl, curves)
+  coarse/         Stage I: cues, losses, model, train, evaluate, homography (the geometric baseline)
+  demo, cli       the main job and the `dreamnav` command
+
+What users call is importable from here: `from dreamnav_jax import geometry, metrics`. These are
+imported on first use, so that `dreamnav --help` stays fast.
 """
 
+import importlib
+
 __version__ = "0.1.0"
+
+_PUBLIC = {
+    "geometry": "dreamnav_jax.pairuav.geometry",
+    "dataset": "dreamnav_jax.pairuav.dataset",
+    "metrics": "dreamnav_jax.pairuav.metrics",
+    "predictions": "dreamnav_jax.pairuav.predictions",
+    "submit": "dreamnav_jax.pairuav.submit",
+}
+
+
+def __getattr__(name: str):
+    if name in _PUBLIC:
+        return importlib.import_module(_PUBLIC[name])
+    raise AttributeError(f"module 'dreamnav_jax' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(list(globals()) + list(_PUBLIC))

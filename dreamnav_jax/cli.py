@@ -10,7 +10,7 @@ from dreamnav_jax.errors import UserError
 
 
 def _cmd_check_data(args) -> int:
-    from dreamnav_jax.data.check import check_data, format_report
+    from dreamnav_jax.pairuav.check import check_data, format_report
 
     reports = check_data(args.root, args.split or None, images=not args.no_images, progress=not args.quiet)
     print(format_report(reports))
@@ -22,7 +22,7 @@ def _cmd_check_data(args) -> int:
 
 
 def _cmd_index(args) -> int:
-    from dreamnav_jax.data.pairuav import index_cache_path, load_index
+    from dreamnav_jax.pairuav.dataset import index_cache_path, load_index
 
     index = load_index(args.root, args.split, rebuild=args.rebuild, progress=not args.quiet)
     print(f"{args.split}: {len(index)} pairs, {len(index.buildings)} buildings, {len(index.images)} images, "
@@ -31,19 +31,19 @@ def _cmd_index(args) -> int:
 
 
 def _expected_lines(args) -> int | None:
-    from dreamnav_jax.submit import OFFICIAL_TEST_PAIRS
+    from dreamnav_jax.pairuav.submit import OFFICIAL_TEST_PAIRS
 
     if args.expected_lines is not None:
         return args.expected_lines
     if args.data is not None:
-        from dreamnav_jax.data.pairuav import load_index
+        from dreamnav_jax.pairuav.dataset import load_index
 
         return len(load_index(args.data, args.split, progress=not args.quiet))
     return OFFICIAL_TEST_PAIRS
 
 
 def _cmd_submit(args) -> int:
-    from dreamnav_jax import submit
+    from dreamnav_jax.pairuav import submit
 
     if args.check is not None:
         expected = _expected_lines(args)
@@ -54,8 +54,8 @@ def _cmd_submit(args) -> int:
         return 0
     if args.pred is None or args.data is None or args.out is None:
         raise UserError("dreamnav submit: give --pred, --data and --out to write a submission, or --check ZIP to validate one")
-    from dreamnav_jax.data.pairuav import load_index
-    from dreamnav_jax.predictions import align, load_predictions
+    from dreamnav_jax.pairuav.dataset import load_index
+    from dreamnav_jax.pairuav.predictions import align, load_predictions
 
     index = load_index(args.data, args.split, progress=not args.quiet)
     heading, range_m = align(load_predictions(args.pred), index, source=str(args.pred))
@@ -70,9 +70,9 @@ def _cmd_submit(args) -> int:
 def _cmd_score(args) -> int:
     import numpy as np
 
-    from dreamnav_jax import metrics, submit
-    from dreamnav_jax.data.pairuav import load_index, load_labels
-    from dreamnav_jax.predictions import align, load_predictions
+    from dreamnav_jax.pairuav import metrics, submit
+    from dreamnav_jax.pairuav.dataset import load_index, load_labels
+    from dreamnav_jax.pairuav.predictions import align, load_predictions
 
     if (args.pred is None) == (args.submission is None):
         raise UserError("dreamnav score: give exactly one of --pred FILE.npz or --submission FILE.zip")
@@ -90,7 +90,7 @@ def _cmd_score(args) -> int:
 
 
 def _cmd_synth(args) -> int:
-    from dreamnav_jax.data.synth import world
+    from dreamnav_jax.synth import world
 
     if args.montage is not None:
         style = args.style if args.style != "mix" else world.styles_for(args.split, "mix")[0]
@@ -108,16 +108,17 @@ def _cmd_synth(args) -> int:
 
 
 def _experiment(args):
-    from dreamnav_jax.evaluate import load_experiment
+    from dreamnav_jax.config import load_experiment
 
-    config = load_experiment(args.config, data_root=None if args.data is None else str(args.data), steps=args.steps)
+    config = load_experiment(args.config, data_root=None if args.data is None else str(args.data), steps=args.steps,
+                             overrides=args.set or ())
     workdir = args.workdir or Path("runs") / config.name
     return config, workdir
 
 
 def _cmd_train_coarse(args) -> int:
-    from dreamnav_jax import metrics
-    from dreamnav_jax.train import train
+    from dreamnav_jax.coarse.train import train
+    from dreamnav_jax.pairuav import metrics
 
     config, workdir = _experiment(args)
     result = train(config, workdir, progress=not args.quiet)
@@ -127,7 +128,7 @@ def _cmd_train_coarse(args) -> int:
 
 
 def _cmd_eval_coarse(args) -> int:
-    from dreamnav_jax.evaluate import evaluate, evaluate_snapped
+    from dreamnav_jax.coarse.evaluate import evaluate, evaluate_snapped
 
     config, workdir = _experiment(args)
     evaluate(config, workdir, args.split, progress=not args.quiet)
@@ -137,7 +138,7 @@ def _cmd_eval_coarse(args) -> int:
 
 
 def _cmd_eval_geometric(args) -> int:
-    from dreamnav_jax.evaluate import evaluate_geometric
+    from dreamnav_jax.coarse.evaluate import evaluate_geometric
 
     config, _ = _experiment(args)
     evaluate_geometric(config, args.workdir or Path("runs") / "geometric", args.split, progress=not args.quiet)
@@ -239,6 +240,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--workdir", type=Path, help="run folder (default runs/<config name>)")
         p.add_argument("--data", type=Path, help="data root (default: the config's)")
         p.add_argument("--steps", type=int, help="training steps (default: the config's)")
+        p.add_argument("--set", action="append", metavar="FIELD=VALUE",
+                       help="override a config field by its dotted path, e.g. --set coarse.cues.tau=0.3 "
+                       "(repeatable; applied after --data and --steps)")
         if name != "train-coarse":
             p.add_argument("--split", default="val", help="val (held-out training buildings), or a split folder "
                            "such as test_labelled or test")

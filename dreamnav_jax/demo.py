@@ -17,10 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from dreamnav_jax import geometry, metrics, submit
-from dreamnav_jax.data import check, pairuav
-from dreamnav_jax.data.synth import world
 from dreamnav_jax.fileio import write_text_atomic
+from dreamnav_jax.pairuav import check, dataset, geometry, metrics, submit
+from dreamnav_jax.synth import world
 
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 # the ablation table, in the paper's order: (row, experiment file)
@@ -65,8 +64,9 @@ def baselines(n: int, seed: int) -> dict[str, np.ndarray]:
 
 
 def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True) -> dict:
-    from dreamnav_jax.evaluate import evaluate, evaluate_geometric, evaluate_snapped, load_experiment
-    from dreamnav_jax.train import train
+    from dreamnav_jax.coarse.evaluate import evaluate, evaluate_geometric, evaluate_snapped
+    from dreamnav_jax.coarse.train import train
+    from dreamnav_jax.config import load_experiment
 
     start = time.perf_counter()
     data_root = out / "data"
@@ -81,8 +81,8 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     if any(r.errors for r in reports):
         raise RuntimeError("the demo data set failed its own check")
 
-    test = pairuav.load_index(data_root, "test", progress=progress)
-    gt, source_frame = pairuav.load_labels(test)
+    test = dataset.load_index(data_root, "test", progress=progress)
+    gt, source_frame = dataset.load_labels(test)
     table = {name: metrics.summarize(pred, gt, source_frame) for name, pred in baselines(len(test), config.seed).items()}
     print(f"\n[3/5] features, then training ({len(config.rows)} rows; checkpoints in {out}/<experiment>)")
     experiments = {}

@@ -1,4 +1,5 @@
-"""Writing files so that a crash or an error never leaves a half-written one behind."""
+"""Files: writes that a crash or an error never leaves half-done, reads whose errors name the file,
+and the thread pool that decodes images."""
 
 from __future__ import annotations
 
@@ -6,8 +7,11 @@ import contextlib
 import os
 import shutil
 import tempfile
+import zipfile
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterable, Iterator, Sequence
+
+from dreamnav_jax.errors import UserError
 
 
 @contextlib.contextmanager
@@ -58,3 +62,39 @@ def save_npz_atomic(path: str | os.PathLike, **arrays) -> None:
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
+
+
+def load_npz(path: str | os.PathLike, *, what: str, required: Iterable[str] = (),
+             error: type[Exception] = UserError) -> dict:
+    """The arrays of an `.npz` as a dict, read whole; every failure is an `error` naming the file.
+
+    `what` names the file for the message ("predictions file", "pretrained weights"); `required` lists
+    arrays it must hold.
+    """
+    import numpy as np
+
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{what} {path} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {name: z[name] for name in z.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise error(f"{what} {path} is not a readable .npz ({type(e).__name__}: {e})") from None
+    missing = sorted(set(required) - set(arrays))
+    if missing:
+        raise error(f"{what} {path} lacks array(s) {missing}")
+    return arrays
+
+
+def map_threads(fn: Callable, items: Sequence, *, desc: str, progress: bool = True, unit: str = "img") -> Iterator:
+    """`fn(item)` for every item, in order, on a thread per core, with a progress bar.
+
+    For I/O and OpenCV work, which release the GIL.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from tqdm.auto import tqdm
+
+    with ThreadPoolExecutor(max_workers=max(2, os.cpu_count() or 1)) as pool:
+        yield from tqdm(pool.map(fn, items), total=len(items), desc=desc, unit=unit, disable=not progress, leave=False)

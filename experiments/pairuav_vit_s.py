@@ -7,11 +7,11 @@ point `init_from` at a local big_vision .npz (nothing is downloaded): its RGB pa
 to the 5 dual-cue channels, the displacement channels starting at zero.
 """
 
-from dreamnav_jax.coarse import CoarseConfig
-from dreamnav_jax.cues import CueConfig
-from dreamnav_jax.features import FeatureConfig
+from dreamnav_jax.coarse.cues import CueConfig
+from dreamnav_jax.coarse.model import CoarseConfig
+from dreamnav_jax.coarse.train import TrainConfig
+from dreamnav_jax.data.features import FeatureConfig
 from dreamnav_jax.models.vit import ViTConfig
-from dreamnav_jax.train import TrainConfig
 
 
 def get_config(data_root: str = "/data/pairUAV") -> TrainConfig:

@@ -3,9 +3,9 @@
 import dataclasses
 from pathlib import Path
 
-from dreamnav_jax.evaluate import load_experiment
+from dreamnav_jax.coarse.train import TrainConfig
+from dreamnav_jax.config import load_experiment
 from dreamnav_jax.models.resnet import ResNetConfig
-from dreamnav_jax.train import TrainConfig
 
 ANGLE_LOSS = "plain"
 

@@ -3,8 +3,8 @@
 import dataclasses
 from pathlib import Path
 
-from dreamnav_jax.evaluate import load_experiment
-from dreamnav_jax.train import TrainConfig
+from dreamnav_jax.coarse.train import TrainConfig
+from dreamnav_jax.config import load_experiment
 
 
 def get_config(data_root: str = "runs/demo/data") -> TrainConfig:

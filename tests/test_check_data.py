@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from dreamnav_jax.cli import main
-from dreamnav_jax.data import pairuav
-from dreamnav_jax.data.check import check_data, format_report
 from dreamnav_jax.errors import DataError
+from dreamnav_jax.pairuav import dataset
+from dreamnav_jax.pairuav.check import check_data, format_report
 
 
 def kinds(root):
@@ -70,7 +70,7 @@ def test_malformed_json(small_root):
     assert ("json_schema", "train/0001/02_02.json") in found
     # the index refuses to build, and names a bad file
     with pytest.raises(DataError, match=r"train/0001/01_02\.json.*does not parse"):
-        pairuav.load_index(small_root, "train", progress=False)
+        dataset.load_index(small_root, "train", progress=False)
 
 
 @pytest.mark.parametrize("heading,range_m", [(181, 0), (-180.5, 0), (0, 132.5), (0, -200), (float("nan"), 0)])
@@ -78,7 +78,7 @@ def test_label_out_of_range(small_root, heading, range_m):
     rewrite(small_root, "01_02.json", heading_num=heading, range_num=range_m)
     assert "label_range" in kinds(small_root)
     with pytest.raises(DataError, match=r"01_02\.json.*outside"):
-        pairuav.load_index(small_root, "train", progress=False)
+        dataset.load_index(small_root, "train", progress=False)
 
 
 @pytest.mark.parametrize("path", ["../../etc/passwd", "/etc/passwd", "0001/../../secret.jpeg"])
@@ -99,7 +99,7 @@ def test_label_disagreeing_with_closed_form(small_root, capsys):
 
 
 def test_plus_and_minus_180_both_agree(tmp_path):
-    pairuav.write_building(tmp_path, "train", "0001", {f: np.zeros((8, 8, 3), np.uint8) for f in (2, 11)})
+    dataset.write_building(tmp_path, "train", "0001", {f: np.zeros((8, 8, 3), np.uint8) for f in (2, 11)})
     rewrite(tmp_path, "02_11.json", heading_num=-180)  # published labels use both signs
     assert "label_mismatch" not in kinds(tmp_path)
 

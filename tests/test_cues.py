@@ -5,9 +5,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dreamnav_jax import cues, features
-from dreamnav_jax.data import pairuav
+from dreamnav_jax.coarse import cues
+from dreamnav_jax.data import features
 from dreamnav_jax.errors import UserError
+from dreamnav_jax.pairuav import dataset
+from dreamnav_jax.pairuav.geometry import apply_homography
+
+from oracles import splat_displacements_reference
 
 
 def test_splat_matches_direct_evaluation_of_eq1():
@@ -18,7 +22,7 @@ def test_splat_matches_direct_evaluation_of_eq1():
     weights[::4] = 0.0  # dropped matches
     got = jax.jit(cues.splat_displacements, static_argnames=("height", "width", "sigma_px"))(
         points, disp, weights, height=24, width=32, sigma_px=3.0)
-    want = cues.splat_displacements_reference(points, disp, weights, 24, 32, sigma_px=3.0)
+    want = splat_displacements_reference(points, disp, weights, 24, 32, sigma_px=3.0)
     assert got.shape == (24, 32, 2)
     np.testing.assert_allclose(np.asarray(got), want, atol=2e-4, rtol=1e-4)
 
@@ -59,18 +63,33 @@ def test_mutual_nn_with_ratio_test():
     assert np.all(confidence[~matched] == 0)
 
 
-def _project(H, points):
-    h = np.concatenate([points, np.ones((len(points), 1))], 1) @ H.T
-    return h[:, :2] / h[:, 2:]
+def test_a_match_without_runner_up_is_no_match():
+    """With one valid keypoint in b, the ratio test has no second distance: no match, confidence 0."""
+    rng = np.random.default_rng(2)
+    a = rng.integers(0, 256, (3, 128)).astype(np.uint8)
+    b = np.zeros((4, 128), np.uint8)
+    b[0] = a[0]  # a perfect match, but the only valid slot of b
+    index, confidence, matched = cues.match_mutual_nn(a, np.ones(3, bool), b, np.array([True, False, False, False]))
+    assert not np.asarray(matched).any()
+    np.testing.assert_array_equal(np.asarray(confidence), 0.0)
+
+
+def test_public_functions_check_their_shapes():
+    with pytest.raises(AssertionError):
+        cues.splat_displacements(jnp.ones((5, 2)), jnp.ones((4, 2)), jnp.ones(5), 8, 8, sigma_px=2.0)
+    with pytest.raises(AssertionError):
+        cues.match_mutual_nn(jnp.ones((5, 128)), jnp.ones(4, bool), jnp.ones((5, 128)), jnp.ones(5, bool))
+    with pytest.raises(AssertionError):
+        cues.dual_cue(jnp.ones((8, 8, 4)), jnp.ones((5, 2)), jnp.ones((5, 2)), jnp.ones(5))
 
 
 def test_homography_from_four_points():
     rng = np.random.default_rng(1)
     H = np.array([[1.1, 0.2, 5.0], [-0.1, 0.9, -3.0], [1e-3, 2e-3, 1.0]])
     src = rng.uniform(0, 64, (4, 2))
-    got = np.asarray(cues.homography_from_4(jnp.asarray(src, jnp.float32), jnp.asarray(_project(H, src), jnp.float32)))
+    got = np.asarray(cues.homography_from_4(jnp.asarray(src, jnp.float32), jnp.asarray(apply_homography(H, src), jnp.float32)))
     probe = rng.uniform(0, 64, (20, 2))
-    np.testing.assert_allclose(_project(got, probe), _project(H, probe), atol=2e-3)
+    np.testing.assert_allclose(apply_homography(got, probe), apply_homography(H, probe), atol=2e-3)
     collinear = np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0], [0.0, 5.0]], np.float32)
     degenerate = np.asarray(cues.homography_from_4(collinear, collinear + 1))
     assert not np.all(np.isfinite(degenerate)) or abs(np.linalg.det(degenerate)) < 1e-6
@@ -80,7 +99,7 @@ def test_verify_homography_keeps_the_inliers_of_one_homography():
     rng = np.random.default_rng(0)
     H = np.array([[0.9, -0.3, 20.0], [0.3, 0.9, -10.0], [5e-4, -3e-4, 1.0]])  # rotation, zoom and perspective
     src = rng.uniform(0, 128, (96, 2))
-    tgt = _project(H, src)
+    tgt = apply_homography(H, src)
     outlier = rng.random(96) < 0.6
     tgt[outlier] = rng.uniform(0, 128, (outlier.sum(), 2))
     weights = rng.uniform(0.3, 1.0, 96).astype(np.float32)
@@ -169,15 +188,15 @@ def test_verification_fallback_reaches_the_field():
 
 @pytest.fixture(scope="module")
 def rendered_image():
-    from dreamnav_jax.data.synth import world
-    from dreamnav_jax.data.synth.scene import SceneConfig, generate_scene
+    from dreamnav_jax.synth import world
+    from dreamnav_jax.synth.scene import SceneConfig, generate_scene
 
     return world.render_frames(generate_scene(0, "redbrick", SceneConfig(extent_m=256)), [40], 128)[40]
 
 
 def test_feature_cache(tmp_path, rendered_image, monkeypatch):
-    pairuav.write_building(tmp_path, "train", "0001", {1: rendered_image, 2: rendered_image[:, ::-1].copy()})
-    index = pairuav.load_index(tmp_path, "train", progress=False)
+    dataset.write_building(tmp_path, "train", "0001", {1: rendered_image, 2: rendered_image[:, ::-1].copy()})
+    index = dataset.load_index(tmp_path, "train", progress=False)
     config = features.FeatureConfig(max_keypoints=64)
     feats = features.load_features(index, config, progress=False)
     assert feats.keypoints_px.shape == (2, 64, 2) and feats.descriptors.shape == (2, 64, 128)

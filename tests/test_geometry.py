@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dreamnav_jax import geometry as g
+from dreamnav_jax.pairuav import geometry as g
 
 
 def test_frame_step_hand_values():
@@ -173,3 +173,15 @@ def test_altitude_distance_model(monkeypatch):
     monkeypatch.setattr(g, "DISTANCE_MODEL", "bogus")
     with pytest.raises(ValueError, match="DISTANCE_MODEL"):
         g.camera_position(0.0, 150.0)
+
+
+def test_apply_homography_numpy_and_jax_agree_and_stay_finite():
+    H = np.array([[1.1, 0.2, 5.0], [-0.1, 0.9, -3.0], [1e-3, 2e-3, 1.0]])
+    points = np.array([[0.0, 0.0], [10.0, 20.0], [-3.0, 7.5]])
+    homogeneous = np.concatenate([points, np.ones((3, 1))], 1) @ H.T
+    np.testing.assert_allclose(g.apply_homography(H, points), homogeneous[:, :2] / homogeneous[:, 2:], rtol=1e-12)
+    batched = g.apply_homography(jnp.asarray(np.stack([H, np.eye(3)]), jnp.float32), jnp.asarray(points, jnp.float32))
+    assert batched.shape == (2, 3, 2)
+    np.testing.assert_allclose(np.asarray(batched[1]), points, rtol=1e-6)
+    to_infinity = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])  # w = x: the point x = 0 goes to infinity
+    assert np.isfinite(g.apply_homography(to_infinity, np.array([[0.0, 1.0]]))).all()

@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dreamnav_jax import metrics
+from dreamnav_jax.pairuav import metrics
 
 # Four pairs worked by hand: (heading_deg, range_m)
 PRED = np.array([[10.0, 5.0], [170.0, -3.0], [0.0, 0.0], [90.0, 20.0]])

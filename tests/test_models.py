@@ -7,7 +7,9 @@ from flax import nnx
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.models import resnet, vit
 
-TINY = vit.ViTConfig(variant="mu", image_px=32, patch_px=8)
+from oracles import export_big_vision_npz
+
+TINY = vit.ViTConfig(variant="mu", image_px=32, patch_px=8, in_channels=5, outputs=3)
 
 
 def test_vit_shapes_and_zero_head():
@@ -17,7 +19,7 @@ def test_vit_shapes_and_zero_head():
     np.testing.assert_array_equal(np.asarray(out), 0.0)  # zero-initialised head
     for variant in ("Ti", "S"):
         width = vit.VARIANTS[variant][0]
-        m = nnx.eval_shape(lambda: vit.ViT(vit.ViTConfig(variant=variant), nnx.Rngs(0)))
+        m = nnx.eval_shape(lambda: vit.ViT(vit.ViTConfig(variant=variant, image_px=224, in_channels=5, outputs=3), nnx.Rngs(0)))
         assert m.pos_embedding.shape == (1, 196, width)
 
 
@@ -36,7 +38,7 @@ def test_big_vision_npz_round_trip_widens_rgb_to_five_channels(tmp_path):
     rgb_config = vit.ViTConfig(variant="mu", image_px=32, patch_px=8, in_channels=3, outputs=10)
     pretrained = vit.ViT(rgb_config, nnx.Rngs(3))
     path = tmp_path / "augreg_mu.npz"
-    vit.export_big_vision_npz(pretrained, path)
+    export_big_vision_npz(pretrained, path)
     with np.load(path) as z:
         assert "Transformer/encoderblock_0/MultiHeadDotProductAttention_0/query/kernel" in z.files
         assert z["embedding/kernel"].shape == (8, 8, 3, 96)
@@ -57,14 +59,14 @@ def test_big_vision_npz_round_trip_widens_rgb_to_five_channels(tmp_path):
 
 def test_pos_embedding_resized_for_another_grid(tmp_path):
     path = tmp_path / "w.npz"
-    vit.export_big_vision_npz(vit.ViT(vit.ViTConfig(variant="mu", image_px=32, patch_px=8, in_channels=3), nnx.Rngs(0)), path)
-    model = vit.ViT(vit.ViTConfig(variant="mu", image_px=64, patch_px=8), nnx.Rngs(0))
+    export_big_vision_npz(vit.ViT(vit.ViTConfig(variant="mu", image_px=32, patch_px=8, in_channels=3, outputs=3), nnx.Rngs(0)), path)
+    model = vit.ViT(vit.ViTConfig(variant="mu", image_px=64, patch_px=8, in_channels=5, outputs=3), nnx.Rngs(0))
     report = vit.load_big_vision_npz(model, path)
     assert report["resized"] == ["pos_embedding"] and model.pos_embedding.shape == (1, 64, 96)
 
 
 def test_bad_weights_are_named(tmp_path):
-    with pytest.raises(UserError, match="do not exist"):
+    with pytest.raises(UserError, match="does not exist"):
         vit.load_big_vision_npz(vit.ViT(TINY, nnx.Rngs(0)), tmp_path / "none.npz")
     np.savez(tmp_path / "other.npz", something=np.zeros(3))
     with pytest.raises(UserError, match="no array"):
@@ -72,6 +74,13 @@ def test_bad_weights_are_named(tmp_path):
 
 
 def test_resnet_shapes():
-    model = resnet.ResNet(resnet.ResNetConfig(widths=(8, 16), blocks=(1, 1), groups=4), nnx.Rngs(0))
+    model = resnet.ResNet(resnet.ResNetConfig(widths=(8, 16), blocks=(1, 1), groups=4, in_channels=6, outputs=3), nnx.Rngs(0))
     out = model(jnp.ones((2, 32, 32, 6)))
     assert out.shape == (2, 3)
+
+
+def test_a_model_refuses_unset_sizes():
+    with pytest.raises(UserError, match="image_px"):
+        vit.ViT(vit.ViTConfig(variant="nano"), nnx.Rngs(0))
+    with pytest.raises(UserError, match="in_channels"):
+        resnet.ResNet(resnet.ResNetConfig(widths=(8,), blocks=(1,), groups=4), nnx.Rngs(0))

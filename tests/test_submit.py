@@ -3,11 +3,10 @@ import zipfile
 import numpy as np
 import pytest
 
-from dreamnav_jax import submit
 from dreamnav_jax.cli import main
-from dreamnav_jax.data import pairuav
 from dreamnav_jax.errors import UserError
-from dreamnav_jax.predictions import Predictions, align, load_predictions, save_predictions
+from dreamnav_jax.pairuav import dataset, submit
+from dreamnav_jax.pairuav.predictions import Predictions, align, load_predictions, save_predictions
 
 
 def test_round_trip(tmp_path):
@@ -63,7 +62,7 @@ def test_not_a_zip(tmp_path):
 
 
 def test_align_reorders_by_key(full_root):
-    index = pairuav.load_index(full_root, "test", progress=False)
+    index = dataset.load_index(full_root, "test", progress=False)
     shuffle = np.random.default_rng(0).permutation(len(index))
     h = np.arange(len(index), dtype=np.float32)
     pred = Predictions(h[shuffle], -h[shuffle], index.keys[shuffle], "test")
@@ -78,8 +77,8 @@ def test_align_reorders_by_key(full_root):
 
 
 def test_cli_submit_and_score_end_to_end(full_root, tmp_path, capsys):
-    index = pairuav.load_index(full_root, "test", progress=False)
-    gt, _ = pairuav.load_labels(index)
+    index = dataset.load_index(full_root, "test", progress=False)
+    gt, _ = dataset.load_labels(index)
     pred_path = tmp_path / "pred.npz"
     save_predictions(pred_path, index, gt[:, 0], gt[:, 1] + 5.0)  # perfect heading, 5 m off in range
     out = tmp_path / "submission.zip"

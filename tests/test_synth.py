@@ -7,12 +7,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dreamnav_jax import geometry
-from dreamnav_jax.data import pairuav
-from dreamnav_jax.data.check import check_data
-from dreamnav_jax.data.synth import world
-from dreamnav_jax.data.synth.render import render_orbit, to_uint8
-from dreamnav_jax.data.synth.scene import STYLES, Scene, SceneConfig, generate_scene
+from dreamnav_jax.pairuav import dataset, geometry
+from dreamnav_jax.pairuav.check import check_data
+from dreamnav_jax.synth import world
+from dreamnav_jax.synth.render import render_orbit, to_uint8
+from dreamnav_jax.synth.scene import STYLES, Scene, SceneConfig, generate_scene
 
 SIZE = 96  # px: enough resolution to measure positions to a fraction of a pixel
 SMALL = SceneConfig(extent_m=128)
@@ -134,17 +133,17 @@ def test_synth_split_writes_checkable_resumable_data(tmp_path):
     # any view can be rendered again from scene.json
     scene, record = world.load_scene(tmp_path / "train_tour" / bid / "scene.json")
     again = world.render_frames(scene, [7], 32)[7]
-    written = pairuav.load_image(tmp_path / "train_tour" / bid / "image-07.jpeg")
+    written = dataset.load_image(tmp_path / "train_tour" / bid / "image-07.jpeg")
     assert np.abs(again.astype(int) - written.astype(int)).mean() < 4  # JPEG loss only
 
 
 def test_synth_masked_test_split(tmp_path):
     world.synth_split(tmp_path, buildings=1, split="test", size_px=32, masked=True, config=SMALL, progress=False)
     assert sorted(r.split for r in check_data(tmp_path, progress=False) if not r.errors) == ["test", "test_labelled"]
-    index = pairuav.load_index(tmp_path, "test", progress=False)
-    gt, frames = pairuav.load_labels(index)
+    index = dataset.load_index(tmp_path, "test", progress=False)
+    gt, frames = dataset.load_labels(index)
     assert len(index) == 2916 and not index.labelled
-    labelled = pairuav.load_index(tmp_path, "test_labelled", progress=False)
+    labelled = dataset.load_index(tmp_path, "test_labelled", progress=False)
     assert json.loads((tmp_path / "test_labelled_tour" / world.building_id(0, 0) / "scene.json").read_text())["style"] \
         in ("garden", "desert")  # unseen campuses
     np.testing.assert_array_equal(np.sort(gt[:, 0]), np.sort(labelled.heading_deg))
@@ -166,7 +165,7 @@ def test_to_uint8_rounds():
 def test_empty_space_skipping_changes_nothing():
     scene = jax.tree.map(jnp.asarray, generate_scene(4, "modern", SMALL))
     position, rotation = geometry.camera_pose(*geometry.orbit_state(30))
-    from dreamnav_jax.data.synth.render import render
+    from dreamnav_jax.synth.render import render
 
     every_cell = render(scene, position, rotation, size_px=32, tile_cells=1)
     skipping = render(scene, position, rotation, size_px=32, tile_cells=8)
@@ -175,7 +174,7 @@ def test_empty_space_skipping_changes_nothing():
 
 
 def test_off_orbit_pose_sees_what_it_looks_at():
-    from dreamnav_jax.data.synth.render import render
+    from dreamnav_jax.synth.render import render
 
     aim = np.array([10.0, -5.0, 0.0])
     position = np.array([-40.0, 60.0, 80.0])
@@ -188,7 +187,7 @@ def test_off_orbit_pose_sees_what_it_looks_at():
 
 
 def test_texture_hash_varies_on_negative_coordinates():
-    from dreamnav_jax.data.synth.render import _hash01
+    from dreamnav_jax.synth.render import _hash01
 
     values = _hash01(jnp.arange(-20.0, 0.0), jnp.full(20, -7.0), 1)
     assert len(np.unique(np.asarray(values))) > 15  # grain everywhere, not only where x, y > 0

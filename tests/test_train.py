@@ -8,17 +8,20 @@ import jax
 import numpy as np
 import pytest
 
-from dreamnav_jax import geometry
-from dreamnav_jax.coarse import CoarseConfig
-from dreamnav_jax.cues import CueConfig
-from dreamnav_jax.data.synth import world
-from dreamnav_jax.data.synth.scene import SceneConfig
+from dreamnav_jax.coarse.cues import CueConfig
+from dreamnav_jax.coarse.evaluate import evaluate, evaluate_snapped, snap_predictions
+from dreamnav_jax.coarse.model import CoarseConfig
+from dreamnav_jax.coarse.train import TrainConfig, init_state, train
+from dreamnav_jax.data.features import FeatureConfig
 from dreamnav_jax.errors import UserError
-from dreamnav_jax.evaluate import evaluate, evaluate_snapped, load_experiment, snap_predictions
-from dreamnav_jax.features import FeatureConfig
 from dreamnav_jax.models.resnet import ResNetConfig
 from dreamnav_jax.models.vit import ViTConfig
-from dreamnav_jax.train import TrainConfig, last_validation, restore_latest, train, _checkpoint_manager, init_state
+from dreamnav_jax.pairuav import geometry
+from dreamnav_jax.synth import world
+from dreamnav_jax.synth.scene import SceneConfig
+from dreamnav_jax.training import checkpoint_manager, last_validation, restore_latest
+
+from oracles import export_big_vision_npz
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +44,8 @@ def tiny_config(root, **changes) -> TrainConfig:
 
 def params_of(config, workdir):
     graphdef, params, optimizer, opt_state = init_state(config)
-    return restore_latest(_checkpoint_manager(workdir), params, opt_state)
+    state, step = restore_latest(checkpoint_manager(workdir), {"params": params, "opt_state": opt_state})
+    return state["params"], state["opt_state"], step
 
 
 def test_resumed_run_equals_uninterrupted_run(tiny_root, tmp_path):
@@ -68,17 +72,20 @@ def test_a_run_resumes_only_its_own_config(tiny_root, tmp_path):
     config = tiny_config(tiny_root, steps=3)
     train(config, tmp_path, progress=False)
     train(dataclasses.replace(config, steps=4, eval_every=2), tmp_path, progress=False)  # extending a run is fine
-    with pytest.raises(UserError, match=r"another config.*learning_rate=0\.003"):
+    with pytest.raises(UserError, match=r"another config.*learning_rate: 0\.003 → 0\.01"):
         train(dataclasses.replace(config, steps=5, learning_rate=1e-2), tmp_path, progress=False)
-    assert "learning_rate=0.003" in (tmp_path / "config.txt").read_text()  # the run's record is kept
+    assert json.loads((tmp_path / "config.json").read_text())["learning_rate"] == 0.003  # the run's record is kept
+    (tmp_path / "config.json").unlink()  # checkpoints nobody can say the recipe of are not resumed
+    with pytest.raises(UserError, match="no config.json"):
+        train(dataclasses.replace(config, steps=5), tmp_path, progress=False)
 
 
 def test_train_step_overfits_one_batch(tiny_root):
     import jax.numpy as jnp
 
-    from dreamnav_jax import coarse
+    from dreamnav_jax.coarse import model as coarse
+    from dreamnav_jax.coarse.train import load_data
     from dreamnav_jax.data import loader
-    from dreamnav_jax.train import load_data
 
     config = tiny_config(tiny_root, steps=60, warmup_steps=1)
     data = load_data(config, progress=False)
@@ -133,20 +140,44 @@ def test_rgb_resnet_ablation_runs(tiny_root, tmp_path):
     assert result["n"] == 32 and np.isfinite(result["mae_heading_deg"])
 
 
-def test_experiment_files_load(tmp_path):
-    config = load_experiment("experiments/synth_demo.py", steps=5)
-    assert config.steps == 5 and config.coarse.inputs == "dual_cue"
-    (tmp_path / "broken.py").write_text("def get_config(:\n")
-    from dreamnav_jax.errors import UserError
+@pytest.mark.parametrize("angle_loss", ["trig", "plain"])
+def test_predict_decodes_the_head_into_a_signed_action(angle_loss):
+    """The head's outputs, set by hand, come back from `predict` as the signed heading and range they encode."""
+    import jax.numpy as jnp
+    from flax import nnx
 
-    with pytest.raises(UserError, match="broken.py failed to load"):
-        load_experiment(tmp_path / "broken.py")
-    with pytest.raises(UserError, match="unknown config field"):
-        load_experiment("experiments/synth_demo.py", bogus=1)
+    from dreamnav_jax.coarse import losses
+    from dreamnav_jax.coarse import model as coarse
+
+    config = CoarseConfig(inputs="rgb_pair", backbone="resnet", angle_loss=angle_loss, image_px=16,
+                          resnet=ResNetConfig(widths=(4,), blocks=(1,), groups=2))
+    graphdef, params = nnx.split(coarse.build_model(config))
+    heading_deg, range_m = -60.0, -22.5
+    angle = ([np.sin(np.deg2rad(heading_deg)), np.cos(np.deg2rad(heading_deg))] if angle_loss == "trig"
+             else [heading_deg / 180.0, 0.0])
+    params["head"]["bias"].set_value(jnp.asarray([float(losses.log_range(range_m)), *angle], jnp.float32))
+    fns = coarse.make_functions(config, graphdef, optax_sgd())
+    images = jnp.zeros((2, 16, 16, 3), jnp.uint8)
+    heading, range_out = fns.predict(params, {"src_rgb": images, "tgt_rgb": images})
+    np.testing.assert_allclose(np.asarray(heading), heading_deg, atol=1e-3)
+    np.testing.assert_allclose(np.asarray(range_out), range_m, atol=1e-3)
+
+
+def optax_sgd():
+    import optax
+
+    return optax.sgd(0.1)
+
+
+def test_a_backbone_config_may_not_contradict_the_stage():
+    from dreamnav_jax.coarse import model as coarse
+
+    with pytest.raises(UserError, match="CoarseConfig.vit sets image_px=224"):
+        coarse.build_model(CoarseConfig(image_px=128, vit=ViTConfig(variant="nano", patch_px=16, image_px=224)))
 
 
 def test_colour_jitter_draws_once_per_pair_and_leaves_the_field_alone():
-    from dreamnav_jax import coarse
+    from dreamnav_jax.coarse import model as coarse
 
     rng = np.random.default_rng(0)
     image = rng.integers(0, 256, (4, 8, 8, 3)).astype(np.uint8)
@@ -177,7 +208,7 @@ def test_init_from_big_vision_weights(tiny_root, tmp_path):
 
     config = tiny_config(tiny_root)
     rgb = vit.ViT(dataclasses.replace(config.coarse.vit, image_px=32, in_channels=3, outputs=7), nnx.Rngs(5))
-    vit.export_big_vision_npz(rgb, tmp_path / "augreg.npz")
+    export_big_vision_npz(rgb, tmp_path / "augreg.npz")
     config = dataclasses.replace(config, init_from=str(tmp_path / "augreg.npz"))
     _, params, _, _ = init_state(config, pretrained=True)
     _, fresh, _, _ = init_state(config)

@@ -1,1 +1,2 @@
-"""Data: the PairUAV format (`pairuav`), its checker (`check`) and, later, the synthetic world and loaders."""
+"""What the models read: images at model size (`images`), SIFT features once per image (`features`),
+and the grain pipeline of pairs (`loader`) that both stages train on."""

@@ -1,61 +1,18 @@
 """The input pipeline of both stages: pairs → batches of images, features and labels.
 
-Images are decoded once per split and size into a memory-mapped uint8 array cached next to the
-index (`image_cache`), so a batch is a gather: no JPEG decoding on the hot path, and Stage II asks the
-same function for its own resolution. Batches come from a grain `MapDataset` (shuffled, repeated,
+A batch is a gather from the memory-mapped image cache (`data.images.image_cache`) and the feature
+arrays: no JPEG decoding on the hot path. Batches come from a grain `MapDataset` (shuffled, repeated,
 random-access by step, so a resumed run reads exactly the batches it would have) with thread prefetch.
 Everything heavier (matching, splatting) happens inside the jitted step.
 """
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
-
 import grain
 import numpy as np
 
-from dreamnav_jax.data.pairuav import PairIndex, index_cache_path, load_image
-from dreamnav_jax.features import Features
-from dreamnav_jax.fileio import atomic_path
-
-
-def image_cache_path(index: PairIndex, size_px: int) -> Path:
-    return index_cache_path(index.root, index.split).with_name(f"images-{index.split}-{size_px}px.npy")
-
-
-def image_cache(index: PairIndex, size_px: int, *, progress: bool = True) -> np.ndarray:
-    """Every image of `index.images`, resized to (size_px, size_px): a read-only memmap (I, S, S, 3) uint8.
-
-    Built once (decode and resize in threads) and rebuilt if the image list changes.
-    """
-    import cv2
-    from tqdm.auto import tqdm
-
-    path = image_cache_path(index, size_px)
-    digest_path = path.with_suffix(".sha1")
-    digest = index.images_digest
-    if path.exists() and digest_path.exists() and digest_path.read_text() == digest:
-        return np.load(path, mmap_mode="r")
-
-    def load(i):
-        image = load_image(index.image_path(i))
-        if image.shape[:2] != (size_px, size_px):
-            interpolation = cv2.INTER_AREA if image.shape[0] > size_px else cv2.INTER_LINEAR
-            image = cv2.resize(image, (size_px, size_px), interpolation=interpolation)
-        return i, image
-
-    with atomic_path(path) as tmp:
-        array = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=(len(index.images), size_px, size_px, 3))
-        with ThreadPoolExecutor(max_workers=max(2, os.cpu_count() or 1)) as pool:
-            for i, image in tqdm(pool.map(load, range(len(index.images))), total=len(index.images),
-                                 desc=f"images {index.split} {size_px}px", unit="img", disable=not progress, leave=False):
-                array[i] = image
-        array.flush()
-        del array
-    digest_path.write_text(digest)
-    return np.load(path, mmap_mode="r")
+from dreamnav_jax.data.features import Features
+from dreamnav_jax.pairuav.dataset import PairIndex
 
 
 class PairSource:

@@ -17,8 +17,9 @@ from dreamnav_jax.errors import UserError
 class ResNetConfig:
     widths: tuple = (32, 64, 128, 256)  # per stage; each stage after the first halves the resolution
     blocks: tuple = (2, 2, 2, 2)  # ResNet-18's layout
-    in_channels: int = 6
-    outputs: int = 3
+    # None: the stage that builds the model sets them (e.g. `coarse.model.build_model`), from its own config
+    in_channels: int | None = None
+    outputs: int | None = None
     groups: int = 8
 
 
@@ -44,6 +45,8 @@ class ResNet(nnx.Module):
     def __init__(self, config: ResNetConfig, rngs: nnx.Rngs):
         if len(config.widths) != len(config.blocks):
             raise UserError(f"ResNet widths {config.widths} and blocks {config.blocks} differ in length")
+        if config.in_channels is None or config.outputs is None:
+            raise UserError("ResNetConfig in_channels / outputs unset; build the model through its stage (or set them)")
         self.config = config
         self.stem = nnx.Conv(config.in_channels, config.widths[0], (7, 7), strides=(2, 2), use_bias=False, rngs=rngs)
         self.stem_norm = nnx.GroupNorm(config.widths[0], num_groups=config.groups, rngs=rngs)

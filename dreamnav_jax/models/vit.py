@@ -17,6 +17,7 @@ import numpy as np
 from flax import nnx
 
 from dreamnav_jax.errors import UserError
+from dreamnav_jax.fileio import load_npz
 
 # width, depth, heads, mlp dim; "mu" (a CPU run of minutes) and "nano" (tests) are ours
 VARIANTS = {"nano": (32, 2, 2, 64), "mu": (96, 4, 4, 384), "Ti": (192, 12, 3, 768), "S": (384, 12, 6, 1536), "B": (768, 12, 12, 3072)}
@@ -26,13 +27,16 @@ VARIANTS = {"nano": (32, 2, 2, 64), "mu": (96, 4, 4, 384), "Ti": (192, 12, 3, 76
 class ViTConfig:
     variant: str = "S"
     patch_px: int = 16
-    image_px: int = 224
-    in_channels: int = 5
-    outputs: int = 3
+    # None: the stage that builds the model sets them (e.g. `coarse.model.build_model`), from its own config
+    image_px: int | None = None
+    in_channels: int | None = None
+    outputs: int | None = None
     pool: str = "tok"  # "tok": the class token, as AugReg; "gap": mean of the patch tokens
 
     @property
     def grid(self) -> int:
+        if self.image_px is None:
+            raise UserError("ViTConfig.image_px is unset; build the model through its stage (or set it)")
         if self.image_px % self.patch_px:
             raise UserError(f"image_px={self.image_px} is not a multiple of patch_px={self.patch_px}")
         return self.image_px // self.patch_px
@@ -78,6 +82,9 @@ class ViT(nnx.Module):
     def __init__(self, config: ViTConfig, rngs: nnx.Rngs):
         if config.variant not in VARIANTS:
             raise UserError(f"ViT variant {config.variant!r} is not one of {', '.join(VARIANTS)}")
+        unset = [f for f in ("image_px", "in_channels", "outputs") if getattr(config, f) is None]
+        if unset:
+            raise UserError(f"ViTConfig {', '.join(unset)} unset; build the model through its stage (or set them)")
         width, depth, heads, mlp_dim = VARIANTS[config.variant]
         self.config = config
         p = config.patch_px
@@ -99,7 +106,7 @@ class ViT(nnx.Module):
         return self.head(pooled)
 
 
-def _big_vision_key(path: tuple) -> str:
+def big_vision_name(path: tuple) -> str:
     """Our parameter path → big_vision's name, e.g. ('Transformer', 'blocks', 0, 'LayerNorm_0', 'scale')."""
     parts = [str(p) for p in path]
     if parts[:2] == ["Transformer", "blocks"]:
@@ -116,19 +123,13 @@ def load_big_vision_npz(model: ViT, path: str | os.PathLike, *, load_head: bool 
     patch grid differs. The head is kept as initialised unless `load_head` (output counts differ).
     """
     path = Path(path)
-    if not path.is_file():
-        raise UserError(f"pretrained weights {path} do not exist")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            weights = {k.replace(".", "/"): z[k] for k in z.files}
-    except (OSError, ValueError) as e:
-        raise UserError(f"{path} is not a readable .npz ({e})") from None
+    weights = {k.replace(".", "/"): v for k, v in load_npz(path, what="pretrained weights").items()}
     graphdef, state = nnx.split(model, nnx.Param)
     flat = nnx.to_flat_state(state)
     report = {"loaded": 0, "widened": [], "resized": [], "kept": []}
     new_values = {}
     for key_path, variable in flat:
-        name = _big_vision_key(key_path)
+        name = big_vision_name(key_path)
         ours = variable.get_value()
         if name.startswith("head/") and not load_head:
             report["kept"].append(name)
@@ -158,11 +159,3 @@ def load_big_vision_npz(model: ViT, path: str | os.PathLike, *, load_head: bool 
             variable.set_value(new_values[key_path])
     nnx.update(model, nnx.from_flat_state(flat))
     return report
-
-
-def export_big_vision_npz(model: ViT, path: str | os.PathLike) -> None:
-    """Writes the model's parameters under big_vision names (the inverse of `load_big_vision_npz`)."""
-    from dreamnav_jax.fileio import save_npz_atomic
-
-    _, state = nnx.split(model, nnx.Param)
-    save_npz_atomic(path, **{_big_vision_key(k): np.asarray(v.get_value()) for k, v in nnx.to_flat_state(state)})

@@ -7,7 +7,6 @@ which is `PairIndex` order. The official test split has 2,773,116 pairs.
 
 from __future__ import annotations
 
-import io
 import math
 import os
 import re
@@ -16,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from dreamnav_jax import geometry
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.fileio import atomic_path
+from dreamnav_jax.pairuav import geometry
 
 OFFICIAL_TEST_PAIRS = 2_773_116
 RESULT_NAME = "result.txt"

@@ -29,9 +29,9 @@ from typing import Iterable, Mapping, NamedTuple
 import numpy as np
 from tqdm.auto import tqdm
 
-from dreamnav_jax import geometry
 from dreamnav_jax.errors import DataError
-from dreamnav_jax.fileio import atomic_path, save_npz_atomic
+from dreamnav_jax.fileio import atomic_path, load_npz, save_npz_atomic
+from dreamnav_jax.pairuav import geometry
 
 TOUR_SUFFIX = "_tour"
 INDEX_VERSION = 1
@@ -419,10 +419,10 @@ def load_labels(index: PairIndex) -> tuple[np.ndarray, np.ndarray]:
     key_path = index.root / f"{index.split}_key.npz"
     if not key_path.is_file():
         raise DataError(f"split {index.split!r} of {index.root} has no labels and no answer key {key_path.name}")
-    with np.load(key_path, allow_pickle=False) as key:
-        if len(key["heading_deg"]) != len(index):
-            raise DataError(f"{key_path} has {len(key['heading_deg'])} rows, the split has {len(index)} pairs")
-        return np.stack([key["heading_deg"], key["range_m"]], axis=1), key["frame_a"]
+    key = load_npz(key_path, what="answer key", required=("heading_deg", "range_m", "frame_a"), error=DataError)
+    if len(key["heading_deg"]) != len(index):
+        raise DataError(f"{key_path} has {len(key['heading_deg'])} rows, the split has {len(index)} pairs")
+    return np.stack([key["heading_deg"], key["range_m"]], axis=1), key["frame_a"]
 
 
 # ----------------------------------------------------------------------------------------------------

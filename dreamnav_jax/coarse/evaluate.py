@@ -12,40 +12,18 @@ weighted by the run's last validation MAE_H and MAE_R) are reported too, in the 
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 
-from dreamnav_jax import geometry, metrics, submit
-from dreamnav_jax.data import loader, pairuav
+from dreamnav_jax.coarse.train import TrainConfig, load_data, load_trained, predict_rows
+from dreamnav_jax.data import loader
 from dreamnav_jax.errors import DataError, UserError
 from dreamnav_jax.fileio import write_text_atomic
-from dreamnav_jax.predictions import align, load_predictions, save_predictions
-from dreamnav_jax.train import TrainConfig, last_validation, load_data, load_trained, predict_rows
-
-
-def load_experiment(path: str | Path, **overrides) -> TrainConfig:
-    """The TrainConfig of an experiment file (a module with `get_config()`), with fields overridden."""
-    import dataclasses
-
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"experiment config {path} does not exist")
-    spec = importlib.util.spec_from_file_location(f"experiment_{path.stem}", path)
-    module = importlib.util.module_from_spec(spec)
-    try:
-        spec.loader.exec_module(module)
-    except Exception as e:  # a user's config file: say which file broke, and how
-        raise UserError(f"experiment config {path} failed to load: {type(e).__name__}: {e}") from None
-    if not hasattr(module, "get_config"):
-        raise UserError(f"experiment config {path} defines no get_config()")
-    config = module.get_config()
-    unknown = set(overrides) - {f.name for f in dataclasses.fields(config)}
-    if unknown:
-        raise UserError(f"unknown config field(s) {sorted(unknown)} for {path}")
-    return dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
+from dreamnav_jax.pairuav import dataset, geometry, metrics, submit
+from dreamnav_jax.pairuav.predictions import align, load_predictions, save_predictions
+from dreamnav_jax.training import last_validation
 
 
 def _split_data(config: TrainConfig, split: str, progress: bool, **what):
@@ -64,7 +42,7 @@ def report(name: str, workdir: Path, split: str, index, pred: np.ndarray, *, suf
     stem = split + suffix
     save_predictions(workdir / f"predictions-{stem}.npz", index, pred[:, 0], pred[:, 1])
     try:
-        gt, source_frame = pairuav.load_labels(index)
+        gt, source_frame = dataset.load_labels(index)
     except DataError:
         zip_path = submit.write_submission(workdir / f"submission-{stem}.zip", pred[:, 0], pred[:, 1])
         print(f"{split} is unlabelled: wrote {zip_path} ({len(index)} lines)")
@@ -121,10 +99,10 @@ def evaluate_snapped(config: TrainConfig, workdir: str | Path, split: str = "val
 
 def evaluate_geometric(config: TrainConfig, workdir: str | Path, split: str = "val", *,
                        progress: bool = True) -> dict | None:
-    """The training-free geometric baseline (`geometric.py`) on a split, from the config's features."""
-    from dreamnav_jax import geometric
+    """The training-free geometric baseline (`coarse.homography`) on a split, from the config's features."""
+    from dreamnav_jax.coarse import homography
 
     data, index = _split_data(config, split, progress, images=False, features=True)
-    pred, failed = geometric.predict_pairs(index, data.features, config.coarse.cues, progress=progress)
+    pred, failed = homography.predict_pairs(index, data.features, config.coarse.cues, progress=progress)
     print(f"geometric baseline: no homography for {failed:.1%} of the pairs (predicted as no motion)")
     return report("geometric", Path(workdir), split, index, pred)

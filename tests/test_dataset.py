@@ -5,13 +5,12 @@ import numpy as np
 import pytest
 from conftest import colour_frames, frame_from_colour
 
-from dreamnav_jax import geometry
-from dreamnav_jax.data import pairuav
 from dreamnav_jax.errors import DataError
+from dreamnav_jax.pairuav import dataset, geometry
 
 
 def test_round_trip_labelled(full_root):
-    index = pairuav.load_index(full_root, "train", progress=False)
+    index = dataset.load_index(full_root, "train", progress=False)
     assert len(index) == 3 * 2916 and index.labelled
     assert index.buildings.tolist() == ["0001", "0002", "0003"]
     assert len(index.images) == 3 * 54
@@ -26,12 +25,12 @@ def test_round_trip_labelled(full_root):
     assert record == {"image_a": "0001/image-01.jpeg", "image_b": "0001/image-02.jpeg", "heading_num": 16, "range_num": -2}
     assert index.image_path(index.image_b[1]) == full_root / "train_tour/0001/image-02.jpeg"
     assert len(set(index.keys.tolist())) == len(index)
-    image = pairuav.load_image(index.image_path(0))
+    image = dataset.load_image(index.image_path(0))
     assert image.shape == (16, 16, 3) and image.dtype == np.uint8
 
 
 def test_masked_test_layout_order_and_key(full_root):
-    index = pairuav.load_index(full_root, "test", progress=False)
+    index = dataset.load_index(full_root, "test", progress=False)
     assert len(index) == 2 * 2916 and not index.labelled
     assert np.all(index.frame_a == 0)  # names are masked
     names = [p.name for p in (full_root / "test_tour").iterdir()]
@@ -39,71 +38,71 @@ def test_masked_test_layout_order_and_key(full_root):
     # sorted by (group, id) as integers, whatever the file system order
     ids = index.pair_name.astype(int)
     assert np.all(np.diff(ids) > 0)
-    gt, source_frame = pairuav.load_labels(index)
+    gt, source_frame = dataset.load_labels(index)
     # the key belongs to the same rows: decode a few source and target images and compare frames
     for i in np.random.default_rng(0).choice(len(index), 20, replace=False):
-        fa = frame_from_colour(pairuav.load_image(index.image_path(index.image_a[i])))
-        fb = frame_from_colour(pairuav.load_image(index.image_path(index.image_b[i])))
+        fa = frame_from_colour(dataset.load_image(index.image_path(index.image_a[i])))
+        fb = frame_from_colour(dataset.load_image(index.image_path(index.image_b[i])))
         assert fa == source_frame[i]
         assert tuple(gt[i]) == tuple(map(float, geometry.pair_label(fa, fb)))
 
 
 def test_natural_order_of_groups(tmp_path):
     buildings = [(f"b{k}", colour_frames([1, 2])) for k in range(11)]
-    pairuav.write_masked_test(tmp_path, buildings, seed=1)
-    index = pairuav.load_index(tmp_path, "test", progress=False)
+    dataset.write_masked_test(tmp_path, buildings, seed=1)
+    index = dataset.load_index(tmp_path, "test", progress=False)
     assert index.buildings.tolist() == [str(k) for k in range(1, 12)]  # 2 before 10
     assert np.all(np.diff(index.building) >= 0)
     with pytest.raises(FileExistsError, match="exists already"):
-        pairuav.write_masked_test(tmp_path, buildings, seed=1)
+        dataset.write_masked_test(tmp_path, buildings, seed=1)
 
 
 def test_index_cache_is_reused_and_invalidated(small_root, monkeypatch):
-    first = pairuav.load_index(small_root, "train", progress=False)
-    assert pairuav.index_cache_path(small_root, "train") == small_root / ".dreamnav" / "index-train.npz"
-    assert pairuav.index_cache_path(small_root, "train").is_file()
+    first = dataset.load_index(small_root, "train", progress=False)
+    assert dataset.index_cache_path(small_root, "train") == small_root / ".dreamnav" / "index-train.npz"
+    assert dataset.index_cache_path(small_root, "train").is_file()
 
     def no_scan(*a, **k):
         raise AssertionError("parsed the pair files again although nothing changed")
 
     with monkeypatch.context() as m:
-        m.setattr(pairuav, "scan_split", no_scan)
-        again = pairuav.load_index(small_root, "train", progress=False)
+        m.setattr(dataset, "scan_split", no_scan)
+        again = dataset.load_index(small_root, "train", progress=False)
     np.testing.assert_array_equal(again.heading_deg, first.heading_deg)
     assert again.images.tolist() == first.images.tolist()
 
     # a new pair file changes the folder, so the index is rebuilt
     extra = {"image_a": "0001/image-01.jpeg", "image_b": "0001/image-01.jpeg", "heading_num": 0, "range_num": 0}
     (small_root / "train" / "0001" / "zz_extra.json").write_text(json.dumps(extra))
-    assert len(pairuav.load_index(small_root, "train", progress=False)) == len(first) + 1
+    assert len(dataset.load_index(small_root, "train", progress=False)) == len(first) + 1
 
     # a corrupt cache is rebuilt, not trusted
-    pairuav.index_cache_path(small_root, "train").write_bytes(b"not an npz")
-    assert len(pairuav.load_index(small_root, "train", progress=False)) == len(first) + 1
+    dataset.index_cache_path(small_root, "train").write_bytes(b"not an npz")
+    assert len(dataset.load_index(small_root, "train", progress=False)) == len(first) + 1
 
 
 def test_read_only_root_caches_in_user_cache(small_root, tmp_path_factory, monkeypatch):
     cache_home = tmp_path_factory.mktemp("cache_home")
     monkeypatch.setenv("XDG_CACHE_HOME", str(cache_home))
-    monkeypatch.setattr(pairuav.os, "access", lambda path, mode: False)  # we run as root: fake read-only
-    path = pairuav.index_cache_path(small_root, "train")
+    monkeypatch.setattr(dataset.os, "access", lambda path, mode: False)  # we run as root: fake read-only
+    path = dataset.index_cache_path(small_root, "train")
     assert cache_home in path.parents
-    pairuav.load_index(small_root, "train", progress=False)
+    dataset.load_index(small_root, "train", progress=False)
     assert path.is_file()
 
 
 def test_split_by_building(full_root):
-    index = pairuav.load_index(full_root, "train", progress=False)
-    train, val = pairuav.split_by_building(index, val_buildings=1)
+    index = dataset.load_index(full_root, "train", progress=False)
+    train, val = dataset.split_by_building(index, val_buildings=1)
     assert val.building_names() == ["0003"]  # the last buildings, as common practice holds out
     assert train.building_names() == ["0001", "0002"]
     assert len(train) + len(val) == len(index)
-    _, val_a = pairuav.split_by_building(index, val_buildings=1, seed=3)
-    _, val_b = pairuav.split_by_building(index, val_buildings=1, seed=3)
+    _, val_a = dataset.split_by_building(index, val_buildings=1, seed=3)
+    _, val_b = dataset.split_by_building(index, val_buildings=1, seed=3)
     assert val_a.building_names() == val_b.building_names()
     for bad in (0, 3):
         with pytest.raises(DataError, match="val_buildings"):
-            pairuav.split_by_building(index, val_buildings=bad)
+            dataset.split_by_building(index, val_buildings=bad)
     assert len(index.select_buildings(["0002"])) == 2916
     with pytest.raises(DataError, match="nope"):
         index.select_buildings(["nope"])
@@ -118,17 +117,17 @@ def test_interrupted_write_leaves_nothing(tmp_path, monkeypatch):
             raise OSError("disk full")
         path.write_bytes(b"x")
 
-    monkeypatch.setattr(pairuav, "write_image", failing_write)
+    monkeypatch.setattr(dataset, "write_image", failing_write)
     with pytest.raises(OSError, match="disk full"):
-        pairuav.write_building(tmp_path, "train", "0001", colour_frames([1, 2, 3]))
+        dataset.write_building(tmp_path, "train", "0001", colour_frames([1, 2, 3]))
     assert list((tmp_path / "train_tour").iterdir()) == []
-    assert not pairuav.building_complete(tmp_path, "train", "0001")
+    assert not dataset.building_complete(tmp_path, "train", "0001")
 
 
 def test_write_building_refuses_to_overwrite(small_root):
-    assert pairuav.building_complete(small_root, "train", "0001")
+    assert dataset.building_complete(small_root, "train", "0001")
     with pytest.raises(FileExistsError):
-        pairuav.write_building(small_root, "train", "0001", colour_frames([1]))
+        dataset.write_building(small_root, "train", "0001", colour_frames([1]))
 
 
 @pytest.mark.parametrize("path,clean", [
@@ -142,35 +141,35 @@ def test_write_building_refuses_to_overwrite(small_root):
     ("C:/data/x.jpeg", None),
 ])
 def test_clean_relative_path(path, clean):
-    assert pairuav.clean_relative_path(path) == clean
+    assert dataset.clean_relative_path(path) == clean
 
 
 def test_frame_of():
-    assert pairuav.frame_of("0001/image-07.jpeg") == 7
-    assert pairuav.frame_of("image-54.webp") == 54
-    assert pairuav.frame_of("image-55.jpeg") == 0
-    assert pairuav.frame_of("Xk3j9aLq2mZp.webp") == 0
+    assert dataset.frame_of("0001/image-07.jpeg") == 7
+    assert dataset.frame_of("image-54.webp") == 54
+    assert dataset.frame_of("image-55.jpeg") == 0
+    assert dataset.frame_of("Xk3j9aLq2mZp.webp") == 0
 
 
 def test_load_image_errors(tmp_path):
     with pytest.raises(DataError, match="does not exist"):
-        pairuav.load_image(tmp_path / "missing.jpeg")
+        dataset.load_image(tmp_path / "missing.jpeg")
     (tmp_path / "bad.jpeg").write_bytes(b"garbage")
     with pytest.raises(DataError, match="bad.jpeg.*cannot be decoded"):
-        pairuav.load_image(tmp_path / "bad.jpeg")
+        dataset.load_image(tmp_path / "bad.jpeg")
 
 
 def test_missing_root_and_split(tmp_path):
     with pytest.raises(DataError, match="does not exist"):
-        pairuav.load_index(tmp_path / "nowhere", "train")
+        dataset.load_index(tmp_path / "nowhere", "train")
     with pytest.raises(DataError, match="no folder train/"):
-        pairuav.load_index(tmp_path, "train")
+        dataset.load_index(tmp_path, "train")
 
 
 def test_parallel_scan_matches_serial(full_root, monkeypatch):
-    serial, _ = pairuav.scan_split(full_root, "train", progress=False)
-    monkeypatch.setattr(pairuav, "_PARALLEL_MIN_FILES", 1)
+    serial, _ = dataset.scan_split(full_root, "train", progress=False)
+    monkeypatch.setattr(dataset, "_PARALLEL_MIN_FILES", 1)
     monkeypatch.setattr(os, "cpu_count", lambda: 2)
-    parallel, _ = pairuav.scan_split(full_root, "train", progress=False)
-    for field in pairuav.PairIndex._PAIR_FIELDS:
+    parallel, _ = dataset.scan_split(full_root, "train", progress=False)
+    for field in dataset.PairIndex._PAIR_FIELDS:
         np.testing.assert_array_equal(getattr(parallel, field), getattr(serial, field))

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dreamnav_jax import geometry
+from dreamnav_jax.pairuav import geometry
 
 MIN_MATCHES = 8
 
@@ -42,13 +42,6 @@ def orbit_homographies(width_px: int, height_px: int, hfov_deg: float = geometry
     return frame_a, frame_b, m_b @ np.linalg.inv(m_a)
 
 
-def _apply(H, points):
-    """points (G, 2) through homographies (..., 3, 3) → (..., G, 2)."""
-    homogeneous = np.concatenate([points, np.ones((len(points), 1))], axis=1)
-    mapped = np.einsum("...ij,gj->...gi", H, homogeneous)
-    return mapped[..., :2] / np.where(np.abs(mapped[..., 2:]) < 1e-9, 1e-9, mapped[..., 2:])
-
-
 class GeometricBaseline:
     """Predicts (heading_deg, range_m) of a pair from its matched keypoints."""
 
@@ -59,7 +52,7 @@ class GeometricBaseline:
         # where the scene is: a grid over the central part of the image, where the ground dominates
         u = np.linspace(0.2, 0.8, 7)
         self.grid = np.stack(np.meshgrid(u * width_px, u * height_px), -1).reshape(-1, 2)
-        self.model_grid = _apply(self.model_h, self.grid)  # (2916, G, 2)
+        self.model_grid = geometry.apply_homography(self.model_h, self.grid)  # (2916, G, 2)
         self.ransac_px = ransac_px if ransac_px is not None else 0.015 * max(width_px, height_px)
 
     def predict(self, points_src, points_tgt):
@@ -72,7 +65,7 @@ class GeometricBaseline:
                                         cv2.RANSAC, self.ransac_px)
         if H is None or inliers is None or int(inliers.sum()) < MIN_MATCHES:
             return np.zeros(2), False
-        fitted = _apply(H, self.grid)  # (G, 2)
+        fitted = geometry.apply_homography(H, self.grid)  # (G, 2)
         cost = np.median(np.linalg.norm(self.model_grid - fitted[None], axis=-1), axis=-1)
         return self.labels[int(np.argmin(cost))], True
 
@@ -83,7 +76,7 @@ def predict_pairs(index, features, cue_config, rows=None, *, batch_size: int = 2
     import jax.numpy as jnp
     from tqdm.auto import tqdm
 
-    from dreamnav_jax.cues import match_mutual_nn
+    from dreamnav_jax.coarse.cues import match_mutual_nn
 
     rows = np.arange(len(index)) if rows is None else np.asarray(rows)
     width, height = (int(v) for v in np.unique(features.image_size_px, axis=0)[0])

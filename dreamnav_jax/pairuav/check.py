@@ -5,16 +5,22 @@ from __future__ import annotations
 import dataclasses
 import os
 from collections import Counter
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from tqdm.auto import tqdm
 
-from dreamnav_jax import geometry
-from dreamnav_jax.data.pairuav import (ERROR_KINDS, WARNING_KINDS, PairIndex, Problem, find_splits, index_cache_path,
-                                       scan_split)
 from dreamnav_jax.errors import DataError
+from dreamnav_jax.fileio import map_threads
+from dreamnav_jax.pairuav import geometry
+from dreamnav_jax.pairuav.dataset import (
+    ERROR_KINDS,
+    WARNING_KINDS,
+    PairIndex,
+    Problem,
+    find_splits,
+    index_cache_path,
+    scan_split,
+)
 
 
 @dataclasses.dataclass
@@ -49,17 +55,15 @@ def _check_images(index: PairIndex, progress: bool) -> tuple[list[Problem], Coun
     used = np.unique(np.concatenate([index.image_a, index.image_b]))
     paths = [index.image_path(int(i)) for i in used]
     problems, sizes = [], Counter()
-    with ThreadPoolExecutor(max_workers=max(2, os.cpu_count() or 1)) as pool:
-        results = pool.map(_read_image_size, paths)
-        for path, (status, size) in tqdm(zip(paths, results), total=len(paths), desc=f"images {index.split}",
-                                         unit="img", disable=not progress, leave=False):
-            rel = path.relative_to(index.root).as_posix()
-            if status == "ok":
-                sizes[size] += 1
-            elif status == "image_missing":
-                problems.append(Problem(status, rel, "is referenced by a pair file but does not exist"))
-            else:
-                problems.append(Problem(status, rel, "cannot be decoded (corrupt or not an image)"))
+    results = map_threads(_read_image_size, paths, desc=f"images {index.split}", progress=progress)
+    for path, (status, size) in zip(paths, results):
+        rel = path.relative_to(index.root).as_posix()
+        if status == "ok":
+            sizes[size] += 1
+        elif status == "image_missing":
+            problems.append(Problem(status, rel, "is referenced by a pair file but does not exist"))
+        else:
+            problems.append(Problem(status, rel, "cannot be decoded (corrupt or not an image)"))
     return problems, sizes
 
 

@@ -11,12 +11,15 @@ from __future__ import annotations
 import dataclasses
 from typing import Callable, NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 import optax
 from flax import nnx
 
-from dreamnav_jax import cues, losses
+from dreamnav_jax.coarse import cues, losses
+from dreamnav_jax.config import derive
+from dreamnav_jax.data.images import to_signed_unit
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.models.resnet import ResNet, ResNetConfig
 from dreamnav_jax.models.vit import ViT, ViTConfig
@@ -28,7 +31,8 @@ class CoarseConfig:
     backbone: str = "vit"  # "vit" | "resnet"
     angle_loss: str = "trig"  # "trig" (eq. 5, heading from atan2) | "plain" (heading/180 regressed directly)
     image_px: int = 128  # model input side; images are resized to it by the loader
-    vit: ViTConfig = ViTConfig(variant="mu", patch_px=16, image_px=128)
+    # the backbones' input size, channels and outputs follow from the fields above (`build_model`)
+    vit: ViTConfig = ViTConfig(variant="mu", patch_px=16)
     resnet: ResNetConfig = ResNetConfig()
     cues: cues.CueConfig = cues.CueConfig()
     # Colour augmentation of the images during training (the same draw for both images of a pair; the
@@ -51,12 +55,17 @@ class CoarseConfig:
         return 5 if self.inputs == "dual_cue" else 6
 
 
+OUTPUTS = 3  # (d̂, ŝ, ĉ), or (d̂, heading/180, unused) for the plain angle loss
+
+
 def build_model(config: CoarseConfig, seed: int = 0) -> nnx.Module:
+    """The backbone, its input size, channels and outputs derived from the stage's config (one source of
+    truth: a backbone config that sets them otherwise is refused)."""
     rngs = nnx.Rngs(seed)
     if config.backbone == "vit":
-        return ViT(dataclasses.replace(config.vit, in_channels=config.in_channels, image_px=config.image_px,
-                                       outputs=3), rngs)
-    return ResNet(dataclasses.replace(config.resnet, in_channels=config.in_channels, outputs=3), rngs)
+        return ViT(derive(config.vit, "CoarseConfig.vit", in_channels=config.in_channels, image_px=config.image_px,
+                          outputs=OUTPUTS), rngs)
+    return ResNet(derive(config.resnet, "CoarseConfig.resnet", in_channels=config.in_channels, outputs=OUTPUTS), rngs)
 
 
 def jitter_colours(key, images, *, strength: float, grey_prob: float, channel_shuffle: bool):
@@ -95,32 +104,15 @@ def augment(config: CoarseConfig, key, batch: dict) -> dict:
 def model_inputs(config: CoarseConfig, batch: dict, feature_size_px=None):
     """The network's input (B, H, W, C) from a loader batch (`data.loader.PairSource` keys)."""
     if config.inputs == "rgb_pair":
-        pair = jnp.concatenate([batch["src_rgb"], batch["tgt_rgb"]], axis=-1)
-        return jnp.asarray(pair, jnp.float32) / 127.5 - 1.0
+        return to_signed_unit(jnp.concatenate([batch["src_rgb"], batch["tgt_rgb"]], axis=-1))
     return cues.dual_cue_batch(batch["src_rgb"], batch["kp_src"], batch["desc_src"], batch["valid_src"],
                                batch["kp_tgt"], batch["desc_tgt"], batch["valid_tgt"], config=config.cues,
                                feature_size_px=feature_size_px)
 
 
 def outputs_to_pose(config: CoarseConfig, outputs):
-    """(heading_deg (B,), range_m (B,)) from the head's outputs (B, 3)."""
-    range_m = losses.inverse_log_range(outputs[:, 0], config.range_scale_m)
-    if config.angle_loss == "trig":
-        return losses.heading_from_trig(outputs[:, 1], outputs[:, 2]), range_m
-    return 180.0 * outputs[:, 1], range_m
-
-
-def loss_fn(config: CoarseConfig, outputs, heading_deg, range_m, weight):
-    """Weighted mean of eq. 6 (or its plain-angle ablation); weight (B,) masks padding."""
-    l_dist = losses.range_loss(outputs[:, 0], range_m, config.range_scale_m)
-    if config.angle_loss == "trig":
-        l_rot = losses.trig_loss(outputs[:, 1], outputs[:, 2], heading_deg)
-    else:
-        l_rot = losses.plain_angle_loss(180.0 * outputs[:, 1], heading_deg)
-    total = jnp.sum(weight * (l_dist + config.rot_weight * l_rot)) / jnp.maximum(jnp.sum(weight), 1.0)
-    parts = {"loss_range": jnp.sum(weight * l_dist) / jnp.maximum(jnp.sum(weight), 1.0),
-             "loss_rot": jnp.sum(weight * l_rot) / jnp.maximum(jnp.sum(weight), 1.0)}
-    return total, parts
+    """(heading_deg (B,), range_m (B,)) from the head's outputs (B, 3), bounded (`losses.decode_outputs`)."""
+    return losses.decode_outputs(outputs, angle_loss=config.angle_loss, scale_m=config.range_scale_m)
 
 
 class CoarseFunctions(NamedTuple):
@@ -133,7 +125,9 @@ def make_functions(config: CoarseConfig, graphdef, optimizer: optax.GradientTran
     """The jitted pure functions of Stage I for a model split into `graphdef` and params."""
 
     def forward(params, batch):
-        return nnx.merge(graphdef, params)(model_inputs(config, batch, feature_size_px))
+        inputs = model_inputs(config, batch, feature_size_px)
+        chex.assert_shape(inputs, (None, config.image_px, config.image_px, config.in_channels))
+        return nnx.merge(graphdef, params)(inputs)
 
     @jax.jit
     def predict(params, batch):
@@ -146,8 +140,9 @@ def make_functions(config: CoarseConfig, graphdef, optimizer: optax.GradientTran
         batch = augment(config, key, batch)
 
         def objective(p):
-            outputs = forward(p, batch)
-            return loss_fn(config, outputs, batch["heading_deg"], batch["range_m"], weight)
+            return losses.coarse_loss(forward(p, batch), batch["heading_deg"], batch["range_m"], weight,
+                                      angle_loss=config.angle_loss, rot_weight=config.rot_weight,
+                                      scale_m=config.range_scale_m)
 
         (loss, parts), grads = jax.value_and_grad(objective, has_aux=True)(params)
         updates, opt_state = optimizer.update(grads, opt_state, params)

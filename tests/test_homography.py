@@ -1,12 +1,13 @@
 import numpy as np
 import pytest
 
-from dreamnav_jax import geometric, geometry
+from dreamnav_jax.coarse import homography
+from dreamnav_jax.pairuav import geometry
 
 
 @pytest.fixture(scope="module")
 def baseline():
-    return geometric.GeometricBaseline(128, 128)
+    return homography.GeometricBaseline(128, 128)
 
 
 def views_of_ground_points(a, b, n=60, noise_px=0.3, outliers=0.2, seed=0):
@@ -27,11 +28,11 @@ def views_of_ground_points(a, b, n=60, noise_px=0.3, outliers=0.2, seed=0):
 
 
 def test_model_homographies_are_exact():
-    frame_a, frame_b, H = geometric.orbit_homographies(128, 128)
+    frame_a, frame_b, H = homography.orbit_homographies(128, 128)
     assert H.shape == (2916, 3, 3)
     for i in (0, 100, 1500, 2915):
         pa, pb = views_of_ground_points(frame_a[i], frame_b[i], noise_px=0.0, outliers=0.0)
-        np.testing.assert_allclose(geometric._apply(H[i], pa), pb, atol=1e-6)
+        np.testing.assert_allclose(geometry.apply_homography(H[i], pa), pb, atol=1e-6)
 
 
 @pytest.mark.parametrize("a,b", [(1, 2), (10, 3), (20, 40), (54, 1), (30, 31)])

@@ -15,16 +15,14 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import os
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable, NamedTuple
 
 import numpy as np
 
-from dreamnav_jax.data.pairuav import PairIndex, index_cache_path, load_image
 from dreamnav_jax.errors import DataError
-from dreamnav_jax.fileio import save_npz_atomic
+from dreamnav_jax.fileio import map_threads, save_npz_atomic
+from dreamnav_jax.pairuav.dataset import PairIndex, index_cache_path, load_image
 
 FEATURES_VERSION = 1
 
@@ -86,15 +84,11 @@ def extract_padded(image_rgb: np.ndarray, config: FeatureConfig):
 
 def extract_images(paths: list[Path], config: FeatureConfig, *, progress: bool = True, desc: str = "features") -> Features:
     """Features of every image, in parallel threads (OpenCV releases the GIL)."""
-    from tqdm.auto import tqdm
-
     def one(path):
         image = load_image(path)
         return (*extract_padded(image, config), (image.shape[1], image.shape[0]))
 
-    with ThreadPoolExecutor(max_workers=max(2, os.cpu_count() or 1)) as pool:
-        results = list(tqdm(pool.map(one, paths), total=len(paths), desc=desc, unit="img", disable=not progress,
-                            leave=False))
+    results = list(map_threads(one, paths, desc=desc, progress=progress))
     if not results:
         raise DataError("no images to extract features from")
     fields = list(zip(*results))

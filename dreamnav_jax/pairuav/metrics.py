@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from dreamnav_jax import geometry
-from dreamnav_jax.geometry import _xp
+from dreamnav_jax.pairuav import geometry
+from dreamnav_jax.pairuav.geometry import _xp
 
 SUCCESS_RADIUS_M = 10.0
 # The challenge's scoring code is not public, and self-pairs (label 0) would divide by zero. These

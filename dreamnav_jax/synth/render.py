@@ -17,8 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dreamnav_jax import geometry
-from dreamnav_jax.data.synth.scene import Scene
+from dreamnav_jax.pairuav import geometry
+from dreamnav_jax.synth.scene import Scene
 
 AMBIENT = 0.42
 SUN = 0.78
@@ -90,9 +90,6 @@ def _traverse(scene: Scene, origin, direction, max_steps: int, tile_cells: int):
         t_hit=jnp.zeros_like(dx), kind=jnp.full(ix.shape, 3, jnp.int32),
         hit_ix=ix, hit_iy=iy, front_ix=ix, front_iy=iy, step=jnp.int32(0),
     )
-    delta_x = jnp.where(jnp.abs(dx) < 1e-12, 1e30, cell / jnp.maximum(jnp.abs(dx), 1e-12))
-    delta_y = jnp.where(jnp.abs(dy) < 1e-12, 1e30, cell / jnp.maximum(jnp.abs(dy), 1e-12))
-
     def body(s):
         # the tile of the current cell, and where the ray leaves it
         tx, ty = jnp.floor_divide(s["ix"], tile_cells), jnp.floor_divide(s["iy"], tile_cells)

@@ -213,3 +213,16 @@ def project(points_world, position, world_from_camera, intrinsics):
     depth = camera[..., 2]
     pixel = xp.einsum("ij,...j->...i", xp.asarray(intrinsics), camera)
     return pixel[..., :2] / pixel[..., 2:3], depth
+
+
+def apply_homography(H, points):
+    """Points (K, 2) through homographies H (..., 3, 3) → (..., K, 2), numpy or JAX.
+
+    A point sent to infinity (w ≈ 0) lands very far away rather than at NaN, so distances to it stay
+    comparable (a RANSAC inlier test simply fails).
+    """
+    xp = _xp(H, points)
+    H, points = xp.asarray(H), xp.asarray(points)
+    mapped = xp.einsum("...ij,kj->...ki", H[..., :, :2], points) + H[..., None, :, 2]
+    w = mapped[..., 2:]
+    return mapped[..., :2] / xp.where(xp.abs(w) < 1e-9, 1e-9, w)

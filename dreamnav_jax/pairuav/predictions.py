@@ -9,13 +9,12 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from pathlib import Path
 
 import numpy as np
 
-from dreamnav_jax.data.pairuav import PairIndex
 from dreamnav_jax.errors import UserError
-from dreamnav_jax.fileio import save_npz_atomic
+from dreamnav_jax.fileio import load_npz, save_npz_atomic
+from dreamnav_jax.pairuav.dataset import PairIndex
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,18 +37,9 @@ def save_predictions(path: str | os.PathLike, index: PairIndex, heading_deg, ran
 
 
 def load_predictions(path: str | os.PathLike) -> Predictions:
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"predictions file {path} does not exist")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            missing = {"heading_deg", "range_m", "keys", "split"} - set(z.files)
-            if missing:
-                raise UserError(f"predictions file {path} lacks array(s) {sorted(missing)}")
-            pred = Predictions(z["heading_deg"].astype(np.float32), z["range_m"].astype(np.float32),
-                               z["keys"].astype(bytes), str(z["split"]))
-    except (OSError, ValueError) as e:
-        raise UserError(f"predictions file {path} is not a readable .npz ({e})") from None
+    z = load_npz(path, what="predictions file", required=("heading_deg", "range_m", "keys", "split"))
+    pred = Predictions(z["heading_deg"].astype(np.float32), z["range_m"].astype(np.float32), z["keys"].astype(bytes),
+                       str(z["split"]))
     if not (pred.heading_deg.shape == pred.range_m.shape == pred.keys.shape) or pred.keys.ndim != 1:
         raise UserError(f"predictions file {path}: heading_deg, range_m and keys must be 1-D of one length")
     return pred

@@ -9,11 +9,14 @@ from __future__ import annotations
 
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dreamnav_jax.data.images import to_signed_unit
 from dreamnav_jax.errors import UserError
+from dreamnav_jax.pairuav.geometry import apply_homography
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,9 +58,13 @@ def match_mutual_nn(desc_a, valid_a, desc_b, valid_b, *, ratio: float = 0.9):
 
     Returns (index_in_b (K,) int32, confidence (K,) float32 = 1 − d1/d2 in [0, 1], matched (K,) bool).
     """
+    chex.assert_rank([desc_a, valid_a, desc_b, valid_b], [2, 1, 2, 1])
+    chex.assert_equal_shape_prefix([desc_a, valid_a], 1)
+    chex.assert_equal_shape_prefix([desc_b, valid_b], 1)
+    chex.assert_equal_shape_suffix([desc_a, desc_b], 1)
     da, db = normalize_descriptors(desc_a), normalize_descriptors(desc_b)
-    # Similarities, reduced with max/argmax: XLA's CPU backend turns a sliced top_k into a full sort,
-    # which made matching 10x slower than this.
+    # Similarities, reduced with max/argmax: XLA's CPU backend turns a sliced top_k into a full sort
+    # (README, "Speed", has the measured cost).
     similarity = jnp.where(valid_a[:, None] & valid_b[None, :], da @ db.T, -jnp.inf)  # (K, M)
     index_in_b = jnp.argmax(similarity, axis=1)
     best_sim = jnp.max(similarity, axis=1)
@@ -67,8 +74,10 @@ def match_mutual_nn(desc_a, valid_a, desc_b, valid_b, *, ratio: float = 0.9):
     best, second = to_distance(best_sim), to_distance(second_sim)
     best_in_a = jnp.argmax(similarity, axis=0)  # (M,)
     mutual = best_in_a[index_in_b] == jnp.arange(similarity.shape[0])
-    ratio_ab = jnp.where(jnp.isfinite(second_sim), best / jnp.maximum(second, 1e-12), 0.0)
-    matched = valid_a & jnp.isfinite(best_sim) & mutual & (ratio_ab < ratio)
+    # with no runner-up (b holds one valid keypoint) the ratio test is undefined: no match
+    has_runner_up = jnp.isfinite(second_sim)
+    ratio_ab = jnp.where(has_runner_up, best / jnp.maximum(second, 1e-12), 1.0)
+    matched = valid_a & jnp.isfinite(best_sim) & has_runner_up & mutual & (ratio_ab < ratio)
     confidence = jnp.where(matched, jnp.clip(1.0 - ratio_ab, 0.0, 1.0), 0.0)
     return index_in_b.astype(jnp.int32), confidence, matched
 
@@ -103,12 +112,6 @@ def homography_from_4(src, dst):
     return _square_to_quad(dst) @ _adjugate3(_square_to_quad(src))
 
 
-def apply_homography(H, points):
-    """points (K, 2) through H (..., 3, 3) → (..., K, 2)."""
-    mapped = jnp.einsum("...ij,kj->...ki", H[..., :, :2], points) + H[..., None, :, 2]
-    return mapped[..., :2] / mapped[..., 2:]
-
-
 def _hypothesis_table(num_hypotheses: int, pool: int) -> np.ndarray:
     """Fixed 4-subsets (num_hypotheses, 4) of range(pool), drawn once: deterministic and pure."""
     rng = np.random.default_rng(0)
@@ -127,6 +130,8 @@ def verify_homography(points_src_px, points_tgt_px, weights, *, threshold_px: fl
     """
     if fallback not in ("drop", "keep"):
         raise ValueError(f"verify_homography: fallback={fallback!r} is not one of ('drop', 'keep')")
+    chex.assert_shape([points_src_px, points_tgt_px], (weights.shape[0], 2))
+    chex.assert_rank(weights, 1)
     pool = min(pool, weights.shape[0])
     order = jnp.argsort(-weights)[:pool]
     chosen = order[jnp.asarray(_hypothesis_table(num_hypotheses, pool))]  # (N, 4) match indices
@@ -154,6 +159,8 @@ def splat_displacements(points_px, displacements_px, weights, height: int, width
     for sub-pixel keypoints, with no truncation, and fast on any accelerator.
     points_px (K, 2), displacements_px (K, 2), weights (K,) (0 for dropped matches) → (H, W, 2).
     """
+    chex.assert_shape([points_px, displacements_px], (weights.shape[0], 2))
+    chex.assert_rank(weights, 1)
     xs = jnp.arange(width, dtype=jnp.float32) + 0.5
     ys = jnp.arange(height, dtype=jnp.float32) + 0.5
     kx = jnp.exp(-((xs[:, None] - points_px[None, :, 0]) ** 2) / (2 * sigma_px ** 2))  # (W, K)
@@ -162,15 +169,6 @@ def splat_displacements(points_px, displacements_px, weights, height: int, width
     # (H, K) x (K, 3, W) -> (H, 3, W): numerators of D_x, D_y and the normaliser α together
     sums = jnp.einsum("hk,kc,wk->hwc", ky, weighted, kx)
     return sums[..., :2] / (sums[..., 2:3] + eps)
-
-
-def splat_displacements_reference(points_px, displacements_px, weights, height, width, *, sigma_px, eps=1e-3):
-    """Eq. 1 evaluated directly in numpy, pixel by pixel: the reference for tests and benchmarks."""
-    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64) + 0.5
-    r2 = (xs[..., None] - points_px[:, 0]) ** 2 + (ys[..., None] - points_px[:, 1]) ** 2  # (H, W, K)
-    kernel = weights * np.exp(-r2 / (2 * sigma_px ** 2))
-    alpha = kernel.sum(-1) + eps
-    return np.einsum("hwk,kc->hwc", kernel, displacements_px) / alpha[..., None]
 
 
 def normalize_field(field_px, height: int, width: int, scale: float = 1.0):
@@ -187,19 +185,22 @@ def dual_cue(source_rgb, points_src_px, points_tgt_px, weights, *, config: CueCo
     of size `feature_size_px` (width, height; default the model's), rescaled here to (W, H).
     weights (K,): match confidences, 0 for unmatched slots; those at or below τ are dropped.
     """
+    chex.assert_rank(source_rgb, 3)
+    chex.assert_axis_dimension(source_rgb, 2, 3)
+    chex.assert_shape([points_src_px, points_tgt_px], (weights.shape[0], 2))
     height, width = source_rgb.shape[0], source_rgb.shape[1]
     to_model = 1.0 if feature_size_px is None else jnp.array([width, height], jnp.float32) / feature_size_px
     src = points_src_px * to_model
     displacement = (points_tgt_px - points_src_px) * to_model
     w = jnp.where(weights > config.tau, weights, 0.0)
     field = splat_displacements(src, displacement, w, height, width, sigma_px=config.sigma_px, eps=config.eps)
-    image = jnp.asarray(source_rgb, jnp.float32) / 127.5 - 1.0
-    return jnp.concatenate([image, normalize_field(field, height, width, config.displacement_scale)], axis=-1)
+    return jnp.concatenate([to_signed_unit(source_rgb), normalize_field(field, height, width, config.displacement_scale)], axis=-1)
 
 
 def pair_dual_cue(source_rgb, kp_src, desc_src, valid_src, kp_tgt, desc_tgt, valid_tgt, *,
                   config: CueConfig = CueConfig(), feature_size_px=None):
     """Match one pair's padded features and fuse them with the source image: X (H, W, 5)."""
+    chex.assert_rank([kp_src, kp_tgt], 2)
     index_in_tgt, confidence, _ = match_mutual_nn(desc_src, valid_src, desc_tgt, valid_tgt, ratio=config.ratio)
     matched_tgt = kp_tgt[index_in_tgt]
     if config.verify == "homography":

@@ -17,12 +17,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dreamnav_jax import geometry
-from dreamnav_jax.data import pairuav
-from dreamnav_jax.data.synth.render import render_orbit, to_uint8
-from dreamnav_jax.data.synth.scene import SPLIT_STYLES, STYLES, Scene, SceneConfig, generate_scene
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.fileio import write_text_atomic
+from dreamnav_jax.pairuav import dataset, geometry
+from dreamnav_jax.synth.render import render_orbit, to_uint8
+from dreamnav_jax.synth.scene import SPLIT_STYLES, STYLES, Scene, SceneConfig, generate_scene
 
 GENERATOR_VERSION = 1
 SCENE_FILE = "scene.json"
@@ -99,18 +98,18 @@ def synth_split(out: str | Path, *, buildings: int, split: str = "train", style:
     rng = np.random.default_rng(seed)
     plan = [(b, building_id(seed, b), scene_seed(seed, b), str(palette[rng.integers(len(palette))]))
             for b in range(buildings)]
-    todo = [p for p in plan if not pairuav.building_complete(out, labelled_split, p[1])]
-    finished = [bid for _, bid, _, _ in plan if pairuav.building_complete(out, labelled_split, bid)]
+    todo = [p for p in plan if not dataset.building_complete(out, labelled_split, p[1])]
+    finished = [bid for _, bid, _, _ in plan if dataset.building_complete(out, labelled_split, bid)]
     if finished:  # resuming: a split must not mix image sizes
-        scene_file = out / (labelled_split + pairuav.TOUR_SUFFIX) / finished[0] / SCENE_FILE
+        scene_file = out / (labelled_split + dataset.TOUR_SUFFIX) / finished[0] / SCENE_FILE
         written_px = json.loads(scene_file.read_text()).get("size_px") if scene_file.is_file() else size_px
         if written_px != size_px:
             raise UserError(f"{out / labelled_split} was rendered at {written_px} px, not {size_px}; "
                             f"use --size {written_px}, or remove the split to render it again")
 
     def write(bid, frames, record):
-        pairuav.write_building(out, labelled_split, bid, frames)
-        write_text_atomic(out / (labelled_split + pairuav.TOUR_SUFFIX) / bid / SCENE_FILE, json.dumps(record, indent=1))
+        dataset.write_building(out, labelled_split, bid, frames)
+        write_text_atomic(out / (labelled_split + dataset.TOUR_SUFFIX) / bid / SCENE_FILE, json.dumps(record, indent=1))
 
     # Rendering keeps JAX busy on the main thread while a writer thread encodes and writes the last building.
     with ThreadPoolExecutor(max_workers=1) as writer:
@@ -125,10 +124,10 @@ def synth_split(out: str | Path, *, buildings: int, split: str = "train", style:
             pending.result()
 
     if masked:
-        tour = out / (labelled_split + pairuav.TOUR_SUFFIX)
-        stream = ((bid, {f: pairuav.load_image(tour / bid / f"image-{f:02d}.jpeg") for f in range(1, geometry.NUM_FRAMES + 1)})
+        tour = out / (labelled_split + dataset.TOUR_SUFFIX)
+        stream = ((bid, {f: dataset.load_image(tour / bid / f"image-{f:02d}.jpeg") for f in range(1, geometry.NUM_FRAMES + 1)})
                   for _, bid, _, _ in plan)
-        pairuav.write_masked_test(out, stream, seed=seed, split=split)
+        dataset.write_masked_test(out, stream, seed=seed, split=split)
     return {"written": len(todo), "skipped": len(plan) - len(todo)}
 
 

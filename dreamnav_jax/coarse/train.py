@@ -1,0 +1,183 @@
+"""Stage I's training run: its config, its data, and its step plugged into the shared loop (`training.fit`).
+
+    dreamnav train-coarse --config experiments/synth_demo.py [--workdir runs/synth_demo]
+
+Kill it and start it again: it restores the last checkpoint and continues with the same batches
+(the loader is random-access by step, and the augmentation of step k is a function of (seed, k)).
+It writes into the workdir: `config.json`, `checkpoints/`, `log.jsonl` and `curves.png`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from dreamnav_jax import config as config_lib
+from dreamnav_jax import training
+from dreamnav_jax.coarse.model import CoarseConfig, build_model, make_functions
+from dreamnav_jax.data import loader
+from dreamnav_jax.data.features import FeatureConfig, load_features
+from dreamnav_jax.data.images import image_cache
+from dreamnav_jax.errors import UserError
+from dreamnav_jax.pairuav import dataset, metrics
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    name: str
+    data_root: str
+    coarse: CoarseConfig = CoarseConfig()
+    features: FeatureConfig = FeatureConfig()
+    train_split: str = "train"
+    val_buildings: int = 2
+    batch_size: int = 32
+    steps: int = 300
+    learning_rate: float = 1e-3
+    warmup_steps: int = 30
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    seed: int = 0
+    log_every: int = 10
+    eval_every: int = 100
+    checkpoint_every: int = 100
+    val_pairs: int = 1024  # a fixed random subset of the validation pairs, for speed
+    # a local big_vision / AugReg ViT .npz to start from (ViT backbone only; `models.vit.load_big_vision_npz`
+    # widens its RGB patch embedding to the dual-cue channels). Read when a run starts, not on resume.
+    init_from: str | None = None
+
+
+@dataclasses.dataclass
+class Data:
+    """What a run reads: the split's index, its train/val parts, images at model size, features."""
+
+    index: dataset.PairIndex
+    train: dataset.PairIndex
+    val: dataset.PairIndex
+    images: np.ndarray | None  # None when a caller needs features only
+    features: object
+    feature_size_px: object
+
+
+def load_data(config: TrainConfig, *, progress: bool = True, split: str | None = None, images: bool = True,
+              features: bool | None = None) -> Data:
+    """The data of a run; `split` picks another split than the training one (all of it, no held-out part).
+
+    `features` defaults to what the config's inputs need; `images=False` skips the image cache.
+    """
+    index = dataset.load_index(config.data_root, split or config.train_split, progress=progress)
+    if split is None:
+        train, val = dataset.split_by_building(index, val_buildings=config.val_buildings)
+    else:
+        train, val = index, index
+    images = image_cache(index, config.coarse.image_px, progress=progress) if images else None
+    need_features = config.coarse.inputs == "dual_cue" if features is None else features
+    features, feature_size = None, None
+    if need_features:
+        features = load_features(index, config.features, progress=progress)
+        sizes = np.unique(features.image_size_px, axis=0)
+        if len(sizes) != 1:
+            raise UserError(f"{index.pair_dir}: images of several sizes {sizes.tolist()[:3]}; features need one size")
+        feature_size = jnp.asarray(sizes[0], jnp.float32)
+    return Data(index, train, val, images, features, feature_size)
+
+
+def init_state(config: TrainConfig, *, pretrained: bool = False):
+    """(graphdef, params, optimizer, opt_state) of a fresh model; `pretrained` loads `config.init_from`."""
+    model = build_model(config.coarse, config.seed)
+    if pretrained and config.init_from:
+        if config.coarse.backbone != "vit":
+            raise UserError(f"init_from={config.init_from!r} holds ViT weights, but the backbone is {config.coarse.backbone!r}")
+        from dreamnav_jax.models.vit import load_big_vision_npz
+
+        report = load_big_vision_npz(model, config.init_from)
+        print(f"initialised from {config.init_from}: {report['loaded']} arrays"
+              + (f", widened {report['widened']}" if report["widened"] else "")
+              + (f", resized {report['resized']}" if report["resized"] else ""))
+    graphdef, params = nnx.split(model)
+    optimizer = training.make_optimizer(params, learning_rate=config.learning_rate, warmup_steps=config.warmup_steps,
+                                        steps=config.steps, weight_decay=config.weight_decay,
+                                        grad_clip=config.grad_clip)
+    return graphdef, params, optimizer, optimizer.init(params)
+
+
+def predict_rows(fns, params, source: loader.PairSource, rows, batch_size: int):
+    """Predictions (N, 2) of (heading_deg, range_m) for `rows` of a source, padding dropped."""
+    out = []
+    for batch in loader.eval_batches(source, batch_size, rows):
+        keep = batch.pop("weight") > 0
+        heading, range_m = fns.predict(params, {k: jnp.asarray(v) for k, v in batch.items()})
+        out.append(np.stack([np.asarray(heading), np.asarray(range_m)], 1)[keep])
+    return np.concatenate(out) if out else np.zeros((0, 2))
+
+
+def validate(fns, params, data: Data, rows, batch_size: int) -> dict:
+    source = loader.PairSource(data.val, data.images, data.features)
+    pred = predict_rows(fns, params, source, rows, batch_size)
+    gt = np.stack([data.val.heading_deg[rows], data.val.range_m[rows]], 1)
+    return metrics.summarize(pred, gt, data.val.frame_a[rows])
+
+
+# what a resumed run may change: how long it trains, where the data lives, how often it logs and saves
+RESUMABLE_FIELDS = ("steps", "data_root", "log_every", "eval_every", "checkpoint_every", "val_pairs")
+CURVES = {"train_keys": {"loss": "loss", "loss_range": "range (eq. 4)", "loss_rot": "rotation"},
+          "val_keys": {"mae_heading_deg": "validation MAE_H (deg)", "mae_range_m": "validation MAE_R (m)"}}
+
+
+def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) -> dict:
+    """Trains (or resumes) Stage I; returns the last validation metrics."""
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    manager = training.checkpoint_manager(workdir)
+    latest_step = manager.latest_step()
+    training.check_same_run(config, workdir, latest_step, RESUMABLE_FIELDS)
+    config_lib.write_record(workdir, config)
+    data = load_data(config, progress=progress)
+    graphdef, params, optimizer, opt_state = init_state(config, pretrained=latest_step is None)
+    fns = make_functions(config.coarse, graphdef, optimizer, data.feature_size_px)
+    state, start = {"params": params, "opt_state": opt_state}, 0
+    restored = training.restore_latest(manager, state)
+    if restored is not None:
+        state, start = restored
+        print(f"resumed from the checkpoint of step {start} in {workdir / 'checkpoints'}")
+    log_path = workdir / "log.jsonl"
+    training.truncate_log(log_path, start)
+    rng = np.random.default_rng(config.seed)
+    val_rows = np.sort(rng.choice(len(data.val), size=min(config.val_pairs, len(data.val)), replace=False))
+    source = loader.PairSource(data.train, data.images, data.features)
+    batches = ({k: jnp.asarray(v) for k, v in batch.items() if k != "row"}
+               for batch in loader.train_batches(source, config.batch_size, seed=config.seed, start_step=start))
+    augment_key = jax.random.key(config.seed)  # step k's augmentation is a function of (seed, k), as its batch is
+
+    def step_fn(state, batch, step):
+        params, opt_state, m = fns.train_step(state["params"], state["opt_state"], batch,
+                                              jax.random.fold_in(augment_key, step))
+        return {"params": params, "opt_state": opt_state}, m
+
+    def validate_fn(state):
+        return validate(fns, state["params"], data, val_rows, config.batch_size)
+
+    state, last_val = training.fit(state, step_fn, batches, start=start, steps=config.steps,
+                                   batch_size=config.batch_size, log_every=config.log_every,
+                                   eval_every=config.eval_every, checkpoint_every=config.checkpoint_every,
+                                   validate=validate_fn, manager=manager, log_path=log_path, desc=config.name,
+                                   progress=progress)
+    if not last_val:  # nothing left to train: report where the finished run stands
+        last_val = validate_fn(state)
+    if log_path.exists():
+        training.plot_curves(log_path, workdir / "curves.png", **CURVES)
+    return last_val
+
+
+def load_trained(config: TrainConfig, workdir: str | Path, feature_size_px=None):
+    """(functions, params) of the newest checkpoint in a workdir, for evaluation."""
+    workdir = Path(workdir)
+    graphdef, params, optimizer, opt_state = init_state(config)
+    restored = training.restore_latest(training.checkpoint_manager(workdir), {"params": params, "opt_state": opt_state})
+    if restored is None:
+        raise UserError(f"no checkpoint in {workdir / 'checkpoints'}; train first (dreamnav train-coarse)")
+    return make_functions(config.coarse, graphdef, optimizer, feature_size_px), restored[0]["params"]

@@ -1,0 +1,175 @@
+"""Experiment configs as code: load an experiment file, override fields by dotted path, record and compare.
+
+An experiment file is a Python module with `get_config()` returning a frozen dataclass (Stage I's
+`coarse.train.TrainConfig`, and later Stage II's), nested dataclasses inside. A run folder keeps
+`config.json` (`write_record`), and resuming compares the new config with it field by field
+(`differences`), so a run never continues under another recipe.
+
+    config = load_experiment("experiments/synth_demo.py", overrides=["coarse.cues.tau=0.3", "steps=50"])
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import importlib.util
+import json
+import os
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+from dreamnav_jax.errors import UserError
+from dreamnav_jax.fileio import write_text_atomic
+
+RECORD_NAME = "config.json"
+
+
+def load_experiment(path: str | os.PathLike, *, overrides: Sequence[str] = (), **fields):
+    """The config of an experiment file (a module with `get_config()`).
+
+    `fields` replace top-level fields (a value of None keeps the file's); `overrides` are then applied
+    as "dotted.path=value" assignments (`apply_overrides`).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"experiment config {path} does not exist")
+    spec = importlib.util.spec_from_file_location(f"experiment_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    try:
+        spec.loader.exec_module(module)
+    except Exception as e:  # a user's config file: say which file broke, and how
+        raise UserError(f"experiment config {path} failed to load: {type(e).__name__}: {e}") from None
+    if not hasattr(module, "get_config"):
+        raise UserError(f"experiment config {path} defines no get_config()")
+    config = module.get_config()
+    if not dataclasses.is_dataclass(config):
+        raise UserError(f"experiment config {path}: get_config() returned a {type(config).__name__}, not a dataclass")
+    unknown = set(fields) - {f.name for f in dataclasses.fields(config)}
+    if unknown:
+        raise UserError(f"unknown config field(s) {sorted(unknown)} for {path}")
+    config = dataclasses.replace(config, **{k: v for k, v in fields.items() if v is not None})
+    return apply_overrides(config, overrides, source=str(path))
+
+
+def apply_overrides(config, assignments: Iterable[str], *, source: str = "the config"):
+    """The config with each "dotted.path=value" assignment applied, in order.
+
+    The value is read as a Python literal (`0.3`, `True`, `(8, 16)`, `None`, `'text'`) or, failing
+    that, as a bare string, and must fit the field's current value: an int field takes an int, a float
+    field an int or a float, a tuple field a list or tuple, a string field any text. Each nested
+    dataclass is rebuilt with `dataclasses.replace`, so its own checks (`__post_init__`) run.
+    """
+    for assignment in assignments:
+        if "=" not in assignment:
+            raise UserError(f"override {assignment!r} is not of the form dotted.field=value")
+        dotted, text = (s.strip() for s in assignment.split("=", 1))
+        config = _set(config, dotted.split("."), text, dotted, source)
+    return config
+
+
+def _set(node, names: list[str], text: str, dotted: str, source: str):
+    if not dataclasses.is_dataclass(node):
+        raise UserError(f"override {dotted}: {'.'.join(names)} is inside a {type(node).__name__}, not a config section")
+    known = {f.name: f for f in dataclasses.fields(node)}
+    name = names[0]
+    if name not in known:
+        raise UserError(f"override {dotted}: {type(node).__name__} of {source} has no field {name!r} "
+                        f"(it has {', '.join(sorted(known))})")
+    current = getattr(node, name)
+    if len(names) > 1:
+        value = _set(current, names[1:], text, dotted, source)
+    else:
+        value = _parse(text, current, str(known[name].type), dotted)
+    return dataclasses.replace(node, **{name: value})
+
+
+def _parse(text: str, current: Any, annotation: str, dotted: str):
+    if dataclasses.is_dataclass(current):
+        raise UserError(f"override {dotted}: a config section; set one of its fields ({dotted}.FIELD=value)")
+    try:
+        value = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        value = text  # a bare word: a string
+    if value is None:
+        if current is None or "None" in annotation:
+            return None
+        raise UserError(f"override {dotted}: None is not allowed here (the field holds {current!r})")
+    if isinstance(current, bool):
+        if isinstance(value, str) and value.lower() in ("true", "false"):
+            return value.lower() == "true"
+        if isinstance(value, bool):
+            return value
+    elif isinstance(current, int):
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif isinstance(current, float):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif isinstance(current, str):
+        return text if not isinstance(value, str) else value
+    elif isinstance(current, tuple):
+        if isinstance(value, (list, tuple)):
+            return tuple(value)
+    elif current is None:
+        return value
+    raise UserError(f"override {dotted}={text}: needs a {type(current).__name__} like the current {current!r}")
+
+
+def derive(section, where: str, **values):
+    """`section` (a dataclass) with its unset (None) fields set to `values`, which another config owns.
+
+    A field already set to a different value is a UserError naming `where`: one source of truth.
+    """
+    clash = {k: getattr(section, k) for k, v in values.items() if getattr(section, k) not in (None, v)}
+    if clash:
+        raise UserError(f"{where} sets {', '.join(f'{k}={v!r}' for k, v in clash.items())}, but the stage derives "
+                        f"{', '.join(f'{k}={values[k]!r}' for k in clash)}; leave them unset (None)")
+    return dataclasses.replace(section, **values)
+
+
+def to_record(config) -> dict:
+    """The config as JSON-ready nested dicts (tuples become lists), with each section's class name."""
+
+    def convert(value):
+        if dataclasses.is_dataclass(value):
+            return {"__class__": type(value).__name__,
+                    **{f.name: convert(getattr(value, f.name)) for f in dataclasses.fields(value)}}
+        if isinstance(value, (list, tuple)):
+            return [convert(v) for v in value]
+        return value
+
+    return json.loads(json.dumps(convert(config)))
+
+
+def write_record(workdir: str | os.PathLike, config) -> Path:
+    """Writes `<workdir>/config.json`, atomically; returns its path."""
+    path = Path(workdir) / RECORD_NAME
+    write_text_atomic(path, json.dumps(to_record(config), indent=2) + "\n")
+    return path
+
+
+def read_record(workdir: str | os.PathLike) -> dict | None:
+    """The config record of a run folder, or None if it has none."""
+    path = Path(workdir) / RECORD_NAME
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise UserError(f"{path} is not JSON ({e}); it is the config record of the run in {path.parent}") from None
+
+
+def differences(old: dict, new: dict, *, ignore: Iterable[str] = (), prefix: str = "") -> list[str]:
+    """The dotted fields whose values differ between two records, as "field: old → new" lines."""
+    ignore = set(ignore)
+    out = []
+    for key in sorted(set(old) | set(new)):
+        dotted = f"{prefix}{key}"
+        if dotted in ignore:
+            continue
+        a, b = old.get(key, "<absent>"), new.get(key, "<absent>")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += differences(a, b, ignore=ignore, prefix=f"{dotted}.")
+        elif a != b:
+            out.append(f"{dotted}: {a!r} → {b!r}")
+    return out

@@ -1,0 +1,61 @@
+"""Images at model size: the memory-mapped cache every stage reads, and the pixel ranges the networks use.
+
+Images are decoded once per split and size into a memory-mapped uint8 array (`image_cache`) cached
+next to the index; Stage II asks the same function for its own resolution. Networks see pixels in
+[−1, 1] (`to_signed_unit`), the range Stable Diffusion's VAE uses too.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from dreamnav_jax.fileio import atomic_path, map_threads
+from dreamnav_jax.pairuav.dataset import PairIndex, index_cache_path, load_image
+
+
+def to_signed_unit(pixels):
+    """uint8 or float pixels in [0, 255] → float32 in [−1, 1], same shape."""
+    return jnp.asarray(pixels, jnp.float32) / 127.5 - 1.0
+
+
+def from_signed_unit(values):
+    """float in [−1, 1] → float32 pixels in [0, 255] (clipped), same shape: the inverse of `to_signed_unit`."""
+    return jnp.clip((jnp.asarray(values, jnp.float32) + 1.0) * 127.5, 0.0, 255.0)
+
+
+def image_cache_path(index: PairIndex, size_px: int) -> Path:
+    return index_cache_path(index.root, index.split).with_name(f"images-{index.split}-{size_px}px.npy")
+
+
+def image_cache(index: PairIndex, size_px: int, *, progress: bool = True) -> np.ndarray:
+    """Every image of `index.images`, resized to (size_px, size_px): a read-only memmap (I, S, S, 3) uint8.
+
+    Built once (decode and resize in threads) and rebuilt if the image list changes.
+    """
+    import cv2
+
+    path = image_cache_path(index, size_px)
+    digest_path = path.with_suffix(".sha1")
+    digest = index.images_digest
+    if path.exists() and digest_path.exists() and digest_path.read_text() == digest:
+        return np.load(path, mmap_mode="r")
+
+    def load(i):
+        image = load_image(index.image_path(i))
+        if image.shape[:2] != (size_px, size_px):
+            interpolation = cv2.INTER_AREA if image.shape[0] > size_px else cv2.INTER_LINEAR
+            image = cv2.resize(image, (size_px, size_px), interpolation=interpolation)
+        return i, image
+
+    with atomic_path(path) as tmp:
+        array = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=(len(index.images), size_px, size_px, 3))
+        for i, image in map_threads(load, range(len(index.images)), desc=f"images {index.split} {size_px}px",
+                                    progress=progress):
+            array[i] = image
+        array.flush()
+        del array
+    digest_path.write_text(digest)
+    return np.load(path, mmap_mode="r")

@@ -1,1 +1,0 @@
-"""The synthetic PairUAV world: procedural scenes (`scene`), a JAX renderer (`render`), the writer (`world`)."""

@@ -1,0 +1,236 @@
+"""The training machinery both stages share: parameter rules by path, the optimizer, orbax checkpoints
+with resume, the run's `log.jsonl`, its curves, and the loop (`fit`). A stage brings its own step.
+
+A run folder holds `config.json` (`config.write_record`), `checkpoints/`, `log.jsonl` (one JSON record
+per logged step, `"kind": "train"`, and per validation, `"kind": "val"`) and `curves.png`.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, Sequence
+
+import jax
+import optax
+
+from dreamnav_jax import config as config_lib
+from dreamnav_jax.errors import UserError
+from dreamnav_jax.fileio import atomic_path, write_text_atomic
+
+# ----------------------------------------------------------------------------------------------------
+# Parameter rules: one mechanism for weight decay now, freezing and LoRA later
+
+
+def param_path(key_path: Sequence) -> str:
+    """A pytree key path as 'a/b/0/kernel' (NNX's trailing '.value' dropped)."""
+    parts = [str(getattr(k, "key", getattr(k, "idx", getattr(k, "name", k)))) for k in key_path]
+    if parts and parts[-1] == "value":
+        parts.pop()
+    return "/".join(parts)
+
+
+def label_params(params, rules: Sequence[tuple[str, Any]], default: Any):
+    """A pytree like `params` holding, per leaf, the label of the first rule whose regex fully matches
+    the leaf's path (`param_path`), or `default`. Rules are (regex, label) pairs, as big_vision's."""
+    compiled = [(re.compile(pattern), label) for pattern, label in rules]
+
+    def label(key_path, _):
+        path = param_path(key_path)
+        return next((lab for pattern, lab in compiled if pattern.fullmatch(path)), default)
+
+    return jax.tree_util.tree_map_with_path(label, params)
+
+
+DECAY_RULES = ((r"(.*/)?kernel", True),)  # decay the weights of dense and conv layers only, as big_vision
+
+
+def decay_mask(params):
+    """True for the leaves weight decay applies to (`DECAY_RULES`): kernels, not biases, norms or embeddings."""
+    return label_params(params, DECAY_RULES, False)
+
+
+def make_optimizer(params, *, learning_rate: float, warmup_steps: int, steps: int, weight_decay: float,
+                   grad_clip: float) -> optax.GradientTransformation:
+    """AdamW with linear warm-up and cosine decay to 1 % of the peak, clipped by global norm, decay masked."""
+    schedule = optax.warmup_cosine_decay_schedule(0.0, learning_rate, warmup_steps, max(steps, warmup_steps + 1),
+                                                  end_value=0.01 * learning_rate)
+    return optax.chain(optax.clip_by_global_norm(grad_clip),
+                       optax.adamw(schedule, weight_decay=weight_decay, mask=decay_mask(params)))
+
+
+# ----------------------------------------------------------------------------------------------------
+# Checkpoints
+
+
+def checkpoint_manager(workdir: str | Path):
+    import orbax.checkpoint as ocp
+
+    options = ocp.CheckpointManagerOptions(max_to_keep=2, create=True)
+    return ocp.CheckpointManager((Path(workdir) / "checkpoints").absolute(), options=options)
+
+
+def restore_latest(manager, target):
+    """(state, step) from the newest checkpoint, shaped like the pytree `target`, or None if there is none."""
+    import orbax.checkpoint as ocp
+
+    step = manager.latest_step()
+    if step is None:
+        return None
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
+    return manager.restore(step, args=ocp.args.StandardRestore(abstract)), step
+
+
+def save_checkpoint(manager, step: int, state) -> None:
+    import orbax.checkpoint as ocp
+
+    manager.save(step, args=ocp.args.StandardSave(state))
+
+
+def check_same_run(config, workdir: Path, latest_step: int | None, resumable: Iterable[str]) -> None:
+    """Refuses to resume checkpoints that another config made, or whose config record is missing.
+
+    `resumable`: the dotted fields a resumed run may change (how long it trains, where the data is).
+    """
+    if latest_step is None:
+        return
+    old = config_lib.read_record(workdir)
+    if old is None:
+        raise UserError(f"{workdir} holds checkpoints (step {latest_step}) but no {config_lib.RECORD_NAME}, so "
+                        "nothing says which config made them (an older version of dreamnav-jax wrote config.txt). "
+                        f"Train into another workdir, or delete {workdir}.")
+    differ = config_lib.differences(old, config_lib.to_record(config), ignore=resumable)
+    if differ:
+        shown = "; ".join(differ[:6]) + (f"; and {len(differ) - 6} more" if len(differ) > 6 else "")
+        raise UserError(f"{workdir} holds checkpoints (step {latest_step}) of another config; resuming them under "
+                        f"this one would mix two recipes. The run's config differs in: {shown}. "
+                        f"Train into another workdir, or delete {workdir}.")
+
+
+# ----------------------------------------------------------------------------------------------------
+# log.jsonl
+
+
+def append_log(path: Path, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def read_log(log_path: Path) -> list[dict]:
+    """The records of a run's `log.jsonl`, in order.
+
+    A last line cut short (no newline: the run was killed while writing it) is dropped; any other line
+    that is not JSON is a UserError naming it.
+    """
+    text = Path(log_path).read_text()
+    lines = text.split("\n")
+    records = []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            if number == len(lines) and not text.endswith("\n"):
+                break  # a torn last write
+            raise UserError(f"{log_path}, line {number}: not JSON") from None
+    return records
+
+
+def truncate_log(log_path: Path, step: int) -> None:
+    """Keeps the records up to `step`: a run killed after its last checkpoint logged steps it will redo."""
+    if log_path.exists():
+        kept = [r for r in read_log(log_path) if r["step"] <= step]
+        write_text_atomic(log_path, "".join(json.dumps(r) + "\n" for r in kept))
+
+
+def last_validation(workdir: str | Path) -> dict:
+    """The newest validation record of a run's `log.jsonl` (step, and the stage's metrics)."""
+    log_path = Path(workdir) / "log.jsonl"
+    if not log_path.is_file():
+        raise UserError(f"{log_path} does not exist: the run has no validation record (train it first)")
+    records = [r for r in read_log(log_path) if r.get("kind") == "val"]
+    if not records:
+        raise UserError(f"{log_path} holds no validation record (a run validates every eval_every steps)")
+    return max(records, key=lambda r: r["step"])
+
+
+def plot_curves(log_path: Path, out_path: Path, *, train_keys: dict[str, str], val_keys: dict[str, str]) -> None:
+    """`curves.png`: the training losses `train_keys` ({record key: legend}) on a log scale, then one panel
+    per validation metric of `val_keys` ({record key: title})."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = read_log(log_path)
+    train = [r for r in records if r.get("kind") == "train"]
+    val = [r for r in records if r.get("kind") == "val"]
+    fig, axes = plt.subplots(1, 1 + len(val_keys), figsize=(5 * (1 + len(val_keys)), 4), squeeze=False)
+    axes = axes[0]
+    for key, legend in train_keys.items():
+        axes[0].plot([r["step"] for r in train if key in r], [r[key] for r in train if key in r], label=legend,
+                     alpha=1.0 if key == "loss" else 0.7)
+    axes[0].set_yscale("log")
+    axes[0].set_title("training loss")
+    axes[0].legend()
+    for ax, (key, title) in zip(axes[1:], val_keys.items()):
+        ax.plot([r["step"] for r in val if key in r], [r[key] for r in val if key in r], marker="o")
+        ax.set_title(title)
+    for ax in axes:
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic_path(out_path) as tmp:
+        fig.savefig(tmp, format="png", dpi=80)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------------------
+# The loop
+
+
+def fit(state, train_step: Callable, batches: Iterator[dict], *, start: int, steps: int, batch_size: int,
+        log_every: int, eval_every: int, checkpoint_every: int, validate: Callable, manager, log_path: Path,
+        desc: str, progress: bool = True):
+    """Runs `train_step` from step `start` to `steps`; returns (state, the last validation record).
+
+    train_step(state, batch, step) -> (state, metrics dict of scalars); validate(state) -> dict.
+    Logs every `log_every` steps (metrics, images/s, the fraction of time spent waiting for data),
+    validates every `eval_every`, checkpoints the whole `state` pytree every `checkpoint_every`, and
+    always at the last step.
+    """
+    from tqdm.auto import tqdm
+
+    last_val: dict = {}
+    wait_s = step_s = 0.0
+    window_steps, window_start = 0, time.perf_counter()
+    bar = tqdm(range(start, steps), initial=start, total=steps, desc=desc, disable=not progress)
+    for step in bar:
+        t0 = time.perf_counter()
+        batch = next(batches)
+        t1 = time.perf_counter()
+        state, metrics = train_step(state, batch, step)
+        jax.block_until_ready(metrics)  # so that step time and data wait are measured apart
+        t2 = time.perf_counter()
+        wait_s, step_s, window_steps = wait_s + (t1 - t0), step_s + (t2 - t1), window_steps + 1
+        done = step + 1
+        if done % log_every == 0 or done == steps:
+            metrics = {k: float(v) for k, v in metrics.items()}
+            elapsed = time.perf_counter() - window_start
+            append_log(log_path, {"kind": "train", "step": done, **metrics, "seconds": elapsed,
+                                  "images_per_s": window_steps * batch_size / max(elapsed, 1e-9),
+                                  "data_wait_fraction": wait_s / max(wait_s + step_s, 1e-9)})
+            bar.set_postfix(loss=f"{metrics['loss']:.3f}")
+            wait_s = step_s = 0.0
+            window_steps, window_start = 0, time.perf_counter()
+        if done % eval_every == 0 or done == steps:
+            last_val = validate(state)
+            append_log(log_path, {"kind": "val", "step": done, **last_val})
+            window_steps, window_start = 0, time.perf_counter()
+        if done % checkpoint_every == 0 or done == steps:
+            save_checkpoint(manager, done, state)
+    manager.wait_until_finished()
+    return state, last_val

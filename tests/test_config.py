@@ -1,0 +1,81 @@
+"""Experiment configs: loading, dotted overrides, the JSON record and its comparison, derived fields."""
+
+import dataclasses
+
+import pytest
+
+from dreamnav_jax import config as config_lib
+from dreamnav_jax.cli import build_parser
+from dreamnav_jax.coarse.train import TrainConfig
+from dreamnav_jax.errors import UserError
+from dreamnav_jax.models.vit import ViTConfig
+
+
+def demo():
+    return config_lib.load_experiment("experiments/synth_demo.py")
+
+
+def test_experiment_files_load(tmp_path):
+    config = config_lib.load_experiment("experiments/synth_demo.py", steps=5)
+    assert isinstance(config, TrainConfig) and config.steps == 5 and config.coarse.inputs == "dual_cue"
+    (tmp_path / "broken.py").write_text("def get_config(:\n")
+    with pytest.raises(UserError, match="broken.py failed to load"):
+        config_lib.load_experiment(tmp_path / "broken.py")
+    with pytest.raises(UserError, match="unknown config field"):
+        config_lib.load_experiment("experiments/synth_demo.py", bogus=1)
+
+
+def test_dotted_overrides_reach_nested_fields_with_their_types():
+    config = config_lib.apply_overrides(demo(), [
+        "coarse.cues.tau=0.3", "steps=50", "coarse.channel_shuffle=false", "coarse.resnet.widths=(4, 8)",
+        "init_from=/weights/vit.npz", "coarse.cues.verify=none", "learning_rate=1", "init_from=None"])
+    assert config.coarse.cues.tau == 0.3 and config.steps == 50 and config.coarse.channel_shuffle is False
+    assert config.coarse.resnet.widths == (4, 8) and config.coarse.cues.verify == "none"
+    assert config.learning_rate == 1.0 and isinstance(config.learning_rate, float) and config.init_from is None
+    assert demo().coarse.cues.tau == 0.2  # the file's config is untouched
+
+
+@pytest.mark.parametrize("assignment, message", [
+    ("coarse.cues.tua=0.3", r"CueConfig .* has no field 'tua' \(it has .*tau"),
+    ("steps=many", "needs a int"),
+    ("steps=2.5", "needs a int"),
+    ("coarse.cues=3", "a config section"),
+    ("coarse.cues.tau.x=1", "not a config section"),
+    ("coarse.inputs=depth", r"CoarseConfig.inputs='depth' is not one of"),  # the section's own check runs
+    ("steps", "not of the form"),
+    ("steps=None", "None is not allowed"),
+])
+def test_bad_overrides_say_what_is_wrong(assignment, message):
+    with pytest.raises(UserError, match=message):
+        config_lib.apply_overrides(demo(), [assignment])
+
+
+def test_every_config_command_takes_set():
+    from dreamnav_jax.cli import _experiment
+
+    for command in ("train-coarse", "eval-coarse", "eval-geometric"):
+        args = build_parser().parse_args([command, "--config", "experiments/synth_demo.py", "--set",
+                                          "coarse.cues.tau=0.35", "--set", "batch_size=4", "--steps", "7"])
+        config, _ = _experiment(args)
+        assert (config.coarse.cues.tau, config.batch_size, config.steps) == (0.35, 4, 7)
+
+
+def test_record_round_trip_and_differences(tmp_path):
+    config = demo()
+    config_lib.write_record(tmp_path, config)
+    record = config_lib.read_record(tmp_path)
+    assert record == config_lib.to_record(config) and record["coarse"]["vit"]["__class__"] == "ViTConfig"
+    other = config_lib.apply_overrides(config, ["coarse.cues.tau=0.3", "steps=99", "coarse.resnet.widths=(4,)"])
+    differ = config_lib.differences(record, config_lib.to_record(other), ignore=("steps",))
+    assert differ == ["coarse.cues.tau: 0.2 → 0.3", "coarse.resnet.widths: [32, 64, 128, 256] → [4]"]
+    assert config_lib.differences(record, config_lib.to_record(other)) == differ + ["steps: 1600 → 99"]
+    assert config_lib.read_record(tmp_path / "none") is None
+
+
+def test_derived_fields_have_one_source_of_truth():
+    vit = config_lib.derive(ViTConfig(variant="mu"), "CoarseConfig.vit", image_px=128, in_channels=5, outputs=3)
+    assert (vit.image_px, vit.in_channels, vit.outputs) == (128, 5, 3)
+    same = config_lib.derive(dataclasses.replace(vit), "CoarseConfig.vit", image_px=128)  # agreeing is fine
+    assert same.image_px == 128
+    with pytest.raises(UserError, match=r"CoarseConfig.vit sets image_px=224, but the stage derives image_px=128"):
+        config_lib.derive(ViTConfig(image_px=224), "CoarseConfig.vit", image_px=128, in_channels=5)

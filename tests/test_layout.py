@@ -1,0 +1,39 @@
+"""The package's layering: the folders follow the data flow, and no module imports from a later layer."""
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parent.parent / "dreamnav_jax"
+# earlier layers first; a module may import its own layer and the ones before it
+LAYERS = (("errors", "fileio"), ("pairuav",), ("synth", "data"), ("models",), ("config", "training"),
+          ("coarse",), ("refine",), ("demo", "cli", "__main__", "__init__"))
+
+
+def layer_of(module: str) -> int:
+    top = module.split(".")[1] if module.startswith("dreamnav_jax.") else "__init__"
+    return next(i for i, names in enumerate(LAYERS) if top in names)
+
+
+def test_no_module_imports_from_a_later_layer():
+    upward = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        module = "dreamnav_jax." + ".".join(path.relative_to(PACKAGE).with_suffix("").parts)
+        for node in ast.walk(ast.parse(path.read_text())):
+            targets = []
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("dreamnav_jax"):
+                targets = [node.module] if node.module != "dreamnav_jax" else [f"dreamnav_jax.{a.name}" for a in node.names]
+            elif isinstance(node, ast.Import):
+                targets = [a.name for a in node.names if a.name.startswith("dreamnav_jax.")]
+            upward += [f"{module} imports {t}" for t in targets if layer_of(t) > layer_of(module)]
+    assert not upward, upward
+
+
+def test_public_modules_import_from_the_package_and_the_cli_stays_light():
+    from dreamnav_jax import geometry, metrics, predictions, submit
+
+    assert geometry.pair_label(1, 2)[1] == -2.0 and callable(metrics.summarize)
+    assert callable(predictions.align) and callable(submit.write_submission)
+    code = "import sys, dreamnav_jax.cli; sys.exit('jax' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0  # `dreamnav --help` does not load JAX
