@@ -52,13 +52,28 @@ def decay_mask(params):
     return label_params(params, DECAY_RULES, False)
 
 
+def trainable_mask(params, trainable: Sequence[str] | None):
+    """"train" or "frozen" per leaf: the leaves whose paths fully match a regex of `trainable` train
+    (None: every leaf)."""
+    if trainable is None:
+        return jax.tree.map(lambda _: "train", params)
+    return label_params(params, [(pattern, "train") for pattern in trainable], "frozen")
+
+
 def make_optimizer(params, *, learning_rate: float, warmup_steps: int, steps: int, weight_decay: float,
-                   grad_clip: float) -> optax.GradientTransformation:
-    """AdamW with linear warm-up and cosine decay to 1 % of the peak, clipped by global norm, decay masked."""
+                   grad_clip: float, trainable: Sequence[str] | None = None) -> optax.GradientTransformation:
+    """AdamW with linear warm-up and cosine decay to 1 % of the peak, clipped by global norm, decay masked.
+
+    `trainable`: regexes of the parameter paths that train (`trainable_mask`); the others get exactly
+    zero updates and keep no optimizer state. None: all train.
+    """
     schedule = optax.warmup_cosine_decay_schedule(0.0, learning_rate, warmup_steps, max(steps, warmup_steps + 1),
                                                   end_value=0.01 * learning_rate)
-    return optax.chain(optax.clip_by_global_norm(grad_clip),
-                       optax.adamw(schedule, weight_decay=weight_decay, mask=decay_mask(params)))
+    adamw = optax.chain(optax.clip_by_global_norm(grad_clip),
+                        optax.adamw(schedule, weight_decay=weight_decay, mask=decay_mask))
+    if trainable is None:
+        return adamw
+    return optax.multi_transform({"train": adamw, "frozen": optax.set_to_zero()}, trainable_mask(params, trainable))
 
 
 # ----------------------------------------------------------------------------------------------------

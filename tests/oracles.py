@@ -25,3 +25,28 @@ def export_big_vision_npz(model, path: str | os.PathLike) -> None:
     """Writes the model's parameters under big_vision names (the inverse of `load_big_vision_npz`)."""
     _, state = nnx.split(model, nnx.Param)
     save_npz_atomic(path, **{vit.big_vision_name(k): np.asarray(v.get_value()) for k, v in nnx.to_flat_state(state)})
+
+
+def ddim_reference(predict_noise, alphas_cumprod, x_T, noise, *, num_inference_steps, eta, num_train_steps=1000,
+                   steps_offset=1):
+    """DDIM as diffusers' `DDIMScheduler.step` writes it (set_alpha_to_one=False, "leading" spacing), in
+    float64 numpy, one loop iteration per step: noise (steps, *x_T.shape) is step i's η-noise."""
+    ratio = num_train_steps // num_inference_steps
+    timesteps = (np.arange(0, num_inference_steps) * ratio).round()[::-1].astype(np.int64) + steps_offset
+    alphas_cumprod = np.asarray(alphas_cumprod, np.float64)
+    final_alpha_cumprod = alphas_cumprod[0]
+    sample = np.asarray(x_T, np.float64)
+    for i, t in enumerate(timesteps):
+        model_output = np.asarray(predict_noise(sample, int(t)), np.float64)
+        prev_timestep = t - ratio
+        alpha_prod_t = alphas_cumprod[t]
+        alpha_prod_t_prev = alphas_cumprod[prev_timestep] if prev_timestep >= 0 else final_alpha_cumprod
+        beta_prod_t = 1 - alpha_prod_t
+        pred_original_sample = (sample - beta_prod_t ** 0.5 * model_output) / alpha_prod_t ** 0.5
+        variance = (1 - alpha_prod_t_prev) / (1 - alpha_prod_t) * (1 - alpha_prod_t / alpha_prod_t_prev)
+        std_dev_t = eta * variance ** 0.5
+        pred_sample_direction = (1 - alpha_prod_t_prev - std_dev_t ** 2) ** 0.5 * model_output
+        sample = alpha_prod_t_prev ** 0.5 * pred_original_sample + pred_sample_direction
+        if eta > 0:
+            sample = sample + std_dev_t * np.asarray(noise[i], np.float64)
+    return sample

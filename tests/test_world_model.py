@@ -1,0 +1,159 @@
+"""Stage II's networks: UNet + ControlNet (zero-initialised residuals), pose tokens, LoRA, the fine-tune's
+frozen parameters, and the VAE's shapes and statistics. Tiny sizes, one compile per function."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from flax import nnx
+
+from dreamnav_jax import training
+from dreamnav_jax.models import unet as unet_lib
+from dreamnav_jax.models.controlnet import ControlNetConfig
+from dreamnav_jax.models.lora import LoRAConfig
+from dreamnav_jax.models.pose_encoder import PoseEncoder, PoseEncoderConfig
+from dreamnav_jax.models.vae import VAE, VAEConfig, kl_divergence
+from dreamnav_jax.refine.model import TRAINABLE, WorldConfig, WorldModel
+
+TINY = WorldConfig(
+    unet=unet_lib.UNetConfig(block_out_channels=(8, 16), attention=(False, True), layers_per_block=1, num_heads=2,
+                             cross_attention_dim=8, norm_num_groups=4),
+    controlnet=ControlNetConfig(hint_block_channels=(4, 8)),  # one stride-2 step: hint at 2x the latent size
+    pose=PoseEncoderConfig(hidden=16, num_tokens=2), lora=LoRAConfig(rank=2, alpha=2.0))
+
+
+def inputs(batch=2, side=8, seed=0):
+    rng = np.random.default_rng(seed)
+    return dict(latents=jnp.asarray(rng.normal(size=(batch, side, side, 4)), jnp.float32),
+                timesteps=jnp.asarray(rng.integers(0, 1000, batch), jnp.int32),
+                heading_deg=jnp.asarray(rng.uniform(-180, 180, batch), jnp.float32),
+                range_m=jnp.asarray(rng.uniform(-132, 132, batch), jnp.float32),
+                hint=jnp.asarray(rng.uniform(-1, 1, (batch, 2 * side, 2 * side, 3)), jnp.float32))
+
+
+def apply(graphdef, params, x):
+    return nnx.merge(graphdef, params)(**x)
+
+
+apply_jit = jax.jit(apply, static_argnums=0)
+
+
+def unet_alone(graphdef, params, x):
+    model = nnx.merge(graphdef, params)
+    return model.unet(x["latents"], x["timesteps"], model.pose_encoder(x["heading_deg"], x["range_m"]))
+
+
+@pytest.fixture(scope="module")
+def world():
+    return nnx.split(WorldModel(TINY, nnx.Rngs(0)))
+
+
+def test_skip_channels_follow_diffusers():
+    sd = unet_lib.UNetConfig()
+    assert unet_lib.skip_channels(sd) == [320, 320, 320, 320, 640, 640, 640, 1280, 1280, 1280, 1280, 1280]  # 12
+
+
+def test_zero_initialised_controlnet_leaves_the_unet_unchanged(world):
+    graphdef, params = world
+    x = inputs()
+    with_controlnet = apply_jit(graphdef, params, x)
+    alone = jax.jit(unet_alone, static_argnums=0)(graphdef, params, x)
+    assert with_controlnet.shape == x["latents"].shape
+    np.testing.assert_array_equal(np.asarray(with_controlnet), np.asarray(alone))  # exactly
+    # the residuals are wired: once a zero conv moves, the output moves
+    moved = jax.tree.map(lambda p: p, params)
+    mid = moved["controlnet"]["controlnet_mid_block"]["kernel"]
+    mid.set_value(mid.get_value() + 0.1)
+    assert not np.allclose(np.asarray(apply_jit(graphdef, moved, x)), np.asarray(with_controlnet))
+
+
+def test_controlnet_starts_as_a_copy_of_the_unet_encoder(world):
+    _, params = world
+    for name in ("conv_in", "time_embedding", "down_blocks_1", "mid_block"):
+        for a, b in zip(jax.tree.leaves(params["unet"][name]), jax.tree.leaves(params["controlnet"][name])):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_the_hint_and_the_pose_change_the_prediction(world):
+    graphdef, params = world
+    params = jax.tree.map(lambda p: p + 0.05, params)  # zero convs open
+    x = inputs()
+    base = np.asarray(apply_jit(graphdef, params, x))
+    for field, value in (("hint", -x["hint"]), ("heading_deg", x["heading_deg"] + 90.0)):
+        assert not np.allclose(np.asarray(apply_jit(graphdef, params, {**x, field: value})), base, atol=1e-4)
+    with pytest.raises(ValueError, match="hint .* does not fit latents"):
+        nnx.merge(graphdef, params)(**{**x, "hint": x["hint"][:, :8, :8]})
+
+
+def test_pose_tokens_are_periodic_in_heading():
+    encoder = PoseEncoder(PoseEncoderConfig(hidden=16, num_tokens=3, token_dim=8), nnx.Rngs(1))
+    a = encoder(jnp.array([180.0, 10.0]), jnp.array([-20.0, 5.0]))
+    b = encoder(jnp.array([-180.0, 370.0]), jnp.array([-20.0, 5.0]))
+    assert a.shape == (2, 3, 8)
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+    c = encoder(jnp.array([170.0, 10.0]), jnp.array([-20.0, 6.5]))
+    assert np.abs(np.asarray(a) - np.asarray(c)).max(axis=(1, 2)).min() > 1e-3  # another pose, other tokens
+
+
+def test_lora_at_zero_is_the_base_model_and_adds_only_adapters(world):
+    graphdef, params = world
+    x = inputs()
+    lora_graphdef, lora_params = nnx.split(WorldModel(TINY, nnx.Rngs(0), lora=True))
+    model = nnx.merge(lora_graphdef, lora_params)
+    assert model.lora_layers and all(p.startswith(("controlnet/", "unet/up_blocks_")) for p in model.lora_layers)
+    assert "unet/up_blocks_0/attentions_0/transformer_blocks_0/attn2/to_k" in model.lora_layers
+    base_paths = {training.param_path(p) for p, _ in jax.tree_util.tree_flatten_with_path(params)[0]}
+    lora_paths = {training.param_path(p) for p, _ in jax.tree_util.tree_flatten_with_path(lora_params)[0]}
+    assert base_paths < lora_paths  # every base parameter keeps its path (pretrained names still apply)
+    assert all("/lora_" in p for p in lora_paths - base_paths)
+    np.testing.assert_allclose(np.asarray(apply_jit(lora_graphdef, lora_params, x)),
+                               np.asarray(apply_jit(graphdef, params, x)), atol=1e-6)
+    # an adapter that moves changes the output
+    up = lora_params["unet"]["up_blocks_0"]["attentions_0"]["transformer_blocks_0"]["attn2"]["to_v"]["lora_up"]["kernel"]
+    up.set_value(up.get_value() + 0.5)
+    assert not np.allclose(np.asarray(apply_jit(lora_graphdef, lora_params, x)),
+                           np.asarray(apply_jit(graphdef, params, x)), atol=1e-4)
+
+
+def test_finetune_updates_only_its_trainable_parameters():
+    graphdef, params = nnx.split(WorldModel(TINY, nnx.Rngs(0), lora=True))
+    mask = training.trainable_mask(params, TRAINABLE["finetune"])
+    trains = {training.param_path(p) for p, label in jax.tree_util.tree_flatten_with_path(mask)[0] if label == "train"}
+    assert any(p.startswith("pose_encoder/") for p in trains) and any("lora_up" in p for p in trains)
+    assert "controlnet/controlnet_cond_embedding/conv_out/kernel" in trains
+    assert "controlnet/controlnet_down_blocks_0/kernel" in trains
+    assert not any(p.startswith("unet/") and "lora_" not in p for p in trains)  # the UNet itself is frozen
+    optimizer = training.make_optimizer(params, learning_rate=1e-2, warmup_steps=1, steps=5, weight_decay=0.1,
+                                        grad_clip=1.0, trainable=TRAINABLE["finetune"])
+    state = optimizer.init(params)
+    x = inputs()
+
+    @jax.jit
+    def step(params, state):
+        grads = jax.grad(lambda p: jnp.mean(apply(graphdef, p, x) ** 2))(params)
+        updates, state = optimizer.update(grads, state, params)
+        return optax.apply_updates(params, updates), state
+
+    new = params
+    for _ in range(3):
+        new, state = step(new, state)
+    flat_old = jax.tree_util.tree_flatten_with_path(params)[0]
+    flat_new = jax.tree.leaves(new)
+    changed = {training.param_path(p) for (p, a), b in zip(flat_old, flat_new) if not np.array_equal(a, b)}
+    frozen = {training.param_path(p) for p, _ in flat_old} - trains
+    assert not changed & frozen  # frozen: bit-identical
+    assert "pose_encoder/linear_2/kernel" in changed and "controlnet/controlnet_mid_block/kernel" in changed
+
+
+def test_vae_shapes_and_kl():
+    config = VAEConfig(block_out_channels=(8, 16), layers_per_block=1, norm_num_groups=4)
+    vae = VAE(config, nnx.Rngs(0))
+    images = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (2, 16, 16, 3)), jnp.float32)
+    mean, logvar = vae.encode(images)
+    assert mean.shape == logvar.shape == (2, 8, 8, 4) and config.downsample_factor == 2
+    assert vae.decode(mean).shape == images.shape
+    np.testing.assert_allclose(np.asarray(kl_divergence(jnp.zeros((1, 2, 2, 4)), jnp.zeros((1, 2, 2, 4)))), 0.0)
+    assert float(kl_divergence(jnp.ones((1, 2, 2, 4)), jnp.zeros((1, 2, 2, 4)))[0]) == pytest.approx(8.0)
+    with pytest.raises(ValueError, match="not a multiple"):
+        vae.encode(images[:, :15, :15])
