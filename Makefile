@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 DEMO_OUT ?= runs/demo
 
-.PHONY: demo test install check-data clean-demo demo-data train-coarse eval-coarse
+.PHONY: demo test install check-data clean-demo demo-data train-coarse eval-coarse train-vae train-world eval-world
 
 # The stamp is remade whenever pyproject.toml changes, so a new dependency installs itself.
 $(VENV)/.installed: pyproject.toml
@@ -40,6 +40,21 @@ train-coarse: demo-data
 
 eval-coarse: install
 	$(VENV)/bin/dreamnav eval-coarse --config $(CONFIG) --split $(SPLIT) --workdir $(WORKDIR) $(EVAL_ARGS)
+
+# Stage II on the demo data: the autoencoder, then the world model's two phases, then its fidelity report.
+VAE_CONFIG   ?= experiments/synth_vae.py
+WORLD_CONFIG ?= experiments/synth_world_finetune.py
+WORLD_PRETRAIN_CONFIG ?= experiments/synth_world_pretrain.py
+
+train-vae: demo-data
+	$(VENV)/bin/dreamnav train-vae --config $(VAE_CONFIG) --workdir $(DEMO_OUT)/$(notdir $(basename $(VAE_CONFIG)))
+
+train-world: train-vae
+	$(VENV)/bin/dreamnav train-world --config $(WORLD_PRETRAIN_CONFIG) --workdir $(DEMO_OUT)/$(notdir $(basename $(WORLD_PRETRAIN_CONFIG)))
+	$(VENV)/bin/dreamnav train-world --config $(WORLD_CONFIG) --workdir $(DEMO_OUT)/$(notdir $(basename $(WORLD_CONFIG)))
+
+eval-world: install
+	$(VENV)/bin/dreamnav eval-world --config $(WORLD_CONFIG) --workdir $(DEMO_OUT)/$(notdir $(basename $(WORLD_CONFIG))) $(EVAL_ARGS)
 
 check-data: install
 	$(VENV)/bin/dreamnav check-data $(DATA)

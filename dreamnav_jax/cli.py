@@ -145,6 +145,37 @@ def _cmd_eval_geometric(args) -> int:
     return 0
 
 
+def _cmd_train_vae(args) -> int:
+    from dreamnav_jax.refine.autoencoder import train
+
+    config, workdir = _experiment(args)
+    result = train(config, workdir, progress=not args.quiet)
+    print(f"{config.name}: validation PSNR {result['psnr_db']:.2f} dB, SSIM {result['ssim']:.3f} (blurred copy "
+          f"{result['blur_psnr_db']:.2f} dB, {result['blur_ssim']:.3f}); latent scale {result['scaling_factor']:.4f}")
+    print(f"wrote {workdir}/log.jsonl, {workdir}/curves.png, {workdir}/latent_scale.json and checkpoints")
+    return 0
+
+
+def _cmd_train_world(args) -> int:
+    from dreamnav_jax.refine.train import train
+
+    config, workdir = _experiment(args)
+    result = train(config, workdir, progress=not args.quiet)
+    print(f"{config.name} ({config.world.phase}): validation L_diff {result['val_loss']:.4f}")
+    print(f"wrote {workdir}/log.jsonl, {workdir}/curves.png and checkpoints in {workdir}/checkpoints")
+    return 0
+
+
+def _cmd_eval_world(args) -> int:
+    from dreamnav_jax.refine.evaluate import evaluate_world
+
+    config, workdir = _experiment(args)
+    evaluate_world(config, workdir, args.split, pairs=args.pairs, ddim_steps=args.ddim_steps, seed=args.seed,
+                   progress=not args.quiet)
+    print(f"wrote {workdir}/world-{args.split}.json and {workdir}/world-{args.split}.png")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from dreamnav_jax.demo import DemoConfig, make_demo_data, run_demo
 
@@ -234,7 +265,19 @@ def build_parser() -> argparse.ArgumentParser:
         ("eval-geometric", _cmd_eval_geometric, "evaluate the training-free geometric baseline on a split",
          "Fits the ground-plane homography between the two views with OpenCV (RANSAC, on the config's cached "
          "SIFT matches) and predicts the label of the orbit frame pair whose model homography is nearest. "
-         "Writes into runs/geometric unless --workdir is given.")):
+         "Writes into runs/geometric unless --workdir is given."),
+        ("train-vae", _cmd_train_vae, "train Stage II's autoencoder (the world model's VAE) on a split's images",
+         "Trains the KL autoencoder of an experiment config (e.g. experiments/synth_vae.py) on the images of the "
+         "training buildings (L1 + L2 + a small KL term), validates PSNR/SSIM on held-out buildings against a "
+         "blurred copy, and writes the latent scaling factor; resumes from the newest checkpoint."),
+        ("train-world", _cmd_train_world, "train Stage II's world model (one phase: pretrain or finetune)",
+         "Trains the pose-conditioned diffusion world model (UNet + ControlNet + pose encoder, LoRA in the "
+         "finetune phase) of an experiment config on the split's labelled pairs: the target's VAE latent is "
+         "denoised, the source image is the ControlNet hint, the label the pose. Needs the config's trained VAE."),
+        ("eval-world", _cmd_eval_world, "measure the world model's imagination against the synthetic world's truth",
+         "Imagines the view after the true action and after the 3x3 grid of candidate actions for seeded pairs "
+         "of a labelled synthetic split, and reports PSNR/SSIM against the target and the true renders, the "
+         "copy-the-source floor, the VAE ceiling and the pose sensitivity; writes world-<split>.json and .png.")):
         p = add(name, func, help_text, description)
         p.add_argument("--config", type=Path, required=True, help="experiment file, e.g. experiments/synth_demo.py")
         p.add_argument("--workdir", type=Path, help="run folder (default runs/<config name>)")
@@ -243,7 +286,12 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--set", action="append", metavar="FIELD=VALUE",
                        help="override a config field by its dotted path, e.g. --set coarse.cues.tau=0.3 "
                        "(repeatable; applied after --data and --steps)")
-        if name != "train-coarse":
+        if name == "eval-world":
+            p.add_argument("--split", default="test_labelled", help="a labelled split with scene files")
+            p.add_argument("--pairs", type=int, default=32, help="seeded pairs to imagine (default 32)")
+            p.add_argument("--ddim-steps", type=int, default=20, help="DDIM steps per view (default 20)")
+            p.add_argument("--seed", type=int, default=0)
+        elif name in ("eval-coarse", "eval-geometric"):
             p.add_argument("--split", default="val", help="val (held-out training buildings), or a split folder "
                            "such as test_labelled or test")
         if name == "eval-coarse":

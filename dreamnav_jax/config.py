@@ -15,6 +15,7 @@ import dataclasses
 import importlib.util
 import json
 import os
+import re
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
@@ -108,10 +109,17 @@ def _parse(text: str, current: Any, annotation: str, dotted: str):
     elif isinstance(current, str):
         return text if not isinstance(value, str) else value
     elif isinstance(current, tuple):
-        if isinstance(value, (list, tuple)):
+        kinds = {type(v) for v in current}
+        if isinstance(value, (list, tuple)) and (len(kinds) != 1 or all(_fits(v, next(iter(kinds))) for v in value)):
             return tuple(value)
-    elif current is None:
-        return value
+    elif current is None:  # an unset field: its annotation says what it takes ("int | None", "str | None")
+        wanted = [kind for name, kind in (("int", int), ("float", float), ("str", str), ("tuple", tuple))
+                  if re.search(rf"\b{name}\b", annotation)]
+        if not wanted or any(_fits(value, kind) for kind in wanted):
+            return tuple(value) if isinstance(value, list) else (float(value) if wanted == [float] else value)
+        if str in wanted:
+            return text
+        raise UserError(f"override {dotted}={text}: the field takes {annotation}")
     raise UserError(f"override {dotted}={text}: needs a {type(current).__name__} like the current {current!r}")
 
 
@@ -127,6 +135,17 @@ def derive(section, where: str, **values):
     return dataclasses.replace(section, **values)
 
 
+def _fits(value, kind: type) -> bool:
+    """Whether an override's value fits a field of type `kind` (an int fits a float field, a bool no number)."""
+    if isinstance(value, bool):
+        return kind is bool
+    if kind is float:
+        return isinstance(value, (int, float))
+    if kind is tuple:
+        return isinstance(value, (list, tuple))
+    return isinstance(value, kind)
+
+
 def to_record(config) -> dict:
     """The config as JSON-ready nested dicts (tuples become lists), with each section's class name."""
 
@@ -136,9 +155,14 @@ def to_record(config) -> dict:
                     **{f.name: convert(getattr(value, f.name)) for f in dataclasses.fields(value)}}
         if isinstance(value, (list, tuple)):
             return [convert(v) for v in value]
+        if isinstance(value, os.PathLike):
+            return os.fspath(value)
         return value
 
-    return json.loads(json.dumps(convert(config)))
+    try:
+        return json.loads(json.dumps(convert(config)))
+    except TypeError as e:  # a value JSON cannot hold (a user's experiment file may put anything in)
+        raise UserError(f"config {type(config).__name__} cannot be recorded as JSON: {e}") from None
 
 
 def write_record(workdir: str | os.PathLike, config) -> Path:

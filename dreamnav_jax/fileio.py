@@ -77,7 +77,10 @@ def load_npz(path: str | os.PathLike, *, what: str, required: Iterable[str] = ()
     if not path.is_file():
         raise error(f"{what} {path} does not exist")
     try:
-        with np.load(path, allow_pickle=False) as z:
+        loaded = np.load(path, allow_pickle=False)
+        if not isinstance(loaded, np.lib.npyio.NpzFile):  # a .npy array
+            raise ValueError("an .npy array, not an .npz archive")
+        with loaded as z:
             arrays = {name: z[name] for name in z.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
         raise error(f"{what} {path} is not a readable .npz ({type(e).__name__}: {e})") from None

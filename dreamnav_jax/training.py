@@ -87,41 +87,57 @@ def checkpoint_manager(workdir: str | Path):
     return ocp.CheckpointManager((Path(workdir) / "checkpoints").absolute(), options=options)
 
 
-def restore_latest(manager, target):
-    """(state, step) from the newest checkpoint, shaped like the pytree `target`, or None if there is none."""
+def restore_latest(manager, target: dict, *, step: int | None = None):
+    """(state, step) from the newest checkpoint (or `step`), or None if there is none.
+
+    A checkpoint holds the items of a state dict (e.g. "params", "opt_state") apart, so `target`, a dict
+    of pytrees shaped like the saved ones, may name only some: {"params": ...} restores the weights
+    without the optimizer (evaluation, or a fine-tune starting from a pretraining run).
+    """
     import orbax.checkpoint as ocp
 
-    step = manager.latest_step()
+    step = manager.latest_step() if step is None else step
     if step is None:
         return None
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
-    return manager.restore(step, args=ocp.args.StandardRestore(abstract)), step
+    args = {name: ocp.args.StandardRestore(jax.tree.map(ocp.utils.to_shape_dtype_struct, tree))
+            for name, tree in target.items()}
+    try:
+        restored = manager.restore(step, args=ocp.args.Composite(**args))
+    except (ValueError, KeyError, TypeError) as e:  # another model's checkpoint: say where, not only what orbax says
+        raise UserError(f"the checkpoint of step {step} in {manager.directory} does not fit this model "
+                        f"({type(e).__name__}: {str(e)[:300]})") from None
+    return {name: restored[name] for name in target}, step
 
 
-def save_checkpoint(manager, step: int, state) -> None:
+def save_checkpoint(manager, step: int, state: dict) -> None:
     import orbax.checkpoint as ocp
 
-    manager.save(step, args=ocp.args.StandardSave(state))
+    manager.save(step, args=ocp.args.Composite(**{name: ocp.args.StandardSave(tree) for name, tree in state.items()}))
 
 
-def check_same_run(config, workdir: Path, latest_step: int | None, resumable: Iterable[str]) -> None:
-    """Refuses to resume checkpoints that another config made, or whose config record is missing.
+def check_same_run(config, workdir: Path, latest_step: int | None, resumable: Iterable[str], *,
+                   purpose: str = "resume") -> None:
+    """Refuses to use checkpoints that another config made, or whose config record is missing.
 
-    `resumable`: the dotted fields a resumed run may change (how long it trains, where the data is).
+    `resumable`: the dotted fields that may differ (for a resumed run: how long it trains, where the data
+    is). `purpose`: "resume" or "evaluate", for the message.
     """
     if latest_step is None:
         return
     old = config_lib.read_record(workdir)
+    advice = (f"Train into another workdir, or delete {workdir}." if purpose == "resume" else
+              "Evaluate with the config (and --set overrides) the run was trained with.")
     if old is None:
         raise UserError(f"{workdir} holds checkpoints (step {latest_step}) but no {config_lib.RECORD_NAME}, so "
                         "nothing says which config made them (an older version of dreamnav-jax wrote config.txt). "
-                        f"Train into another workdir, or delete {workdir}.")
+                        + advice)
     differ = config_lib.differences(old, config_lib.to_record(config), ignore=resumable)
     if differ:
         shown = "; ".join(differ[:6]) + (f"; and {len(differ) - 6} more" if len(differ) > 6 else "")
-        raise UserError(f"{workdir} holds checkpoints (step {latest_step}) of another config; resuming them under "
-                        f"this one would mix two recipes. The run's config differs in: {shown}. "
-                        f"Train into another workdir, or delete {workdir}.")
+        what = ("resuming them under this one would mix two recipes" if purpose == "resume" else
+                "evaluating them under this one would score another model than the one trained")
+        raise UserError(f"{workdir} holds checkpoints (step {latest_step}) of another config; {what}. "
+                        f"The run's config differs in: {shown}. {advice}")
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -212,7 +228,8 @@ def fit(state, train_step: Callable, batches: Iterator[dict], *, start: int, ste
         desc: str, progress: bool = True):
     """Runs `train_step` from step `start` to `steps`; returns (state, the last validation record).
 
-    train_step(state, batch, step) -> (state, metrics dict of scalars); validate(state) -> dict.
+    train_step(state, batch, step) -> (state, metrics: a dict of scalars with at least "loss");
+    validate(state) -> dict.
     Logs every `log_every` steps (metrics, images/s, the fraction of time spent waiting for data),
     validates every `eval_every`, checkpoints the whole `state` pytree every `checkpoint_every`, and
     always at the last step.

@@ -44,10 +44,30 @@ def test_dotted_overrides_reach_nested_fields_with_their_types():
     ("coarse.inputs=depth", r"CoarseConfig.inputs='depth' is not one of"),  # the section's own check runs
     ("steps", "not of the form"),
     ("steps=None", "None is not allowed"),
+    ("init_from=5", None),  # an unset "str | None" field takes text: "5" is a file name here, fine
+    ("coarse.vit.image_px=abc", r"takes int \| None"),
+    ("coarse.resnet.widths=('a', 'b')", "needs a tuple"),
 ])
 def test_bad_overrides_say_what_is_wrong(assignment, message):
+    if message is None:
+        assert config_lib.apply_overrides(demo(), [assignment]).init_from == "5"
+        return
     with pytest.raises(UserError, match=message):
         config_lib.apply_overrides(demo(), [assignment])
+
+
+def test_unset_fields_take_their_annotated_type():
+    config = config_lib.apply_overrides(demo(), ["coarse.vit.image_px=64"])
+    assert config.coarse.vit.image_px == 64
+
+
+def test_records_hold_paths_and_refuse_what_json_cannot():
+    from pathlib import Path
+
+    record = config_lib.to_record(dataclasses.replace(demo(), data_root=Path("/data/pairUAV")))
+    assert record["data_root"] == "/data/pairUAV"
+    with pytest.raises(UserError, match="cannot be recorded as JSON"):
+        config_lib.to_record(dataclasses.replace(demo(), data_root=object()))
 
 
 def test_every_config_command_takes_set():

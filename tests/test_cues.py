@@ -74,6 +74,15 @@ def test_a_match_without_runner_up_is_no_match():
     np.testing.assert_array_equal(np.asarray(confidence), 0.0)
 
 
+def test_a_tie_is_no_match():
+    """b holding a's descriptor twice: best and runner-up are both exact, the ratio 0/0; not a confident match."""
+    rng = np.random.default_rng(3)
+    a = rng.integers(0, 256, (3, 128)).astype(np.uint8)
+    b = np.stack([a[0], a[0], rng.integers(0, 256, 128).astype(np.uint8)])
+    _, confidence, matched = cues.match_mutual_nn(a, np.ones(3, bool), b, np.ones(3, bool))
+    assert not bool(matched[0]) and float(confidence[0]) == 0.0
+
+
 def test_public_functions_check_their_shapes():
     with pytest.raises(AssertionError):
         cues.splat_displacements(jnp.ones((5, 2)), jnp.ones((4, 2)), jnp.ones(5), 8, 8, sigma_px=2.0)

@@ -182,6 +182,7 @@ def test_apply_homography_numpy_and_jax_agree_and_stay_finite():
     np.testing.assert_allclose(g.apply_homography(H, points), homogeneous[:, :2] / homogeneous[:, 2:], rtol=1e-12)
     batched = g.apply_homography(jnp.asarray(np.stack([H, np.eye(3)]), jnp.float32), jnp.asarray(points, jnp.float32))
     assert batched.shape == (2, 3, 2)
+    np.testing.assert_allclose(np.asarray(batched[0]), g.apply_homography(H, points), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(batched[1]), points, rtol=1e-6)
     to_infinity = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])  # w = x: the point x = 0 goes to infinity
     assert np.isfinite(g.apply_homography(to_infinity, np.array([[0.0, 1.0]]))).all()

@@ -100,3 +100,5 @@ def test_decoded_actions_are_bounded():
     np.testing.assert_allclose(range_m, [132.0, -132.0, 0.0])  # clipped to the protocol's 132 m
     heading, _ = losses.decode_outputs(jnp.array([[0.0, 0.0, -1.0]]), angle_loss="trig")  # atan2 says +180
     assert float(heading[0]) == -180.0
+    tiny_below = losses.wrap_heading_deg(jnp.float32(-180.00002))  # float32 mod would give 360 - 180 = +180
+    assert -180.0 <= float(tiny_below) < 180.0

@@ -110,6 +110,10 @@ def test_evaluation_writes_everything(tiny_root, tmp_path):
     assert (tmp_path / "predictions-test.npz").is_file()
     val = evaluate(config, tmp_path, "val", progress=False)
     assert val["n"] == 2916  # the held-out building
+    assert evaluate(dataclasses.replace(config, batch_size=16), tmp_path, "val", progress=False)["n"] == 2916
+    with pytest.raises(UserError, match=r"evaluating them under this one.*coarse.cues.tau: 0.2 → 0.3"):
+        evaluate(dataclasses.replace(config, coarse=dataclasses.replace(config.coarse, cues=CueConfig(
+            sigma_px=3.0, tau=0.3))), tmp_path, "val", progress=False)
     snapped = evaluate_snapped(config, tmp_path, "test", progress=False)
     assert snapped["n"] == 2916 and (tmp_path / "submission-test-snapped.zip").is_file()
     with np.load(tmp_path / "predictions-test-snapped.npz") as z, np.load(tmp_path / "predictions-test.npz") as raw:

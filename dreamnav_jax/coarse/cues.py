@@ -1,7 +1,7 @@
 """Matching, splatting and dual-cue fusion (paper eqs. 1–2), as pure JAX functions of padded arrays.
 
 Single-pair functions; `jax.vmap` them over a batch (as `dual_cue_batch` does). Keypoints are (x, y)
-pixels with (0, 0) the image's top-left corner (`features.py`), so pixel (i, j) is centred at
+pixels with (0, 0) the image's top-left corner (`data/features.py`), so pixel (i, j) is centred at
 (j + 0.5, i + 0.5).
 """
 
@@ -63,8 +63,7 @@ def match_mutual_nn(desc_a, valid_a, desc_b, valid_b, *, ratio: float = 0.9):
     chex.assert_equal_shape_prefix([desc_b, valid_b], 1)
     chex.assert_equal_shape_suffix([desc_a, desc_b], 1)
     da, db = normalize_descriptors(desc_a), normalize_descriptors(desc_b)
-    # Similarities, reduced with max/argmax: XLA's CPU backend turns a sliced top_k into a full sort
-    # (README, "Speed", has the measured cost).
+    # Similarities, reduced with max/argmax: XLA's CPU backend turns a sliced top_k into a full sort.
     similarity = jnp.where(valid_a[:, None] & valid_b[None, :], da @ db.T, -jnp.inf)  # (K, M)
     index_in_b = jnp.argmax(similarity, axis=1)
     best_sim = jnp.max(similarity, axis=1)
@@ -74,9 +73,10 @@ def match_mutual_nn(desc_a, valid_a, desc_b, valid_b, *, ratio: float = 0.9):
     best, second = to_distance(best_sim), to_distance(second_sim)
     best_in_a = jnp.argmax(similarity, axis=0)  # (M,)
     mutual = best_in_a[index_in_b] == jnp.arange(similarity.shape[0])
-    # with no runner-up (b holds one valid keypoint) the ratio test is undefined: no match
-    has_runner_up = jnp.isfinite(second_sim)
-    ratio_ab = jnp.where(has_runner_up, best / jnp.maximum(second, 1e-12), 1.0)
+    # with no runner-up (b holds one valid keypoint), or a runner-up as close as the best (a tie, 0/0 when
+    # both are exact), the ratio test is undefined: no match
+    has_runner_up = jnp.isfinite(second_sim) & (second > 0)
+    ratio_ab = jnp.where(has_runner_up, best / jnp.where(has_runner_up, second, 1.0), 1.0)
     matched = valid_a & jnp.isfinite(best_sim) & has_runner_up & mutual & (ratio_ab < ratio)
     confidence = jnp.where(matched, jnp.clip(1.0 - ratio_ab, 0.0, 1.0), 0.0)
     return index_in_b.astype(jnp.int32), confidence, matched
@@ -109,6 +109,7 @@ def homography_from_4(src, dst):
     """The homography (3, 3), up to scale, that maps 4 points src (4, 2) onto dst (4, 2).
 
     Non-finite or singular when three of the points are collinear."""
+    chex.assert_shape([src, dst], (4, 2))
     return _square_to_quad(dst) @ _adjugate3(_square_to_quad(src))
 
 
@@ -130,8 +131,8 @@ def verify_homography(points_src_px, points_tgt_px, weights, *, threshold_px: fl
     """
     if fallback not in ("drop", "keep"):
         raise ValueError(f"verify_homography: fallback={fallback!r} is not one of ('drop', 'keep')")
-    chex.assert_shape([points_src_px, points_tgt_px], (weights.shape[0], 2))
     chex.assert_rank(weights, 1)
+    chex.assert_shape([points_src_px, points_tgt_px], (weights.shape[0], 2))
     pool = min(pool, weights.shape[0])
     order = jnp.argsort(-weights)[:pool]
     chosen = order[jnp.asarray(_hypothesis_table(num_hypotheses, pool))]  # (N, 4) match indices
@@ -159,8 +160,8 @@ def splat_displacements(points_px, displacements_px, weights, height: int, width
     for sub-pixel keypoints, with no truncation, and fast on any accelerator.
     points_px (K, 2), displacements_px (K, 2), weights (K,) (0 for dropped matches) → (H, W, 2).
     """
-    chex.assert_shape([points_px, displacements_px], (weights.shape[0], 2))
     chex.assert_rank(weights, 1)
+    chex.assert_shape([points_px, displacements_px], (weights.shape[0], 2))
     xs = jnp.arange(width, dtype=jnp.float32) + 0.5
     ys = jnp.arange(height, dtype=jnp.float32) + 0.5
     kx = jnp.exp(-((xs[:, None] - points_px[None, :, 0]) ** 2) / (2 * sigma_px ** 2))  # (W, K)
@@ -173,6 +174,7 @@ def splat_displacements(points_px, displacements_px, weights, height: int, width
 
 def normalize_field(field_px, height: int, width: int, scale: float = 1.0):
     """Eq. 2: λ·(D_x / W, D_y / H). field (..., H, W, 2) pixels → unitless."""
+    chex.assert_axis_dimension(field_px, -1, 2)
     return scale * field_px / jnp.array([width, height], jnp.float32)
 
 
@@ -185,7 +187,7 @@ def dual_cue(source_rgb, points_src_px, points_tgt_px, weights, *, config: CueCo
     of size `feature_size_px` (width, height; default the model's), rescaled here to (W, H).
     weights (K,): match confidences, 0 for unmatched slots; those at or below τ are dropped.
     """
-    chex.assert_rank(source_rgb, 3)
+    chex.assert_rank([source_rgb, weights], [3, 1])
     chex.assert_axis_dimension(source_rgb, 2, 3)
     chex.assert_shape([points_src_px, points_tgt_px], (weights.shape[0], 2))
     height, width = source_rgb.shape[0], source_rgb.shape[1]
@@ -213,5 +215,7 @@ def pair_dual_cue(source_rgb, kp_src, desc_src, valid_src, kp_tgt, desc_tgt, val
 def dual_cue_batch(source_rgb, kp_src, desc_src, valid_src, kp_tgt, desc_tgt, valid_tgt, *,
                    config: CueConfig = CueConfig(), feature_size_px=None):
     """`pair_dual_cue` over a batch: every argument gains a leading B axis; returns (B, H, W, 5)."""
+    chex.assert_rank([source_rgb, kp_src, desc_src, valid_src, kp_tgt, desc_tgt, valid_tgt], [4, 3, 3, 2, 3, 3, 2])
+    chex.assert_equal_shape_prefix([source_rgb, kp_src, desc_src, valid_src, kp_tgt, desc_tgt, valid_tgt], 1)
     fn = lambda *a: pair_dual_cue(*a, config=config, feature_size_px=feature_size_px)  # noqa: E731
     return jax.vmap(fn)(source_rgb, kp_src, desc_src, valid_src, kp_tgt, desc_tgt, valid_tgt)

@@ -79,7 +79,8 @@ def coarse_loss(outputs, heading_deg, range_m, weight=None, *, angle_loss: str =
 
 def wrap_heading_deg(heading_deg):
     """Degrees wrapped into [−180, 180)."""
-    return jnp.mod(heading_deg + 180.0, 360.0) - 180.0
+    wrapped = jnp.mod(heading_deg + 180.0, 360.0) - 180.0
+    return jnp.where(wrapped >= 180.0, wrapped - 360.0, wrapped)  # float32 mod of −ε is 360: keep it out
 
 
 def decode_outputs(outputs, *, angle_loss: str = "trig", scale_m: float = RANGE_SCALE_M):

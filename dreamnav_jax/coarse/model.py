@@ -73,6 +73,7 @@ def jitter_colours(key, images, *, strength: float, grey_prob: float, channel_sh
 
     Every image under one index b (e.g. the source and target of pair b) gets the same draw.
     """
+    chex.assert_axis_dimension(images, -1, 3)
     images = jnp.asarray(images, jnp.float32)
     batch = images.shape[0]
     per_pair = (batch,) + (1,) * (images.ndim - 1)

@@ -124,6 +124,8 @@ def validate(fns, params, data: Data, rows, batch_size: int) -> dict:
 
 # what a resumed run may change: how long it trains, where the data lives, how often it logs and saves
 RESUMABLE_FIELDS = ("steps", "data_root", "log_every", "eval_every", "checkpoint_every", "val_pairs")
+# what evaluation may change besides: how many pairs a forward pass takes
+EVALUABLE_FIELDS = RESUMABLE_FIELDS + ("batch_size",)
 CURVES = {"train_keys": {"loss": "loss", "loss_range": "range (eq. 4)", "loss_rot": "rotation"},
           "val_keys": {"mae_heading_deg": "validation MAE_H (deg)", "mae_range_m": "validation MAE_R (m)"}}
 
@@ -176,8 +178,10 @@ def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) ->
 def load_trained(config: TrainConfig, workdir: str | Path, feature_size_px=None):
     """(functions, params) of the newest checkpoint in a workdir, for evaluation."""
     workdir = Path(workdir)
+    manager = training.checkpoint_manager(workdir)
+    training.check_same_run(config, workdir, manager.latest_step(), EVALUABLE_FIELDS, purpose="evaluate")
     graphdef, params, optimizer, opt_state = init_state(config)
-    restored = training.restore_latest(training.checkpoint_manager(workdir), {"params": params, "opt_state": opt_state})
+    restored = training.restore_latest(manager, {"params": params})
     if restored is None:
         raise UserError(f"no checkpoint in {workdir / 'checkpoints'}; train first (dreamnav train-coarse)")
     return make_functions(config.coarse, graphdef, optimizer, feature_size_px), restored[0]["params"]

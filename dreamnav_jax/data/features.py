@@ -1,7 +1,7 @@
 """Keypoints and descriptors, once per image, as fixed-size padded arrays cached next to the data.
 
 54 images per building means 54 extractions instead of 2,916 pair matchings: matching happens later,
-in JAX (`cues.py`), on these arrays. The default extractor is OpenCV SIFT (the paper uses SuperGlue,
+in JAX (`coarse/cues.py`), on these arrays. The default extractor is OpenCV SIFT (the paper uses SuperGlue,
 whose weights cannot be shipped). An extractor is any function
 
     extract(image_rgb uint8 (H, W, 3), max_keypoints) -> (keypoints_px (N, 2), descriptors (N, D), scores (N,))

@@ -19,11 +19,13 @@ class PairSource:
     """Random access to pair i of an index as a dict of arrays (a grain data source).
 
     Keys: src_rgb, tgt_rgb (S, S, 3) uint8; with features also kp_src, desc_src, valid_src, kp_tgt,
-    desc_tgt, valid_tgt; and heading_deg, range_m (NaN when unlabelled), source_frame, row (the index row).
+    desc_tgt, valid_tgt; with latents (one row per image, e.g. a VAE's posterior moments) tgt_latent;
+    and heading_deg, range_m (NaN when unlabelled), source_frame, row (the index row).
     """
 
-    def __init__(self, index: PairIndex, images: np.ndarray, features: Features | None = None):
-        self.index, self.images, self.features = index, images, features
+    def __init__(self, index: PairIndex, images: np.ndarray, features: Features | None = None,
+                 latents: np.ndarray | None = None):
+        self.index, self.images, self.features, self.latents = index, images, features, latents
 
     def __len__(self) -> int:
         return len(self.index)
@@ -37,10 +39,26 @@ class PairSource:
             f = self.features
             item.update(kp_src=f.keypoints_px[a], desc_src=f.descriptors[a], valid_src=f.valid[a],
                         kp_tgt=f.keypoints_px[b], desc_tgt=f.descriptors[b], valid_tgt=f.valid[b])
+        if self.latents is not None:
+            item["tgt_latent"] = np.asarray(self.latents[b])
         return item
 
 
-def train_batches(source: PairSource, batch_size: int, *, seed: int, start_step: int = 0, prefetch: int = 4):
+class ImageSource:
+    """Random access to single images (rows of an image cache) as {"image": (S, S, 3) uint8, "row": int}:
+    what an autoencoder trains on."""
+
+    def __init__(self, images: np.ndarray, rows: np.ndarray):
+        self.images, self.rows = images, np.asarray(rows)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, i: int) -> dict:
+        return {"image": np.asarray(self.images[int(self.rows[i])]), "row": np.int64(self.rows[i])}
+
+
+def train_batches(source, batch_size: int, *, seed: int, start_step: int = 0, prefetch: int = 4):
     """An endless iterator of shuffled batches, epoch after epoch, starting at batch `start_step`.
 
     Batch k is a pure function of (seed, k), so a run resumed at step k continues with the very batches
@@ -53,7 +71,7 @@ def train_batches(source: PairSource, batch_size: int, *, seed: int, start_step:
     return iter(dataset[start_step:].to_iter_dataset(options))
 
 
-def eval_batches(source: PairSource, batch_size: int, rows: np.ndarray | None = None):
+def eval_batches(source, batch_size: int, rows: np.ndarray | None = None):
     """Batches over `rows` (default all pairs) in order; the last batch is padded by repeating its last
     pair, with `weight` 0 on the padding so metrics can drop it."""
     rows = np.arange(len(source)) if rows is None else np.asarray(rows)

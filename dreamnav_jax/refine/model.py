@@ -13,16 +13,23 @@ and the zero convs train (`TRAINABLE`, path rules for `training.make_optimizer`)
 from __future__ import annotations
 
 import dataclasses
+from typing import Callable, NamedTuple
 
 import chex
+import jax
+import jax.numpy as jnp
+import optax
 from flax import nnx
 
 from dreamnav_jax.config import derive
+from dreamnav_jax.data.images import to_signed_unit
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.models.controlnet import ControlNet, ControlNetConfig
 from dreamnav_jax.models.lora import LORA_PARAM_PATTERN, LoRAConfig, add_lora
 from dreamnav_jax.models.pose_encoder import PoseEncoder, PoseEncoderConfig
 from dreamnav_jax.models.unet import UNet, UNetConfig
+from dreamnav_jax.models.vae import sample_posterior
+from dreamnav_jax.refine import diffusion
 
 PHASES = ("pretrain", "finetune")
 # the parameters each phase trains (regexes over parameter paths); None: all of them
@@ -64,3 +71,45 @@ class WorldModel(nnx.Module):
         context = self.pose_encoder(heading_deg, range_m)
         down, mid = self.controlnet(latents, timesteps, context, hint)
         return self.unet(latents, timesteps, context, down, mid)
+
+
+class WorldFunctions(NamedTuple):
+    train_step: Callable  # (params, opt_state, batch, key) -> (params, opt_state, metrics)
+    loss: Callable  # (params, batch, key) -> mean L_diff of the batch at the key's (t, ε) draws
+    predict_noise: Callable  # (params, z_t, t, heading_deg, range_m, hint) -> ε̂
+
+
+def diffusion_inputs(batch: dict, key, scaling_factor: float, schedule: diffusion.Schedule):
+    """(z_t, t, ε, z₀) of a batch: z₀ a posterior sample of the target's latent (`tgt_latent`: mean ‖ logvar),
+    scaled; t uniform over the schedule; ε standard normal. All drawn from `key`."""
+    k_z, k_t, k_eps = jax.random.split(key, 3)
+    mean, logvar = jnp.split(jnp.asarray(batch["tgt_latent"], jnp.float32), 2, axis=-1)
+    z0 = scaling_factor * sample_posterior(k_z, mean, logvar)
+    t = jax.random.randint(k_t, (z0.shape[0],), 0, schedule.alphas_cumprod.shape[0])
+    noise = jax.random.normal(k_eps, z0.shape, z0.dtype)
+    return diffusion.add_noise(schedule, z0, noise, t), t, noise, z0
+
+
+def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_factor: float,
+                   schedule: diffusion.Schedule) -> WorldFunctions:
+    """The jitted pure functions of the world model, split once into `graphdef` and params.
+
+    A batch holds src_rgb (B, H, W, 3) uint8 (the hint), tgt_latent (B, h, w, 2C), heading_deg, range_m (B,)
+    and optionally weight (B,) (0 for padding)."""
+
+    def predict_noise(params, z_t, t, heading_deg, range_m, hint):
+        return nnx.merge(graphdef, params)(z_t, t, heading_deg, range_m, hint)
+
+    def objective(params, batch, key):
+        z_t, t, noise, _ = diffusion_inputs(batch, key, scaling_factor, schedule)
+        predicted = predict_noise(params, z_t, t, batch["heading_deg"], batch["range_m"],
+                                  to_signed_unit(batch["src_rgb"]))
+        return diffusion.diffusion_loss(predicted, noise, batch.get("weight"))
+
+    @jax.jit
+    def train_step(params, opt_state, batch, key):
+        loss, grads = jax.value_and_grad(objective)(params, batch, key)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, {"loss": loss, "grad_norm": optax.tree.norm(grads)}
+
+    return WorldFunctions(train_step, jax.jit(objective), jax.jit(predict_noise))

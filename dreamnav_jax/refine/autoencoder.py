@@ -1,0 +1,245 @@
+"""The world model's autoencoder: trained here on the synthetic images (no pretrained VAE can be had), then
+frozen. Its latents are cached per image for the diffusion model.
+
+    dreamnav train-vae --config experiments/synth_vae.py
+
+Loss: L1 + L2 reconstruction plus a small KL term (Stable Diffusion's weight of 1e-6 on per-image sums).
+Validation reports PSNR and SSIM of the reconstruction of held-out images against a blurred copy (the
+images averaged over the latent grid's cells). At the end, the latent scaling factor (1 / the standard
+deviation of the training latents, as SD chose its 0.18215) is written to `<workdir>/latent_scale.json`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+
+from dreamnav_jax import config as config_lib
+from dreamnav_jax import training
+from dreamnav_jax.data import loader
+from dreamnav_jax.data.images import image_cache, to_signed_unit
+from dreamnav_jax.errors import UserError
+from dreamnav_jax.fileio import atomic_path, write_text_atomic
+from dreamnav_jax.models.vae import VAE, VAEConfig, kl_divergence, sample_posterior
+from dreamnav_jax.pairuav import dataset
+from dreamnav_jax.refine import fidelity
+
+SCALE_RECORD = "latent_scale.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class VAETrainConfig:
+    name: str
+    data_root: str
+    vae: VAEConfig = VAEConfig()
+    image_px: int = 64
+    train_split: str = "train"
+    val_buildings: int = 2  # held out, as Stage I's (the same buildings)
+    batch_size: int = 16
+    steps: int = 1000
+    learning_rate: float = 1e-3
+    warmup_steps: int = 50
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+    kl_weight: float = 1e-6  # on per-image sums, as Stable Diffusion's
+    seed: int = 0
+    log_every: int = 10
+    eval_every: int = 250
+    checkpoint_every: int = 250
+    val_images: int = 64
+
+    def __post_init__(self):
+        if self.image_px % self.vae.downsample_factor:
+            raise UserError(f"VAETrainConfig.image_px={self.image_px} is not a multiple of the VAE's downsampling "
+                            f"factor {self.vae.downsample_factor}")
+
+
+RESUMABLE_FIELDS = ("steps", "data_root", "log_every", "eval_every", "checkpoint_every", "val_images")
+CURVES = {"train_keys": {"loss": "loss", "loss_l1": "L1", "loss_kl": "KL (weighted)"},
+          "val_keys": {"psnr_db": "validation PSNR (dB)", "ssim": "validation SSIM"}}
+
+
+def image_rows(index: dataset.PairIndex) -> np.ndarray:
+    """The image rows (of `index.images`) that the pairs of `index` use, sorted."""
+    return np.unique(np.concatenate([index.image_a, index.image_b]))
+
+
+def vae_loss(model: VAE, images, key, kl_weight: float):
+    """(loss, parts) of a batch of images (B, H, W, 3) in [−1, 1]."""
+    mean, logvar = model.encode(images)
+    recon = model.decode(sample_posterior(key, mean, logvar))
+    l1 = jnp.mean(jnp.abs(recon - images))
+    l2 = jnp.mean((recon - images) ** 2)
+    kl = kl_weight * jnp.mean(kl_divergence(mean, logvar)) / images[0].size  # per element, like the others
+    return l1 + l2 + kl, {"loss_l1": l1, "loss_l2": l2, "loss_kl": kl}
+
+
+def make_functions(graphdef, optimizer, kl_weight: float):
+    @jax.jit
+    def train_step(params, opt_state, images_uint8, key):
+        images = to_signed_unit(images_uint8)
+        (loss, parts), grads = jax.value_and_grad(
+            lambda p: vae_loss(nnx.merge(graphdef, p), images, key, kl_weight), has_aux=True)(params)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, {"loss": loss, "grad_norm": optax.tree.norm(grads),
+                                                                **parts}
+
+    return train_step
+
+
+@nnx.jit
+def _decode_mean(model: VAE, images):
+    return model.decode(model.encode(images)[0])
+
+
+@nnx.jit
+def _moments(model: VAE, images):
+    return jnp.concatenate(model.encode(images), axis=-1)
+
+
+def reconstruct(graphdef, params, images):
+    """The posterior mean's decoding of images (B, H, W, 3) in [−1, 1]: the VAE's best copy of them."""
+    return _decode_mean(nnx.merge(graphdef, params), images)
+
+
+def validate(graphdef, params, images_uint8, factor: int, batch_size: int) -> dict:
+    """PSNR / SSIM of the reconstruction of the given images, and of their blurred copies (the floor)."""
+    scores = {"psnr_db": [], "ssim": [], "blur_psnr_db": [], "blur_ssim": []}
+    for start in range(0, len(images_uint8), batch_size):
+        images = to_signed_unit(images_uint8[start:start + batch_size])
+        recon = reconstruct(graphdef, params, images)
+        blurred = fidelity.blurred_copy(images, factor)
+        scores["psnr_db"].append(fidelity.psnr_db(recon, images))
+        scores["ssim"].append(fidelity.ssim(recon, images))
+        scores["blur_psnr_db"].append(fidelity.psnr_db(blurred, images))
+        scores["blur_ssim"].append(fidelity.ssim(blurred, images))
+    return {k: float(np.mean(np.concatenate([np.asarray(v) for v in vs]))) for k, vs in scores.items()}
+
+
+def init_state(config: VAETrainConfig):
+    graphdef, params = nnx.split(VAE(config.vae, nnx.Rngs(config.seed)))
+    optimizer = training.make_optimizer(params, learning_rate=config.learning_rate, warmup_steps=config.warmup_steps,
+                                        steps=config.steps, weight_decay=config.weight_decay,
+                                        grad_clip=config.grad_clip)
+    return graphdef, params, optimizer, optimizer.init(params)
+
+
+def latent_scale(graphdef, params, images_uint8, *, seed: int = 0, batch_size: int = 32) -> float:
+    """1 / the standard deviation of posterior samples of the images' latents."""
+    model = nnx.merge(graphdef, params)
+    samples = []
+    for i, start in enumerate(range(0, len(images_uint8), batch_size)):
+        mean, logvar = jnp.split(_moments(model, to_signed_unit(images_uint8[start:start + batch_size])), 2, axis=-1)
+        samples.append(np.asarray(sample_posterior(jax.random.key(seed + i), mean, logvar)))
+    return float(1.0 / np.std(np.concatenate(samples)))
+
+
+def train(config: VAETrainConfig, workdir: str | Path, *, progress: bool = True) -> dict:
+    """Trains (or resumes) the autoencoder; returns the last validation record."""
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    manager = training.checkpoint_manager(workdir)
+    latest_step = manager.latest_step()
+    training.check_same_run(config, workdir, latest_step, RESUMABLE_FIELDS)
+    config_lib.write_record(workdir, config)
+    index = dataset.load_index(config.data_root, config.train_split, progress=progress)
+    train_index, val_index = dataset.split_by_building(index, val_buildings=config.val_buildings)
+    images = image_cache(index, config.image_px, progress=progress)
+    train_rows, val_rows = image_rows(train_index), image_rows(val_index)
+    rng = np.random.default_rng(config.seed)
+    val_rows = np.sort(rng.choice(val_rows, size=min(config.val_images, len(val_rows)), replace=False))
+    val_images = np.asarray(images[val_rows])
+
+    graphdef, params, optimizer, opt_state = init_state(config)
+    train_step = make_functions(graphdef, optimizer, config.kl_weight)
+    state, start = {"params": params, "opt_state": opt_state}, 0
+    restored = training.restore_latest(manager, state)
+    if restored is not None:
+        state, start = restored
+        print(f"resumed from the checkpoint of step {start} in {workdir / 'checkpoints'}")
+    log_path = workdir / "log.jsonl"
+    training.truncate_log(log_path, start)
+    batches = (jnp.asarray(batch["image"]) for batch in
+               loader.train_batches(loader.ImageSource(images, train_rows), config.batch_size, seed=config.seed,
+                                    start_step=start))
+    key = jax.random.key(config.seed)
+
+    def step_fn(state, batch, step):
+        params, opt_state, m = train_step(state["params"], state["opt_state"], batch, jax.random.fold_in(key, step))
+        return {"params": params, "opt_state": opt_state}, m
+
+    def validate_fn(state):
+        return validate(graphdef, state["params"], val_images, config.vae.downsample_factor, config.batch_size)
+
+    state, last_val = training.fit(state, step_fn, batches, start=start, steps=config.steps,
+                                   batch_size=config.batch_size, log_every=config.log_every,
+                                   eval_every=config.eval_every, checkpoint_every=config.checkpoint_every,
+                                   validate=validate_fn, manager=manager, log_path=log_path, desc=config.name,
+                                   progress=progress)
+    if not last_val:
+        last_val = validate_fn(state)
+    scale_rows = train_rows[np.linspace(0, len(train_rows) - 1, min(256, len(train_rows))).astype(int)]
+    scale = latent_scale(graphdef, state["params"], np.asarray(images[scale_rows]), seed=config.seed)
+    write_text_atomic(workdir / SCALE_RECORD, json.dumps({"scaling_factor": scale, "step": config.steps}) + "\n")
+    if log_path.exists():
+        training.plot_curves(log_path, workdir / "curves.png", **CURVES)
+    return {**last_val, "scaling_factor": scale}
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainedVAE:
+    graphdef: object
+    params: object
+    scaling_factor: float
+    config: VAETrainConfig
+    workdir: Path
+
+
+def load_trained(config: VAETrainConfig, workdir: str | Path) -> TrainedVAE:
+    """The newest checkpoint of a VAE run and its latent scale; refuses another config's run."""
+    workdir = Path(workdir)
+    manager = training.checkpoint_manager(workdir)
+    training.check_same_run(config, workdir, manager.latest_step(), RESUMABLE_FIELDS + ("batch_size",),
+                            purpose="evaluate")
+    graphdef, params, _, _ = init_state(config)
+    restored = training.restore_latest(manager, {"params": params})
+    scale_path = workdir / SCALE_RECORD
+    if restored is None or not scale_path.is_file():
+        raise UserError(f"no finished VAE in {workdir} (checkpoints and {SCALE_RECORD}); train it first "
+                        "(dreamnav train-vae)")
+    try:
+        scale = float(json.loads(scale_path.read_text())["scaling_factor"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise UserError(f"{scale_path} is damaged ({type(e).__name__}: {e}); delete it and rerun train-vae") from None
+    return TrainedVAE(graphdef, restored[0]["params"], scale, config, workdir)
+
+
+def latent_cache(vae: TrainedVAE, index: dataset.PairIndex, *, progress: bool = True,
+                 batch_size: int = 32) -> np.ndarray:
+    """The posterior moments (mean ‖ logvar) of every image of `index.images`: (I, h, w, 2·latent_channels)
+    float32, memory-mapped; cached in the VAE's run folder per split, image list and checkpoint."""
+    from tqdm.auto import tqdm
+
+    step = training.checkpoint_manager(vae.workdir).latest_step()
+    path = vae.workdir / f"latents-{index.split}-{index.images_digest[:12]}-step{step}.npy"
+    if path.exists():
+        return np.load(path, mmap_mode="r")
+    images = image_cache(index, vae.config.image_px, progress=progress)
+    model = nnx.merge(vae.graphdef, vae.params)
+    side = vae.config.image_px // vae.config.vae.downsample_factor
+    with atomic_path(path) as tmp:
+        out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32,
+                                        shape=(len(images), side, side, 2 * vae.config.vae.latent_channels))
+        for start in tqdm(range(0, len(images), batch_size), desc=f"latents {index.split}", disable=not progress,
+                          leave=False):
+            out[start:start + batch_size] = np.asarray(_moments(model, to_signed_unit(images[start:start + batch_size])))
+        out.flush()
+        del out
+    return np.load(path, mmap_mode="r")

@@ -1,0 +1,193 @@
+"""Stage II's training run: the world model on a split's labelled pairs, in two phases, on the shared loop.
+
+    dreamnav train-world --config experiments/synth_world_pretrain.py
+    dreamnav train-world --config experiments/synth_world_finetune.py
+
+A training pair is (source image S, target image T, label p): T's latent (from the frozen VAE, cached per
+image) is noised and denoised, S is the hint, p the pose. Phase "pretrain" trains the whole model;
+phase "finetune" starts from a pretraining run (`init_from`, its workdir), adds LoRA and trains only the
+paper's parameters (`refine.model.TRAINABLE`). Validation: the diffusion loss on held-out buildings' pairs
+at fixed (t, ε) draws, so its curve is comparable across steps and runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from dreamnav_jax import config as config_lib
+from dreamnav_jax import training
+from dreamnav_jax.data import loader
+from dreamnav_jax.data.images import image_cache
+from dreamnav_jax.errors import UserError
+from dreamnav_jax.models.lora import add_lora
+from dreamnav_jax.pairuav import dataset
+from dreamnav_jax.refine import autoencoder, diffusion
+from dreamnav_jax.refine.model import TRAINABLE, WorldConfig, WorldModel, make_functions
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldTrainConfig:
+    name: str
+    data_root: str
+    vae: autoencoder.VAETrainConfig  # the autoencoder's experiment (its images' size is the hint's)
+    vae_workdir: str  # where that autoencoder was trained
+    world: WorldConfig = WorldConfig()
+    init_from: str | None = None  # finetune: the workdir of the pretraining run it starts from
+    train_split: str = "train"
+    val_buildings: int = 2
+    batch_size: int = 16
+    steps: int = 1000
+    learning_rate: float = 5e-4
+    warmup_steps: int = 50
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+    seed: int = 0
+    log_every: int = 10
+    eval_every: int = 250
+    checkpoint_every: int = 250
+    val_pairs: int = 256
+
+    def __post_init__(self):
+        hint, vae = self.world.controlnet.hint_downsample_factor, self.vae.vae.downsample_factor
+        if hint != vae:
+            raise UserError(f"the hint block downsamples by {hint} (controlnet.hint_block_channels), the VAE by {vae}: "
+                            "the hint must land on the latent grid")
+        if self.world.unet.in_channels != self.vae.vae.latent_channels:
+            raise UserError(f"world.unet.in_channels={self.world.unet.in_channels} but the VAE has "
+                            f"{self.vae.vae.latent_channels} latent channels")
+        if self.world.phase == "finetune" and not self.init_from:
+            raise UserError("a finetune run starts from a pretraining run: set init_from to its workdir")
+
+    @property
+    def image_px(self) -> int:
+        return self.vae.image_px
+
+
+RESUMABLE_FIELDS = ("steps", "data_root", "vae_workdir", "init_from", "vae.data_root", "log_every", "eval_every",
+                    "checkpoint_every", "val_pairs")
+EVALUABLE_FIELDS = RESUMABLE_FIELDS + ("batch_size",)
+CURVES = {"train_keys": {"loss": "L_diff"}, "val_keys": {"val_loss": "validation L_diff (fixed draws)"}}
+
+
+def build(config: WorldTrainConfig, *, lora: bool | None = None):
+    """(graphdef, params) of a fresh world model; LoRA by the phase unless `lora` says."""
+    return nnx.split(WorldModel(config.world, nnx.Rngs(config.seed), lora=lora))
+
+
+def make_optimizer(config: WorldTrainConfig, params):
+    return training.make_optimizer(params, learning_rate=config.learning_rate, warmup_steps=config.warmup_steps,
+                                   steps=config.steps, weight_decay=config.weight_decay, grad_clip=config.grad_clip,
+                                   trainable=TRAINABLE[config.world.phase])
+
+
+def pretrained_params(config: WorldTrainConfig):
+    """A finetune's starting point: the pretraining run's newest weights, with LoRA adapters (at zero) added."""
+    source = Path(config.init_from)
+    manager = training.checkpoint_manager(source)
+    if manager.latest_step() is None:
+        raise UserError(f"init_from={config.init_from!r}: no checkpoint there; run the pretraining phase first")
+    model = WorldModel(dataclasses.replace(config.world, phase="pretrain"), nnx.Rngs(config.seed))
+    base_graphdef, base = nnx.split(model)
+    restored, step = training.restore_latest(manager, {"params": base})
+    nnx.update(model, restored["params"])
+    model.lora_layers = tuple(add_lora(model, config.world.lora, nnx.Rngs(config.seed + 1)))
+    print(f"finetune starts from {source} (step {step}), LoRA on {len(model.lora_layers)} layers")
+    return nnx.split(model)
+
+
+def load_data(config: WorldTrainConfig, vae: autoencoder.TrainedVAE, *, progress: bool = True, split: str | None = None):
+    """(train index, val index, images at the hint's size, latents of every image)."""
+    index = dataset.load_index(config.data_root, split or config.train_split, progress=progress)
+    if split is None:
+        train_index, val_index = dataset.split_by_building(index, val_buildings=config.val_buildings)
+    else:
+        train_index = val_index = index
+    images = image_cache(index, config.image_px, progress=progress)
+    latents = autoencoder.latent_cache(vae, index, progress=progress)
+    return train_index, val_index, images, latents
+
+
+def load_vae(config: WorldTrainConfig) -> autoencoder.TrainedVAE:
+    return autoencoder.load_trained(config.vae, config.vae_workdir)
+
+
+def validation_loss(fns, params, source: loader.PairSource, rows, batch_size: int, seed: int) -> float:
+    """Mean L_diff over `rows`, each batch at draws fixed by (seed, batch number)."""
+    total, count = 0.0, 0
+    for i, batch in enumerate(loader.eval_batches(source, batch_size, rows)):
+        weight = batch["weight"]
+        batch = {k: jnp.asarray(v) for k, v in batch.items() if k != "row"}
+        loss = float(fns.loss(params, batch, jax.random.fold_in(jax.random.key(seed), i)))
+        total, count = total + loss * float(weight.sum()), count + float(weight.sum())
+    return total / max(count, 1.0)
+
+
+def train(config: WorldTrainConfig, workdir: str | Path, *, progress: bool = True) -> dict:
+    """Trains (or resumes) one phase of the world model; returns the last validation record."""
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    manager = training.checkpoint_manager(workdir)
+    latest_step = manager.latest_step()
+    training.check_same_run(config, workdir, latest_step, RESUMABLE_FIELDS)
+    config_lib.write_record(workdir, config)
+    vae = load_vae(config)
+    train_index, val_index, images, latents = load_data(config, vae, progress=progress)
+    if config.world.phase == "finetune" and latest_step is None:
+        graphdef, params = pretrained_params(config)
+    else:
+        graphdef, params = build(config)
+    optimizer = make_optimizer(config, params)
+    schedule = diffusion.scaled_linear_schedule()
+    fns = make_functions(graphdef, optimizer, vae.scaling_factor, schedule)
+    state, start = {"params": params, "opt_state": optimizer.init(params)}, 0
+    restored = training.restore_latest(manager, state)
+    if restored is not None:
+        state, start = restored
+        print(f"resumed from the checkpoint of step {start} in {workdir / 'checkpoints'}")
+    log_path = workdir / "log.jsonl"
+    training.truncate_log(log_path, start)
+    rng = np.random.default_rng(config.seed)
+    val_rows = np.sort(rng.choice(len(val_index), size=min(config.val_pairs, len(val_index)), replace=False))
+    source = loader.PairSource(train_index, images, latents=latents)
+    val_source = loader.PairSource(val_index, images, latents=latents)
+    keep = ("src_rgb", "tgt_latent", "heading_deg", "range_m")
+    batches = ({k: jnp.asarray(batch[k]) for k in keep}
+               for batch in loader.train_batches(source, config.batch_size, seed=config.seed, start_step=start))
+    key = jax.random.key(config.seed)
+
+    def step_fn(state, batch, step):
+        params, opt_state, m = fns.train_step(state["params"], state["opt_state"], batch, jax.random.fold_in(key, step))
+        return {"params": params, "opt_state": opt_state}, m
+
+    def validate_fn(state):
+        return {"val_loss": validation_loss(fns, state["params"], val_source, val_rows, config.batch_size,
+                                            config.seed + 1)}
+
+    state, last_val = training.fit(state, step_fn, batches, start=start, steps=config.steps,
+                                   batch_size=config.batch_size, log_every=config.log_every,
+                                   eval_every=config.eval_every, checkpoint_every=config.checkpoint_every,
+                                   validate=validate_fn, manager=manager, log_path=log_path, desc=config.name,
+                                   progress=progress)
+    if not last_val:
+        last_val = validate_fn(state)
+    if log_path.exists():
+        training.plot_curves(log_path, workdir / "curves.png", **CURVES)
+    return last_val
+
+
+def load_trained(config: WorldTrainConfig, workdir: str | Path):
+    """(graphdef, params) of the newest checkpoint of a world-model run; refuses another config's run."""
+    workdir = Path(workdir)
+    manager = training.checkpoint_manager(workdir)
+    training.check_same_run(config, workdir, manager.latest_step(), EVALUABLE_FIELDS, purpose="evaluate")
+    graphdef, params = build(config)
+    restored = training.restore_latest(manager, {"params": params})
+    if restored is None:
+        raise UserError(f"no checkpoint in {workdir / 'checkpoints'}; train first (dreamnav train-world)")
+    return graphdef, restored[0]["params"]

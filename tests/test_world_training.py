@@ -1,0 +1,142 @@
+"""Stage II end to end on a tiny synthetic split: the VAE learns to reconstruct, the world model's
+two phases train (the fine-tune leaves the frozen parameters bit-identical), a resumed run equals an
+uninterrupted one, eval-world writes its report and pictures."""
+
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from dreamnav_jax.data.images import image_cache
+from dreamnav_jax.errors import UserError
+from dreamnav_jax.models.controlnet import ControlNetConfig
+from dreamnav_jax.models.lora import LoRAConfig
+from dreamnav_jax.models.pose_encoder import PoseEncoderConfig
+from dreamnav_jax.models.unet import UNetConfig
+from dreamnav_jax.models.vae import VAEConfig
+from dreamnav_jax.pairuav import dataset
+from dreamnav_jax.refine import autoencoder
+from dreamnav_jax.refine import train as world_train
+from dreamnav_jax.refine.evaluate import evaluate_world
+from dreamnav_jax.refine.model import TRAINABLE, WorldConfig
+from dreamnav_jax.synth import world
+from dreamnav_jax.synth.scene import SceneConfig
+from dreamnav_jax.training import checkpoint_manager, param_path, restore_latest, trainable_mask
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny_world")
+    world.synth_split(root, buildings=3, split="train", size_px=32, config=SceneConfig(extent_m=128), progress=False)
+    world.synth_split(root, buildings=1, split="test", size_px=32, masked=True, seed=1,
+                      config=SceneConfig(extent_m=128), progress=False)
+    return root
+
+
+def vae_config(root, **changes):
+    config = autoencoder.VAETrainConfig(
+        name="tiny_vae", data_root=str(root), vae=VAEConfig(block_out_channels=(16, 32, 32), layers_per_block=1,
+                                                            norm_num_groups=8),
+        image_px=32, val_buildings=1, batch_size=8, steps=400, learning_rate=2e-3, warmup_steps=10, log_every=50,
+        eval_every=200, checkpoint_every=200, val_images=16)
+    return dataclasses.replace(config, **changes)
+
+
+@pytest.fixture(scope="module")
+def trained_vae(root, tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("vae")
+    result = autoencoder.train(vae_config(root), workdir, progress=False)
+    return workdir, result
+
+
+def world_config(root, vae_workdir, **changes):
+    config = world_train.WorldTrainConfig(
+        name="tiny_world", data_root=str(root), vae=vae_config(root), vae_workdir=str(vae_workdir),
+        world=WorldConfig(unet=UNetConfig(block_out_channels=(8, 16), attention=(False, True), layers_per_block=1,
+                                          num_heads=2, cross_attention_dim=8, norm_num_groups=4),
+                          controlnet=ControlNetConfig(hint_block_channels=(4, 8, 8)),
+                          pose=PoseEncoderConfig(hidden=16, num_tokens=2), lora=LoRAConfig(rank=2, alpha=2.0)),
+        val_buildings=1, batch_size=4, steps=4, learning_rate=3e-3, warmup_steps=1, log_every=1, eval_every=2,
+        checkpoint_every=2, val_pairs=8)
+    return dataclasses.replace(config, **changes)
+
+
+def test_the_vae_learns_to_reconstruct(root, trained_vae):
+    """At this size and step count it does not yet beat the blurred copy in PSNR (the demo-scale run does; README),
+    but it must have learnt: better than untrained and than a flat grey image, and structure (SSIM) beyond the blur."""
+    workdir, result = trained_vae
+    config = vae_config(root)
+    graphdef, params, _, _ = autoencoder.init_state(config)
+    index = dataset.load_index(root, "train", progress=False)
+    _, val_index = dataset.split_by_building(index, val_buildings=1)
+    images = np.asarray(image_cache(index, 32, progress=False))[autoencoder.image_rows(val_index)[:16]]
+    untrained = autoencoder.validate(graphdef, params, images, 4, 8)
+    assert result["psnr_db"] > untrained["psnr_db"] + 1.0 and result["ssim"] > untrained["ssim"] + 0.1
+    assert result["ssim"] > result["blur_ssim"]
+    signed = images / 127.5 - 1.0
+    grey_psnr = 10 * np.log10(4.0 / np.mean((signed - signed.mean()) ** 2))
+    assert result["psnr_db"] > grey_psnr + 0.3
+    scale = json.loads((workdir / "latent_scale.json").read_text())["scaling_factor"]
+    assert np.isfinite(scale) and scale > 0 and (workdir / "curves.png").is_file()
+
+
+def test_world_model_phases_resume_and_freeze(root, trained_vae, tmp_path):
+    vae_workdir, _ = trained_vae
+    pretrain = world_config(root, vae_workdir)
+    result = world_train.train(pretrain, tmp_path / "pretrain", progress=False)
+    assert np.isfinite(result["val_loss"])
+    # resume is bit-for-bit: 2 steps, "killed", then on to 4, equals 4 straight
+    world_train.train(dataclasses.replace(pretrain, steps=2), tmp_path / "interrupted", progress=False)
+    world_train.train(pretrain, tmp_path / "interrupted", progress=False)
+    a, _ = world_train.load_trained(pretrain, tmp_path / "pretrain")
+    b, _ = world_train.load_trained(pretrain, tmp_path / "interrupted")
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+    finetune = world_config(root, vae_workdir, name="tiny_finetune", init_from=str(tmp_path / "pretrain"),
+                            world=dataclasses.replace(pretrain.world, phase="finetune"))
+    world_train.train(finetune, tmp_path / "finetune", progress=False)
+    _, before = world_train.pretrained_params(finetune)
+    _, after = world_train.load_trained(finetune, tmp_path / "finetune")
+    mask = trainable_mask(before, TRAINABLE["finetune"])
+    flat = jax.tree_util.tree_flatten_with_path(before)[0]
+    moved = set()
+    for (path, x), y, label in zip(flat, jax.tree.leaves(after), jax.tree.leaves(mask)):
+        if label == "frozen":
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=param_path(path))
+        elif not np.array_equal(np.asarray(x), np.asarray(y)):
+            moved.add(param_path(path))
+    assert any("lora_up" in p for p in moved) and any(p.startswith("pose_encoder/") for p in moved)
+
+    report = evaluate_world(finetune, tmp_path / "finetune", "test_labelled", pairs=2, ddim_steps=2, pictures=1,
+                            progress=False)
+    assert 0.0 <= report["pose_sensitivity"] <= 1.0 and np.isfinite(report["psnr_true"])
+    assert report["psnr_vae"] > report["psnr_copy"] - 20  # sane numbers, in dB
+    assert (tmp_path / "finetune" / "world-test_labelled.png").stat().st_size > 1000
+    with pytest.raises(UserError, match="set init_from"):
+        world_config(root, vae_workdir, world=dataclasses.replace(pretrain.world, phase="finetune"))
+
+
+def test_a_world_config_must_fit_its_vae(root, trained_vae):
+    with pytest.raises(UserError, match="hint block downsamples by 8"):
+        world_config(root, trained_vae[0], world=WorldConfig(
+            unet=UNetConfig(block_out_channels=(8, 16), attention=(False, True), layers_per_block=1, num_heads=2,
+                            cross_attention_dim=8, norm_num_groups=4),
+            controlnet=ControlNetConfig(hint_block_channels=(4, 8, 8, 8))))
+    with pytest.raises(UserError, match="VAETrainConfig.image_px=30"):
+        vae_config(root, image_px=30)
+
+
+def test_a_vae_run_of_another_config_is_refused(root, trained_vae):
+    with pytest.raises(UserError, match="vae.layers_per_block"):
+        autoencoder.load_trained(vae_config(root, vae=VAEConfig(block_out_channels=(16, 32, 32), layers_per_block=2,
+                                                                norm_num_groups=8)), trained_vae[0])
+
+
+def test_checkpoints_restore_params_alone(root, trained_vae):
+    manager = checkpoint_manager(trained_vae[0])
+    graphdef, params, _, _ = autoencoder.init_state(vae_config(root))
+    restored, step = restore_latest(manager, {"params": params})
+    assert step == 400 and set(restored) == {"params"}
