@@ -107,11 +107,27 @@ def _cmd_synth(args) -> int:
     return 0
 
 
+# the config class each command trains or evaluates (module, class name): imported only when checked
+CONFIG_CLASSES = {"train-coarse": "coarse", "eval-coarse": "coarse", "eval-geometric": "coarse",
+                  "train-vae": "vae", "train-world": "world", "eval-world": "world"}
+
+
 def _experiment(args):
     from dreamnav_jax.config import load_experiment
 
     config = load_experiment(args.config, data_root=None if args.data is None else str(args.data), steps=args.steps,
                              overrides=args.set or ())
+    kind = CONFIG_CLASSES.get(args.command)
+    if kind is not None:
+        if kind == "coarse":
+            from dreamnav_jax.coarse.train import TrainConfig as wanted
+        elif kind == "vae":
+            from dreamnav_jax.refine.autoencoder import VAETrainConfig as wanted
+        else:
+            from dreamnav_jax.refine.train import WorldTrainConfig as wanted
+        if not isinstance(config, wanted):
+            raise UserError(f"{args.config} holds a {type(config).__name__}; dreamnav {args.command} needs a "
+                            f"{wanted.__name__} (see experiments/README.md for which file is which)")
     workdir = args.workdir or Path("runs") / config.name
     return config, workdir
 

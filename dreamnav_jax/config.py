@@ -183,9 +183,33 @@ def read_record(workdir: str | os.PathLike) -> dict | None:
         raise UserError(f"{path} is not JSON ({e}); it is the config record of the run in {path.parent}") from None
 
 
-def differences(old: dict, new: dict, *, ignore: Iterable[str] = (), prefix: str = "") -> list[str]:
-    """The dotted fields whose values differ between two records, as "field: old → new" lines."""
-    ignore = set(ignore)
+def defaults_record(config) -> dict:
+    """Like `to_record`, but each field holds its class default (nested sections: their own defaults);
+    fields without a default are left out."""
+    out = {}
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            out[f.name] = defaults_record(value)
+        elif f.default is not dataclasses.MISSING:
+            out[f.name] = to_record_value(f.default)
+        elif f.default_factory is not dataclasses.MISSING:
+            out[f.name] = to_record_value(f.default_factory())
+    return out
+
+
+def to_record_value(value):
+    return json.loads(json.dumps(list(value) if isinstance(value, tuple) else value, default=str))
+
+
+def differences(old: dict, new: dict, *, ignore: Iterable[str] = (), defaults: dict | None = None,
+                prefix: str = "") -> list[str]:
+    """The dotted fields whose values differ between two records, as "field: old → new" lines.
+
+    A field absent from `old` (recorded before the field existed) counts as equal when `new` holds its
+    default (`defaults`, a `defaults_record`): adding a field that keeps the old behaviour keeps old runs.
+    """
+    ignore, defaults = set(ignore), defaults or {}
     out = []
     for key in sorted(set(old) | set(new)):
         dotted = f"{prefix}{key}"
@@ -193,7 +217,10 @@ def differences(old: dict, new: dict, *, ignore: Iterable[str] = (), prefix: str
             continue
         a, b = old.get(key, "<absent>"), new.get(key, "<absent>")
         if isinstance(a, dict) and isinstance(b, dict):
-            out += differences(a, b, ignore=ignore, prefix=f"{dotted}.")
+            sub = defaults.get(key) if isinstance(defaults.get(key), dict) else {}
+            out += differences(a, b, ignore=ignore, defaults=sub, prefix=f"{dotted}.")
+        elif a == "<absent>" and key in defaults and b == defaults[key]:
+            continue
         elif a != b:
             out.append(f"{dotted}: {a!r} → {b!r}")
     return out

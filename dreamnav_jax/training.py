@@ -131,7 +131,8 @@ def check_same_run(config, workdir: Path, latest_step: int | None, resumable: It
         raise UserError(f"{workdir} holds checkpoints (step {latest_step}) but no {config_lib.RECORD_NAME}, so "
                         "nothing says which config made them (an older version of dreamnav-jax wrote config.txt). "
                         + advice)
-    differ = config_lib.differences(old, config_lib.to_record(config), ignore=resumable)
+    differ = config_lib.differences(old, config_lib.to_record(config), ignore=resumable,
+                                    defaults=config_lib.defaults_record(config))
     if differ:
         shown = "; ".join(differ[:6]) + (f"; and {len(differ) - 6} more" if len(differ) > 6 else "")
         what = ("resuming them under this one would mix two recipes" if purpose == "resume" else
@@ -240,29 +241,31 @@ def fit(state, train_step: Callable, batches: Iterator[dict], *, start: int, ste
     wait_s = step_s = 0.0
     window_steps, window_start = 0, time.perf_counter()
     bar = tqdm(range(start, steps), initial=start, total=steps, desc=desc, disable=not progress)
-    for step in bar:
-        t0 = time.perf_counter()
-        batch = next(batches)
-        t1 = time.perf_counter()
-        state, metrics = train_step(state, batch, step)
-        jax.block_until_ready(metrics)  # so that step time and data wait are measured apart
-        t2 = time.perf_counter()
-        wait_s, step_s, window_steps = wait_s + (t1 - t0), step_s + (t2 - t1), window_steps + 1
-        done = step + 1
-        if done % log_every == 0 or done == steps:
-            metrics = {k: float(v) for k, v in metrics.items()}
-            elapsed = time.perf_counter() - window_start
-            append_log(log_path, {"kind": "train", "step": done, **metrics, "seconds": elapsed,
-                                  "images_per_s": window_steps * batch_size / max(elapsed, 1e-9),
-                                  "data_wait_fraction": wait_s / max(wait_s + step_s, 1e-9)})
-            bar.set_postfix(loss=f"{metrics['loss']:.3f}")
-            wait_s = step_s = 0.0
-            window_steps, window_start = 0, time.perf_counter()
-        if done % eval_every == 0 or done == steps:
-            last_val = validate(state)
-            append_log(log_path, {"kind": "val", "step": done, **last_val})
-            window_steps, window_start = 0, time.perf_counter()
-        if done % checkpoint_every == 0 or done == steps:
-            save_checkpoint(manager, done, state)
-    manager.wait_until_finished()
+    try:
+        for step in bar:
+            t0 = time.perf_counter()
+            batch = next(batches)
+            t1 = time.perf_counter()
+            state, metrics = train_step(state, batch, step)
+            jax.block_until_ready(metrics)  # so that step time and data wait are measured apart
+            t2 = time.perf_counter()
+            wait_s, step_s, window_steps = wait_s + (t1 - t0), step_s + (t2 - t1), window_steps + 1
+            done = step + 1
+            if done % log_every == 0 or done == steps:
+                metrics = {k: float(v) for k, v in metrics.items()}
+                elapsed = time.perf_counter() - window_start
+                append_log(log_path, {"kind": "train", "step": done, **metrics, "seconds": elapsed,
+                                      "images_per_s": window_steps * batch_size / max(elapsed, 1e-9),
+                                      "data_wait_fraction": wait_s / max(wait_s + step_s, 1e-9)})
+                bar.set_postfix(loss=f"{metrics['loss']:.3f}")
+                wait_s = step_s = 0.0
+                window_steps, window_start = 0, time.perf_counter()
+            if done % eval_every == 0 or done == steps:
+                last_val = validate(state)
+                append_log(log_path, {"kind": "val", "step": done, **last_val})
+                window_steps, window_start = 0, time.perf_counter()
+            if done % checkpoint_every == 0 or done == steps:
+                save_checkpoint(manager, done, state)
+    finally:  # an interrupted run (Ctrl-C) still completes the checkpoint it was writing
+        manager.wait_until_finished()
     return state, last_val

@@ -1,27 +1,25 @@
 """Stage II on the real PairUAV data, on a GPU, at Stable Diffusion 1.5's sizes (256 px views, 32×32×4
-latents), the paper's fine-tune settings (AdamW 5e-4, 8k warm-up, batch 128). Not yet run by us; the SD-1.5
-weights to start from come with the weight-import issue (`init_from` then names the imported run)."""
+latents) and the paper's fine-tune settings (AdamW 5e-4, 8k warm-up, batch 128). Not yet run by us; the
+SD-1.5 weights to start from come with the weight-import issue."""
 
-import dataclasses
+from pathlib import Path
 
+from dreamnav_jax.config import load_experiment
 from dreamnav_jax.models.controlnet import ControlNetConfig
 from dreamnav_jax.models.lora import LoRAConfig
 from dreamnav_jax.models.pose_encoder import PoseEncoderConfig
 from dreamnav_jax.models.unet import UNetConfig
-from dreamnav_jax.models.vae import VAEConfig
-from dreamnav_jax.refine.autoencoder import VAETrainConfig
 from dreamnav_jax.refine.model import WorldConfig
 from dreamnav_jax.refine.train import WorldTrainConfig
 
 
 def get_config(data_root: str = "/data/pairUAV") -> WorldTrainConfig:
-    vae = VAETrainConfig(name="pairuav_vae_sd15", data_root=data_root, vae=VAEConfig(), image_px=256,
-                         val_buildings=70, batch_size=32, steps=20_000, learning_rate=1e-4, warmup_steps=500)
-    config = WorldTrainConfig(
+    vae = load_experiment(Path(__file__).with_name("pairuav_vae_sd15.py"), data_root=data_root)
+    return WorldTrainConfig(
         name="pairuav_world_sd15",
         data_root=data_root,
         vae=vae,
-        vae_workdir="runs/pairuav_vae_sd15",
+        vae_workdir=f"runs/{vae.name}",
         world=WorldConfig(unet=UNetConfig(), controlnet=ControlNetConfig(), pose=PoseEncoderConfig(),
                           lora=LoRAConfig(rank=8, alpha=8.0), phase="pretrain"),
         val_buildings=70,
@@ -33,4 +31,3 @@ def get_config(data_root: str = "/data/pairUAV") -> WorldTrainConfig:
         checkpoint_every=2_000,
         val_pairs=4_096,
     )
-    return dataclasses.replace(config)

@@ -99,3 +99,26 @@ def test_derived_fields_have_one_source_of_truth():
     assert same.image_px == 128
     with pytest.raises(UserError, match=r"CoarseConfig.vit sets image_px=224, but the stage derives image_px=128"):
         config_lib.derive(ViTConfig(image_px=224), "CoarseConfig.vit", image_px=128, in_channels=5)
+
+
+def test_a_field_added_later_with_its_default_keeps_old_records():
+    config = demo()
+    old = config_lib.to_record(config)
+    del old["coarse"]["cues"]["verify_hypotheses"]  # a record written before the field existed
+    defaults = config_lib.defaults_record(config)
+    assert config_lib.differences(old, config_lib.to_record(config), defaults=defaults) == []
+    changed = config_lib.apply_overrides(config, ["coarse.cues.verify_hypotheses=64"])
+    assert config_lib.differences(old, config_lib.to_record(changed), defaults=defaults) == [
+        "coarse.cues.verify_hypotheses: '<absent>' → 64"]
+
+
+def test_a_command_refuses_another_stage_s_config():
+    from dreamnav_jax.cli import _experiment
+
+    args = build_parser().parse_args(["train-vae", "--config", "experiments/synth_demo.py"])
+    with pytest.raises(UserError, match="holds a TrainConfig; dreamnav train-vae needs a VAETrainConfig"):
+        _experiment(args)
+    for command, path in (("train-vae", "experiments/synth_vae.py"), ("train-world", "experiments/synth_world_finetune.py"),
+                          ("eval-world", "experiments/pairuav_world_sd15.py"), ("train-vae", "experiments/pairuav_vae_sd15.py")):
+        config, _ = _experiment(build_parser().parse_args([command, "--config", path]))
+        assert config.name == path.split("/")[-1][:-3]

@@ -157,3 +157,12 @@ def test_vae_shapes_and_kl():
     assert float(kl_divergence(jnp.ones((1, 2, 2, 4)), jnp.zeros((1, 2, 2, 4)))[0]) == pytest.approx(8.0)
     with pytest.raises(ValueError, match="not a multiple"):
         vae.encode(images[:, :15, :15])
+
+
+def test_a_live_controlnet_starts_with_the_hint_in_play():
+    import dataclasses
+
+    live = dataclasses.replace(TINY, controlnet=dataclasses.replace(TINY.controlnet, zero_init=False))
+    graphdef, params = nnx.split(WorldModel(live, nnx.Rngs(0)))
+    assert float(jnp.abs(params["controlnet"]["controlnet_mid_block"]["kernel"].get_value()).max()) > 0
+    assert float(jnp.abs(params["controlnet"]["controlnet_cond_embedding"]["conv_out"]["kernel"].get_value()).max()) > 0

@@ -82,13 +82,25 @@ def test_the_vae_learns_to_reconstruct(root, trained_vae):
     assert np.isfinite(scale) and scale > 0 and (workdir / "curves.png").is_file()
 
 
-def test_world_model_phases_resume_and_freeze(root, trained_vae, tmp_path):
+def test_world_model_phases_resume_and_freeze(root, trained_vae, tmp_path, monkeypatch):
     vae_workdir, _ = trained_vae
     pretrain = world_config(root, vae_workdir)
     result = world_train.train(pretrain, tmp_path / "pretrain", progress=False)
     assert np.isfinite(result["val_loss"])
-    # resume is bit-for-bit: 2 steps, "killed", then on to 4, equals 4 straight
-    world_train.train(dataclasses.replace(pretrain, steps=2), tmp_path / "interrupted", progress=False)
+    # resume is bit-for-bit: killed after the checkpoint of step 2, then run again, equals 4 steps straight
+    real_batches = world_train.loader.train_batches
+
+    def killed_after_two(*args, **kwargs):
+        for step, batch in enumerate(real_batches(*args, **kwargs)):
+            if step == 2:
+                raise KeyboardInterrupt
+            yield batch
+
+    monkeypatch.setattr(world_train.loader, "train_batches", killed_after_two)
+    with pytest.raises(KeyboardInterrupt):
+        world_train.train(pretrain, tmp_path / "interrupted", progress=False)
+    monkeypatch.setattr(world_train.loader, "train_batches", real_batches)
+    assert checkpoint_manager(tmp_path / "interrupted").latest_step() == 2
     world_train.train(pretrain, tmp_path / "interrupted", progress=False)
     a, _ = world_train.load_trained(pretrain, tmp_path / "pretrain")
     b, _ = world_train.load_trained(pretrain, tmp_path / "interrupted")

@@ -35,6 +35,11 @@ from dreamnav_jax.models.unet import (
 class ControlNetConfig:
     hint_channels: int = 3  # the source image, RGB in [−1, 1]
     hint_block_channels: tuple = (16, 32, 96, 256)  # SD's; one stride-2 step between consecutive widths
+    # ControlNet's zero convs (and the hint block's last conv) start at zero, so a pretrained UNet is
+    # untouched at first. False starts them small and random instead: for a model trained from scratch,
+    # where there is nothing to protect and a zero start keeps the hint out of the gradient for long.
+    zero_init: bool = True
+    live_init_std: float = 0.02  # with zero_init=False, the standard deviation of those convs' kernels
 
     @property
     def hint_downsample_factor(self) -> int:
@@ -55,6 +60,8 @@ class HintBlock(nnx.Module):
             setattr(self, f"blocks_{i}", block)
         self.num_blocks = len(blocks)
         self.conv_out = conv3x3(widths[-1], out_channels, rngs, zero=True)
+        if not config.zero_init:
+            _live(self.conv_out, config.live_init_std, rngs)
 
     def __call__(self, hint):
         x = nnx.silu(self.conv_in(hint))
@@ -85,6 +92,10 @@ class ControlNet(nnx.Module):
         for k, channels in enumerate(skip_channels(unet_config)):
             setattr(self, f"controlnet_down_blocks_{k}", conv1x1(channels, channels, rngs, zero=True))
         self.controlnet_mid_block = conv1x1(widths[-1], widths[-1], rngs, zero=True)
+        if not config.zero_init:
+            for k in range(self.num_skips):
+                _live(getattr(self, f"controlnet_down_blocks_{k}"), config.live_init_std, rngs)
+            _live(self.controlnet_mid_block, config.live_init_std, rngs)
 
     @classmethod
     def from_unet(cls, unet: UNet, config: ControlNetConfig, rngs: nnx.Rngs) -> "ControlNet":
@@ -115,3 +126,7 @@ class ControlNet(nnx.Module):
         down = [conditioning_scale * getattr(self, f"controlnet_down_blocks_{k}")(s) for k, s in enumerate(skips)]
         return down, conditioning_scale * self.controlnet_mid_block(x)
 
+
+def _live(conv: nnx.Conv, std: float, rngs: nnx.Rngs) -> None:
+    """Gives a zero-initialised conv a small random kernel instead."""
+    conv.kernel.set_value(std * jax.random.normal(rngs.params(), conv.kernel.shape))

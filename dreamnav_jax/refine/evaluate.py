@@ -17,6 +17,7 @@ Writes `<workdir>/world-<split>.json` and `<workdir>/world-<split>.png`.
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
@@ -62,23 +63,54 @@ def make_imagine(graphdef, vae: autoencoder.TrainedVAE, *, steps: int, eta: floa
     return imagine
 
 
+@functools.lru_cache(maxsize=4)
+def _device_scene(scene_path: str):
+    from dreamnav_jax.synth import world
+
+    return world.to_device(world.load_scene(scene_path)[0])
+
+
 def true_views(root: Path, split: str, building: str, source_frame: int, actions: np.ndarray, size_px: int,
                out_px: int) -> np.ndarray:
     """The synthetic world's renders after `actions` (K, 2) from a source frame: (K, out_px, out_px, 3) uint8,
     rendered at the data's size and resized as the image cache resizes."""
     import cv2
 
-    from dreamnav_jax.synth import world
     from dreamnav_jax.synth.render import render_orbit, to_uint8
 
     scene_path = root / f"{split}{dataset.TOUR_SUFFIX}" / building / "scene.json"
     if not scene_path.is_file():
         raise DataError(f"{scene_path} does not exist: eval-world needs the synthetic world's scene files "
                         "(a real PairUAV split has none)")
-    scene, _ = world.load_scene(scene_path)
+    scene = _device_scene(str(scene_path))
     azimuth, distance = geometry.apply_action(geometry.orbit_state(source_frame), actions[:, 0], actions[:, 1])
-    images = to_uint8(render_orbit(world.to_device(scene), azimuth, distance, size_px=size_px))
+    images = to_uint8(render_orbit(scene, azimuth, distance, size_px=size_px))
     return np.stack([cv2.resize(im, (out_px, out_px), interpolation=cv2.INTER_AREA) for im in images])
+
+
+def conditioning_losses(fns, params, source, rows, batch_size: int, seed: int) -> dict:
+    """L_diff at fixed (t, ε) draws with each pair's own hint and pose, with another pair's hint, and with
+    another pair's pose (rolled by one within the batch; give `rows` in random order, so that the next pair
+    is an unrelated one). A model that uses a condition denoises worse without its own: the ratios say how
+    much each condition is used (1.0: not at all)."""
+    from dreamnav_jax.data import loader
+
+    sums = {"own": 0.0, "other_hint": 0.0, "other_pose": 0.0}
+    count = 0.0
+    for i, batch in enumerate(loader.eval_batches(source, batch_size, rows)):
+        weight = float(batch["weight"].sum())
+        batch = {k: jnp.asarray(v) for k, v in batch.items() if k in ("src_rgb", "tgt_latent", "heading_deg",
+                                                                      "range_m", "weight")}
+        key = jax.random.fold_in(jax.random.key(seed), i)
+        roll = lambda x: jnp.roll(x, 1, axis=0)  # noqa: E731
+        variants = {"own": batch, "other_hint": {**batch, "src_rgb": roll(batch["src_rgb"])},
+                    "other_pose": {**batch, "heading_deg": roll(batch["heading_deg"]), "range_m": roll(batch["range_m"])}}
+        for name, variant in variants.items():
+            sums[name] += float(fns.loss(params, variant, key)) * weight
+        count += weight
+    means = {f"loss_{name}": total / max(count, 1.0) for name, total in sums.items()}
+    return {**means, "hint_gain": means["loss_other_hint"] / means["loss_own"],
+            "pose_gain": means["loss_other_pose"] / means["loss_own"]}
 
 
 def evaluate_world(config: WorldTrainConfig, workdir: str | Path, split: str = "test_labelled", *, pairs: int = 32,
@@ -140,6 +172,16 @@ def evaluate_world(config: WorldTrainConfig, workdir: str | Path, split: str = "
                           "rendered": rendered, "recon": np.asarray(from_signed_unit(recon[0])),
                           "label": label, "building": building, "frame": int(index.frame_a[row])})
     result = {name: float(np.mean(v)) for name, v in scores.items()}
+    from dreamnav_jax.data import loader
+    from dreamnav_jax.refine.model import make_functions
+
+    latents = autoencoder.latent_cache(vae, index, progress=progress)
+    fns = make_functions(graphdef, None, vae.scaling_factor, diffusion.scaled_linear_schedule())
+    # in random order: the pair a condition is borrowed from (the next in the batch) is then another source
+    # frame and another action, not the index's neighbour (the same source, the next target)
+    loss_rows = rng.choice(len(index), size=min(256, len(index)), replace=False)
+    result.update(conditioning_losses(fns, params, loader.PairSource(index, images, latents=latents), loss_rows,
+                                      config.batch_size, seed + 1))
     result.update(pose_sensitivity=float(np.mean(sensitive)), grid_argmin_is_truth=float(np.mean(grid_picks_truth)),
                   pairs=len(rows), ddim_steps=ddim_steps, split=split)
     write_text_atomic(workdir / f"world-{split}.json", json.dumps(result, indent=2) + "\n")
@@ -155,7 +197,9 @@ def format_report(result: dict) -> str:
              f"  VAE reconstruction (ceiling)     {result['psnr_vae']:6.2f} dB / {result['ssim_vae']:.3f}",
              f"  3x3 grid vs true renders         {result['psnr_grid']:6.2f} dB / {result['ssim_grid']:.3f}",
              f"  pose sensitivity                 {100 * result['pose_sensitivity']:5.1f} % (50 % = pose ignored)",
-             f"  grid argmin is the true action   {100 * result['grid_argmin_is_truth']:5.1f} % (11 % = chance)"]
+             f"  grid argmin is the true action   {100 * result['grid_argmin_is_truth']:5.1f} % (11 % = chance)",
+             f"  L_diff own / other hint / other pose  {result['loss_own']:.4f} / {result['loss_other_hint']:.4f} / "
+             f"{result['loss_other_pose']:.4f} (x{result['hint_gain']:.3f}, x{result['pose_gain']:.3f})"]
     return "\n".join(lines)
 
 

@@ -12,12 +12,14 @@ import jax
 import jax.numpy as jnp
 
 
+@jax.jit
 def mse(a, b):
     """Per-image mean squared error (B,): the paper's refinement score, in [−1, 1] units."""
     chex.assert_equal_shape([a, b])
     return jnp.mean((a - b) ** 2, axis=tuple(range(1, a.ndim)))
 
 
+@jax.jit
 def psnr_db(a, b):
     """Per-image PSNR (B,) in dB, the peak being the [−1, 1] range's 2."""
     return 10.0 * jnp.log10(4.0 / jnp.maximum(mse(a, b), 1e-10))
@@ -29,6 +31,7 @@ def _gaussian_window(size: int = 11, sigma: float = 1.5):
     return g / jnp.sum(g)
 
 
+@jax.jit
 def ssim(a, b):
     """Per-image SSIM (B,) of the grey images, mapped to [0, 1] first; 'valid' windows only."""
     chex.assert_equal_shape([a, b])

@@ -86,6 +86,22 @@ def make_optimizer(config: WorldTrainConfig, params):
                                    trainable=TRAINABLE[config.world.phase])
 
 
+_FUNCTIONS: dict = {}  # (config, graphdef, scaling factor) -> (optimizer, WorldFunctions): compiled once a process
+
+
+def functions_for(config: WorldTrainConfig, graphdef, params, scaling_factor: float):
+    """(optimizer, jitted functions) of a run, reused by later calls in the same process (a resumed or
+    evaluated run does not compile again)."""
+    key = (config, graphdef, float(scaling_factor))
+    if key not in _FUNCTIONS:
+        if len(_FUNCTIONS) >= 8:
+            _FUNCTIONS.pop(next(iter(_FUNCTIONS)))
+        optimizer = make_optimizer(config, params)
+        _FUNCTIONS[key] = optimizer, make_functions(graphdef, optimizer, scaling_factor,
+                                                    diffusion.scaled_linear_schedule())
+    return _FUNCTIONS[key]
+
+
 def pretrained_params(config: WorldTrainConfig):
     """A finetune's starting point: the pretraining run's newest weights, with LoRA adapters (at zero) added."""
     source = Path(config.init_from)
@@ -142,9 +158,7 @@ def train(config: WorldTrainConfig, workdir: str | Path, *, progress: bool = Tru
         graphdef, params = pretrained_params(config)
     else:
         graphdef, params = build(config)
-    optimizer = make_optimizer(config, params)
-    schedule = diffusion.scaled_linear_schedule()
-    fns = make_functions(graphdef, optimizer, vae.scaling_factor, schedule)
+    optimizer, fns = functions_for(config, graphdef, params, vae.scaling_factor)
     state, start = {"params": params, "opt_state": optimizer.init(params)}, 0
     restored = training.restore_latest(manager, state)
     if restored is not None:
