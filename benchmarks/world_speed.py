@@ -97,7 +97,7 @@ def main():
         print(f"  train step ({phase}): {B / t_step:,.0f} samples/s ({1000 * t_step:.0f} ms/step)")
 
     vae_graphdef, vae_params = nnx.split(VAE(config.vae.vae, nnx.Rngs(0)))
-    vae = autoencoder.TrainedVAE(vae_graphdef, vae_params, 1.0, config.vae, None)
+    vae = autoencoder.TrainedVAE(vae_graphdef, vae_params, 1.0, config.vae, None, 0)
     graphdef, params = world_train.build(config)
     for steps in args.ddim_steps:
         imagine = make_imagine(graphdef, vae, steps=steps)

@@ -7,6 +7,7 @@ per logged step, `"kind": "train"`, and per validation, `"kind": "val"`) and `cu
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import time
@@ -73,7 +74,10 @@ def make_optimizer(params, *, learning_rate: float, warmup_steps: int, steps: in
                         optax.adamw(schedule, weight_decay=weight_decay, mask=decay_mask))
     if trainable is None:
         return adamw
-    return optax.multi_transform({"train": adamw, "frozen": optax.set_to_zero()}, trainable_mask(params, trainable))
+    mask = trainable_mask(params, trainable)
+    if "train" not in jax.tree.leaves(mask):
+        raise UserError(f"no parameter path matches the trainable rules {list(trainable)}: nothing would train")
+    return optax.multi_transform({"train": adamw, "frozen": optax.set_to_zero()}, mask)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -104,8 +108,9 @@ def restore_latest(manager, target: dict, *, step: int | None = None):
     try:
         restored = manager.restore(step, args=ocp.args.Composite(**args))
     except (ValueError, KeyError, TypeError) as e:  # another model's checkpoint: say where, not only what orbax says
-        raise UserError(f"the checkpoint of step {step} in {manager.directory} does not fit this model "
-                        f"({type(e).__name__}: {str(e)[:300]})") from None
+        raise UserError(f"the checkpoint of step {step} in {manager.directory} does not fit this model, or was "
+                        "written by a version of dreamnav-jax before checkpoints held params and opt_state apart "
+                        f"({type(e).__name__}: {str(e)[:300]}); train into a new workdir") from None
     return {name: restored[name] for name in target}, step
 
 
@@ -266,6 +271,9 @@ def fit(state, train_step: Callable, batches: Iterator[dict], *, start: int, ste
                 window_steps, window_start = 0, time.perf_counter()
             if done % checkpoint_every == 0 or done == steps:
                 save_checkpoint(manager, done, state)
-    finally:  # an interrupted run (Ctrl-C) still completes the checkpoint it was writing
-        manager.wait_until_finished()
+    except BaseException:  # an interrupted run (Ctrl-C) still completes the checkpoint it was writing
+        with contextlib.suppress(Exception):  # ... without hiding why it stopped
+            manager.wait_until_finished()
+        raise
+    manager.wait_until_finished()
     return state, last_val

@@ -26,6 +26,8 @@ def test_leading_timesteps_with_offset():
     assert diffusion.ddim_timesteps(10).tolist() == [901, 801, 701, 601, 501, 401, 301, 201, 101, 1]
     with pytest.raises(ValueError):
         diffusion.ddim_timesteps(0)
+    with pytest.raises(ValueError, match="past the schedule"):
+        diffusion.ddim_timesteps(1000)  # 999 + the offset 1 = 1000: no such timestep
 
 
 def test_add_noise_and_loss():

@@ -52,6 +52,12 @@ def test_the_optimizer_decays_what_the_mask_says(vit_params):
     assert paths_where(changed) == paths_where(training.decay_mask(vit_params))
 
 
+def test_rules_that_train_nothing_are_refused(vit_params):
+    with pytest.raises(UserError, match="nothing would train"):
+        training.make_optimizer(vit_params, learning_rate=0.1, warmup_steps=1, steps=10, weight_decay=0.0,
+                                grad_clip=1.0, trainable=[r"unet/.*"])
+
+
 def test_label_params_first_matching_rule_wins(vit_params):
     labels = training.label_params(vit_params, [(r"head/.*", "head"), (r".*/kernel", "kernel")], "other")
     flat = dict(zip(paths_where(labels, lambda _: True), jax.tree.leaves(labels)))

@@ -127,6 +127,10 @@ def test_world_model_phases_resume_and_freeze(root, trained_vae, tmp_path, monke
     assert 0.0 <= report["pose_sensitivity"] <= 1.0 and np.isfinite(report["psnr_true"])
     assert report["psnr_vae"] > report["psnr_copy"] - 20  # sane numbers, in dB
     assert (tmp_path / "finetune" / "world-test_labelled.png").stat().st_size > 1000
+    record = tmp_path / "finetune" / "vae.json"  # a world run trained on another VAE (step) is refused
+    record.write_text(record.read_text().replace('"step": 400', '"step": 200'))
+    with pytest.raises(UserError, match="was trained on the VAE"):
+        world_train.load_trained(finetune, tmp_path / "finetune")
     with pytest.raises(UserError, match="set init_from"):
         world_config(root, vae_workdir, world=dataclasses.replace(pretrain.world, phase="finetune"))
 

@@ -21,6 +21,12 @@ def to_signed_unit(pixels):
     return jnp.asarray(pixels, jnp.float32) / 127.5 - 1.0
 
 
+def to_unit_interval(pixels):
+    """uint8 or float pixels in [0, 255] → float32 in [0, 1]: the range diffusers' ControlNets take their
+    control image in."""
+    return jnp.asarray(pixels, jnp.float32) / 255.0
+
+
 def from_signed_unit(values):
     """float in [−1, 1] → float32 pixels in [0, 255] (clipped), same shape: the inverse of `to_signed_unit`."""
     return jnp.clip((jnp.asarray(values, jnp.float32) + 1.0) * 127.5, 0.0, 255.0)

@@ -33,7 +33,7 @@ from dreamnav_jax.models.unet import (
 
 @dataclasses.dataclass(frozen=True)
 class ControlNetConfig:
-    hint_channels: int = 3  # the source image, RGB in [−1, 1]
+    hint_channels: int = 3  # the source image, RGB in [0, 1] as diffusers' ControlNets take it
     hint_block_channels: tuple = (16, 32, 96, 256)  # SD's; one stride-2 step between consecutive widths
     # ControlNet's zero convs (and the hint block's last conv) start at zero, so a pretrained UNet is
     # untouched at first. False starts them small and random instead: for a model trained from scratch,

@@ -22,7 +22,8 @@ class LoRAConfig:
     rank: int = 8
     alpha: float = 8.0
     # module paths (regexes, '/'-joined) of the linear layers to adapt; the default is the paper's: every
-    # linear layer of the ControlNet and of the UNet's up (decoder) blocks
+    # `nnx.Linear` of the ControlNet and of the UNet's up (decoder) blocks (attention, feed-forward, time
+    # projections; SD-1.5's 1×1-conv proj_in / proj_out are convs and are not adapted)
     targets: tuple = (r"controlnet/.*", r"unet/up_blocks_\d+/.*")
 
 

@@ -50,7 +50,7 @@ class PoseEncoder(nnx.Module):
         self.linear_1 = nnx.Linear(config.feature_dim, config.hidden, rngs=rngs)
         self.linear_2 = nnx.Linear(config.hidden, config.num_tokens * config.token_dim, rngs=rngs)
         self.token_embedding = nnx.Param(0.02 * jax.random.normal(rngs.params(), (config.num_tokens, config.token_dim)))
-        self.norm = nnx.LayerNorm(config.token_dim, epsilon=1e-5, rngs=rngs)
+        self.norm = nnx.LayerNorm(config.token_dim, epsilon=1e-5, use_fast_variance=False, rngs=rngs)
 
     def __call__(self, heading_deg, range_m):
         chex.assert_rank([heading_deg, range_m], 1)

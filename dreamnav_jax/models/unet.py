@@ -94,10 +94,10 @@ class ResnetBlock2D(nnx.Module):
 
     def __init__(self, c_in: int, c_out: int, *, temb_channels: int | None, groups: int, eps: float,
                  rngs: nnx.Rngs):
-        self.norm1 = nnx.GroupNorm(c_in, num_groups=groups, epsilon=eps, rngs=rngs)
+        self.norm1 = nnx.GroupNorm(c_in, num_groups=groups, epsilon=eps, use_fast_variance=False, rngs=rngs)
         self.conv1 = conv3x3(c_in, c_out, rngs)
         self.time_emb_proj = nnx.Linear(temb_channels, c_out, rngs=rngs) if temb_channels else None
-        self.norm2 = nnx.GroupNorm(c_out, num_groups=groups, epsilon=eps, rngs=rngs)
+        self.norm2 = nnx.GroupNorm(c_out, num_groups=groups, epsilon=eps, use_fast_variance=False, rngs=rngs)
         self.conv2 = conv3x3(c_out, c_out, rngs)
         self.conv_shortcut = conv1x1(c_in, c_out, rngs) if c_in != c_out else None
 
@@ -150,11 +150,11 @@ class BasicTransformerBlock(nnx.Module):
     """Self-attention, cross-attention to the context tokens, GEGLU feed-forward; pre-LayerNorm residuals."""
 
     def __init__(self, dim: int, heads: int, context_dim: int, rngs: nnx.Rngs):
-        self.norm1 = nnx.LayerNorm(dim, epsilon=1e-5, rngs=rngs)
+        self.norm1 = nnx.LayerNorm(dim, epsilon=1e-5, use_fast_variance=False, rngs=rngs)
         self.attn1 = Attention(dim, heads, rngs)
-        self.norm2 = nnx.LayerNorm(dim, epsilon=1e-5, rngs=rngs)
+        self.norm2 = nnx.LayerNorm(dim, epsilon=1e-5, use_fast_variance=False, rngs=rngs)
         self.attn2 = Attention(dim, heads, rngs, context_dim=context_dim)
-        self.norm3 = nnx.LayerNorm(dim, epsilon=1e-5, rngs=rngs)
+        self.norm3 = nnx.LayerNorm(dim, epsilon=1e-5, use_fast_variance=False, rngs=rngs)
         self.ff = FeedForward(dim, rngs)
 
     def __call__(self, x, context):
@@ -167,7 +167,7 @@ class Transformer2D(nnx.Module):
     """GroupNorm → 1×1 conv in → one transformer block over the H·W tokens → 1×1 conv out, plus the input."""
 
     def __init__(self, channels: int, config: UNetConfig, rngs: nnx.Rngs):
-        self.norm = nnx.GroupNorm(channels, num_groups=config.norm_num_groups, epsilon=config.transformer_norm_eps,
+        self.norm = nnx.GroupNorm(channels, num_groups=config.norm_num_groups, epsilon=config.transformer_norm_eps, use_fast_variance=False,
                                   rngs=rngs)
         self.proj_in = conv1x1(channels, channels, rngs)
         self.transformer_blocks_0 = BasicTransformerBlock(channels, config.num_heads, config.cross_attention_dim, rngs)
@@ -314,7 +314,7 @@ class UNet(nnx.Module):
             setattr(self, f"up_blocks_{level}", UpBlock(c_prev, width, mine, attention=attention,
                                                         upsample=level < len(widths) - 1, config=config, rngs=rngs))
             c_prev = width
-        self.conv_norm_out = nnx.GroupNorm(widths[0], num_groups=config.norm_num_groups, epsilon=config.norm_eps,
+        self.conv_norm_out = nnx.GroupNorm(widths[0], num_groups=config.norm_num_groups, epsilon=config.norm_eps, use_fast_variance=False,
                                            rngs=rngs)
         self.conv_out = conv3x3(widths[0], config.out_channels, rngs)
 

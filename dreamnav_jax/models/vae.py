@@ -7,7 +7,7 @@ level, nearest-neighbour upsampling) → GroupNorm, SiLU, conv_out. GroupNorm ε
 the reference; keep it in float32 (half precision overflows in its attention and norms).
 
 Images are in [−1, 1]; the diffusion model sees `scaling_factor · z`, z a sample of the posterior
-(SD-1.5's factor is 0.18215; a VAE trained here gets its own, 1 / the latents' standard deviation).
+(`VAEConfig.scaling_factor`: SD-1.5's 0.18215, or for a VAE trained here 1 / its latents' std).
 """
 
 from __future__ import annotations
@@ -32,7 +32,9 @@ class VAEConfig:
     block_out_channels: tuple = (128, 256, 512, 512)  # one level each; all but the last halve the resolution
     layers_per_block: int = 2
     norm_num_groups: int = 32
-    scaling_factor: float = 0.18215
+    # the latents' scale for the diffusion model: None measures it after training (1 / std, written to the
+    # run's latent_scale.json); a number is used as is (SD-1.5's VAE: 0.18215)
+    scaling_factor: float | None = None
 
     def __post_init__(self):
         bad = [c for c in self.block_out_channels if c % self.norm_num_groups]
@@ -51,7 +53,7 @@ class VAEAttention(nnx.Module):
     """Single-head self-attention over the H·W positions with its own GroupNorm, plus the input."""
 
     def __init__(self, channels: int, groups: int, rngs: nnx.Rngs):
-        self.group_norm = nnx.GroupNorm(channels, num_groups=groups, epsilon=EPS, rngs=rngs)
+        self.group_norm = nnx.GroupNorm(channels, num_groups=groups, epsilon=EPS, use_fast_variance=False, rngs=rngs)
         self.to_q = nnx.Linear(channels, channels, rngs=rngs)
         self.to_k = nnx.Linear(channels, channels, rngs=rngs)
         self.to_v = nnx.Linear(channels, channels, rngs=rngs)
@@ -118,7 +120,7 @@ class Encoder(nnx.Module):
             c_in = width
         self.levels = len(widths)
         self.mid_block = VAEMidBlock(widths[-1], groups, rngs)
-        self.conv_norm_out = nnx.GroupNorm(widths[-1], num_groups=groups, epsilon=EPS, rngs=rngs)
+        self.conv_norm_out = nnx.GroupNorm(widths[-1], num_groups=groups, epsilon=EPS, use_fast_variance=False, rngs=rngs)
         self.conv_out = conv3x3(widths[-1], 2 * config.latent_channels, rngs)
 
     def __call__(self, x):
@@ -139,7 +141,7 @@ class Decoder(nnx.Module):
                                                          "up" if level < len(widths) - 1 else None, rngs))
             c_in = width
         self.levels = len(widths)
-        self.conv_norm_out = nnx.GroupNorm(widths[-1], num_groups=groups, epsilon=EPS, rngs=rngs)
+        self.conv_norm_out = nnx.GroupNorm(widths[-1], num_groups=groups, epsilon=EPS, use_fast_variance=False, rngs=rngs)
         self.conv_out = conv3x3(widths[-1], config.in_channels, rngs)
 
     def __call__(self, z):

@@ -96,7 +96,7 @@ def make_functions(graphdef, optimizer, kl_weight: float):
 
 @nnx.jit
 def _decode_mean(model: VAE, images):
-    return model.decode(model.encode(images)[0])
+    return jnp.clip(model.decode(model.encode(images)[0]), -1.0, 1.0)
 
 
 @nnx.jit
@@ -105,7 +105,7 @@ def _moments(model: VAE, images):
 
 
 def reconstruct(graphdef, params, images):
-    """The posterior mean's decoding of images (B, H, W, 3) in [−1, 1]: the VAE's best copy of them."""
+    """The posterior mean's decoding of images (B, H, W, 3) in [−1, 1], clipped: the VAE's best copy of them."""
     return _decode_mean(nnx.merge(graphdef, params), images)
 
 
@@ -186,8 +186,10 @@ def train(config: VAETrainConfig, workdir: str | Path, *, progress: bool = True)
     if not last_val:
         last_val = validate_fn(state)
     scale_rows = train_rows[np.linspace(0, len(train_rows) - 1, min(256, len(train_rows))).astype(int)]
-    scale = latent_scale(graphdef, state["params"], np.asarray(images[scale_rows]), seed=config.seed)
-    write_text_atomic(workdir / SCALE_RECORD, json.dumps({"scaling_factor": scale, "step": config.steps}) + "\n")
+    scale = config.vae.scaling_factor or latent_scale(graphdef, state["params"], np.asarray(images[scale_rows]),
+                                                      seed=config.seed)
+    write_text_atomic(workdir / SCALE_RECORD, json.dumps({"scaling_factor": scale, "step": manager.latest_step()})
+                      + "\n")
     if log_path.exists():
         training.plot_curves(log_path, workdir / "curves.png", **CURVES)
     return {**last_val, "scaling_factor": scale}
@@ -200,6 +202,12 @@ class TrainedVAE:
     scaling_factor: float
     config: VAETrainConfig
     workdir: Path
+    step: int
+
+    def record(self) -> dict:
+        """What a world-model run records of the VAE it was trained on."""
+        return {"vae_workdir": str(Path(self.workdir).resolve()), "step": self.step,
+                "scaling_factor": self.scaling_factor}
 
 
 def load_trained(config: VAETrainConfig, workdir: str | Path) -> TrainedVAE:
@@ -215,10 +223,14 @@ def load_trained(config: VAETrainConfig, workdir: str | Path) -> TrainedVAE:
         raise UserError(f"no finished VAE in {workdir} (checkpoints and {SCALE_RECORD}); train it first "
                         "(dreamnav train-vae)")
     try:
-        scale = float(json.loads(scale_path.read_text())["scaling_factor"])
+        record = json.loads(scale_path.read_text())
+        scale, scale_step = float(record["scaling_factor"]), int(record["step"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
         raise UserError(f"{scale_path} is damaged ({type(e).__name__}: {e}); delete it and rerun train-vae") from None
-    return TrainedVAE(graphdef, restored[0]["params"], scale, config, workdir)
+    if scale_step != restored[1]:
+        raise UserError(f"{scale_path} was measured at step {scale_step}, the newest checkpoint is step {restored[1]} "
+                        "(an extended run that did not finish): finish it with train-vae")
+    return TrainedVAE(graphdef, restored[0]["params"], scale, config, workdir, restored[1])
 
 
 def latent_cache(vae: TrainedVAE, index: dataset.PairIndex, *, progress: bool = True,
@@ -227,8 +239,7 @@ def latent_cache(vae: TrainedVAE, index: dataset.PairIndex, *, progress: bool = 
     float32, memory-mapped; cached in the VAE's run folder per split, image list and checkpoint."""
     from tqdm.auto import tqdm
 
-    step = training.checkpoint_manager(vae.workdir).latest_step()
-    path = vae.workdir / f"latents-{index.split}-{index.images_digest[:12]}-step{step}.npy"
+    path = vae.workdir / f"latents-{index.split}-{index.images_digest[:12]}-step{vae.step}.npy"
     if path.exists():
         return np.load(path, mmap_mode="r")
     images = image_cache(index, vae.config.image_px, progress=progress)

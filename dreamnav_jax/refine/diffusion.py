@@ -23,7 +23,8 @@ class Schedule(NamedTuple):
 
 
 def scaled_linear_schedule(num_steps: int = 1000, beta_start: float = 0.00085, beta_end: float = 0.012) -> Schedule:
-    """β_t = (linspace(√β_start, √β_end, T))², computed in float64 as diffusers does, stored in float32."""
+    """β_t = (linspace(√β_start, √β_end, T))², computed in float64 (diffusers: float32; they differ below
+    1e-7), stored in float32."""
     betas = np.linspace(beta_start ** 0.5, beta_end ** 0.5, num_steps, dtype=np.float64) ** 2
     return Schedule(jnp.asarray(betas, jnp.float32), jnp.asarray(np.cumprod(1.0 - betas), jnp.float32))
 
@@ -57,7 +58,11 @@ def ddim_timesteps(num_inference_steps: int, num_train_steps: int = 1000, steps_
     if not 0 < num_inference_steps <= num_train_steps:
         raise ValueError(f"num_inference_steps={num_inference_steps} must lie in 1..{num_train_steps}")
     ratio = num_train_steps // num_inference_steps
-    return (np.arange(num_inference_steps) * ratio)[::-1].astype(np.int32) + steps_offset
+    timesteps = (np.arange(num_inference_steps) * ratio)[::-1].astype(np.int32) + steps_offset
+    if timesteps[0] >= num_train_steps:
+        raise ValueError(f"{num_inference_steps} steps with steps_offset={steps_offset} reach t={timesteps[0]}, "
+                         f"past the schedule's {num_train_steps} steps")
+    return timesteps
 
 
 def ddim_step(schedule: Schedule, x, predicted_noise, t, t_prev, eta, noise):

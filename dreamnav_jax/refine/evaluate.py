@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from dreamnav_jax.data.images import from_signed_unit, image_cache, to_signed_unit
+from dreamnav_jax.data.images import from_signed_unit, image_cache, to_signed_unit, to_unit_interval
 from dreamnav_jax.errors import DataError
 from dreamnav_jax.fileio import atomic_path, write_text_atomic
 from dreamnav_jax.pairuav import dataset, geometry
@@ -45,20 +45,24 @@ def grid_offsets() -> np.ndarray:
 
 def make_imagine(graphdef, vae: autoencoder.TrainedVAE, *, steps: int, eta: float = 0.0):
     """imagine(params, hint (B, H, W, 3) uint8, heading_deg (B,), range_m (B,), x_T (B, h, w, C), key) → views
-    (B, H, W, 3) in [−1, 1]: DDIM in latent space, then the VAE's decoder. Jitted."""
+    (B, H, W, 3) in [−1, 1] (clipped, as diffusers clamps its decoder): DDIM in latent space, then the VAE's
+    decoder. Jitted, the VAE's weights an argument (not constants baked into the compiled function)."""
     schedule = diffusion.scaled_linear_schedule()
-    vae_model = nnx.merge(vae.graphdef, vae.params)
+    scaling_factor = vae.scaling_factor
 
     @jax.jit
-    def imagine(params, hint, heading_deg, range_m, x_T, key):
+    def imagine_with(params, vae_params, hint, heading_deg, range_m, x_T, key):
         model = nnx.merge(graphdef, params)
-        signed_hint = to_signed_unit(hint)
+        unit_hint = to_unit_interval(hint)
 
         def predict_noise(x, t):
-            return model(x, jnp.full((x.shape[0],), t, jnp.int32), heading_deg, range_m, signed_hint)
+            return model(x, jnp.full((x.shape[0],), t, jnp.int32), heading_deg, range_m, unit_hint)
 
         z0 = diffusion.ddim_sample(predict_noise, schedule, x_T, key, num_inference_steps=steps, eta=eta)
-        return vae_model.decode(z0 / vae.scaling_factor)
+        return jnp.clip(nnx.merge(vae.graphdef, vae_params).decode(z0 / scaling_factor), -1.0, 1.0)
+
+    def imagine(params, hint, heading_deg, range_m, x_T, key):
+        return imagine_with(params, vae.params, hint, heading_deg, range_m, x_T, key)
 
     return imagine
 
@@ -85,10 +89,11 @@ def true_views(root: Path, split: str, building: str, source_frame: int, actions
     scene = _device_scene(str(scene_path))
     azimuth, distance = geometry.apply_action(geometry.orbit_state(source_frame), actions[:, 0], actions[:, 1])
     images = to_uint8(render_orbit(scene, azimuth, distance, size_px=size_px))
-    return np.stack([cv2.resize(im, (out_px, out_px), interpolation=cv2.INTER_AREA) for im in images])
+    interpolation = cv2.INTER_AREA if size_px > out_px else cv2.INTER_LINEAR  # as data.images.image_cache
+    return np.stack([cv2.resize(im, (out_px, out_px), interpolation=interpolation) for im in images])
 
 
-def conditioning_losses(fns, params, source, rows, batch_size: int, seed: int) -> dict:
+def conditioning_losses(fns, params, source, rows, batch_size: int, seed: int, draws: int = 4) -> dict:
     """L_diff at fixed (t, ε) draws with each pair's own hint and pose, with another pair's hint, and with
     another pair's pose (rolled by one within the batch; give `rows` in random order, so that the next pair
     is an unrelated one). A model that uses a condition denoises worse without its own: the ratios say how
@@ -101,13 +106,14 @@ def conditioning_losses(fns, params, source, rows, batch_size: int, seed: int) -
         weight = float(batch["weight"].sum())
         batch = {k: jnp.asarray(v) for k, v in batch.items() if k in ("src_rgb", "tgt_latent", "heading_deg",
                                                                       "range_m", "weight")}
-        key = jax.random.fold_in(jax.random.key(seed), i)
         roll = lambda x: jnp.roll(x, 1, axis=0)  # noqa: E731
         variants = {"own": batch, "other_hint": {**batch, "src_rgb": roll(batch["src_rgb"])},
                     "other_pose": {**batch, "heading_deg": roll(batch["heading_deg"]), "range_m": roll(batch["range_m"])}}
-        for name, variant in variants.items():
-            sums[name] += float(fns.loss(params, variant, key)) * weight
-        count += weight
+        for d in range(draws):  # the same (t, ε) draws for the three variants, several per pair
+            key = jax.random.fold_in(jax.random.key(seed), i * draws + d)
+            for name, variant in variants.items():
+                sums[name] += float(fns.loss(params, variant, key)) * weight
+        count += weight * draws
     means = {f"loss_{name}": total / max(count, 1.0) for name, total in sums.items()}
     return {**means, "hint_gain": means["loss_other_hint"] / means["loss_own"],
             "pose_gain": means["loss_other_pose"] / means["loss_own"]}
@@ -136,7 +142,7 @@ def evaluate_world(config: WorldTrainConfig, workdir: str | Path, split: str = "
     side = config.image_px // config.vae.vae.downsample_factor
     render_px = int(np.asarray(dataset.load_image(index.image_path(int(index.image_a[0])))).shape[0])
     scores = {name: [] for name in ("psnr_true", "ssim_true", "psnr_copy", "ssim_copy", "psnr_vae", "ssim_vae",
-                                    "psnr_grid", "ssim_grid")}
+                                    "psnr_grid", "ssim_grid", "psnr_grid_pose_ignored", "psnr_grid_target_copy")}
     sensitive, grid_picks_truth, shown = [], [], []
     for row in tqdm(rows, desc="eval-world", disable=not progress, leave=False):
         a, b = int(index.image_a[row]), int(index.image_b[row])
@@ -164,14 +170,26 @@ def evaluate_world(config: WorldTrainConfig, workdir: str | Path, split: str = "
         rendered_signed = to_signed_unit(rendered)
         scores["psnr_grid"].append(float(jnp.mean(fidelity.psnr_db(views[:9], rendered_signed))))
         scores["ssim_grid"].append(float(jnp.mean(fidelity.ssim(views[:9], rendered_signed))))
+        # references for the grid: a model that ignores the pose (its true-action view for every candidate),
+        # and the target itself copied to every candidate; the ±10°, ±1.5 m renders are all near the target
+        scores["psnr_grid_pose_ignored"].append(float(jnp.mean(fidelity.psnr_db(
+            jnp.broadcast_to(views[4:5], (9,) + views.shape[1:]), rendered_signed))))
+        scores["psnr_grid_target_copy"].append(float(jnp.mean(fidelity.psnr_db(
+            jnp.broadcast_to(truth, (9,) + truth.shape[1:]), rendered_signed))))
         errors = np.asarray(fidelity.mse(views, jnp.broadcast_to(truth, views.shape)))
-        sensitive += list(errors[4] < np.delete(errors, 4))
-        grid_picks_truth.append(int(np.argmin(errors[:9])) == 4)
+        others = np.delete(errors, 4)
+        # a tie (views that do not depend on the pose at all are identical) counts half, as a coin would
+        sensitive.append(np.mean((errors[4] < others) + 0.5 * (errors[4] == others)))
+        best = np.flatnonzero(errors[:9] == errors[:9].min())
+        grid_picks_truth.append(float(4 in best) / len(best))
         if len(shown) < pictures:
             shown.append({"source": source, "target": target, "views": np.asarray(from_signed_unit(views[:9])),
                           "rendered": rendered, "recon": np.asarray(from_signed_unit(recon[0])),
                           "label": label, "building": building, "frame": int(index.frame_a[row])})
     result = {name: float(np.mean(v)) for name, v in scores.items()}
+    sensitive = np.asarray(sensitive)  # one value per pair: pairs are the independent units
+    boot = np.random.default_rng(seed).choice(len(sensitive), (2000, len(sensitive)))
+    result["pose_sensitivity_95"] = [float(v) for v in np.percentile(sensitive[boot].mean(axis=1), [2.5, 97.5])]
     from dreamnav_jax.data import loader
     from dreamnav_jax.refine.model import make_functions
 
@@ -196,7 +214,11 @@ def format_report(result: dict) -> str:
              f"  copy the source (floor)          {result['psnr_copy']:6.2f} dB / {result['ssim_copy']:.3f}",
              f"  VAE reconstruction (ceiling)     {result['psnr_vae']:6.2f} dB / {result['ssim_vae']:.3f}",
              f"  3x3 grid vs true renders         {result['psnr_grid']:6.2f} dB / {result['ssim_grid']:.3f}",
-             f"  pose sensitivity                 {100 * result['pose_sensitivity']:5.1f} % (50 % = pose ignored)",
+             f"    if the pose were ignored       {result['psnr_grid_pose_ignored']:6.2f} dB; the target copied "
+             f"{result['psnr_grid_target_copy']:6.2f} dB",
+             f"  pose sensitivity                 {100 * result['pose_sensitivity']:5.1f} % (95 % interval "
+             f"{100 * result['pose_sensitivity_95'][0]:.0f}–{100 * result['pose_sensitivity_95'][1]:.0f} %; "
+             "50 % = pose ignored)",
              f"  grid argmin is the true action   {100 * result['grid_argmin_is_truth']:5.1f} % (11 % = chance)",
              f"  L_diff own / other hint / other pose  {result['loss_own']:.4f} / {result['loss_other_hint']:.4f} / "
              f"{result['loss_other_pose']:.4f} (x{result['hint_gain']:.3f}, x{result['pose_gain']:.3f})"]

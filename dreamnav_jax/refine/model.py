@@ -22,7 +22,7 @@ import optax
 from flax import nnx
 
 from dreamnav_jax.config import derive
-from dreamnav_jax.data.images import to_signed_unit
+from dreamnav_jax.data.images import to_unit_interval
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.models.controlnet import ControlNet, ControlNetConfig
 from dreamnav_jax.models.lora import LORA_PARAM_PATTERN, LoRAConfig, add_lora
@@ -54,7 +54,9 @@ class WorldConfig:
 
 
 class WorldModel(nnx.Module):
-    """ε_θ: (latents (B, h, w, C), timesteps (B,), heading_deg (B,), range_m (B,), hint (B, h·f, w·f, 3)) → (B, h, w, C)."""
+    """ε_θ: (latents (B, h, w, C), timesteps (B,), heading_deg (B,), range_m (B,), hint (B, h·f, w·f, 3)) → (B, h, w, C).
+
+    The hint is the source image in [0, 1] (`data.images.to_unit_interval`), as diffusers' ControlNets take it."""
 
     def __init__(self, config: WorldConfig, rngs: nnx.Rngs, *, lora: bool | None = None):
         """`lora`: add the adapters (default: when the phase is "finetune")."""
@@ -103,7 +105,7 @@ def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_fa
     def objective(params, batch, key):
         z_t, t, noise, _ = diffusion_inputs(batch, key, scaling_factor, schedule)
         predicted = predict_noise(params, z_t, t, batch["heading_deg"], batch["range_m"],
-                                  to_signed_unit(batch["src_rgb"]))
+                                  to_unit_interval(batch["src_rgb"]))
         return diffusion.diffusion_loss(predicted, noise, batch.get("weight"))
 
     @jax.jit

@@ -13,6 +13,7 @@ at fixed (t, ε) draws, so its curve is comparable across steps and runs.
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import jax
@@ -25,6 +26,7 @@ from dreamnav_jax import training
 from dreamnav_jax.data import loader
 from dreamnav_jax.data.images import image_cache
 from dreamnav_jax.errors import UserError
+from dreamnav_jax.fileio import write_text_atomic
 from dreamnav_jax.models.lora import add_lora
 from dreamnav_jax.pairuav import dataset
 from dreamnav_jax.refine import autoencoder, diffusion
@@ -105,6 +107,7 @@ def functions_for(config: WorldTrainConfig, graphdef, params, scaling_factor: fl
 def pretrained_params(config: WorldTrainConfig):
     """A finetune's starting point: the pretraining run's newest weights, with LoRA adapters (at zero) added."""
     source = Path(config.init_from)
+    check_vae(source, load_vae(config))
     manager = training.checkpoint_manager(source)
     if manager.latest_step() is None:
         raise UserError(f"init_from={config.init_from!r}: no checkpoint there; run the pretraining phase first")
@@ -129,8 +132,25 @@ def load_data(config: WorldTrainConfig, vae: autoencoder.TrainedVAE, *, progress
     return train_index, val_index, images, latents
 
 
+VAE_RECORD = "vae.json"
+
+
 def load_vae(config: WorldTrainConfig) -> autoencoder.TrainedVAE:
     return autoencoder.load_trained(config.vae, config.vae_workdir)
+
+
+def check_vae(workdir: Path, vae: autoencoder.TrainedVAE, *, write: bool = False) -> None:
+    """Refuses a world-model run whose latents came from another VAE (or another step or scale of it);
+    `write` records this VAE in a run that has none yet."""
+    path = Path(workdir) / VAE_RECORD
+    if path.is_file():
+        old = json.loads(path.read_text())
+        identity = ("step", "scaling_factor")  # not the path: a moved run folder is the same VAE
+        if any(old.get(k) != vae.record()[k] for k in identity):
+            raise UserError(f"{workdir} was trained on the VAE {old}, not on {vae.record()}: its latents would not "
+                            "match. Use that VAE, or train the world model anew in another workdir")
+    elif write:
+        write_text_atomic(path, json.dumps(vae.record(), indent=2) + "\n")
 
 
 def validation_loss(fns, params, source: loader.PairSource, rows, batch_size: int, seed: int) -> float:
@@ -153,6 +173,7 @@ def train(config: WorldTrainConfig, workdir: str | Path, *, progress: bool = Tru
     training.check_same_run(config, workdir, latest_step, RESUMABLE_FIELDS)
     config_lib.write_record(workdir, config)
     vae = load_vae(config)
+    check_vae(workdir, vae, write=True)
     train_index, val_index, images, latents = load_data(config, vae, progress=progress)
     if config.world.phase == "finetune" and latest_step is None:
         graphdef, params = pretrained_params(config)
@@ -200,6 +221,7 @@ def load_trained(config: WorldTrainConfig, workdir: str | Path):
     workdir = Path(workdir)
     manager = training.checkpoint_manager(workdir)
     training.check_same_run(config, workdir, manager.latest_step(), EVALUABLE_FIELDS, purpose="evaluate")
+    check_vae(workdir, load_vae(config))
     graphdef, params = build(config)
     restored = training.restore_latest(manager, {"params": params})
     if restored is None:
