@@ -1,6 +1,8 @@
 """Stage II on the real PairUAV data, on a GPU, at Stable Diffusion 1.5's sizes (256 px views, 32×32×4
 latents) and the paper's fine-tune settings (AdamW 5e-4, 8k warm-up, batch 128). Not yet run by us; the
-SD-1.5 weights to start from come with the weight-import issue."""
+SD-1.5 weights to start from come with the weight-import issue. As written (float32, no rematerialisation,
+batch 128 in one step) it does not fit one GPU's memory: it waits for the scale-out issue's mixed precision,
+cuDNN attention, remat and gradient accumulation."""
 
 from pathlib import Path
 
