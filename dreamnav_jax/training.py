@@ -12,7 +12,7 @@ import json
 import re
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Sequence
+from typing import Any, Callable, Iterable, Iterator, NamedTuple, Sequence
 
 import jax
 import optax
@@ -226,7 +226,54 @@ def plot_curves(log_path: Path, out_path: Path, *, train_keys: dict[str, str], v
 
 
 # ----------------------------------------------------------------------------------------------------
-# The loop
+# A run: its folder, resume, the loop
+
+
+class Run(NamedTuple):
+    workdir: Path
+    manager: Any
+    latest_step: int | None  # the newest checkpoint when the run opened (None: a fresh run)
+    log_path: Path
+
+
+def open_run(config, workdir: str | Path, resumable: Iterable[str]) -> Run:
+    """Creates (or reopens) a run folder: refuses another config's checkpoints, records this config."""
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    manager = checkpoint_manager(workdir)
+    latest_step = manager.latest_step()
+    check_same_run(config, workdir, latest_step, resumable)
+    config_lib.write_record(workdir, config)
+    return Run(workdir, manager, latest_step, workdir / "log.jsonl")
+
+
+def resume(run: Run, state: dict):
+    """(state, start step): the newest checkpoint's, or the fresh `state` at step 0; the log is cut back to
+    the restored step (a run killed after its last checkpoint logged steps it will redo)."""
+    restored = restore_latest(run.manager, state)
+    start = 0
+    if restored is not None:
+        state, start = restored
+        print(f"resumed from the checkpoint of step {start} in {run.workdir / 'checkpoints'}")
+    truncate_log(run.log_path, start)
+    return state, start
+
+
+def train_run(run: Run, config, state, start: int, step_fn: Callable, batches: Iterator[dict], validate: Callable,
+              curves: dict, *, progress: bool = True):
+    """`fit` with the schedule of `config` (steps, batch_size, log_every, eval_every, checkpoint_every,
+    name), then `curves.png` (`curves`: plot_curves' keys); returns (state, the last validation record,
+    made now if the run had nothing left to train)."""
+    state, last_val = fit(state, step_fn, batches, start=start, steps=config.steps, batch_size=config.batch_size,
+                          log_every=config.log_every, eval_every=config.eval_every,
+                          checkpoint_every=config.checkpoint_every, validate=validate, manager=run.manager,
+                          log_path=run.log_path, desc=config.name, progress=progress)
+    if not last_val:
+        last_val = validate(state)
+    if run.log_path.exists():
+        plot_curves(run.log_path, run.workdir / "curves.png", **curves)
+    return state, last_val
+
 
 
 def fit(state, train_step: Callable, batches: Iterator[dict], *, start: int, steps: int, batch_size: int,

@@ -17,7 +17,6 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from dreamnav_jax import config as config_lib
 from dreamnav_jax import training
 from dreamnav_jax.coarse.model import CoarseConfig, build_model, make_functions
 from dreamnav_jax.data import loader
@@ -132,22 +131,11 @@ CURVES = {"train_keys": {"loss": "loss", "loss_range": "range (eq. 4)", "loss_ro
 
 def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) -> dict:
     """Trains (or resumes) Stage I; returns the last validation metrics."""
-    workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
-    manager = training.checkpoint_manager(workdir)
-    latest_step = manager.latest_step()
-    training.check_same_run(config, workdir, latest_step, RESUMABLE_FIELDS)
-    config_lib.write_record(workdir, config)
+    run = training.open_run(config, workdir, RESUMABLE_FIELDS)
     data = load_data(config, progress=progress)
-    graphdef, params, optimizer, opt_state = init_state(config, pretrained=latest_step is None)
+    graphdef, params, optimizer, opt_state = init_state(config, pretrained=run.latest_step is None)
     fns = make_functions(config.coarse, graphdef, optimizer, data.feature_size_px)
-    state, start = {"params": params, "opt_state": opt_state}, 0
-    restored = training.restore_latest(manager, state)
-    if restored is not None:
-        state, start = restored
-        print(f"resumed from the checkpoint of step {start} in {workdir / 'checkpoints'}")
-    log_path = workdir / "log.jsonl"
-    training.truncate_log(log_path, start)
+    state, start = training.resume(run, {"params": params, "opt_state": opt_state})
     rng = np.random.default_rng(config.seed)
     val_rows = np.sort(rng.choice(len(data.val), size=min(config.val_pairs, len(data.val)), replace=False))
     source = loader.PairSource(data.train, data.images, data.features)
@@ -163,16 +151,7 @@ def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) ->
     def validate_fn(state):
         return validate(fns, state["params"], data, val_rows, config.batch_size)
 
-    state, last_val = training.fit(state, step_fn, batches, start=start, steps=config.steps,
-                                   batch_size=config.batch_size, log_every=config.log_every,
-                                   eval_every=config.eval_every, checkpoint_every=config.checkpoint_every,
-                                   validate=validate_fn, manager=manager, log_path=log_path, desc=config.name,
-                                   progress=progress)
-    if not last_val:  # nothing left to train: report where the finished run stands
-        last_val = validate_fn(state)
-    if log_path.exists():
-        training.plot_curves(log_path, workdir / "curves.png", **CURVES)
-    return last_val
+    return training.train_run(run, config, state, start, step_fn, batches, validate_fn, CURVES, progress=progress)[1]
 
 
 def load_trained(config: TrainConfig, workdir: str | Path, feature_size_px=None):

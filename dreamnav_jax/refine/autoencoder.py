@@ -21,7 +21,6 @@ import numpy as np
 import optax
 from flax import nnx
 
-from dreamnav_jax import config as config_lib
 from dreamnav_jax import training
 from dreamnav_jax.data import loader
 from dreamnav_jax.data.images import image_cache, to_signed_unit
@@ -143,12 +142,7 @@ def latent_scale(graphdef, params, images_uint8, *, seed: int = 0, batch_size: i
 
 def train(config: VAETrainConfig, workdir: str | Path, *, progress: bool = True) -> dict:
     """Trains (or resumes) the autoencoder; returns the last validation record."""
-    workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
-    manager = training.checkpoint_manager(workdir)
-    latest_step = manager.latest_step()
-    training.check_same_run(config, workdir, latest_step, RESUMABLE_FIELDS)
-    config_lib.write_record(workdir, config)
+    run = training.open_run(config, workdir, RESUMABLE_FIELDS)
     index = dataset.load_index(config.data_root, config.train_split, progress=progress)
     train_index, val_index = dataset.split_by_building(index, val_buildings=config.val_buildings)
     images = image_cache(index, config.image_px, progress=progress)
@@ -159,13 +153,7 @@ def train(config: VAETrainConfig, workdir: str | Path, *, progress: bool = True)
 
     graphdef, params, optimizer, opt_state = init_state(config)
     train_step = make_functions(graphdef, optimizer, config.kl_weight)
-    state, start = {"params": params, "opt_state": opt_state}, 0
-    restored = training.restore_latest(manager, state)
-    if restored is not None:
-        state, start = restored
-        print(f"resumed from the checkpoint of step {start} in {workdir / 'checkpoints'}")
-    log_path = workdir / "log.jsonl"
-    training.truncate_log(log_path, start)
+    state, start = training.resume(run, {"params": params, "opt_state": opt_state})
     batches = (jnp.asarray(batch["image"]) for batch in
                loader.train_batches(loader.ImageSource(images, train_rows), config.batch_size, seed=config.seed,
                                     start_step=start))
@@ -178,20 +166,13 @@ def train(config: VAETrainConfig, workdir: str | Path, *, progress: bool = True)
     def validate_fn(state):
         return validate(graphdef, state["params"], val_images, config.vae.downsample_factor, config.batch_size)
 
-    state, last_val = training.fit(state, step_fn, batches, start=start, steps=config.steps,
-                                   batch_size=config.batch_size, log_every=config.log_every,
-                                   eval_every=config.eval_every, checkpoint_every=config.checkpoint_every,
-                                   validate=validate_fn, manager=manager, log_path=log_path, desc=config.name,
-                                   progress=progress)
-    if not last_val:
-        last_val = validate_fn(state)
+    state, last_val = training.train_run(run, config, state, start, step_fn, batches, validate_fn, CURVES,
+                                         progress=progress)
     scale_rows = train_rows[np.linspace(0, len(train_rows) - 1, min(256, len(train_rows))).astype(int)]
     scale = config.vae.scaling_factor or latent_scale(graphdef, state["params"], np.asarray(images[scale_rows]),
                                                       seed=config.seed)
-    write_text_atomic(workdir / SCALE_RECORD, json.dumps({"scaling_factor": scale, "step": manager.latest_step()})
-                      + "\n")
-    if log_path.exists():
-        training.plot_curves(log_path, workdir / "curves.png", **CURVES)
+    write_text_atomic(run.workdir / SCALE_RECORD, json.dumps({"scaling_factor": scale,
+                                                              "step": run.manager.latest_step()}) + "\n")
     return {**last_val, "scaling_factor": scale}
 
 

@@ -21,7 +21,6 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from dreamnav_jax import config as config_lib
 from dreamnav_jax import training
 from dreamnav_jax.data import loader
 from dreamnav_jax.data.images import image_cache
@@ -166,27 +165,16 @@ def validation_loss(fns, params, source: loader.PairSource, rows, batch_size: in
 
 def train(config: WorldTrainConfig, workdir: str | Path, *, progress: bool = True) -> dict:
     """Trains (or resumes) one phase of the world model; returns the last validation record."""
-    workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
-    manager = training.checkpoint_manager(workdir)
-    latest_step = manager.latest_step()
-    training.check_same_run(config, workdir, latest_step, RESUMABLE_FIELDS)
-    config_lib.write_record(workdir, config)
+    run = training.open_run(config, workdir, RESUMABLE_FIELDS)
     vae = load_vae(config)
-    check_vae(workdir, vae, write=True)
+    check_vae(run.workdir, vae, write=True)
     train_index, val_index, images, latents = load_data(config, vae, progress=progress)
-    if config.world.phase == "finetune" and latest_step is None:
+    if config.world.phase == "finetune" and run.latest_step is None:
         graphdef, params = pretrained_params(config)
     else:
         graphdef, params = build(config)
     optimizer, fns = functions_for(config, graphdef, params, vae.scaling_factor)
-    state, start = {"params": params, "opt_state": optimizer.init(params)}, 0
-    restored = training.restore_latest(manager, state)
-    if restored is not None:
-        state, start = restored
-        print(f"resumed from the checkpoint of step {start} in {workdir / 'checkpoints'}")
-    log_path = workdir / "log.jsonl"
-    training.truncate_log(log_path, start)
+    state, start = training.resume(run, {"params": params, "opt_state": optimizer.init(params)})
     rng = np.random.default_rng(config.seed)
     val_rows = np.sort(rng.choice(len(val_index), size=min(config.val_pairs, len(val_index)), replace=False))
     source = loader.PairSource(train_index, images, latents=latents)
@@ -204,16 +192,7 @@ def train(config: WorldTrainConfig, workdir: str | Path, *, progress: bool = Tru
         return {"val_loss": validation_loss(fns, state["params"], val_source, val_rows, config.batch_size,
                                             config.seed + 1)}
 
-    state, last_val = training.fit(state, step_fn, batches, start=start, steps=config.steps,
-                                   batch_size=config.batch_size, log_every=config.log_every,
-                                   eval_every=config.eval_every, checkpoint_every=config.checkpoint_every,
-                                   validate=validate_fn, manager=manager, log_path=log_path, desc=config.name,
-                                   progress=progress)
-    if not last_val:
-        last_val = validate_fn(state)
-    if log_path.exists():
-        training.plot_curves(log_path, workdir / "curves.png", **CURVES)
-    return last_val
+    return training.train_run(run, config, state, start, step_fn, batches, validate_fn, CURVES, progress=progress)[1]
 
 
 def load_trained(config: WorldTrainConfig, workdir: str | Path):
