@@ -12,7 +12,6 @@
 import argparse
 import dataclasses
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -20,16 +19,9 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from timing import best_of, matmul_peak_flops  # noqa: E402  (benchmarks/, this script's own folder)
+
 from oracles import splat_displacements_reference  # noqa: E402
-
-
-def best_of(fn, repeats=3):
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
 
 
 def main():
@@ -118,11 +110,7 @@ def main():
 
     steps(1)
     t_step = best_of(steps) / 5
-    n = 2048
-    a = jnp.asarray(rng.normal(size=(n, n)), jnp.float32)
-    mm = jax.jit(lambda x: x @ x)
-    mm(a).block_until_ready()
-    peak = 2 * n ** 3 / best_of(lambda: mm(a).block_until_ready())
+    peak = matmul_peak_flops()
     print(f"train step (synth_demo, batch {B}): {B / t_step:.0f} images/s, {flops / 1e9:.1f} GFLOP/step, "
           f"{flops / t_step / 1e9:.1f} GFLOP/s = {flops / t_step / peak:.0%} of the measured matmul peak "
           f"({peak / 1e9:.0f} GFLOP/s)")

@@ -11,21 +11,12 @@
 
 import argparse
 import dataclasses
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
-
-
-def best_of(fn, repeats=3):
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
+from timing import best_of, matmul_peak_flops  # benchmarks/, this script's own folder
 
 
 def flops_of(jitted, *args) -> float:
@@ -57,11 +48,7 @@ def main():
              "range_m": jnp.asarray(rng.uniform(-132, 132, B), jnp.float32)}
     schedule = diffusion.scaled_linear_schedule()
 
-    n = 2048
-    a = jnp.asarray(rng.normal(size=(n, n)), jnp.float32)
-    mm = jax.jit(lambda x: x @ x)
-    mm(a).block_until_ready()
-    peak = 2 * n ** 3 / best_of(lambda: mm(a).block_until_ready())
+    peak = matmul_peak_flops()
     print(f"{args.config}: {px} px views, {side}x{side}x{channels} latents, batch {B}; "
           f"measured matmul peak {peak / 1e9:.0f} GFLOP/s")
 

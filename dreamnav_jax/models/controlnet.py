@@ -18,17 +18,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from dreamnav_jax.errors import UserError
-from dreamnav_jax.models.unet import (
-    DownBlock,
-    MidBlock,
-    TimestepEmbedding,
-    UNet,
-    UNetConfig,
-    conv1x1,
-    conv3x3,
-    skip_channels,
-    time_features,
-)
+from dreamnav_jax.models.unet import UNet, UNetConfig, add_encoder, conv1x1, conv3x3, run_encoder, skip_channels
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,16 +68,8 @@ class ControlNet(nnx.Module):
             raise UserError(f"ControlNetConfig.hint_block_channels {config.hint_block_channels}: too many steps")
         self.unet_config, self.config = unet_config, config
         widths = unet_config.block_out_channels
-        self.conv_in = conv3x3(unet_config.in_channels, widths[0], rngs)
-        self.time_embedding = TimestepEmbedding(widths[0], unet_config.time_embed_dim, rngs)
+        add_encoder(self, unet_config, rngs)
         self.controlnet_cond_embedding = HintBlock(config, widths[0], rngs)
-        c_in = widths[0]
-        for level, width in enumerate(widths):
-            setattr(self, f"down_blocks_{level}", DownBlock(c_in, width, attention=unet_config.attention[level],
-                                                            downsample=level < len(widths) - 1, config=unet_config,
-                                                            rngs=rngs))
-            c_in = width
-        self.mid_block = MidBlock(widths[-1], unet_config, rngs)
         self.num_skips = len(skip_channels(unet_config))
         for k, channels in enumerate(skip_channels(unet_config)):
             setattr(self, f"controlnet_down_blocks_{k}", conv1x1(channels, channels, rngs, zero=True))
@@ -116,13 +98,8 @@ class ControlNet(nnx.Module):
                 hint.shape[3] != self.config.hint_channels:
             raise ValueError(f"hint {hint.shape[1:]} does not fit latents {latents.shape[1:3]}: the hint block needs "
                              f"({latents.shape[1] * factor}, {latents.shape[2] * factor}, {self.config.hint_channels})")
-        temb = self.time_embedding(time_features(timesteps, unet_config.block_out_channels[0]))
-        x = self.conv_in(latents) + self.controlnet_cond_embedding(hint)
-        skips = [x]
-        for level in range(len(unet_config.block_out_channels)):
-            x, block_skips = getattr(self, f"down_blocks_{level}")(x, temb, context)
-            skips += block_skips
-        x = self.mid_block(x, temb, context)
+        x, skips, _ = run_encoder(self, unet_config, latents, timesteps, context,
+                                  added=self.controlnet_cond_embedding(hint))
         down = [conditioning_scale * getattr(self, f"controlnet_down_blocks_{k}")(s) for k, s in enumerate(skips)]
         return down, conditioning_scale * self.controlnet_mid_block(x)
 

@@ -286,6 +286,35 @@ def skip_channels(config: UNetConfig) -> list[int]:
     return out
 
 
+def add_encoder(module: nnx.Module, config: UNetConfig, rngs: nnx.Rngs) -> None:
+    """Gives `module` the encoder the UNet and ControlNet share: conv_in, time_embedding, down_blocks_i,
+    mid_block."""
+    widths = config.block_out_channels
+    module.conv_in = conv3x3(config.in_channels, widths[0], rngs)
+    module.time_embedding = TimestepEmbedding(widths[0], config.time_embed_dim, rngs)
+    c_in = widths[0]
+    for level, width in enumerate(widths):
+        setattr(module, f"down_blocks_{level}", DownBlock(c_in, width, attention=config.attention[level],
+                                                          downsample=level < len(widths) - 1, config=config,
+                                                          rngs=rngs))
+        c_in = width
+    module.mid_block = MidBlock(widths[-1], config, rngs)
+
+
+def run_encoder(module: nnx.Module, config: UNetConfig, latents, timesteps, context, added=None):
+    """(the mid block's output, every skip connection, the time embedding) of `add_encoder`'s modules;
+    `added` (ControlNet's hint features) is added to conv_in's output."""
+    temb = module.time_embedding(time_features(timesteps, config.block_out_channels[0]))
+    x = module.conv_in(latents)
+    if added is not None:
+        x = x + added
+    skips = [x]
+    for level in range(len(config.block_out_channels)):
+        x, block_skips = getattr(module, f"down_blocks_{level}")(x, temb, context)
+        skips += block_skips
+    return module.mid_block(x, temb, context), skips, temb
+
+
 class UNet(nnx.Module):
     """ε_θ(z_t, t, context, residuals): noisy latents (B, h, w, C) → predicted noise (B, h, w, C).
 
@@ -296,15 +325,7 @@ class UNet(nnx.Module):
     def __init__(self, config: UNetConfig, rngs: nnx.Rngs):
         self.config = config
         widths = config.block_out_channels
-        self.conv_in = conv3x3(config.in_channels, widths[0], rngs)
-        self.time_embedding = TimestepEmbedding(widths[0], config.time_embed_dim, rngs)
-        c_in = widths[0]
-        for level, width in enumerate(widths):
-            setattr(self, f"down_blocks_{level}", DownBlock(c_in, width, attention=config.attention[level],
-                                                            downsample=level < len(widths) - 1, config=config,
-                                                            rngs=rngs))
-            c_in = width
-        self.mid_block = MidBlock(widths[-1], config, rngs)
+        add_encoder(self, config, rngs)
         skips = skip_channels(config)
         c_prev = widths[-1]
         per_block = config.layers_per_block + 1
@@ -326,17 +347,11 @@ class UNet(nnx.Module):
         chex.assert_axis_dimension(context, 2, config.cross_attention_dim)
         if latents.shape[1] % config.downsample_factor or latents.shape[2] % config.downsample_factor:
             raise ValueError(f"latents {latents.shape[1:3]} are not a multiple of the UNet's {config.downsample_factor}")
-        temb = self.time_embedding(time_features(timesteps, config.block_out_channels[0]))
-        x = self.conv_in(latents)
-        skips = [x]
-        for level in range(len(config.block_out_channels)):
-            x, block_skips = getattr(self, f"down_blocks_{level}")(x, temb, context)
-            skips += block_skips
+        x, skips, temb = run_encoder(self, config, latents, timesteps, context)
         if down_residuals is not None:
             if len(down_residuals) != len(skips):
                 raise ValueError(f"{len(down_residuals)} ControlNet residuals for {len(skips)} skip connections")
             skips = [s + r for s, r in zip(skips, down_residuals)]
-        x = self.mid_block(x, temb, context)
         if mid_residual is not None:
             x = x + mid_residual
         per_block = config.layers_per_block + 1

@@ -26,11 +26,13 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from dreamnav_jax.data import loader
 from dreamnav_jax.data.images import from_signed_unit, image_cache, to_signed_unit, to_unit_interval
 from dreamnav_jax.errors import DataError
 from dreamnav_jax.fileio import atomic_path, write_text_atomic
 from dreamnav_jax.pairuav import dataset, geometry
 from dreamnav_jax.refine import autoencoder, diffusion, fidelity
+from dreamnav_jax.refine.model import make_functions
 from dreamnav_jax.refine.train import WorldTrainConfig, load_trained, load_vae
 
 GRID_HEADING_DEG = (-10.0, 0.0, 10.0)  # the paper's offsets
@@ -98,8 +100,6 @@ def conditioning_losses(fns, params, source, rows, batch_size: int, seed: int, d
     another pair's pose (rolled by one within the batch; give `rows` in random order, so that the next pair
     is an unrelated one). A model that uses a condition denoises worse without its own: the ratios say how
     much each condition is used (1.0: not at all)."""
-    from dreamnav_jax.data import loader
-
     sums = {"own": 0.0, "other_hint": 0.0, "other_pose": 0.0}
     count = 0.0
     for i, batch in enumerate(loader.eval_batches(source, batch_size, rows)):
@@ -190,9 +190,6 @@ def evaluate_world(config: WorldTrainConfig, workdir: str | Path, split: str = "
     sensitive = np.asarray(sensitive)  # one value per pair: pairs are the independent units
     boot = np.random.default_rng(seed).choice(len(sensitive), (2000, len(sensitive)))
     result["pose_sensitivity_95"] = [float(v) for v in np.percentile(sensitive[boot].mean(axis=1), [2.5, 97.5])]
-    from dreamnav_jax.data import loader
-    from dreamnav_jax.refine.model import make_functions
-
     latents = autoencoder.latent_cache(vae, index, progress=progress)
     fns = make_functions(graphdef, None, vae.scaling_factor, diffusion.scaled_linear_schedule())
     # in random order: the pair a condition is borrowed from (the next in the batch) is then another source
