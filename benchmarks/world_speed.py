@@ -33,7 +33,7 @@ def main():
 
     from dreamnav_jax.config import load_experiment
     from dreamnav_jax.models.vae import VAE
-    from dreamnav_jax.refine import autoencoder, diffusion
+    from dreamnav_jax.refine import autoencoder
     from dreamnav_jax.refine import train as world_train
     from dreamnav_jax.refine.evaluate import make_imagine
     from dreamnav_jax.refine.model import make_functions
@@ -46,14 +46,12 @@ def main():
              "tgt_latent": jnp.asarray(rng.normal(size=(B, side, side, 2 * channels)), jnp.float32),
              "heading_deg": jnp.asarray(rng.uniform(-180, 180, B), jnp.float32),
              "range_m": jnp.asarray(rng.uniform(-132, 132, B), jnp.float32)}
-    schedule = diffusion.scaled_linear_schedule()
-
     peak = matmul_peak_flops()
     print(f"{args.config}: {px} px views, {side}x{side}x{channels} latents, batch {B}; "
           f"measured matmul peak {peak / 1e9:.0f} GFLOP/s")
 
     graphdef, params = world_train.build(config)
-    fns = make_functions(graphdef, world_train.make_optimizer(config, params), 1.0, schedule)
+    fns = make_functions(graphdef, world_train.make_optimizer(config, params), 1.0, config.world.diffusion)
     z = batch["tgt_latent"][..., :channels]
     t = jnp.full((B,), 500, jnp.int32)
     hint = batch["src_rgb"].astype(jnp.float32) / 127.5 - 1
@@ -69,7 +67,7 @@ def main():
                                            init_from=config.init_from or "unused")
         graphdef, params = world_train.build(phase_config)
         optimizer = world_train.make_optimizer(phase_config, params)
-        step = make_functions(graphdef, optimizer, 1.0, schedule).train_step
+        step = make_functions(graphdef, optimizer, 1.0, config.world.diffusion).train_step
         state = [params, optimizer.init(params)]
         key = jax.random.key(0)
 
@@ -87,7 +85,7 @@ def main():
     vae = autoencoder.TrainedVAE(vae_graphdef, vae_params, 1.0, config.vae, None, 0)
     graphdef, params = world_train.build(config)
     for steps in args.ddim_steps:
-        imagine = make_imagine(graphdef, vae, steps=steps)
+        imagine = make_imagine(graphdef, vae, steps=steps, config=config.world.diffusion)
         x_T = jnp.asarray(rng.normal(size=(B, side, side, channels)), jnp.float32)
         call = lambda: jax.block_until_ready(imagine(params, batch["src_rgb"], batch["heading_deg"],  # noqa: E731
                                                      batch["range_m"], x_T, jax.random.key(0)))

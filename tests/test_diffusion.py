@@ -84,3 +84,88 @@ def test_ddim_with_the_true_noise_recovers_the_clean_sample():
     again = np.asarray(diffusion.ddim_sample(oracle(z0), SCHEDULE, x_T, jax.random.key(0), num_inference_steps=50,
                                              eta=1.0))
     np.testing.assert_array_equal(stochastic, again)  # a function of (x_T, key)
+
+
+ZERO_SNR = diffusion.make_schedule(diffusion.DiffusionConfig(prediction_type="v_prediction", zero_terminal_snr=True))
+
+
+def test_zero_terminal_snr_schedule():
+    alphas = np.asarray(ZERO_SNR.alphas_cumprod, np.float64)
+    sd = np.asarray(SCHEDULE.alphas_cumprod, np.float64)
+    assert alphas[-1] == 0.0 and sd[-1] > 4e-3  # SD's last step still holds √0.0047 ≈ 7 % of the image
+    assert alphas[0] == pytest.approx(sd[0], rel=1e-6)
+    assert np.all(np.diff(alphas) < 0)
+    np.testing.assert_allclose(np.asarray(ZERO_SNR.alphas_cumprod), np.cumprod(1 - np.asarray(ZERO_SNR.betas, np.float64)),
+                               atol=1e-6)
+    # Lin et al.: √ᾱ is an affine map of SD's √ᾱ
+    root, sd_root = np.sqrt(alphas), np.sqrt(sd)
+    np.testing.assert_allclose(root, (sd_root - sd_root[-1]) * sd_root[0] / (sd_root[0] - sd_root[-1]), atol=1e-6)
+
+
+def test_config_refuses_what_cannot_work():
+    with pytest.raises(Exception, match="v_prediction"):
+        diffusion.DiffusionConfig(zero_terminal_snr=True)
+    with pytest.raises(Exception, match="prediction_type"):
+        diffusion.DiffusionConfig(prediction_type="sample")
+    with pytest.raises(Exception, match="timestep_spacing"):
+        diffusion.DiffusionConfig(timestep_spacing="linspace")
+
+
+def test_trailing_timesteps_start_at_the_last_step():
+    assert diffusion.ddim_timesteps(20, spacing="trailing").tolist() == list(range(999, 0, -50))
+    assert diffusion.ddim_timesteps(1, spacing="trailing").tolist() == [999]
+
+
+@pytest.mark.parametrize("schedule", [SCHEDULE, ZERO_SNR], ids=["sd", "zero_snr"])
+def test_v_target_and_its_inverse(schedule):
+    rng = np.random.default_rng(2)
+    z0 = jnp.asarray(rng.normal(size=(3, 4, 4, 2)), jnp.float32)
+    noise = jnp.asarray(rng.normal(size=z0.shape), jnp.float32)
+    t = jnp.array([0, 500, 999])
+    x = diffusion.add_noise(schedule, z0, noise, t)
+    v = diffusion.training_target("v_prediction", schedule, z0, noise, t)
+    a = np.asarray(schedule.alphas_cumprod)[[0, 500, 999]][:, None, None, None]
+    np.testing.assert_allclose(np.asarray(v), np.sqrt(a) * np.asarray(noise) - np.sqrt(1 - a) * np.asarray(z0), atol=1e-6)
+    clean, eps = diffusion.clean_and_noise("v_prediction", schedule, x, v, t)
+    np.testing.assert_allclose(np.asarray(clean), np.asarray(z0), atol=1e-5)  # even at ᾱ = 0: x̂₀ = −v
+    np.testing.assert_allclose(np.asarray(eps), np.asarray(noise), atol=1e-5)
+    assert diffusion.training_target("epsilon", schedule, z0, noise, t) is noise
+
+
+def test_min_snr_weights():
+    t = jnp.array([0, 100, 500, 999])
+    ratio = np.asarray(diffusion.snr(SCHEDULE, t))
+    assert ratio[0] > 1000 and ratio[-1] < 0.01
+    eps = np.asarray(diffusion.loss_weights(SCHEDULE, t, "epsilon", 5.0))
+    np.testing.assert_allclose(eps, np.minimum(ratio, 5.0) / ratio, rtol=1e-5)
+    assert eps[0] < 0.01 and eps[-1] == pytest.approx(1.0)  # the nearly clean steps lose their weight
+    v = np.asarray(diffusion.loss_weights(ZERO_SNR, t, "v_prediction", 5.0))
+    ratio = np.asarray(diffusion.snr(ZERO_SNR, t))
+    np.testing.assert_allclose(v, np.minimum(ratio, 5.0) / (ratio + 1), rtol=1e-5)
+    assert v[-1] == 0.0  # pure noise: nothing to learn about x₀ from z_t (the hint still has it)
+    np.testing.assert_array_equal(np.asarray(diffusion.loss_weights(SCHEDULE, t, "epsilon", None)), 1.0)
+    per = jnp.array([1.0, 1.0])
+    loss = diffusion.diffusion_loss(per[:, None] + 1.0, per[:, None], jnp.array([1.0, 1.0]), jnp.array([0.5, 0.0]))
+    assert float(loss) == pytest.approx(0.25)  # weighted, normalised by the padding weights only
+
+
+@pytest.mark.parametrize("schedule", [SCHEDULE, ZERO_SNR], ids=["sd", "zero_snr"])
+def test_ddim_v_prediction_with_the_true_v_recovers_the_clean_sample(schedule):
+    rng = np.random.default_rng(3)
+    z0 = jnp.asarray(rng.normal(size=(3, 8)), jnp.float32)
+    x_T = jnp.asarray(rng.normal(size=z0.shape), jnp.float32)
+    alphas = schedule.alphas_cumprod
+
+    def true_v(x, t):  # the v of x_t given the clean sample
+        eps = (x - jnp.sqrt(alphas[t]) * z0) / jnp.sqrt(1.0 - alphas[t])
+        return jnp.sqrt(alphas[t]) * eps - jnp.sqrt(1.0 - alphas[t]) * z0
+
+    def sample(prediction_type):
+        return np.asarray(diffusion.ddim_sample(true_v, schedule, x_T, jax.random.key(0), num_inference_steps=20,
+                                                spacing="trailing", prediction_type=prediction_type))
+
+    got = sample("v_prediction")
+    # from t = 999 (ᾱ = 0 in the zero-SNR schedule: x̂₀ = −v = z0 exactly) down the DDIM line to ᾱ₀
+    assert np.abs(got - np.asarray(z0)).max() < 0.1
+    if schedule is SCHEDULE:  # the same outputs read as ε̂ land elsewhere: the parameterisation is honoured
+        assert np.abs(sample("epsilon") - got).max() > 0.5

@@ -166,3 +166,34 @@ def test_a_live_controlnet_starts_with_the_hint_in_play():
     graphdef, params = nnx.split(WorldModel(live, nnx.Rngs(0)))
     assert float(jnp.abs(params["controlnet"]["controlnet_mid_block"]["kernel"].get_value()).max()) > 0
     assert float(jnp.abs(params["controlnet"]["controlnet_cond_embedding"]["conv_out"]["kernel"].get_value()).max()) > 0
+
+
+def test_v_prediction_losses_and_noise():
+    from dreamnav_jax.refine import diffusion
+    from dreamnav_jax.refine.model import diffusion_inputs, make_functions
+
+    config = diffusion.DiffusionConfig(prediction_type="v_prediction", zero_terminal_snr=True,
+                                       timestep_spacing="trailing")
+    graphdef, params = nnx.split(WorldModel(TINY, nnx.Rngs(0)))
+    fns = make_functions(graphdef, optax.sgd(0.0), 0.5, config, min_snr_gamma=5.0)
+    rng = np.random.default_rng(4)
+    x = inputs(batch=3)
+    batch = {"src_rgb": jnp.asarray(rng.integers(0, 256, (3, 16, 16, 3)), jnp.uint8),
+             "tgt_latent": jnp.asarray(rng.normal(size=(3, 8, 8, 8)), jnp.float32),
+             "heading_deg": x["heading_deg"], "range_m": x["range_m"]}
+    key = jax.random.key(5)
+    schedule = diffusion.make_schedule(config)
+    z_t, t, noise, z0 = diffusion_inputs(batch, key, 0.5, schedule)
+    hint = batch["src_rgb"].astype(jnp.float32) / 255.0
+    output = fns.predict(params, z_t, t, batch["heading_deg"], batch["range_m"], hint)
+    v = np.sqrt(np.asarray(schedule.alphas_cumprod)[np.asarray(t)])[:, None, None, None]
+    target = v * np.asarray(noise) - np.sqrt(1 - v ** 2) * np.asarray(z0)
+    per_sample = np.mean((np.asarray(output) - target) ** 2, axis=(1, 2, 3))
+    np.testing.assert_allclose(float(fns.loss(params, batch, key)), per_sample.mean(), rtol=1e-5)  # unweighted
+    weights = np.asarray(diffusion.loss_weights(schedule, t, "v_prediction", 5.0))
+    _, _, metrics = fns.train_step(params, optax.sgd(0.0).init(params), batch, key)
+    np.testing.assert_allclose(float(metrics["loss"]), np.mean(weights * per_sample), rtol=1e-5)
+    # predict_noise gives ε̂ whatever the model's output: here ε̂ = √(1 − ᾱ) z_t + √ᾱ v̂
+    eps = fns.predict_noise(params, z_t, t, batch["heading_deg"], batch["range_m"], hint)
+    np.testing.assert_allclose(np.asarray(eps), np.sqrt(1 - v ** 2) * np.asarray(z_t) + v * np.asarray(output),
+                               atol=1e-5)

@@ -19,6 +19,7 @@ from dreamnav_jax.models.vae import VAEConfig
 from dreamnav_jax.pairuav import dataset
 from dreamnav_jax.refine import autoencoder
 from dreamnav_jax.refine import train as world_train
+from dreamnav_jax.refine.diffusion import DiffusionConfig
 from dreamnav_jax.refine.evaluate import evaluate_world
 from dreamnav_jax.refine.model import TRAINABLE, WorldConfig
 from dreamnav_jax.synth import world
@@ -133,6 +134,9 @@ def test_world_model_phases_resume_and_freeze(root, trained_vae, tmp_path, monke
         world_train.load_trained(finetune, tmp_path / "finetune")
     with pytest.raises(UserError, match="set init_from"):
         world_config(root, vae_workdir, world=dataclasses.replace(pretrain.world, phase="finetune"))
+    v_model = dataclasses.replace(finetune.world, diffusion=DiffusionConfig(prediction_type="v_prediction"))
+    with pytest.raises(UserError, match="pretrained with another world model: diffusion.prediction_type"):
+        world_train.pretrained_params(dataclasses.replace(finetune, world=v_model))
 
 
 def test_a_world_config_must_fit_its_vae(root, trained_vae):

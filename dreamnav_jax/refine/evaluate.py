@@ -45,11 +45,13 @@ def grid_offsets() -> np.ndarray:
     return np.array([(h, r) for h in GRID_HEADING_DEG for r in GRID_RANGE_M], np.float32)
 
 
-def make_imagine(graphdef, vae: autoencoder.TrainedVAE, *, steps: int, eta: float = 0.0):
+def make_imagine(graphdef, vae: autoencoder.TrainedVAE, *, steps: int, eta: float = 0.0,
+                 config: diffusion.DiffusionConfig = diffusion.DiffusionConfig()):
     """imagine(params, hint (B, H, W, 3) uint8, heading_deg (B,), range_m (B,), x_T (B, h, w, C), key) → views
     (B, H, W, 3) in [−1, 1] (clipped, as diffusers clamps its decoder): DDIM in latent space, then the VAE's
-    decoder. Jitted, the VAE's weights an argument (not constants baked into the compiled function)."""
-    schedule = diffusion.scaled_linear_schedule()
+    decoder. Jitted, the VAE's weights an argument (not constants baked into the compiled function).
+    `config`: the world model's (`WorldConfig.diffusion`): its schedule, output and timestep spacing."""
+    schedule = diffusion.make_schedule(config)
     scaling_factor = vae.scaling_factor
 
     @jax.jit
@@ -57,10 +59,11 @@ def make_imagine(graphdef, vae: autoencoder.TrainedVAE, *, steps: int, eta: floa
         model = nnx.merge(graphdef, params)
         unit_hint = to_unit_interval(hint)
 
-        def predict_noise(x, t):
+        def predict(x, t):
             return model(x, jnp.full((x.shape[0],), t, jnp.int32), heading_deg, range_m, unit_hint)
 
-        z0 = diffusion.ddim_sample(predict_noise, schedule, x_T, key, num_inference_steps=steps, eta=eta)
+        z0 = diffusion.ddim_sample(predict, schedule, x_T, key, num_inference_steps=steps, eta=eta,
+                                   spacing=config.timestep_spacing, prediction_type=config.prediction_type)
         return jnp.clip(nnx.merge(vae.graphdef, vae_params).decode(z0 / scaling_factor), -1.0, 1.0)
 
     def imagine(params, hint, heading_deg, range_m, x_T, key):
@@ -134,7 +137,7 @@ def evaluate_world(config: WorldTrainConfig, workdir: str | Path, split: str = "
     images = image_cache(index, config.image_px, progress=progress)
     rng = np.random.default_rng(seed)
     rows = np.sort(rng.choice(len(index), size=min(pairs, len(index)), replace=False))
-    imagine = make_imagine(graphdef, vae, steps=ddim_steps)
+    imagine = make_imagine(graphdef, vae, steps=ddim_steps, config=config.world.diffusion)
     offsets = grid_offsets()
     wrong = np.concatenate([offsets[np.arange(9) != 4], [(h, 0.0) for h in EXTRA_WRONG_HEADING_DEG]]).astype(np.float32)
     actions_per_pair = np.concatenate([offsets, wrong[8:]])  # the grid (centre = truth), then the extra wrong ones
@@ -191,7 +194,7 @@ def evaluate_world(config: WorldTrainConfig, workdir: str | Path, split: str = "
     boot = np.random.default_rng(seed).choice(len(sensitive), (2000, len(sensitive)))
     result["pose_sensitivity_95"] = [float(v) for v in np.percentile(sensitive[boot].mean(axis=1), [2.5, 97.5])]
     latents = autoencoder.latent_cache(vae, index, progress=progress)
-    fns = make_functions(graphdef, None, vae.scaling_factor, diffusion.scaled_linear_schedule())
+    fns = make_functions(graphdef, None, vae.scaling_factor, config.world.diffusion)
     # in random order: the pair a condition is borrowed from (the next in the batch) is then another source
     # frame and another action, not the index's neighbour (the same source, the next target)
     loss_rows = rng.choice(len(index), size=min(256, len(index)), replace=False)

@@ -46,6 +46,7 @@ class WorldConfig:
     controlnet: ControlNetConfig = ControlNetConfig()
     pose: PoseEncoderConfig = PoseEncoderConfig()
     lora: LoRAConfig = LoRAConfig()
+    diffusion: diffusion.DiffusionConfig = diffusion.DiffusionConfig()  # what the UNet's output means
     phase: str = "pretrain"
 
     def __post_init__(self):
@@ -54,7 +55,7 @@ class WorldConfig:
 
 
 class WorldModel(nnx.Module):
-    """ε_θ: (latents (B, h, w, C), timesteps (B,), heading_deg (B,), range_m (B,), hint (B, h·f, w·f, 3)) → (B, h, w, C).
+    """ε_θ (or v_θ, by `config.diffusion.prediction_type`): (latents (B, h, w, C), timesteps (B,), heading_deg (B,), range_m (B,), hint (B, h·f, w·f, 3)) → (B, h, w, C).
 
     The hint is the source image in [0, 1] (`data.images.to_unit_interval`), as diffusers' ControlNets take it."""
 
@@ -77,8 +78,9 @@ class WorldModel(nnx.Module):
 
 class WorldFunctions(NamedTuple):
     train_step: Callable  # (params, opt_state, batch, key) -> (params, opt_state, metrics)
-    loss: Callable  # (params, batch, key) -> mean L_diff of the batch at the key's (t, ε) draws
-    predict_noise: Callable  # (params, z_t, t, heading_deg, range_m, hint) -> ε̂
+    loss: Callable  # (params, batch, key) -> mean L_diff (unweighted) of the batch at the key's (t, ε) draws
+    predict_noise: Callable  # (params, z_t, t, heading_deg, range_m, hint) -> ε̂ (converted from v̂ if need be)
+    predict: Callable  # (params, z_t, t, heading_deg, range_m, hint) -> the model's own output (ε̂ or v̂)
 
 
 def diffusion_inputs(batch: dict, key, scaling_factor: float, schedule: diffusion.Schedule):
@@ -93,25 +95,32 @@ def diffusion_inputs(batch: dict, key, scaling_factor: float, schedule: diffusio
 
 
 def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_factor: float,
-                   schedule: diffusion.Schedule) -> WorldFunctions:
+                   config: diffusion.DiffusionConfig, *, min_snr_gamma: float | None = None) -> WorldFunctions:
     """The jitted pure functions of the world model, split once into `graphdef` and params.
 
     A batch holds src_rgb (B, H, W, 3) uint8 (the hint), tgt_latent (B, h, w, 2C), heading_deg, range_m (B,)
-    and optionally weight (B,) (0 for padding)."""
+    and optionally weight (B,) (0 for padding). `train_step` weighs the loss by min-SNR-γ when
+    `min_snr_gamma` is set; `loss` never does (validation stays comparable across runs)."""
+    schedule = diffusion.make_schedule(config)
 
-    def predict_noise(params, z_t, t, heading_deg, range_m, hint):
+    def predict(params, z_t, t, heading_deg, range_m, hint):
         return nnx.merge(graphdef, params)(z_t, t, heading_deg, range_m, hint)
 
-    def objective(params, batch, key):
-        z_t, t, noise, _ = diffusion_inputs(batch, key, scaling_factor, schedule)
-        predicted = predict_noise(params, z_t, t, batch["heading_deg"], batch["range_m"],
-                                  to_unit_interval(batch["src_rgb"]))
-        return diffusion.diffusion_loss(predicted, noise, batch.get("weight"))
+    def predict_noise(params, z_t, t, heading_deg, range_m, hint):
+        output = predict(params, z_t, t, heading_deg, range_m, hint)
+        return diffusion.clean_and_noise(config.prediction_type, schedule, z_t, output, t)[1]
+
+    def objective(params, batch, key, gamma=None):
+        z_t, t, noise, z0 = diffusion_inputs(batch, key, scaling_factor, schedule)
+        output = predict(params, z_t, t, batch["heading_deg"], batch["range_m"], to_unit_interval(batch["src_rgb"]))
+        target = diffusion.training_target(config.prediction_type, schedule, z0, noise, t)
+        weights = None if gamma is None else diffusion.loss_weights(schedule, t, config.prediction_type, gamma)
+        return diffusion.diffusion_loss(output, target, batch.get("weight"), weights)
 
     @jax.jit
     def train_step(params, opt_state, batch, key):
-        loss, grads = jax.value_and_grad(objective)(params, batch, key)
+        loss, grads = jax.value_and_grad(objective)(params, batch, key, min_snr_gamma)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, {"loss": loss, "grad_norm": optax.tree.norm(grads)}
 
-    return WorldFunctions(train_step, jax.jit(objective), jax.jit(predict_noise))
+    return WorldFunctions(train_step, jax.jit(objective), jax.jit(predict_noise), jax.jit(predict))

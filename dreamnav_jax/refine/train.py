@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from dreamnav_jax import config as config_lib
 from dreamnav_jax import training
 from dreamnav_jax.data import loader
 from dreamnav_jax.data.images import image_cache
@@ -28,7 +29,7 @@ from dreamnav_jax.errors import UserError
 from dreamnav_jax.fileio import write_text_atomic
 from dreamnav_jax.models.lora import add_lora
 from dreamnav_jax.pairuav import dataset
-from dreamnav_jax.refine import autoencoder, diffusion
+from dreamnav_jax.refine import autoencoder
 from dreamnav_jax.refine.model import TRAINABLE, WorldConfig, WorldModel, make_functions
 
 
@@ -48,6 +49,7 @@ class WorldTrainConfig:
     warmup_steps: int = 50
     weight_decay: float = 0.0
     grad_clip: float = 1.0
+    min_snr_gamma: float | None = None  # min-SNR-γ loss weighting (Hang et al. 2023); None: the paper's plain loss
     seed: int = 0
     log_every: int = 10
     eval_every: int = 250
@@ -98,8 +100,8 @@ def functions_for(config: WorldTrainConfig, graphdef, params, scaling_factor: fl
         if len(_FUNCTIONS) >= 8:
             _FUNCTIONS.pop(next(iter(_FUNCTIONS)))
         optimizer = make_optimizer(config, params)
-        _FUNCTIONS[key] = optimizer, make_functions(graphdef, optimizer, scaling_factor,
-                                                    diffusion.scaled_linear_schedule())
+        _FUNCTIONS[key] = optimizer, make_functions(graphdef, optimizer, scaling_factor, config.world.diffusion,
+                                                    min_snr_gamma=config.min_snr_gamma)
     return _FUNCTIONS[key]
 
 
@@ -107,6 +109,7 @@ def pretrained_params(config: WorldTrainConfig):
     """A finetune's starting point: the pretraining run's newest weights, with LoRA adapters (at zero) added."""
     source = Path(config.init_from)
     check_vae(source, load_vae(config))
+    check_same_model(source, config)
     manager = training.checkpoint_manager(source)
     if manager.latest_step() is None:
         raise UserError(f"init_from={config.init_from!r}: no checkpoint there; run the pretraining phase first")
@@ -136,6 +139,20 @@ VAE_RECORD = "vae.json"
 
 def load_vae(config: WorldTrainConfig) -> autoencoder.TrainedVAE:
     return autoencoder.load_trained(config.vae, config.vae_workdir)
+
+
+def check_same_model(source: Path, config: WorldTrainConfig) -> None:
+    """Refuses a finetune whose model (sizes, diffusion parameterisation) is not its pretraining run's."""
+    record = config_lib.read_record(source)
+    if record is None or "world" not in record:
+        return  # restore_latest then reports the missing or mismatched weights
+    ours = config_lib.to_record(config.world)
+    defaults = config_lib.defaults_record(config.world)
+    changed = config_lib.differences(record["world"], ours, ignore=("phase", "lora"),
+                                     defaults=defaults)
+    if changed:
+        raise UserError(f"init_from={str(source)!r} was pretrained with another world model: " + "; ".join(changed)
+                        + ". Finetune with the pretraining run's world config")
 
 
 def check_vae(workdir: Path, vae: autoencoder.TrainedVAE, *, write: bool = False) -> None:
