@@ -33,9 +33,9 @@ def main():
 
     from dreamnav_jax.config import load_experiment
     from dreamnav_jax.models.vae import VAE
-    from dreamnav_jax.refine import autoencoder
     from dreamnav_jax.refine import train as world_train
     from dreamnav_jax.refine.evaluate import make_imagine
+    from dreamnav_jax.refine.inference import WorldParams
     from dreamnav_jax.refine.model import make_functions
 
     config = load_experiment(args.config)
@@ -82,12 +82,12 @@ def main():
         print(f"  train step ({phase}): {B / t_step:,.0f} samples/s ({1000 * t_step:.0f} ms/step)")
 
     vae_graphdef, vae_params = nnx.split(VAE(config.vae.vae, nnx.Rngs(0)))
-    vae = autoencoder.TrainedVAE(vae_graphdef, vae_params, 1.0, config.vae, None, 0)
     graphdef, params = world_train.build(config)
+    world_params = WorldParams(params, vae_params, graphdef, vae_graphdef, 1.0, config.world.diffusion, px)
     for steps in args.ddim_steps:
-        imagine = make_imagine(graphdef, vae, steps=steps, config=config.world.diffusion)
+        imagine = make_imagine(steps=steps)
         x_T = jnp.asarray(rng.normal(size=(B, side, side, channels)), jnp.float32)
-        call = lambda: jax.block_until_ready(imagine(params, batch["src_rgb"], batch["heading_deg"],  # noqa: E731
+        call = lambda: jax.block_until_ready(imagine(world_params, batch["src_rgb"], batch["heading_deg"],  # noqa: E731
                                                      batch["range_m"], x_T, jax.random.key(0)))
         call()
         t_ddim = best_of(call, repeats=2)

@@ -121,6 +121,28 @@ def legal_step_differences() -> np.ndarray:
     return np.unique(frame_step(frame_b) - frame_step(frame_a))
 
 
+def _lattice_cost(heading_deg, range_m, heading_sigma_deg, range_sigma_m):
+    """(the legal D (211,) as floats, the cost of each for each prediction (..., 211))."""
+    xp = _xp(heading_deg, range_m)
+    d_step = xp.asarray(legal_step_differences(), dtype=xp.float32)
+    heading_deg, range_m = xp.asarray(heading_deg)[..., None], xp.asarray(range_m)[..., None]
+    cost = ((wrap180(AZIMUTH_DEG_PER_STEP * d_step - heading_deg) / heading_sigma_deg) ** 2
+            + ((-DISTANCE_M_PER_STEP * d_step - range_m) / range_sigma_m) ** 2)
+    return d_step, cost
+
+
+def lattice_hypotheses(heading_deg, range_m, k: int, *, heading_sigma_deg, range_sigma_m):
+    """The k legal labels of least snap cost (`snap_to_lattice`'s metric), best first: (..., k) heading_deg
+    and (..., k) range_m. k in 1..211; numpy or JAX (jit-safe). Not part of the paper: Stage II's lattice
+    candidates, which can fix a wrong turn where a grid of ±10° around the prediction cannot."""
+    xp = _xp(heading_deg, range_m)
+    if not 1 <= k <= len(legal_step_differences()):
+        raise ValueError(f"k={k} must lie in 1..{len(legal_step_differences())}")
+    d_step, cost = _lattice_cost(heading_deg, range_m, heading_sigma_deg, range_sigma_m)
+    best = d_step[xp.argsort(cost, axis=-1)[..., :k]]
+    return wrap180(AZIMUTH_DEG_PER_STEP * best), -DISTANCE_M_PER_STEP * best
+
+
 def snap_to_lattice(heading_deg, range_m, *, heading_sigma_deg, range_sigma_m):
     """The legal label nearest to a prediction: `(heading_deg, range_m)` of the best step difference D.
 
@@ -135,13 +157,10 @@ def snap_to_lattice(heading_deg, range_m, *, heading_sigma_deg, range_sigma_m):
     NaN where the prediction is not finite.
     """
     xp = _xp(heading_deg, range_m)
-    d_step = xp.asarray(legal_step_differences(), dtype=xp.float32)
-    heading_deg, range_m = xp.asarray(heading_deg)[..., None], xp.asarray(range_m)[..., None]
-    cost = ((wrap180(AZIMUTH_DEG_PER_STEP * d_step - heading_deg) / heading_sigma_deg) ** 2
-            + ((-DISTANCE_M_PER_STEP * d_step - range_m) / range_sigma_m) ** 2)
+    d_step, cost = _lattice_cost(heading_deg, range_m, heading_sigma_deg, range_sigma_m)
     best = d_step[xp.argmin(cost, axis=-1)]
     # argmin would turn a NaN prediction into the first lattice point; a NaN stays NaN
-    best = xp.where(xp.isfinite(heading_deg[..., 0]) & xp.isfinite(range_m[..., 0]), best, xp.nan)
+    best = xp.where(xp.isfinite(xp.asarray(heading_deg)) & xp.isfinite(xp.asarray(range_m)), best, xp.nan)
     return wrap180(AZIMUTH_DEG_PER_STEP * best), -DISTANCE_M_PER_STEP * best
 
 

@@ -24,52 +24,25 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import nnx
 
 from dreamnav_jax.data import loader
-from dreamnav_jax.data.images import from_signed_unit, image_cache, to_signed_unit, to_unit_interval
+from dreamnav_jax.data.images import from_signed_unit, image_cache, to_signed_unit
 from dreamnav_jax.errors import DataError
 from dreamnav_jax.fileio import atomic_path, write_text_atomic
 from dreamnav_jax.pairuav import dataset, geometry
-from dreamnav_jax.refine import autoencoder, diffusion, fidelity
+from dreamnav_jax.refine import autoencoder, fidelity
+from dreamnav_jax.refine.inference import grid_offsets, imagine_views, load_world_params
 from dreamnav_jax.refine.model import make_functions
-from dreamnav_jax.refine.train import WorldTrainConfig, load_trained, load_vae
+from dreamnav_jax.refine.train import WorldTrainConfig, load_vae
 
-GRID_HEADING_DEG = (-10.0, 0.0, 10.0)  # the paper's offsets
-GRID_RANGE_M = (-1.5, 0.0, 1.5)
 EXTRA_WRONG_HEADING_DEG = (-30.0, 30.0)
 
 
-def grid_offsets() -> np.ndarray:
-    """(9, 2) (heading_deg, range_m) offsets, heading-major; row 4 is (0, 0)."""
-    return np.array([(h, r) for h in GRID_HEADING_DEG for r in GRID_RANGE_M], np.float32)
-
-
-def make_imagine(graphdef, vae: autoencoder.TrainedVAE, *, steps: int, eta: float = 0.0,
-                 config: diffusion.DiffusionConfig = diffusion.DiffusionConfig()):
-    """imagine(params, hint (B, H, W, 3) uint8, heading_deg (B,), range_m (B,), x_T (B, h, w, C), key) → views
-    (B, H, W, 3) in [−1, 1] (clipped, as diffusers clamps its decoder): DDIM in latent space, then the VAE's
-    decoder. Jitted, the VAE's weights an argument (not constants baked into the compiled function).
-    `config`: the world model's (`WorldConfig.diffusion`): its schedule, output and timestep spacing."""
-    schedule = diffusion.make_schedule(config)
-    scaling_factor = vae.scaling_factor
-
-    @jax.jit
-    def imagine_with(params, vae_params, hint, heading_deg, range_m, x_T, key):
-        model = nnx.merge(graphdef, params)
-        unit_hint = to_unit_interval(hint)
-
-        def predict(x, t):
-            return model(x, jnp.full((x.shape[0],), t, jnp.int32), heading_deg, range_m, unit_hint)
-
-        z0 = diffusion.ddim_sample(predict, schedule, x_T, key, num_inference_steps=steps, eta=eta,
-                                   spacing=config.timestep_spacing, prediction_type=config.prediction_type)
-        return jnp.clip(nnx.merge(vae.graphdef, vae_params).decode(z0 / scaling_factor), -1.0, 1.0)
-
-    def imagine(params, hint, heading_deg, range_m, x_T, key):
-        return imagine_with(params, vae.params, hint, heading_deg, range_m, x_T, key)
-
-    return imagine
+def make_imagine(*, steps: int, eta: float = 0.0):
+    """imagine(params: WorldParams, hint (B, H, W, 3) uint8, heading_deg (B,), range_m (B,), x_T (B, h, w, C), key)
+    → views (B, H, W, 3) in [−1, 1]: `refine.imagine_views`, jitted (the weights are arguments, not constants
+    baked into the compiled function)."""
+    return jax.jit(functools.partial(imagine_views, steps=steps, eta=eta))
 
 
 @functools.lru_cache(maxsize=4)
@@ -129,7 +102,8 @@ def evaluate_world(config: WorldTrainConfig, workdir: str | Path, split: str = "
 
     workdir = Path(workdir)
     vae = load_vae(config)
-    graphdef, params = load_trained(config, workdir)
+    world_params = load_world_params(config, workdir)
+    graphdef, params = world_params.world_graphdef, world_params.world
     index = dataset.load_index(config.data_root, split, progress=progress)
     if not index.labelled:
         raise DataError(f"split {split!r} of {config.data_root} is unlabelled; eval-world needs labels "
@@ -137,7 +111,7 @@ def evaluate_world(config: WorldTrainConfig, workdir: str | Path, split: str = "
     images = image_cache(index, config.image_px, progress=progress)
     rng = np.random.default_rng(seed)
     rows = np.sort(rng.choice(len(index), size=min(pairs, len(index)), replace=False))
-    imagine = make_imagine(graphdef, vae, steps=ddim_steps, config=config.world.diffusion)
+    imagine = make_imagine(steps=ddim_steps)
     offsets = grid_offsets()
     wrong = np.concatenate([offsets[np.arange(9) != 4], [(h, 0.0) for h in EXTRA_WRONG_HEADING_DEG]]).astype(np.float32)
     actions_per_pair = np.concatenate([offsets, wrong[8:]])  # the grid (centre = truth), then the extra wrong ones
@@ -155,7 +129,7 @@ def evaluate_world(config: WorldTrainConfig, workdir: str | Path, split: str = "
         x_T = jnp.broadcast_to(jax.random.normal(jax.random.key(seed * 100_003 + int(row)), (side, side,
                                                  config.world.unet.in_channels)), (k, side, side,
                                                                                   config.world.unet.in_channels))
-        views = imagine(params, jnp.broadcast_to(source, (k,) + source.shape), jnp.asarray(actions[:, 0]),
+        views = imagine(world_params, jnp.broadcast_to(source, (k,) + source.shape), jnp.asarray(actions[:, 0]),
                         jnp.asarray(actions[:, 1]), x_T, jax.random.key(int(row)))
         truth = to_signed_unit(target)[None]
         at_true = views[4:5]

@@ -1,0 +1,236 @@
+"""Stage II's inference: `refine(params, src, tgt, coarse)`, a pure JAX function
+(`from dreamnav_jax.refine import refine, load_world_params`).
+
+From Stage I's coarse action it builds candidate actions (the paper's 3×3 grid of offsets, or any set
+given), scores each against the target with the world model, and returns the best. All candidates of a
+pair are evaluated with `jax.vmap` over their poses inside one compiled function, and they share their
+random draws (one initial noise per pair for "imagine"; one set of (t, ε) draws for "denoise"), so that
+the choice reflects the pose, not the noise. (The official code draws separate noise per candidate.)
+
+Scorers (lower is better):
+  "imagine" — the paper's: DDIM-sample each candidate's latent, decode, pixel MSE to the target in [−1, 1];
+  "denoise" — not in the paper: the world model's denoising error on the target's own latent under the
+      candidate's condition, averaged over a few (t, ε) draws: the diffusion model used as a likelihood
+      ("Your Diffusion Model is Secretly a Zero-Shot Classifier", Li et al. 2023). No sampling loop.
+  "oracle" — a perfect world model: pixel MSE of the candidates' true views (`views=`), which only the
+      synthetic world can render (`refine.evaluate.true_views`); the upper bound at a candidate set.
+
+`params` is a `WorldParams`: one pytree of the world model's and the VAE's weights, whose static fields
+(graph definitions, scaling factor, diffusion config) travel in its tree structure, so `refine` composes
+with `jax.jit` and `jax.vmap` like any function of arrays.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx, struct
+
+from dreamnav_jax.data.images import to_signed_unit, to_unit_interval
+from dreamnav_jax.errors import UserError
+from dreamnav_jax.pairuav import geometry
+from dreamnav_jax.refine import diffusion
+
+GRID_HEADING_DEG = (-10.0, 0.0, 10.0)  # the paper's offsets
+GRID_RANGE_M = (-1.5, 0.0, 1.5)
+SCORES = ("imagine", "denoise", "oracle")
+
+
+def grid_offsets(heading_deg=GRID_HEADING_DEG, range_m=GRID_RANGE_M) -> np.ndarray:
+    """(K, 2) (heading_deg, range_m) offsets, heading-major; for the paper's 3×3 grid row 4 is (0, 0)."""
+    return np.array([(h, r) for h in heading_deg for r in range_m], np.float32)
+
+
+@struct.dataclass
+class WorldParams:
+    """The weights `refine` needs, as one pytree: `world` (the world model's nnx.State: UNet, ControlNet,
+    pose encoder, LoRA) and `vae` (the autoencoder's); the rest is static."""
+
+    world: Any
+    vae: Any
+    world_graphdef: Any = struct.field(pytree_node=False)
+    vae_graphdef: Any = struct.field(pytree_node=False)
+    scaling_factor: float = struct.field(pytree_node=False)
+    diffusion: diffusion.DiffusionConfig = struct.field(pytree_node=False)
+    image_px: int = struct.field(pytree_node=False)
+
+
+def load_world_params(config, workdir: str | Path) -> WorldParams:
+    """The `WorldParams` of a trained world-model run (`refine.train.WorldTrainConfig` and its workdir)."""
+    from dreamnav_jax.refine import train as world_train
+
+    graphdef, params = world_train.load_trained(config, workdir)
+    vae = world_train.load_vae(config)
+    return WorldParams(params, vae.params, graphdef, vae.graphdef, float(vae.scaling_factor), config.world.diffusion,
+                       int(config.image_px))
+
+
+class RefineResult(NamedTuple):
+    """Per pair: the refined action (2,) (heading_deg, range_m), the chosen candidate's index, the candidates
+    (K, 2), their scores (K,) (lower is better) and, when asked for, their images (K, H, W, 3) in [−1, 1]
+    (None otherwise). Batched calls add a leading (B,)."""
+
+    action: jax.Array
+    index: jax.Array
+    candidates: jax.Array
+    scores: jax.Array
+    images: jax.Array | None
+
+
+def lattice_candidates(coarse, k: int, *, heading_sigma_deg: float, range_sigma_m: float):
+    """The k most likely legal labels under a prediction: (..., 2) → (..., k, 2), most likely first.
+    The snap's metric (`geometry.lattice_hypotheses`); every candidate is a label the protocol can give."""
+    heading, range_m = geometry.lattice_hypotheses(coarse[..., 0], coarse[..., 1], k,
+                                                   heading_sigma_deg=heading_sigma_deg, range_sigma_m=range_sigma_m)
+    return jnp.stack([heading, range_m], axis=-1)
+
+
+def grid_candidates(coarse, offsets):
+    """coarse (..., 2) + offsets (K, 2) → (..., K, 2), the heading wrapped into [−180, 180] and the range
+    clipped to the protocol's ±132 m."""
+    raw = jnp.asarray(coarse, jnp.float32)[..., None, :] + jnp.asarray(offsets, jnp.float32)
+    return jnp.stack([geometry.wrap180(raw[..., 0]),
+                      jnp.clip(raw[..., 1], -geometry.MAX_ABS_RANGE_M, geometry.MAX_ABS_RANGE_M)], axis=-1)
+
+
+def imagine_views(params: WorldParams, hint, heading_deg, range_m, x_T, key, *, steps: int, eta: float = 0.0):
+    """The imagined views of N conditions: hint (N, H, W, 3) uint8 source images, heading_deg, range_m (N,),
+    x_T (N, h, w, C) initial noise → (N, H, W, 3) in [−1, 1] (clipped, as diffusers clamps its decoder).
+    DDIM in latent space, then the VAE's decoder."""
+    model = nnx.merge(params.world_graphdef, params.world)
+    unit_hint = to_unit_interval(hint)
+
+    def predict(x, t):
+        return model(x, jnp.full((x.shape[0],), t, jnp.int32), heading_deg, range_m, unit_hint)
+
+    z0 = diffusion.ddim_sample(predict, diffusion.make_schedule(params.diffusion), x_T, key,
+                               num_inference_steps=steps, eta=eta, spacing=params.diffusion.timestep_spacing,
+                               prediction_type=params.diffusion.prediction_type)
+    decoded = nnx.merge(params.vae_graphdef, params.vae).decode(z0 / params.scaling_factor)
+    return jnp.clip(decoded, -1.0, 1.0)
+
+
+def latent_shape(params: WorldParams) -> tuple[int, int, int]:
+    """(h, w, C) of the world model's latents."""
+    vae_config = nnx.merge(params.vae_graphdef, params.vae).config
+    side = params.image_px // vae_config.downsample_factor
+    return side, side, vae_config.latent_channels
+
+
+def denoise_timesteps(draws: int, num_train_steps: int, t_range=(0.0, 1.0)):
+    """`draws` stratified timesteps over a fraction of the schedule (the middle of each stratum): (draws,) int32."""
+    lo, hi = t_range
+    centres = lo + (hi - lo) * (np.arange(draws) + 0.5) / draws
+    return jnp.asarray(np.minimum((centres * num_train_steps).astype(np.int32), num_train_steps - 1))
+
+
+def _check_inputs(params: WorldParams, src, tgt, candidates, views, score: str):
+    if score not in SCORES:
+        raise UserError(f"score={score!r} is not one of {SCORES}")
+    want = (params.image_px, params.image_px, 3)
+    for name, image in (("src", src), ("tgt", tgt)):
+        if tuple(image.shape[-3:]) != want:
+            raise UserError(f"refine: {name} has shape {tuple(image.shape)}; the world model takes images of "
+                            f"{want} (resize them as the image cache does: data.images.image_cache)")
+        if image.dtype != jnp.uint8:
+            raise UserError(f"refine: {name} is {image.dtype}; give uint8 pixels in [0, 255], as the image cache holds")
+    if candidates.ndim < 2 or candidates.shape[-1] != 2:
+        raise UserError(f"refine: candidates (or coarse + offsets) have shape {tuple(candidates.shape)}, "
+                        "not (K, 2) (heading_deg, range_m)")
+    if score == "oracle":
+        if views is None:
+            raise UserError("score='oracle' needs the candidates' true views (views=), which only the synthetic "
+                            "world can render (refine.evaluate.true_views); a real PairUAV split has no scene")
+        if tuple(views.shape[-4:]) != (candidates.shape[-2],) + want:
+            raise UserError(f"refine: views have shape {tuple(views.shape)}, not (K, {want}) for K = "
+                            f"{candidates.shape[-2]} candidates")
+
+
+def _refine_pair(params: WorldParams, src, tgt, candidates, key, views, *, score, steps, eta, draws, t_range,
+                 return_images):
+    """One pair: src, tgt (H, W, 3) uint8, candidates (K, 2), views (K, H, W, 3) uint8 or None."""
+    target = to_signed_unit(tgt)
+    images = None
+    if score == "imagine":
+        x_T = jax.random.normal(jax.random.fold_in(key, 0), latent_shape(params), jnp.float32)
+        ddim_key = jax.random.fold_in(key, 1)  # η's noise: shared by the candidates too
+
+        def one(action):
+            view = imagine_views(params, src[None], action[None, 0], action[None, 1], x_T[None], ddim_key,
+                                 steps=steps, eta=eta)
+            return view[0]
+
+        images = jax.vmap(one)(candidates)
+        scores = jnp.mean((images - target) ** 2, axis=(1, 2, 3))
+    elif score == "denoise":
+        vae = nnx.merge(params.vae_graphdef, params.vae)
+        z0 = params.scaling_factor * vae.encode(target[None])[0][0]  # the posterior mean: no draw to share
+        schedule = diffusion.make_schedule(params.diffusion)
+        t = denoise_timesteps(draws, schedule.alphas_cumprod.shape[0], t_range)
+        noise = jax.random.normal(key, (draws,) + z0.shape, jnp.float32)
+        z_t = diffusion.add_noise(schedule, jnp.broadcast_to(z0, noise.shape), noise, t)
+        model = nnx.merge(params.world_graphdef, params.world)
+        hint = jnp.broadcast_to(to_unit_interval(src), (draws,) + src.shape)
+
+        def one(action):
+            output = model(z_t, t, jnp.full((draws,), action[0]), jnp.full((draws,), action[1]), hint)
+            eps = diffusion.clean_and_noise(params.diffusion.prediction_type, schedule, z_t, output, t)[1]
+            return jnp.mean((eps - noise) ** 2)
+
+        scores = jax.vmap(one)(candidates)
+    else:
+        images = to_signed_unit(views)
+        scores = jnp.mean((images - target) ** 2, axis=(1, 2, 3))
+    best = jnp.argmin(scores)
+    action = candidates[best]
+    return RefineResult(action, best, candidates, scores, images if return_images else None)
+
+
+def refine(params: WorldParams, src, tgt, coarse=None, *, key, offsets=None, candidates=None, score: str = "imagine",
+           steps: int = 20, eta: float = 0.0, draws: int = 8, t_range=(0.0, 1.0), views=None,
+           return_images: bool = False) -> RefineResult:
+    """Stage II: the candidate action whose imagined (or denoised, or true) view best matches the target.
+
+    src, tgt: (H, W, 3) or (B, H, W, 3) uint8 images at the world model's size. coarse: (2,) or (B, 2)
+    Stage I's (heading_deg, range_m). Candidates: `coarse` + `offsets` (K, 2) (default: the paper's 3×3
+    grid, ±10° × ±1.5 m), or `candidates` (K, 2) / (B, K, 2) given directly (e.g. `lattice_candidates`).
+    key: a PRNG key, split over the pairs of a batch (so a batch of B equals B calls with
+    `jax.random.split(key, B)`); the K candidates of a pair share their draws. steps, eta: DDIM's
+    ("imagine"); draws, t_range: the (t, ε) draws of "denoise" and the fraction of the schedule they cover;
+    views: (K, H, W, 3) / (B, K, H, W, 3) uint8 true views ("oracle"). Pure: jit it (with the keyword
+    arguments static) or call it inside jitted code. A NaN coarse action gives a NaN action.
+    """
+    src, tgt = jnp.asarray(src), jnp.asarray(tgt)
+    single = src.ndim == 3
+    if candidates is None:
+        if coarse is None:
+            raise UserError("refine: give coarse (with offsets, default the 3x3 grid) or candidates")
+        coarse = jnp.asarray(coarse, jnp.float32)
+        offsets = grid_offsets() if offsets is None else offsets
+        offsets = jnp.asarray(offsets, jnp.float32)
+        if offsets.ndim != 2 or offsets.shape[1] != 2:
+            raise UserError(f"refine: offsets have shape {tuple(offsets.shape)}, not (K, 2) (heading_deg, range_m)")
+        if coarse.shape[-1:] != (2,) or coarse.ndim != (1 if single else 2):
+            raise UserError(f"refine: coarse has shape {tuple(coarse.shape)}, not {'(2,)' if single else '(B, 2)'}")
+        candidates = grid_candidates(coarse, offsets)
+        valid = jnp.all(jnp.isfinite(coarse), axis=-1)
+    else:
+        candidates = jnp.asarray(candidates, jnp.float32)
+        valid = jnp.all(jnp.isfinite(candidates), axis=(-2, -1))
+    _check_inputs(params, src, tgt, candidates, views, score)
+    run = lambda s, t, c, k, v: _refine_pair(  # noqa: E731
+        params, s, t, c, k, v, score=score, steps=steps, eta=eta, draws=draws, t_range=t_range,
+        return_images=return_images)
+    if single:
+        result = run(src, tgt, candidates, key, views)
+    else:
+        if candidates.ndim == 2:
+            candidates = jnp.broadcast_to(candidates, (src.shape[0],) + candidates.shape)
+        keys = jax.random.split(key, src.shape[0])
+        result = jax.vmap(run, in_axes=(0, 0, 0, 0, None if views is None else 0))(src, tgt, candidates, keys, views)
+    action = jnp.where(valid[..., None], result.action, jnp.nan)
+    return result._replace(action=action)

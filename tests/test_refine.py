@@ -1,0 +1,151 @@
+"""Stage II's `refine`: one compiled function over the candidates, batched pairs equal to a loop, shared
+draws, the oracle scorer on the synthetic world's true renders, lattice candidates, bad input. A tiny
+untrained world model and VAE: these tests check the function's behaviour, not its accuracy."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from dreamnav_jax.errors import UserError
+from dreamnav_jax.models import unet as unet_lib
+from dreamnav_jax.models.controlnet import ControlNetConfig
+from dreamnav_jax.models.pose_encoder import PoseEncoderConfig
+from dreamnav_jax.models.vae import VAE, VAEConfig
+from dreamnav_jax.pairuav import geometry
+from dreamnav_jax.refine import inference as refine_lib
+from dreamnav_jax.refine.diffusion import DiffusionConfig
+from dreamnav_jax.refine.inference import WorldParams, grid_offsets, lattice_candidates, refine
+from dreamnav_jax.refine.model import WorldConfig, WorldModel
+from dreamnav_jax.synth import render, world
+from dreamnav_jax.synth.scene import SceneConfig, generate_scene
+
+PX = 16  # images; the VAE's factor 2 gives 8x8 latents
+
+TINY = WorldConfig(
+    unet=unet_lib.UNetConfig(block_out_channels=(8, 16), attention=(False, True), layers_per_block=1, num_heads=2,
+                             cross_attention_dim=8, norm_num_groups=4),
+    controlnet=ControlNetConfig(hint_block_channels=(4, 8), zero_init=False),  # live: the hint matters at init
+    pose=PoseEncoderConfig(hidden=16, num_tokens=2),
+    diffusion=DiffusionConfig(prediction_type="v_prediction", zero_terminal_snr=True, timestep_spacing="trailing"))
+
+
+@pytest.fixture(scope="module")
+def params():
+    world_graphdef, world = nnx.split(WorldModel(TINY, nnx.Rngs(0)))
+    vae_graphdef, vae = nnx.split(VAE(VAEConfig(block_out_channels=(8, 8), layers_per_block=1, norm_num_groups=4),
+                                      nnx.Rngs(1)))
+    return WorldParams(world, vae, world_graphdef, vae_graphdef, 0.5, TINY.diffusion, PX)
+
+
+@pytest.fixture(scope="module")
+def pairs():
+    rng = np.random.default_rng(0)
+    src = jnp.asarray(rng.integers(0, 256, (3, PX, PX, 3)), jnp.uint8)
+    tgt = jnp.asarray(rng.integers(0, 256, (3, PX, PX, 3)), jnp.uint8)
+    coarse = jnp.asarray([[30.0, -20.0], [-170.0, 5.0], [175.0, 131.0]], jnp.float32)
+    return src, tgt, coarse
+
+
+# compiled once per scorer for the module: the keyword arguments are static
+imagine_jit = jax.jit(lambda p, s, t, c, k: refine(p, s, t, c, key=k, steps=2, return_images=True))
+denoise_jit = jax.jit(lambda p, s, t, c, k: refine(p, s, t, c, key=k, score="denoise", draws=3))
+
+
+@pytest.mark.parametrize("scorer", [imagine_jit, denoise_jit], ids=["imagine", "denoise"])
+def test_a_batch_equals_a_loop_over_pairs(params, pairs, scorer):
+    src, tgt, coarse = pairs
+    key = jax.random.key(3)
+    batched = scorer(params, src, tgt, coarse, key)
+    keys = jax.random.split(key, 3)
+    for i in range(3):
+        one = scorer(params, src[i], tgt[i], coarse[i], keys[i])
+        np.testing.assert_allclose(np.asarray(one.scores), np.asarray(batched.scores[i]), rtol=1e-5, atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(one.action), np.asarray(batched.action[i]))
+    # jit(vmap(refine)) from other JAX code: the same numbers again
+    vmapped = jax.jit(jax.vmap(lambda s, t, c, k: scorer(params, s, t, c, k).scores))(src, tgt, coarse, keys)
+    np.testing.assert_allclose(np.asarray(vmapped), np.asarray(batched.scores), rtol=1e-5, atol=1e-6)
+    assert np.all(np.isfinite(np.asarray(batched.scores)))
+    assert len(np.unique(np.asarray(batched.scores[0]))) > 1  # the pose changes the score
+
+
+def test_candidates_and_their_choice(params, pairs):
+    src, tgt, coarse = pairs
+    result = imagine_jit(params, src, tgt, coarse, jax.random.key(0))
+    assert result.candidates.shape == (3, 9, 2) and result.images.shape == (3, 9, PX, PX, 3)
+    want = np.asarray(coarse)[:, None, :] + grid_offsets()
+    np.testing.assert_allclose(np.asarray(result.candidates)[0], want[0])
+    assert np.asarray(result.candidates)[1, 0, 0] == -180.0  # −170 − 10, wrapped: ±180 is one heading
+    assert np.asarray(result.candidates)[2, 6, 0] == pytest.approx(-175.0)  # 175 + 10 wraps
+    assert np.asarray(result.candidates)[2, 2, 1] == pytest.approx(geometry.MAX_ABS_RANGE_M)  # 131 + 1.5 clipped
+    best = np.argmin(np.asarray(result.scores), axis=1)
+    np.testing.assert_array_equal(np.asarray(result.index), best)
+    np.testing.assert_array_equal(np.asarray(result.action), np.asarray(result.candidates)[np.arange(3), best])
+    target = np.asarray(tgt, np.float32)[:, None] / 127.5 - 1
+    np.testing.assert_allclose(np.asarray(result.scores), np.mean((np.asarray(result.images) - target) ** 2,
+                                                                    axis=(2, 3, 4)), rtol=1e-5)
+
+
+def test_the_candidates_share_their_noise(params, pairs):
+    src, tgt, coarse = pairs
+    same = jnp.broadcast_to(coarse[0], (9, 2))  # nine copies of one action
+    result = jax.jit(lambda p, c, k: refine(p, src[0], tgt[0], candidates=c, key=k, steps=2,
+                                            return_images=True))(params, same, jax.random.key(1))
+    images = np.asarray(result.images)
+    np.testing.assert_allclose(images, np.broadcast_to(images[0], images.shape), atol=1e-6)
+    other = refine(params, src[0], tgt[0], candidates=same, key=jax.random.key(2), steps=2, return_images=True)
+    assert np.abs(np.asarray(other.images) - images).max() > 1e-3  # the key does draw the noise
+
+
+def test_the_oracle_moves_a_perturbed_action_to_the_truth(params):
+    scene = world.to_device(generate_scene(5, "redbrick", SceneConfig(extent_m=128)))
+    source = geometry.orbit_state(10)
+    truth = np.array([-24.0, 6.0], np.float32)  # a legal label: 6 steps later
+    coarse = truth + np.array([10.0, 1.5], np.float32)
+
+    def view(actions):
+        azimuth, distance = geometry.apply_action(source, actions[:, 0], actions[:, 1])
+        return jnp.asarray(render.to_uint8(render.render_orbit(scene, azimuth, distance, size_px=PX)))
+
+    src, tgt = view(np.zeros((1, 2), np.float32))[0], view(truth[None])[0]
+    candidates = refine_lib.grid_candidates(coarse, grid_offsets())
+    result = refine(params, src, tgt, coarse, key=jax.random.key(0), score="oracle", views=view(np.asarray(candidates)))
+    assert int(result.index) == 0  # the (−10°, −1.5 m) candidate
+    np.testing.assert_allclose(np.asarray(result.action), truth, atol=1e-4)
+    with pytest.raises(UserError, match="only the synthetic world"):
+        refine(params, src, tgt, coarse, key=jax.random.key(0), score="oracle")
+
+
+def test_lattice_candidates_are_legal_labels():
+    legal = {(float(h), float(r)) for h, r in zip(*geometry.pair_label(*geometry.ordered_frame_pairs()))}
+    rng = np.random.default_rng(0)
+    coarse = np.stack([rng.uniform(-180, 180, 50), rng.uniform(-132, 132, 50)], axis=-1).astype(np.float32)
+    for fn in (np.asarray, jnp.asarray):
+        got = np.asarray(lattice_candidates(fn(coarse), 9, heading_sigma_deg=20.0, range_sigma_m=10.0))
+        assert got.shape == (50, 9, 2)
+        assert all((float(h), float(r)) in legal for h, r in got.reshape(-1, 2))
+        assert all(len({tuple(c) for c in row}) == 9 for row in got)  # nine different labels
+    snapped = geometry.snap_to_lattice(coarse[:, 0], coarse[:, 1], heading_sigma_deg=20.0, range_sigma_m=10.0)
+    np.testing.assert_array_equal(got[:, 0], np.stack(snapped, axis=-1))  # the most likely first: the snap
+
+
+def test_the_package_exports_refine():
+    import dreamnav_jax.refine as package
+
+    assert package.refine is refine and package.WorldParams is WorldParams
+
+
+def test_bad_input_is_refused(params, pairs):
+    src, tgt, coarse = pairs
+    key = jax.random.key(0)
+    with pytest.raises(UserError, match=r"src has shape \(3, 8, 8, 3\)"):
+        refine(params, src[:, :8, :8], tgt, coarse, key=key)
+    with pytest.raises(UserError, match="uint8"):
+        refine(params, src.astype(jnp.float32), tgt, coarse, key=key)
+    with pytest.raises(UserError, match="offsets have shape"):
+        refine(params, src, tgt, coarse, key=key, offsets=np.zeros((9, 3)))
+    with pytest.raises(UserError, match="score="):
+        refine(params, src, tgt, coarse, key=key, score="clip")
+    nan = denoise_jit(params, src, tgt, coarse.at[1, 0].set(jnp.nan), key)
+    assert np.isnan(np.asarray(nan.action[1])).all() and np.isfinite(np.asarray(nan.action)[[0, 2]]).all()
