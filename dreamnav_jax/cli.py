@@ -109,7 +109,7 @@ def _cmd_synth(args) -> int:
 
 # the config class each command trains or evaluates (module, class name): imported only when checked
 CONFIG_CLASSES = {"train-coarse": "coarse", "eval-coarse": "coarse", "eval-geometric": "coarse",
-                  "train-vae": "vae", "train-world": "world", "eval-world": "world"}
+                  "train-vae": "vae", "train-world": "world", "eval-world": "world", "refine-eval": "refine"}
 
 
 def _experiment(args):
@@ -123,6 +123,8 @@ def _experiment(args):
             from dreamnav_jax.coarse.train import TrainConfig as wanted
         elif kind == "vae":
             from dreamnav_jax.refine.autoencoder import VAETrainConfig as wanted
+        elif kind == "refine":
+            from dreamnav_jax.refine.refine_eval import RefineEvalConfig as wanted
         else:
             from dreamnav_jax.refine.train import WorldTrainConfig as wanted
         if not isinstance(config, wanted):
@@ -189,6 +191,17 @@ def _cmd_eval_world(args) -> int:
     evaluate_world(config, workdir, args.split, pairs=args.pairs, ddim_steps=args.ddim_steps, seed=args.seed,
                    progress=not args.quiet)
     print(f"wrote {workdir}/world-{args.split}.json and {workdir}/world-{args.split}.png")
+    return 0
+
+
+def _cmd_refine_eval(args) -> int:
+    import dataclasses
+
+    from dreamnav_jax.refine.refine_eval import refine_eval
+
+    config, workdir = _experiment(args)
+    changes = {k: v for k, v in (("split", args.split), ("pairs", args.pairs)) if v is not None}
+    refine_eval(dataclasses.replace(config, **changes), workdir, progress=not args.quiet)
     return 0
 
 
@@ -293,7 +306,12 @@ def build_parser() -> argparse.ArgumentParser:
         ("eval-world", _cmd_eval_world, "measure the world model's imagination against the synthetic world's truth",
          "Imagines the view after the true action and after the 3x3 grid of candidate actions for seeded pairs "
          "of a labelled synthetic split, and reports PSNR/SSIM against the target and the true renders, the "
-         "copy-the-source floor, the VAE ceiling and the pose sensitivity; writes world-<split>.json and .png.")):
+         "copy-the-source floor, the VAE ceiling and the pose sensitivity; writes world-<split>.json and .png."),
+        ("refine-eval", _cmd_refine_eval, "Stage I + Stage II (refine) on a seeded subset of a split, beside Stage I",
+         "Predicts a seeded subset of a labelled split with the config's Stage I run, refines the predictions with "
+         "each of the config's methods (scorer imagine / denoise / oracle x candidates grid / lattice / hybrid), "
+         "and prints and writes the metrics table with the selector's accuracy and paired bootstrap intervals of "
+         "each change against Stage I (refine-<split>.json and .txt, and each row's predictions).")):
         p = add(name, func, help_text, description)
         p.add_argument("--config", type=Path, required=True, help="experiment file, e.g. experiments/synth_demo.py")
         p.add_argument("--workdir", type=Path, help="run folder (default runs/<config name>)")
@@ -307,6 +325,9 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--pairs", type=int, default=32, help="seeded pairs to imagine (default 32)")
             p.add_argument("--ddim-steps", type=int, default=20, help="DDIM steps per view (default 20)")
             p.add_argument("--seed", type=int, default=0)
+        elif name == "refine-eval":
+            p.add_argument("--split", help="a labelled split (default: the config's, test_labelled)")
+            p.add_argument("--pairs", type=int, help="seeded pairs (default: the config's; 0 = all)")
         elif name in ("eval-coarse", "eval-geometric"):
             p.add_argument("--split", default="val", help="val (held-out training buildings), or a split folder "
                            "such as test_labelled or test")

@@ -45,7 +45,7 @@ def load_experiment(path: str | os.PathLike, *, overrides: Sequence[str] = (), *
     config = module.get_config()
     if not dataclasses.is_dataclass(config):
         raise UserError(f"experiment config {path}: get_config() returned a {type(config).__name__}, not a dataclass")
-    unknown = set(fields) - {f.name for f in dataclasses.fields(config)}
+    unknown = {k for k, v in fields.items() if v is not None} - {f.name for f in dataclasses.fields(config)}
     if unknown:
         raise UserError(f"unknown config field(s) {sorted(unknown)} for {path}")
     config = dataclasses.replace(config, **{k: v for k, v in fields.items() if v is not None})

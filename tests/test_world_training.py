@@ -16,7 +16,7 @@ from dreamnav_jax.models.lora import LoRAConfig
 from dreamnav_jax.models.pose_encoder import PoseEncoderConfig
 from dreamnav_jax.models.unet import UNetConfig
 from dreamnav_jax.models.vae import VAEConfig
-from dreamnav_jax.pairuav import dataset
+from dreamnav_jax.pairuav import dataset, geometry
 from dreamnav_jax.refine import autoencoder
 from dreamnav_jax.refine import train as world_train
 from dreamnav_jax.refine.diffusion import DiffusionConfig
@@ -83,10 +83,17 @@ def test_the_vae_learns_to_reconstruct(root, trained_vae):
     assert np.isfinite(scale) and scale > 0 and (workdir / "curves.png").is_file()
 
 
-def test_world_model_phases_resume_and_freeze(root, trained_vae, tmp_path, monkeypatch):
+@pytest.fixture(scope="module")
+def trained_world(root, trained_vae, tmp_path_factory):
+    """A pretraining run of 4 steps: (config, workdir, its result)."""
+    workdir = tmp_path_factory.mktemp("world") / "pretrain"
+    config = world_config(root, trained_vae[0])
+    return config, workdir, world_train.train(config, workdir, progress=False)
+
+
+def test_world_model_phases_resume_and_freeze(root, trained_vae, trained_world, tmp_path, monkeypatch):
     vae_workdir, _ = trained_vae
-    pretrain = world_config(root, vae_workdir)
-    result = world_train.train(pretrain, tmp_path / "pretrain", progress=False)
+    pretrain, pretrain_dir, result = trained_world
     assert np.isfinite(result["val_loss"])
     # resume is bit-for-bit: killed after the checkpoint of step 2, then run again, equals 4 steps straight
     real_batches = world_train.loader.train_batches
@@ -103,12 +110,12 @@ def test_world_model_phases_resume_and_freeze(root, trained_vae, tmp_path, monke
     monkeypatch.setattr(world_train.loader, "train_batches", real_batches)
     assert checkpoint_manager(tmp_path / "interrupted").latest_step() == 2
     world_train.train(pretrain, tmp_path / "interrupted", progress=False)
-    a, _ = world_train.load_trained(pretrain, tmp_path / "pretrain")
+    a, _ = world_train.load_trained(pretrain, pretrain_dir)
     b, _ = world_train.load_trained(pretrain, tmp_path / "interrupted")
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
-    finetune = world_config(root, vae_workdir, name="tiny_finetune", init_from=str(tmp_path / "pretrain"),
+    finetune = world_config(root, vae_workdir, name="tiny_finetune", init_from=str(pretrain_dir),
                             world=dataclasses.replace(pretrain.world, phase="finetune"))
     world_train.train(finetune, tmp_path / "finetune", progress=False)
     _, before = world_train.pretrained_params(finetune)
@@ -160,3 +167,47 @@ def test_checkpoints_restore_params_alone(root, trained_vae):
     graphdef, params, _, _ = autoencoder.init_state(vae_config(root))
     restored, step = restore_latest(manager, {"params": params})
     assert step == 400 and set(restored) == {"params"}
+
+
+def test_refine_eval_on_the_same_pairs_as_stage_one(root, trained_world, tmp_path):
+    from dreamnav_jax.coarse.cues import CueConfig
+    from dreamnav_jax.coarse.evaluate import evaluate
+    from dreamnav_jax.coarse.model import CoarseConfig
+    from dreamnav_jax.coarse.train import TrainConfig, train
+    from dreamnav_jax.data.features import FeatureConfig
+    from dreamnav_jax.models.vit import ViTConfig
+    from dreamnav_jax.pairuav.predictions import load_predictions
+    from dreamnav_jax.refine.refine_eval import RefineEvalConfig, refine_eval
+
+    coarse = TrainConfig(name="tiny_coarse", data_root=str(root),
+                         coarse=CoarseConfig(image_px=32, vit=ViTConfig(variant="nano", patch_px=8),
+                                             cues=CueConfig(sigma_px=3.0)),
+                         features=FeatureConfig(max_keypoints=64), val_buildings=1, batch_size=8, steps=2,
+                         warmup_steps=1, log_every=1, eval_every=2, checkpoint_every=2, val_pairs=16)
+    train(coarse, tmp_path / "coarse", progress=False)
+    world_cfg, world_dir, _ = trained_world
+    config = RefineEvalConfig(name="tiny_refine", data_root=str(root), world=world_cfg, world_workdir=str(world_dir),
+                              coarse=coarse, coarse_workdir=str(tmp_path / "coarse"), pairs=5,
+                              methods=("imagine/grid", "denoise/lattice", "oracle/lattice", "oracle/hybrid"),
+                              ddim_steps=2, denoise_draws=2, lattice_k=4, batch_pairs=2, bootstrap=50)
+    result = refine_eval(config, tmp_path / "refine", progress=False)
+    table = result["table"]
+    assert list(table) == ["Stage I", "geometric", "Stage I + imagine/grid", "Stage I + denoise/lattice",
+                           "Stage I + oracle/lattice", "Stage I + oracle/hybrid"]
+    assert all(row["n"] == 5 for row in table.values())
+    # Stage I's row is eval-coarse's predictions on the same pairs
+    evaluate(coarse, tmp_path / "coarse", "test_labelled", progress=False)
+    full = load_predictions(tmp_path / "coarse" / "predictions-test_labelled.npz")
+    mine = load_predictions(tmp_path / "refine" / "predictions-test_labelled-stage1.npz")
+    assert len(mine) == 5
+    at = {k: i for i, k in enumerate(full.keys)}
+    np.testing.assert_allclose(mine.heading_deg, full.heading_deg[[at[k] for k in mine.keys]], atol=1e-3)
+    lattice = table["Stage I + oracle/lattice"]
+    assert 0.0 <= lattice["selector_accuracy"] <= 1.0 and 0.0 <= lattice["truth_in_candidates"] <= 1.0
+    low, high = lattice["vs_stage1_95"]["mae_heading_deg"]
+    assert low <= high
+    assert "selector acc" in (tmp_path / "refine" / "refine-test_labelled.txt").read_text()
+    # refined predictions are candidates: the lattice rows only predict legal labels
+    legal = {(float(h), float(r)) for h, r in zip(*geometry.pair_label(*geometry.ordered_frame_pairs()))}
+    refined = load_predictions(tmp_path / "refine" / "predictions-test_labelled-denoise-lattice.npz")
+    assert all((float(h), float(r)) in legal for h, r in zip(refined.heading_deg, refined.range_m))

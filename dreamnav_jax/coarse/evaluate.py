@@ -103,6 +103,6 @@ def evaluate_geometric(config: TrainConfig, workdir: str | Path, split: str = "v
     from dreamnav_jax.coarse import homography
 
     data, index = _split_data(config, split, progress, images=False, features=True)
-    pred, failed = homography.predict_pairs(index, data.features, config.coarse.cues, progress=progress)
-    print(f"geometric baseline: no homography for {failed:.1%} of the pairs (predicted as no motion)")
+    pred, fitted = homography.predict_pairs(index, data.features, config.coarse.cues, progress=progress)
+    print(f"geometric baseline: no homography for {1 - fitted.mean():.1%} of the pairs (predicted as no motion)")
     return report("geometric", Path(workdir), split, index, pred)

@@ -71,7 +71,8 @@ class GeometricBaseline:
 
 
 def predict_pairs(index, features, cue_config, rows=None, *, batch_size: int = 256, progress: bool = True):
-    """Predictions (N, 2) for `rows` of a PairIndex, and the fraction of pairs without a fit."""
+    """Predictions (N, 2) for `rows` of a PairIndex, and whether each had a verified fit (N,) bool (the others
+    are predicted as no motion)."""
     import jax
     import jax.numpy as jnp
     from tqdm.auto import tqdm
@@ -82,7 +83,7 @@ def predict_pairs(index, features, cue_config, rows=None, *, batch_size: int = 2
     width, height = (int(v) for v in np.unique(features.image_size_px, axis=0)[0])
     baseline = GeometricBaseline(width, height)
     match = jax.jit(jax.vmap(lambda da, va, db, vb: match_mutual_nn(da, va, db, vb, ratio=cue_config.ratio)))
-    out, failed = np.zeros((len(rows), 2)), 0
+    out, fitted = np.zeros((len(rows), 2)), np.zeros(len(rows), bool)
     for start in tqdm(range(0, len(rows), batch_size), desc="geometric baseline", disable=not progress, leave=False):
         chunk = rows[start:start + batch_size]
         a, b = index.image_a[chunk], index.image_b[chunk]
@@ -93,6 +94,5 @@ def predict_pairs(index, features, cue_config, rows=None, *, batch_size: int = 2
         for j in range(len(chunk)):
             src = features.keypoints_px[a[j]][keep[j]]
             tgt = features.keypoints_px[b[j]][idx[j][keep[j]]]
-            out[start + j], ok = baseline.predict(src, tgt)
-            failed += not ok
-    return out, failed / max(len(rows), 1)
+            out[start + j], fitted[start + j] = baseline.predict(src, tgt)
+    return out, fitted

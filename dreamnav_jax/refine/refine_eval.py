@@ -1,0 +1,228 @@
+"""Stage I → refine → metrics: the paper's Stage II evaluated, beside Stage I on the same pairs.
+
+    dreamnav refine-eval --config experiments/synth_refine.py [--split test_labelled] [--pairs 64]
+
+On a fixed, seeded subset of a labelled split (the same pairs for every row), it predicts with the Stage I
+run, then refines those predictions with each method: a scorer ("imagine", the paper's; "denoise";
+"oracle", the synthetic world's true views: the upper bound of a perfect world model) × a candidate set
+("grid", the paper's 3×3 offsets; "lattice", the K most likely legal labels under Stage I's prediction;
+"hybrid", the lattice plus the geometric baseline's estimate where it verified a homography). For each row:
+the benchmark's metrics, the selector's accuracy (how often it picked the candidate nearest the truth),
+how often the truth was among the candidates, and paired bootstrap intervals of the differences to
+Stage I. Writes `<workdir>/refine-<split>.json` and `.txt` (the table), and each row's predictions of the
+subset (`predictions-<split>-<row>.npz`, keyed like every predictions file).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dreamnav_jax.coarse.train import TrainConfig
+from dreamnav_jax.errors import UserError
+from dreamnav_jax.fileio import write_text_atomic
+from dreamnav_jax.pairuav import dataset, metrics
+from dreamnav_jax.pairuav.predictions import save_predictions
+from dreamnav_jax.refine.inference import SCORES, grid_candidates, grid_offsets, lattice_candidates, refine
+from dreamnav_jax.refine.train import WorldTrainConfig
+
+CANDIDATE_SETS = ("grid", "lattice", "hybrid")
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineEvalConfig:
+    name: str
+    data_root: str  # the split's; the world model's and Stage I's runs read their images from it too
+    world: WorldTrainConfig  # the world model's experiment
+    world_workdir: str
+    coarse: TrainConfig  # Stage I's experiment
+    coarse_workdir: str
+    split: str = "test_labelled"  # labelled (metrics); the oracle rows also need the synthetic world's scenes
+    pairs: int = 64  # the seeded subset; 0: every pair
+    seed: int = 0
+    methods: tuple = ("imagine/grid", "denoise/grid", "denoise/lattice", "denoise/hybrid", "oracle/grid",
+                      "oracle/lattice", "oracle/hybrid")  # scorer/candidates
+    ddim_steps: int = 20
+    eta: float = 0.0
+    denoise_draws: int = 8
+    denoise_t_range: tuple = (0.0, 1.0)
+    lattice_k: int = 9
+    batch_pairs: int = 8
+    bootstrap: int = 2000
+
+    def __post_init__(self):
+        for method in self.methods:
+            score, _, candidates = method.partition("/")
+            if score not in SCORES or candidates not in CANDIDATE_SETS:
+                raise UserError(f"RefineEvalConfig.methods: {method!r} is not <scorer>/<candidates> with a scorer in "
+                                f"{SCORES} and candidates in {CANDIDATE_SETS}")
+        if self.pairs < 0 or self.batch_pairs < 1 or self.lattice_k < 2 or self.denoise_draws < 1:
+            raise UserError(f"RefineEvalConfig: pairs={self.pairs} must be >= 0, batch_pairs={self.batch_pairs} >= 1, "
+                            f"lattice_k={self.lattice_k} >= 2, denoise_draws={self.denoise_draws} >= 1")
+
+
+def candidate_set(kind: str, coarse: np.ndarray, *, lattice_k: int, sigmas: tuple[float, float],
+                  geometric: np.ndarray | None = None, fitted: np.ndarray | None = None) -> np.ndarray:
+    """Candidates (N, K, 2) of `kind` for Stage I's predictions (N, 2). "hybrid": the lattice's best K − 1 and,
+    where the geometric baseline verified a homography (`fitted`), its estimate (else the lattice's K-th)."""
+    if kind == "grid":
+        return np.asarray(grid_candidates(coarse, grid_offsets()))
+    lattice = np.asarray(lattice_candidates(coarse, lattice_k, heading_sigma_deg=sigmas[0], range_sigma_m=sigmas[1]))
+    if kind == "lattice":
+        return lattice
+    out = lattice.copy()
+    out[fitted, -1] = geometric[fitted]
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled(score: str, steps: int, eta: float, draws: int, t_range: tuple):
+    return jax.jit(lambda params, src, tgt, candidates, key, views: refine(
+        params, src, tgt, candidates=candidates, key=key, score=score, steps=steps, eta=eta, draws=draws,
+        t_range=t_range, views=views))
+
+
+def _paired_interval(a: np.ndarray, b: np.ndarray, rng: np.random.Generator, resamples: int) -> list[float]:
+    """95 % bootstrap interval over pairs of mean(a − b)."""
+    diff = a - b
+    means = diff[rng.integers(0, len(diff), (resamples, len(diff)))].mean(axis=1)
+    return [float(v) for v in np.percentile(means, [2.5, 97.5])]
+
+
+def per_pair_errors(pred: np.ndarray, gt: np.ndarray) -> dict[str, np.ndarray]:
+    angle_rel, distance_rel = metrics.relative_errors(pred, gt)
+    return {"mae_heading_deg": metrics.heading_error_deg(pred[:, 0], gt[:, 0]),
+            "mae_range_m": np.abs(pred[:, 1] - gt[:, 1]),
+            "sr_polar": (metrics.polar_error_m(pred, gt) < metrics.SUCCESS_RADIUS_M).astype(np.float64),
+            "challenge_score": (angle_rel + distance_rel) / 2}
+
+
+def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool = True) -> dict:
+    """The table of Stage I and each refinement method on the config's subset (see the module)."""
+    from tqdm.auto import tqdm
+
+    from dreamnav_jax.coarse import homography
+    from dreamnav_jax.coarse.train import load_data, load_trained, predict_rows
+    from dreamnav_jax.data import loader
+    from dreamnav_jax.data.images import image_cache
+    from dreamnav_jax.refine.evaluate import true_views
+    from dreamnav_jax.refine.inference import load_world_params
+    from dreamnav_jax.training import last_validation
+
+    workdir = Path(workdir)
+    world_config = dataclasses.replace(config.world, data_root=config.data_root,
+                                       vae=dataclasses.replace(config.world.vae, data_root=config.data_root))
+    world_params = load_world_params(world_config, config.world_workdir)
+    index = dataset.load_index(config.data_root, config.split, progress=progress)
+    gt_all, source_frame_all = dataset.load_labels(index)
+    rng = np.random.default_rng(config.seed)
+    n = len(index) if config.pairs == 0 else min(config.pairs, len(index))
+    rows = np.sort(rng.choice(len(index), size=n, replace=False))
+    gt, source_frame = gt_all[rows], source_frame_all[rows]
+    subset = index.select(rows)
+
+    # Stage I on the subset, with its own image size and features
+    coarse_config = dataclasses.replace(config.coarse, data_root=config.data_root)
+    data = load_data(coarse_config, progress=progress, split=config.split, features=True)
+    fns, coarse_params = load_trained(coarse_config, config.coarse_workdir, data.feature_size_px)
+    coarse = predict_rows(fns, coarse_params, loader.PairSource(data.index, data.images, data.features), rows,
+                          coarse_config.batch_size).astype(np.float32)
+    validation = last_validation(config.coarse_workdir)
+    sigmas = (float(validation["mae_heading_deg"]), float(validation["mae_range_m"]))
+    geometric, fitted = homography.predict_pairs(data.index, data.features, coarse_config.coarse.cues, rows,
+                                                 progress=progress)
+    geometric = geometric.astype(np.float32)
+
+    images = image_cache(index, world_config.image_px, progress=progress)
+    render_px = int(np.asarray(dataset.load_image(index.image_path(int(index.image_a[0])))).shape[0])
+    scenes = (Path(config.data_root) / f"{config.split}{dataset.TOUR_SUFFIX}" / index.buildings[index.building[rows[0]]]
+              / "scene.json").is_file()
+    methods = [m for m in config.methods if scenes or not m.startswith("oracle/")]
+    skipped = sorted(set(config.methods) - set(methods))
+    if skipped:
+        print(f"no scene files in {config.split}: skipping {', '.join(skipped)} (the oracle needs the synthetic world)")
+
+    predictions = {"Stage I": coarse, "geometric": geometric}
+    extra: dict[str, dict] = {}
+    for method in methods:
+        score, _, kind = method.partition("/")
+        candidates = candidate_set(kind, coarse, lattice_k=config.lattice_k, sigmas=sigmas, geometric=geometric,
+                                   fitted=fitted)
+        run = _compiled(score, config.ddim_steps, config.eta, config.denoise_draws, tuple(config.denoise_t_range))
+        chosen = np.zeros((n, 2), np.float32)
+        start_time = time.perf_counter()
+        for start in tqdm(range(0, n, config.batch_pairs), desc=f"refine {method}", disable=not progress, leave=False):
+            batch = np.arange(start, min(start + config.batch_pairs, n))
+            pad = np.concatenate([batch, np.full(config.batch_pairs - len(batch), batch[-1])])  # one compiled shape
+            a, b = index.image_a[rows[pad]], index.image_b[rows[pad]]
+            views = None
+            if score == "oracle":
+                views = jnp.asarray(np.stack([true_views(
+                    Path(config.data_root), config.split, index.buildings[index.building[rows[i]]],
+                    int(source_frame[i]), candidates[i], render_px, world_config.image_px) for i in pad]))
+            key = jax.random.fold_in(jax.random.key(config.seed), start)
+            result = run(world_params, jnp.asarray(images[a]), jnp.asarray(images[b]), jnp.asarray(candidates[pad]),
+                         key, views)
+            chosen[batch] = np.asarray(result.action)[: len(batch)]
+        seconds = time.perf_counter() - start_time
+        errors = metrics.polar_error_m(candidates.reshape(-1, 2), np.repeat(gt, candidates.shape[1], axis=0))
+        errors = errors.reshape(n, -1)
+        picked = metrics.polar_error_m(chosen, gt)
+        name = f"Stage I + {method}"
+        predictions[name] = chosen
+        extra[name] = {"selector_accuracy": float(np.mean(np.isclose(picked, errors.min(axis=1), atol=1e-3))),
+                       "truth_in_candidates": float(np.mean(errors.min(axis=1) < 1e-3)),
+                       "seconds_per_pair": seconds / n}
+
+    rng = np.random.default_rng(config.seed + 1)
+    base = per_pair_errors(coarse, gt)
+    table = {}
+    for name, pred in predictions.items():
+        row = metrics.summarize(pred, gt, source_frame)
+        row.update(extra.get(name, {}))
+        if name != "Stage I":
+            ours = per_pair_errors(pred, gt)
+            row["vs_stage1_95"] = {k: _paired_interval(ours[k], base[k], rng, config.bootstrap) for k in base}
+        table[name] = row
+        save_predictions(workdir / f"predictions-{config.split}-{_slug(name)}.npz", subset, pred[:, 0], pred[:, 1])
+    result = {"split": config.split, "pairs": int(n), "rows": [int(r) for r in rows], "lattice_sigmas": list(sigmas),
+              "geometric_fitted": float(np.mean(fitted)), "ddim_steps": config.ddim_steps,
+              "denoise_draws": config.denoise_draws, "table": table}
+    text = format_report(result)
+    workdir.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(workdir / f"refine-{config.split}.json", json.dumps(result, indent=2) + "\n")
+    write_text_atomic(workdir / f"refine-{config.split}.txt", text + "\n")
+    print(text)
+    return result
+
+
+def _slug(name: str) -> str:
+    return name.lower().replace("stage i + ", "").replace("stage i", "stage1").replace("/", "-").replace(" ", "_")
+
+
+def format_report(result: dict) -> str:
+    table = result["table"]
+    lines = [f"refine on {result['pairs']} seeded pairs of {result['split']} (the same pairs for every row; DDIM "
+             f"{result['ddim_steps']} steps, {result['denoise_draws']} denoising draws; lattice sigmas "
+             f"{result['lattice_sigmas'][0]:.1f} deg, {result['lattice_sigmas'][1]:.1f} m; geometric fit on "
+             f"{result['geometric_fitted']:.0%} of the pairs)",
+             metrics.metrics_table(table), "",
+             f"{'':34s} {'selector acc':>12s} {'truth in set':>12s} {'s/pair':>7s}   "
+             "95 % interval of the change vs Stage I: MAE_H (deg), MAE_R (m), SR polar (points)"]
+    for name, row in table.items():
+        if "selector_accuracy" not in row:
+            continue
+        ci = row["vs_stage1_95"]
+        lines.append(f"{name:34s} {row['selector_accuracy']:12.1%} {row['truth_in_candidates']:12.1%} "
+                     f"{row['seconds_per_pair']:7.2f}   [{ci['mae_heading_deg'][0]:+.1f}, {ci['mae_heading_deg'][1]:+.1f}]"
+                     f"  [{ci['mae_range_m'][0]:+.1f}, {ci['mae_range_m'][1]:+.1f}]"
+                     f"  [{100 * ci['sr_polar'][0]:+.1f}, {100 * ci['sr_polar'][1]:+.1f}]")
+    return "\n".join(lines)
+
