@@ -197,3 +197,47 @@ def test_v_prediction_losses_and_noise():
     eps = fns.predict_noise(params, z_t, t, batch["heading_deg"], batch["range_m"], hint)
     np.testing.assert_allclose(np.asarray(eps), np.sqrt(1 - v ** 2) * np.asarray(z_t) + v * np.asarray(output),
                                atol=1e-5)
+
+
+def test_the_rgb_loss_carries_gradient_to_the_pose_encoder():
+    from dreamnav_jax.coarse.model import CoarseConfig
+    from dreamnav_jax.coarse.train import TrainConfig, init_state
+    from dreamnav_jax.models.resnet import ResNetConfig
+    from dreamnav_jax.refine import diffusion
+    from dreamnav_jax.refine.model import make_functions
+    from dreamnav_jax.refine.rgb_loss import Frozen, RGBLossConfig, rgb_pose_loss
+
+    predictor = TrainConfig(name="rgb", data_root="unused", coarse=CoarseConfig(
+        inputs="rgb_pair", backbone="resnet", image_px=32, resnet=ResNetConfig(widths=(4, 8), blocks=(1, 1), groups=2)))
+    config = RGBLossConfig(predictor=predictor, predictor_workdir="unused", weight=1.0)
+    predictor_graphdef, predictor_params, _, _ = init_state(predictor)
+    # its head starts at zero (a constant prediction, no input gradient): stand in for a trained predictor
+    leaves, tree = jax.tree.flatten(predictor_params)
+    keys = jax.random.split(jax.random.key(2), len(leaves))
+    predictor_params = jax.tree.unflatten(tree, [v + 0.1 * jax.random.normal(k, v.shape) for v, k in zip(leaves, keys)])
+    vae_graphdef, vae_params = nnx.split(VAE(VAEConfig(block_out_channels=(8, 8), layers_per_block=1, norm_num_groups=4),
+                                             nnx.Rngs(1)))
+    frozen = Frozen(vae_params, predictor_params, vae_graphdef, predictor_graphdef)
+    graphdef, params = nnx.split(WorldModel(TINY, nnx.Rngs(0), lora=True))
+    x = {**inputs(batch=2), "timesteps": jnp.array([10, 200])}  # x̂₀ of ε-prediction at t ≈ 999 is 15× the noise
+    src = jnp.asarray(np.random.default_rng(0).integers(0, 256, (2, 16, 16, 3)), jnp.uint8)
+    schedule = diffusion.make_schedule(TINY.diffusion)
+
+    def l_rgb(p):
+        output = nnx.merge(graphdef, p)(**x)
+        x0 = diffusion.clean_and_noise("epsilon", schedule, x["latents"], output, x["timesteps"])[0]
+        return rgb_pose_loss(config, frozen, x0, 0.5, src, x["heading_deg"], x["range_m"], x["timesteps"])
+
+    grads = jax.grad(l_rgb)(params)
+    pose = optax.tree.norm(grads["pose_encoder"])
+    assert np.isfinite(float(l_rgb(params))) and float(pose) > 0  # the decode is differentiated, not under no-grad
+    # through train_step: L = L_diff + λ·L_rgb, both reported
+    fns = make_functions(graphdef, optax.sgd(0.0), 0.5, TINY.diffusion, rgb_loss=config)
+    batch = {"src_rgb": src, "tgt_latent": jnp.concatenate([x["latents"], jnp.zeros_like(x["latents"])], -1),
+             "heading_deg": x["heading_deg"], "range_m": x["range_m"]}
+    _, _, metrics = fns.train_step(params, optax.sgd(0.0).init(params), batch, jax.random.key(0), frozen)
+    assert float(metrics["loss"]) == pytest.approx(float(metrics["loss_diff"] + metrics["loss_rgb"]), rel=1e-5)
+    with pytest.raises(ValueError, match="frozen networks"):
+        fns.train_step(params, optax.sgd(0.0).init(params), batch, jax.random.key(0))
+    with pytest.raises(Exception, match="RGB pair"):
+        RGBLossConfig(predictor=TrainConfig(name="cue", data_root="unused"), predictor_workdir="unused")

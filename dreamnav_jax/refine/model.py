@@ -30,6 +30,7 @@ from dreamnav_jax.models.pose_encoder import PoseEncoder, PoseEncoderConfig
 from dreamnav_jax.models.unet import UNet, UNetConfig
 from dreamnav_jax.models.vae import sample_posterior
 from dreamnav_jax.refine import diffusion
+from dreamnav_jax.refine.rgb_loss import rgb_pose_loss
 
 PHASES = ("pretrain", "finetune")
 # the parameters each phase trains (regexes over parameter paths); None: all of them
@@ -77,7 +78,7 @@ class WorldModel(nnx.Module):
 
 
 class WorldFunctions(NamedTuple):
-    train_step: Callable  # (params, opt_state, batch, key) -> (params, opt_state, metrics)
+    train_step: Callable  # (params, opt_state, batch, key[, frozen]) -> (params, opt_state, metrics)
     loss: Callable  # (params, batch, key) -> mean L_diff (unweighted) of the batch at the key's (t, ε) draws
     predict_noise: Callable  # (params, z_t, t, heading_deg, range_m, hint) -> ε̂ (converted from v̂ if need be)
     predict: Callable  # (params, z_t, t, heading_deg, range_m, hint) -> the model's own output (ε̂ or v̂)
@@ -95,12 +96,15 @@ def diffusion_inputs(batch: dict, key, scaling_factor: float, schedule: diffusio
 
 
 def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_factor: float,
-                   config: diffusion.DiffusionConfig, *, min_snr_gamma: float | None = None) -> WorldFunctions:
+                   config: diffusion.DiffusionConfig, *, min_snr_gamma: float | None = None,
+                   rgb_loss=None) -> WorldFunctions:
     """The jitted pure functions of the world model, split once into `graphdef` and params.
 
     A batch holds src_rgb (B, H, W, 3) uint8 (the hint), tgt_latent (B, h, w, 2C), heading_deg, range_m (B,)
     and optionally weight (B,) (0 for padding). `train_step` weighs the loss by min-SNR-γ when
-    `min_snr_gamma` is set; `loss` never does (validation stays comparable across runs)."""
+    `min_snr_gamma` is set, and adds λ_rgb · L_rgb when `rgb_loss` (a `refine.rgb_loss.RGBLossConfig`) is, with
+    the frozen networks it reads passed as `frozen` (`rgb_loss.load_frozen`); `loss` is L_diff alone, never
+    weighted (validation stays comparable across runs)."""
     schedule = diffusion.make_schedule(config)
 
     def predict(params, z_t, t, heading_deg, range_m, hint):
@@ -110,17 +114,29 @@ def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_fa
         output = predict(params, z_t, t, heading_deg, range_m, hint)
         return diffusion.clean_and_noise(config.prediction_type, schedule, z_t, output, t)[1]
 
-    def objective(params, batch, key, gamma=None):
+    def objective(params, batch, key, gamma=None, frozen=None):
         z_t, t, noise, z0 = diffusion_inputs(batch, key, scaling_factor, schedule)
         output = predict(params, z_t, t, batch["heading_deg"], batch["range_m"], to_unit_interval(batch["src_rgb"]))
         target = diffusion.training_target(config.prediction_type, schedule, z0, noise, t)
         weights = None if gamma is None else diffusion.loss_weights(schedule, t, config.prediction_type, gamma)
-        return diffusion.diffusion_loss(output, target, batch.get("weight"), weights)
+        l_diff = diffusion.diffusion_loss(output, target, batch.get("weight"), weights)
+        if frozen is None:
+            return l_diff, {}
+        x0 = diffusion.clean_and_noise(config.prediction_type, schedule, z_t, output, t)[0]
+        l_rgb = rgb_pose_loss(rgb_loss, frozen, x0, scaling_factor, batch["src_rgb"], batch["heading_deg"],
+                              batch["range_m"], t, batch.get("weight"))
+        return l_diff + rgb_loss.weight * l_rgb, {"loss_diff": l_diff, "loss_rgb": l_rgb}
 
     @jax.jit
-    def train_step(params, opt_state, batch, key):
-        loss, grads = jax.value_and_grad(objective)(params, batch, key, min_snr_gamma)
+    def train_step(params, opt_state, batch, key, frozen=None):
+        if (frozen is None) != (rgb_loss is None):
+            raise ValueError("train_step: pass the frozen networks (rgb_loss.load_frozen) exactly when rgb_loss is set")
+        (loss, parts), grads = jax.value_and_grad(objective, has_aux=True)(params, batch, key, min_snr_gamma, frozen)
         updates, opt_state = optimizer.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, {"loss": loss, "grad_norm": optax.tree.norm(grads)}
+        metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), **parts}
+        return optax.apply_updates(params, updates), opt_state, metrics
 
-    return WorldFunctions(train_step, jax.jit(objective), jax.jit(predict_noise), jax.jit(predict))
+    def loss(params, batch, key):
+        return objective(params, batch, key)[0]
+
+    return WorldFunctions(train_step, jax.jit(loss), jax.jit(predict_noise), jax.jit(predict))

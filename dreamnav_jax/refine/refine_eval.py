@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dreamnav_jax.coarse.train import TrainConfig
+from dreamnav_jax.data.images import from_signed_unit
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.fileio import write_text_atomic
 from dreamnav_jax.pairuav import dataset, metrics
@@ -56,6 +57,7 @@ class RefineEvalConfig:
     lattice_k: int = 9
     batch_pairs: int = 8
     bootstrap: int = 2000
+    pictures: int = 3  # pairs drawn in refine-<split>.png (from the first "imagine/grid" method, if any)
 
     def __post_init__(self):
         for method in self.methods:
@@ -83,10 +85,10 @@ def candidate_set(kind: str, coarse: np.ndarray, *, lattice_k: int, sigmas: tupl
 
 
 @functools.lru_cache(maxsize=8)
-def _compiled(score: str, steps: int, eta: float, draws: int, t_range: tuple):
+def _compiled(score: str, steps: int, eta: float, draws: int, t_range: tuple, return_images: bool):
     return jax.jit(lambda params, src, tgt, candidates, key, views: refine(
         params, src, tgt, candidates=candidates, key=key, score=score, steps=steps, eta=eta, draws=draws,
-        t_range=t_range, views=views))
+        t_range=t_range, views=views, return_images=return_images))
 
 
 def _paired_interval(a: np.ndarray, b: np.ndarray, rng: np.random.Generator, resamples: int) -> list[float]:
@@ -151,11 +153,14 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
 
     predictions = {"Stage I": coarse, "geometric": geometric}
     extra: dict[str, dict] = {}
+    shown: list[dict] = []
+    drawn = next((m for m in methods if m == "imagine/grid"), None) if config.pictures else None
     for method in methods:
         score, _, kind = method.partition("/")
         candidates = candidate_set(kind, coarse, lattice_k=config.lattice_k, sigmas=sigmas, geometric=geometric,
                                    fitted=fitted)
-        run = _compiled(score, config.ddim_steps, config.eta, config.denoise_draws, tuple(config.denoise_t_range))
+        run = _compiled(score, config.ddim_steps, config.eta, config.denoise_draws, tuple(config.denoise_t_range),
+                        method == drawn)
         chosen = np.zeros((n, 2), np.float32)
         start_time = time.perf_counter()
         for start in tqdm(range(0, n, config.batch_pairs), desc=f"refine {method}", disable=not progress, leave=False):
@@ -171,6 +176,16 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
             result = run(world_params, jnp.asarray(images[a]), jnp.asarray(images[b]), jnp.asarray(candidates[pad]),
                          key, views)
             chosen[batch] = np.asarray(result.action)[: len(batch)]
+            for j, i in enumerate(batch):
+                if method == drawn and len(shown) < config.pictures:
+                    building = index.buildings[index.building[rows[i]]]
+                    shown.append({
+                        "source": np.asarray(images[a[j]]), "target": np.asarray(images[b[j]]),
+                        "views": np.asarray(from_signed_unit(result.images[j])), "scores": np.asarray(result.scores[j]),
+                        "candidates": candidates[i], "chosen": int(result.index[j]), "label": gt[i],
+                        "rendered": true_views(Path(config.data_root), config.split, building, int(source_frame[i]),
+                                               candidates[i], render_px, world_config.image_px) if scenes else None,
+                        "title": f"{building} frame {int(source_frame[i])}"})
         seconds = time.perf_counter() - start_time
         errors = metrics.polar_error_m(candidates.reshape(-1, 2), np.repeat(gt, candidates.shape[1], axis=0))
         errors = errors.reshape(n, -1)
@@ -200,7 +215,57 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     write_text_atomic(workdir / f"refine-{config.split}.json", json.dumps(result, indent=2) + "\n")
     write_text_atomic(workdir / f"refine-{config.split}.txt", text + "\n")
     print(text)
+    if shown:
+        plot_refine(shown, workdir / f"refine-{config.split}.png")
+        print(f"wrote {workdir}/refine-{config.split}.json, .txt, .png and the rows' predictions")
     return result
+
+
+def plot_refine(shown: list[dict], path: Path) -> None:
+    """The paper's 3×3 figure, per pair: source and target; the nine imagined views with their candidate
+    actions and scores, the chosen one framed in red and the one nearest the truth in green; the true renders
+    at the nine actions beside them."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from dreamnav_jax.fileio import atomic_path
+
+    fig, axes = plt.subplots(len(shown) * 3, 8, figsize=(16, 6.6 * len(shown)), squeeze=False)
+    for ax in axes.ravel():
+        ax.axis("off")
+    for p, item in enumerate(shown):
+        top = 3 * p
+        truth = np.asarray(item["label"], np.float32)
+        nearest = int(np.argmin(metrics.polar_error_m(item["candidates"], np.broadcast_to(truth, item["candidates"].shape))))
+        axes[top, 0].imshow(item["source"])
+        axes[top, 0].set_title(f"{item['title']}: source", fontsize=9)
+        axes[top, 1].imshow(item["target"])
+        axes[top, 1].set_title(f"target (truth {truth[0]:.0f} deg, {truth[1]:.1f} m)", fontsize=9)
+        for c in range(9):
+            r, col = divmod(c, 3)
+            h, rng = item["candidates"][c]
+            ax = axes[top + r, 2 + col]
+            ax.imshow(np.asarray(item["views"][c]).astype(np.uint8))
+            ax.set_title(f"{h:.0f} deg {rng:.1f} m\nMSE {item['scores'][c]:.4f}", fontsize=7)
+            for colour, which in (("red", item["chosen"]), ("lime", nearest)):
+                if c == which:
+                    ax.axis("on")
+                    ax.set_xticks([])
+                    ax.set_yticks([])
+                    for spine in ax.spines.values():
+                        spine.set_edgecolor(colour)
+                        spine.set_linewidth(3)
+            if item["rendered"] is not None:
+                axes[top + r, 5 + col].imshow(item["rendered"][c])
+                axes[top + r, 5 + col].set_title(f"true {h:.0f} deg {rng:.1f} m", fontsize=7)
+    fig.suptitle("imagined views of the 3x3 grid (red: chosen, lowest MSE to the target; green: nearest the truth) "
+                 "and the true renders", fontsize=10)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=72)
+    plt.close(fig)
 
 
 def _slug(name: str) -> str:

@@ -31,6 +31,7 @@ from dreamnav_jax.models.lora import add_lora
 from dreamnav_jax.pairuav import dataset
 from dreamnav_jax.refine import autoencoder
 from dreamnav_jax.refine.model import TRAINABLE, WorldConfig, WorldModel, make_functions
+from dreamnav_jax.refine.rgb_loss import RGBLossConfig, load_frozen
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +51,7 @@ class WorldTrainConfig:
     weight_decay: float = 0.0
     grad_clip: float = 1.0
     min_snr_gamma: float | None = None  # min-SNR-γ loss weighting (Hang et al. 2023); None: the paper's plain loss
+    rgb_loss: RGBLossConfig | None = None  # the paper's L_rgb (refine.rgb_loss); None: L_diff alone
     seed: int = 0
     log_every: int = 10
     eval_every: int = 250
@@ -75,7 +77,8 @@ class WorldTrainConfig:
 RESUMABLE_FIELDS = ("steps", "data_root", "vae_workdir", "init_from", "vae.data_root", "log_every", "eval_every",
                     "checkpoint_every", "val_pairs")
 EVALUABLE_FIELDS = RESUMABLE_FIELDS + ("batch_size",)
-CURVES = {"train_keys": {"loss": "L_diff"}, "val_keys": {"val_loss": "validation L_diff (fixed draws)"}}
+CURVES = {"train_keys": {"loss": "L (L_diff, + λ_rgb·L_rgb when set)", "loss_rgb": "L_rgb"},
+          "val_keys": {"val_loss": "validation L_diff (fixed draws)"}}
 
 
 def build(config: WorldTrainConfig, *, lora: bool | None = None):
@@ -101,7 +104,7 @@ def functions_for(config: WorldTrainConfig, graphdef, params, scaling_factor: fl
             _FUNCTIONS.pop(next(iter(_FUNCTIONS)))
         optimizer = make_optimizer(config, params)
         _FUNCTIONS[key] = optimizer, make_functions(graphdef, optimizer, scaling_factor, config.world.diffusion,
-                                                    min_snr_gamma=config.min_snr_gamma)
+                                                    min_snr_gamma=config.min_snr_gamma, rgb_loss=config.rgb_loss)
     return _FUNCTIONS[key]
 
 
@@ -200,9 +203,11 @@ def train(config: WorldTrainConfig, workdir: str | Path, *, progress: bool = Tru
     batches = ({k: jnp.asarray(batch[k]) for k in keep}
                for batch in loader.train_batches(source, config.batch_size, seed=config.seed, start_step=start))
     key = jax.random.key(config.seed)
+    frozen = None if config.rgb_loss is None else load_frozen(config.rgb_loss, vae.graphdef, vae.params)
 
     def step_fn(state, batch, step):
-        params, opt_state, m = fns.train_step(state["params"], state["opt_state"], batch, jax.random.fold_in(key, step))
+        params, opt_state, m = fns.train_step(state["params"], state["opt_state"], batch, jax.random.fold_in(key, step),
+                                              frozen)
         return {"params": params, "opt_state": opt_state}, m
 
     def validate_fn(state):
