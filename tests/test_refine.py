@@ -145,6 +145,8 @@ def test_bad_input_is_refused(params, pairs):
         refine(params, src.astype(jnp.float32), tgt, coarse, key=key)
     with pytest.raises(UserError, match="offsets have shape"):
         refine(params, src, tgt, coarse, key=key, offsets=np.zeros((9, 3)))
+    with pytest.raises(UserError, match="outside the protocol's actions"):
+        refine(params, src, tgt, candidates=np.array([[0.0, 140.0]]), key=key)
     with pytest.raises(UserError, match="score="):
         refine(params, src, tgt, coarse, key=key, score="clip")
     nan = denoise_jit(params, src, tgt, coarse.at[1, 0].set(jnp.nan), key)

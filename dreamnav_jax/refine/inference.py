@@ -219,6 +219,15 @@ def refine(params: WorldParams, src, tgt, coarse=None, *, key, offsets=None, can
         candidates = grid_candidates(coarse, offsets)
         valid = jnp.all(jnp.isfinite(coarse), axis=-1)
     else:
+        if not isinstance(candidates, jax.core.Tracer):  # values known here (not under jit): check them
+            values = np.asarray(candidates, np.float32)
+            finite = values[np.isfinite(values).all(axis=-1)]
+            if finite.size and (np.abs(finite[:, 0]).max() > geometry.MAX_ABS_HEADING_DEG
+                                or np.abs(finite[:, 1]).max() > geometry.MAX_ABS_RANGE_M):
+                raise UserError(f"refine: candidates outside the protocol's actions (|heading| <= "
+                                f"{geometry.MAX_ABS_HEADING_DEG:.0f} deg, |range| <= {geometry.MAX_ABS_RANGE_M:.0f} m): "
+                                f"heading up to {np.abs(finite[:, 0]).max():.1f}, range up to "
+                                f"{np.abs(finite[:, 1]).max():.1f}")
         candidates = jnp.asarray(candidates, jnp.float32)
         valid = jnp.all(jnp.isfinite(candidates), axis=(-2, -1))
     _check_inputs(params, src, tgt, candidates, views, score)

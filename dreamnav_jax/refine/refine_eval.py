@@ -262,7 +262,7 @@ def plot_refine(shown: list[dict], path: Path) -> None:
                 axes[top + r, 5 + col].set_title(f"true {h:.0f} deg {rng:.1f} m", fontsize=7)
     fig.suptitle("imagined views of the 3x3 grid (red: chosen, lowest MSE to the target; green: nearest the truth) "
                  "and the true renders", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.3 / (6.6 * len(shown))))  # room for the title
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=72)
     plt.close(fig)
