@@ -4,7 +4,8 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 DEMO_OUT ?= runs/demo
 
-.PHONY: demo test install check-data clean-demo demo-data train-coarse eval-coarse train-vae train-world eval-world
+.PHONY: demo test install check-data clean-demo demo-data train-coarse eval-coarse train-vae train-world eval-world \
+        refine-eval
 
 # The stamp is remade whenever pyproject.toml changes, so a new dependency installs itself.
 $(VENV)/.installed: pyproject.toml
@@ -55,6 +56,13 @@ train-world: train-vae
 
 eval-world: install
 	$(VENV)/bin/dreamnav eval-world --config $(WORLD_CONFIG) --workdir $(DEMO_OUT)/$(notdir $(basename $(WORLD_CONFIG))) $(EVAL_ARGS)
+
+# Stage I + Stage II: the demo's Stage I run refined by the world model (each trained first if it is not yet).
+REFINE_CONFIG ?= experiments/synth_refine.py
+
+refine-eval: train-world
+	$(VENV)/bin/dreamnav train-coarse --config experiments/synth_demo.py --workdir $(DEMO_OUT)/synth_demo
+	$(VENV)/bin/dreamnav refine-eval --config $(REFINE_CONFIG) --workdir $(DEMO_OUT)/$(notdir $(basename $(REFINE_CONFIG))) $(EVAL_ARGS)
 
 check-data: install
 	$(VENV)/bin/dreamnav check-data $(DATA)

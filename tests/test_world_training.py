@@ -192,7 +192,7 @@ def test_refine_eval_on_the_same_pairs_as_stage_one(root, trained_world, tmp_pat
                               ddim_steps=2, denoise_draws=2, lattice_k=4, batch_pairs=2, bootstrap=50)
     result = refine_eval(config, tmp_path / "refine", progress=False)
     table = result["table"]
-    assert list(table) == ["Stage I", "geometric", "Stage I + imagine/grid", "Stage I + denoise/lattice",
+    assert list(table) == ["Stage I", "Stage I + snap", "geometric", "Stage I + imagine/grid", "Stage I + denoise/lattice",
                            "Stage I + oracle/lattice", "Stage I + oracle/hybrid"]
     assert all(row["n"] == 5 for row in table.values())
     # Stage I's row is eval-coarse's predictions on the same pairs

@@ -7,7 +7,8 @@ run, then refines those predictions with each method: a scorer ("imagine", the p
 "oracle", the synthetic world's true views: the upper bound of a perfect world model) × a candidate set
 ("grid", the paper's 3×3 offsets; "lattice", the K most likely legal labels under Stage I's prediction;
 "hybrid", the lattice plus the geometric baseline's estimate where it verified a homography). For each row:
-the benchmark's metrics, the selector's accuracy (how often it picked the candidate nearest the truth),
+the benchmark's metrics (beside Stage I, its prediction snapped to the label lattice, and the geometric
+baseline), the selector's accuracy (how often it picked the candidate nearest the truth),
 how often the truth was among the candidates, and paired bootstrap intervals of the differences to
 Stage I. Writes `<workdir>/refine-<split>.json` and `.txt` (the table), and each row's predictions of the
 subset (`predictions-<split>-<row>.npz`, keyed like every predictions file).
@@ -29,7 +30,7 @@ from dreamnav_jax.coarse.train import TrainConfig
 from dreamnav_jax.data.images import from_signed_unit
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.fileio import write_text_atomic
-from dreamnav_jax.pairuav import dataset, metrics
+from dreamnav_jax.pairuav import dataset, geometry, metrics
 from dreamnav_jax.pairuav.predictions import save_predictions
 from dreamnav_jax.refine.inference import SCORES, grid_candidates, grid_offsets, lattice_candidates, refine
 from dreamnav_jax.refine.train import WorldTrainConfig
@@ -151,7 +152,9 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     if skipped:
         print(f"no scene files in {config.split}: skipping {', '.join(skipped)} (the oracle needs the synthetic world)")
 
-    predictions = {"Stage I": coarse, "geometric": geometric}
+    snapped = np.stack(geometry.snap_to_lattice(coarse[:, 0], coarse[:, 1], heading_sigma_deg=sigmas[0],
+                                                range_sigma_m=sigmas[1]), axis=1).astype(np.float32)
+    predictions = {"Stage I": coarse, "Stage I + snap": snapped, "geometric": geometric}
     extra: dict[str, dict] = {}
     shown: list[dict] = []
     drawn = next((m for m in methods if m == "imagine/grid"), None) if config.pictures else None
