@@ -118,7 +118,11 @@ def test_a_command_refuses_another_stage_s_config():
     args = build_parser().parse_args(["train-vae", "--config", "experiments/synth_demo.py"])
     with pytest.raises(UserError, match="holds a TrainConfig; dreamnav train-vae needs a VAETrainConfig"):
         _experiment(args)
+    with pytest.raises(UserError, match="holds a WorldTrainConfig; dreamnav refine-eval needs a RefineEvalConfig"):
+        _experiment(build_parser().parse_args(["refine-eval", "--config", "experiments/synth_world_finetune.py"]))
     for command, path in (("train-vae", "experiments/synth_vae.py"), ("train-world", "experiments/synth_world_finetune.py"),
-                          ("eval-world", "experiments/pairuav_world_sd15.py"), ("train-vae", "experiments/pairuav_vae_sd15.py")):
+                          ("eval-world", "experiments/pairuav_world_sd15.py"), ("train-vae", "experiments/pairuav_vae_sd15.py"),
+                          ("train-world", "experiments/synth_world_finetune_rgb.py"),
+                          ("refine-eval", "experiments/synth_refine.py"), ("refine-eval", "experiments/synth_refine_rgb.py")):
         config, _ = _experiment(build_parser().parse_args([command, "--config", path]))
         assert config.name == path.split("/")[-1][:-3]
