@@ -86,7 +86,8 @@ def test_ddim_with_the_true_noise_recovers_the_clean_sample():
     np.testing.assert_array_equal(stochastic, again)  # a function of (x_T, key)
 
 
-ZERO_SNR = diffusion.make_schedule(diffusion.DiffusionConfig(prediction_type="v_prediction", zero_terminal_snr=True))
+ZERO_SNR = diffusion.make_schedule(diffusion.DiffusionConfig(prediction_type="v_prediction", zero_terminal_snr=True,
+                                                             timestep_spacing="trailing"))
 
 
 def test_zero_terminal_snr_schedule():
@@ -109,11 +110,16 @@ def test_config_refuses_what_cannot_work():
         diffusion.DiffusionConfig(prediction_type="sample")
     with pytest.raises(Exception, match="timestep_spacing"):
         diffusion.DiffusionConfig(timestep_spacing="linspace")
+    with pytest.raises(Exception, match="needs timestep_spacing='trailing'"):
+        diffusion.DiffusionConfig(prediction_type="v_prediction", zero_terminal_snr=True)
 
 
 def test_trailing_timesteps_start_at_the_last_step():
     assert diffusion.ddim_timesteps(20, spacing="trailing").tolist() == list(range(999, 0, -50))
     assert diffusion.ddim_timesteps(1, spacing="trailing").tolist() == [999]
+    for n in range(1, 1001):  # np.arange(T, 0, -T/n), diffusers' expression, gives n + 1 steps for e.g. n = 61
+        steps = diffusion.ddim_timesteps(n, spacing="trailing")
+        assert len(steps) == n and steps[0] == 999 and steps[-1] >= 0 and np.all(np.diff(steps) < 0), n
 
 
 @pytest.mark.parametrize("schedule", [SCHEDULE, ZERO_SNR], ids=["sd", "zero_snr"])

@@ -126,8 +126,11 @@ def test_lattice_candidates_are_legal_labels():
         assert got.shape == (50, 9, 2)
         assert all((float(h), float(r)) in legal for h, r in got.reshape(-1, 2))
         assert all(len({tuple(c) for c in row}) == 9 for row in got)  # nine different labels
-    snapped = geometry.snap_to_lattice(coarse[:, 0], coarse[:, 1], heading_sigma_deg=20.0, range_sigma_m=10.0)
-    np.testing.assert_array_equal(got[:, 0], np.stack(snapped, axis=-1))  # the most likely first: the snap
+        snapped = geometry.snap_to_lattice(coarse[:, 0], coarse[:, 1], heading_sigma_deg=20.0, range_sigma_m=10.0)
+        np.testing.assert_array_equal(got[:, 0], np.stack(snapped, axis=-1))  # the most likely first: the snap
+        nan = np.asarray(lattice_candidates(fn(np.array([[np.nan, 3.0]], np.float32)), 9, heading_sigma_deg=20.0,
+                                            range_sigma_m=10.0))
+        assert np.isnan(nan).all()  # a NaN prediction has no likely labels (and refine then returns NaN)
 
 
 def test_the_package_exports_refine():

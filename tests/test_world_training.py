@@ -189,7 +189,7 @@ def test_refine_eval_on_the_same_pairs_as_stage_one(root, trained_world, tmp_pat
     config = RefineEvalConfig(name="tiny_refine", data_root=str(root), world=world_cfg, world_workdir=str(world_dir),
                               coarse=coarse, coarse_workdir=str(tmp_path / "coarse"), pairs=5,
                               methods=("imagine/grid", "denoise/lattice", "oracle/lattice", "oracle/hybrid"),
-                              ddim_steps=2, denoise_draws=2, lattice_k=4, batch_pairs=2, bootstrap=50)
+                              ddim_steps=2, denoise_draws=2, lattice_k=60, batch_pairs=2, bootstrap=50)
     result = refine_eval(config, tmp_path / "refine", progress=False)
     table = result["table"]
     assert list(table) == ["Stage I", "Stage I + snap", "geometric", "Stage I + imagine/grid", "Stage I + denoise/lattice",
@@ -203,9 +203,10 @@ def test_refine_eval_on_the_same_pairs_as_stage_one(root, trained_world, tmp_pat
     at = {k: i for i, k in enumerate(full.keys)}
     np.testing.assert_allclose(mine.heading_deg, full.heading_deg[[at[k] for k in mine.keys]], atol=1e-3)
     lattice = table["Stage I + oracle/lattice"]
-    assert 0.0 <= lattice["selector_accuracy"] <= 1.0 and 0.0 <= lattice["truth_in_candidates"] <= 1.0
+    # the true renders pick the truth whenever it is a candidate (60 lattice labels: it often is)
+    assert lattice["truth_in_candidates"] > 0 and lattice["selector_accuracy"] >= lattice["truth_in_candidates"]
     low, high = lattice["vs_stage1_95"]["mae_heading_deg"]
-    assert low <= high
+    assert low < high
     assert "selector acc" in (tmp_path / "refine" / "refine-test_labelled.txt").read_text()
     # refined predictions are candidates: the lattice rows only predict legal labels
     legal = {(float(h), float(r)) for h, r in zip(*geometry.pair_label(*geometry.ordered_frame_pairs()))}

@@ -134,12 +134,15 @@ def _lattice_cost(heading_deg, range_m, heading_sigma_deg, range_sigma_m):
 def lattice_hypotheses(heading_deg, range_m, k: int, *, heading_sigma_deg, range_sigma_m):
     """The k legal labels of least snap cost (`snap_to_lattice`'s metric), best first: (..., k) heading_deg
     and (..., k) range_m. k in 1..211; numpy or JAX (jit-safe). Not part of the paper: Stage II's lattice
-    candidates, which can fix a wrong turn where a grid of ±10° around the prediction cannot."""
+    candidates, which can fix a wrong turn where a grid of ±10° around the prediction cannot. NaN where the
+    prediction is not finite."""
     xp = _xp(heading_deg, range_m)
     if not 1 <= k <= len(legal_step_differences()):
         raise ValueError(f"k={k} must lie in 1..{len(legal_step_differences())}")
     d_step, cost = _lattice_cost(heading_deg, range_m, heading_sigma_deg, range_sigma_m)
-    best = d_step[xp.argsort(cost, axis=-1)[..., :k]]
+    best = d_step[xp.argsort(cost, axis=-1, stable=True)[..., :k]]
+    finite = xp.isfinite(xp.asarray(heading_deg)) & xp.isfinite(xp.asarray(range_m))
+    best = xp.where(finite[..., None], best, xp.nan)
     return wrap180(AZIMUTH_DEG_PER_STEP * best), -DISTANCE_M_PER_STEP * best
 
 

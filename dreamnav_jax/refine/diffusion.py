@@ -7,12 +7,13 @@ spacing with `steps_offset=1` (981, 961, …, 1 for 50 steps), the final step's 
 The sampler is one `lax.scan`, so it jits, vmaps over candidates and differentiates.
 
 `DiffusionConfig` also offers what a model trained from scratch can choose (SD 2.x's and Lin et al.'s
-"Common Diffusion Noise Schedules and Sample Steps are Flawed", 2024): v-prediction, whose loss weighs
-the high-noise steps (where the layout of the image, and so the conditioning, is decided) as much as the
-low-noise ones, where ε's loss gives them almost no weight (ε-loss = SNR · x₀-loss); the β rescaled to a
+"Common Diffusion Noise Schedules and Sample Steps are Flawed", 2024): v-prediction; the β rescaled to a
 zero terminal SNR, so that training's last step is pure noise as sampling's first is (SD's ᾱ_T = 0.0047
 leaks the image's mean into z_T in training, not in sampling); and "trailing" spacing, so that sampling
-starts at t = T − 1. The min-SNR-γ weighting (Hang et al., 2023) is `loss_weights`.
+starts at t = T − 1. In x₀ terms the losses weigh step t by: ε, SNR_t; v, SNR_t + 1 (so plain v gives the
+high-noise steps, where the layout and the conditioning are decided, weight ≈ 1 where ε gives ≈ 0); and
+min-SNR-γ (Hang et al. 2023, `loss_weights`), min(SNR_t, γ) for either target: it caps the low-noise
+steps and, with v, gives up v's weight at high noise (0 at a zero-SNR last step).
 """
 
 from __future__ import annotations
@@ -49,6 +50,9 @@ class DiffusionConfig:
         if self.zero_terminal_snr and self.prediction_type == "epsilon":
             raise UserError("DiffusionConfig.zero_terminal_snr needs prediction_type='v_prediction': at ᾱ = 0 the "
                             "noise is the input itself and ε-prediction says nothing about the image")
+        if self.zero_terminal_snr and self.timestep_spacing != "trailing":
+            raise UserError("DiffusionConfig.zero_terminal_snr needs timestep_spacing='trailing': sampling must start "
+                            "at the last step, the one of pure noise (Lin et al. 2024)")
         if self.num_train_steps < 2:
             raise UserError(f"DiffusionConfig.num_train_steps={self.num_train_steps} must be at least 2")
 
@@ -153,7 +157,9 @@ def ddim_timesteps(num_inference_steps: int, num_train_steps: int = 1000, steps_
     if not 0 < num_inference_steps <= num_train_steps:
         raise ValueError(f"num_inference_steps={num_inference_steps} must lie in 1..{num_train_steps}")
     if spacing == "trailing":
-        return (np.round(np.arange(num_train_steps, 0, -num_train_steps / num_inference_steps)) - 1).astype(np.int32)
+        # diffusers' np.arange(T, 0, -T/n) can yield n + 1 values by float rounding (e.g. n = 61); this cannot
+        return (np.round(num_train_steps - np.arange(num_inference_steps) * num_train_steps / num_inference_steps)
+                - 1).astype(np.int32)
     if spacing != "leading":
         raise ValueError(f"spacing={spacing!r} is not one of {TIMESTEP_SPACINGS}")
     ratio = num_train_steps // num_inference_steps
@@ -194,6 +200,7 @@ def ddim_sample(predict: Callable, schedule: Schedule, x_T, key, *, num_inferenc
     num_train_steps = schedule.alphas_cumprod.shape[0]
     timesteps = ddim_timesteps(num_inference_steps, num_train_steps, steps_offset, spacing)
     ratio = num_train_steps // num_inference_steps  # diffusers' previous timestep, for either spacing
+    # (when n does not divide T, t − T // n can miss the next listed step by one, as in diffusers)
     noise = ddim_noise(key, num_inference_steps, x_T.shape)
 
     def step(x, inputs):

@@ -88,7 +88,7 @@ def conditioning_losses(fns, params, source, rows, batch_size: int, seed: int, d
         for d in range(draws):  # the same (t, ε) draws for the three variants, several per pair
             key = jax.random.fold_in(jax.random.key(seed), i * draws + d)
             for name, variant in variants.items():
-                sums[name] += float(fns.loss(params, variant, key)) * weight
+                sums[name] += float(fns.noise_loss(params, variant, key)) * weight
         count += weight * draws
     means = {f"loss_{name}": total / max(count, 1.0) for name, total in sums.items()}
     return {**means, "hint_gain": means["loss_other_hint"] / means["loss_own"],

@@ -82,6 +82,7 @@ class WorldFunctions(NamedTuple):
     loss: Callable  # (params, batch, key) -> mean L_diff (unweighted) of the batch at the key's (t, ε) draws
     predict_noise: Callable  # (params, z_t, t, heading_deg, range_m, hint) -> ε̂ (converted from v̂ if need be)
     predict: Callable  # (params, z_t, t, heading_deg, range_m, hint) -> the model's own output (ε̂ or v̂)
+    noise_loss: Callable  # (params, batch, key) -> ‖ε − ε̂‖² in ε space whatever the model predicts: builds compare
 
 
 def diffusion_inputs(batch: dict, key, scaling_factor: float, schedule: diffusion.Schedule):
@@ -139,4 +140,9 @@ def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_fa
     def loss(params, batch, key):
         return objective(params, batch, key)[0]
 
-    return WorldFunctions(train_step, jax.jit(loss), jax.jit(predict_noise), jax.jit(predict))
+    def noise_loss(params, batch, key):
+        z_t, t, noise, _ = diffusion_inputs(batch, key, scaling_factor, schedule)
+        eps = predict_noise(params, z_t, t, batch["heading_deg"], batch["range_m"], to_unit_interval(batch["src_rgb"]))
+        return diffusion.diffusion_loss(eps, noise, batch.get("weight"))
+
+    return WorldFunctions(train_step, jax.jit(loss), jax.jit(predict_noise), jax.jit(predict), jax.jit(noise_loss))

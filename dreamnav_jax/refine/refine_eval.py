@@ -81,7 +81,7 @@ def candidate_set(kind: str, coarse: np.ndarray, *, lattice_k: int, sigmas: tupl
     if kind == "lattice":
         return lattice
     out = lattice.copy()
-    out[fitted, -1] = geometric[fitted]
+    out[fitted, -1] = np.asarray(grid_candidates(geometric[fitted], np.zeros((1, 2))))[:, 0]  # wrapped, clipped
     return out
 
 
@@ -165,8 +165,10 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
         run = _compiled(score, config.ddim_steps, config.eta, config.denoise_draws, tuple(config.denoise_t_range),
                         method == drawn)
         chosen = np.zeros((n, 2), np.float32)
-        start_time = time.perf_counter()
-        for start in tqdm(range(0, n, config.batch_pairs), desc=f"refine {method}", disable=not progress, leave=False):
+        seconds = 0.0  # refine calls and (oracle) renders, not the compilation
+        batches = tqdm(range(0, n, config.batch_pairs), desc=f"refine {method}", disable=not progress, leave=False)
+        for number, start in enumerate(batches):
+            started = time.perf_counter()
             batch = np.arange(start, min(start + config.batch_pairs, n))
             pad = np.concatenate([batch, np.full(config.batch_pairs - len(batch), batch[-1])])  # one compiled shape
             a, b = index.image_a[rows[pad]], index.image_b[rows[pad]]
@@ -176,9 +178,15 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
                     Path(config.data_root), config.split, index.buildings[index.building[rows[i]]],
                     int(source_frame[i]), candidates[i], render_px, world_config.image_px) for i in pad]))
             key = jax.random.fold_in(jax.random.key(config.seed), start)
-            result = run(world_params, jnp.asarray(images[a]), jnp.asarray(images[b]), jnp.asarray(candidates[pad]),
-                         key, views)
+            args = (world_params, jnp.asarray(images[a]), jnp.asarray(images[b]), jnp.asarray(candidates[pad]), key,
+                    views)
+            if number == 0:  # compile on the first batch, outside the timing
+                prepared = time.perf_counter() - started
+                jax.block_until_ready(run(*args))
+                started = time.perf_counter() - prepared
+            result = run(*args)
             chosen[batch] = np.asarray(result.action)[: len(batch)]
+            seconds += time.perf_counter() - started
             for j, i in enumerate(batch):
                 if method == drawn and len(shown) < config.pictures:
                     building = index.buildings[index.building[rows[i]]]
@@ -189,7 +197,6 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
                         "rendered": true_views(Path(config.data_root), config.split, building, int(source_frame[i]),
                                                candidates[i], render_px, world_config.image_px) if scenes else None,
                         "title": f"{building} frame {int(source_frame[i])}"})
-        seconds = time.perf_counter() - start_time
         errors = metrics.polar_error_m(candidates.reshape(-1, 2), np.repeat(gt, candidates.shape[1], axis=0))
         errors = errors.reshape(n, -1)
         picked = metrics.polar_error_m(chosen, gt)
