@@ -1,10 +1,13 @@
 """Stage II's world model, phase (i): UNet + ControlNet + pose encoder trained whole on the demo's synthetic
 pairs, standing in for the pretrained generative prior (`make train-world`). 16×16×4 latents of 64 px views.
 
-Trained from scratch, it uses v-prediction on a zero-terminal-SNR schedule with min-SNR-5 weighting
-(`refine.diffusion`), not SD-1.5's ε-prediction: measured on the demo data (1,500 steps, 32 test pairs), the
-hint's gain in denoising loss went from ×1.004 to ×1.037 and the PSNR at the true action from 14.4 to 14.9 dB.
-`pairuav_world_sd15.py` keeps SD-1.5's ε-prediction, which its pretrained weights were trained for."""
+Trained from scratch, it uses v-prediction on a zero-terminal-SNR schedule (trailing DDIM), not SD-1.5's
+ε-prediction, and no min-SNR weighting: in x₀ terms v's loss weighs the high-noise steps, where the layout and
+the conditions are decided, by about 1 where ε's (and min-SNR's, on either target) weigh them by SNR ≈ 0.
+Measured on the demo data (1,500 steps, 32 test pairs, the conditioning gains in ε space): another pair's hint
+and pose raise the loss ×1.023 and ×1.015, against ×1.006 and ×1.003 with min-SNR-5 and ×1.004 and ×1.003
+for ε; PSNR at the true action 15.0 dB against 14.9 and 14.4. `pairuav_world_sd15.py` keeps SD-1.5's
+ε-prediction, which its pretrained weights were trained for."""
 
 from pathlib import Path
 
@@ -42,5 +45,4 @@ def get_config(data_root: str = "runs/demo/data") -> WorldTrainConfig:
         eval_every=250,
         checkpoint_every=250,
         val_pairs=256,
-        min_snr_gamma=5.0,
     )
