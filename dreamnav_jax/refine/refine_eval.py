@@ -30,7 +30,7 @@ from dreamnav_jax.coarse.train import TrainConfig
 from dreamnav_jax.data.images import from_signed_unit
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.fileio import write_text_atomic
-from dreamnav_jax.pairuav import dataset, geometry, metrics
+from dreamnav_jax.pairuav import dataset, metrics
 from dreamnav_jax.pairuav.predictions import save_predictions
 from dreamnav_jax.refine.inference import SCORES, grid_candidates, grid_offsets, lattice_candidates, refine
 from dreamnav_jax.refine.train import WorldTrainConfig
@@ -112,6 +112,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     from tqdm.auto import tqdm
 
     from dreamnav_jax.coarse import homography
+    from dreamnav_jax.coarse.evaluate import snap_predictions
     from dreamnav_jax.coarse.train import load_data, load_trained, predict_rows
     from dreamnav_jax.data import loader
     from dreamnav_jax.data.images import image_cache
@@ -152,9 +153,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     if skipped:
         print(f"no scene files in {config.split}: skipping {', '.join(skipped)} (the oracle needs the synthetic world)")
 
-    snapped = np.stack(geometry.snap_to_lattice(coarse[:, 0], coarse[:, 1], heading_sigma_deg=sigmas[0],
-                                                range_sigma_m=sigmas[1]), axis=1).astype(np.float32)
-    predictions = {"Stage I": coarse, "Stage I + snap": snapped, "geometric": geometric}
+    predictions = {"Stage I": coarse, "Stage I + snap": snap_predictions(coarse, validation), "geometric": geometric}
     extra: dict[str, dict] = {}
     shown: list[dict] = []
     drawn = next((m for m in methods if m == "imagine/grid"), None) if config.pictures else None

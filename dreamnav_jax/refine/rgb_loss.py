@@ -52,13 +52,12 @@ class Frozen(NamedTuple):
 
 
 def load_frozen(config: RGBLossConfig, vae_graphdef, vae_params) -> Frozen:
-    from dreamnav_jax.coarse.train import init_state
+    """The predictor's newest checkpoint (its run checked against `config.predictor`), with the VAE's weights."""
+    from dreamnav_jax.coarse.train import EVALUABLE_FIELDS, init_state
     from dreamnav_jax.training import check_same_run, checkpoint_manager, restore_latest
 
     workdir = Path(config.predictor_workdir)
     manager = checkpoint_manager(workdir)
-    from dreamnav_jax.coarse.train import EVALUABLE_FIELDS
-
     check_same_run(config.predictor, workdir, manager.latest_step(), EVALUABLE_FIELDS, purpose="evaluate")
     graphdef, params, _, _ = init_state(config.predictor)
     restored = restore_latest(manager, {"params": params})
