@@ -2,10 +2,13 @@
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
-DEMO_OUT ?= runs/demo
+# `make demo QUICK=1`: the same pipeline at toy scale (minutes), in its own folder
+QUICK ?=
+DEMO_OUT ?= $(if $(QUICK),runs/demo-quick,runs/demo)
+DEMO_FLAGS := $(if $(QUICK),--quick,)
 
 .PHONY: demo test install check-data clean-demo demo-data train-coarse eval-coarse train-vae train-world eval-world \
-        refine-eval
+        refine-eval servo
 
 # The stamp is remade whenever pyproject.toml changes, so a new dependency installs itself.
 $(VENV)/.installed: pyproject.toml
@@ -18,7 +21,7 @@ $(VENV)/.installed: pyproject.toml
 install: $(VENV)/.installed
 
 demo: install
-	$(VENV)/bin/dreamnav demo --out $(DEMO_OUT)
+	$(VENV)/bin/dreamnav demo --out $(DEMO_OUT) $(DEMO_FLAGS)
 
 # pytest exits 5 when it collects no test (e.g. a -k filter that matches nothing): say so and pass.
 test: install
@@ -34,7 +37,7 @@ WORKDIR ?= $(DEMO_OUT)/$(notdir $(basename $(CONFIG)))
 EVAL_ARGS ?=
 
 demo-data: install
-	$(VENV)/bin/dreamnav demo --out $(DEMO_OUT) --data-only
+	$(VENV)/bin/dreamnav demo --out $(DEMO_OUT) $(DEMO_FLAGS) --data-only
 
 train-coarse: demo-data
 	$(VENV)/bin/dreamnav train-coarse --config $(CONFIG) --workdir $(WORKDIR)
@@ -63,6 +66,12 @@ REFINE_CONFIG ?= experiments/synth_refine.py
 refine-eval: train-world
 	$(VENV)/bin/dreamnav train-coarse --config experiments/synth_demo.py --workdir $(DEMO_OUT)/synth_demo
 	$(VENV)/bin/dreamnav refine-eval --config $(REFINE_CONFIG) --workdir $(DEMO_OUT)/$(notdir $(basename $(REFINE_CONFIG))) $(EVAL_ARGS)
+
+# Closed-loop servoing on the demo's test campuses (Stage I and the world model trained first if they are not yet).
+SERVO_CONFIG ?= experiments/synth_servo.py
+
+servo: refine-eval
+	$(VENV)/bin/dreamnav servo --config $(SERVO_CONFIG) --workdir $(DEMO_OUT)/$(notdir $(basename $(SERVO_CONFIG)))
 
 check-data: install
 	$(VENV)/bin/dreamnav check-data $(DATA)

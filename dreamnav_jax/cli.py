@@ -109,7 +109,8 @@ def _cmd_synth(args) -> int:
 
 # the config class each command trains or evaluates (module, class name): imported only when checked
 CONFIG_CLASSES = {"train-coarse": "coarse", "eval-coarse": "coarse", "eval-geometric": "coarse",
-                  "train-vae": "vae", "train-world": "world", "eval-world": "world", "refine-eval": "refine"}
+                  "train-vae": "vae", "train-world": "world", "eval-world": "world", "refine-eval": "refine",
+                  "servo": "servo"}
 
 
 def _experiment(args):
@@ -125,6 +126,8 @@ def _experiment(args):
             from dreamnav_jax.refine.autoencoder import VAETrainConfig as wanted
         elif kind == "refine":
             from dreamnav_jax.refine.refine_eval import RefineEvalConfig as wanted
+        elif kind == "servo":
+            from dreamnav_jax.servo import ServoConfig as wanted
         else:
             from dreamnav_jax.refine.train import WorldTrainConfig as wanted
         if not isinstance(config, wanted):
@@ -205,14 +208,29 @@ def _cmd_refine_eval(args) -> int:
     return 0
 
 
+def _cmd_servo(args) -> int:
+    import dataclasses
+
+    from dreamnav_jax.servo import servo
+
+    config, workdir = _experiment(args)
+    changes = {k: v for k, v in (("split", args.split), ("episodes", args.episodes), ("max_steps", args.max_steps),
+                                 ("noise_heading_deg", args.noise_heading_deg), ("noise_range_m", args.noise_range_m))
+               if v is not None}
+    servo(dataclasses.replace(config, **changes), workdir, progress=not args.quiet)
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from dreamnav_jax.demo import DemoConfig, make_demo_data, run_demo
 
+    config = DemoConfig.quick_config() if args.quick else DemoConfig()
+    out = args.out or Path("runs/demo-quick" if args.quick else "runs/demo")
     if args.data_only:
-        make_demo_data(Path(args.out) / "data", DemoConfig(), progress=not args.quiet)
-        print(f"demo data set in {Path(args.out) / 'data'}")
+        make_demo_data(out / "data", config, progress=not args.quiet)
+        print(f"demo data set in {out / 'data'}")
         return 0
-    run_demo(Path(args.out), progress=not args.quiet)
+    run_demo(out, config, progress=not args.quiet)
     return 0
 
 
@@ -311,7 +329,12 @@ def build_parser() -> argparse.ArgumentParser:
          "Predicts a seeded subset of a labelled split with the config's Stage I run, refines the predictions with "
          "each of the config's methods (scorer imagine / denoise / oracle x candidates grid / lattice / hybrid), "
          "and prints and writes the metrics table with the selector's accuracy and paired bootstrap intervals of "
-         "each change against Stage I (refine-<split>.json and .txt, and each row's predictions).")):
+         "each change against Stage I (refine-<split>.json and .txt, and each row's predictions)."),
+        ("servo", _cmd_servo, "closed-loop servoing in the synthetic world: act, render the new view, repeat",
+         "From seeded source poses of a labelled synthetic split, shows each policy (geometric, Stage I, Stage I + "
+         "the world model) the current view and the target image, executes its action, renders the new view, and "
+         "repeats until the action is below the stop thresholds or the step limit; reports one-step and closed-loop "
+         "success within 10 m in 3-D, the final error and the steps (servo-<split>.json, .txt, .png).")):
         p = add(name, func, help_text, description)
         p.add_argument("--config", type=Path, required=True, help="experiment file, e.g. experiments/synth_demo.py")
         p.add_argument("--workdir", type=Path, help="run folder (default runs/<config name>)")
@@ -328,6 +351,12 @@ def build_parser() -> argparse.ArgumentParser:
         elif name == "refine-eval":
             p.add_argument("--split", help="a labelled split (default: the config's, test_labelled)")
             p.add_argument("--pairs", type=int, help="seeded pairs (default: the config's; 0 = all)")
+        elif name == "servo":
+            p.add_argument("--split", help="a labelled synthetic split (default: the config's, test_labelled)")
+            p.add_argument("--episodes", type=int, help="seeded episodes (default: the config's)")
+            p.add_argument("--max-steps", type=int, help="step limit per episode (default: the config's)")
+            p.add_argument("--noise-heading-deg", type=float, help="actuator noise on each executed heading (std)")
+            p.add_argument("--noise-range-m", type=float, help="actuator noise on each executed range (std)")
         elif name in ("eval-coarse", "eval-geometric"):
             p.add_argument("--split", default="val", help="val (held-out training buildings), or a split folder "
                            "such as test_labelled or test")
@@ -338,9 +367,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("demo", _cmd_demo, "run the main job end to end on a small example it makes itself",
             "Renders a small synthetic data set in the PairUAV layout (reused on later runs), checks it, trains "
-            "Stage I and the ablation rows, evaluates them, the geometric baseline and the training-free baselines "
-            "on the unseen masked test split, prints the table, and writes a submission from Stage I.")
-    p.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder (default runs/demo)")
+            "Stage I and the ablation rows and evaluates them with the baselines on the unseen masked test split, "
+            "trains the VAE and the world model (both phases), refines Stage I on a seeded test subset, servos in "
+            "closed loop, writes a submission from Stage I and the report (report.md and its figures).")
+    p.add_argument("--out", type=Path, help="output folder (default runs/demo, or runs/demo-quick with --quick)")
+    p.add_argument("--quick", action="store_true", help="the same pipeline at toy scale, in minutes (its numbers "
+                   "mean nothing)")
     p.add_argument("--data-only", action="store_true", help="only render the demo data set (for make train-coarse)")
     return parser
 

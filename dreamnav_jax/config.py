@@ -13,6 +13,7 @@ from __future__ import annotations
 import ast
 import dataclasses
 import importlib.util
+import inspect
 import json
 import os
 import re
@@ -42,7 +43,10 @@ def load_experiment(path: str | os.PathLike, *, overrides: Sequence[str] = (), *
         raise UserError(f"experiment config {path} failed to load: {type(e).__name__}: {e}") from None
     if not hasattr(module, "get_config"):
         raise UserError(f"experiment config {path} defines no get_config()")
-    config = module.get_config()
+    # a file whose get_config takes the data root derives paths from it (e.g. the workdirs of the runs it reads)
+    data_root = fields.get("data_root")
+    takes_root = data_root is not None and "data_root" in inspect.signature(module.get_config).parameters
+    config = module.get_config(data_root=data_root) if takes_root else module.get_config()
     if not dataclasses.is_dataclass(config):
         raise UserError(f"experiment config {path}: get_config() returned a {type(config).__name__}, not a dataclass")
     unknown = {k for k, v in fields.items() if v is not None} - {f.name for f in dataclasses.fields(config)}

@@ -1,10 +1,12 @@
-"""`make demo`: the main job, end to end, on a small synthetic data set it makes itself.
+"""`make demo`: the whole of DreamNav, both stages, end to end, on a small synthetic data set it makes itself.
 
-generate (synthetic train campuses, and a masked test split of unseen campuses) → check-data →
-features → train Stage I and the trained ablation rows → evaluate every row, the geometric baseline
-and the training-free baselines on the unseen test scenes, and the trained rows once more snapped to the
-protocol's label lattice (`+ snap`, not in the paper) → the table → a submission from Stage I (unsnapped,
-the paper's method), validated and scored. Each step reuses what an earlier run finished (data, caches, checkpoints).
+data (synthetic train campuses, and a masked test split of unseen campuses) → check-data → Stage I: features and
+the trained ablation rows → their evaluation on the whole test split, with the geometric and training-free baselines
+and the rows snapped to the protocol's label lattice (`+ snap`, not in the paper) → Stage II: the VAE, the world
+model's two phases → refine on a seeded subset of the test pairs (the paper's imagine × 3×3 grid, and the scorers and
+candidate sets past the paper) → closed-loop servoing in the synthetic world → a submission from Stage I and the
+report (`<out>/report.md` and its figures). Each step reuses what an earlier run finished (data, caches,
+checkpoints); evaluation, servoing and the report run again. `DemoConfig.quick()` is the same pipeline at toy scale.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import numpy as np
 from dreamnav_jax.fileio import write_text_atomic
 from dreamnav_jax.pairuav import check, dataset, geometry, metrics, submit
 from dreamnav_jax.synth import world
+from dreamnav_jax.synth.scene import SceneConfig
 
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 # the ablation table, in the paper's order: (row, experiment file)
@@ -27,6 +30,18 @@ ROWS = (("(a) RGB ResNet, plain angle", "synth_rgb_resnet_plain.py"),
         ("(b) RGB ResNet, trig", "synth_rgb_resnet_trig.py"),
         ("(c) dual-cue ViT, trig = Stage I", "synth_demo.py"))
 STAGE_I = "synth_demo.py"
+STAGE_II_ROW = "(c) + Stage II: imagine x 3x3 grid = DreamNav"
+# the refine-eval methods the demo reports, and the names of their rows (the paper's method first)
+REFINE_ROWS = (("imagine/grid", STAGE_II_ROW),
+               ("denoise/grid", "(c) + denoise x 3x3 grid"),
+               ("denoise/hybrid", "(c) + denoise x lattice & geometric"),
+               ("oracle/grid", "(c) + oracle x 3x3 grid (a perfect world model)"),
+               ("oracle/hybrid", "(c) + oracle x lattice & geometric (a perfect world model)"))
+PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE", "world model", "refine",
+          "servo", "submission and report")
+# seconds each phase took in a fresh-clone `make demo` on 2 CPU cores (README), printed as the expectation
+EXPECTED_S = {"data": 100, "check-data": 15, "Stage I training": 1050, "Stage I evaluation": 200, "VAE": 330,
+              "world model": 500, "refine": 240, "servo": 160, "submission and report": 20}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,20 +49,52 @@ class DemoConfig:
     train_buildings: int = 8
     val_buildings: int = 2  # held out of the training buildings
     test_buildings: int = 2
-    size_px: int = 256  # rendered size; the models see 128 px, SIFT matches better at 256
+    size_px: int = 256  # rendered size; the models see 128 px (Stage I) and 64 px (Stage II), SIFT matches at 256
+    scene_extent_m: int = SceneConfig.extent_m
     seed: int = 0
     test_seed: int = 1
     rows: tuple = ROWS
-    train_steps: int | None = None  # None: each experiment's own
+    # dotted-path overrides ("steps=40") of the experiment files, for a smaller run; empty: the files as they are
+    coarse_overrides: tuple = ()  # every Stage I row
+    vae_overrides: tuple = ()
+    world_overrides: tuple = ()  # both phases of the world model
+    pretrain_overrides: tuple = ()
+    finetune_overrides: tuple = ()
+    refine_overrides: tuple = ()
+    servo_overrides: tuple = ()
+    expected_s: tuple = tuple(EXPECTED_S.items())  # (phase, seconds) printed at each phase's start
+    quick: bool = False  # a toy run: the report says its numbers mean nothing
+
+    @classmethod
+    def quick_config(cls, **changes) -> DemoConfig:
+        """`make demo QUICK=1`: the same pipeline at toy scale (minutes), tiny models, a few steps each."""
+        steps = lambda n: (f"steps={n}", f"eval_every={n}", f"checkpoint_every={n}", "warmup_steps=2")  # noqa: E731
+        config = cls(
+            train_buildings=3, val_buildings=1, test_buildings=1, size_px=128, quick=True,
+            coarse_overrides=(*steps(40), "batch_size=8", "val_pairs=64"),
+            vae_overrides=(*steps(40), "batch_size=8", "image_px=32", "vae.block_out_channels=(8, 16, 16)",
+                           "vae.norm_num_groups=4", "val_images=16"),
+            world_overrides=("batch_size=4", "val_pairs=16", "world.unet.block_out_channels=(8, 16)",
+                             "world.unet.num_heads=2", "world.unet.cross_attention_dim=8", "world.unet.norm_num_groups=4",
+                             "world.controlnet.hint_block_channels=(4, 8, 8)", "world.pose.hidden=16",
+                             "world.pose.num_tokens=2", "world.lora.rank=2", "world.lora.alpha=2.0"),
+            pretrain_overrides=steps(30), finetune_overrides=steps(10),
+            refine_overrides=("pairs=8", "ddim_steps=4", "denoise_draws=2", "bootstrap=200", "pictures=2"),
+            servo_overrides=("episodes=4", "max_steps=2", "ddim_steps=4", "denoise_draws=2", "batch=8",
+                             "trajectories=2"),
+            expected_s=(("data", 25), ("check-data", 3), ("Stage I training", 90), ("Stage I evaluation", 40),
+                        ("VAE", 30), ("world model", 90), ("refine", 90), ("servo", 40), ("submission and report", 10)))
+        return dataclasses.replace(config, **changes)
 
 
 def make_demo_data(data_root: Path, config: DemoConfig, progress: bool = True) -> None:
     """Renders the demo data set into `data_root`, skipping what a previous run finished."""
+    scene_config = SceneConfig(extent_m=config.scene_extent_m)
     world.synth_split(data_root, buildings=config.train_buildings, split="train", seed=config.seed,
-                      size_px=config.size_px, progress=progress)
+                      size_px=config.size_px, config=scene_config, progress=progress)
     if not (data_root / "test").is_dir():  # the masked split is written whole, from test_labelled/
         world.synth_split(data_root, buildings=config.test_buildings, split="test", seed=config.test_seed,
-                          size_px=config.size_px, masked=True, progress=progress)
+                          size_px=config.size_px, masked=True, config=scene_config, progress=progress)
 
 
 def baselines(n: int, seed: int) -> dict[str, np.ndarray]:
@@ -63,59 +110,193 @@ def baselines(n: int, seed: int) -> dict[str, np.ndarray]:
     }
 
 
+def experiments(config: DemoConfig, data_root: Path) -> dict:
+    """Every experiment of the demo, loaded from its file with the demo's data root and overrides:
+    {"rows": {file: TrainConfig}, "vae", "pretrain", "finetune", "refine", "servo"}. The world model's and the
+    evaluations' nested configs are replaced by the demo's own, so one override reaches every place it matters."""
+    from dreamnav_jax.config import apply_overrides, load_experiment
+
+    root = str(data_root)
+    rows = {f: load_experiment(EXPERIMENTS / f, data_root=root, val_buildings=config.val_buildings,
+                               overrides=config.coarse_overrides) for _, f in config.rows}
+    vae = load_experiment(EXPERIMENTS / "synth_vae.py", data_root=root, val_buildings=config.val_buildings,
+                          overrides=config.vae_overrides)
+
+    def world_phase(filename, overrides):
+        loaded = load_experiment(EXPERIMENTS / filename, data_root=root, val_buildings=config.val_buildings,
+                                 overrides=config.world_overrides + overrides)
+        return dataclasses.replace(loaded, vae=vae, vae_workdir=str(data_root.parent / vae.name))
+
+    pretrain = world_phase("synth_world_pretrain.py", config.pretrain_overrides)
+    finetune = dataclasses.replace(world_phase("synth_world_finetune.py", config.finetune_overrides),
+                                   init_from=str(data_root.parent / pretrain.name))
+    stage_i = rows[STAGE_I]
+    refine = load_experiment(EXPERIMENTS / "synth_refine.py", data_root=root)
+    refine = dataclasses.replace(refine, world=finetune, coarse=stage_i, methods=tuple(m for m, _ in REFINE_ROWS))
+    refine = apply_overrides(refine, config.refine_overrides, source="DemoConfig.refine_overrides")
+    servo = load_experiment(EXPERIMENTS / "synth_servo.py", data_root=root)
+    servo = dataclasses.replace(servo, world=finetune, coarse=stage_i,
+                                policies=("geometric", "stage1", "stage1+imagine/grid"))
+    servo = apply_overrides(servo, config.servo_overrides, source="DemoConfig.servo_overrides")
+    return {"rows": rows, "vae": vae, "pretrain": pretrain, "finetune": finetune, "refine": refine, "servo": servo}
+
+
+class Phases:
+    """Prints each phase's number, name and expected time at its start, and records the time it took."""
+
+    def __init__(self, expected_s: dict):
+        self.expected_s, self.seconds, self._current, self._started = expected_s, {}, None, 0.0
+
+    def start(self, name: str, detail: str = "") -> None:
+        self.stop()
+        expected = self.expected_s.get(name)
+        eta = f" (expected ~{_duration(expected)} on 2 CPU cores)" if expected else ""
+        print(f"\n[{PHASES.index(name) + 1}/{len(PHASES)}] {name}{eta}{': ' + detail if detail else ''}", flush=True)
+        self._current, self._started = name, time.perf_counter()
+
+    def stop(self) -> None:
+        if self._current is not None:
+            self.seconds[self._current] = time.perf_counter() - self._started
+            print(f"  ({self._current}: {_duration(self.seconds[self._current])})", flush=True)
+            self._current = None
+
+
+def _duration(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 90 else f"{seconds / 60:.0f} min"
+
+
+def subset_predictions(experiment, workdir: Path, split: str, rows: np.ndarray) -> np.ndarray:
+    """A trained Stage I row's predictions (N, 2) for `rows` of a labelled split (the refine subset)."""
+    from dreamnav_jax.coarse.train import load_data, load_trained, predict_rows
+    from dreamnav_jax.data import loader
+
+    data = load_data(experiment, progress=False, split=split)
+    fns, params = load_trained(experiment, workdir, data.feature_size_px)
+    source = loader.PairSource(data.index, data.images, data.features)
+    return predict_rows(fns, params, source, rows, experiment.batch_size)
+
+
 def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True) -> dict:
     from dreamnav_jax.coarse.evaluate import evaluate, evaluate_geometric, evaluate_snapped
-    from dreamnav_jax.coarse.train import train
-    from dreamnav_jax.config import load_experiment
+    from dreamnav_jax.coarse.train import train as train_coarse
+    from dreamnav_jax.refine import autoencoder
+    from dreamnav_jax.refine import train as world_train
+    from dreamnav_jax.refine.refine_eval import refine_eval
+    from dreamnav_jax.report import write_report
+    from dreamnav_jax.servo import servo
 
-    start = time.perf_counter()
+    out = Path(out)
+    started = time.perf_counter()
     data_root = out / "data"
-    print(f"[1/5] synthetic data set in {data_root}: {config.train_buildings} train buildings (campus styles "
-          f"{', '.join(world.styles_for('train', 'mix'))}), {config.test_buildings} masked test buildings (unseen "
-          f"styles {', '.join(world.styles_for('test', 'mix'))}), {config.size_px} px; reused if already there")
+    phases = Phases(dict(config.expected_s))
+    if config.quick:
+        print("QUICK demo: the same pipeline at toy scale; its numbers are not meant to mean anything")
+    phases.start("data", f"{config.train_buildings} train buildings (campus styles "
+                 f"{', '.join(world.styles_for('train', 'mix'))}), {config.test_buildings} masked test building(s) "
+                 f"(unseen styles {', '.join(world.styles_for('test', 'mix'))}), {config.size_px} px, in {data_root}; "
+                 "reused if already there")
     make_demo_data(data_root, config, progress)
+    exps = experiments(config, data_root)
 
-    print("[2/5] check-data")
+    phases.start("check-data")
     reports = check.check_data(data_root, progress=progress)
     print(check.format_report(reports))
     if any(r.errors for r in reports):
         raise RuntimeError("the demo data set failed its own check")
 
-    test = dataset.load_index(data_root, "test", progress=progress)
-    gt, source_frame = dataset.load_labels(test)
-    table = {name: metrics.summarize(pred, gt, source_frame) for name, pred in baselines(len(test), config.seed).items()}
-    print(f"\n[3/5] features, then training ({len(config.rows)} rows; checkpoints in {out}/<experiment>)")
-    experiments = {}
+    phases.start("Stage I training", f"features, then {len(config.rows)} rows; checkpoints in {out}/<experiment>")
     for name, filename in config.rows:
-        experiment = load_experiment(EXPERIMENTS / filename, data_root=str(data_root), steps=config.train_steps,
-                                     val_buildings=config.val_buildings)
-        experiments[filename] = experiment
+        experiment = exps["rows"][filename]
         t = time.perf_counter()
-        train(experiment, out / experiment.name, progress=progress)
+        train_coarse(experiment, out / experiment.name, progress=progress)
         print(f"  {name}: {experiment.name}, {experiment.steps} steps ({time.perf_counter() - t:.0f} s)")
 
-    print("\n[4/5] evaluation on the masked test split (unseen campuses), scored with its answer key")
+    phases.start("Stage I evaluation", "every row and the baselines on the masked test split (unseen campuses), "
+                 "scored with its answer key")
+    test = dataset.load_index(data_root, "test", progress=progress)
+    gt, source_frame = dataset.load_labels(test)
+    full = {name: metrics.summarize(pred, gt, source_frame) for name, pred in baselines(len(test), config.seed).items()}
     for name, filename in config.rows:
-        experiment = experiments[filename]
-        table[name] = evaluate(experiment, out / experiment.name, "test", progress=progress)
-    table["(d) geometric, no training"] = evaluate_geometric(experiments[STAGE_I], out / "geometric", "test",
-                                                             progress=progress)
+        experiment = exps["rows"][filename]
+        full[name] = evaluate(experiment, out / experiment.name, "test", progress=progress)
+    full["(d) geometric, no training"] = evaluate_geometric(exps["rows"][STAGE_I], out / "geometric", "test",
+                                                            progress=progress)
     for name, filename in config.rows:  # (d) is on the lattice already
-        experiment = experiments[filename]
-        table[f"{name} + snap"] = evaluate_snapped(experiment, out / experiment.name, "test", progress=progress)
-    print("\nthe table (test split, %d pairs):" % len(test))
-    print(metrics.metrics_table(table))
+        experiment = exps["rows"][filename]
+        full[f"{name} + snap"] = evaluate_snapped(experiment, out / experiment.name, "test", progress=progress)
+    print(f"\nStage I's table (the whole test split, {len(test)} pairs):")
+    print(metrics.metrics_table(full))
 
-    print("\n[5/5] submission from Stage I")
-    stage_i = experiments[STAGE_I]
+    phases.start("VAE", f"{exps['vae'].steps} steps, {exps['vae'].image_px} px")
+    autoencoder.train(exps["vae"], out / exps["vae"].name, progress=progress)
+    phases.start("world model", f"pretrain {exps['pretrain'].steps} steps, then the paper's finetune "
+                 f"{exps['finetune'].steps} steps")
+    for phase in ("pretrain", "finetune"):
+        result = world_train.train(exps[phase], out / exps[phase].name, progress=progress)
+        print(f"  {exps[phase].name}: validation L_diff {result['val_loss']:.4f}")
+
+    refine_config = exps["refine"]
+    phases.start("refine", f"Stage I refined by the world model on {refine_config.pairs} seeded pairs of "
+                 f"{refine_config.split}, {len(refine_config.methods)} methods")
+    refined = refine_eval(refine_config, out / refine_config.name, progress=progress)
+    subset, predictions = _subset_table(config, exps, out, refined)
+    print(f"\nthe demo's table ({refined['pairs']} seeded pairs of {refine_config.split}, the paper's ablation order, "
+          "then the baselines and the rows past the paper):")
+    print(metrics.metrics_table(subset))
+
+    servo_config = exps["servo"]
+    phases.start("servo", f"{servo_config.episodes} episodes, at most {servo_config.max_steps} steps, "
+                 f"{len(servo_config.policies)} policies")
+    servoed = servo(servo_config, out / servo_config.name, progress=progress)
+
+    phases.start("submission and report")
+    stage_i = exps["rows"][STAGE_I]
     zip_path = out / "submission.zip"
     shutil.copyfile(out / stage_i.name / "submission-test.zip", zip_path)
     sub_h, sub_r, _ = submit.read_submission(zip_path, expected_lines=len(test))
     scored = metrics.summarize(np.stack([sub_h, sub_r], axis=1), gt, source_frame)
     print(f"{zip_path}: valid, {len(sub_h)} lines; MAE_H {scored['mae_heading_deg']:.2f} deg, "
           f"MAE_R {scored['mae_range_m']:.2f} m")
-
-    result = {"test": table, "seconds": time.perf_counter() - start}
-    write_text_atomic(out / "metrics.json", json.dumps(result, indent=2))
-    print(f"\nwrote {out / 'metrics.json'} and {zip_path}; runs in {out}/<experiment>/ ({result['seconds']:.0f} s)")
+    phases.stop()
+    result = {"quick": config.quick, "test": full, "subset": subset, "subset_pairs": refined["pairs"],
+              "subset_split": refine_config.split,
+              "refine": {k: v for k, v in refined.items() if k != "predictions"}, "servo": {k: v for k, v in servoed.items() if k != "runs"},
+              "phase_seconds": phases.seconds, "seconds": time.perf_counter() - started,
+              "data": [{"split": r.split, "buildings": r.buildings, "images": r.images, "pairs": r.pairs,
+                        "image_sizes": sorted({f"{w}x{h}" for w, h in r.image_sizes})} for r in reports]}
+    write_text_atomic(out / "metrics.json", json.dumps(result, indent=2, default=str))
+    report_path = write_report(out, config, exps, result, predictions)
+    print(f"\nwrote {report_path} (with its figures), {out / 'metrics.json'} and {zip_path}; runs in "
+          f"{out}/<experiment>/ ({_duration(result['seconds'])})")
     return result
+
+
+def _subset_table(config: DemoConfig, exps: dict, out: Path, refined: dict) -> tuple[dict, dict]:
+    """The refine subset's table in the paper's order: rows (a)–(c), (c) + Stage II; the baselines; past the paper.
+    Returns (table {row: metrics}, predictions {row: (N, 2)})."""
+    index = dataset.load_index(exps["refine"].data_root, exps["refine"].split, progress=False)
+    rows = np.asarray(refined["rows"])
+    gt, source_frame = dataset.load_labels(index)
+    gt, source_frame = gt[rows], source_frame[rows]
+    refined_pred, refined_table = refined["predictions"], refined["table"]
+    predictions = {}
+    for name, filename in config.rows:
+        experiment = exps["rows"][filename]
+        predictions[name] = (refined_pred["Stage I"] if filename == STAGE_I else
+                             subset_predictions(experiment, out / experiment.name, exps["refine"].split, rows))
+    renamed = {f"Stage I + {m}": name for m, name in REFINE_ROWS}
+    if "Stage I + imagine/grid" in refined_pred:
+        predictions[STAGE_II_ROW] = refined_pred["Stage I + imagine/grid"]
+    predictions.update(baselines(len(rows), config.seed))
+    predictions["(d) geometric, no training"] = refined_pred["geometric"]
+    predictions["(c) + snap"] = refined_pred["Stage I + snap"]
+    predictions.update({renamed[k]: v for k, v in refined_pred.items() if k in renamed and renamed[k] != STAGE_II_ROW})
+    stage_i_name = next(name for name, f in config.rows if f == STAGE_I)
+    table = {}
+    for name, pred in predictions.items():
+        source = {STAGE_II_ROW: "Stage I + imagine/grid", "(d) geometric, no training": "geometric",
+                  "(c) + snap": "Stage I + snap", stage_i_name: "Stage I",
+                  **{v: k for k, v in renamed.items()}}.get(name)
+        # the refine table's rows carry its extras (selector accuracy, intervals); the others are scored here
+        table[name] = refined_table[source] if source in refined_table else metrics.summarize(pred, gt, source_frame)
+    return table, predictions

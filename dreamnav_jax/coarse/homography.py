@@ -13,6 +13,8 @@ the lattice of legal labels. Pairs with too few matches for a homography fall ba
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from dreamnav_jax.pairuav import geometry
@@ -70,29 +72,43 @@ class GeometricBaseline:
         return self.labels[int(np.argmin(cost))], True
 
 
+@functools.lru_cache(maxsize=4)
+def _matcher(ratio: float):
+    import jax
+
+    from dreamnav_jax.coarse.cues import match_mutual_nn
+
+    return jax.jit(jax.vmap(lambda da, va, db, vb: match_mutual_nn(da, va, db, vb, ratio=ratio)))
+
+
+def predict_features(baseline: GeometricBaseline, cue_config, kp_a, desc_a, valid_a, kp_b, desc_b, valid_b):
+    """Predictions (B, 2) and whether each had a verified fit (B,) bool, from the padded features of B image
+    pairs (keypoints (B, K, 2), descriptors (B, K, D), valid (B, K); numpy), matched as Stage I matches them."""
+    import jax.numpy as jnp
+
+    idx, confidence, matched = (np.asarray(x) for x in _matcher(cue_config.ratio)(
+        jnp.asarray(desc_a), jnp.asarray(valid_a), jnp.asarray(desc_b), jnp.asarray(valid_b)))
+    keep = matched & (confidence > cue_config.tau)
+    out, fitted = np.zeros((len(kp_a), 2)), np.zeros(len(kp_a), bool)
+    for j in range(len(kp_a)):
+        out[j], fitted[j] = baseline.predict(kp_a[j][keep[j]], kp_b[j][idx[j][keep[j]]])
+    return out, fitted
+
+
 def predict_pairs(index, features, cue_config, rows=None, *, batch_size: int = 256, progress: bool = True):
     """Predictions (N, 2) for `rows` of a PairIndex, and whether each had a verified fit (N,) bool (the others
     are predicted as no motion)."""
-    import jax
-    import jax.numpy as jnp
     from tqdm.auto import tqdm
-
-    from dreamnav_jax.coarse.cues import match_mutual_nn
 
     rows = np.arange(len(index)) if rows is None else np.asarray(rows)
     width, height = (int(v) for v in np.unique(features.image_size_px, axis=0)[0])
     baseline = GeometricBaseline(width, height)
-    match = jax.jit(jax.vmap(lambda da, va, db, vb: match_mutual_nn(da, va, db, vb, ratio=cue_config.ratio)))
     out, fitted = np.zeros((len(rows), 2)), np.zeros(len(rows), bool)
+    f = features
     for start in tqdm(range(0, len(rows), batch_size), desc="geometric baseline", disable=not progress, leave=False):
         chunk = rows[start:start + batch_size]
         a, b = index.image_a[chunk], index.image_b[chunk]
-        idx, confidence, matched = (np.asarray(x) for x in match(
-            jnp.asarray(features.descriptors[a]), jnp.asarray(features.valid[a]),
-            jnp.asarray(features.descriptors[b]), jnp.asarray(features.valid[b])))
-        keep = matched & (confidence > cue_config.tau)
-        for j in range(len(chunk)):
-            src = features.keypoints_px[a[j]][keep[j]]
-            tgt = features.keypoints_px[b[j]][idx[j][keep[j]]]
-            out[start + j], fitted[start + j] = baseline.predict(src, tgt)
+        out[start:start + len(chunk)], fitted[start:start + len(chunk)] = predict_features(
+            baseline, cue_config, f.keypoints_px[a], f.descriptors[a], f.valid[a], f.keypoints_px[b], f.descriptors[b],
+            f.valid[b])
     return out, fitted

@@ -108,7 +108,8 @@ def per_pair_errors(pred: np.ndarray, gt: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool = True) -> dict:
-    """The table of Stage I and each refinement method on the config's subset (see the module)."""
+    """The table of Stage I and each refinement method on the config's subset (see the module): what
+    `refine-<split>.json` holds, and "predictions" {row name: (N, 2)} on the subset's rows."""
     from tqdm.auto import tqdm
 
     from dreamnav_jax.coarse import homography
@@ -227,7 +228,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     if shown:
         plot_refine(shown, workdir / f"refine-{config.split}.png")
         print(f"wrote {workdir}/refine-{config.split}.json, .txt, .png and the rows' predictions")
-    return result
+    return {**result, "predictions": predictions}
 
 
 def plot_refine(shown: list[dict], path: Path) -> None:

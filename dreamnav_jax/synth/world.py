@@ -131,6 +131,17 @@ def synth_split(out: str | Path, *, buildings: int, split: str = "train", style:
     return {"written": len(todo), "skipped": len(plan) - len(todo)}
 
 
+def draw_map(ax, scene: Scene) -> None:
+    """The scene seen from above on a matplotlib axis, in world metres (x east to the right, y north up, the
+    target building at the origin), with the sun's shadows darkened."""
+    scene = jax.tree.map(np.asarray, scene)
+    side_m = scene.height_m.shape[0] * float(scene.cell_m)
+    x0, y0 = (float(v) for v in scene.origin_m)
+    relief = np.clip(1.0 - 0.6 * (scene.height_m < scene.shadow_m - 0.05)[..., None], 0, 1)
+    ax.imshow(np.transpose(scene.top_rgb * relief, (1, 0, 2)), origin="lower",
+              extent=(x0, x0 + side_m, y0, y0 + side_m))
+
+
 def write_montage(path: str | Path, *, seed: int, style: str, size_px: int = 256, supersample: int = 1,
                   frames=(1, 10, 20, 30, 40, 54), config: SceneConfig = SceneConfig()) -> Path:
     """A PNG of one building: the listed orbit frames and a top-down map with the orbit drawn on it."""
@@ -152,12 +163,9 @@ def write_montage(path: str | Path, *, seed: int, style: str, size_px: int = 256
         ax.set_title(f"frame {f}: azimuth {float(azimuth) % 360:.0f} deg, {float(distance):.1f} m")
         ax.axvline(size_px / 2, color="w", lw=0.5, alpha=0.5)
         ax.axhline(size_px / 2, color="w", lw=0.5, alpha=0.5)
-    # top-down map: x east to the right, y north up; relief from the heights
     half = config.extent_m / 2
-    relief = np.clip(1.0 - 0.6 * (scene.height_m < scene.shadow_m - 0.05)[..., None], 0, 1)
-    extent = (-half, half, -half, half)
     for ax, zoom in zip(axes.ravel()[6:], (half, 200.0)):
-        ax.imshow(np.transpose(scene.top_rgb * relief, (1, 0, 2)), origin="lower", extent=extent)
+        draw_map(ax, scene)
         steps = np.linspace(0, geometry.frame_step(geometry.NUM_FRAMES), 400)
         position = geometry.camera_position(*geometry.step_state(steps))
         ax.plot(position[:, 0], position[:, 1], color="yellow", lw=1)

@@ -1,0 +1,372 @@
+"""Closed-loop visual servoing in the synthetic world: what the paper calls servoing but scores in one step.
+
+    dreamnav servo --config experiments/synth_servo.py [--episodes 24] [--noise-heading-deg 1]
+
+An episode starts at a source frame's orbit pose with a target image (another frame of the same building).
+Each step shows the policy the current view and the target, executes its predicted action (heading added
+to the azimuth, range to the distance; optionally with Gaussian actuator noise), and renders the new view
+with the synthetic world (`synth.render`, `vmap` over the episodes of a building). An action below the stop
+thresholds is the episode's last; so is the step limit. An episode succeeds when its final 3-D camera
+position is within `success_radius_m` of the target's. The first step alone is the one-step number the
+benchmark scores, on the same episodes.
+
+Policies (`ServoConfig.policies`):
+  "geometric"          — the training-free baseline (`coarse.homography`), on the same SIFT matches;
+  "stage1"             — the Stage I run;
+  "stage1+<scorer>/grid" — Stage I refined by the world model over the paper's 3×3 grid, scorer "imagine"
+                         (the paper's) or "denoise" (`refine.inference`).
+The lattice candidate sets of refine-eval assume a pair of protocol frames, which a closed loop leaves after its
+first step, so they are not offered here.
+
+The current views are rendered without the data's JPEG encoding and encoded the way the labelled split's images
+were (JPEG 95), so the policies see what they saw in training. Distances are clipped to
+[`min_distance_m`, `max_distance_m`], where the orbit model's camera stays above the scene.
+Writes `<workdir>/servo-<split>.json`, `.txt` (the table) and `.png` (trajectories on the scenes' maps).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dreamnav_jax.coarse.train import TrainConfig
+from dreamnav_jax.errors import UserError
+from dreamnav_jax.fileio import atomic_path, map_threads, write_text_atomic
+from dreamnav_jax.pairuav import dataset, geometry
+from dreamnav_jax.refine.train import WorldTrainConfig
+
+REFINED_PREFIX = "stage1+"
+REFINE_SCORERS = ("imagine", "denoise")
+CAPTURE_QUALITY = 95  # the labelled layout's JPEG quality (`dataset.write_building`)
+
+
+@dataclasses.dataclass(frozen=True)
+class ServoConfig:
+    name: str
+    data_root: str
+    coarse: TrainConfig  # Stage I's experiment
+    coarse_workdir: str
+    world: WorldTrainConfig | None = None  # the world model's experiment, for the "stage1+..." policies
+    world_workdir: str | None = None
+    split: str = "test_labelled"  # labelled, with the synthetic world's scene files
+    policies: tuple = ("geometric", "stage1", "stage1+imagine/grid")
+    episodes: int = 24
+    max_steps: int = 5
+    stop_heading_deg: float = 4.0  # one orbit step's heading
+    stop_range_m: float = 2.0
+    noise_heading_deg: float = 0.0  # actuator noise (standard deviations), per executed action
+    noise_range_m: float = 0.0
+    success_radius_m: float = 10.0  # the benchmark's SR 3-D radius
+    min_distance_m: float = 60.0
+    max_distance_m: float = 400.0
+    ddim_steps: int = 20
+    denoise_draws: int = 8
+    batch: int = 8  # episodes per compiled policy call (padded)
+    seed: int = 0
+    trajectories: int = 4  # episodes drawn on the map
+
+    def __post_init__(self):
+        for policy in self.policies:
+            if policy in ("geometric", "stage1"):
+                continue
+            score, _, candidates = policy.removeprefix(REFINED_PREFIX).partition("/")
+            if not policy.startswith(REFINED_PREFIX) or score not in REFINE_SCORERS or candidates != "grid":
+                raise UserError(f"ServoConfig.policies: {policy!r} is not 'geometric', 'stage1' or "
+                                f"'stage1+<scorer>/grid' with a scorer in {REFINE_SCORERS}")
+            if self.world is None or self.world_workdir is None:
+                raise UserError(f"ServoConfig.policies: {policy!r} needs world and world_workdir")
+        if self.episodes < 1 or self.max_steps < 1 or self.batch < 1:
+            raise UserError(f"ServoConfig: episodes={self.episodes}, max_steps={self.max_steps} and batch="
+                            f"{self.batch} must be at least 1")
+        if not 0 < self.min_distance_m < self.max_distance_m:
+            raise UserError(f"ServoConfig: need 0 < min_distance_m ({self.min_distance_m}) < max_distance_m "
+                            f"({self.max_distance_m})")
+
+
+def as_captured(images: np.ndarray, quality: int = CAPTURE_QUALITY) -> np.ndarray:
+    """RGB uint8 images (N, H, W, 3) through the JPEG encoding the data's images went through."""
+    import cv2
+
+    def one(image):
+        ok, buffer = cv2.imencode(".jpeg", image[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality])
+        return cv2.imdecode(buffer, cv2.IMREAD_COLOR)[..., ::-1]
+
+    return np.stack([one(image) for image in images])
+
+
+def resize(images: np.ndarray, size_px: int) -> np.ndarray:
+    """(N, S, S, 3) uint8 → (N, size_px, size_px, 3), as the image cache resizes (`data.images.image_cache`)."""
+    import cv2
+
+    if images.shape[1] == size_px:
+        return images
+    interpolation = cv2.INTER_AREA if images.shape[1] > size_px else cv2.INTER_LINEAR
+    return np.stack([cv2.resize(image, (size_px, size_px), interpolation=interpolation) for image in images])
+
+
+def extract(images: np.ndarray, feature_config) -> dict:
+    """Padded features of images (N, S, S, 3) as loader-batch arrays: keypoints (N, K, 2), descriptors, valid."""
+    from dreamnav_jax.data.features import extract_padded
+
+    results = list(map_threads(lambda image: extract_padded(image, feature_config), list(images),
+                               desc="features", progress=False))
+    return {"kp": np.stack([r[0] for r in results]), "desc": np.stack([r[1] for r in results]),
+            "valid": np.stack([r[3] for r in results])}
+
+
+def _padded(n: int, batch: int):
+    """Index chunks of at most `batch`, each padded to `batch` by repeating its last entry: [(chunk, padded)]."""
+    out = []
+    for start in range(0, n, batch):
+        chunk = np.arange(start, min(start + batch, n))
+        out.append((chunk, np.concatenate([chunk, np.full(batch - len(chunk), chunk[-1])])))
+    return out
+
+
+class Policies:
+    """The policies of a config, as functions (current views (E, S, S, 3) uint8 at the data's size, episode
+    indices (E,)) → actions (E, 2) (heading_deg, range_m); targets and their features are prepared once."""
+
+    def __init__(self, config: ServoConfig, targets: np.ndarray, render_px: int):
+        import jax.numpy as jnp
+
+        from dreamnav_jax.coarse import homography
+        from dreamnav_jax.coarse.train import load_trained
+
+        self.config = config
+        self.coarse_config = dataclasses.replace(config.coarse, data_root=config.data_root)
+        self.feature_size = jnp.asarray([render_px, render_px], jnp.float32)
+        self.coarse_fns, self.coarse_params = load_trained(self.coarse_config, config.coarse_workdir, self.feature_size)
+        self.targets = targets
+        self.target_features = extract(targets, self.coarse_config.features)
+        self.targets_coarse = resize(targets, self.coarse_config.coarse.image_px)
+        self.baseline = homography.GeometricBaseline(render_px, render_px)
+        self.world_params = None
+        if any(p.startswith(REFINED_PREFIX) for p in config.policies):
+            from dreamnav_jax.refine.inference import load_world_params
+
+            world = dataclasses.replace(config.world, data_root=config.data_root,
+                                        vae=dataclasses.replace(config.world.vae, data_root=config.data_root))
+            self.world_params = load_world_params(world, config.world_workdir)
+            self.targets_world = resize(targets, self.world_params.image_px)
+
+    def __call__(self, policy: str, views: np.ndarray, episodes: np.ndarray, key) -> np.ndarray:
+        features = extract(views, self.coarse_config.features)
+        t = self.target_features
+        if policy == "geometric":
+            from dreamnav_jax.coarse import homography
+
+            pred, _ = homography.predict_features(
+                self.baseline, self.coarse_config.coarse.cues, features["kp"], features["desc"], features["valid"],
+                t["kp"][episodes], t["desc"][episodes], t["valid"][episodes])
+            return pred.astype(np.float32)
+        coarse = self._stage1(views, features, episodes)
+        if policy == "stage1":
+            return coarse
+        return self._refined(policy, views, episodes, coarse, key)
+
+    def _stage1(self, views, features, episodes) -> np.ndarray:
+        import jax.numpy as jnp
+
+        t, size = self.target_features, self.coarse_config.coarse.image_px
+        current = resize(views, size)
+        out = np.zeros((len(views), 2), np.float32)
+        for chunk, padded in _padded(len(views), self.config.batch):
+            e = episodes[padded]
+            batch = {"src_rgb": current[padded], "tgt_rgb": self.targets_coarse[e],
+                     "kp_src": features["kp"][padded], "desc_src": features["desc"][padded],
+                     "valid_src": features["valid"][padded], "kp_tgt": t["kp"][e], "desc_tgt": t["desc"][e],
+                     "valid_tgt": t["valid"][e]}
+            heading, range_m = self.coarse_fns.predict(self.coarse_params, {k: jnp.asarray(v) for k, v in batch.items()})
+            out[chunk] = np.stack([np.asarray(heading), np.asarray(range_m)], axis=1)[: len(chunk)]
+        return out
+
+    def _refined(self, policy, views, episodes, coarse, key) -> np.ndarray:
+        import jax
+        import jax.numpy as jnp
+
+        from dreamnav_jax.refine.inference import grid_candidates, grid_offsets
+        from dreamnav_jax.refine.refine_eval import _compiled
+
+        score = policy.removeprefix(REFINED_PREFIX).partition("/")[0]
+        run = _compiled(score, self.config.ddim_steps, 0.0, self.config.denoise_draws, (0.0, 1.0), False)
+        current = resize(views, self.world_params.image_px)
+        candidates = np.asarray(grid_candidates(coarse, grid_offsets()))
+        out = np.zeros((len(views), 2), np.float32)
+        for number, (chunk, padded) in enumerate(_padded(len(views), self.config.batch)):
+            result = run(self.world_params, jnp.asarray(current[padded]), jnp.asarray(self.targets_world[episodes[padded]]),
+                         jnp.asarray(candidates[padded]), jax.random.fold_in(key, number), None)
+            out[chunk] = np.asarray(result.action)[: len(chunk)]
+        return out
+
+
+def run_episodes(config: ServoConfig, policy: str, policies: Policies, scenes: dict, building: np.ndarray,
+                 start_state: np.ndarray, render_px: int, supersample: dict, *, progress: bool = True) -> dict:
+    """One policy's closed loop over every episode; returns states (steps + 1, E, 2) (azimuth_deg, distance_m;
+    rows past an episode's end repeat its final state), steps (E,), stopped (E,) bool and seconds."""
+    import jax
+    from tqdm.auto import tqdm
+
+    from dreamnav_jax.synth.render import render_orbit, to_uint8
+
+    n = len(start_state)
+    state = start_state.astype(np.float64).copy()
+    states, steps = [state.copy()], np.zeros(n, np.int32)
+    active, stopped = np.ones(n, bool), np.zeros(n, bool)
+    rng = np.random.default_rng(config.seed + 7)
+    key = jax.random.key(config.seed)
+    started = time.perf_counter()
+    for step in tqdm(range(config.max_steps), desc=f"servo {policy}", disable=not progress, leave=False):
+        live = np.flatnonzero(active)
+        if not len(live):
+            states.append(state.copy())
+            continue
+        views = np.zeros((len(live), render_px, render_px, 3), np.uint8)
+        for b in np.unique(building[live]):  # one scene per call, its episodes vmapped in fixed-size chunks
+            members = np.flatnonzero(building[live] == b)
+            for chunk, padded in _padded(len(members), config.batch):
+                s = state[live[members[padded]]]
+                images = to_uint8(render_orbit(scenes[b], s[:, 0], s[:, 1], size_px=render_px,
+                                               supersample=supersample[b]))
+                views[members[chunk]] = images[: len(chunk)]
+        action = policies(policy, as_captured(views), live, jax.random.fold_in(key, step)).astype(np.float64)
+        action = np.where(np.isfinite(action), action, 0.0)  # a policy that gives up does not move
+        small = (np.abs(action[:, 0]) < config.stop_heading_deg) & (np.abs(action[:, 1]) < config.stop_range_m)
+        executed = action + rng.normal(size=action.shape) * [config.noise_heading_deg, config.noise_range_m]
+        state[live, 0] += executed[:, 0]
+        state[live, 1] = np.clip(state[live, 1] + executed[:, 1], config.min_distance_m, config.max_distance_m)
+        steps[live] += 1
+        stopped[live[small]] = True
+        active[live[small]] = False
+        states.append(state.copy())
+    return {"states": np.stack(states), "steps": steps, "stopped": stopped, "seconds": time.perf_counter() - started}
+
+
+def servo(config: ServoConfig, workdir: str | Path, *, progress: bool = True) -> dict:
+    """Every policy's closed loop on the same seeded episodes; the table (see the module)."""
+    from dreamnav_jax.synth import world
+
+    workdir = Path(workdir)
+    index = dataset.load_index(config.data_root, config.split, progress=progress)
+    if not index.labelled:
+        raise UserError(f"{index.pair_dir}: servo needs a labelled split (the episodes' start and target frames)")
+    moving = np.flatnonzero(index.frame_a != index.frame_b)
+    rng = np.random.default_rng(config.seed)
+    rows = np.sort(rng.choice(moving, size=min(config.episodes, len(moving)), replace=False))
+    tour = Path(config.data_root) / f"{config.split}{dataset.TOUR_SUFFIX}"
+    building = index.building[rows]
+    scenes, supersample = {}, {}
+    for b in np.unique(building):
+        path = tour / index.buildings[b] / world.SCENE_FILE
+        if not path.is_file():
+            raise UserError(f"{path} does not exist: servo renders new views with the synthetic world, so it needs "
+                            "a synthetic split with its scene files (a real PairUAV split has none)")
+        scene, record = world.load_scene(path)
+        scenes[b], supersample[b] = world.to_device(scene), int(record.get("supersample", 1))
+    targets = np.stack([dataset.load_image(index.image_path(int(i))) for i in index.image_b[rows]])
+    render_px = int(targets.shape[1])
+    frame_a, frame_b = index.frame_a[rows], index.frame_b[rows]
+    start = np.stack(geometry.orbit_state(frame_a), axis=1).astype(np.float64)
+    target_state = np.stack(geometry.orbit_state(frame_b), axis=1).astype(np.float64)
+    target_position = geometry.camera_position(target_state[:, 0], target_state[:, 1])
+
+    policies = Policies(config, targets, render_px)
+    table, runs = {}, {}
+    for policy in config.policies:
+        run = run_episodes(config, policy, policies, scenes, building, start, render_px, supersample, progress=progress)
+        error = np.linalg.norm(geometry.camera_position(run["states"][..., 0], run["states"][..., 1])
+                               - target_position[None], axis=-1)  # (steps + 1, E)
+        final, first = error[-1], error[1]
+        runs[policy] = {"states": run["states"].tolist(), "error_m": error.tolist(), "steps": run["steps"].tolist()}
+        table[policy] = {
+            "one_step_success": float(np.mean(first < config.success_radius_m)),
+            "one_step_error_m": float(np.mean(first)),
+            "closed_loop_success": float(np.mean(final < config.success_radius_m)),
+            "final_error_m": float(np.mean(final)),
+            "median_final_error_m": float(np.median(final)),
+            "mean_steps": float(np.mean(run["steps"])),
+            "stopped": float(np.mean(run["stopped"])),
+            "seconds_per_episode_step": run["seconds"] / max(1, int(run["steps"].sum())),
+        }
+    result = {"split": config.split, "episodes": len(rows), "rows": rows.tolist(), "max_steps": config.max_steps,
+              "stop": [config.stop_heading_deg, config.stop_range_m],
+              "noise": [config.noise_heading_deg, config.noise_range_m], "success_radius_m": config.success_radius_m,
+              "start_error_m": float(np.mean(np.linalg.norm(geometry.camera_position(start[:, 0], start[:, 1])
+                                                            - target_position, axis=-1))),
+              "buildings": [index.buildings[b] for b in building], "frame_a": frame_a.tolist(),
+              "frame_b": frame_b.tolist(), "table": table, "runs": runs}
+    text = format_servo(result)
+    workdir.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(workdir / f"servo-{config.split}.json", json.dumps(result) + "\n")
+    write_text_atomic(workdir / f"servo-{config.split}.txt", text + "\n")
+    print(text)
+    if config.trajectories:
+        plot_trajectories(result, {b: scenes[b] for b in scenes}, index, workdir / f"servo-{config.split}.png",
+                          count=config.trajectories)
+    print(f"wrote {workdir}/servo-{config.split}.json, .txt and .png")
+    return result
+
+
+def format_servo(result: dict) -> str:
+    noise = result["noise"]
+    lines = [f"closed-loop servoing on {result['episodes']} episodes of {result['split']} (start {result['start_error_m']:.0f} m "
+             f"from the target on average; at most {result['max_steps']} steps; stop below {result['stop'][0]:g} deg and "
+             f"{result['stop'][1]:g} m; actuator noise {noise[0]:g} deg, {noise[1]:g} m; success within "
+             f"{result['success_radius_m']:g} m in 3-D)",
+             f"{'policy':24s} {'1-step SR':>9s} {'1-step err':>10s} {'loop SR':>8s} {'final err':>9s} {'median':>7s} "
+             f"{'steps':>6s} {'stopped':>8s} {'s/step':>7s}"]
+    for policy, row in result["table"].items():
+        lines.append(f"{policy:24s} {row['one_step_success']:9.1%} {row['one_step_error_m']:8.1f} m "
+                     f"{row['closed_loop_success']:8.1%} {row['final_error_m']:7.1f} m {row['median_final_error_m']:5.1f} m "
+                     f"{row['mean_steps']:6.2f} {row['stopped']:8.1%} {row['seconds_per_episode_step']:7.2f}")
+    return "\n".join(lines)
+
+
+def plot_trajectories(result: dict, scenes: dict, index, path: Path, *, count: int = 4) -> None:
+    """The first `count` episodes on their scene's map: start, target, and each policy's positions step by step."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from dreamnav_jax.synth.world import draw_map
+
+    count = min(count, result["episodes"])
+    fig, axes = plt.subplots(1, count, figsize=(4.6 * count, 4.8), squeeze=False)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    building_of = {name: b for b, name in enumerate(index.buildings)}
+    for e, ax in enumerate(axes[0]):
+        b = building_of[result["buildings"][e]]
+        draw_map(ax, scenes[b])
+        fa, fb = result["frame_a"][e], result["frame_b"][e]
+        orbit = geometry.camera_position(*geometry.step_state(np.linspace(0, geometry.frame_step(geometry.NUM_FRAMES), 400)))
+        ax.plot(orbit[:, 0], orbit[:, 1], color="white", lw=0.6, alpha=0.5)
+        src = geometry.camera_position(*geometry.orbit_state(fa))
+        tgt = geometry.camera_position(*geometry.orbit_state(fb))
+        for p, (policy, run) in enumerate(result["runs"].items()):
+            states = np.asarray(run["states"])[: run["steps"][e] + 1, e]
+            xyz = geometry.camera_position(states[:, 0], states[:, 1])
+            # each action moves along the orbit (azimuth and distance together): arcs between the stops
+            along = np.linspace(0, 1, 24)[None, :, None]
+            moved = (states[:-1, None] + along * (states[1:, None] - states[:-1, None])).reshape(-1, 2)
+            arc = geometry.camera_position(moved[:, 0], moved[:, 1]) if len(moved) else xyz
+            colour = colours[p % len(colours)]
+            ax.plot(arc[:, 0], arc[:, 1], "-", color=colour, lw=1.2, label=f"{policy} ({run['error_m'][-1][e]:.0f} m)")
+            ax.plot(xyz[1:, 0], xyz[1:, 1], "o", color=colour, ms=3)
+        ax.scatter([src[0]], [src[1]], marker="s", s=60, color="white", edgecolor="black", zorder=4, label="start")
+        ax.scatter([tgt[0]], [tgt[1]], marker="*", s=160, color="yellow", edgecolor="black", zorder=4, label="target")
+        ax.set_xlim(-230, 230)
+        ax.set_ylim(-230, 230)
+        ax.set_title(f"{result['buildings'][e]}: frame {fa} -> {fb}", fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.legend(fontsize=6, loc="lower left", framealpha=0.7)
+    fig.suptitle("closed-loop trajectories seen from above (final 3-D error to the target in brackets)", fontsize=10)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=80)
+    plt.close(fig)
