@@ -40,8 +40,8 @@ REFINE_ROWS = (("imagine/grid", STAGE_II_ROW),
 PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE", "world model", "refine",
           "servo", "submission and report")
 # seconds each phase took in a fresh-clone `make demo` on 2 CPU cores (README), printed as the expectation
-EXPECTED_S = {"data": 100, "check-data": 15, "Stage I training": 1050, "Stage I evaluation": 200, "VAE": 330,
-              "world model": 500, "refine": 240, "servo": 160, "submission and report": 20}
+EXPECTED_S = {"data": 100, "check-data": 15, "Stage I training": 1090, "Stage I evaluation": 180, "VAE": 260,
+              "world model": 420, "refine": 280, "servo": 110, "submission and report": 20}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,14 +54,15 @@ class DemoConfig:
     seed: int = 0
     test_seed: int = 1
     rows: tuple = ROWS
-    # dotted-path overrides ("steps=40") of the experiment files, for a smaller run; empty: the files as they are
-    coarse_overrides: tuple = ()  # every Stage I row
-    vae_overrides: tuple = ()
+    # dotted-path overrides ("steps=40") of the experiment files. The defaults fit the whole demo in 45 minutes on
+    # 2 CPU cores: fewer steps than the files (which `make train-coarse` / `train-world` run, continuing these runs)
+    coarse_overrides: tuple = ("steps=800", "warmup_steps=80")  # every Stage I row, the same budget for each
+    vae_overrides: tuple = ("steps=300",)
     world_overrides: tuple = ()  # both phases of the world model
-    pretrain_overrides: tuple = ()
-    finetune_overrides: tuple = ()
+    pretrain_overrides: tuple = ("steps=800",)
+    finetune_overrides: tuple = ("steps=250", "warmup_steps=25")
     refine_overrides: tuple = ()
-    servo_overrides: tuple = ()
+    servo_overrides: tuple = ("episodes=16",)
     expected_s: tuple = tuple(EXPECTED_S.items())  # (phase, seconds) printed at each phase's start
     quick: bool = False  # a toy run: the report says its numbers mean nothing
 
