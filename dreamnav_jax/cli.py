@@ -108,7 +108,7 @@ def _cmd_synth(args) -> int:
 
 
 # the config class each command trains or evaluates (module, class name): imported only when checked
-CONFIG_CLASSES = {"train-coarse": "coarse", "eval-coarse": "coarse", "eval-geometric": "coarse",
+CONFIG_CLASSES = {"features": "coarse", "train-coarse": "coarse", "eval-coarse": "coarse", "eval-geometric": "coarse",
                   "train-vae": "vae", "train-world": "world", "eval-world": "world", "refine-eval": "refine",
                   "servo": "servo"}
 
@@ -135,6 +135,22 @@ def _experiment(args):
                             f"{wanted.__name__} (see experiments/README.md for which file is which)")
     workdir = args.workdir or Path("runs") / config.name
     return config, workdir
+
+
+def _cmd_features(args) -> int:
+    import time
+
+    from dreamnav_jax.coarse.train import load_data
+
+    config, _ = _experiment(args)
+    started = time.perf_counter()
+    data = load_data(config, progress=not args.quiet, split=args.split, features=True)
+    f = data.features
+    print(f"{data.index.pair_dir}: {len(data.index.images)} images cached at {config.coarse.image_px} px, "
+          f"{int(f.valid.sum())} keypoints ({f.valid.sum(axis=1).mean():.0f} per image, at most "
+          f"{config.features.max_keypoints}; extractor {config.features.extractor}) in {time.perf_counter() - started:.0f} s; "
+          "train-coarse and eval-coarse read them from the cache beside the data")
+    return 0
 
 
 def _cmd_train_coarse(args) -> int:
@@ -313,6 +329,10 @@ def build_parser() -> argparse.ArgumentParser:
          "Fits the ground-plane homography between the two views with OpenCV (RANSAC, on the config's cached "
          "SIFT matches) and predicts the label of the orbit frame pair whose model homography is nearest. "
          "Writes into runs/geometric unless --workdir is given."),
+        ("features", _cmd_features, "extract and cache a split's SIFT features and model-size images (Stage I's inputs)",
+         "Builds the caches train-coarse and eval-coarse read, beside the data: the split's images at the config's "
+         "model size, and its keypoints and descriptors. Optional (training builds them when missing); run it once per "
+         "split to see the extraction's time and keypoint counts before training."),
         ("train-vae", _cmd_train_vae, "train Stage II's autoencoder (the world model's VAE) on a split's images",
          "Trains the KL autoencoder of an experiment config (e.g. experiments/synth_vae.py) on the images of the "
          "training buildings (L1 + L2 + a small KL term), validates PSNR/SSIM on held-out buildings against a "
@@ -357,6 +377,8 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--max-steps", type=int, help="step limit per episode (default: the config's)")
             p.add_argument("--noise-heading-deg", type=float, help="actuator noise on each executed heading (std)")
             p.add_argument("--noise-range-m", type=float, help="actuator noise on each executed range (std)")
+        elif name == "features":
+            p.add_argument("--split", help="a split folder (default: the config's training split)")
         elif name in ("eval-coarse", "eval-geometric"):
             p.add_argument("--split", default="val", help="val (held-out training buildings), or a split folder "
                            "such as test_labelled or test")

@@ -12,6 +12,9 @@ baseline), the selector's accuracy (how often it picked the candidate nearest th
 how often the truth was among the candidates, and paired bootstrap intervals of the differences to
 Stage I. Writes `<workdir>/refine-<split>.json` and `.txt` (the table), and each row's predictions of the
 subset (`predictions-<split>-<row>.npz`, keyed like every predictions file).
+
+On an unlabelled split (the benchmark's masked test) it writes each row's predictions only and, with `pairs=0`
+(every pair), each row's submission (`submission-<split>-<row>.zip`, e.g. `-imagine-grid` for the paper's method).
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import numpy as np
 
 from dreamnav_jax.coarse.train import TrainConfig
 from dreamnav_jax.data.images import from_signed_unit
-from dreamnav_jax.errors import UserError
+from dreamnav_jax.errors import DataError, UserError
 from dreamnav_jax.fileio import write_text_atomic
 from dreamnav_jax.pairuav import dataset, metrics
 from dreamnav_jax.pairuav.predictions import save_predictions
@@ -126,11 +129,14 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
                                        vae=dataclasses.replace(config.world.vae, data_root=config.data_root))
     world_params = load_world_params(world_config, config.world_workdir)
     index = dataset.load_index(config.data_root, config.split, progress=progress)
-    gt_all, source_frame_all = dataset.load_labels(index)
     rng = np.random.default_rng(config.seed)
     n = len(index) if config.pairs == 0 else min(config.pairs, len(index))
     rows = np.sort(rng.choice(len(index), size=n, replace=False))
-    gt, source_frame = gt_all[rows], source_frame_all[rows]
+    try:
+        gt_all, source_frame_all = dataset.load_labels(index)
+        gt, source_frame = gt_all[rows], source_frame_all[rows]
+    except DataError:  # a benchmark test split: predictions (and a submission) only
+        gt, source_frame = None, None
     subset = index.select(rows)
 
     # Stage I on the subset, with its own image size and features
@@ -149,15 +155,16 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     render_px = int(np.asarray(dataset.load_image(index.image_path(int(index.image_a[0])))).shape[0])
     scenes = (Path(config.data_root) / f"{config.split}{dataset.TOUR_SUFFIX}" / index.buildings[index.building[rows[0]]]
               / "scene.json").is_file()
-    methods = [m for m in config.methods if scenes or not m.startswith("oracle/")]
+    methods = [m for m in config.methods if (scenes and gt is not None) or not m.startswith("oracle/")]
     skipped = sorted(set(config.methods) - set(methods))
     if skipped:
-        print(f"no scene files in {config.split}: skipping {', '.join(skipped)} (the oracle needs the synthetic world)")
+        print(f"no scene files or labels in {config.split}: skipping {', '.join(skipped)} (the oracle needs the "
+              "synthetic world)")
 
     predictions = {"Stage I": coarse, "Stage I + snap": snap_predictions(coarse, validation), "geometric": geometric}
     extra: dict[str, dict] = {}
     shown: list[dict] = []
-    drawn = next((m for m in methods if m == "imagine/grid"), None) if config.pictures else None
+    drawn = next((m for m in methods if m == "imagine/grid"), None) if config.pictures and gt is not None else None
     for method in methods:
         score, _, kind = method.partition("/")
         candidates = candidate_set(kind, coarse, lattice_k=config.lattice_k, sigmas=sigmas, geometric=geometric,
@@ -197,14 +204,18 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
                         "rendered": true_views(Path(config.data_root), config.split, building, int(source_frame[i]),
                                                candidates[i], render_px, world_config.image_px) if scenes else None,
                         "title": f"{building} frame {int(source_frame[i])}"})
-        errors = metrics.polar_error_m(candidates.reshape(-1, 2), np.repeat(gt, candidates.shape[1], axis=0))
-        errors = errors.reshape(n, -1)
-        picked = metrics.polar_error_m(chosen, gt)
         name = f"Stage I + {method}"
         predictions[name] = chosen
-        extra[name] = {"selector_accuracy": float(np.mean(np.isclose(picked, errors.min(axis=1), atol=1e-3))),
-                       "truth_in_candidates": float(np.mean(errors.min(axis=1) < 1e-3)),
-                       "seconds_per_pair": seconds / n}
+        extra[name] = {"seconds_per_pair": seconds / n}
+        if gt is not None:
+            errors = metrics.polar_error_m(candidates.reshape(-1, 2), np.repeat(gt, candidates.shape[1], axis=0))
+            errors = errors.reshape(n, -1)
+            picked = metrics.polar_error_m(chosen, gt)
+            extra[name].update(selector_accuracy=float(np.mean(np.isclose(picked, errors.min(axis=1), atol=1e-3))),
+                               truth_in_candidates=float(np.mean(errors.min(axis=1) < 1e-3)))
+    workdir.mkdir(parents=True, exist_ok=True)
+    if gt is None:
+        return _write_unlabelled(config, workdir, index, subset, predictions, extra)
 
     rng = np.random.default_rng(config.seed + 1)
     base = per_pair_errors(coarse, gt)
@@ -221,13 +232,32 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
               "geometric_fitted": float(np.mean(fitted)), "ddim_steps": config.ddim_steps,
               "denoise_draws": config.denoise_draws, "table": table}
     text = format_report(result)
-    workdir.mkdir(parents=True, exist_ok=True)
     write_text_atomic(workdir / f"refine-{config.split}.json", json.dumps(result, indent=2) + "\n")
     write_text_atomic(workdir / f"refine-{config.split}.txt", text + "\n")
     print(text)
     if shown:
         plot_refine(shown, workdir / f"refine-{config.split}.png")
         print(f"wrote {workdir}/refine-{config.split}.json, .txt, .png and the rows' predictions")
+    return {**result, "predictions": predictions}
+
+
+def _write_unlabelled(config: RefineEvalConfig, workdir: Path, index, subset, predictions: dict, extra: dict) -> dict:
+    """An unlabelled split (the benchmark's test): each row's predictions and, when the subset is the whole split,
+    its submission zip (`submission-<split>-<row>.zip`, the split's order)."""
+    from dreamnav_jax.pairuav import submit
+
+    whole = len(subset) == len(index)
+    for name, pred in predictions.items():
+        stem = f"{config.split}-{_slug(name)}"
+        save_predictions(workdir / f"predictions-{stem}.npz", subset, pred[:, 0], pred[:, 1])
+        if whole:
+            submit.write_submission(workdir / f"submission-{stem}.zip", pred[:, 0], pred[:, 1])
+    result = {"split": config.split, "pairs": len(subset), "labelled": False,
+              "seconds_per_pair": {name: e["seconds_per_pair"] for name, e in extra.items()}}
+    write_text_atomic(workdir / f"refine-{config.split}.json", json.dumps(result, indent=2) + "\n")
+    print(f"{config.split} is unlabelled: wrote each row's predictions-{config.split}-<row>.npz in {workdir}"
+          + (f" and its submission-{config.split}-<row>.zip ({len(subset)} lines)" if whole else
+             f" ({len(subset)} of {len(index)} pairs: pairs=0 refines them all and writes the submissions)"))
     return {**result, "predictions": predictions}
 
 

@@ -1,0 +1,70 @@
+"""The main job's code path (`make demo QUICK=1`), at an even smaller scale: every phase runs, and the table, the
+closed-loop numbers, the submission and the report with every figure come out."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from dreamnav_jax import demo
+from dreamnav_jax.pairuav import submit
+
+
+def tiny_config() -> demo.DemoConfig:
+    quick = demo.DemoConfig.quick_config()
+    steps = lambda n: (f"steps={n}", f"eval_every={n}", f"checkpoint_every={n}", "warmup_steps=1", "log_every=1")  # noqa: E731
+    return dataclasses.replace(
+        quick, train_buildings=2, val_buildings=1, test_buildings=1, size_px=64, scene_extent_m=128,
+        coarse_overrides=(*steps(3), "batch_size=4", "val_pairs=16", "coarse.image_px=64"),
+        vae_overrides=(*quick.vae_overrides, *steps(3), "batch_size=4"),  # later assignments win
+        pretrain_overrides=steps(3), finetune_overrides=steps(2),
+        refine_overrides=("pairs=4", "ddim_steps=2", "denoise_draws=2", "bootstrap=50", "pictures=1", "batch_pairs=4",
+                          "lattice_k=4"),
+        servo_overrides=("episodes=2", "max_steps=2", "ddim_steps=2", "denoise_draws=2", "batch=2", "trajectories=2"))
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    config = tiny_config()
+    return out, config, demo.run_demo(out, config, progress=False)
+
+
+def test_every_phase_runs_and_is_timed(finished):
+    _, _, result = finished
+    assert set(result["phase_seconds"]) == set(demo.PHASES)
+    assert all(s >= 0 for s in result["phase_seconds"].values()) and result["quick"]
+
+
+def test_the_table_holds_every_row_in_the_papers_order(finished):
+    out, config, result = finished
+    names = list(result["subset"])
+    assert names[:4] == [name for name, _ in config.rows] + [demo.STAGE_II_ROW]
+    expected = {"no motion (0, 0)", "(d) geometric, no training", "(c) + snap", *(n for _, n in demo.REFINE_ROWS)}
+    assert expected <= set(names)
+    assert all(row["n"] == 4 for row in result["subset"].values())
+    assert all(0 <= row["sr_polar"] <= 1 for row in result["subset"].values())
+    assert {"(a) RGB ResNet, plain angle + snap", "(d) geometric, no training"} <= set(result["test"])
+    saved = json.loads((out / "metrics.json").read_text())
+    assert list(saved["subset"]) == names
+
+
+def test_servo_and_the_submission(finished):
+    out, _, result = finished
+    table = result["servo"]["table"]
+    assert list(table) == ["geometric", "stage1", "stage1+imagine/grid"]
+    for row in table.values():
+        assert 0 <= row["closed_loop_success"] <= 1 and 1 <= row["mean_steps"] <= 2 and row["final_error_m"] >= 0
+    n = result["test"]["no motion (0, 0)"]["n"]
+    heading, range_m, _ = submit.read_submission(out / "submission.zip", expected_lines=n)
+    assert np.all(np.isfinite(heading)) and np.all(np.abs(range_m) <= 132)
+
+
+def test_the_report_links_every_figure_and_says_it_is_a_toy(finished):
+    out, _, _ = finished
+    report = (out / "report.md").read_text()
+    assert "QUICK run" in report and "## Closed-loop servoing" in report and demo.STAGE_II_ROW in report
+    for figure in ("curves", "errors", "imagination", "overhead", "servo"):
+        assert f"(fig-{figure}.png)" in report
+        assert (out / f"fig-{figure}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -1,0 +1,105 @@
+"""The real-data path, dry-run: the README's commands for a user with the PairUAV download, run through the CLI on a
+miniature copy of the real layout (made by the synthetic generator, then stripped of everything the real download
+lacks: scene files, the labelled copy of the test split, its answer key), with the `pairuav_*` configs shrunk by
+`--set` overrides only. It ends with the submissions the benchmark takes, validated."""
+
+import shutil
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dreamnav_jax import cli
+from dreamnav_jax.pairuav import dataset, submit
+from dreamnav_jax.synth import world
+from dreamnav_jax.synth.scene import SceneConfig
+
+EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
+TEST_PAIRS = 12  # the masked test split, cut down so that refine can take every pair
+
+SCHEDULE = ["val_buildings=1", "steps=2", "warmup_steps=1", "eval_every=2", "checkpoint_every=2", "log_every=1"]
+COARSE = [*SCHEDULE, "batch_size=4", "val_pairs=8", "coarse.image_px=32", "coarse.vit.variant='mu'",
+          "features.max_keypoints=64"]
+VAE = [*SCHEDULE, "batch_size=4", "val_images=8", "image_px=32", "vae.block_out_channels=(8, 16, 16)",
+       "vae.norm_num_groups=4", "vae.layers_per_block=1"]
+WORLD = [*SCHEDULE, "batch_size=2", "val_pairs=4", "world.unet.block_out_channels=(8, 16)",
+         "world.unet.attention=(False, True)", "world.unet.layers_per_block=1", "world.unet.num_heads=2",
+         "world.unet.cross_attention_dim=8", "world.unet.norm_num_groups=4",
+         "world.controlnet.hint_block_channels=(4, 8, 8)", "world.pose.hidden=16", "world.pose.num_tokens=2",
+         "world.lora.rank=2", "world.lora.alpha=2.0"]
+
+
+@pytest.fixture(scope="module")
+def real_layout(tmp_path_factory):
+    """Two training buildings and a name-masked test split of .webp images, as the PairUAV download holds them."""
+    root = tmp_path_factory.mktemp("pairuav") / "pairUAV"
+    config = SceneConfig(extent_m=128)
+    world.synth_split(root, buildings=2, split="train", size_px=64, config=config, progress=False)
+    world.synth_split(root, buildings=1, split="test", size_px=64, masked=True, seed=1, config=config, progress=False)
+    shutil.rmtree(root / "test_labelled")
+    shutil.rmtree(root / "test_labelled_tour")
+    (root / "test_key.npz").unlink()
+    for scene_file in (root / "train_tour").glob(f"*/{world.SCENE_FILE}"):
+        scene_file.unlink()
+    pair_files = sorted((root / "test").glob("*/*.json"), key=lambda p: int(p.stem))
+    for extra in pair_files[TEST_PAIRS:]:
+        extra.unlink()
+    return root
+
+
+def _cli(*argv) -> None:
+    assert cli.main([str(a) for a in argv] + ["--quiet"]) == 0, argv
+
+
+def _sets(*groups, prefix=""):
+    return [arg for group in groups for assignment in group for arg in ("--set", prefix + assignment)]
+
+
+def test_the_readme_real_data_commands_run_end_to_end(real_layout, tmp_path):
+    root, runs = real_layout, tmp_path / "runs"
+    assert not list(root.rglob(world.SCENE_FILE)) and not (root / "test_key.npz").exists()
+    assert {p.suffix for p in (root / "test_tour").iterdir()} == {".webp"}
+    _cli("check-data", root)
+    coarse = ["--config", EXPERIMENTS / "pairuav_vit_s.py", "--data", root, *_sets(COARSE)]
+    _cli("features", *coarse)
+    _cli("features", *coarse, "--split", "test")
+    _cli("train-coarse", *coarse, "--workdir", runs / "pairuav_vit_s")
+    _cli("eval-coarse", *coarse, "--workdir", runs / "pairuav_vit_s", "--split", "test")
+    stage_i_zip = runs / "pairuav_vit_s" / "submission-test.zip"
+    submit.read_submission(stage_i_zip, expected_lines=TEST_PAIRS)
+
+    vae_workdir = runs / "pairuav_vae_sd15"
+    _cli("train-vae", "--config", EXPERIMENTS / "pairuav_vae_sd15.py", "--data", root, "--workdir", vae_workdir,
+         *_sets(VAE))
+    world_args = ["--data", root, *_sets(WORLD), *_sets(VAE, prefix="vae."), "--set", f"vae_workdir={vae_workdir}"]
+    _cli("train-world", "--config", EXPERIMENTS / "pairuav_world_sd15.py", *world_args,
+         "--workdir", runs / "pairuav_world_sd15")
+    finetune = [*world_args, "--set", f"init_from={runs / 'pairuav_world_sd15'}"]
+    _cli("train-world", "--config", EXPERIMENTS / "pairuav_world_sd15_finetune.py", *finetune,
+         "--workdir", runs / "pairuav_world_sd15_finetune")
+
+    _cli("refine-eval", "--config", EXPERIMENTS / "pairuav_refine.py", "--data", root,
+         "--workdir", runs / "pairuav_refine", *_sets(WORLD, prefix="world."), *_sets(VAE, prefix="world.vae."),
+         "--set", f"world.vae_workdir={vae_workdir}", "--set", f"world.init_from={runs / 'pairuav_world_sd15'}",
+         *_sets(COARSE, prefix="coarse."), "--set", f"coarse_workdir={runs / 'pairuav_vit_s'}",
+         "--set", f"world_workdir={runs / 'pairuav_world_sd15_finetune'}", "--set", "batch_pairs=4",
+         "--set", "ddim_steps=2", "--set", "denoise_draws=2", "--set", "lattice_k=4")
+    refined = runs / "pairuav_refine"
+    paper_zip = refined / "submission-test-imagine-grid.zip"
+    heading, range_m, _ = submit.read_submission(paper_zip, expected_lines=TEST_PAIRS)
+    assert np.all(np.abs(heading) <= 180) and np.all(np.abs(range_m) <= 132)
+    # the paper's method moves Stage I's predictions by the grid's offsets only
+    stage_h, stage_r, _ = submit.read_submission(refined / "submission-test-stage1.zip", expected_lines=TEST_PAIRS)
+    offset_h = (heading - stage_h + 180) % 360 - 180
+    assert np.all(np.isin(np.round(offset_h, 2), [-10.0, 0.0, 10.0]))
+    assert np.all(np.isin(np.round(range_m - stage_r, 2), [-1.5, 0.0, 1.5]) | (np.abs(range_m) >= 131.0))
+    assert not (refined / "submission-test-oracle-grid.zip").exists()  # no synthetic world behind real data
+
+    # `dreamnav submit` turns any row's predictions into the zip, and checks one
+    rebuilt = tmp_path / "from_predictions.zip"
+    _cli("submit", "--pred", refined / "predictions-test-denoise-hybrid.npz", "--data", root, "--out", rebuilt)
+    _cli("submit", "--check", rebuilt, "--expected-lines", TEST_PAIRS)
+    with zipfile.ZipFile(rebuilt) as z, zipfile.ZipFile(refined / "submission-test-denoise-hybrid.zip") as y:
+        assert [z.read(n) for n in z.namelist()] == [y.read(n) for n in y.namelist()]
+    assert len(dataset.load_index(root, "test", progress=False)) == TEST_PAIRS
