@@ -57,35 +57,50 @@ def load_experiment(path: str | os.PathLike, *, overrides: Sequence[str] = (), *
 
 
 def apply_overrides(config, assignments: Iterable[str], *, source: str = "the config"):
-    """The config with each "dotted.path=value" assignment applied, in order.
+    """The config with the "dotted.path=value" assignments applied (a later one to the same field wins).
 
     The value is read as a Python literal (`0.3`, `True`, `(8, 16)`, `None`, `'text'`) or, failing
     that, as a bare string, and must fit the field's current value: an int field takes an int, a float
     field an int or a float, a tuple field a list or tuple, a string field any text. Each nested
-    dataclass is rebuilt with `dataclasses.replace`, so its own checks (`__post_init__`) run.
+    dataclass is rebuilt once with all of its assignments (`dataclasses.replace`), so its own checks
+    (`__post_init__`) run on the whole change: fields that must agree (a UNet's widths and its attention
+    flags) can be changed together.
     """
+    tree: dict = {}
     for assignment in assignments:
         if "=" not in assignment:
             raise UserError(f"override {assignment!r} is not of the form dotted.field=value")
         dotted, text = (s.strip() for s in assignment.split("=", 1))
-        config = _set(config, dotted.split("."), text, dotted, source)
-    return config
+        names = dotted.split(".")
+        node = tree
+        for name in names[:-1]:
+            if not isinstance(node.get(name), dict):
+                node[name] = {}
+            node = node[name]
+        node.pop(names[-1], None)  # re-inserted: a later assignment wins, in its own place
+        node[names[-1]] = (text, dotted)
+    return _apply(config, tree, source, "")
 
 
-def _set(node, names: list[str], text: str, dotted: str, source: str):
+def _apply(node, tree: dict, source: str, path: str):
     if not dataclasses.is_dataclass(node):
-        raise UserError(f"override {dotted}: {'.'.join(names)} is inside a {type(node).__name__}, not a config section")
+        raise UserError(f"override {path}.{next(iter(tree))}: {path} is a {type(node).__name__}, not a config section")
     known = {f.name: f for f in dataclasses.fields(node)}
-    name = names[0]
-    if name not in known:
-        raise UserError(f"override {dotted}: {type(node).__name__} of {source} has no field {name!r} "
-                        f"(it has {', '.join(sorted(known))})")
-    current = getattr(node, name)
-    if len(names) > 1:
-        value = _set(current, names[1:], text, dotted, source)
-    else:
-        value = _parse(text, current, str(known[name].type), dotted)
-    return dataclasses.replace(node, **{name: value})
+    changes = {}
+    for name, sub in tree.items():
+        dotted = sub[1] if isinstance(sub, tuple) else f"{path}.{name}".lstrip(".")
+        if name not in known:
+            raise UserError(f"override {dotted}: {type(node).__name__} of {source} has no field {name!r} "
+                            f"(it has {', '.join(sorted(known))})")
+        current = getattr(node, name)
+        if isinstance(sub, dict):
+            changes[name] = _apply(current, sub, source, f"{path}.{name}".lstrip("."))
+        else:
+            changes[name] = _parse(sub[0], current, str(known[name].type), dotted)
+    try:
+        return dataclasses.replace(node, **changes)
+    except UserError as e:
+        raise UserError(f"overrides of {path or type(node).__name__} ({source}): {e}") from None
 
 
 def _parse(text: str, current: Any, annotation: str, dotted: str):

@@ -40,8 +40,8 @@ REFINE_ROWS = (("imagine/grid", STAGE_II_ROW),
 PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE", "world model", "refine",
           "servo", "submission and report")
 # seconds each phase took in a fresh-clone `make demo` on 2 CPU cores (README), printed as the expectation
-EXPECTED_S = {"data": 100, "check-data": 15, "Stage I training": 1090, "Stage I evaluation": 180, "VAE": 260,
-              "world model": 420, "refine": 280, "servo": 110, "submission and report": 20}
+EXPECTED_S = {"data": 90, "check-data": 2, "Stage I training": 1060, "Stage I evaluation": 130, "VAE": 240,
+              "world model": 390, "refine": 215, "servo": 180, "submission and report": 5}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,13 +56,13 @@ class DemoConfig:
     rows: tuple = ROWS
     # dotted-path overrides ("steps=40") of the experiment files. The defaults fit the whole demo in 45 minutes on
     # 2 CPU cores: fewer steps than the files (which `make train-coarse` / `train-world` run, continuing these runs)
-    coarse_overrides: tuple = ("steps=800", "warmup_steps=80")  # every Stage I row, the same budget for each
+    coarse_overrides: tuple = ("steps=1100", "warmup_steps=110")  # every Stage I row, the same budget for each
     vae_overrides: tuple = ("steps=300",)
     world_overrides: tuple = ()  # both phases of the world model
     pretrain_overrides: tuple = ("steps=800",)
     finetune_overrides: tuple = ("steps=250", "warmup_steps=25")
     refine_overrides: tuple = ()
-    servo_overrides: tuple = ("episodes=16",)
+    servo_overrides: tuple = ("episodes=32",)
     expected_s: tuple = tuple(EXPECTED_S.items())  # (phase, seconds) printed at each phase's start
     quick: bool = False  # a toy run: the report says its numbers mean nothing
 
@@ -137,7 +137,7 @@ def experiments(config: DemoConfig, data_root: Path) -> dict:
     refine = apply_overrides(refine, config.refine_overrides, source="DemoConfig.refine_overrides")
     servo = load_experiment(EXPERIMENTS / "synth_servo.py", data_root=root)
     servo = dataclasses.replace(servo, world=finetune, coarse=stage_i,
-                                policies=("geometric", "stage1", "stage1+imagine/grid"))
+                                policies=("geometric", "stage1", "stage1+imagine/grid", "stage1+denoise/grid"))
     servo = apply_overrides(servo, config.servo_overrides, source="DemoConfig.servo_overrides")
     return {"rows": rows, "vae": vae, "pretrain": pretrain, "finetune": finetune, "refine": refine, "servo": servo}
 

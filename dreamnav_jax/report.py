@@ -117,7 +117,7 @@ def plot_overhead(scenes: list, pairs: list[dict], predictions: dict[str, np.nda
 
     from dreamnav_jax.synth.world import draw_map
 
-    fig, axes = plt.subplots(1, len(pairs), figsize=(4.8 * len(pairs), 5.0), squeeze=False)
+    fig, axes = plt.subplots(1, len(pairs), figsize=(4.8 * len(pairs), 6.0), squeeze=False)
     markers = "ovD^P"
     orbit = geometry.camera_position(*geometry.step_state(np.linspace(0, geometry.frame_step(geometry.NUM_FRAMES), 400)))
     for ax, scene, pair in zip(axes[0], scenes, pairs):
@@ -140,7 +140,7 @@ def plot_overhead(scenes: list, pairs: list[dict], predictions: dict[str, np.nda
         ax.set_xticks([])
         ax.set_yticks([])
         ax.set_title(pair["title"], fontsize=9)
-        ax.legend(fontsize=6, loc="lower left", framealpha=0.7)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.01), ncol=2, frameon=False)
     fig.suptitle("predicted target positions seen from above (3-D error to the true target in brackets)", fontsize=10)
     fig.tight_layout()
     _savefig(fig, path)
@@ -200,7 +200,8 @@ def write_report(out: Path, config, exps: dict, result: dict, predictions: dict[
 
     tour = Path(refine.data_root) / f"{refine.split}{dataset.TOUR_SUFFIX}"
     shown = [{"row": i, "frame_a": int(index.frame_a[rows[i]]), "frame_b": int(index.frame_b[rows[i]]),
-              "building": index.buildings[index.building[rows[i]]]} for i in range(min(3, len(rows)))]
+              "building": index.buildings[index.building[rows[i]]]}
+             for i in np.unique(np.linspace(0, len(rows) - 1, min(3, len(rows))).astype(int))]  # spread over the subset
     for pair in shown:
         pair["title"] = f"{pair['building']}: frame {pair['frame_a']} -> {pair['frame_b']}"
     if shown and (tour / shown[0]["building"] / world.SCENE_FILE).is_file():
@@ -246,7 +247,7 @@ def write_report(out: Path, config, exps: dict, result: dict, predictions: dict[
                   "L_diff at fixed draws).",
         "errors": "Signed heading and range errors of each method on the refine subset.",
         "imagination": "The paper's 3×3 figure: for a few test pairs, the source and target, the nine imagined views "
-                       "(red: chosen; green: nearest the truth) and the synthetic world's true views at the same "
+                       "(red: chosen; green: nearest the truth; gold: both) and the synthetic world's true views at the same "
                        "nine actions.",
         "overhead": "The overhead figure: the scene from above with the source, the true target and each method's "
                     "predicted target position.",

@@ -336,7 +336,7 @@ def plot_trajectories(result: dict, scenes: dict, index, path: Path, *, count: i
     from dreamnav_jax.synth.world import draw_map
 
     count = min(count, result["episodes"])
-    fig, axes = plt.subplots(1, count, figsize=(4.6 * count, 4.8), squeeze=False)
+    fig, axes = plt.subplots(1, count, figsize=(4.6 * count, 5.8), squeeze=False)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     building_of = {name: b for b, name in enumerate(index.buildings)}
     for e, ax in enumerate(axes[0]):
@@ -364,7 +364,7 @@ def plot_trajectories(result: dict, scenes: dict, index, path: Path, *, count: i
         ax.set_title(f"{result['buildings'][e]}: frame {fa} -> {fb}", fontsize=9)
         ax.set_xticks([])
         ax.set_yticks([])
-        ax.legend(fontsize=6, loc="lower left", framealpha=0.7)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.01), ncol=2, frameon=False)
     fig.suptitle("closed-loop trajectories seen from above (final 3-D error to the target in brackets)", fontsize=10)
     fig.tight_layout()
     with atomic_path(path) as tmp:

@@ -126,3 +126,21 @@ def test_a_command_refuses_another_stage_s_config():
                           ("refine-eval", "experiments/synth_refine.py"), ("refine-eval", "experiments/synth_refine_rgb.py")):
         config, _ = _experiment(build_parser().parse_args([command, "--config", path]))
         assert config.name == path.split("/")[-1][:-3]
+
+
+def test_fields_that_must_agree_change_together_and_the_last_assignment_wins():
+    from pathlib import Path
+
+    world = config_lib.load_experiment(Path(__file__).parent.parent / "experiments" / "pairuav_world_sd15.py")
+    assert len(world.world.unet.block_out_channels) == 4
+    # one at a time, either order would fail the UNet's check (one attention flag per level)
+    changed = config_lib.apply_overrides(world, ["world.unet.block_out_channels=(64, 128)", "steps=5",
+                                                 "world.unet.attention=(False, True)", "steps=7"])
+    assert changed.world.unet.block_out_channels == (64, 128) and changed.world.unet.attention == (False, True)
+    assert changed.steps == 7 and changed.world.unet.norm_num_groups == world.world.unet.norm_num_groups
+    with pytest.raises(UserError, match="attention"):
+        config_lib.apply_overrides(world, ["world.unet.block_out_channels=(64, 128)"])
+    # the data root given to a file whose get_config takes it moves the paths it derives
+    refine = config_lib.load_experiment(Path(__file__).parent.parent / "experiments" / "synth_refine.py",
+                                        data_root="/elsewhere/data")
+    assert refine.coarse_workdir == "/elsewhere/synth_demo" and refine.world.data_root == "/elsewhere/data"

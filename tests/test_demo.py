@@ -21,7 +21,8 @@ def tiny_config() -> demo.DemoConfig:
         pretrain_overrides=steps(3), finetune_overrides=steps(2),
         refine_overrides=("pairs=4", "ddim_steps=2", "denoise_draws=2", "bootstrap=50", "pictures=1", "batch_pairs=4",
                           "lattice_k=4"),
-        servo_overrides=("episodes=2", "max_steps=2", "ddim_steps=2", "denoise_draws=2", "batch=2", "trajectories=2"))
+        # the servo's batch is refine's, so that its Stage II policies reuse refine's compiled functions
+        servo_overrides=("episodes=2", "max_steps=2", "ddim_steps=2", "denoise_draws=2", "batch=4", "trajectories=2"))
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +54,7 @@ def test_the_table_holds_every_row_in_the_papers_order(finished):
 def test_servo_and_the_submission(finished):
     out, _, result = finished
     table = result["servo"]["table"]
-    assert list(table) == ["geometric", "stage1", "stage1+imagine/grid"]
+    assert list(table) == ["geometric", "stage1", "stage1+imagine/grid", "stage1+denoise/grid"]
     for row in table.values():
         assert 0 <= row["closed_loop_success"] <= 1 and 1 <= row["mean_steps"] <= 2 and row["final_error_m"] >= 0
     n = result["test"]["no motion (0, 0)"]["n"]

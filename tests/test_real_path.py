@@ -21,11 +21,12 @@ TEST_PAIRS = 12  # the masked test split, cut down so that refine can take every
 SCHEDULE = ["val_buildings=1", "steps=2", "warmup_steps=1", "eval_every=2", "checkpoint_every=2", "log_every=1"]
 COARSE = [*SCHEDULE, "batch_size=4", "val_pairs=8", "coarse.image_px=32", "coarse.vit.variant='mu'",
           "features.max_keypoints=64"]
-VAE = [*SCHEDULE, "batch_size=4", "val_images=8", "image_px=32", "vae.block_out_channels=(8, 16, 16)",
-       "vae.norm_num_groups=4", "vae.layers_per_block=1"]
-WORLD = [*SCHEDULE, "batch_size=2", "val_pairs=4", "world.unet.block_out_channels=(8, 16)",
-         "world.unet.attention=(False, True)", "world.unet.layers_per_block=1", "world.unet.num_heads=2",
-         "world.unet.cross_attention_dim=8", "world.unet.norm_num_groups=4",
+# (each assignment is checked as it is made: the group count before the widths it must divide)
+VAE = [*SCHEDULE, "batch_size=4", "val_images=8", "image_px=32", "vae.norm_num_groups=4",
+       "vae.block_out_channels=(8, 16, 16)", "vae.layers_per_block=1"]
+WORLD = [*SCHEDULE, "batch_size=2", "val_pairs=4", "world.unet.norm_num_groups=4",
+         "world.unet.block_out_channels=(8, 16)", "world.unet.attention=(False, True)",
+         "world.unet.layers_per_block=1", "world.unet.num_heads=2", "world.unet.cross_attention_dim=8",
          "world.controlnet.hint_block_channels=(4, 8, 8)", "world.pose.hidden=16", "world.pose.num_tokens=2",
          "world.lora.rank=2", "world.lora.alpha=2.0"]
 

@@ -263,8 +263,8 @@ def _write_unlabelled(config: RefineEvalConfig, workdir: Path, index, subset, pr
 
 def plot_refine(shown: list[dict], path: Path) -> None:
     """The paper's 3×3 figure, per pair: source and target; the nine imagined views with their candidate
-    actions and scores, the chosen one framed in red and the one nearest the truth in green; the true renders
-    at the nine actions beside them."""
+    actions and scores, the chosen one framed in red and the one nearest the truth in green (gold: both); the
+    true renders at the nine actions beside them."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -289,7 +289,9 @@ def plot_refine(shown: list[dict], path: Path) -> None:
             ax = axes[top + r, 2 + col]
             ax.imshow(np.asarray(item["views"][c]).astype(np.uint8))
             ax.set_title(f"{h:.0f} deg {rng:.1f} m\nMSE {item['scores'][c]:.4f}", fontsize=7)
-            for colour, which in (("red", item["chosen"]), ("lime", nearest)):
+            frames = (("gold", item["chosen"]),) if item["chosen"] == nearest else (("red", item["chosen"]),
+                                                                                      ("lime", nearest))
+            for colour, which in frames:
                 if c == which:
                     ax.axis("on")
                     ax.set_xticks([])
@@ -300,8 +302,8 @@ def plot_refine(shown: list[dict], path: Path) -> None:
             if item["rendered"] is not None:
                 axes[top + r, 5 + col].imshow(item["rendered"][c])
                 axes[top + r, 5 + col].set_title(f"true {h:.0f} deg {rng:.1f} m", fontsize=7)
-    fig.suptitle("imagined views of the 3x3 grid (red: chosen, lowest MSE to the target; green: nearest the truth) "
-                 "and the true renders", fontsize=10)
+    fig.suptitle("imagined views of the 3x3 grid (red: chosen, lowest MSE to the target; green: nearest the truth; "
+                 "gold: both) and the true renders", fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.3 / (6.6 * len(shown))))  # room for the title
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=72)
