@@ -16,7 +16,7 @@ def tiny_config() -> demo.DemoConfig:
     steps = lambda n: (f"steps={n}", f"eval_every={n}", f"checkpoint_every={n}", "warmup_steps=1", "log_every=1")  # noqa: E731
     return dataclasses.replace(
         quick, train_buildings=2, val_buildings=1, test_buildings=1, size_px=64, scene_extent_m=128,
-        coarse_overrides=(*steps(3), "batch_size=4", "val_pairs=16", "coarse.image_px=64"),
+        coarse_overrides=(*steps(3), "batch_size=32", "val_pairs=32", "coarse.image_px=64"),  # the test split in 92 batches
         vae_overrides=(*quick.vae_overrides, *steps(3), "batch_size=4"),  # later assignments win
         pretrain_overrides=steps(3), finetune_overrides=steps(2),
         refine_overrides=("pairs=4", "ddim_steps=2", "denoise_draws=2", "bootstrap=50", "pictures=1", "batch_pairs=4",
