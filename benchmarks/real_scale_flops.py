@@ -5,7 +5,8 @@
 
 Per step at each config's batch: Stage I's training step and its prediction of one batch; the VAE's training step;
 the world model's training step in both phases; refine per pair, "imagine" (DDIM, then the decoder, 9 candidates)
-and "denoise" (the ε-network at 8 draws × 9 candidates). The hours are estimates at a sustained rate of `--tflops`
+and "denoise" (the ε-network at 8 draws × 9 candidates). XLA's cost analysis counts a loop's body once, so
+DDIM's 20 steps are extrapolated from one step. The hours are estimates at a sustained rate of `--tflops`
 (default 100 TFLOP/s, about a third of an H100's dense TF32/bf16 peak: measure your own with the speed
 benchmarks), not measurements: they leave out the input pipeline, SIFT extraction and XLA's own overheads.
 """
@@ -102,12 +103,18 @@ def main():
     # refine, per pair, with the finetuned model
     world_params = WorldParams(params, vae_params, graphdef, vae_graphdef, 0.18215, config.world.diffusion, wpx)
     pair = (S((wpx, wpx, 3), jnp.uint8), S((wpx, wpx, 3), jnp.uint8), S((2,), jnp.float32))
-    for score, steps in (("imagine", 20), ("denoise", 0)):
-        cost = flops(lambda p, s, t, c: refine(p, s, t, c, key=jax.random.key(0), score=score, steps=max(steps, 1)),
-                     world_params, *pair)
-        report(f"refine, {score}{f' (DDIM {steps})' if steps else ' (8 draws)'}, 9 candidates, per pair", cost,
-               REAL_TEST_PAIRS, unit="pair")
 
+    def refine_flops(score, steps=1, draws=1):
+        return flops(lambda p, s, t, c: refine(p, s, t, c, key=jax.random.key(0), score=score, steps=steps,
+                                               draws=draws), world_params, *pair)
+
+    # XLA counts a loop's body once, whatever its trip count: DDIM's scan is extrapolated from one ε-network call
+    # per candidate (denoise with one draw: the 9 candidates' calls, vmapped, no loop)
+    eps_calls = refine_flops("denoise", draws=1)
+    imagine = refine_flops("imagine", steps=1) + 19 * eps_calls
+    report("refine, imagine (DDIM 20), 9 candidates, per pair", imagine, REAL_TEST_PAIRS, unit="pair")
+    report("refine, denoise (8 draws), 9 candidates, per pair", refine_flops("denoise", draws=8), REAL_TEST_PAIRS,
+           unit="pair")
 
 if __name__ == "__main__":
     main()

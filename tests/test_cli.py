@@ -1,4 +1,3 @@
-import json
 import subprocess
 import sys
 
@@ -38,27 +37,13 @@ def test_index_command(full_root, capsys):
     assert "8748 pairs" in capsys.readouterr().out
 
 
-def test_demo_runs_and_reuses_its_data(tmp_path, capsys):
-    from dreamnav_jax.demo import DemoConfig, run_demo
-
-    config = DemoConfig(train_buildings=3, val_buildings=1, test_buildings=1, size_px=32, train_steps=2,
-                        rows=(("(c) Stage I", "synth_demo.py"),))
-    result = run_demo(tmp_path, config, progress=False)
-    out = capsys.readouterr().out
-    assert "no problems found" in out and "(d) geometric" in out and (tmp_path / "submission.zip").is_file()
-    assert set(result["test"]) == {"no motion (0, 0)", "random legal label", "(c) Stage I", "(d) geometric, no training",
-                                   "(c) Stage I + snap"}
-    assert json.loads((tmp_path / "metrics.json").read_text())["test"]["(c) Stage I"]["n"] == 2916
-    stamp = (tmp_path / "data/train/0-0001").stat().st_mtime_ns
-    run_demo(tmp_path, config, progress=False)  # everything reused: data, caches, the finished checkpoint
-    assert (tmp_path / "data/train/0-0001").stat().st_mtime_ns == stamp
-    assert "resumed from the checkpoint of step 2" in capsys.readouterr().out
-
-
 def test_demo_command_is_wired(monkeypatch):
     import dreamnav_jax.demo
 
     seen = {}
-    monkeypatch.setattr(dreamnav_jax.demo, "run_demo", lambda out, progress=True: seen.update(out=out))
+    monkeypatch.setattr(dreamnav_jax.demo, "run_demo",
+                        lambda out, config, progress=True: seen.update(out=out, quick=config.quick))
     assert main(["demo", "--out", "somewhere", "--quiet"]) == 0
-    assert str(seen["out"]) == "somewhere"
+    assert str(seen["out"]) == "somewhere" and not seen["quick"]
+    assert main(["demo", "--quick", "--quiet"]) == 0
+    assert str(seen["out"]) == "runs/demo-quick" and seen["quick"]  # its own folder: its toy runs stay apart

@@ -15,7 +15,8 @@ def tiny_config() -> demo.DemoConfig:
     quick = demo.DemoConfig.quick_config()
     steps = lambda n: (f"steps={n}", f"eval_every={n}", f"checkpoint_every={n}", "warmup_steps=1", "log_every=1")  # noqa: E731
     return dataclasses.replace(
-        quick, train_buildings=2, val_buildings=1, test_buildings=1, size_px=64, scene_extent_m=128,
+        quick, rows=(demo.ROWS[0], demo.ROWS[2]),  # one RGB row and Stage I: each row is one more compilation
+        train_buildings=2, val_buildings=1, test_buildings=1, size_px=64, scene_extent_m=128,
         coarse_overrides=(*steps(3), "batch_size=32", "val_pairs=32", "coarse.image_px=64"),  # the test split in 92 batches
         vae_overrides=(*quick.vae_overrides, *steps(3), "batch_size=4"),  # later assignments win
         pretrain_overrides=steps(3), finetune_overrides=steps(2),
@@ -69,3 +70,18 @@ def test_the_report_links_every_figure_and_says_it_is_a_toy(finished):
     for figure in ("curves", "errors", "imagination", "overhead", "servo"):
         assert f"(fig-{figure}.png)" in report
         assert (out / f"fig-{figure}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_second_run_reuses_the_data_and_the_finished_runs(finished):
+    from dreamnav_jax.coarse.train import train
+
+    out, config, _ = finished
+    data = out / "data"
+    stamps = {p: p.stat().st_mtime_ns for p in data.glob("*/*") if p.is_dir()}
+    demo.make_demo_data(data, config, progress=False)
+    assert {p: p.stat().st_mtime_ns for p in data.glob("*/*") if p.is_dir()} == stamps
+    stage_i = demo.experiments(config, data)["rows"][demo.STAGE_I]
+    log = out / stage_i.name / "log.jsonl"
+    before = log.read_text().count('"kind": "train"')
+    train(stage_i, out / stage_i.name, progress=False)  # finished: restored, nothing trained again
+    assert log.read_text().count('"kind": "train"') == before

@@ -228,9 +228,9 @@ def test_the_rgb_loss_carries_gradient_to_the_pose_encoder():
         x0 = diffusion.clean_and_noise("epsilon", schedule, x["latents"], output, x["timesteps"])[0]
         return rgb_pose_loss(config, frozen, x0, 0.5, src, x["heading_deg"], x["range_m"], x["timesteps"])
 
-    grads = jax.grad(l_rgb)(params)
+    grads = jax.jit(jax.grad(l_rgb))(params)  # jitted: op by op, the decode's backward pass takes a minute
     pose = optax.tree.norm(grads["pose_encoder"])
-    assert np.isfinite(float(l_rgb(params))) and float(pose) > 0  # the decode is differentiated, not under no-grad
+    assert np.isfinite(float(jax.jit(l_rgb)(params))) and float(pose) > 0  # the decode is differentiated
     # through train_step: L = L_diff + λ·L_rgb, both reported
     fns = make_functions(graphdef, optax.sgd(0.0), 0.5, TINY.diffusion, rgb_loss=config)
     batch = {"src_rgb": src, "tgt_latent": jnp.concatenate([x["latents"], jnp.zeros_like(x["latents"])], -1),
