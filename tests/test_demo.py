@@ -42,7 +42,7 @@ def test_every_phase_runs_and_is_timed(finished):
 def test_the_table_holds_every_row_in_the_papers_order(finished):
     out, config, result = finished
     names = list(result["subset"])
-    assert names[:4] == [name for name, _ in config.rows] + [demo.STAGE_II_ROW]
+    assert names[:len(config.rows) + 1] == [name for name, _ in config.rows] + [demo.STAGE_II_ROW]
     expected = {"no motion (0, 0)", "(d) geometric, no training", "(c) + snap", *(n for _, n in demo.REFINE_ROWS)}
     assert expected <= set(names)
     assert all(row["n"] == 4 for row in result["subset"].values())
