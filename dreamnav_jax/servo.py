@@ -190,10 +190,10 @@ class Policies:
         import jax.numpy as jnp
 
         from dreamnav_jax.refine.inference import grid_candidates, grid_offsets
-        from dreamnav_jax.refine.refine_eval import _compiled
+        from dreamnav_jax.refine.refine_eval import compiled_refine
 
         score = policy.removeprefix(REFINED_PREFIX).partition("/")[0]
-        run = _compiled(score, self.config.ddim_steps, 0.0, self.config.denoise_draws, (0.0, 1.0), False)
+        run = compiled_refine(score, self.config.ddim_steps, 0.0, self.config.denoise_draws, (0.0, 1.0), False)
         current = resize(views, self.world_params.image_px)
         candidates = np.asarray(grid_candidates(coarse, grid_offsets()))
         out = np.zeros((len(views), 2), np.float32)
@@ -305,7 +305,7 @@ def servo(config: ServoConfig, workdir: str | Path, *, progress: bool = True) ->
     write_text_atomic(workdir / f"servo-{config.split}.txt", text + "\n")
     print(text)
     if config.trajectories:
-        plot_trajectories(result, {b: scenes[b] for b in scenes}, index, workdir / f"servo-{config.split}.png",
+        plot_trajectories(result, scenes, index, workdir / f"servo-{config.split}.png",
                           count=config.trajectories)
     print(f"wrote {workdir}/servo-{config.split}.json, .txt and .png")
     return result

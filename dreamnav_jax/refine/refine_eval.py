@@ -89,7 +89,9 @@ def candidate_set(kind: str, coarse: np.ndarray, *, lattice_k: int, sigmas: tupl
 
 
 @functools.lru_cache(maxsize=8)
-def _compiled(score: str, steps: int, eta: float, draws: int, t_range: tuple, return_images: bool):
+def compiled_refine(score: str, steps: int, eta: float, draws: int, t_range: tuple, return_images: bool):
+    """`refine` jitted for (params, src, tgt, candidates, key, views), one compiled function per setting, shared
+    by refine-eval and servo (so the demo compiles each scorer once)."""
     return jax.jit(lambda params, src, tgt, candidates, key, views: refine(
         params, src, tgt, candidates=candidates, key=key, score=score, steps=steps, eta=eta, draws=draws,
         t_range=t_range, views=views, return_images=return_images))
@@ -169,7 +171,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
         score, _, kind = method.partition("/")
         candidates = candidate_set(kind, coarse, lattice_k=config.lattice_k, sigmas=sigmas, geometric=geometric,
                                    fitted=fitted)
-        run = _compiled(score, config.ddim_steps, config.eta, config.denoise_draws, tuple(config.denoise_t_range),
+        run = compiled_refine(score, config.ddim_steps, config.eta, config.denoise_draws, tuple(config.denoise_t_range),
                         method == drawn)
         chosen = np.zeros((n, 2), np.float32)
         seconds = 0.0  # refine calls and (oracle) renders, not the compilation
