@@ -23,8 +23,8 @@ What it writes:
 from __future__ import annotations
 
 import gzip
+import importlib.util
 import json
-import re
 import sys
 from pathlib import Path
 
@@ -34,7 +34,12 @@ from diffusers import AutoencoderKL, ControlNetModel, DDIMScheduler, UNet2DCondi
 from diffusers.loaders import single_file_utils as sfu
 from safetensors.torch import save_file
 
-OUT = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "parity"
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "tests" / "fixtures" / "parity"
+# the project's LDM names, loaded from their file alone (pure Python: this venv has no JAX); verify_ldm checks them
+_spec = importlib.util.spec_from_file_location("ldm_names", ROOT / "dreamnav_jax" / "models" / "ldm_names.py")
+ldm_names = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(ldm_names)
 
 TINY_UNET = dict(sample_size=8, in_channels=4, out_channels=4, layers_per_block=2,
                  block_out_channels=(8, 16, 16, 32),
@@ -70,17 +75,18 @@ def ldm_state(model, kind: str, config: dict) -> dict:
     out = {}
     for key, value in model.state_dict().items():
         if kind == "vae":
-            name = vae_key_to_ldm(key, len(config["block_out_channels"]))
+            name = ldm_names.vae_key_to_ldm(key, len(config["block_out_channels"]))
             if ".mid.attn_1." in name and name.endswith("weight") and value.ndim == 2:
                 value = value[:, :, None, None]
         else:
             attention = tuple(t.startswith("CrossAttn") for t in config["down_block_types"])
-            name = unet_key_to_ldm(key, config["layers_per_block"], attention)
+            name = ldm_names.unet_key_to_ldm(key, config["layers_per_block"], attention)
         out[name] = value
     return out
 
 
-PREFIX = {"unet": sfu.LDM_UNET_KEY, "controlnet": sfu.LDM_CONTROLNET_KEY, "vae": "first_stage_model."}
+PREFIX = ldm_names.LDM_PREFIXES
+assert PREFIX["unet"] == sfu.LDM_UNET_KEY and PREFIX["controlnet"] == sfu.LDM_CONTROLNET_KEY
 
 
 def verify_ldm(model, kind: str, config: dict, ldm: dict) -> None:
@@ -209,8 +215,8 @@ def sd15_manifest() -> None:
         manifest[kind] = {"config": {k: list(v) if isinstance(v, tuple) else v for k, v in config.items()},
                           "parameters": entries}
         print(f"SD-1.5 {kind}: {len(entries)} tensors, {sum(int(np.prod(e[2])) for e in entries):,} values")
-    with gzip.open(OUT / "sd15_manifest.json.gz", "wt") as f:
-        json.dump(manifest, f)
+    with open(OUT / "sd15_manifest.json.gz", "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) as f:
+        f.write(json.dumps(manifest).encode())  # mtime=0: the same bytes at every run
 
 
 if __name__ == "__main__":
