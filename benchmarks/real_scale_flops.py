@@ -73,7 +73,7 @@ def main():
     report("Stage I prediction, per pair", predict / B, REAL_TEST_PAIRS, unit="pair")
 
     # the VAE
-    vae_config = load_experiment("experiments/pairuav_vae_sd15.py")
+    vae_config = load_experiment("experiments/pairuav_vae_scratch.py")
     vae_model = nnx.eval_shape(lambda: VAE(vae_config.vae, nnx.Rngs(0)))
     vae_graphdef, vae_params = nnx.split(vae_model)
     vae_opt = make_optimizer(vae_params, learning_rate=vae_config.learning_rate, warmup_steps=vae_config.warmup_steps,
@@ -85,7 +85,8 @@ def main():
                  S((vb, vpx, vpx, 3), jnp.uint8), jax.random.key(0)), vae_config.steps)
 
     # the world model
-    for name in ("experiments/pairuav_world_sd15.py", "experiments/pairuav_world_sd15_finetune.py"):
+    for name in ("experiments/pairuav_world_scratch.py", "experiments/pairuav_world_scratch_finetune.py",
+                 "experiments/pairuav_world_sd15.py"):
         config = load_experiment(name)
         wpx, wb = config.image_px, config.batch_size
         side = wpx // config.vae.vae.downsample_factor

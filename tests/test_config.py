@@ -122,6 +122,11 @@ def test_a_command_refuses_another_stage_s_config():
         _experiment(build_parser().parse_args(["refine-eval", "--config", "experiments/synth_world_finetune.py"]))
     for command, path in (("train-vae", "experiments/synth_vae.py"), ("train-world", "experiments/synth_world_finetune.py"),
                           ("eval-world", "experiments/pairuav_world_sd15.py"), ("train-vae", "experiments/pairuav_vae_sd15.py"),
+                          ("train-world", "experiments/pairuav_world_scratch.py"),
+                          ("train-world", "experiments/pairuav_world_scratch_finetune.py"),
+                          ("train-vae", "experiments/pairuav_vae_scratch.py"),
+                          ("refine-eval", "experiments/pairuav_refine.py"),
+                          ("refine-eval", "experiments/pairuav_refine_scratch.py"),
                           ("train-world", "experiments/synth_world_finetune_rgb.py"),
                           ("refine-eval", "experiments/synth_refine.py"), ("refine-eval", "experiments/synth_refine_rgb.py")):
         config, _ = _experiment(build_parser().parse_args([command, "--config", path]))

@@ -70,23 +70,23 @@ def test_the_readme_real_data_commands_run_end_to_end(real_layout, tmp_path):
     stage_i_zip = runs / "pairuav_vit_s" / "submission-test.zip"
     submit.read_submission(stage_i_zip, expected_lines=TEST_PAIRS)
 
-    vae_workdir = runs / "pairuav_vae_sd15"
-    _cli("train-vae", "--config", EXPERIMENTS / "pairuav_vae_sd15.py", "--data", root, "--workdir", vae_workdir,
+    vae_workdir = runs / "pairuav_vae_scratch"
+    _cli("train-vae", "--config", EXPERIMENTS / "pairuav_vae_scratch.py", "--data", root, "--workdir", vae_workdir,
          *_sets(VAE))
     world_args = ["--data", root, *_sets(WORLD), *_sets(VAE, prefix="vae."), "--set", f"vae_workdir={vae_workdir}"]
-    _cli("train-world", "--config", EXPERIMENTS / "pairuav_world_sd15.py", *world_args,
-         "--workdir", runs / "pairuav_world_sd15")
-    finetune = [*world_args, "--set", f"init_from={runs / 'pairuav_world_sd15'}"]
-    _cli("train-world", "--config", EXPERIMENTS / "pairuav_world_sd15_finetune.py", *finetune,
-         "--workdir", runs / "pairuav_world_sd15_finetune")
+    _cli("train-world", "--config", EXPERIMENTS / "pairuav_world_scratch.py", *world_args,
+         "--workdir", runs / "pairuav_world_scratch")
+    finetune = [*world_args, "--set", f"init_from={runs / 'pairuav_world_scratch'}"]
+    _cli("train-world", "--config", EXPERIMENTS / "pairuav_world_scratch_finetune.py", *finetune,
+         "--workdir", runs / "pairuav_world_scratch_finetune")
 
-    _cli("refine-eval", "--config", EXPERIMENTS / "pairuav_refine.py", "--data", root,
-         "--workdir", runs / "pairuav_refine", *_sets(WORLD, prefix="world."), *_sets(VAE, prefix="world.vae."),
-         "--set", f"world.vae_workdir={vae_workdir}", "--set", f"world.init_from={runs / 'pairuav_world_sd15'}",
+    _cli("refine-eval", "--config", EXPERIMENTS / "pairuav_refine_scratch.py", "--data", root,
+         "--workdir", runs / "pairuav_refine_scratch", *_sets(WORLD, prefix="world."), *_sets(VAE, prefix="world.vae."),
+         "--set", f"world.vae_workdir={vae_workdir}", "--set", f"world.init_from={runs / 'pairuav_world_scratch'}",
          *_sets(COARSE, prefix="coarse."), "--set", f"coarse_workdir={runs / 'pairuav_vit_s'}",
-         "--set", f"world_workdir={runs / 'pairuav_world_sd15_finetune'}", "--set", "batch_pairs=4",
+         "--set", f"world_workdir={runs / 'pairuav_world_scratch_finetune'}", "--set", "batch_pairs=4",
          "--set", "ddim_steps=2", "--set", "denoise_draws=2", "--set", "lattice_k=4")
-    refined = runs / "pairuav_refine"
+    refined = runs / "pairuav_refine_scratch"
     paper_zip = refined / "submission-test-imagine-grid.zip"
     heading, range_m, _ = submit.read_submission(paper_zip, expected_lines=TEST_PAIRS)
     assert np.all(np.abs(heading) <= 180) and np.all(np.abs(range_m) <= 132)

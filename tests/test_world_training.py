@@ -4,6 +4,7 @@ uninterrupted one, eval-world writes its report and pictures."""
 
 import dataclasses
 import json
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -212,3 +213,59 @@ def test_refine_eval_on_the_same_pairs_as_stage_one(root, trained_world, tmp_pat
     legal = {(float(h), float(r)) for h, r in zip(*geometry.pair_label(*geometry.ordered_frame_pairs()))}
     refined = load_predictions(tmp_path / "refine" / "predictions-test_labelled-denoise-lattice.npz")
     assert all((float(h), float(r)) in legal for h, r in zip(refined.heading_deg, refined.range_m))
+
+
+PARITY = Path(__file__).parent / "fixtures" / "parity"
+
+
+def test_stable_diffusion_weights_start_the_vae_and_the_world_model(root, tmp_path):
+    """The paper's start: SD's VAE imported as it is (steps=0), the world model's UNet from SD's file, its ControlNet a
+    copy of that UNet's encoder, LoRA at zero, the pose encoder fresh (here on the tiny reference models' files)."""
+    from flax import nnx
+
+    from dreamnav_jax.models import convert
+    from dreamnav_jax.models.unet import UNet
+    from dreamnav_jax.models.vae import VAE
+
+    tiny_vae = VAEConfig(block_out_channels=(16, 32), layers_per_block=1, norm_num_groups=8, scaling_factor=0.18215)
+    vae = vae_config(root, name="sd_vae", vae=tiny_vae, steps=0, eval_every=1, checkpoint_every=1,
+                     init_from=str(PARITY / "tiny_vae.safetensors"))
+    workdir = tmp_path / "sd_vae"
+    result = autoencoder.train(vae, workdir, progress=False)
+    assert result["scaling_factor"] == 0.18215 and np.isfinite(result["psnr_db"])
+    trained = autoencoder.load_trained(vae, workdir)
+    assert trained.step == 0
+    reference = VAE(tiny_vae, nnx.Rngs(0))
+    convert.load_weights(reference, PARITY / "tiny_vae.safetensors", kind="vae")
+    ours = dict(nnx.to_flat_state(trained.params))
+    for key, variable in nnx.to_flat_state(nnx.state(reference, nnx.Param)):
+        np.testing.assert_array_equal(ours[key].get_value(), variable.get_value())
+    assert autoencoder.train(vae, workdir, progress=False)["scaling_factor"] == 0.18215  # again: nothing changes
+    assert autoencoder.load_trained(vae, workdir).step == 0
+
+    tiny_unet = UNetConfig(block_out_channels=(8, 16, 16, 32), attention=(True, True, True, False), layers_per_block=2,
+                           num_heads=2, cross_attention_dim=32, norm_num_groups=8)
+    config = world_config(root, workdir, vae=vae, pretrained=world_train.PretrainedWeights(
+        unet=str(PARITY / "tiny_unet.safetensors")), world=WorldConfig(
+        unet=tiny_unet, controlnet=ControlNetConfig(hint_block_channels=(4, 8)),
+        pose=PoseEncoderConfig(hidden=16, num_tokens=2), lora=LoRAConfig(rank=2, alpha=2.0), phase="finetune"))
+    _, params = world_train.pretrained_params(config)
+    flat = {param_path(k): np.asarray(v.get_value()) for k, v in nnx.to_flat_state(params)}
+    unet = UNet(tiny_unet, nnx.Rngs(0))
+    convert.load_weights(unet, PARITY / "tiny_unet.safetensors", kind="unet")
+    for key, variable in nnx.to_flat_state(nnx.state(unet, nnx.Param)):
+        path = "/".join(map(str, key))
+        np.testing.assert_array_equal(flat[f"unet/{path}"], variable.get_value(), err_msg=path)
+        if path.startswith(("down_blocks", "mid_block", "conv_in", "time_embedding")):
+            np.testing.assert_array_equal(flat[f"controlnet/{path}"], variable.get_value(), err_msg=path)
+    lora_up = [k for k in flat if k.endswith("lora_up/kernel")]
+    assert lora_up and all(not flat[k].any() for k in lora_up)
+    assert not any(flat[k].any() for k in flat if k.startswith("controlnet/controlnet_down_blocks"))
+
+    with pytest.raises(UserError, match="needs init_from .*scaling_factor=0.18215"):
+        world_config(root, workdir, vae=dataclasses.replace(vae, init_from=None, steps=1), pretrained=config.pretrained,
+                     world=config.world)
+    with pytest.raises(UserError, match="not both"):
+        dataclasses.replace(config, init_from=str(workdir))
+    with pytest.raises(UserError, match="steps=0: train at least one step, or set init_from"):
+        vae_config(root, steps=0)

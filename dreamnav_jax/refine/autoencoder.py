@@ -26,6 +26,7 @@ from dreamnav_jax.data import loader
 from dreamnav_jax.data.images import image_cache, to_signed_unit
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.fileio import atomic_path, write_text_atomic
+from dreamnav_jax.models import convert
 from dreamnav_jax.models.vae import VAE, VAEConfig, kl_divergence, sample_posterior
 from dreamnav_jax.pairuav import dataset
 from dreamnav_jax.refine import fidelity
@@ -53,14 +54,20 @@ class VAETrainConfig:
     eval_every: int = 250
     checkpoint_every: int = 250
     val_images: int = 64
+    # a pretrained autoencoder to start from: SD-1.5's `vae/diffusion_pytorch_model.safetensors` or its single
+    # file (`models.convert`); with steps=0 the run imports it as it is: validates once, checkpoints step 0
+    init_from: str | None = None
 
     def __post_init__(self):
+        if self.steps < 0 or (self.steps == 0 and not self.init_from):
+            raise UserError(f"VAETrainConfig.steps={self.steps}: train at least one step, or set init_from to "
+                            "pretrained weights to import as they are (steps=0)")
         if self.image_px % self.vae.downsample_factor:
             raise UserError(f"VAETrainConfig.image_px={self.image_px} is not a multiple of the VAE's downsampling "
                             f"factor {self.vae.downsample_factor}")
 
 
-RESUMABLE_FIELDS = ("steps", "data_root", "log_every", "eval_every", "checkpoint_every", "val_images")
+RESUMABLE_FIELDS = ("steps", "data_root", "log_every", "eval_every", "checkpoint_every", "val_images", "init_from")
 CURVES = {"train_keys": {"loss": "loss", "loss_l1": "L1", "loss_kl": "KL (weighted)"},
           "val_keys": {"psnr_db": "validation PSNR (dB)", "ssim": "validation SSIM"}}
 
@@ -122,8 +129,13 @@ def validate(graphdef, params, images_uint8, factor: int, batch_size: int) -> di
     return {k: float(np.mean(np.concatenate([np.asarray(v) for v in vs]))) for k, vs in scores.items()}
 
 
-def init_state(config: VAETrainConfig):
-    graphdef, params = nnx.split(VAE(config.vae, nnx.Rngs(config.seed)))
+def init_state(config: VAETrainConfig, *, pretrained: bool = False):
+    """(graphdef, params, optimizer, opt_state) of a fresh VAE; `pretrained` loads `config.init_from`."""
+    model = VAE(config.vae, nnx.Rngs(config.seed))
+    if pretrained and config.init_from:
+        report = convert.load_weights(model, config.init_from, kind="vae")
+        print(f"the VAE starts from {config.init_from}: {convert.describe(report)}")
+    graphdef, params = nnx.split(model)
     optimizer = training.make_optimizer(params, learning_rate=config.learning_rate, warmup_steps=config.warmup_steps,
                                         steps=config.steps, weight_decay=config.weight_decay,
                                         grad_clip=config.grad_clip)
@@ -151,7 +163,7 @@ def train(config: VAETrainConfig, workdir: str | Path, *, progress: bool = True)
     val_rows = np.sort(rng.choice(val_rows, size=min(config.val_images, len(val_rows)), replace=False))
     val_images = np.asarray(images[val_rows])
 
-    graphdef, params, optimizer, opt_state = init_state(config)
+    graphdef, params, optimizer, opt_state = init_state(config, pretrained=run.latest_step is None)
     train_step = make_functions(graphdef, optimizer, config.kl_weight)
     state, start = training.resume(run, {"params": params, "opt_state": opt_state})
     batches = (jnp.asarray(batch["image"]) for batch in
@@ -166,8 +178,15 @@ def train(config: VAETrainConfig, workdir: str | Path, *, progress: bool = True)
     def validate_fn(state):
         return validate(graphdef, state["params"], val_images, config.vae.downsample_factor, config.batch_size)
 
-    state, last_val = training.train_run(run, config, state, start, step_fn, batches, validate_fn, CURVES,
-                                         progress=progress)
+    if config.steps == 0:  # imported as it is: one validation, checkpoint 0
+        last_val = validate_fn(state)
+        if start == 0 and run.manager.latest_step() is None:
+            training.append_log(run.log_path, {"kind": "val", "step": 0, **last_val})
+            training.save_checkpoint(run.manager, 0, state)
+            run.manager.wait_until_finished()
+    else:
+        state, last_val = training.train_run(run, config, state, start, step_fn, batches, validate_fn, CURVES,
+                                             progress=progress)
     scale_rows = train_rows[np.linspace(0, len(train_rows) - 1, min(256, len(train_rows))).astype(int)]
     scale = config.vae.scaling_factor or latent_scale(graphdef, state["params"], np.asarray(images[scale_rows]),
                                                       seed=config.seed)

@@ -27,11 +27,28 @@ from dreamnav_jax.data import loader
 from dreamnav_jax.data.images import image_cache
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.fileio import write_text_atomic
+from dreamnav_jax.models import convert
+from dreamnav_jax.models.controlnet import ControlNet
 from dreamnav_jax.models.lora import add_lora
 from dreamnav_jax.pairuav import dataset
 from dreamnav_jax.refine import autoencoder
 from dreamnav_jax.refine.model import TRAINABLE, WorldConfig, WorldModel, make_functions
 from dreamnav_jax.refine.rgb_loss import RGBLossConfig, load_frozen
+
+
+@dataclasses.dataclass(frozen=True)
+class PretrainedWeights:
+    """Stable Diffusion weights to start the world model from (`models.convert`: diffusers' `.safetensors` or the
+    original single file). The pose encoder always starts fresh: SD has none."""
+
+    unet: str  # SD-1.5's `unet/diffusion_pytorch_model.safetensors`, or `v1-5-pruned-emaonly.safetensors`
+    # a ControlNet's weights (`ControlNetModel` or lllyasviel's single file); None: the ControlNet starts as a
+    # copy of the UNet's encoder with zero convs, ControlNet's own initialisation (the paper's hint is RGB,
+    # which no published ControlNet takes)
+    controlnet: str | None = None
+    # parameter paths (regexes) expected to differ from the files, kept at their initial values: e.g.
+    # r".*attn2/to_[kv]/kernel" when the pose tokens are not 768 wide
+    allow: tuple = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,6 +59,7 @@ class WorldTrainConfig:
     vae_workdir: str  # where that autoencoder was trained
     world: WorldConfig = WorldConfig()
     init_from: str | None = None  # finetune: the workdir of the pretraining run it starts from
+    pretrained: PretrainedWeights | None = None  # or Stable Diffusion's weights (the paper's start)
     train_split: str = "train"
     val_buildings: int = 2
     batch_size: int = 16
@@ -66,15 +84,21 @@ class WorldTrainConfig:
         if self.world.unet.in_channels != self.vae.vae.latent_channels:
             raise UserError(f"world.unet.in_channels={self.world.unet.in_channels} but the VAE has "
                             f"{self.vae.vae.latent_channels} latent channels")
-        if self.world.phase == "finetune" and not self.init_from:
-            raise UserError("a finetune run starts from a pretraining run: set init_from to its workdir")
+        if self.world.phase == "finetune" and not (self.init_from or self.pretrained):
+            raise UserError("a finetune run starts from a pretraining run or from SD's weights: set init_from to the "
+                            "run's workdir, or pretrained.unet to the weights file")
+        if self.init_from and self.pretrained:
+            raise UserError("set init_from (a pretraining run) or pretrained (SD's weights), not both")
+        if self.pretrained and not (self.vae.init_from and self.vae.vae.scaling_factor):
+            raise UserError("pretrained SD weights denoise SD's own latents: the VAE config needs init_from (SD's VAE "
+                            "weights) and vae.scaling_factor=0.18215 (experiments/pairuav_vae_sd15.py)")
 
     @property
     def image_px(self) -> int:
         return self.vae.image_px
 
 
-RESUMABLE_FIELDS = ("steps", "data_root", "vae_workdir", "init_from", "vae.data_root", "log_every", "eval_every",
+RESUMABLE_FIELDS = ("steps", "data_root", "vae_workdir", "init_from", "pretrained", "vae.init_from", "vae.data_root", "log_every", "eval_every",
                     "checkpoint_every", "val_pairs")
 EVALUABLE_FIELDS = RESUMABLE_FIELDS + ("batch_size",)
 CURVES = {"train_keys": {"loss": "L (L_diff, + λ_rgb·L_rgb when set)", "loss_rgb": "L_rgb"},
@@ -108,8 +132,29 @@ def functions_for(config: WorldTrainConfig, graphdef, params, scaling_factor: fl
     return _FUNCTIONS[key]
 
 
+def imported_params(config: WorldTrainConfig):
+    """A run's starting point from SD's weights: the UNet (and ControlNet, or a copy of the UNet's encoder) loaded,
+    the pose encoder fresh, LoRA adapters (at zero) added for a finetune."""
+    weights = config.pretrained
+    model = WorldModel(dataclasses.replace(config.world, phase="pretrain"), nnx.Rngs(config.seed))
+    report = convert.load_weights(model.unet, weights.unet, kind="unet", allow=weights.allow)
+    print(f"the UNet starts from {weights.unet}: {convert.describe(report)}")
+    if weights.controlnet:
+        report = convert.load_weights(model.controlnet, weights.controlnet, kind="controlnet", allow=weights.allow)
+        print(f"the ControlNet starts from {weights.controlnet}: {convert.describe(report)}")
+    else:
+        model.controlnet = ControlNet.from_unet(model.unet, config.world.controlnet, nnx.Rngs(config.seed + 2))
+        print("the ControlNet starts as a copy of the UNet's encoder, zero convs at zero")
+    if config.world.phase == "finetune":
+        model.lora_layers = tuple(add_lora(model, config.world.lora, nnx.Rngs(config.seed + 1)))
+        print(f"LoRA on {len(model.lora_layers)} layers")
+    return nnx.split(model)
+
+
 def pretrained_params(config: WorldTrainConfig):
     """A finetune's starting point: the pretraining run's newest weights, with LoRA adapters (at zero) added."""
+    if config.pretrained:
+        return imported_params(config)
     source = Path(config.init_from)
     check_vae(source, load_vae(config))
     check_same_model(source, config)
@@ -189,7 +234,7 @@ def train(config: WorldTrainConfig, workdir: str | Path, *, progress: bool = Tru
     vae = load_vae(config)
     check_vae(run.workdir, vae, write=True)
     train_index, val_index, images, latents = load_data(config, vae, progress=progress)
-    if config.world.phase == "finetune" and run.latest_step is None:
+    if run.latest_step is None and (config.world.phase == "finetune" or config.pretrained):
         graphdef, params = pretrained_params(config)
     else:
         graphdef, params = build(config)
