@@ -1,3 +1,7 @@
+import dataclasses
+import json
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -84,3 +88,69 @@ def test_a_model_refuses_unset_sizes():
         vit.ViT(vit.ViTConfig(variant="nano"), nnx.Rngs(0))
     with pytest.raises(UserError, match="in_channels"):
         resnet.ResNet(resnet.ResNetConfig(widths=(8,), blocks=(1,), groups=4), nnx.Rngs(0))
+
+
+AUGREG = Path(__file__).parent / "fixtures" / "parity" / "augreg_vit_manifest.json"
+
+
+def test_published_augreg_layouts_map_onto_our_vit_s_and_b():
+    """Every array of the published AugReg ViT-S/16 and ViT-B/16 npz files (names and shapes from the code that wrote
+    them, `tools/augreg_manifest.py`) is a parameter of ours at 224 px, and every parameter of ours but the head
+    comes from one: the patch embedding widened 3 → 5 channels, the class token's position row folded away."""
+    manifest = json.loads(AUGREG.read_text())
+    for name, variant in (("S/16", "S"), ("B/16", "B")):
+        width = vit.VARIANTS[variant][0]
+        config = vit.ViTConfig(variant=variant, image_px=224, patch_px=16, in_channels=5, outputs=3)
+        flat = nnx.to_flat_state(nnx.state(nnx.eval_shape(lambda: vit.ViT(config, nnx.Rngs(0))), nnx.Param))
+        ours = {vit.big_vision_name(k): tuple(v.get_value().shape) for k, v in flat}
+        theirs = {vit.from_vit_jax_name(k): tuple(shape) for k, shape in manifest[name].items()}
+        assert len(theirs) == len(manifest[name]) == len(ours) == 200
+        assert set(theirs) == set(ours)
+        assert theirs.pop("pos_embedding") == (1, 197, width) and ours.pop("pos_embedding") == (1, 196, width)
+        assert theirs.pop("embedding/kernel") == (16, 16, 3, width) and ours.pop("embedding/kernel") == (16, 16, 5, width)
+        assert theirs.pop("head/kernel") == (width, 21843) and ours.pop("head/kernel") == (width, 3)
+        assert theirs.pop("head/bias") == (21843,) and ours.pop("head/bias") == (3,)
+        assert theirs == ours
+
+
+def test_an_augreg_layout_file_computes_what_the_big_vision_one_does(tmp_path):
+    """The same weights in vision_transformer's layout (pre-linen names; the position embedding added after the class
+    token, so with a row for it) and in big_vision's load into the same function."""
+    config = vit.ViTConfig(variant="mu", image_px=32, patch_px=8, in_channels=3, outputs=10)
+    source = vit.ViT(config, nnx.Rngs(3))
+    source.cls.set_value(jax.random.normal(jax.random.key(1), source.cls.shape))
+    export_big_vision_npz(source, tmp_path / "bv.npz")
+    with np.load(tmp_path / "bv.npz") as z:
+        arrays = dict(z)
+    rename = {"MultiHeadDotProductAttention_0": "MultiHeadDotProductAttention_1", "LayerNorm_1": "LayerNorm_2",
+              "MlpBlock_0": "MlpBlock_3"}
+    old = {}
+    for key, value in arrays.items():
+        parts = key.split("/")
+        if len(parts) > 2 and parts[1].startswith("encoderblock_"):
+            parts[2] = rename.get(parts[2], parts[2])
+        old["/".join(parts)] = value
+    cls_row = np.asarray(jax.random.normal(jax.random.key(2), (1, 1, 96)))
+    old[vit.VIT_JAX_POS] = np.concatenate([cls_row, old.pop("pos_embedding")], axis=1)
+    old["cls"] = arrays["cls"] - cls_row  # vit_jax adds the row to the class token: the same sum
+    old["pre_logits/kernel"] = np.zeros((1,))  # an identity in these checkpoints; not ours
+    np.savez(tmp_path / "vit_jax.npz", **old)
+    images = jax.random.normal(jax.random.key(0), (2, 32, 32, 5))
+    outputs = []
+    for name in ("bv.npz", "vit_jax.npz"):
+        model = vit.ViT(TINY, nnx.Rngs(4))
+        report = vit.load_big_vision_npz(model, tmp_path / name, load_head=False)
+        assert report["layout"] == ("vit_jax" if name == "vit_jax.npz" else "big_vision")
+        outputs.append(np.asarray(model.Transformer(jnp.concatenate(
+            [jnp.broadcast_to(model.cls[...], (2, 1, 96)), model.embedding(images).reshape(2, 16, 96)
+             + model.pos_embedding[...]], 1))))
+    np.testing.assert_allclose(outputs[1], outputs[0], atol=1e-5)
+
+
+def test_tanh_gelu_is_a_config_choice():
+    exact = vit.MlpBlock(8, 16, nnx.Rngs(0))
+    tanh = vit.MlpBlock(8, 16, nnx.Rngs(0), approximate_gelu=True)
+    x = jax.random.normal(jax.random.key(0), (4, 8))
+    difference = float(jnp.max(jnp.abs(exact(x) - tanh(x))))
+    assert 0 < difference < 1e-2
+    assert vit.ViT(dataclasses.replace(TINY, approximate_gelu=True), nnx.Rngs(0)).Transformer.blocks[0].MlpBlock_0.approximate_gelu

@@ -2,7 +2,8 @@
 
 Parameter names and layouts follow big_vision's ViT (`embedding`, `pos_embedding`, `cls`,
 `Transformer/encoderblock_i/{LayerNorm_0, MultiHeadDotProductAttention_0, LayerNorm_1, MlpBlock_0}`,
-`Transformer/encoder_norm`, `head`), so AugReg checkpoints in `.npz` map onto it (`load_big_vision_npz`).
+`Transformer/encoder_norm`, `head`), so big_vision checkpoints in `.npz` map onto it, and the published AugReg
+files (vision_transformer's older names, `from_vit_jax_name`) too (`load_big_vision_npz`).
 """
 
 from __future__ import annotations
@@ -32,6 +33,9 @@ class ViTConfig:
     in_channels: int | None = None
     outputs: int | None = None
     pool: str = "tok"  # "tok": the class token, as AugReg; "gap": mean of the patch tokens
+    # GELU's tanh approximation, as big_vision and vision_transformer (Flax's default), which trained the AugReg
+    # weights; False: the exact (erf) one (timm's). They differ by < 1e-3 per activation
+    approximate_gelu: bool = False
 
     @property
     def grid(self) -> int:
@@ -43,21 +47,22 @@ class ViTConfig:
 
 
 class MlpBlock(nnx.Module):
-    def __init__(self, width: int, mlp_dim: int, rngs: nnx.Rngs):
+    def __init__(self, width: int, mlp_dim: int, rngs: nnx.Rngs, *, approximate_gelu: bool = False):
         self.Dense_0 = nnx.Linear(width, mlp_dim, rngs=rngs)
         self.Dense_1 = nnx.Linear(mlp_dim, width, rngs=rngs)
+        self.approximate_gelu = approximate_gelu
 
     def __call__(self, x):
-        return self.Dense_1(nnx.gelu(self.Dense_0(x), approximate=False))
+        return self.Dense_1(nnx.gelu(self.Dense_0(x), approximate=self.approximate_gelu))
 
 
 class EncoderBlock(nnx.Module):
-    def __init__(self, width: int, heads: int, mlp_dim: int, rngs: nnx.Rngs):
+    def __init__(self, width: int, heads: int, mlp_dim: int, rngs: nnx.Rngs, *, approximate_gelu: bool = False):
         self.LayerNorm_0 = nnx.LayerNorm(width, epsilon=1e-6, rngs=rngs)
         self.MultiHeadDotProductAttention_0 = nnx.MultiHeadAttention(
             num_heads=heads, in_features=width, qkv_features=width, decode=False, rngs=rngs)
         self.LayerNorm_1 = nnx.LayerNorm(width, epsilon=1e-6, rngs=rngs)
-        self.MlpBlock_0 = MlpBlock(width, mlp_dim, rngs)
+        self.MlpBlock_0 = MlpBlock(width, mlp_dim, rngs, approximate_gelu=approximate_gelu)
 
     def __call__(self, x):
         y = self.LayerNorm_0(x)
@@ -66,8 +71,9 @@ class EncoderBlock(nnx.Module):
 
 
 class Transformer(nnx.Module):
-    def __init__(self, width, depth, heads, mlp_dim, rngs):
-        self.blocks = nnx.List([EncoderBlock(width, heads, mlp_dim, rngs) for _ in range(depth)])
+    def __init__(self, width, depth, heads, mlp_dim, rngs, *, approximate_gelu: bool = False):
+        self.blocks = nnx.List([EncoderBlock(width, heads, mlp_dim, rngs, approximate_gelu=approximate_gelu)
+                                for _ in range(depth)])
         self.encoder_norm = nnx.LayerNorm(width, epsilon=1e-6, rngs=rngs)
 
     def __call__(self, x):
@@ -91,7 +97,7 @@ class ViT(nnx.Module):
         self.embedding = nnx.Conv(config.in_channels, width, (p, p), strides=(p, p), padding="VALID", rngs=rngs)
         self.pos_embedding = nnx.Param(0.02 * jax.random.normal(rngs.params(), (1, config.grid ** 2, width)))
         self.cls = nnx.Param(jnp.zeros((1, 1, width)))
-        self.Transformer = Transformer(width, depth, heads, mlp_dim, rngs)
+        self.Transformer = Transformer(width, depth, heads, mlp_dim, rngs, approximate_gelu=config.approximate_gelu)
         # a zero-initialised head starts every prediction at (0, 0, 0), as big_vision's head_zeroinit
         self.head = nnx.Linear(width, config.outputs, kernel_init=nnx.initializers.zeros, rngs=rngs)
 
@@ -114,8 +120,45 @@ def big_vision_name(path: tuple) -> str:
     return "/".join(parts)
 
 
+# the published AugReg / original ViT `.npz` files (google-research/vision_transformer) keep pre-linen Flax names:
+# one index counter per block, and the position embedding inside the encoder, with a row for the class token
+_VIT_JAX_BLOCK = {"LayerNorm_0": "LayerNorm_0", "MultiHeadDotProductAttention_1": "MultiHeadDotProductAttention_0",
+                  "LayerNorm_2": "LayerNorm_1", "MlpBlock_3": "MlpBlock_0"}
+VIT_JAX_POS = "Transformer/posembed_input/pos_embedding"
+
+
+def from_vit_jax_name(name: str) -> str:
+    """A vision_transformer (AugReg) array name → big_vision's: `encoderblock_i/MlpBlock_3` → `MlpBlock_0`,
+    `Transformer/posembed_input/pos_embedding` → `pos_embedding`; others are the same."""
+    if name == VIT_JAX_POS:
+        return "pos_embedding"
+    parts = name.split("/")
+    if len(parts) > 2 and parts[0] == "Transformer" and parts[1].startswith("encoderblock_"):
+        parts[2] = _VIT_JAX_BLOCK.get(parts[2], parts[2])
+    return "/".join(parts)
+
+
+def big_vision_arrays(weights: dict) -> tuple[dict, str]:
+    """(big_vision-named arrays, the layout they came in: "big_vision" or "vit_jax") of a ViT checkpoint. The
+    vit_jax layout adds its position embedding after the class token is prepended; big_vision before: the class
+    token's row is folded into the class token, which computes the same."""
+    layout = "vit_jax" if VIT_JAX_POS in weights else "big_vision"
+    out = {from_vit_jax_name(k) if layout == "vit_jax" else k: v for k, v in weights.items()
+           if not k.startswith("pre_logits/")}
+    if "Transformer/pos_embedding" in out:  # big_vision's own files before 2022
+        out["pos_embedding"] = out.pop("Transformer/pos_embedding")
+    if "pos_embedding" not in out:
+        return out, layout
+    pos = np.asarray(out["pos_embedding"], np.float32)
+    if "cls" in out and int(np.sqrt(pos.shape[1] - 1)) ** 2 == pos.shape[1] - 1:
+        out["cls"] = np.asarray(out["cls"], np.float32) + pos[:, :1]
+        out["pos_embedding"] = pos[:, 1:]
+    return out, layout
+
+
 def load_big_vision_npz(model: ViT, path: str | os.PathLike, *, load_head: bool = False) -> dict:
-    """Loads a big_vision / AugReg ViT `.npz` into `model` in place; returns a report of what changed.
+    """Loads a ViT `.npz` into `model` in place, in big_vision's layout or the published AugReg files' (vit_jax's,
+    `big_vision_arrays`); returns a report of what changed.
 
     The patch embedding is widened from the checkpoint's channels (3, RGB) to the model's (5): RGB
     weights are copied, the extra (displacement) channels start at zero, so the pretrained network
@@ -123,10 +166,11 @@ def load_big_vision_npz(model: ViT, path: str | os.PathLike, *, load_head: bool 
     patch grid differs. The head is kept as initialised unless `load_head` (output counts differ).
     """
     path = Path(path)
-    weights = {k.replace(".", "/"): v for k, v in load_npz(path, what="pretrained weights").items()}
+    raw = {k.replace(".", "/"): v for k, v in load_npz(path, what="pretrained weights").items()}
+    weights, layout = big_vision_arrays(raw)
     graphdef, state = nnx.split(model, nnx.Param)
     flat = nnx.to_flat_state(state)
-    report = {"loaded": 0, "widened": [], "resized": [], "kept": []}
+    report = {"layout": layout, "loaded": 0, "widened": [], "resized": [], "kept": []}
     new_values = {}
     for key_path, variable in flat:
         name = big_vision_name(key_path)
@@ -144,9 +188,9 @@ def load_big_vision_npz(model: ViT, path: str | os.PathLike, *, load_head: bool 
             theirs = widened
             report["widened"].append(name)
         if name == "pos_embedding" and theirs.shape != ours.shape:
-            if int(np.sqrt(theirs.shape[1] - 1)) ** 2 == theirs.shape[1] - 1:
-                theirs = theirs[:, 1:]  # vit_jax-style checkpoints carry the class token's row first
             side_in, side_out = int(round(np.sqrt(theirs.shape[1]))), model.config.grid
+            if side_in ** 2 != theirs.shape[1]:
+                raise UserError(f"{path}: pos_embedding {theirs.shape} is not a square grid of patches")
             grid = theirs.reshape(side_in, side_in, -1)
             theirs = np.asarray(jax.image.resize(grid, (side_out, side_out, grid.shape[-1]), "bilinear")).reshape(ours.shape)
             report["resized"].append(name)
