@@ -56,13 +56,33 @@ def outputs():
     return dict(np.load(FIXTURES / "tiny_outputs.npz"))
 
 
+def abstract(build):
+    """A module with no values yet (`nnx.eval_shape`): the reference files fill every parameter."""
+    return nnx.eval_shape(build)
+
+
+def initialised(build, seed: int = 0):
+    """The module `build` makes, with random values drawn by numpy (JAX's eager initialisation compiles each shape
+    anew: 18 s for the tiny UNet)."""
+    graphdef, state = nnx.split(nnx.eval_shape(build))
+    rng = np.random.default_rng(seed)
+    return nnx.merge(graphdef, jax.tree.map(lambda s: jnp.asarray(0.1 * rng.standard_normal(s.shape), s.dtype), state))
+
+
+def compiled(module, method: str = "__call__", **static):
+    """module.method as a jitted function of its inputs (the parameters passed in, not baked in)."""
+    graphdef, params = nnx.split(module)
+    run = jax.jit(lambda p, *args: getattr(nnx.merge(graphdef, p), method)(*args, **static))
+    return lambda *args: run(params, *args)
+
+
 @pytest.fixture(scope="module")
 def models():
     """Our tiny VAE, UNet and ControlNet with the reference weights (diffusers layout), and their reports."""
     uc = unet_config(RECORD["unet"]["config"])
-    vae = VAE(vae_config(RECORD["vae"]["config"]), nnx.Rngs(0))
-    unet = UNet(uc, nnx.Rngs(1))
-    controlnet = ControlNet(uc, controlnet_config(RECORD["controlnet"]["config"]), nnx.Rngs(2))
+    vae = abstract(lambda: VAE(vae_config(RECORD["vae"]["config"]), nnx.Rngs(0)))
+    unet = abstract(lambda: UNet(uc, nnx.Rngs(1)))
+    controlnet = abstract(lambda: ControlNet(uc, controlnet_config(RECORD["controlnet"]["config"]), nnx.Rngs(2)))
     reports = {kind: convert.load_weights(model, FIXTURES / f"tiny_{kind}.safetensors", kind=kind)
                for kind, model in (("vae", vae), ("unet", unet), ("controlnet", controlnet))}
     return {"vae": vae, "unet": unet, "controlnet": controlnet, "reports": reports}
@@ -83,22 +103,24 @@ def test_every_tensor_of_the_reference_files_is_loaded(models):
 
 
 def test_vae_matches_autoencoder_kl(models, outputs):
-    mean, logvar = models["vae"].encode(jnp.asarray(outputs["vae_images"]))
+    mean, logvar = compiled(models["vae"], "encode")(jnp.asarray(outputs["vae_images"]))
     assert max_error(mean, outputs["vae_mean"]) <= TOLERANCE
     assert max_error(logvar, outputs["vae_logvar"]) <= TOLERANCE
-    assert max_error(models["vae"].decode(jnp.asarray(outputs["vae_z"])), outputs["vae_decoded"]) <= TOLERANCE
+    decoded = compiled(models["vae"], "decode")(jnp.asarray(outputs["vae_z"]))
+    assert max_error(decoded, outputs["vae_decoded"]) <= TOLERANCE
 
 
 def test_controlnet_residuals_and_unet_match_diffusers(models, outputs):
     latents, t, context, hint = (jnp.asarray(outputs[k]) for k in ("latents", "timesteps", "context", "hint"))
-    down, mid = models["controlnet"](latents, t, context, hint, conditioning_scale=0.7)
+    down, mid = compiled(models["controlnet"], conditioning_scale=0.7)(latents, t, context, hint)
     assert len(down) == 12  # SD-1.5's 12 + 1 residuals
     for k, residual in enumerate(down):
         assert max_error(residual, outputs[f"controlnet_down_{k}"]) <= TOLERANCE, k
     assert max_error(mid, outputs["controlnet_mid"]) <= TOLERANCE
     assert np.abs(outputs["controlnet_mid"]).max() > 0.1  # the fixture's zero convs are not zero
-    assert max_error(models["unet"](latents, t, context), outputs["unet_plain"]) <= TOLERANCE
-    controlled = models["unet"](latents, t, context, down, mid)
+    unet = compiled(models["unet"])
+    assert max_error(unet(latents, t, context), outputs["unet_plain"]) <= TOLERANCE
+    controlled = unet(latents, t, context, down, mid)
     assert max_error(controlled, outputs["unet_controlled"]) <= TOLERANCE
     assert max_error(outputs["unet_controlled"], outputs["unet_plain"]) > 0.1  # the residuals matter
 
@@ -109,11 +131,14 @@ def test_ddim_matches_the_reference_scheduler(models, outputs):
     np.testing.assert_array_equal(diffusion.ddim_timesteps(50), outputs["sd15_timesteps_50"])
     context, hint = jnp.asarray(outputs["context"]), jnp.asarray(outputs["hint"])
 
+    (unet_graph, unet_params), (control_graph, control_params) = nnx.split(models["unet"]), nnx.split(models["controlnet"])
+
     @jax.jit
     def step(x, t, t_prev, eta, noise):
         ts = jnp.full((x.shape[0],), t)
-        down, mid = models["controlnet"](x, ts, context, hint)
-        return diffusion.ddim_step(schedule, x, models["unet"](x, ts, context, down, mid), t, t_prev, eta, noise)[0]
+        down, mid = nnx.merge(control_graph, control_params)(x, ts, context, hint)
+        eps = nnx.merge(unet_graph, unet_params)(x, ts, context, down, mid)
+        return diffusion.ddim_step(schedule, x, eps, t, t_prev, eta, noise)[0]
 
     for eta, tag in ((0.0, "ddim_eta0"), (1.0, "ddim_eta1")):
         timesteps = outputs[f"{tag}_timesteps"]
@@ -146,7 +171,8 @@ def test_the_original_single_file_layout_loads_the_same_weights(models, tmp_path
              "alphas_cumprod": np.ones(1000, np.float32)}
     single = ldm_file(tmp_path, ("unet", "vae"), extra)
     uc = unet_config(RECORD["unet"]["config"])
-    for kind, fresh in (("unet", UNet(uc, nnx.Rngs(5))), ("vae", VAE(vae_config(RECORD["vae"]["config"]), nnx.Rngs(6)))):
+    for kind, fresh in (("unet", abstract(lambda: UNet(uc, nnx.Rngs(5)))),
+                        ("vae", abstract(lambda: VAE(vae_config(RECORD["vae"]["config"]), nnx.Rngs(6))))):
         report = convert.load_weights(fresh, single, kind=kind)
         assert report["layout"] == "ldm" and report["prefix"] == convert.LDM_PREFIXES[kind]
         theirs, ours = params_of(models[kind]), params_of(fresh)
@@ -154,7 +180,7 @@ def test_the_original_single_file_layout_loads_the_same_weights(models, tmp_path
         for name in ours:
             np.testing.assert_array_equal(ours[name], theirs[name], err_msg=name)
     controlnet_file = ldm_file(tmp_path, ("controlnet",))
-    fresh = ControlNet(uc, controlnet_config(RECORD["controlnet"]["config"]), nnx.Rngs(7))
+    fresh = abstract(lambda: ControlNet(uc, controlnet_config(RECORD["controlnet"]["config"]), nnx.Rngs(7)))
     assert convert.load_weights(fresh, controlnet_file, kind="controlnet")["prefix"] == "control_model."
     theirs = params_of(models["controlnet"])
     assert all(np.array_equal(v, theirs[k]) for k, v in params_of(fresh).items())
@@ -171,9 +197,10 @@ def test_old_vae_attention_names_and_bfloat16_load(models, tmp_path, outputs):
     assert any(".query." in k for k in renamed)
     path = tmp_path / "old.safetensors"
     save_file(renamed, str(path))
-    vae = VAE(vae_config(RECORD["vae"]["config"]), nnx.Rngs(9))
+    vae = abstract(lambda: VAE(vae_config(RECORD["vae"]["config"]), nnx.Rngs(9)))
     convert.load_weights(vae, path, kind="vae")
-    assert max_error(vae.decode(jnp.asarray(outputs["vae_z"])), outputs["vae_decoded"]) <= TOLERANCE
+    theirs = params_of(models["vae"])
+    assert all(np.array_equal(v, theirs[k]) for k, v in params_of(vae).items())
     # bfloat16 files (safetensors' BF16) read into float32 parameters
     raw = convert.read_safetensors(FIXTURES / "tiny_vae.safetensors")
     key = "decoder.conv_out.weight"
@@ -187,7 +214,7 @@ def test_old_vae_attention_names_and_bfloat16_load(models, tmp_path, outputs):
 
 def test_a_model_of_other_sizes_is_refused_unless_the_difference_is_named(tmp_path):
     reference = dict(RECORD["unet"]["config"], cross_attention_dim=16)  # pose tokens narrower than the file's 32
-    unet = UNet(unet_config(reference), nnx.Rngs(3))
+    unet = initialised(lambda: UNet(unet_config(reference), nnx.Rngs(3)))
     before = params_of(unet)
     with pytest.raises(UserError, match=r"tiny_unet.safetensors: does not fit this unet .* mismatched .*attn2/to_k"):
         convert.load_weights(unet, FIXTURES / "tiny_unet.safetensors", kind="unet")
@@ -205,7 +232,11 @@ def test_a_model_of_other_sizes_is_refused_unless_the_difference_is_named(tmp_pa
     shallow = dict(RECORD["unet"]["config"], block_out_channels=[8, 16, 32],
                    down_block_types=["CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D"])
     with pytest.raises(UserError, match=r"2 missing .* 192 unexpected .* 136 mismatched"):
-        convert.load_weights(UNet(unet_config(shallow), nnx.Rngs(4)), FIXTURES / "tiny_unet.safetensors", kind="unet")
+        convert.load_weights(abstract(lambda: UNet(unet_config(shallow), nnx.Rngs(4))), FIXTURES / "tiny_unet.safetensors",
+                             kind="unet")
+    with pytest.raises(UserError, match="32 parameters to keep at their initial values have none, the module being abstract"):
+        convert.load_weights(abstract(lambda: UNet(unet_config(reference), nnx.Rngs(3))), FIXTURES / "tiny_unet.safetensors",
+                             kind="unet", allow=[r".*attn2/to_[kv]/kernel"])
 
 
 @pytest.mark.parametrize("fault", ["pickle_suffix", "zip_bytes", "truncated", "garbage", "missing"])
@@ -238,11 +269,13 @@ def test_sd15_manifest_maps_onto_our_models_at_sd15_sizes():
         shapes = {"/".join(map(str, k)): tuple(v.get_value().shape) for k, v in flat}
         entries = manifest[kind]["parameters"]
         assert len(entries) == len(shapes) == {"unet": 686, "vae": 248, "controlnet": 340}[kind]
+        paths = {}
         for layout, column in (("diffusers", 0), ("ldm", 1)):
             prefix = "" if layout == "diffusers" else convert.LDM_PREFIXES[kind]
-            ours = dict((source, path) for path, source in convert.plan(flat, kind, layout, prefix, configs[kind]))
-            assert set(ours) == {e[column] for e in entries}, (kind, layout)
-        for name, _, torch_shape in entries:
-            path = dict((s, p) for p, s in convert.plan(flat, kind, "diffusers", "", configs[kind]))[name]
+            paths[layout] = {source: path for path, source in convert.plan(flat, kind, layout, prefix, configs[kind])}
+            assert set(paths[layout]) == {e[column] for e in entries}, (kind, layout)
+        for name, ldm_name, torch_shape in entries:
+            path = paths["diffusers"][name]
+            assert paths["ldm"][ldm_name] == path
             converted = convert.to_ours(np.broadcast_to(np.float32(0), torch_shape), shapes[path]).shape
             assert converted == shapes[path], (name, torch_shape, shapes[path])

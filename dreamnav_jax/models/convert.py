@@ -26,6 +26,7 @@ import re
 from pathlib import Path
 from typing import Iterable
 
+import jax
 import ml_dtypes
 import numpy as np
 from flax import nnx
@@ -166,7 +167,8 @@ def load_weights(module: nnx.Module, weights: str | os.PathLike | dict, *, kind:
                  prefix: str | None = None, config=None) -> dict:
     """Loads a pretrained `kind` ("unet", "controlnet" or "vae") into `module` in place.
 
-    weights: a `.safetensors` path, or name → array. allow: regexes over our parameter paths ('/'-joined) that
+    `module` may be abstract (`nnx.eval_shape`), so that no random initialisation is paid for what the file
+    fills; it then has no initial values to keep. weights: a `.safetensors` path, or name → array. allow: regexes over our parameter paths ('/'-joined) that
     may be missing from the file or differ in shape; they keep their values. config: the module's UNetConfig
     or VAEConfig (default: `module.config`, or `module.unet_config` for a ControlNet).
     Returns {"layout", "prefix", "loaded", "kept": [...], "missing", "unexpected", "mismatched": [...]}; any
@@ -201,6 +203,10 @@ def load_weights(module: nnx.Module, weights: str | os.PathLike | dict, *, kind:
         report["loaded"] += 1
     report["unexpected"] = sorted(k for k in tensors if k.startswith(prefix) and k not in used
                                   and not _ignored(k[len(prefix):], layout))
+    abstract = [entry for entry in report["kept"] if isinstance(_value(flat, entry), jax.ShapeDtypeStruct)]
+    if abstract:
+        raise UserError(f"{where}: {len(abstract)} parameters to keep at their initial values have none, the module "
+                        f"being abstract (nnx.eval_shape), e.g. {abstract[0]}: build it for real to keep some")
     problems = [(what, report[what]) for what in ("missing", "unexpected", "mismatched") if report[what]]
     if problems:
         lines = "; ".join(f"{len(items)} {what} (e.g. {', '.join(items[:3])})" for what, items in problems)
@@ -211,6 +217,12 @@ def load_weights(module: nnx.Module, weights: str | os.PathLike | dict, *, kind:
             variable.set_value(new_values[key_path])
     nnx.update(module, nnx.from_flat_state(flat))
     return report
+
+
+def _value(flat, entry: str):
+    """The value of the parameter a report entry ('path (file: ...)' or 'path: ...') names."""
+    path = entry.split(" ")[0].rstrip(":")
+    return next(v.get_value() for k, v in flat if "/".join(map(str, k)) == path)
 
 
 def _renamed_old_attention(key: str) -> str:
