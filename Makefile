@@ -23,9 +23,13 @@ install: $(VENV)/.installed
 demo: install
 	$(VENV)/bin/dreamnav demo --out $(DEMO_OUT) $(DEMO_FLAGS)
 
+# The suite runs in TEST_WORKERS processes (pytest-xdist), a test file to a process so that module fixtures are
+# built once: JAX compiles take one core each, and two processes use both (10.7 min instead of 14.3 on 2 cores).
+# TEST_WORKERS=0 runs in this process (for a debugger), TEST_WORKERS=auto one per core.
+TEST_WORKERS ?= 2
 # pytest exits 5 when it collects no test (e.g. a -k filter that matches nothing): say so and pass.
 test: install
-	$(PY) -m pytest -q $(PYTEST_ARGS); rc=$$?; \
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile $(PYTEST_ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests"; exit 0; fi; \
 	exit $$rc
 

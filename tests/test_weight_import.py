@@ -61,10 +61,10 @@ def abstract(build):
     return nnx.eval_shape(build)
 
 
-def initialised(build, seed: int = 0):
-    """The module `build` makes, with random values drawn by numpy (JAX's eager initialisation compiles each shape
-    anew: 18 s for the tiny UNet)."""
-    graphdef, state = nnx.split(nnx.eval_shape(build))
+def initialised(shapes, seed: int = 0):
+    """An abstract module (`abstract`) given random values drawn by numpy (JAX's eager initialisation compiles each
+    shape anew: 18 s for the tiny UNet); `shapes` stays abstract."""
+    graphdef, state = nnx.split(shapes)
     rng = np.random.default_rng(seed)
     return nnx.merge(graphdef, jax.tree.map(lambda s: jnp.asarray(0.1 * rng.standard_normal(s.shape), s.dtype), state))
 
@@ -214,7 +214,8 @@ def test_old_vae_attention_names_and_bfloat16_load(models, tmp_path, outputs):
 
 def test_a_model_of_other_sizes_is_refused_unless_the_difference_is_named(tmp_path):
     reference = dict(RECORD["unet"]["config"], cross_attention_dim=16)  # pose tokens narrower than the file's 32
-    unet = initialised(lambda: UNet(unet_config(reference), nnx.Rngs(3)))
+    shapes = abstract(lambda: UNet(unet_config(reference), nnx.Rngs(3)))
+    unet = initialised(shapes)
     before = params_of(unet)
     with pytest.raises(UserError, match=r"tiny_unet.safetensors: does not fit this unet .* mismatched .*attn2/to_k"):
         convert.load_weights(unet, FIXTURES / "tiny_unet.safetensors", kind="unet")
@@ -235,8 +236,7 @@ def test_a_model_of_other_sizes_is_refused_unless_the_difference_is_named(tmp_pa
         convert.load_weights(abstract(lambda: UNet(unet_config(shallow), nnx.Rngs(4))), FIXTURES / "tiny_unet.safetensors",
                              kind="unet")
     with pytest.raises(UserError, match="32 parameters to keep at their initial values have none, the module being abstract"):
-        convert.load_weights(abstract(lambda: UNet(unet_config(reference), nnx.Rngs(3))), FIXTURES / "tiny_unet.safetensors",
-                             kind="unet", allow=[r".*attn2/to_[kv]/kernel"])
+        convert.load_weights(shapes, FIXTURES / "tiny_unet.safetensors", kind="unet", allow=[r".*attn2/to_[kv]/kernel"])
 
 
 @pytest.mark.parametrize("fault", ["pickle_suffix", "zip_bytes", "truncated", "garbage", "missing"])
