@@ -58,7 +58,7 @@ def _cmd_submit(args) -> int:
     from dreamnav_jax.pairuav.predictions import align, load_predictions
 
     index = load_index(args.data, args.split, progress=not args.quiet)
-    heading, range_m = align(load_predictions(args.pred), index, source=str(args.pred))
+    heading, range_m = align(load_predictions(args.pred), index, source=str(args.pred), extra_rows=args.extra_rows)
     out = submit.write_submission(args.out, heading, range_m)
     _, _, warnings = submit.read_submission(out, expected_lines=len(index))
     for w in warnings:
@@ -79,7 +79,7 @@ def _cmd_score(args) -> int:
     index = load_index(args.data, args.split, progress=not args.quiet)
     gt, source_frame = load_labels(index)
     if args.pred is not None:
-        heading, range_m = align(load_predictions(args.pred), index, source=str(args.pred))
+        heading, range_m = align(load_predictions(args.pred), index, source=str(args.pred), extra_rows=args.extra_rows)
         name = Path(args.pred).name
     else:
         heading, range_m, _ = submit.read_submission(args.submission, expected_lines=len(index))
@@ -289,6 +289,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--check", type=Path, metavar="ZIP", help="validate this submission instead of writing one")
     p.add_argument("--expected-lines", type=int, help="line count for --check (default: the split's pairs "
                    "with --data, else the official 2,773,116)")
+    p.add_argument("--extra-rows", choices=("error", "warn"), default="error",
+                   help="predictions for pairs outside the split: an error (default), or a warning that counts them")
 
     p = add("score", _cmd_score, "score predictions or a submission against a labelled split",
             "Prints MAE_R, MAE_H, AVG, SR (polar and 3-D) and the challenge score of predictions against the "
@@ -297,6 +299,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="test")
     p.add_argument("--pred", type=Path, help="predictions .npz")
     p.add_argument("--submission", type=Path, help="submission zip")
+    p.add_argument("--extra-rows", choices=("error", "warn"), default="error",
+                   help="predictions for pairs outside the split: an error (default), or a warning that counts them")
 
     p = add("synth", _cmd_synth, "render a synthetic PairUAV split (or a montage of one building)",
             "Generates procedural campus scenes, renders the 54 orbit frames of each with the JAX ray caster and "

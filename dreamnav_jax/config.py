@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 from dreamnav_jax.errors import UserError
-from dreamnav_jax.fileio import write_text_atomic
+from dreamnav_jax.fileio import check_plain_name, write_text_atomic
 
 RECORD_NAME = "config.json"
 
@@ -53,7 +53,10 @@ def load_experiment(path: str | os.PathLike, *, overrides: Sequence[str] = (), *
     if unknown:
         raise UserError(f"unknown config field(s) {sorted(unknown)} for {path}")
     config = dataclasses.replace(config, **{k: v for k, v in fields.items() if v is not None})
-    return apply_overrides(config, overrides, source=str(path))
+    config = apply_overrides(config, overrides, source=str(path))
+    if isinstance(getattr(config, "name", None), str):  # runs and outputs are named by it
+        check_plain_name(config.name, f"experiment config {path}: name")
+    return config
 
 
 def apply_overrides(config, assignments: Iterable[str], *, source: str = "the config"):

@@ -26,6 +26,7 @@ def atomic_path(path: str | os.PathLike, *, is_dir: bool = False) -> Iterator[Pa
     prefix = f".{path.name}.partial-"
     if is_dir:
         tmp = Path(tempfile.mkdtemp(prefix=prefix, dir=path.parent))
+        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; the result should look like any new folder
     else:
         fd, name = tempfile.mkstemp(prefix=prefix, dir=path.parent)
         os.close(fd)
@@ -42,6 +43,69 @@ def atomic_path(path: str | os.PathLike, *, is_dir: bool = False) -> Iterator[Pa
         else:
             tmp.unlink(missing_ok=True)
         raise
+
+
+def check_plain_name(value: str, what: str) -> str:
+    """`value` if it names one file or folder inside another (a split, a run's name); a UserError if it could
+    reach outside it (`..`, a separator) or names nothing."""
+    text = str(value)
+    if not text or text in (".", "..") or "/" in text or "\\" in text or "\0" in text or text != text.strip():
+        raise UserError(f"{what} {text!r} is not a plain name: it must name one folder inside its parent "
+                        "(no '/', no '..', not empty)")
+    return text
+
+
+def writable_folder(path: str | os.PathLike, what: str) -> Path:
+    """Creates `path` (and its parents) and checks that a file can be written there, before any work starts."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-check-", dir=path)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise UserError(f"{what} {path} is not writable ({e.strerror or e}); choose another folder") from None
+    return path
+
+
+_HELD_LOCKS: dict[Path, int] = {}  # folder -> the open lock file's descriptor, for as long as this process lives
+LOCK_NAME = ".dreamnav.lock"
+
+
+def lock_folder(path: str | os.PathLike, what: str) -> None:
+    """Holds `path/.dreamnav.lock` (an exclusive `flock`) until this process ends, so that a second process
+    writing into the same folder is refused with the holder's PID. The kernel drops the lock when its holder
+    dies, so a killed run's lock file never blocks the next one; the same process may lock a folder again."""
+    import fcntl
+
+    path = Path(path).resolve()
+    if path in _HELD_LOCKS:
+        return
+    lock = path / LOCK_NAME
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "another process"
+        os.close(fd)
+        raise UserError(f"{what} {path} is in use by process {holder} (its lock {lock}); wait for it to end, or "
+                        "use another folder") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    _HELD_LOCKS[path] = fd
+
+
+def remove_orphaned_partials(folder: str | os.PathLike) -> list[Path]:
+    """Deletes the `atomic_path` temporaries (`.<name>.partial-*`) a killed process left directly in `folder`; call it
+    only while holding the folder's lock (`lock_folder`), so that no live writer's temporary is taken. Returns them."""
+    folder = Path(folder)
+    orphans = sorted(p for p in folder.glob(".*.partial-*")) if folder.is_dir() else []
+    for orphan in orphans:
+        if orphan.is_dir() and not orphan.is_symlink():
+            shutil.rmtree(orphan, ignore_errors=True)
+        else:
+            orphan.unlink(missing_ok=True)
+    return orphans
 
 
 def _umask() -> int:

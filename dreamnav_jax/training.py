@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import re
 import time
 from pathlib import Path
@@ -19,7 +20,7 @@ import optax
 
 from dreamnav_jax import config as config_lib
 from dreamnav_jax.errors import UserError
-from dreamnav_jax.fileio import atomic_path, write_text_atomic
+from dreamnav_jax.fileio import atomic_path, lock_folder, writable_folder, write_text_atomic
 
 # ----------------------------------------------------------------------------------------------------
 # Parameter rules: one mechanism for weight decay now, freezing and LoRA later
@@ -151,8 +152,13 @@ def check_same_run(config, workdir: Path, latest_step: int | None, resumable: It
 
 
 def append_log(path: Path, record: dict) -> None:
+    """Appends one record as a line of strict JSON: a non-finite number is written as null (JSON has no NaN) and
+    named under "non_finite"."""
+    bad = [k for k, v in record.items() if isinstance(v, float) and not math.isfinite(v)]
+    if bad:
+        record = {**{k: (None if k in bad else v) for k, v in record.items()}, "non_finite": bad}
     with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
+        f.write(json.dumps(record, allow_nan=False) + "\n")
 
 
 def read_log(log_path: Path) -> list[dict]:
@@ -238,8 +244,8 @@ class Run(NamedTuple):
 
 def open_run(config, workdir: str | Path, resumable: Iterable[str]) -> Run:
     """Creates (or reopens) a run folder: refuses another config's checkpoints, records this config."""
-    workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
+    workdir = writable_folder(workdir, "the workdir")
+    lock_folder(workdir, "the workdir")
     manager = checkpoint_manager(workdir)
     latest_step = manager.latest_step()
     check_same_run(config, workdir, latest_step, resumable)
@@ -276,6 +282,24 @@ def train_run(run: Run, config, state, start: int, step_fn: Callable, batches: I
 
 
 
+class NonFiniteError(UserError):
+    """Training produced a non-finite loss or gradient norm: stopped before it reached a checkpoint or the log."""
+
+
+def check_finite(metrics: dict, step: int, manager) -> None:
+    """Raises NonFiniteError naming the step when the step's loss (or gradient norm) is NaN or infinite; the
+    state that step made is then never saved, and the newest checkpoint is the last finite one."""
+    values = {k: float(metrics[k]) for k in ("loss", "grad_norm") if k in metrics}
+    bad = {k: v for k, v in values.items() if not math.isfinite(v)}
+    if bad:
+        manager.wait_until_finished()
+        kept = manager.latest_step()
+        where = f"the newest checkpoint, step {kept}, is kept" if kept is not None else "no checkpoint was written yet"
+        raise NonFiniteError(f"step {step}: {', '.join(f'{k} = {v}' for k, v in bad.items())}; training stopped before "
+                             f"saving it ({where}, in {manager.directory}). Lower the learning rate or check the "
+                             "data, then run the same command to resume from that checkpoint")
+
+
 def fit(state, train_step: Callable, batches: Iterator[dict], *, start: int, steps: int, batch_size: int,
         log_every: int, eval_every: int, checkpoint_every: int, validate: Callable, manager, log_path: Path,
         desc: str, progress: bool = True):
@@ -298,9 +322,11 @@ def fit(state, train_step: Callable, batches: Iterator[dict], *, start: int, ste
             t0 = time.perf_counter()
             batch = next(batches)
             t1 = time.perf_counter()
-            state, metrics = train_step(state, batch, step)
+            new_state, metrics = train_step(state, batch, step)
             jax.block_until_ready(metrics)  # so that step time and data wait are measured apart
             t2 = time.perf_counter()
+            check_finite(metrics, step + 1, manager)
+            state = new_state
             wait_s, step_s, window_steps = wait_s + (t1 - t0), step_s + (t2 - t1), window_steps + 1
             done = step + 1
             if done % log_every == 0 or done == steps:

@@ -30,7 +30,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from dreamnav_jax.errors import DataError
-from dreamnav_jax.fileio import atomic_path, load_npz, save_npz_atomic
+from dreamnav_jax.fileio import atomic_path, check_plain_name, load_npz, save_npz_atomic
 from dreamnav_jax.pairuav import geometry
 
 TOUR_SUFFIX = "_tour"
@@ -186,6 +186,7 @@ def find_splits(root: str | os.PathLike) -> list[str]:
 
 
 def _check_split_dirs(root: Path, split: str) -> None:
+    check_plain_name(split, "split")
     if not root.exists():
         raise DataError(f"data root {root} does not exist")
     if not root.is_dir():
@@ -502,6 +503,8 @@ def write_building(root: str | os.PathLike, split: str, building_id: str, frames
     an interrupted run leaves no half-written building (and `building_complete` tells a finished one).
     """
     root = Path(root)
+    check_plain_name(split, "split")
+    check_plain_name(building_id, "building id")
     if building_complete(root, split, building_id):
         raise FileExistsError(f"{root / split / building_id} exists already")
     numbers = sorted(int(f) for f in frames)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import sys
 
 import numpy as np
 
@@ -45,11 +46,22 @@ def load_predictions(path: str | os.PathLike) -> Predictions:
     return pred
 
 
-def align(pred: Predictions, index: PairIndex, *, source: str = "predictions") -> tuple[np.ndarray, np.ndarray]:
+EXTRA_ROWS = ("error", "warn")
+
+
+def align(pred: Predictions, index: PairIndex, *, source: str = "predictions",
+          extra_rows: str = "error") -> tuple[np.ndarray, np.ndarray]:
     """Predictions reordered to `index` order: `(heading_deg (N,), range_m (N,))`.
 
-    Raises UserError if a pair of the index has no prediction, or a key appears twice.
+    Raises UserError if the file was made for another split, a pair of the index has no prediction, a key appears
+    twice, or a prediction is not finite; predictions for pairs outside the index are an error too, or, with
+    `extra_rows="warn"`, a warning that counts them.
     """
+    if extra_rows not in EXTRA_ROWS:
+        raise ValueError(f"extra_rows={extra_rows!r} is not one of {EXTRA_ROWS}")
+    if pred.split != index.split:
+        raise UserError(f"{source}: made for split {pred.split!r}, not {index.split!r}; score or submit it against "
+                        f"--split {pred.split}")
     keys = index.keys
     order = np.argsort(pred.keys, kind="stable")
     sorted_keys = pred.keys[order]
@@ -63,5 +75,19 @@ def align(pred: Predictions, index: PairIndex, *, source: str = "predictions") -
         missing = keys[~found]
         raise UserError(f"{source}: no prediction for {len(missing)} of the {len(keys)} pairs of "
                         f"{index.split} (first: {missing[0].decode()!r}); were they made for split {pred.split!r}?")
-    rows = order[pos]  # predictions for pairs outside the index (e.g. a larger split) are ignored
-    return pred.heading_deg[rows], pred.range_m[rows]
+    rows = order[pos]
+    extra = len(pred.keys) - len(keys)
+    if extra:
+        known = np.zeros(len(pred.keys), bool)
+        known[rows] = True
+        message = (f"{source}: {extra} prediction(s) for pairs that are not in {index.split} (first: "
+                   f"{pred.keys[~known][0].decode()!r})")
+        if extra_rows == "error":
+            raise UserError(message + "; remove them, or pass --extra-rows warn to ignore them")
+        print(f"warning: {message}; ignored", file=sys.stderr)
+    heading, range_m = pred.heading_deg[rows], pred.range_m[rows]
+    bad = ~(np.isfinite(heading) & np.isfinite(range_m))
+    if np.any(bad):
+        raise UserError(f"{source}: {int(bad.sum())} of the {len(keys)} predictions are not finite (first: pair "
+                        f"{keys[bad][0].decode()!r}: heading {heading[bad][0]}, range {range_m[bad][0]})")
+    return heading, range_m

@@ -18,7 +18,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from dreamnav_jax.errors import UserError
-from dreamnav_jax.fileio import write_text_atomic
+from dreamnav_jax.fileio import (
+    check_plain_name,
+    lock_folder,
+    remove_orphaned_partials,
+    writable_folder,
+    write_text_atomic,
+)
 from dreamnav_jax.pairuav import dataset, geometry
 from dreamnav_jax.synth.render import render_orbit, to_uint8
 from dreamnav_jax.synth.scene import SPLIT_STYLES, STYLES, Scene, SceneConfig, generate_scene
@@ -90,8 +96,15 @@ def synth_split(out: str | Path, *, buildings: int, split: str = "train", style:
         raise UserError(f"--buildings must be at least 1, not {buildings}")
     if size_px < 16:
         raise UserError(f"--size must be at least 16 px, not {size_px}")
-    out = Path(out)
+    if supersample < 1:
+        raise UserError(f"--supersample must be at least 1 (rays per pixel side), not {supersample}")
+    check_plain_name(split, "--split")
+    out = writable_folder(out, "the output folder")
+    lock_folder(out, "the output folder")
     labelled_split = f"{split}_labelled" if masked else split
+    for folder in (out, out / labelled_split, out / (labelled_split + dataset.TOUR_SUFFIX)):
+        for orphan in remove_orphaned_partials(folder):
+            print(f"removed {orphan}, left half-written by an interrupted run")
     if masked and (out / split).exists():
         raise UserError(f"{out / split} exists already; remove it (and {split}_tour/) to write a new masked split")
     palette = styles_for(split, style)

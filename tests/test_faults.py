@@ -1,0 +1,163 @@
+"""Faults and bad input (issue 14): each planted fault ends in a clear error naming the file or argument, or in a
+recovery that says what it did, and leaves nothing half-written."""
+
+import json
+import os
+import stat
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import colour_frames
+
+from dreamnav_jax import config as config_lib
+from dreamnav_jax import fileio, training
+from dreamnav_jax.cli import main
+from dreamnav_jax.errors import UserError
+from dreamnav_jax.pairuav import dataset, predictions
+
+
+def strict_json(line: str):
+    def refuse(token):
+        raise AssertionError(f"non-standard JSON token {token} in log.jsonl")
+    return json.loads(line, parse_constant=refuse)
+
+
+def _fit(tmp_path, losses, *, checkpoint_every=2):
+    """`training.fit` on a one-number state whose step `i` (1-based) reports `losses[i - 1]`."""
+    manager = training.checkpoint_manager(tmp_path)
+
+    def step(state, batch, i):
+        return {"params": {"w": state["params"]["w"] + 1.0}}, {"loss": jnp.float32(losses[i]),
+                                                                "grad_norm": jnp.float32(1.0)}
+
+    batches = iter([{}] * len(losses))
+    return manager, training.fit({"params": {"w": jnp.zeros(())}}, step, batches, start=0, steps=len(losses), batch_size=1,
+                                 log_every=1, eval_every=1, checkpoint_every=checkpoint_every,
+                                 validate=lambda s: {"val": float(s["params"]["w"])}, manager=manager,
+                                 log_path=tmp_path / "log.jsonl", desc="test", progress=False)
+
+
+def test_a_non_finite_loss_stops_training_and_keeps_the_last_finite_checkpoint(tmp_path):
+    with pytest.raises(training.NonFiniteError, match=r"step 3: loss = nan; training stopped before saving it "
+                                                      r"\(the newest checkpoint, step 2, is kept"):
+        _fit(tmp_path, [0.5, 0.4, float("nan"), 0.3])
+    manager = training.checkpoint_manager(tmp_path)
+    assert manager.all_steps() == [2]
+    restored, step = training.restore_latest(manager, {"params": {"w": jnp.zeros(())}})
+    assert step == 2 and float(restored["params"]["w"]) == 2.0
+    lines = (tmp_path / "log.jsonl").read_text().splitlines()
+    assert [strict_json(line)["step"] for line in lines] == [1, 1, 2, 2]  # train and val records, none of step 3
+    with pytest.raises(training.NonFiniteError, match="step 1: loss = inf; .*no checkpoint was written yet"):
+        _fit(tmp_path / "fresh", [float("inf")])
+
+
+def test_the_log_holds_strict_json_and_a_torn_last_line_does_not_stop_a_resume(tmp_path):
+    log = tmp_path / "log.jsonl"
+    training.append_log(log, {"kind": "val", "step": 2, "psnr_db": float("nan"), "ssim": 0.5})
+    record = strict_json(log.read_text().splitlines()[0])
+    assert record["psnr_db"] is None and record["non_finite"] == ["psnr_db"] and record["ssim"] == 0.5
+    with open(log, "a") as f:
+        f.write('{"kind": "train", "step": 3, "lo')  # killed while writing
+    assert [r["step"] for r in training.read_log(log)] == [2]
+    training.truncate_log(log, 2)  # what a resume does first
+    assert log.read_text().endswith("\n") and [r["step"] for r in training.read_log(log)] == [2]
+
+
+def test_a_run_folder_held_by_a_live_process_is_refused_with_its_pid(tmp_path):
+    folder = tmp_path / "run"
+    folder.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from dreamnav_jax import fileio; "
+                               f"fileio.lock_folder({str(folder)!r}, 'the workdir'); print('held', flush=True); "
+                               "time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(UserError, match=rf"the workdir {folder} is in use by process {holder.pid} "):
+            fileio.lock_folder(folder, "the workdir")
+    finally:
+        holder.kill()
+        holder.wait()
+    assert (folder / fileio.LOCK_NAME).exists()  # a dead process's lock file stays, and blocks nothing
+    fileio.lock_folder(folder, "the workdir")
+    fileio.lock_folder(folder, "the workdir")  # the holder may lock again
+    assert (folder / fileio.LOCK_NAME).read_text().strip() == str(os.getpid())
+
+
+def test_an_unwritable_output_folder_is_refused_before_work_starts(tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    with pytest.raises(UserError, match=rf"the workdir {blocker}/run is not writable"):
+        training.open_run(object(), blocker / "run", ())
+    if os.path.isdir("/proc/self"):  # a read-only file system, even for root
+        with pytest.raises(UserError, match="the output folder /proc/self/dreamnav is not writable"):
+            fileio.writable_folder("/proc/self/dreamnav", "the output folder")
+
+
+@pytest.mark.parametrize("name", ["../x", "a/b", "..", "", "x\\y"])
+def test_names_that_could_reach_outside_their_folder_are_refused(small_root, tmp_path, name):
+    with pytest.raises(UserError, match="is not a plain name"):
+        dataset.load_index(small_root, name, progress=False)
+    with pytest.raises(UserError, match="is not a plain name"):
+        dataset.write_building(tmp_path, name, "0001", colour_frames([1, 2]))
+    experiment = tmp_path / "exp.py"
+    experiment.write_text("from dreamnav_jax.refine.autoencoder import VAETrainConfig\n"
+                          f"def get_config():\n    return VAETrainConfig(name={name!r}, data_root='/d')\n")
+    with pytest.raises(UserError, match=r"exp.py: name .* is not a plain name"):
+        config_lib.load_experiment(experiment)
+    assert not any(p.name == "x" for p in tmp_path.parent.iterdir())
+
+
+def test_written_folders_follow_the_umask_and_orphaned_partials_are_removed(tmp_path):
+    with fileio.atomic_path(tmp_path / "building", is_dir=True) as tmp:
+        (tmp / "f").write_text("x")
+    mode = stat.S_IMODE((tmp_path / "building").stat().st_mode)
+    assert mode == 0o777 & ~fileio._umask()  # not mkdtemp's 0700
+    orphan = tmp_path / ".0001.partial-abc123"
+    orphan.mkdir()
+    (orphan / "frame.jpeg").write_bytes(b"half")
+    (tmp_path / ".scene.json.partial-xyz").write_text("{")
+    removed = fileio.remove_orphaned_partials(tmp_path)
+    assert [p.name for p in removed] == [".0001.partial-abc123", ".scene.json.partial-xyz"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["building"]
+
+
+def test_synth_refuses_bad_arguments_in_words(tmp_path, capsys):
+    assert main(["synth", "--out", str(tmp_path / "d"), "--buildings", "1", "--supersample", "0", "--quiet"]) == 2
+    assert "--supersample must be at least 1" in capsys.readouterr().err
+    assert main(["synth", "--out", str(tmp_path / "d"), "--buildings", "1", "--split", "../x", "--quiet"]) == 2
+    assert "--split '../x' is not a plain name" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def _predictions(tmp_path, index, *, heading=None, extra=0, split=None):
+    n = len(index)
+    keys = np.concatenate([index.keys, np.array([f"9999/{i}".encode() for i in range(extra)], dtype=index.keys.dtype)])
+    h = np.zeros(n + extra, np.float32) if heading is None else heading
+    path = tmp_path / "pred.npz"
+    np.savez(path, heading_deg=h, range_m=np.zeros(n + extra, np.float32), keys=keys,
+             split=np.str_(split or index.split))
+    return path
+
+
+def test_predictions_files_with_nan_extra_rows_another_split_or_garbage_are_errors(small_root, tmp_path, capsys):
+    index = dataset.load_index(small_root, "train", progress=False)
+    score = ["score", "--data", str(small_root), "--split", "train", "--quiet", "--pred"]
+    heading = np.zeros(len(index), np.float32)
+    heading[4] = np.nan
+    assert main(score + [str(_predictions(tmp_path, index, heading=heading))]) == 2
+    assert f"1 of the {len(index)} predictions are not finite" in capsys.readouterr().err
+    assert main(score + [str(_predictions(tmp_path, index, extra=3))]) == 2
+    assert "3 prediction(s) for pairs that are not in train (first: '9999/0'); remove them, or pass --extra-rows warn" \
+        in capsys.readouterr().err
+    assert main(score + [str(_predictions(tmp_path, index, extra=3)), "--extra-rows", "warn"]) == 0
+    assert "warning: " in capsys.readouterr().err
+    assert main(score + [str(_predictions(tmp_path, index, split="test"))]) == 2
+    assert "made for split 'test', not 'train'" in capsys.readouterr().err
+    for content in (b"", b"garbage, not a zip"):
+        (tmp_path / "bad.npz").write_bytes(content)
+        assert main(score + [str(tmp_path / "bad.npz")]) == 2
+        assert "bad.npz" in capsys.readouterr().err
+    with pytest.raises(UserError, match="made for split"):
+        predictions.align(predictions.load_predictions(_predictions(tmp_path, index, split="val")), index)
