@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import os
 import re
 import time
 from pathlib import Path
@@ -93,26 +94,60 @@ def checkpoint_manager(workdir: str | Path):
 
 
 def restore_latest(manager, target: dict, *, step: int | None = None):
-    """(state, step) from the newest checkpoint (or `step`), or None if there is none.
+    """(state, step) from the newest intact checkpoint (or exactly `step`), or None if there is none.
 
     A checkpoint holds the items of a state dict (e.g. "params", "opt_state") apart, so `target`, a dict
     of pytrees shaped like the saved ones, may name only some: {"params": ...} restores the weights
     without the optimizer (evaluation, or a fine-tune starting from a pretraining run).
+
+    A newest checkpoint that cannot be read (a file cut short, an empty `_METADATA`: a kill or a full disk while
+    it was written) is moved aside to `checkpoints-damaged/<step>`, said so, and the next older one is tried; when
+    none can be read, a UserError says why for the newest.
     """
+    if step is not None:
+        return _restore(manager, target, step), step
+    failures = []
+    for candidate in sorted(manager.all_steps(), reverse=True):
+        try:
+            state = _restore(manager, target, candidate)
+        except UserError as e:
+            failures.append((candidate, e))
+            continue
+        for damaged, error in failures:
+            moved = _move_aside(manager, damaged)
+            print(f"the checkpoint of step {damaged} cannot be read ({error.__cause__ or error}); moved it to "
+                  f"{moved} and restored step {candidate} instead")
+        if failures:
+            manager.reload()
+        return state, candidate
+    if failures:
+        raise failures[0][1]
+    return None
+
+
+def _restore(manager, target: dict, step: int) -> dict:
     import orbax.checkpoint as ocp
 
-    step = manager.latest_step() if step is None else step
-    if step is None:
-        return None
     args = {name: ocp.args.StandardRestore(jax.tree.map(ocp.utils.to_shape_dtype_struct, tree))
             for name, tree in target.items()}
     try:
         restored = manager.restore(step, args=ocp.args.Composite(**args))
-    except (ValueError, KeyError, TypeError) as e:  # another model's checkpoint: say where, not only what orbax says
-        raise UserError(f"the checkpoint of step {step} in {manager.directory} does not fit this model, or was "
-                        "written by a version of dreamnav-jax before checkpoints held params and opt_state apart "
-                        f"({type(e).__name__}: {str(e)[:300]}); train into a new workdir") from None
-    return {name: restored[name] for name in target}, step
+    except Exception as e:  # orbax and tensorstore raise many kinds: say where, not only what they say
+        raise UserError(f"the checkpoint of step {step} in {manager.directory} cannot be read, or does not fit this "
+                        "model, or was written by a version of dreamnav-jax before checkpoints held params and "
+                        f"opt_state apart ({type(e).__name__}: {str(e)[:300]}); train into a new workdir") from e
+    return {name: restored[name] for name in target}
+
+
+def _move_aside(manager, step: int) -> Path:
+    """Moves a damaged checkpoint out of orbax's sight, keeping it (nothing is deleted)."""
+    folder = Path(manager.directory) / str(step)
+    aside = Path(manager.directory).parent / "checkpoints-damaged" / str(step)
+    aside.parent.mkdir(parents=True, exist_ok=True)
+    if aside.exists():
+        aside = aside.with_name(f"{step}-{int(time.time())}")
+    os.replace(folder, aside)
+    return aside
 
 
 def save_checkpoint(manager, step: int, state: dict) -> None:

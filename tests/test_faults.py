@@ -161,3 +161,32 @@ def test_predictions_files_with_nan_extra_rows_another_split_or_garbage_are_erro
         assert "bad.npz" in capsys.readouterr().err
     with pytest.raises(UserError, match="made for split"):
         predictions.align(predictions.load_predictions(_predictions(tmp_path, index, split="val")), index)
+
+
+@pytest.mark.parametrize("fault", ["empty_metadata", "truncated_data", "missing_item"])
+def test_a_damaged_newest_checkpoint_falls_back_to_the_newest_intact_one(tmp_path, fault, capsys):
+    import shutil
+
+    _fit(tmp_path, [0.5, 0.4, 0.3, 0.2])  # checkpoints at steps 2 and 4
+    item = tmp_path / "checkpoints" / "4" / "params"
+    if fault == "empty_metadata":
+        (item / "_METADATA").write_bytes(b"")
+    elif fault == "truncated_data":
+        for f in [p for p in item.rglob("*") if p.is_file() and p.parent.name == "d"]:
+            f.write_bytes(f.read_bytes()[: f.stat().st_size * 6 // 10])
+    else:
+        shutil.rmtree(item)
+    manager = training.checkpoint_manager(tmp_path)
+    restored, step = training.restore_latest(manager, {"params": {"w": jnp.zeros(())}})
+    assert step == 2 and float(restored["params"]["w"]) == 2.0
+    out = capsys.readouterr().out
+    assert "the checkpoint of step 4 cannot be read" in out and "restored step 2 instead" in out
+    assert (tmp_path / "checkpoints-damaged" / "4").is_dir() and manager.all_steps() == [2]  # kept, out of the way
+    training.save_checkpoint(manager, 4, {"params": {"w": jnp.full((), 9.0)}})  # the resumed run saves step 4 again
+    manager.wait_until_finished()
+    assert float(training.restore_latest(manager, {"params": {"w": jnp.zeros(())}})[0]["params"]["w"]) == 9.0
+
+    (tmp_path / "checkpoints" / "4" / "params" / "_METADATA").write_bytes(b"")
+    (tmp_path / "checkpoints" / "2" / "params" / "_METADATA").write_bytes(b"")
+    with pytest.raises(UserError, match="the checkpoint of step 4 in .* cannot be read"):
+        training.restore_latest(training.checkpoint_manager(tmp_path), {"params": {"w": jnp.zeros(())}})
