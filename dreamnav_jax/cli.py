@@ -144,7 +144,7 @@ def _cmd_features(args) -> int:
 
     config, _ = _experiment(args)
     started = time.perf_counter()
-    data = load_data(config, progress=not args.quiet, split=args.split, features=True)
+    data = load_data(config, progress=not args.quiet, split=args.split, features=True, rebuild=args.rebuild)
     f = data.features
     print(f"{data.index.pair_dir}: {len(data.index.images)} images cached at {config.coarse.image_px} px, "
           f"{int(f.valid.sum())} keypoints ({f.valid.sum(axis=1).mean():.0f} per image, at most "
@@ -383,6 +383,8 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--noise-range-m", type=float, help="actuator noise on each executed range (std)")
         elif name == "features":
             p.add_argument("--split", help="a split folder (default: the config's training split)")
+            p.add_argument("--rebuild", action="store_true", help="build the index, image and feature caches again "
+                           "even when they look current")
         elif name in ("eval-coarse", "eval-geometric"):
             p.add_argument("--split", default="val", help="val (held-out training buildings), or a split folder "
                            "such as test_labelled or test")

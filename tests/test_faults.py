@@ -190,3 +190,78 @@ def test_a_damaged_newest_checkpoint_falls_back_to_the_newest_intact_one(tmp_pat
     (tmp_path / "checkpoints" / "2" / "params" / "_METADATA").write_bytes(b"")
     with pytest.raises(UserError, match="the checkpoint of step 4 in .* cannot be read"):
         training.restore_latest(training.checkpoint_manager(tmp_path), {"params": {"w": jnp.zeros(())}})
+
+
+@pytest.mark.parametrize("suffix", [".jpeg", ".png", ".webp"])
+def test_a_truncated_image_is_caught_by_the_loader_and_check_data(tmp_path, suffix, capsys):
+    dataset.write_building(tmp_path, "train", "0001", colour_frames([1, 2, 3], size_px=32), ext=suffix)
+    image = next((tmp_path / "train_tour").rglob(f"*{suffix}"))
+    assert dataset.image_truncation(image) is None
+    data = image.read_bytes()
+    image.write_bytes(data[: len(data) * 6 // 10])
+    assert dataset.image_truncation(image)
+    with pytest.raises(UserError, match=rf"image {image} is cut short"):
+        dataset.load_image(image)
+    assert main(["check-data", str(tmp_path), "--quiet"]) != 0
+    assert "is cut short" in capsys.readouterr().out
+
+
+def test_jpeg_bytes_after_the_end_marker_are_not_a_truncation(tmp_path):
+    dataset.write_building(tmp_path, "train", "0001", colour_frames([1, 2], size_px=32))
+    image = next((tmp_path / "train_tour").rglob("*.jpeg"))
+    image.write_bytes(image.read_bytes() + b"\x00" * 10 + b"trailing metadata of some camera" * 4)
+    assert dataset.image_truncation(image) is None and dataset.load_image(image).shape == (32, 32, 3)
+
+
+def plant(path, damage: bytes) -> None:
+    """Replaces a cache file by damaged bytes under a new inode (rewriting it in place would pull the pages from
+    under this process's own memory maps of it, a SIGBUS no real fault sends)."""
+    path.unlink()
+    path.write_bytes(damage)
+
+
+def test_caches_are_rebuilt_when_damaged_or_when_an_image_is_edited_in_place(small_root, capsys):
+    from dreamnav_jax.data import features as features_lib
+    from dreamnav_jax.data import images as images_lib
+
+    index = dataset.load_index(small_root, "train", progress=False)
+    cached = np.array(images_lib.image_cache(index, 16, progress=False))
+    path = images_lib.image_cache_path(index, 16)
+    # an image edited in place: same name, new content (and size or time)
+    image = index.image_path(0)
+    dataset.write_image(image, np.full((16, 16, 3), 7, np.uint8))
+    later = os.stat(image).st_mtime_ns + 10**9
+    os.utime(image, ns=(later, later))
+    fresh = np.array(images_lib.image_cache(index, 16, progress=False))
+    assert not np.array_equal(fresh[0], cached[0]) and np.array_equal(fresh[1:], cached[1:])
+    for damage in (b"", path.read_bytes()[:200]):
+        plant(path, damage)
+        again = np.array(images_lib.image_cache(index, 16, progress=False))
+        assert np.array_equal(again, fresh)
+        assert "cannot be read" in capsys.readouterr().out
+    config = features_lib.FeatureConfig(max_keypoints=16)
+    features = features_lib.load_features(index, config, progress=False)
+    feature_path = features_lib.features_cache_path(index, config)
+    for damage in (b"", b"garbage", feature_path.read_bytes()[:100]):
+        plant(feature_path, damage)
+        again = features_lib.load_features(index, config, progress=False)
+        assert np.array_equal(again.valid, features.valid)
+        assert "cannot be read" in capsys.readouterr().out
+
+
+def test_a_damaged_or_escaping_index_cache_is_rebuilt(small_root, capsys):
+    index = dataset.load_index(small_root, "train", progress=False)
+    cache = dataset.index_cache_path(small_root, "train")
+    for damage in (b"", b"garbage", cache.read_bytes()[:150]):
+        plant(cache, damage)
+        again = dataset.load_index(small_root, "train", progress=False)
+        assert np.array_equal(again.keys, index.keys)
+        assert "building it again" in capsys.readouterr().out
+    with np.load(cache) as z:
+        fields = dict(z)
+    fields["images"] = np.array(["../../etc/passwd"] + fields["images"].tolist()[1:])
+    with open(cache, "wb") as f:
+        np.savez(f, **fields)
+    again = dataset.load_index(small_root, "train", progress=False)
+    assert "holds paths outside the split" in capsys.readouterr().out
+    assert again.images.tolist() == index.images.tolist()

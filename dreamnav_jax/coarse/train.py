@@ -63,21 +63,22 @@ class Data:
 
 
 def load_data(config: TrainConfig, *, progress: bool = True, split: str | None = None, images: bool = True,
-              features: bool | None = None) -> Data:
+              features: bool | None = None, rebuild: bool = False) -> Data:
     """The data of a run; `split` picks another split than the training one (all of it, no held-out part).
 
-    `features` defaults to what the config's inputs need; `images=False` skips the image cache.
+    `features` defaults to what the config's inputs need; `images=False` skips the image cache; `rebuild`
+    builds the index, image and feature caches again.
     """
-    index = dataset.load_index(config.data_root, split or config.train_split, progress=progress)
+    index = dataset.load_index(config.data_root, split or config.train_split, progress=progress, rebuild=rebuild)
     if split is None:
         train, val = dataset.split_by_building(index, val_buildings=config.val_buildings)
     else:
         train, val = index, index
-    images = image_cache(index, config.coarse.image_px, progress=progress) if images else None
+    images = image_cache(index, config.coarse.image_px, progress=progress, rebuild=rebuild) if images else None
     need_features = config.coarse.inputs == "dual_cue" if features is None else features
     features, feature_size = None, None
     if need_features:
-        features = load_features(index, config.features, progress=progress)
+        features = load_features(index, config.features, progress=progress, rebuild=rebuild)
         sizes = np.unique(features.image_size_px, axis=0)
         if len(sizes) != 1:
             raise UserError(f"{index.pair_dir}: images of several sizes {sizes.tolist()[:3]}; features need one size")

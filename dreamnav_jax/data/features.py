@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import zipfile
 from pathlib import Path
 from typing import Callable, NamedTuple
 
@@ -100,21 +101,23 @@ def features_cache_path(index: PairIndex, config: FeatureConfig) -> Path:
     return index_cache_path(index.root, index.split).with_name(f"features-{index.split}-{config.tag}.npz")
 
 
-def load_features(index: PairIndex, config: FeatureConfig = FeatureConfig(), *, progress: bool = True) -> Features:
+def load_features(index: PairIndex, config: FeatureConfig = FeatureConfig(), *, progress: bool = True,
+                  rebuild: bool = False) -> Features:
     """Features of every image of `index.images` (row i = image i), from the cache when it is current.
 
-    The cache records the image list it was made for; a different list (images added or renamed) or a
-    different config makes it stale, and it is rebuilt.
+    The cache records the image list, with each file's size and modification time, that it was made for; another
+    list (images added or renamed), an image edited in place or another config makes it stale, and a damaged cache
+    (empty, cut short, not an npz) is said so; either is rebuilt, as on `rebuild`.
     """
     path = features_cache_path(index, config)
-    images_digest = index.images_digest
-    if path.exists():
+    images_digest = f"{index.images_digest}:{index.image_files_digest()}"
+    if path.exists() and not rebuild:
         try:
             with np.load(path, allow_pickle=False) as z:
                 if str(z["images_digest"]) == images_digest:
                     return Features(*(z[f] for f in Features._fields))
-        except (OSError, ValueError, KeyError):
-            pass  # stale or corrupt: rebuilt below
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+            print(f"the feature cache {path} cannot be read ({type(e).__name__}: {e}); building it again")
     features = extract_images([index.image_path(i) for i in range(len(index.images))], config, progress=progress,
                               desc=f"features {index.split}")
     save_npz_atomic(path, images_digest=np.str_(images_digest), **features._asdict())

@@ -36,18 +36,27 @@ def image_cache_path(index: PairIndex, size_px: int) -> Path:
     return index_cache_path(index.root, index.split).with_name(f"images-{index.split}-{size_px}px.npy")
 
 
-def image_cache(index: PairIndex, size_px: int, *, progress: bool = True) -> np.ndarray:
+def image_cache(index: PairIndex, size_px: int, *, progress: bool = True, rebuild: bool = False) -> np.ndarray:
     """Every image of `index.images`, resized to (size_px, size_px): a read-only memmap (I, S, S, 3) uint8.
 
-    Built once (decode and resize in threads) and rebuilt if the image list changes.
+    Built once (decode and resize in threads) and rebuilt when the image list, or any image file's size or
+    modification time, changes, when the cache file is damaged (cut short, not an array, another shape), or
+    on `rebuild`.
     """
     import cv2
 
     path = image_cache_path(index, size_px)
     digest_path = path.with_suffix(".sha1")
-    digest = index.images_digest
-    if path.exists() and digest_path.exists() and digest_path.read_text() == digest:
-        return np.load(path, mmap_mode="r")
+    digest = f"{index.images_digest}:{index.image_files_digest()}"
+    if not rebuild and path.exists() and digest_path.exists() and digest_path.read_text() == digest:
+        try:
+            cached = np.load(path, mmap_mode="r")
+            if cached.shape == (len(index.images), size_px, size_px, 3) and cached.dtype == np.uint8:
+                return cached
+            problem = f"holds {cached.dtype} {cached.shape}"
+        except (OSError, ValueError, EOFError) as e:
+            problem = f"cannot be read: {e}"
+        print(f"the image cache {path} {problem}; building it again")
 
     def load(i):
         image = load_image(index.image_path(i))

@@ -18,6 +18,7 @@ from dreamnav_jax.pairuav.dataset import (
     PairIndex,
     Problem,
     find_splits,
+    image_truncation,
     index_cache_path,
     scan_split,
 )
@@ -44,6 +45,8 @@ def _read_image_size(path: Path) -> tuple[str, tuple[int, int] | None]:
 
     if not path.is_file():
         return "image_missing", None
+    if image_truncation(path):
+        return "image_truncated", None
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
         return "image_unreadable", None
@@ -62,6 +65,8 @@ def _check_images(index: PairIndex, progress: bool) -> tuple[list[Problem], Coun
             sizes[size] += 1
         elif status == "image_missing":
             problems.append(Problem(status, rel, "is referenced by a pair file but does not exist"))
+        elif status == "image_truncated":
+            problems.append(Problem(status, rel, f"is cut short ({image_truncation(path)}): copy or download it again"))
         else:
             problems.append(Problem(status, rel, "cannot be decoded (corrupt or not an image)"))
     return problems, sizes

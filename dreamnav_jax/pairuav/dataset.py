@@ -22,6 +22,7 @@ import os
 import posixpath
 import re
 import string
+import zipfile
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Iterable, Mapping, NamedTuple
@@ -57,6 +58,7 @@ ERROR_KINDS = {
     "label_mismatch": "label disagrees with the protocol's closed form",
     "image_missing": "image file missing",
     "image_unreadable": "image file unreadable",
+    "image_truncated": "image file cut short (its format's end marker is missing)",
     "no_pairs": "split folder without pair files",
 }
 WARNING_KINDS = {
@@ -126,6 +128,18 @@ class PairIndex:
         """A hash of the image list: caches keyed by image row (features, resized images) check it."""
         return hashlib.sha1("\n".join(self.images.tolist()).encode()).hexdigest()
 
+    def image_files_digest(self) -> str:
+        """A hash of the image list with each file's size and modification time (a stat per image): an image
+        edited in place changes it, so caches of image contents key on it."""
+        h = hashlib.sha1()
+        for i, name in enumerate(self.images.tolist()):
+            try:
+                st = os.stat(self.image_path(i))
+                h.update(f"{name}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+            except OSError:
+                h.update(f"{name}\0missing\n".encode())
+        return h.hexdigest()
+
     @property
     def keys(self) -> np.ndarray:
         """(N,) bytes `<building>/<pair_name>`: a pair's identity, used to align predictions."""
@@ -167,7 +181,13 @@ class PairIndex:
             if int(z["version"]) != INDEX_VERSION:
                 raise ValueError(f"index version {int(z['version'])}, expected {INDEX_VERSION}")
             fields = {f: z[f] for f in ("buildings", "images", *cls._PAIR_FIELDS)}
-            return cls(root=Path(root), split=str(z["split"]), fingerprint=str(z["fingerprint"]), **fields)
+            split, fingerprint = str(z["split"]), str(z["fingerprint"])
+        # the cache is a file like any other: its paths must pass the escape rule the pair files passed
+        escaping = [p for p in fields["images"].tolist() if clean_relative_path(p) != p]
+        escaping += [b for b in fields["buildings"].tolist() if b and clean_relative_path(b) != b]
+        if escaping:
+            raise ValueError(f"the cached index {path} holds paths outside the split, e.g. {escaping[0]!r}")
+        return cls(root=Path(root), split=split, fingerprint=fingerprint, **fields)
 
 
 def natural_key(text: str) -> tuple:
@@ -397,8 +417,8 @@ def load_index(root: str | os.PathLike, split: str, *, rebuild: bool = False, pr
             index = PairIndex.load(cache, root)
             if index.fingerprint == fingerprint and index.split == split:
                 return index
-        except (OSError, ValueError, KeyError):
-            pass  # a stale or corrupt cache is rebuilt below
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+            print(f"the index cache {cache} cannot be used ({type(e).__name__}: {e}); building it again")
     index, problems = scan_split(root, split, progress=progress)
     errors = [p for p in problems if p.kind in ERROR_KINDS]
     if errors:
@@ -451,13 +471,51 @@ def split_by_building(index: PairIndex, *, val_buildings: int = 70, seed: int | 
 # Images
 
 
+def image_truncation(path: str | os.PathLike) -> str | None:
+    """Why an image file is cut short, or None. Decoders fill a cut JPEG's missing rows with grey and only warn, so
+    the end of the file is checked: JPEG's end-of-image marker (FF D9), PNG's IEND chunk, WebP's RIFF length. A JPEG
+    or PNG whose end lacks the marker (trailing bytes after it are allowed by some writers) is decoded in full by
+    Pillow, which reports a cut file; other formats: None."""
+    path = Path(path)
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(12)
+        f.seek(max(0, size - 64))
+        tail = f.read().rstrip(b"\x00\r\n ")
+    if head[:4] == b"RIFF" and head[8:12] == b"WEBP":
+        declared = int.from_bytes(head[4:8], "little") + 8
+        return None if size >= declared else f"the WebP header declares {declared} bytes, the file has {size}"
+    if head[:3] == b"\xff\xd8\xff":
+        if tail.endswith(b"\xff\xd9"):
+            return None
+        kind = "JPEG end-of-image marker"
+    elif head[:8] == b"\x89PNG\r\n\x1a\n":
+        if tail.endswith(b"IEND\xaeB`\x82"):
+            return None
+        kind = "PNG IEND chunk"
+    else:
+        return None
+    from PIL import Image  # only for files without the marker: rare
+
+    try:
+        with Image.open(path) as image:
+            image.load()
+    except (OSError, SyntaxError) as e:
+        return f"no {kind} at its end; {e}"
+    return None
+
+
 def load_image(path: str | os.PathLike) -> np.ndarray:
-    """An image file as RGB uint8 (H, W, 3). Raises DataError naming the file if it cannot be decoded."""
+    """An image file as RGB uint8 (H, W, 3). Raises DataError naming the file if it cannot be decoded or is cut
+    short (`image_truncation`)."""
     import cv2
 
     path = Path(path)
     if not path.is_file():
         raise DataError(f"image {path} does not exist")
+    truncated = image_truncation(path)
+    if truncated:
+        raise DataError(f"image {path} is cut short ({truncated}): copy or download it again")
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
         raise DataError(f"image {path} cannot be decoded (corrupt or not an image)")

@@ -237,17 +237,28 @@ def latent_cache(vae: TrainedVAE, index: dataset.PairIndex, *, progress: bool = 
                  batch_size: int = 32) -> np.ndarray:
     """The posterior moments (mean ‖ logvar) of every image of `index.images`: (I, h, w, 2·latent_channels)
     float32, memory-mapped; cached in the VAE's run folder per split, image list and checkpoint."""
+    import hashlib
+
     from tqdm.auto import tqdm
 
-    path = vae.workdir / f"latents-{index.split}-{index.images_digest[:12]}-step{vae.step}.npy"
+    # keyed on the image list with each file's size and time: an image edited in place gets new latents
+    key = hashlib.sha1(f"{index.images_digest}:{index.image_files_digest()}".encode()).hexdigest()[:12]
+    path = vae.workdir / f"latents-{index.split}-{key}-step{vae.step}.npy"
+    side = vae.config.image_px // vae.config.vae.downsample_factor
+    shape = (len(index.images), side, side, 2 * vae.config.vae.latent_channels)
     if path.exists():
-        return np.load(path, mmap_mode="r")
+        try:
+            cached = np.load(path, mmap_mode="r")
+            if cached.shape == shape and cached.dtype == np.float32:
+                return cached
+            problem = f"holds {cached.dtype} {cached.shape}"
+        except (OSError, ValueError, EOFError) as e:
+            problem = f"cannot be read: {e}"
+        print(f"the latent cache {path} {problem}; building it again")
     images = image_cache(index, vae.config.image_px, progress=progress)
     model = nnx.merge(vae.graphdef, vae.params)
-    side = vae.config.image_px // vae.config.vae.downsample_factor
     with atomic_path(path) as tmp:
-        out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32,
-                                        shape=(len(images), side, side, 2 * vae.config.vae.latent_channels))
+        out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=shape)
         for start in tqdm(range(0, len(images), batch_size), desc=f"latents {index.split}", disable=not progress,
                           leave=False):
             out[start:start + batch_size] = np.asarray(_moments(model, to_signed_unit(images[start:start + batch_size])))
