@@ -20,7 +20,7 @@ import re
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
-from dreamnav_jax.errors import UserError
+from dreamnav_jax.errors import UserError, check_fields
 from dreamnav_jax.fileio import check_plain_name, write_text_atomic
 
 RECORD_NAME = "config.json"
@@ -46,7 +46,12 @@ def load_experiment(path: str | os.PathLike, *, overrides: Sequence[str] = (), *
     # a file whose get_config takes the data root derives paths from it (e.g. the workdirs of the runs it reads)
     data_root = fields.get("data_root")
     takes_root = data_root is not None and "data_root" in inspect.signature(module.get_config).parameters
-    config = module.get_config(data_root=data_root) if takes_root else module.get_config()
+    try:
+        config = module.get_config(data_root=data_root) if takes_root else module.get_config()
+    except UserError as e:  # a config class's own check: say which file made it
+        raise UserError(f"experiment config {path}: {e}") from None
+    except Exception as e:  # e.g. a field name that does not exist (TypeError)
+        raise UserError(f"experiment config {path}: get_config() failed: {type(e).__name__}: {e}") from None
     if not dataclasses.is_dataclass(config):
         raise UserError(f"experiment config {path}: get_config() returned a {type(config).__name__}, not a dataclass")
     unknown = {k for k, v in fields.items() if v is not None} - {f.name for f in dataclasses.fields(config)}
@@ -54,9 +59,11 @@ def load_experiment(path: str | os.PathLike, *, overrides: Sequence[str] = (), *
         raise UserError(f"unknown config field(s) {sorted(unknown)} for {path}")
     config = dataclasses.replace(config, **{k: v for k, v in fields.items() if v is not None})
     config = apply_overrides(config, overrides, source=str(path))
+    check_fields(config, f"experiment config {path}")
     if isinstance(getattr(config, "name", None), str):  # runs and outputs are named by it
         check_plain_name(config.name, f"experiment config {path}: name")
     return config
+
 
 
 def apply_overrides(config, assignments: Iterable[str], *, source: str = "the config"):

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from dreamnav_jax.coarse.train import TrainConfig
-from dreamnav_jax.errors import UserError
+from dreamnav_jax.errors import UserError, check_fields
 from dreamnav_jax.fileio import atomic_path, map_threads, write_text_atomic
 from dreamnav_jax.pairuav import dataset, geometry
 from dreamnav_jax.refine.train import WorldTrainConfig
@@ -70,6 +70,7 @@ class ServoConfig:
     trajectories: int = 4  # episodes drawn on the map
 
     def __post_init__(self):
+        check_fields(self, type(self).__name__)
         for policy in self.policies:
             if policy in ("geometric", "stage1"):
                 continue

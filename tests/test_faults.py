@@ -265,3 +265,59 @@ def test_a_damaged_or_escaping_index_cache_is_rebuilt(small_root, capsys):
     again = dataset.load_index(small_root, "train", progress=False)
     assert "holds paths outside the split" in capsys.readouterr().out
     assert again.images.tolist() == index.images.tolist()
+
+
+@pytest.mark.parametrize("body, message", [
+    ("VAETrainConfig(name='v', data_root='/d', stepz=3)", r"get_config\(\) failed: TypeError: .*unexpected keyword argument 'stepz'"),
+    ("VAETrainConfig(name='v', data_root='/d', steps='60')", r"steps='60' \(a str\) is not allowed: it must be an integer"),
+    ("VAETrainConfig(name='v', data_root='/d', batch_size=8.5)", r"batch_size=8.5 \(a float\) is not allowed: it must be an integer"),
+    ("VAETrainConfig(name='v', data_root='/d', vae=VAEConfig(block_out_channels=[8, 16], norm_num_groups=4))",
+     r"VAEConfig: block_out_channels=\[8, 16\] \(a list\) is not allowed: it must be a tuple"),
+    ("VAETrainConfig(name='v', data_root='/d', learning_rate=0.0)", r"learning_rate=0.0 is not allowed: it must be greater than 0"),
+    ("VAETrainConfig(name='v', data_root='/d', eval_every=0)", r"eval_every=0 is not allowed: it must be at least 1"),
+    ("{'name': 'v'}", r"get_config\(\) returned a dict, not a dataclass"),
+])
+def test_a_bad_config_is_refused_at_load_naming_the_field(tmp_path, body, message):
+    experiment = tmp_path / "exp.py"
+    experiment.write_text("from dreamnav_jax.models.vae import VAEConfig\n"
+                          "from dreamnav_jax.refine.autoencoder import VAETrainConfig\n"
+                          f"def get_config():\n    return {body}\n")
+    with pytest.raises(UserError, match=message):
+        config_lib.load_experiment(experiment)
+
+
+def test_range_checks_reach_nested_configs_and_overrides():
+    with pytest.raises(UserError, match=r"features.max_keypoints=-1 is not allowed: it must be at least 1"):
+        config_lib.load_experiment("experiments/synth_demo.py", overrides=["features.max_keypoints=-1"])
+    with pytest.raises(UserError, match=r"override steps='60': needs a int like the current 1600"):
+        config_lib.load_experiment("experiments/synth_demo.py", overrides=["steps='60'"])
+    for path in sorted(os.listdir("experiments")):  # every shipped experiment passes
+        if path.endswith(".py"):
+            config_lib.load_experiment(f"experiments/{path}")
+
+
+def test_symlinked_pair_and_tour_folders_are_followed_and_links_out_of_the_root_reported(tmp_path, capsys):
+    elsewhere = tmp_path / "elsewhere"
+    dataset.write_building(elsewhere, "train", "0002", colour_frames([1, 2]))
+    root = tmp_path / "root"
+    dataset.write_building(root, "train", "0001", colour_frames([1, 2, 3]))
+    (root / "train" / "0002").symlink_to(elsewhere / "train" / "0002")
+    (root / "train_tour" / "0002").symlink_to(elsewhere / "train_tour" / "0002")
+    index = dataset.load_index(root, "train", progress=False)
+    assert len(index.buildings) == 2 and len(index) == 9 + 4  # the linked building is not lost
+    assert main(["check-data", str(root), "--quiet"]) == 0  # a warning, not an error
+    out = capsys.readouterr().out
+    assert "train_tour/0002/image-01.jpeg" in out and "outside the data root" in out
+
+
+def test_check_data_reports_a_tour_folder_without_pairs_and_the_reverse(tmp_path, capsys):
+    dataset.write_building(tmp_path, "train", "0001", colour_frames([1, 2]))
+    (tmp_path / "train_tour" / "0009").mkdir()
+    dataset.write_image(tmp_path / "train_tour" / "0009" / "image-01.jpeg", np.zeros((16, 16, 3), np.uint8))
+    (tmp_path / "train" / "0005").mkdir()
+    (tmp_path / "train" / "0005" / "1.json").write_text(json.dumps({"image_a": "0001/image-01.jpeg",
+                                                                      "image_b": "0001/image-02.jpeg"}))
+    main(["check-data", str(tmp_path), "--quiet"])
+    out = capsys.readouterr().out
+    assert "train_tour/0009: has images but no pair folder train/0009" in out
+    assert "train/0005: has pair files but no image folder train_tour/0005" in out

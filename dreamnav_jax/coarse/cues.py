@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dreamnav_jax.data.images import to_signed_unit
-from dreamnav_jax.errors import UserError
+from dreamnav_jax.errors import UserError, check_fields
 from dreamnav_jax.pairuav.geometry import apply_homography
 
 
@@ -38,6 +38,7 @@ class CueConfig:
     verify_hypotheses: int = 256
 
     def __post_init__(self):
+        check_fields(self, type(self).__name__)
         if self.verify not in ("none", "homography"):
             raise UserError(f"CueConfig.verify={self.verify!r} is not one of ('none', 'homography')")
         if self.verify_fallback not in ("drop", "keep"):

@@ -20,7 +20,7 @@ from flax import nnx
 from dreamnav_jax.coarse import cues, losses
 from dreamnav_jax.config import derive
 from dreamnav_jax.data.images import to_signed_unit
-from dreamnav_jax.errors import UserError
+from dreamnav_jax.errors import UserError, check_fields
 from dreamnav_jax.models.resnet import ResNet, ResNetConfig
 from dreamnav_jax.models.vit import ViT, ViTConfig
 
@@ -45,6 +45,7 @@ class CoarseConfig:
     range_scale_m: float = losses.RANGE_SCALE_M  # γ of eq. 4
 
     def __post_init__(self):
+        check_fields(self, type(self).__name__)
         for field, allowed in (("inputs", ("dual_cue", "rgb_pair")), ("backbone", ("vit", "resnet")),
                                ("angle_loss", ("trig", "plain"))):
             if getattr(self, field) not in allowed:

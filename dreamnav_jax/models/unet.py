@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from dreamnav_jax.errors import UserError
+from dreamnav_jax.errors import UserError, check_fields
 
 PAD_1 = ((1, 1), (1, 1))  # PyTorch's padding=1: the same on both sides, also for stride 2
 
@@ -42,6 +42,7 @@ class UNetConfig:
     transformer_norm_eps: float = 1e-6  # GroupNorm of the transformer blocks' input
 
     def __post_init__(self):
+        check_fields(self, type(self).__name__)
         if len(self.attention) != len(self.block_out_channels):
             raise UserError(f"UNetConfig.attention {self.attention} needs one entry per level of "
                             f"block_out_channels {self.block_out_channels}")

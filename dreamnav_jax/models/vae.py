@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from dreamnav_jax.errors import UserError
+from dreamnav_jax.errors import UserError, check_fields
 from dreamnav_jax.models.unet import ResnetBlock2D, Upsample2D, conv1x1, conv3x3
 
 
@@ -37,6 +37,7 @@ class VAEConfig:
     scaling_factor: float | None = None
 
     def __post_init__(self):
+        check_fields(self, type(self).__name__)
         bad = [c for c in self.block_out_channels if c % self.norm_num_groups]
         if bad:
             raise UserError(f"VAEConfig: widths {bad} are not multiples of norm_num_groups={self.norm_num_groups}")

@@ -14,6 +14,7 @@ from dreamnav_jax.fileio import map_threads
 from dreamnav_jax.pairuav import geometry
 from dreamnav_jax.pairuav.dataset import (
     ERROR_KINDS,
+    TOUR_SUFFIX,
     WARNING_KINDS,
     PairIndex,
     Problem,
@@ -104,6 +105,28 @@ def _check_completeness(index: PairIndex) -> list[Problem]:
     return problems
 
 
+def _check_folders(index: PairIndex) -> list[Problem]:
+    """Top-level folders of S/ and S_tour/ that have no partner (an interrupted copy or synth; in the labelled layout,
+    where both are named by building), and images that a symlink takes outside the data root."""
+    pair_dir, tour_dir = index.root / index.split, index.root / (index.split + TOUR_SUFFIX)
+    listing = lambda d: {p.name for p in d.iterdir() if p.is_dir() and not p.name.startswith(".")}  # noqa: E731
+    pairs, tours = listing(pair_dir), listing(tour_dir)
+    if not tours:  # a masked test split: images flat in S_tour/, pairs in group folders that name no building
+        pairs = set()
+    problems = [Problem("orphan_tour", f"{tour_dir.name}/{name}", f"has images but no pair folder {pair_dir.name}/{name}")
+                for name in sorted(tours - pairs)]
+    problems += [Problem("orphan_tour", f"{pair_dir.name}/{name}", f"has pair files but no image folder "
+                         f"{tour_dir.name}/{name}") for name in sorted(pairs - tours)]
+    root = index.root.resolve()
+    for i in range(len(index.images)):
+        path = index.image_path(i)
+        resolved = path.resolve()  # under the root unless a symlink on the way leads out
+        if root not in resolved.parents:
+            problems.append(Problem("link_outside_root", path.relative_to(index.root).as_posix(),
+                                    f"is reached through a symlink, to {resolved}, outside the data root"))
+    return problems
+
+
 def check_split(root: str | os.PathLike, split: str, *, images: bool = True, progress: bool = True) -> SplitReport:
     index, problems = scan_split(root, split, progress=progress)
     if not any(p.kind in ERROR_KINDS for p in problems):
@@ -112,7 +135,7 @@ def check_split(root: str | os.PathLike, split: str, *, images: bool = True, pro
     if images:
         image_problems, sizes = _check_images(index, progress)
         problems += image_problems
-    problems += _check_labels(index) + _check_completeness(index)
+    problems += _check_labels(index) + _check_completeness(index) + _check_folders(index)
     used_images = len(np.unique(np.concatenate([index.image_a, index.image_b]))) if len(index) else 0
     return SplitReport(split=split, buildings=len(np.unique(index.building)), images=used_images, pairs=len(index),
                        labelled_pairs=int(np.isfinite(index.heading_deg).sum()), image_sizes=sizes, problems=problems)

@@ -63,6 +63,8 @@ ERROR_KINDS = {
 }
 WARNING_KINDS = {
     "incomplete_building": "building without all ordered pairs of its frames",
+    "link_outside_root": "image reached through a symlink that leads outside the data root",
+    "orphan_tour": "image folder (in S_tour/) without a pair folder (in S/), or the reverse",
     "mixed_labels": "split with labelled and unlabelled pairs",
 }
 
@@ -226,15 +228,19 @@ def _fingerprint(pair_dir: Path) -> str:
     A folder whose link count is 2 has no sub-folders (POSIX file systems count `.` and each child's
     `..`), so only folders that may have sub-folders are listed: the 2,916 files of a building are never read.
     """
-    entries, stack = [], [pair_dir]
+    entries, stack, seen = [], [pair_dir], set()
     while stack:
         folder = stack.pop()
+        real = os.path.realpath(folder)
+        if real in seen:  # a symlink loop, or two links to one folder
+            continue
+        seen.add(real)
         st = os.stat(folder)
         rel = folder.relative_to(pair_dir).as_posix()
         entries.append(f"{rel}\0{st.st_mtime_ns}")
-        if st.st_nlink != 2:  # sub-folders possible (or a file system that does not count links)
+        if st.st_nlink != 2 or folder.is_symlink():  # sub-folders possible (or a file system that does not count links)
             with os.scandir(folder) as it:
-                stack.extend(Path(e.path) for e in it if e.is_dir(follow_symlinks=False) and not e.name.startswith("."))
+                stack.extend(Path(e.path) for e in it if e.is_dir() and not e.name.startswith("."))
     digest = hashlib.sha1(f"pairuav-index-v{INDEX_VERSION}".encode())
     digest.update("\n".join(sorted(entries)).encode())
     return digest.hexdigest()
@@ -242,8 +248,14 @@ def _fingerprint(pair_dir: Path) -> str:
 
 def _list_groups(pair_dir: Path) -> list[tuple[str, list[str]]]:
     """The JSON file stems of each group folder under a pair folder, both in natural order."""
-    groups = []
-    for dirpath, dirnames, filenames in os.walk(pair_dir):
+    groups, seen = [], set()
+    # symlinked folders are followed (one rule for pair folders, tour folders and images), each real folder once
+    for dirpath, dirnames, filenames in os.walk(pair_dir, followlinks=True):
+        real = os.path.realpath(dirpath)
+        if real in seen:
+            dirnames[:] = []
+            continue
+        seen.add(real)
         dirnames[:] = [d for d in dirnames if not d.startswith(".")]
         rel = Path(dirpath).relative_to(pair_dir).as_posix()
         stems = [f[:-5] for f in filenames if f.endswith(".json") and not f.startswith(".")]

@@ -24,7 +24,7 @@ from flax import nnx
 from dreamnav_jax import training
 from dreamnav_jax.data import loader
 from dreamnav_jax.data.images import image_cache, to_signed_unit
-from dreamnav_jax.errors import UserError
+from dreamnav_jax.errors import UserError, check_fields
 from dreamnav_jax.fileio import atomic_path, write_text_atomic
 from dreamnav_jax.models import convert
 from dreamnav_jax.models.vae import VAE, VAEConfig, kl_divergence, sample_posterior
@@ -59,6 +59,7 @@ class VAETrainConfig:
     init_from: str | None = None
 
     def __post_init__(self):
+        check_fields(self, type(self).__name__)
         if self.steps < 0 or (self.steps == 0 and not self.init_from):
             raise UserError(f"VAETrainConfig.steps={self.steps}: train at least one step, or set init_from to "
                             "pretrained weights to import as they are (steps=0)")

@@ -40,8 +40,9 @@ class DiffusionConfig:
     num_train_steps: int = 1000
 
     def __post_init__(self):
-        from dreamnav_jax.errors import UserError
+        from dreamnav_jax.errors import UserError, check_fields
 
+        check_fields(self, type(self).__name__)
         if self.prediction_type not in PREDICTION_TYPES:
             raise UserError(f"DiffusionConfig.prediction_type={self.prediction_type!r} is not one of {PREDICTION_TYPES}")
         if self.timestep_spacing not in TIMESTEP_SPACINGS:

@@ -23,7 +23,7 @@ from flax import nnx
 
 from dreamnav_jax.config import derive
 from dreamnav_jax.data.images import to_unit_interval
-from dreamnav_jax.errors import UserError
+from dreamnav_jax.errors import UserError, check_fields
 from dreamnav_jax.models.controlnet import ControlNet, ControlNetConfig
 from dreamnav_jax.models.lora import LORA_PARAM_PATTERN, LoRAConfig, add_lora
 from dreamnav_jax.models.pose_encoder import PoseEncoder, PoseEncoderConfig
@@ -51,6 +51,7 @@ class WorldConfig:
     phase: str = "pretrain"
 
     def __post_init__(self):
+        check_fields(self, type(self).__name__)
         if self.phase not in PHASES:
             raise UserError(f"WorldConfig.phase={self.phase!r} is not one of {PHASES}")
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from dreamnav_jax.coarse.train import TrainConfig
 from dreamnav_jax.data.images import from_signed_unit
-from dreamnav_jax.errors import DataError, UserError
+from dreamnav_jax.errors import DataError, UserError, check_fields
 from dreamnav_jax.fileio import write_text_atomic
 from dreamnav_jax.pairuav import dataset, metrics
 from dreamnav_jax.pairuav.predictions import save_predictions
@@ -64,6 +64,7 @@ class RefineEvalConfig:
     pictures: int = 3  # pairs drawn in refine-<split>.png (from the first "imagine/grid" method, if any)
 
     def __post_init__(self):
+        check_fields(self, type(self).__name__)
         for method in self.methods:
             score, _, candidates = method.partition("/")
             if score not in SCORES or candidates not in CANDIDATE_SETS:

@@ -22,7 +22,7 @@ from flax import nnx
 from dreamnav_jax.coarse.losses import coarse_loss
 from dreamnav_jax.coarse.model import model_inputs
 from dreamnav_jax.data.images import from_signed_unit
-from dreamnav_jax.errors import UserError
+from dreamnav_jax.errors import UserError, check_fields
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,6 +33,7 @@ class RGBLossConfig:
     max_timestep: int = 1000  # only samples with t below it count (x̂₀ at the highest noise is a blur)
 
     def __post_init__(self):
+        check_fields(self, type(self).__name__)
         if getattr(getattr(self.predictor, "coarse", None), "inputs", None) != "rgb_pair":
             raise UserError("RGBLossConfig.predictor must be a Stage I experiment on the RGB pair "
                             "(coarse.inputs='rgb_pair', e.g. experiments/synth_rgb_resnet_trig.py)")

@@ -25,7 +25,7 @@ from dreamnav_jax import config as config_lib
 from dreamnav_jax import training
 from dreamnav_jax.data import loader
 from dreamnav_jax.data.images import image_cache
-from dreamnav_jax.errors import UserError
+from dreamnav_jax.errors import UserError, check_fields
 from dreamnav_jax.fileio import write_text_atomic
 from dreamnav_jax.models import convert
 from dreamnav_jax.models.controlnet import ControlNet
@@ -77,6 +77,7 @@ class WorldTrainConfig:
     val_pairs: int = 256
 
     def __post_init__(self):
+        check_fields(self, type(self).__name__)
         hint, vae = self.world.controlnet.hint_downsample_factor, self.vae.vae.downsample_factor
         if hint != vae:
             raise UserError(f"the hint block downsamples by {hint} (controlnet.hint_block_channels), the VAE by {vae}: "
