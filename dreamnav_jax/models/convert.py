@@ -187,26 +187,30 @@ def load_weights(module: nnx.Module, weights: str | os.PathLike | dict, *, kind:
     flat = nnx.to_flat_state(state)
     report = {"layout": layout, "prefix": prefix, "loaded": 0, "kept": [], "missing": [], "unexpected": [],
               "mismatched": []}
-    used, new_values = set(), {}
+    used, new_values, kept_abstract = set(), {}, []
     for (key_path, variable), (ours, source) in zip(flat, plan(flat, kind, layout, prefix, config)):
         target = variable.get_value()
-        if source not in tensors:
-            report["kept" if is_allowed(ours) else "missing"].append(f"{ours} (file: {source})")
-            continue
-        used.add(source)
-        value = to_ours(tensors[source], target.shape)
-        if value.shape != target.shape:
-            report["kept" if is_allowed(ours) else "mismatched"].append(
-                f"{ours}: file {source} {tuple(tensors[source].shape)}, model {tuple(target.shape)}")
-            continue
-        new_values[key_path] = np.asarray(value, np.float32).astype(target.dtype)
-        report["loaded"] += 1
+        if source in tensors:
+            used.add(source)
+            value = to_ours(tensors[source], target.shape)
+            if value.shape == target.shape:
+                new_values[key_path] = np.asarray(value, np.float32).astype(target.dtype)
+                report["loaded"] += 1
+                continue
+            problem, entry = "mismatched", f"{ours}: file {source} {tuple(tensors[source].shape)}, model {tuple(target.shape)}"
+        else:
+            problem, entry = "missing", f"{ours} (file: {source})"
+        if is_allowed(ours):
+            report["kept"].append(entry)
+            if isinstance(target, jax.ShapeDtypeStruct):
+                kept_abstract.append(entry)
+        else:
+            report[problem].append(entry)
     report["unexpected"] = sorted(k for k in tensors if k.startswith(prefix) and k not in used
                                   and not _ignored(k[len(prefix):], layout))
-    abstract = [entry for entry in report["kept"] if isinstance(_value(flat, entry), jax.ShapeDtypeStruct)]
-    if abstract:
-        raise UserError(f"{where}: {len(abstract)} parameters to keep at their initial values have none, the module "
-                        f"being abstract (nnx.eval_shape), e.g. {abstract[0]}: build it for real to keep some")
+    if kept_abstract:
+        raise UserError(f"{where}: {len(kept_abstract)} parameters to keep at their initial values have none, the "
+                        f"module being abstract (nnx.eval_shape), e.g. {kept_abstract[0]}: build it for real to keep some")
     problems = [(what, report[what]) for what in ("missing", "unexpected", "mismatched") if report[what]]
     if problems:
         lines = "; ".join(f"{len(items)} {what} (e.g. {', '.join(items[:3])})" for what, items in problems)
@@ -217,12 +221,6 @@ def load_weights(module: nnx.Module, weights: str | os.PathLike | dict, *, kind:
             variable.set_value(new_values[key_path])
     nnx.update(module, nnx.from_flat_state(flat))
     return report
-
-
-def _value(flat, entry: str):
-    """The value of the parameter a report entry ('path (file: ...)' or 'path: ...') names."""
-    path = entry.split(" ")[0].rstrip(":")
-    return next(v.get_value() for k, v in flat if "/".join(map(str, k)) == path)
 
 
 def _renamed_old_attention(key: str) -> str:

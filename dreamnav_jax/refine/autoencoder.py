@@ -12,6 +12,7 @@ deviation of the training latents, as SD chose its 0.18215) is written to `<work
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 from pathlib import Path
 
@@ -181,7 +182,7 @@ def train(config: VAETrainConfig, workdir: str | Path, *, progress: bool = True)
 
     if config.steps == 0:  # imported as it is: one validation, checkpoint 0
         last_val = validate_fn(state)
-        if start == 0 and run.manager.latest_step() is None:
+        if run.latest_step is None:
             training.append_log(run.log_path, {"kind": "val", "step": 0, **last_val})
             training.save_checkpoint(run.manager, 0, state)
             run.manager.wait_until_finished()
@@ -238,8 +239,6 @@ def latent_cache(vae: TrainedVAE, index: dataset.PairIndex, *, progress: bool = 
                  batch_size: int = 32) -> np.ndarray:
     """The posterior moments (mean ‖ logvar) of every image of `index.images`: (I, h, w, 2·latent_channels)
     float32, memory-mapped; cached in the VAE's run folder per split, image list and checkpoint."""
-    import hashlib
-
     from tqdm.auto import tqdm
 
     # keyed on the image list with each file's size and time: an image edited in place gets new latents

@@ -99,8 +99,8 @@ class WorldTrainConfig:
         return self.vae.image_px
 
 
-RESUMABLE_FIELDS = ("steps", "data_root", "vae_workdir", "init_from", "pretrained", "vae.init_from", "vae.data_root", "log_every", "eval_every",
-                    "checkpoint_every", "val_pairs")
+RESUMABLE_FIELDS = ("steps", "data_root", "vae_workdir", "init_from", "pretrained", "vae.init_from", "vae.data_root",
+                    "log_every", "eval_every", "checkpoint_every", "val_pairs")
 EVALUABLE_FIELDS = RESUMABLE_FIELDS + ("batch_size",)
 CURVES = {"train_keys": {"loss": "L (L_diff, + λ_rgb·L_rgb when set)", "loss_rgb": "L_rgb"},
           "val_keys": {"val_loss": "validation L_diff (fixed draws)"}}
