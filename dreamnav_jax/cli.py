@@ -197,7 +197,7 @@ def _cmd_train_world(args) -> int:
     from dreamnav_jax.refine.train import train
 
     config, workdir = _experiment(args)
-    result = train(config, workdir, progress=not args.quiet)
+    result = train(config, workdir, progress=not args.quiet, rebuild=args.rebuild)
     print(f"{config.name} ({config.world.phase}): validation L_diff {result['val_loss']:.4f}")
     print(f"wrote {workdir}/log.jsonl, {workdir}/curves.png and checkpoints in {workdir}/checkpoints")
     return 0
@@ -384,6 +384,9 @@ def build_parser() -> argparse.ArgumentParser:
         elif name == "features":
             p.add_argument("--split", help="a split folder (default: the config's training split)")
             p.add_argument("--rebuild", action="store_true", help="build the index, image and feature caches again "
+                           "even when they look current")
+        elif name == "train-world":
+            p.add_argument("--rebuild", action="store_true", help="build the index, image and latent caches again "
                            "even when they look current")
         elif name in ("eval-coarse", "eval-geometric"):
             p.add_argument("--split", default="val", help="val (held-out training buildings), or a split folder "

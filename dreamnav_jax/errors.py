@@ -13,13 +13,25 @@ class DataError(UserError):
     """A data root, image, JSON file or label that does not follow the PairUAV format."""
 
 
-# numeric fields (by name, in any config) that must be at least 1, or at least 0: checked at load, before any work
+# numeric fields (by name, in any config) and their ranges: checked when a config is built or loaded, before any
+# work. A NaN fails every range. Fields not named here are type-checked only.
 AT_LEAST_ONE = ("batch_size", "log_every", "eval_every", "checkpoint_every", "max_keypoints", "image_px", "size_px",
                 "supersample", "val_pairs", "val_images", "episodes", "max_steps", "ddim_steps", "patch_px",
                 "num_train_steps", "layers_per_block", "num_heads", "norm_num_groups", "num_tokens", "rank",
-                "batch_pairs", "denoise_draws", "lattice_k")
-AT_LEAST_ZERO = ("steps", "warmup_steps", "weight_decay", "val_buildings", "pairs", "pictures", "bootstrap")
-POSITIVE = ("learning_rate",)
+                "batch_pairs", "denoise_draws", "lattice_k", "in_channels", "out_channels", "latent_channels",
+                "hint_channels", "hidden", "token_dim", "cross_attention_dim", "groups", "buildings",
+                "train_buildings", "test_buildings", "trajectories", "verify_px", "verify_hypotheses", "batch",
+                "max_timestep", "outputs")
+AT_LEAST_ZERO = ("steps", "warmup_steps", "weight_decay", "val_buildings", "pairs", "pictures", "bootstrap", "seed",
+                 "test_seed", "kl_weight", "rot_weight", "weight", "noise_heading_deg", "noise_range_m",
+                 "verify_min_inliers", "tree_density", "colour_jitter", "stop_heading_deg", "stop_range_m",
+                 "live_init_std", "sift_contrast_threshold", "labelled_pairs")
+POSITIVE = ("learning_rate", "grad_clip", "min_snr_gamma", "alpha", "sigma_px", "eps", "norm_eps",
+            "transformer_norm_eps", "displacement_scale", "scaling_factor", "range_scale_m", "success_radius_m",
+            "extent_m", "scene_extent_m", "cell_m", "max_distance_m", "min_distance_m")
+FRACTION = ("grey_prob", "parking_share", "park_share", "eta", "tau", "ratio")  # from 0 to 1
+RANGES = ((AT_LEAST_ONE, lambda v: v >= 1, "at least 1"), (AT_LEAST_ZERO, lambda v: v >= 0, "at least 0"),
+          (POSITIVE, lambda v: v > 0, "greater than 0"), (FRACTION, lambda v: 0 <= v <= 1, "from 0 to 1"))
 
 
 def check_fields(config, source: str, prefix: str = "") -> None:
@@ -40,12 +52,9 @@ def check_fields(config, source: str, prefix: str = "") -> None:
         if dataclasses.is_dataclass(value) and not isinstance(value, type):
             check_fields(value, source, name + ".")
         elif isinstance(value, (int, float)) and not isinstance(value, bool):
-            if field.name in AT_LEAST_ONE and value < 1:
-                raise UserError(f"{source}: {name}={value!r} is not allowed: it must be at least 1")
-            if field.name in AT_LEAST_ZERO and value < 0:
-                raise UserError(f"{source}: {name}={value!r} is not allowed: it must be at least 0")
-            if field.name in POSITIVE and not value > 0:
-                raise UserError(f"{source}: {name}={value!r} is not allowed: it must be greater than 0")
+            for names, allowed, words in RANGES:
+                if field.name in names and not allowed(value):
+                    raise UserError(f"{source}: {name}={value!r} is not allowed: it must be {words}")
 
 
 def _fits(value, expected) -> bool:

@@ -247,6 +247,14 @@ def test_caches_are_rebuilt_when_damaged_or_when_an_image_is_edited_in_place(sma
         again = features_lib.load_features(index, config, progress=False)
         assert np.array_equal(again.valid, features.valid)
         assert "cannot be read" in capsys.readouterr().out
+    # --rebuild (features, index, train-world) builds each cache again even when it looks current
+    for cache, build in ((path, lambda: images_lib.image_cache(index, 16, progress=False, rebuild=True)),
+                         (feature_path, lambda: features_lib.load_features(index, config, progress=False, rebuild=True)),
+                         (dataset.index_cache_path(small_root, "train"),
+                          lambda: dataset.load_index(small_root, "train", progress=False, rebuild=True))):
+        before = cache.stat().st_mtime_ns
+        build()
+        assert cache.stat().st_mtime_ns > before, cache
 
 
 def test_a_damaged_or_escaping_index_cache_is_rebuilt(small_root, capsys):
@@ -275,6 +283,7 @@ def test_a_damaged_or_escaping_index_cache_is_rebuilt(small_root, capsys):
      r"VAEConfig: block_out_channels=\[8, 16\] \(a list\) is not allowed: it must be a tuple"),
     ("VAETrainConfig(name='v', data_root='/d', learning_rate=0.0)", r"learning_rate=0.0 is not allowed: it must be greater than 0"),
     ("VAETrainConfig(name='v', data_root='/d', eval_every=0)", r"eval_every=0 is not allowed: it must be at least 1"),
+    ("VAETrainConfig(name='v', data_root='/d', grad_clip=float('nan'))", r"grad_clip=nan is not allowed: it must be greater than 0"),
     ("{'name': 'v'}", r"get_config\(\) returned a dict, not a dataclass"),
 ])
 def test_a_bad_config_is_refused_at_load_naming_the_field(tmp_path, body, message):
@@ -289,6 +298,8 @@ def test_a_bad_config_is_refused_at_load_naming_the_field(tmp_path, body, messag
 def test_range_checks_reach_nested_configs_and_overrides():
     with pytest.raises(UserError, match=r"features.max_keypoints=-1 is not allowed: it must be at least 1"):
         config_lib.load_experiment("experiments/synth_demo.py", overrides=["features.max_keypoints=-1"])
+    with pytest.raises(UserError, match=r"overrides of coarse.cues .*CueConfig: tau=1.5 is not allowed: it must be from 0 to 1"):
+        config_lib.load_experiment("experiments/synth_demo.py", overrides=["coarse.cues.tau=1.5"])
     with pytest.raises(UserError, match=r"override steps='60': needs a int like the current 1600"):
         config_lib.load_experiment("experiments/synth_demo.py", overrides=["steps='60'"])
     for path in sorted(os.listdir("experiments")):  # every shipped experiment passes

@@ -50,9 +50,23 @@ def test_invalid_submissions(tmp_path, files, message):
 
 
 def test_comma_separator_and_warnings(tmp_path):
-    h, r, warnings = submit.read_submission(zip_with(tmp_path, {"result.txt": "1,2\n190, 4\n5 200\n"}), expected_lines=3)
+    h, r, warnings = submit.read_submission(zip_with(tmp_path, {"result.txt": "1,2\n190,4\n5,200\n"}), expected_lines=3)
     np.testing.assert_array_equal(h, [1, 190, 5])
-    assert len(warnings) == 2
+    assert len(warnings) == 3 and "comma" in warnings[0]
+    h, r, warnings = submit.read_submission(zip_with(tmp_path, {"result.txt": "1 2\n190 4\n5 200\n"}), expected_lines=3)
+    assert len(warnings) == 2 and not any("comma" in w for w in warnings)
+
+
+@pytest.mark.parametrize("text, lines", [
+    ("1 2\n3,4\n5 6\n", ["line 2: '3,4'"]),  # a comma where the file's format (line 1) says a space
+    ("1,2\n3 4\n5,6\n", ["line 2: '3 4'"]),
+    ("1 2\n3, 4\n5  6\n", ["line 2: '3, 4'", "line 3: '5  6'"]),
+    ("1,5 2,5\n3 4\n5 6\n", ["line 1: '1,5 2,5'"]),  # decimal commas
+])
+def test_a_separator_other_than_the_files_one_space_or_comma_is_refused(tmp_path, text, lines):
+    with pytest.raises(submit.SubmissionError, match="with a (space|comma) between them, as line 1 has") as e:
+        submit.read_submission(zip_with(tmp_path, {"result.txt": text}), expected_lines=3)
+    assert all(line in str(e.value) for line in lines)
 
 
 def test_not_a_zip(tmp_path):

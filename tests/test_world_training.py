@@ -163,6 +163,36 @@ def test_a_vae_run_of_another_config_is_refused(root, trained_vae):
                                                                 norm_num_groups=8)), trained_vae[0])
 
 
+def test_the_latent_cache_is_rebuilt_when_damaged_on_request_and_after_an_image_edit(root, trained_vae, tmp_path,
+                                                                                      capsys):
+    import os
+    import shutil
+
+    copy = tmp_path / "data"  # a copy: the edit below must not change the module's data
+    shutil.copytree(root / "train_tour", copy / "train_tour")
+    shutil.copytree(root / "train", copy / "train")
+    index = dataset.load_index(copy, "train", progress=False)
+    vae = autoencoder.load_trained(vae_config(root), trained_vae[0])
+    latents = np.array(autoencoder.latent_cache(vae, index, progress=False))
+    assert latents.shape[0] == len(index.images) and np.isfinite(latents).all()
+    path = next(p for p in trained_vae[0].glob("latents-train-*.npy") if np.array_equal(np.load(p), latents))
+    for damage in (b"", b"garbage", path.read_bytes()[:300]):
+        path.unlink()  # a new inode: rewriting in place would pull pages from under the open memory maps
+        path.write_bytes(damage)
+        np.testing.assert_allclose(autoencoder.latent_cache(vae, index, progress=False), latents, atol=1e-5)
+        assert f"the latent cache {path}" in capsys.readouterr().out
+    before = path.stat().st_mtime_ns
+    np.testing.assert_allclose(autoencoder.latent_cache(vae, index, progress=False, rebuild=True), latents, atol=1e-5)
+    assert path.stat().st_mtime_ns > before  # built again, not served
+    image = index.image_path(0)
+    dataset.write_image(image, np.full((32, 32, 3), 7, np.uint8))
+    later = os.stat(image).st_mtime_ns + 10**9
+    os.utime(image, ns=(later, later))
+    edited = np.asarray(autoencoder.latent_cache(vae, index, progress=False))
+    assert not np.allclose(edited[0], latents[0], atol=1e-3)
+    np.testing.assert_allclose(edited[1:], latents[1:], atol=1e-5)
+
+
 def test_checkpoints_restore_params_alone(root, trained_vae):
     manager = checkpoint_manager(trained_vae[0])
     graphdef, params, _, _ = autoencoder.init_state(vae_config(root))
@@ -191,6 +221,16 @@ def test_refine_eval_on_the_same_pairs_as_stage_one(root, trained_world, tmp_pat
                               coarse=coarse, coarse_workdir=str(tmp_path / "coarse"), pairs=5,
                               methods=("imagine/grid", "denoise/lattice", "oracle/lattice", "oracle/hybrid"),
                               ddim_steps=2, denoise_draws=2, lattice_k=60, batch_pairs=2, bootstrap=50)
+    # the runs' recorded configs are checked before anything is evaluated
+    with pytest.raises(UserError, match=r"another config; evaluating them under this one would score another model.*"
+                                        r"learning_rate: 0\.003 → 0\.001"):
+        refine_eval(dataclasses.replace(config, world=dataclasses.replace(world_cfg, learning_rate=1e-3)),
+                    tmp_path / "refine", progress=False)
+    with pytest.raises(UserError, match=r"score another model.*coarse\.vit\.patch_px: 8 → 16"):
+        refine_eval(dataclasses.replace(config, coarse=dataclasses.replace(
+            coarse, coarse=dataclasses.replace(coarse.coarse, vit=ViTConfig(variant="nano", patch_px=16)))),
+            tmp_path / "refine", progress=False)
+    assert not (tmp_path / "refine").exists()
     result = refine_eval(config, tmp_path / "refine", progress=False)
     table = result["table"]
     assert list(table) == ["Stage I", "Stage I + snap", "geometric", "Stage I + imagine/grid", "Stage I + denoise/lattice",

@@ -1,7 +1,7 @@
 """Benchmark submissions: `result.txt` in the sorted test-pair order, zipped, and their validation.
 
-The zip's root holds only `result.txt`: one line per test pair, `heading range` separated by a space
-(a comma is accepted too), in the order of the test JSON files sorted by (group, file id) as integers,
+The zip's root holds only `result.txt`: one line per test pair, `heading range` separated by one space
+(the protocol accepts one comma instead, so a file may use commas, but one separator throughout), in the order of the test JSON files sorted by (group, file id) as integers,
 which is `PairIndex` order. The official test split has 2,773,116 pairs.
 """
 
@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import os
-import re
 import zipfile
 from pathlib import Path
 
@@ -21,7 +20,7 @@ from dreamnav_jax.pairuav import geometry
 
 OFFICIAL_TEST_PAIRS = 2_773_116
 RESULT_NAME = "result.txt"
-_SEPARATOR = re.compile(r"[ ,]+")
+_SEPARATORS = {" ": "a space", ",": "a comma"}
 
 
 class SubmissionError(UserError):
@@ -55,7 +54,8 @@ def read_submission(path: str | os.PathLike, expected_lines: int | None = OFFICI
 
     Returns: `(heading_deg (N,), range_m (N,), warnings)`. Raises SubmissionError naming the file and
     what is wrong: not a zip, anything but result.txt at its root, a wrong line count, a line that does
-    not parse as two numbers, a value that is not finite.
+    not parse as two numbers, a value that is not finite, a separator other than one space or one comma
+    (`1 2`, `1,2`; not `1, 2` or `1  2`) or one that changes from line to line (the first line sets it).
     """
     path = Path(path)
     if not path.is_file():
@@ -76,11 +76,13 @@ def read_submission(path: str | os.PathLike, expected_lines: int | None = OFFICI
     if expected_lines is not None and len(lines) != expected_lines:
         raise SubmissionError(f"{path}: {RESULT_NAME} has {len(lines)} lines, expected {expected_lines} (one per test pair)")
     values = np.empty((len(lines), 2), np.float64)
+    separator = next((c for c in (lines[0].strip() if lines else "") if c in _SEPARATORS), " ")
+    other = ("," if separator == " " else " ")
     bad = []
     for i, line in enumerate(lines):
-        parts = _SEPARATOR.split(line.strip())
+        parts = line.strip().split(separator)
         try:
-            if len(parts) != 2:
+            if len(parts) != 2 or other in line.strip():
                 raise ValueError
             h, r = float(parts[0]), float(parts[1])
             if not (math.isfinite(h) and math.isfinite(r)):
@@ -91,9 +93,13 @@ def read_submission(path: str | os.PathLike, expected_lines: int | None = OFFICI
             if len(bad) >= 5:
                 break
     if bad:
-        raise SubmissionError(f"{path}: {RESULT_NAME} lines that are not two finite numbers "
-                              f"'heading range':\n  " + "\n  ".join(bad))
+        raise SubmissionError(f"{path}: {RESULT_NAME} lines that are not two finite numbers 'heading range' with "
+                              f"{_SEPARATORS[separator]} between them, as line 1 has (one space, or one comma on "
+                              "every line):\n  " + "\n  ".join(bad))
     warnings = []
+    if separator == ",":
+        warnings.append("heading and range are separated by a comma: the protocol accepts it, but the usual "
+                        "format (and what dreamnav submit writes) is a space")
     out_h = int(np.sum(np.abs(values[:, 0]) > geometry.MAX_ABS_HEADING_DEG))
     out_r = int(np.sum(np.abs(values[:, 1]) > geometry.MAX_ABS_RANGE_M))
     if out_h:

@@ -236,9 +236,10 @@ def load_trained(config: VAETrainConfig, workdir: str | Path) -> TrainedVAE:
 
 
 def latent_cache(vae: TrainedVAE, index: dataset.PairIndex, *, progress: bool = True,
-                 batch_size: int = 32) -> np.ndarray:
+                 batch_size: int = 32, rebuild: bool = False) -> np.ndarray:
     """The posterior moments (mean ‖ logvar) of every image of `index.images`: (I, h, w, 2·latent_channels)
-    float32, memory-mapped; cached in the VAE's run folder per split, image list and checkpoint."""
+    float32, memory-mapped; cached in the VAE's run folder per split, image list and checkpoint. A damaged cache
+    is said so and built again, as on `rebuild` (which also rebuilds the image cache under it)."""
     from tqdm.auto import tqdm
 
     # keyed on the image list with each file's size and time: an image edited in place gets new latents
@@ -246,7 +247,7 @@ def latent_cache(vae: TrainedVAE, index: dataset.PairIndex, *, progress: bool = 
     path = vae.workdir / f"latents-{index.split}-{key}-step{vae.step}.npy"
     side = vae.config.image_px // vae.config.vae.downsample_factor
     shape = (len(index.images), side, side, 2 * vae.config.vae.latent_channels)
-    if path.exists():
+    if path.exists() and not rebuild:
         try:
             cached = np.load(path, mmap_mode="r")
             if cached.shape == shape and cached.dtype == np.float32:
@@ -255,7 +256,7 @@ def latent_cache(vae: TrainedVAE, index: dataset.PairIndex, *, progress: bool = 
         except (OSError, ValueError, EOFError) as e:
             problem = f"cannot be read: {e}"
         print(f"the latent cache {path} {problem}; building it again")
-    images = image_cache(index, vae.config.image_px, progress=progress)
+    images = image_cache(index, vae.config.image_px, progress=progress, rebuild=rebuild)
     model = nnx.merge(vae.graphdef, vae.params)
     with atomic_path(path) as tmp:
         out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=shape)

@@ -171,15 +171,17 @@ def pretrained_params(config: WorldTrainConfig):
     return nnx.split(model)
 
 
-def load_data(config: WorldTrainConfig, vae: autoencoder.TrainedVAE, *, progress: bool = True, split: str | None = None):
-    """(train index, val index, images at the hint's size, latents of every image)."""
-    index = dataset.load_index(config.data_root, split or config.train_split, progress=progress)
+def load_data(config: WorldTrainConfig, vae: autoencoder.TrainedVAE, *, progress: bool = True, split: str | None = None,
+              rebuild: bool = False):
+    """(train index, val index, images at the hint's size, latents of every image). `rebuild` builds the index,
+    image and latent caches again even when they look current."""
+    index = dataset.load_index(config.data_root, split or config.train_split, progress=progress, rebuild=rebuild)
     if split is None:
         train_index, val_index = dataset.split_by_building(index, val_buildings=config.val_buildings)
     else:
         train_index = val_index = index
-    images = image_cache(index, config.image_px, progress=progress)
-    latents = autoencoder.latent_cache(vae, index, progress=progress)
+    images = image_cache(index, config.image_px, progress=progress, rebuild=rebuild)
+    latents = autoencoder.latent_cache(vae, index, progress=progress, rebuild=rebuild)
     return train_index, val_index, images, latents
 
 
@@ -229,12 +231,13 @@ def validation_loss(fns, params, source: loader.PairSource, rows, batch_size: in
     return total / max(count, 1.0)
 
 
-def train(config: WorldTrainConfig, workdir: str | Path, *, progress: bool = True) -> dict:
-    """Trains (or resumes) one phase of the world model; returns the last validation record."""
+def train(config: WorldTrainConfig, workdir: str | Path, *, progress: bool = True, rebuild: bool = False) -> dict:
+    """Trains (or resumes) one phase of the world model; returns the last validation record. `rebuild`: see
+    `load_data`."""
     run = training.open_run(config, workdir, RESUMABLE_FIELDS)
     vae = load_vae(config)
     check_vae(run.workdir, vae, write=True)
-    train_index, val_index, images, latents = load_data(config, vae, progress=progress)
+    train_index, val_index, images, latents = load_data(config, vae, progress=progress, rebuild=rebuild)
     if run.latest_step is None and (config.world.phase == "finetune" or config.pretrained):
         graphdef, params = pretrained_params(config)
     else:
