@@ -116,6 +116,10 @@ CONFIG_CLASSES = {"features": "coarse", "train-coarse": "coarse", "eval-coarse":
 def _experiment(args):
     from dreamnav_jax.config import load_experiment
 
+    if getattr(args, "distributed", False):  # before anything touches a device
+        from dreamnav_jax import sharding
+
+        sharding.initialize()
     config = load_experiment(args.config, data_root=None if args.data is None else str(args.data), steps=args.steps,
                              overrides=args.set or ())
     kind = CONFIG_CLASSES.get(args.command)
@@ -367,6 +371,11 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--set", action="append", metavar="FIELD=VALUE",
                        help="override a config field by its dotted path, e.g. --set coarse.cues.tau=0.3 "
                        "(repeatable; applied after --data and --steps)")
+        if name in ("train-coarse", "train-vae", "train-world"):
+            p.add_argument("--distributed", action="store_true",
+                           help="one process of a multi-host run: start JAX's distributed runtime from the environment "
+                           "(SLURM's, or DREAMNAV_COORDINATOR, DREAMNAV_NUM_PROCESSES, DREAMNAV_PROCESS_ID); run the "
+                           "same command on every host (README: Training on several GPUs or hosts)")
         if name == "eval-world":
             p.add_argument("--split", default="test_labelled", help="a labelled split with scene files")
             p.add_argument("--pairs", type=int, default=32, help="seeded pairs to imagine (default 32)")

@@ -20,6 +20,7 @@ import jax
 import optax
 
 from dreamnav_jax import config as config_lib
+from dreamnav_jax import sharding
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.fileio import atomic_path, lock_folder, writable_folder, write_text_atomic
 
@@ -114,10 +115,12 @@ def restore_latest(manager, target: dict, *, step: int | None = None):
             failures.append((candidate, e))
             continue
         for damaged, error in failures:
-            moved = _move_aside(manager, damaged)
-            print(f"the checkpoint of step {damaged} cannot be read ({error.__cause__ or error}); moved it to "
-                  f"{moved} and restored step {candidate} instead")
+            if sharding.is_main_process():
+                moved = _move_aside(manager, damaged)
+                print(f"the checkpoint of step {damaged} cannot be read ({error.__cause__ or error}); moved it to "
+                      f"{moved} and restored step {candidate} instead")
         if failures:
+            sharding.sync("restore_latest: moved aside")
             manager.reload()
         return state, candidate
     if failures:
@@ -278,13 +281,19 @@ class Run(NamedTuple):
 
 
 def open_run(config, workdir: str | Path, resumable: Iterable[str]) -> Run:
-    """Creates (or reopens) a run folder: refuses another config's checkpoints, records this config."""
-    workdir = writable_folder(workdir, "the workdir")
-    lock_folder(workdir, "the workdir")
+    """Creates (or reopens) a run folder: refuses another config's checkpoints, records this config. With several
+    processes, process 0 holds the folder's lock and writes the record; every process checks the config."""
+    main = sharding.is_main_process()
+    workdir = writable_folder(workdir, "the workdir") if main else Path(workdir)
+    if main:
+        lock_folder(workdir, "the workdir")
+    sharding.sync("open_run: folder")
     manager = checkpoint_manager(workdir)
     latest_step = manager.latest_step()
     check_same_run(config, workdir, latest_step, resumable)
-    config_lib.write_record(workdir, config)
+    sharding.sync("open_run: checked")
+    if main:
+        config_lib.write_record(workdir, config)
     return Run(workdir, manager, latest_step, workdir / "log.jsonl")
 
 
@@ -295,8 +304,10 @@ def resume(run: Run, state: dict):
     start = 0
     if restored is not None:
         state, start = restored
-        print(f"resumed from the checkpoint of step {start} in {run.workdir / 'checkpoints'}")
-    truncate_log(run.log_path, start)
+        if sharding.is_main_process():
+            print(f"resumed from the checkpoint of step {start} in {run.workdir / 'checkpoints'}")
+    if sharding.is_main_process():
+        truncate_log(run.log_path, start)
     return state, start
 
 
@@ -311,7 +322,7 @@ def train_run(run: Run, config, state, start: int, step_fn: Callable, batches: I
                           log_path=run.log_path, desc=config.name, progress=progress)
     if not last_val:
         last_val = validate(state)
-    if run.log_path.exists():
+    if run.log_path.exists() and sharding.is_main_process():
         plot_curves(run.log_path, run.workdir / "curves.png", **curves)
     return state, last_val
 
@@ -344,9 +355,13 @@ def fit(state, train_step: Callable, batches: Iterator[dict], *, start: int, ste
     validate(state) -> dict.
     Logs every `log_every` steps (metrics, images/s, the fraction of time spent waiting for data),
     validates every `eval_every`, checkpoints the whole `state` pytree every `checkpoint_every`, and
-    always at the last step.
+    always at the last step. With several processes, each runs this loop in step (the checkpoint is written
+    collectively); process 0 alone writes the log and shows the progress bar.
     """
     from tqdm.auto import tqdm
+
+    main = sharding.is_main_process()
+    progress = progress and main
 
     last_val: dict = {}
     wait_s = step_s = 0.0
@@ -367,15 +382,17 @@ def fit(state, train_step: Callable, batches: Iterator[dict], *, start: int, ste
             if done % log_every == 0 or done == steps:
                 metrics = {k: float(v) for k, v in metrics.items()}
                 elapsed = time.perf_counter() - window_start
-                append_log(log_path, {"kind": "train", "step": done, **metrics, "seconds": elapsed,
-                                      "images_per_s": window_steps * batch_size / max(elapsed, 1e-9),
-                                      "data_wait_fraction": wait_s / max(wait_s + step_s, 1e-9)})
+                if main:
+                    append_log(log_path, {"kind": "train", "step": done, **metrics, "seconds": elapsed,
+                                          "images_per_s": window_steps * batch_size / max(elapsed, 1e-9),
+                                          "data_wait_fraction": wait_s / max(wait_s + step_s, 1e-9)})
                 bar.set_postfix(loss=f"{metrics['loss']:.3f}")
                 wait_s = step_s = 0.0
                 window_steps, window_start = 0, time.perf_counter()
             if done % eval_every == 0 or done == steps:
                 last_val = validate(state)
-                append_log(log_path, {"kind": "val", "step": done, **last_val})
+                if main:
+                    append_log(log_path, {"kind": "val", "step": done, **last_val})
                 window_steps, window_start = 0, time.perf_counter()
             if done % checkpoint_every == 0 or done == steps:
                 save_checkpoint(manager, done, state)

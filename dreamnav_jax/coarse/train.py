@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from dreamnav_jax import training
+from dreamnav_jax import sharding, training
 from dreamnav_jax.coarse.model import CoarseConfig, build_model, make_functions
 from dreamnav_jax.data import loader
 from dreamnav_jax.data.features import FeatureConfig, load_features
@@ -45,6 +45,7 @@ class TrainConfig:
     eval_every: int = 100
     checkpoint_every: int = 100
     val_pairs: int = 1024  # a fixed random subset of the validation pairs, for speed
+    parallel: sharding.ParallelConfig = sharding.ParallelConfig()  # devices and hosts (batch_size is global)
     # a local big_vision / AugReg ViT .npz to start from (ViT backbone only; `models.vit.load_big_vision_npz`
     # widens its RGB patch embedding to the dual-cue channels). Read when a run starts, not on resume.
     init_from: str | None = None
@@ -105,25 +106,41 @@ def init_state(config: TrainConfig, *, pretrained: bool = False):
     return graphdef, params, optimizer, optimizer.init(params)
 
 
-def predict_rows(fns, params, source: loader.PairSource, rows, batch_size: int):
-    """Predictions (N, 2) of (heading_deg, range_m) for `rows` of a source, padding dropped."""
+def predict_rows(fns, params, source: loader.PairSource, rows, batch_size: int, dp: sharding.DataParallel | None = None):
+    """Predictions (N, 2) of (heading_deg, range_m) for `rows` of a source, padding dropped. With `dp` (whose state
+    holds `params`) each batch is split over its devices and the predictions gathered on every process."""
     out = []
+    predict = None if dp is None else dp.forward(_predict_sharded(fns))
     for batch in loader.eval_batches(source, batch_size, rows):
         keep = batch.pop("weight") > 0
-        heading, range_m = fns.predict(params, {k: jnp.asarray(v) for k, v in batch.items()})
+        batch.pop("row", None)
+        if dp is None:
+            heading, range_m = fns.predict(params, {k: jnp.asarray(v) for k, v in batch.items()})
+        else:
+            heading, range_m = predict(params, dp.place_full_batch(batch), None)
         out.append(np.stack([np.asarray(heading), np.asarray(range_m)], 1)[keep])
     return np.concatenate(out) if out else np.zeros((0, 2))
 
 
-def validate(fns, params, data: Data, rows, batch_size: int) -> dict:
+_SHARDED: dict = {}
+
+
+def _predict_sharded(fns):
+    """fns.predict in the (params, batch, extra) form `DataParallel.forward` compiles, one per fns."""
+    if fns not in _SHARDED:
+        _SHARDED[fns] = lambda params, batch, _: fns.predict(params, batch)
+    return _SHARDED[fns]
+
+
+def validate(fns, params, data: Data, rows, batch_size: int, dp: sharding.DataParallel | None = None) -> dict:
     source = loader.PairSource(data.val, data.images, data.features)
-    pred = predict_rows(fns, params, source, rows, batch_size)
+    pred = predict_rows(fns, params, source, rows, batch_size, dp)
     gt = np.stack([data.val.heading_deg[rows], data.val.range_m[rows]], 1)
     return metrics.summarize(pred, gt, data.val.frame_a[rows])
 
 
 # what a resumed run may change: how long it trains, where the data lives, how often it logs and saves
-RESUMABLE_FIELDS = ("steps", "data_root", "log_every", "eval_every", "checkpoint_every", "val_pairs")
+RESUMABLE_FIELDS = ("steps", "data_root", "log_every", "eval_every", "checkpoint_every", "val_pairs", "parallel")
 # what evaluation may change besides: how many pairs a forward pass takes
 EVALUABLE_FIELDS = RESUMABLE_FIELDS + ("batch_size",)
 CURVES = {"train_keys": {"loss": "loss", "loss_range": "range (eq. 4)", "loss_rot": "rotation"},
@@ -132,25 +149,33 @@ CURVES = {"train_keys": {"loss": "loss", "loss_range": "range (eq. 4)", "loss_ro
 
 def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) -> dict:
     """Trains (or resumes) Stage I; returns the last validation metrics."""
+    dp = sharding.DataParallel(config.parallel, config.batch_size)  # a batch that cannot split: refused first
     run = training.open_run(config, workdir, RESUMABLE_FIELDS)
     data = load_data(config, progress=progress)
     graphdef, params, optimizer, opt_state = init_state(config, pretrained=run.latest_step is None)
     fns = make_functions(config.coarse, graphdef, optimizer, data.feature_size_px)
-    state, start = training.resume(run, {"params": params, "opt_state": opt_state})
+    state = dp.place_state({"params": params, "opt_state": opt_state})
+    state, start = training.resume(run, state)
     rng = np.random.default_rng(config.seed)
     val_rows = np.sort(rng.choice(len(data.val), size=min(config.val_pairs, len(data.val)), replace=False))
     source = loader.PairSource(data.train, data.images, data.features)
-    batches = ({k: jnp.asarray(v) for k, v in batch.items() if k != "row"}
-               for batch in loader.train_batches(source, config.batch_size, seed=config.seed, start_step=start))
+    batches = (dp.place_batch({k: v for k, v in batch.items() if k != "row"})
+               for batch in loader.train_batches(source, config.batch_size, seed=config.seed, start_step=start,
+                                                 part=dp.part))
     augment_key = jax.random.key(config.seed)  # step k's augmentation is a function of (seed, k), as its batch is
 
-    def step_fn(state, batch, step):
+    def one_step(state, batch, step):
         params, opt_state, m = fns.train_step(state["params"], state["opt_state"], batch,
                                               jax.random.fold_in(augment_key, step))
         return {"params": params, "opt_state": opt_state}, m
 
+    compiled = dp.step(one_step)
+
+    def step_fn(state, batch, step):
+        return compiled(state, batch, np.int32(step))
+
     def validate_fn(state):
-        return validate(fns, state["params"], data, val_rows, config.batch_size)
+        return validate(fns, state["params"], data, val_rows, config.batch_size, dp)
 
     return training.train_run(run, config, state, start, step_fn, batches, validate_fn, CURVES, progress=progress)[1]
 

@@ -58,17 +58,23 @@ class ImageSource:
         return {"image": np.asarray(self.images[int(self.rows[i])]), "row": np.int64(self.rows[i])}
 
 
-def train_batches(source, batch_size: int, *, seed: int, start_step: int = 0, prefetch: int = 4):
+def train_batches(source, batch_size: int, *, seed: int, start_step: int = 0, prefetch: int = 4,
+                  part: tuple[int, int] = (0, 1)):
     """An endless iterator of shuffled batches, epoch after epoch, starting at batch `start_step`.
 
     Batch k is a pure function of (seed, k), so a run resumed at step k continues with the very batches
-    the interrupted run would have read.
+    the interrupted run would have read. `part` = (p, n): process p of n loads only its n-th of each batch (rows
+    p·b .. (p+1)·b − 1, b = batch_size / n), so n processes together read exactly the one-process batches.
     """
     if len(source) < batch_size:
         raise ValueError(f"{len(source)} pairs cannot fill one batch of {batch_size}")
-    dataset = grain.MapDataset.source(source).shuffle(seed=seed).repeat().batch(batch_size, drop_remainder=True)
+    process, processes = part
+    if batch_size % processes:
+        raise ValueError(f"a batch of {batch_size} does not split over {processes} processes")
+    dataset = grain.MapDataset.source(source).shuffle(seed=seed).repeat().batch(batch_size // processes,
+                                                                                drop_remainder=True)
     options = grain.ReadOptions(num_threads=2, prefetch_buffer_size=prefetch)
-    return iter(dataset[start_step:].to_iter_dataset(options))
+    return iter(dataset[start_step * processes + process::processes].to_iter_dataset(options))
 
 
 def eval_batches(source, batch_size: int, rows: np.ndarray | None = None):

@@ -22,7 +22,7 @@ import numpy as np
 import optax
 from flax import nnx
 
-from dreamnav_jax import training
+from dreamnav_jax import sharding, training
 from dreamnav_jax.data import loader
 from dreamnav_jax.data.images import image_cache, to_signed_unit
 from dreamnav_jax.errors import UserError, check_fields
@@ -55,6 +55,7 @@ class VAETrainConfig:
     eval_every: int = 250
     checkpoint_every: int = 250
     val_images: int = 64
+    parallel: sharding.ParallelConfig = sharding.ParallelConfig()  # devices and hosts (batch_size is global)
     # a pretrained autoencoder to start from: SD-1.5's `vae/diffusion_pytorch_model.safetensors` or its single
     # file (`models.convert`); with steps=0 the run imports it as it is: validates once, checkpoints step 0
     init_from: str | None = None
@@ -69,7 +70,8 @@ class VAETrainConfig:
                             f"factor {self.vae.downsample_factor}")
 
 
-RESUMABLE_FIELDS = ("steps", "data_root", "log_every", "eval_every", "checkpoint_every", "val_images", "init_from")
+RESUMABLE_FIELDS = ("steps", "data_root", "log_every", "eval_every", "checkpoint_every", "val_images", "init_from",
+                    "parallel")
 CURVES = {"train_keys": {"loss": "loss", "loss_l1": "L1", "loss_kl": "KL (weighted)"},
           "val_keys": {"psnr_db": "validation PSNR (dB)", "ssim": "validation SSIM"}}
 
@@ -156,6 +158,7 @@ def latent_scale(graphdef, params, images_uint8, *, seed: int = 0, batch_size: i
 
 def train(config: VAETrainConfig, workdir: str | Path, *, progress: bool = True) -> dict:
     """Trains (or resumes) the autoencoder; returns the last validation record."""
+    dp = sharding.DataParallel(config.parallel, config.batch_size)  # a batch that cannot split: refused first
     run = training.open_run(config, workdir, RESUMABLE_FIELDS)
     index = dataset.load_index(config.data_root, config.train_split, progress=progress)
     train_index, val_index = dataset.split_by_building(index, val_buildings=config.val_buildings)
@@ -167,15 +170,22 @@ def train(config: VAETrainConfig, workdir: str | Path, *, progress: bool = True)
 
     graphdef, params, optimizer, opt_state = init_state(config, pretrained=run.latest_step is None)
     train_step = make_functions(graphdef, optimizer, config.kl_weight)
-    state, start = training.resume(run, {"params": params, "opt_state": opt_state})
-    batches = (jnp.asarray(batch["image"]) for batch in
+    state = dp.place_state({"params": params, "opt_state": opt_state})
+    state, start = training.resume(run, state)
+    batches = (dp.place_batch({"image": batch["image"]}) for batch in
                loader.train_batches(loader.ImageSource(images, train_rows), config.batch_size, seed=config.seed,
-                                    start_step=start))
+                                    start_step=start, part=dp.part))
     key = jax.random.key(config.seed)
 
-    def step_fn(state, batch, step):
-        params, opt_state, m = train_step(state["params"], state["opt_state"], batch, jax.random.fold_in(key, step))
+    def one_step(state, batch, step):
+        params, opt_state, m = train_step(state["params"], state["opt_state"], batch["image"],
+                                          jax.random.fold_in(key, step))
         return {"params": params, "opt_state": opt_state}, m
+
+    compiled = dp.step(one_step)
+
+    def step_fn(state, batch, step):
+        return compiled(state, batch, np.int32(step))
 
     def validate_fn(state):
         return validate(graphdef, state["params"], val_images, config.vae.downsample_factor, config.batch_size)
@@ -183,7 +193,8 @@ def train(config: VAETrainConfig, workdir: str | Path, *, progress: bool = True)
     if config.steps == 0:  # imported as it is: one validation, checkpoint 0
         last_val = validate_fn(state)
         if run.latest_step is None:
-            training.append_log(run.log_path, {"kind": "val", "step": 0, **last_val})
+            if sharding.is_main_process():
+                training.append_log(run.log_path, {"kind": "val", "step": 0, **last_val})
             training.save_checkpoint(run.manager, 0, state)
             run.manager.wait_until_finished()
     else:
@@ -192,8 +203,10 @@ def train(config: VAETrainConfig, workdir: str | Path, *, progress: bool = True)
     scale_rows = train_rows[np.linspace(0, len(train_rows) - 1, min(256, len(train_rows))).astype(int)]
     scale = config.vae.scaling_factor or latent_scale(graphdef, state["params"], np.asarray(images[scale_rows]),
                                                       seed=config.seed)
-    write_text_atomic(run.workdir / SCALE_RECORD, json.dumps({"scaling_factor": scale,
-                                                              "step": run.manager.latest_step()}) + "\n")
+    if sharding.is_main_process():
+        write_text_atomic(run.workdir / SCALE_RECORD, json.dumps({"scaling_factor": scale,
+                                                                  "step": run.manager.latest_step()}) + "\n")
+    sharding.sync("train-vae: scale written")
     return {**last_val, "scaling_factor": scale}
 
 

@@ -22,7 +22,7 @@ import numpy as np
 from flax import nnx
 
 from dreamnav_jax import config as config_lib
-from dreamnav_jax import training
+from dreamnav_jax import sharding, training
 from dreamnav_jax.data import loader
 from dreamnav_jax.data.images import image_cache
 from dreamnav_jax.errors import UserError, check_fields
@@ -75,6 +75,7 @@ class WorldTrainConfig:
     eval_every: int = 250
     checkpoint_every: int = 250
     val_pairs: int = 256
+    parallel: sharding.ParallelConfig = sharding.ParallelConfig()  # devices and hosts (batch_size is global)
 
     def __post_init__(self):
         check_fields(self, type(self).__name__)
@@ -100,7 +101,7 @@ class WorldTrainConfig:
 
 
 RESUMABLE_FIELDS = ("steps", "data_root", "vae_workdir", "init_from", "pretrained", "vae.init_from", "vae.data_root",
-                    "log_every", "eval_every", "checkpoint_every", "val_pairs")
+                    "log_every", "eval_every", "checkpoint_every", "val_pairs", "parallel", "vae.parallel")
 EVALUABLE_FIELDS = RESUMABLE_FIELDS + ("batch_size",)
 CURVES = {"train_keys": {"loss": "L (L_diff, + λ_rgb·L_rgb when set)", "loss_rgb": "L_rgb"},
           "val_keys": {"val_loss": "validation L_diff (fixed draws)"}}
@@ -216,24 +217,47 @@ def check_vae(workdir: Path, vae: autoencoder.TrainedVAE, *, write: bool = False
         if any(old.get(k) != vae.record()[k] for k in identity):
             raise UserError(f"{workdir} was trained on the VAE {old}, not on {vae.record()}: its latents would not "
                             "match. Use that VAE, or train the world model anew in another workdir")
-    elif write:
+    elif write and sharding.is_main_process():
         write_text_atomic(path, json.dumps(vae.record(), indent=2) + "\n")
 
 
-def validation_loss(fns, params, source: loader.PairSource, rows, batch_size: int, seed: int) -> float:
-    """Mean L_diff over `rows`, each batch at draws fixed by (seed, batch number)."""
+def validation_loss(fns, params, source: loader.PairSource, rows, batch_size: int, seed: int,
+                    dp: sharding.DataParallel | None = None) -> float:
+    """Mean L_diff over `rows`, each batch at draws fixed by (seed, batch number). With `dp` (whose state holds
+    `params`) each batch is split over its devices."""
     total, count = 0.0, 0
+    loss_fn = None if dp is None else dp.forward(_loss_sharded(fns))
     for i, batch in enumerate(loader.eval_batches(source, batch_size, rows)):
         weight = batch["weight"]
-        batch = {k: jnp.asarray(v) for k, v in batch.items() if k != "row"}
-        loss = float(fns.loss(params, batch, jax.random.fold_in(jax.random.key(seed), i)))
+        key = jax.random.fold_in(jax.random.key(seed), i)
+        batch = {k: v for k, v in batch.items() if k != "row"}
+        if dp is None:
+            loss = float(fns.loss(params, {k: jnp.asarray(v) for k, v in batch.items()}, key))
+        else:
+            loss = float(loss_fn(params, dp.place_full_batch(batch), np.uint32(seed + 2**20 * i)))
         total, count = total + loss * float(weight.sum()), count + float(weight.sum())
     return total / max(count, 1.0)
+
+
+_SHARDED: dict = {}
+
+
+def _loss_sharded(fns):
+    """fns.loss in the (params, batch, extra) form `DataParallel.forward` compiles: `extra` carries the seed and
+    batch number as one uint32, so that no host-made key crosses processes."""
+    if fns not in _SHARDED:
+        def loss(params, batch, folded):
+            seed, i = folded % 2**20, folded // 2**20
+            return fns.loss(params, batch, jax.random.fold_in(jax.random.key(seed), i))
+
+        _SHARDED[fns] = loss
+    return _SHARDED[fns]
 
 
 def train(config: WorldTrainConfig, workdir: str | Path, *, progress: bool = True, rebuild: bool = False) -> dict:
     """Trains (or resumes) one phase of the world model; returns the last validation record. `rebuild`: see
     `load_data`."""
+    dp = sharding.DataParallel(config.parallel, config.batch_size)  # a batch that cannot split: refused first
     run = training.open_run(config, workdir, RESUMABLE_FIELDS)
     vae = load_vae(config)
     check_vae(run.workdir, vae, write=True)
@@ -243,25 +267,34 @@ def train(config: WorldTrainConfig, workdir: str | Path, *, progress: bool = Tru
     else:
         graphdef, params = build(config)
     optimizer, fns = functions_for(config, graphdef, params, vae.scaling_factor)
-    state, start = training.resume(run, {"params": params, "opt_state": optimizer.init(params)})
+    state = dp.place_state({"params": params, "opt_state": optimizer.init(params)})
+    state, start = training.resume(run, state)
     rng = np.random.default_rng(config.seed)
     val_rows = np.sort(rng.choice(len(val_index), size=min(config.val_pairs, len(val_index)), replace=False))
     source = loader.PairSource(train_index, images, latents=latents)
     val_source = loader.PairSource(val_index, images, latents=latents)
     keep = ("src_rgb", "tgt_latent", "heading_deg", "range_m")
-    batches = ({k: jnp.asarray(batch[k]) for k in keep}
-               for batch in loader.train_batches(source, config.batch_size, seed=config.seed, start_step=start))
+    batches = (dp.place_batch({k: batch[k] for k in keep})
+               for batch in loader.train_batches(source, config.batch_size, seed=config.seed, start_step=start,
+                                                 part=dp.part))
     key = jax.random.key(config.seed)
     frozen = None if config.rgb_loss is None else load_frozen(config.rgb_loss, vae.graphdef, vae.params)
+    frozen = None if frozen is None else sharding.place(frozen, jax.tree.map(lambda _: dp.replicated, frozen))
 
-    def step_fn(state, batch, step):
+    def one_step(state, batch, extra):
+        step, frozen = extra
         params, opt_state, m = fns.train_step(state["params"], state["opt_state"], batch, jax.random.fold_in(key, step),
                                               frozen)
         return {"params": params, "opt_state": opt_state}, m
 
+    compiled = dp.step(one_step)
+
+    def step_fn(state, batch, step):
+        return compiled(state, batch, (np.int32(step), frozen))
+
     def validate_fn(state):
         return {"val_loss": validation_loss(fns, state["params"], val_source, val_rows, config.batch_size,
-                                            config.seed + 1)}
+                                            config.seed + 1, dp)}
 
     return training.train_run(run, config, state, start, step_fn, batches, validate_fn, CURVES, progress=progress)[1]
 
