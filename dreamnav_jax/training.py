@@ -84,6 +84,26 @@ def make_optimizer(params, *, learning_rate: float, warmup_steps: int, steps: in
 
 
 # ----------------------------------------------------------------------------------------------------
+# Mixed precision: float32 master weights, optimizer and loss; the network's arithmetic in bfloat16 on request
+
+COMPUTE_DTYPES = ("float32", "bfloat16")
+
+
+def check_compute_dtype(name: str, source: str) -> None:
+    if name not in COMPUTE_DTYPES:
+        raise UserError(f"{source}: compute_dtype={name!r} is not allowed: it must be one of {', '.join(COMPUTE_DTYPES)}")
+
+
+def cast_floating(tree, dtype):
+    """The floating-point leaves of a pytree cast to `dtype` (a name or a dtype); others kept. Inside a loss, the
+    cast of float32 parameters makes the forward run in `dtype` while their gradients arrive in float32."""
+    import jax.numpy as jnp
+
+    dtype = jnp.dtype(dtype)
+    return jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+
+
+# ----------------------------------------------------------------------------------------------------
 # Checkpoints
 
 

@@ -111,3 +111,60 @@ def test_the_fsdp_rule_splits_large_leaves_along_an_axis_the_model_axis_divides(
     assert sharding.leaf_spec((64, 256), 1, 0) == P()
     with pytest.raises(UserError, match="model_axis=3 does not fit the 1 device"):
         sharding.make_mesh(sharding.ParallelConfig(model_axis=3))
+
+
+def _tiny_batch(rng, B, S, k):
+    return {"src_rgb": rng.integers(0, 256, (B, S, S, 3)).astype(np.uint8),
+            "tgt_rgb": rng.integers(0, 256, (B, S, S, 3)).astype(np.uint8),
+            "kp_src": rng.uniform(0, S, (B, k, 2)).astype(np.float32),
+            "kp_tgt": rng.uniform(0, S, (B, k, 2)).astype(np.float32),
+            "desc_src": rng.integers(0, 256, (B, k, 128)).astype(np.uint8),
+            "desc_tgt": rng.integers(0, 256, (B, k, 128)).astype(np.uint8),
+            "valid_src": np.ones((B, k), bool), "valid_tgt": np.ones((B, k), bool),
+            "heading_deg": rng.uniform(-180, 180, B).astype(np.float32),
+            "range_m": rng.uniform(-132, 132, B).astype(np.float32)}
+
+
+def test_bfloat16_compute_keeps_float32_weights_and_stays_close_to_float32():
+    import jax
+    import jax.numpy as jnp
+
+    from dreamnav_jax.coarse.model import make_functions as coarse_functions
+    from dreamnav_jax.coarse.train import init_state
+    from dreamnav_jax.refine import train as world_train
+    from dreamnav_jax.refine.model import make_functions as world_functions
+
+    rng = np.random.default_rng(0)
+    config = parallel_runs.coarse_config("/unused")
+    graphdef, params, optimizer, opt_state = init_state(config)
+    batch = {k: jnp.asarray(v) for k, v in _tiny_batch(rng, 8, 32, 32).items()}
+    world_cfg = parallel_runs.world_config("/unused", "/unused")
+    wgraphdef, wparams = world_train.build(world_cfg)
+    woptimizer = world_train.make_optimizer(world_cfg, wparams)
+    wbatch = {"src_rgb": jnp.asarray(rng.integers(0, 256, (8, 32, 32, 3)), jnp.uint8),
+              "tgt_latent": jnp.asarray(rng.normal(size=(8, 16, 16, 8)), jnp.float32),
+              "heading_deg": batch["heading_deg"], "range_m": batch["range_m"]}
+    cases = {"Stage I": (lambda d: coarse_functions(config.coarse, graphdef, optimizer, jnp.array([32.0, 32.0]), d).train_step,
+                         params, opt_state, batch),
+             "world model": (lambda d: world_functions(wgraphdef, woptimizer, 1.0, world_cfg.world.diffusion,
+                                                       compute_dtype=d).train_step,
+                             wparams, woptimizer.init(wparams), wbatch)}
+    for name, (make_step, p, o, b) in cases.items():
+        results = {}
+        for dtype in ("float32", "bfloat16"):
+            step = make_step(dtype)
+            p1, o1, _ = step(p, o, b, jax.random.key(1))  # the warm-up's first step has a learning rate of 0
+            results[dtype] = step(p1, o1, b, jax.random.key(1))
+            hlo = step.lower(p, o, b, jax.random.key(1)).as_text()
+            assert ("bf16" in hlo) == (dtype == "bfloat16"), name  # the arithmetic really is in bfloat16
+        (p32, _, m32), (p16, _, m16) = results["float32"], results["bfloat16"]
+        assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(p16)), name  # master weights stay float32
+        assert np.isfinite(float(m16["loss"])) and np.isfinite(float(m16["grad_norm"])), name
+        np.testing.assert_allclose(float(m16["loss"]), float(m32["loss"]), rtol=0.03, err_msg=name)
+        np.testing.assert_allclose(float(m16["grad_norm"]), float(m32["grad_norm"]), rtol=0.1, err_msg=name)
+        # the update moves the weights the same way: the two updates' cosine
+        u32 = np.concatenate([np.ravel(a - c) for a, c in zip(jax.tree.leaves(p32), jax.tree.leaves(p))])
+        u16 = np.concatenate([np.ravel(a - c) for a, c in zip(jax.tree.leaves(p16), jax.tree.leaves(p))])
+        assert float(u32 @ u16 / np.linalg.norm(u32) / np.linalg.norm(u16)) > 0.95, name
+    with pytest.raises(UserError, match="compute_dtype='float16' is not allowed"):
+        parallel_runs.coarse_config("/unused").__class__(name="x", data_root="/d", compute_dtype="float16")

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
+from dreamnav_jax import training
 from dreamnav_jax.coarse import cues, losses
 from dreamnav_jax.config import derive
 from dreamnav_jax.data.images import to_signed_unit
@@ -123,13 +124,17 @@ class CoarseFunctions(NamedTuple):
 
 
 def make_functions(config: CoarseConfig, graphdef, optimizer: optax.GradientTransformation,
-                   feature_size_px=None) -> CoarseFunctions:
-    """The jitted pure functions of Stage I for a model split into `graphdef` and params."""
+                   feature_size_px=None, compute_dtype: str = "float32") -> CoarseFunctions:
+    """The jitted pure functions of Stage I for a model split into `graphdef` and params. `compute_dtype`
+    "bfloat16": the network runs in bfloat16 (its inputs and a cast of the float32 parameters); the cues, the
+    outputs and the loss stay float32."""
 
     def forward(params, batch):
         inputs = model_inputs(config, batch, feature_size_px)
         chex.assert_shape(inputs, (None, config.image_px, config.image_px, config.in_channels))
-        return nnx.merge(graphdef, params)(inputs)
+        if compute_dtype != "float32":
+            params, inputs = training.cast_floating(params, compute_dtype), inputs.astype(compute_dtype)
+        return nnx.merge(graphdef, params)(inputs).astype(jnp.float32)
 
     @jax.jit
     def predict(params, batch):

@@ -22,7 +22,7 @@ from dreamnav_jax.coarse.model import CoarseConfig, build_model, make_functions
 from dreamnav_jax.data import loader
 from dreamnav_jax.data.features import FeatureConfig, load_features
 from dreamnav_jax.data.images import image_cache
-from dreamnav_jax.errors import UserError
+from dreamnav_jax.errors import UserError, check_fields
 from dreamnav_jax.pairuav import dataset, metrics
 
 
@@ -46,9 +46,14 @@ class TrainConfig:
     checkpoint_every: int = 100
     val_pairs: int = 1024  # a fixed random subset of the validation pairs, for speed
     parallel: sharding.ParallelConfig = sharding.ParallelConfig()  # devices and hosts (batch_size is global)
+    compute_dtype: str = "float32"  # "bfloat16": the network's arithmetic (GPUs); weights, optimizer and loss float32
     # a local big_vision / AugReg ViT .npz to start from (ViT backbone only; `models.vit.load_big_vision_npz`
     # widens its RGB patch embedding to the dual-cue channels). Read when a run starts, not on resume.
     init_from: str | None = None
+
+    def __post_init__(self):
+        check_fields(self, type(self).__name__)
+        training.check_compute_dtype(self.compute_dtype, type(self).__name__)
 
 
 @dataclasses.dataclass
@@ -140,7 +145,8 @@ def validate(fns, params, data: Data, rows, batch_size: int, dp: sharding.DataPa
 
 
 # what a resumed run may change: how long it trains, where the data lives, how often it logs and saves
-RESUMABLE_FIELDS = ("steps", "data_root", "log_every", "eval_every", "checkpoint_every", "val_pairs", "parallel")
+RESUMABLE_FIELDS = ("steps", "data_root", "log_every", "eval_every", "checkpoint_every", "val_pairs", "parallel",
+                    "compute_dtype")
 # what evaluation may change besides: how many pairs a forward pass takes
 EVALUABLE_FIELDS = RESUMABLE_FIELDS + ("batch_size",)
 CURVES = {"train_keys": {"loss": "loss", "loss_range": "range (eq. 4)", "loss_rot": "rotation"},
@@ -153,7 +159,7 @@ def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) ->
     run = training.open_run(config, workdir, RESUMABLE_FIELDS)
     data = load_data(config, progress=progress)
     graphdef, params, optimizer, opt_state = init_state(config, pretrained=run.latest_step is None)
-    fns = make_functions(config.coarse, graphdef, optimizer, data.feature_size_px)
+    fns = make_functions(config.coarse, graphdef, optimizer, data.feature_size_px, config.compute_dtype)
     state = dp.place_state({"params": params, "opt_state": opt_state})
     state, start = training.resume(run, state)
     rng = np.random.default_rng(config.seed)

@@ -55,6 +55,7 @@ class PoseEncoder(nnx.Module):
     def __call__(self, heading_deg, range_m):
         chex.assert_rank([heading_deg, range_m], 1)
         chex.assert_equal_shape([heading_deg, range_m])
-        x = self.linear_2(nnx.silu(self.linear_1(pose_features(heading_deg, range_m, self.config))))
+        features = pose_features(heading_deg, range_m, self.config).astype(self.token_embedding[...].dtype)
+        x = self.linear_2(nnx.silu(self.linear_1(features)))
         tokens = x.reshape(x.shape[0], self.config.num_tokens, self.config.token_dim) + self.token_embedding[...]
         return self.norm(tokens)

@@ -305,7 +305,7 @@ def add_encoder(module: nnx.Module, config: UNetConfig, rngs: nnx.Rngs) -> None:
 def run_encoder(module: nnx.Module, config: UNetConfig, latents, timesteps, context, added=None):
     """(the mid block's output, every skip connection, the time embedding) of `add_encoder`'s modules;
     `added` (ControlNet's hint features) is added to conv_in's output."""
-    temb = module.time_embedding(time_features(timesteps, config.block_out_channels[0]))
+    temb = module.time_embedding(time_features(timesteps, config.block_out_channels[0]).astype(latents.dtype))
     x = module.conv_in(latents)
     if added is not None:
         x = x + added

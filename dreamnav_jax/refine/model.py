@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
+from dreamnav_jax import training
 from dreamnav_jax.config import derive
 from dreamnav_jax.data.images import to_unit_interval
 from dreamnav_jax.errors import UserError, check_fields
@@ -99,18 +100,22 @@ def diffusion_inputs(batch: dict, key, scaling_factor: float, schedule: diffusio
 
 def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_factor: float,
                    config: diffusion.DiffusionConfig, *, min_snr_gamma: float | None = None,
-                   rgb_loss=None) -> WorldFunctions:
+                   rgb_loss=None, compute_dtype: str = "float32") -> WorldFunctions:
     """The jitted pure functions of the world model, split once into `graphdef` and params.
 
     A batch holds src_rgb (B, H, W, 3) uint8 (the hint), tgt_latent (B, h, w, 2C), heading_deg, range_m (B,)
     and optionally weight (B,) (0 for padding). `train_step` weighs the loss by min-SNR-γ when
     `min_snr_gamma` is set, and adds λ_rgb · L_rgb when `rgb_loss` (a `refine.rgb_loss.RGBLossConfig`) is, with
     the frozen networks it reads passed as `frozen` (`rgb_loss.load_frozen`); `loss` is L_diff alone, never
-    weighted (validation stays comparable across runs)."""
+    weighted (validation stays comparable across runs). `compute_dtype` "bfloat16": the ε-network runs in bfloat16
+    (a cast of the float32 parameters, the latents and the hint); its output, the schedule and the loss stay float32."""
     schedule = diffusion.make_schedule(config)
 
     def predict(params, z_t, t, heading_deg, range_m, hint):
-        return nnx.merge(graphdef, params)(z_t, t, heading_deg, range_m, hint)
+        if compute_dtype != "float32":
+            params = training.cast_floating(params, compute_dtype)
+            z_t, hint = z_t.astype(compute_dtype), hint.astype(compute_dtype)
+        return nnx.merge(graphdef, params)(z_t, t, heading_deg, range_m, hint).astype(jnp.float32)
 
     def predict_noise(params, z_t, t, heading_deg, range_m, hint):
         output = predict(params, z_t, t, heading_deg, range_m, hint)

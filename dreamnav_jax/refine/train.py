@@ -76,9 +76,11 @@ class WorldTrainConfig:
     checkpoint_every: int = 250
     val_pairs: int = 256
     parallel: sharding.ParallelConfig = sharding.ParallelConfig()  # devices and hosts (batch_size is global)
+    compute_dtype: str = "float32"  # "bfloat16": the ε-network's arithmetic (GPUs); the VAE stays float32
 
     def __post_init__(self):
         check_fields(self, type(self).__name__)
+        training.check_compute_dtype(self.compute_dtype, type(self).__name__)
         hint, vae = self.world.controlnet.hint_downsample_factor, self.vae.vae.downsample_factor
         if hint != vae:
             raise UserError(f"the hint block downsamples by {hint} (controlnet.hint_block_channels), the VAE by {vae}: "
@@ -101,7 +103,7 @@ class WorldTrainConfig:
 
 
 RESUMABLE_FIELDS = ("steps", "data_root", "vae_workdir", "init_from", "pretrained", "vae.init_from", "vae.data_root",
-                    "log_every", "eval_every", "checkpoint_every", "val_pairs", "parallel", "vae.parallel")
+                    "log_every", "eval_every", "checkpoint_every", "val_pairs", "parallel", "vae.parallel", "compute_dtype")
 EVALUABLE_FIELDS = RESUMABLE_FIELDS + ("batch_size",)
 CURVES = {"train_keys": {"loss": "L (L_diff, + λ_rgb·L_rgb when set)", "loss_rgb": "L_rgb"},
           "val_keys": {"val_loss": "validation L_diff (fixed draws)"}}
@@ -130,7 +132,8 @@ def functions_for(config: WorldTrainConfig, graphdef, params, scaling_factor: fl
             _FUNCTIONS.pop(next(iter(_FUNCTIONS)))
         optimizer = make_optimizer(config, params)
         _FUNCTIONS[key] = optimizer, make_functions(graphdef, optimizer, scaling_factor, config.world.diffusion,
-                                                    min_snr_gamma=config.min_snr_gamma, rgb_loss=config.rgb_loss)
+                                                    min_snr_gamma=config.min_snr_gamma, rgb_loss=config.rgb_loss,
+                                                    compute_dtype=config.compute_dtype)
     return _FUNCTIONS[key]
 
 
