@@ -165,3 +165,85 @@ def map_threads(fn: Callable, items: Sequence, *, desc: str, progress: bool = Tr
 
     with ThreadPoolExecutor(max_workers=max(2, os.cpu_count() or 1)) as pool:
         yield from tqdm(pool.map(fn, items), total=len(items), desc=desc, unit=unit, disable=not progress, leave=False)
+
+
+def cached_rows(path: str | os.PathLike, shape: tuple, dtype, fill: Callable, *, key: str, desc: str,
+                progress: bool = True, rebuild: bool = False, chunk_rows: int = 512, unit: str = "img"):
+    """A cache of one array (a `.npy` file at `path`, returned memory-mapped read-only) built in chunks of rows, and
+    resumable: what the real data's sizes need (90 k images: 18 GB of 256 px pixels, ~6 GB of SIFT features).
+
+    `fill(rows (n,) int) -> array (n, *shape[1:])` computes rows (use threads inside it for OpenCV work).
+    `key` names what the cache is of (e.g. the image list with each file's size and time); it is stored beside
+    the array (`<name>.sha1`), and a cache of another key, another shape or dtype, or one that cannot be read is
+    built again, said so. A killed build leaves `<name>.building` (the memory-mapped array) and
+    `<name>.building-rows.npy` (the rows done, saved after each chunk is flushed); the next call with the same
+    key continues from there. One process builds at a time: others wait on `<name>.lock` and then read its result.
+    """
+    import fcntl
+
+    import numpy as np
+    from tqdm.auto import tqdm
+
+    path = Path(path)
+    dtype = np.dtype(dtype)
+    key_path = path.with_suffix(".sha1")
+
+    def current():
+        if rebuild or not (path.exists() and key_path.exists() and key_path.read_text() == key):
+            return None, None
+        try:
+            cached = np.load(path, mmap_mode="r")
+        except (OSError, ValueError, EOFError) as e:
+            return None, f"cannot be read: {e}"
+        if cached.shape != tuple(shape) or cached.dtype != dtype:
+            return None, f"holds {cached.dtype} {cached.shape}"
+        return cached, None
+
+    cached, problem = current()
+    if cached is not None:
+        return cached
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_suffix(".lock"), "a+") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, or when a killed holder dies
+        cached, problem = current() if not rebuild else (None, None)
+        if cached is not None:  # another process built it while this one waited
+            return cached
+        if problem:
+            print(f"the cache {path} {problem}; building it again")
+        building = path.with_name(path.name + ".building")
+        rows_path = path.with_name(path.name + ".building-rows.npy")
+        building_key = path.with_name(path.name + ".building-key")
+        done = None
+        if building.exists() and rows_path.exists() and building_key.exists() and building_key.read_text() == key:
+            try:
+                array = np.load(building, mmap_mode="r+")
+                done = np.load(rows_path)
+                if array.shape != tuple(shape) or array.dtype != dtype or done.shape != (shape[0],):
+                    done = None
+            except (OSError, ValueError, EOFError):
+                done = None
+        if done is None:
+            for stale in (building, rows_path, building_key):
+                stale.unlink(missing_ok=True)
+            building_key.write_text(key)
+            array = np.lib.format.open_memmap(building, mode="w+", dtype=dtype, shape=tuple(shape))
+            done = np.zeros(shape[0], bool)
+        elif done.any():
+            print(f"resuming the cache {path}: {int(done.sum()):,} of {shape[0]:,} rows were built")
+        todo = np.flatnonzero(~done)
+        with tqdm(total=shape[0], initial=int(done.sum()), desc=desc, unit=unit, disable=not progress,
+                  leave=False) as bar:
+            for start in range(0, len(todo), chunk_rows):
+                rows = todo[start:start + chunk_rows]
+                array[rows] = fill(rows)
+                array.flush()
+                done[rows] = True
+                with atomic_path(rows_path) as tmp, open(tmp, "wb") as f:
+                    np.save(f, done)  # after the flush: a row marked done is on disk
+                bar.update(len(rows))
+        del array
+        os.replace(building, path)
+        write_text_atomic(key_path, key)  # after the rename: a kill between the two leaves a mismatch, rebuilt
+        rows_path.unlink(missing_ok=True)
+        building_key.unlink(missing_ok=True)
+    return np.load(path, mmap_mode="r")

@@ -216,7 +216,7 @@ def test_feature_cache(tmp_path, rendered_image, monkeypatch):
     def no_extraction(*a, **k):
         raise AssertionError("features extracted again although nothing changed")
 
-    monkeypatch.setattr(features, "extract_images", no_extraction)
+    monkeypatch.setattr(features, "extract_padded", no_extraction)
     again = features.load_features(index, config, progress=False)
     np.testing.assert_array_equal(again.descriptors, feats.descriptors)
     with pytest.raises(AssertionError, match="again"):  # another config is another cache

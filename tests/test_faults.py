@@ -332,3 +332,48 @@ def test_check_data_reports_a_tour_folder_without_pairs_and_the_reverse(tmp_path
     out = capsys.readouterr().out
     assert "train_tour/0009: has images but no pair folder train/0009" in out
     assert "train/0005: has pair files but no image folder train_tour/0005" in out
+
+
+def test_a_killed_cache_build_resumes_where_it_stopped_and_builders_take_turns(tmp_path, capsys):
+    import threading
+
+    path = tmp_path / "cache.npy"
+    filled = []
+
+    def fill(rows, stop_after=None):
+        if stop_after is not None and len(filled) >= stop_after:
+            raise KeyboardInterrupt  # a kill during the third chunk
+        filled.append(rows.tolist())
+        return np.stack([np.full((2, 3), r, np.int16) for r in rows])
+
+    with pytest.raises(KeyboardInterrupt):
+        fileio.cached_rows(path, (10, 2, 3), np.int16, lambda rows: fill(rows, stop_after=2), key="k1", desc="t",
+                           progress=False, chunk_rows=3)
+    assert not path.exists() and (tmp_path / "cache.npy.building").exists()
+    array = fileio.cached_rows(path, (10, 2, 3), np.int16, fill, key="k1", desc="t", progress=False, chunk_rows=3)
+    assert "resuming the cache" in (out := capsys.readouterr().out) and "6 of 10 rows were built" in out
+    assert filled == [[0, 1, 2], [3, 4, 5], [6, 7, 8], [9]]  # the second call built only the rows left
+    np.testing.assert_array_equal(array[:, 0, 0], np.arange(10))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache.lock", "cache.npy", "cache.sha1"]
+    # a cache of another key is built anew; one of the same key is served as it is
+    filled.clear()
+    fileio.cached_rows(path, (10, 2, 3), np.int16, fill, key="k1", desc="t", progress=False)
+    assert filled == []
+    fileio.cached_rows(path, (10, 2, 3), np.int16, fill, key="k2", desc="t", progress=False)
+    assert filled == [list(range(10))]
+    # a second builder waits for the one holding the lock, then reads its result without building
+    import fcntl
+
+    filled.clear()
+    with open(tmp_path / "cache.lock", "a+") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        result = []
+        waiter = threading.Thread(target=lambda: result.append(fileio.cached_rows(
+            path, (10, 2, 3), np.int16, fill, key="k2", desc="t", progress=False, rebuild=False)))
+        (tmp_path / "cache.sha1").write_text("stale")  # so that the waiter has to take the lock
+        waiter.start()
+        waiter.join(0.5)
+        assert waiter.is_alive()  # blocked on the lock
+        (tmp_path / "cache.sha1").write_text("k2")  # the holder finished the same cache
+    waiter.join(10)
+    assert not waiter.is_alive() and filled == [] and result[0].shape == (10, 2, 3)

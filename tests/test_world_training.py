@@ -180,7 +180,7 @@ def test_the_latent_cache_is_rebuilt_when_damaged_on_request_and_after_an_image_
         path.unlink()  # a new inode: rewriting in place would pull pages from under the open memory maps
         path.write_bytes(damage)
         np.testing.assert_allclose(autoencoder.latent_cache(vae, index, progress=False), latents, atol=1e-5)
-        assert f"the latent cache {path}" in capsys.readouterr().out
+        assert f"the cache {path}" in capsys.readouterr().out
     before = path.stat().st_mtime_ns
     np.testing.assert_allclose(autoencoder.latent_cache(vae, index, progress=False, rebuild=True), latents, atol=1e-5)
     assert path.stat().st_mtime_ns > before  # built again, not served

@@ -15,17 +15,16 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import zipfile
 from pathlib import Path
 from typing import Callable, NamedTuple
 
 import numpy as np
 
 from dreamnav_jax.errors import DataError
-from dreamnav_jax.fileio import map_threads, save_npz_atomic
+from dreamnav_jax.fileio import cached_rows, map_threads
 from dreamnav_jax.pairuav.dataset import PairIndex, index_cache_path, load_image
 
-FEATURES_VERSION = 1
+FEATURES_VERSION = 2  # 2: one memory-mapped structured .npy (was an .npz read whole)
 
 
 class Features(NamedTuple):
@@ -83,42 +82,57 @@ def extract_padded(image_rgb: np.ndarray, config: FeatureConfig):
     return out_points, out_desc, out_scores, np.arange(k) < n
 
 
-def extract_images(paths: list[Path], config: FeatureConfig, *, progress: bool = True, desc: str = "features") -> Features:
-    """Features of every image, in parallel threads (OpenCV releases the GIL)."""
-    def one(path):
-        image = load_image(path)
-        return (*extract_padded(image, config), (image.shape[1], image.shape[0]))
-
-    results = list(map_threads(one, paths, desc=desc, progress=progress))
-    if not results:
-        raise DataError("no images to extract features from")
-    fields = list(zip(*results))
-    return Features(np.stack(fields[0]), np.stack(fields[1]), np.stack(fields[2]), np.stack(fields[3]),
-                    np.array(fields[4], np.int32))
-
-
 def features_cache_path(index: PairIndex, config: FeatureConfig) -> Path:
-    return index_cache_path(index.root, index.split).with_name(f"features-{index.split}-{config.tag}.npz")
+    return index_cache_path(index.root, index.split).with_name(f"features-{index.split}-{config.tag}.npy")
+
+
+def _record_dtype(probe: tuple) -> np.dtype:
+    """One image's features as a structured record, from one extraction (its K and descriptor width and type)."""
+    points, descriptors, scores, valid, _ = probe
+    return np.dtype([("keypoints_px", np.float32, points.shape), ("descriptors", descriptors.dtype, descriptors.shape),
+                     ("scores", np.float32, scores.shape), ("valid", np.bool_, valid.shape),
+                     ("image_size_px", np.int32, (2,))])
+
+
+def _stored_dtype(path: Path, config: FeatureConfig) -> np.dtype | None:
+    """The record type of an existing cache of `config`'s features, or None (no cache, or not one of records)."""
+    try:
+        dtype = np.load(path, mmap_mode="r").dtype
+    except (OSError, ValueError, EOFError):
+        return None
+    fields = dtype.fields or {}
+    if set(fields) != set(Features._fields) or fields["keypoints_px"][0].shape != (config.max_keypoints, 2):
+        return None
+    return dtype
 
 
 def load_features(index: PairIndex, config: FeatureConfig = FeatureConfig(), *, progress: bool = True,
                   rebuild: bool = False) -> Features:
     """Features of every image of `index.images` (row i = image i), from the cache when it is current.
 
-    The cache records the image list, with each file's size and modification time, that it was made for; another
-    list (images added or renamed), an image edited in place or another config makes it stale, and a damaged cache
-    (empty, cut short, not an npz) is said so; either is rebuilt, as on `rebuild`.
+    The cache is one memory-mapped array of records (`fileio.cached_rows`: built in threads, resumable after a kill),
+    so the real data's ~6 GB of descriptors are never read whole. It records the image list, with each file's size
+    and modification time, that it was made for; another list (images added or renamed), an image edited in place or
+    another config makes it stale, and a damaged cache (empty, cut short, garbage) is said so; either is rebuilt, as
+    on `rebuild`.
     """
+    if len(index.images) == 0:
+        raise DataError("no images to extract features from")
+
+    def one(i):
+        image = load_image(index.image_path(int(i)))
+        return (*extract_padded(image, config), (image.shape[1], image.shape[0]))
+
     path = features_cache_path(index, config)
-    images_digest = f"{index.images_digest}:{index.image_files_digest()}"
-    if path.exists() and not rebuild:
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                if str(z["images_digest"]) == images_digest:
-                    return Features(*(z[f] for f in Features._fields))
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
-            print(f"the feature cache {path} cannot be read ({type(e).__name__}: {e}); building it again")
-    features = extract_images([index.image_path(i) for i in range(len(index.images))], config, progress=progress,
-                              desc=f"features {index.split}")
-    save_npz_atomic(path, images_digest=np.str_(images_digest), **features._asdict())
-    return features
+    dtype = _stored_dtype(path, config) or _record_dtype(one(0))  # a cache hit extracts nothing
+
+    def fill(rows):
+        out = np.zeros(len(rows), dtype)
+        for j, fields in enumerate(map_threads(one, rows, desc="", progress=False)):
+            out[j] = fields
+        return out
+
+    records = cached_rows(path, (len(index.images),), dtype, fill,
+                          key=f"{index.images_digest}:{index.image_files_digest()}", desc=f"features {index.split}",
+                          progress=progress, rebuild=rebuild)
+    return Features(*(records[field] for field in Features._fields))

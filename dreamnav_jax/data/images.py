@@ -12,7 +12,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from dreamnav_jax.fileio import atomic_path, map_threads
+from dreamnav_jax.fileio import cached_rows, map_threads
 from dreamnav_jax.pairuav.dataset import PairIndex, index_cache_path, load_image
 
 
@@ -39,38 +39,22 @@ def image_cache_path(index: PairIndex, size_px: int) -> Path:
 def image_cache(index: PairIndex, size_px: int, *, progress: bool = True, rebuild: bool = False) -> np.ndarray:
     """Every image of `index.images`, resized to (size_px, size_px): a read-only memmap (I, S, S, 3) uint8.
 
-    Built once (decode and resize in threads) and rebuilt when the image list, or any image file's size or
-    modification time, changes, when the cache file is damaged (cut short, not an array, another shape), or
-    on `rebuild`.
+    Built once (decode and resize in threads, resumable after a kill: `fileio.cached_rows`) and rebuilt when the
+    image list, or any image file's size or modification time, changes, when the cache file is damaged (cut short,
+    not an array, another shape), or on `rebuild`.
     """
     import cv2
 
-    path = image_cache_path(index, size_px)
-    digest_path = path.with_suffix(".sha1")
-    digest = f"{index.images_digest}:{index.image_files_digest()}"
-    if not rebuild and path.exists() and digest_path.exists() and digest_path.read_text() == digest:
-        try:
-            cached = np.load(path, mmap_mode="r")
-            if cached.shape == (len(index.images), size_px, size_px, 3) and cached.dtype == np.uint8:
-                return cached
-            problem = f"holds {cached.dtype} {cached.shape}"
-        except (OSError, ValueError, EOFError) as e:
-            problem = f"cannot be read: {e}"
-        print(f"the image cache {path} {problem}; building it again")
-
     def load(i):
-        image = load_image(index.image_path(i))
+        image = load_image(index.image_path(int(i)))
         if image.shape[:2] != (size_px, size_px):
             interpolation = cv2.INTER_AREA if image.shape[0] > size_px else cv2.INTER_LINEAR
             image = cv2.resize(image, (size_px, size_px), interpolation=interpolation)
-        return i, image
+        return image
 
-    with atomic_path(path) as tmp:
-        array = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=(len(index.images), size_px, size_px, 3))
-        for i, image in map_threads(load, range(len(index.images)), desc=f"images {index.split} {size_px}px",
-                                    progress=progress):
-            array[i] = image
-        array.flush()
-        del array
-    digest_path.write_text(digest)
-    return np.load(path, mmap_mode="r")
+    def fill(rows):
+        return np.stack(list(map_threads(load, rows, desc="", progress=False)))
+
+    return cached_rows(image_cache_path(index, size_px), (len(index.images), size_px, size_px, 3), np.uint8, fill,
+                       key=f"{index.images_digest}:{index.image_files_digest()}", desc=f"images {index.split} {size_px}px",
+                       progress=progress, rebuild=rebuild)

@@ -26,7 +26,7 @@ from dreamnav_jax import sharding, training
 from dreamnav_jax.data import loader
 from dreamnav_jax.data.images import image_cache, to_signed_unit
 from dreamnav_jax.errors import UserError, check_fields
-from dreamnav_jax.fileio import atomic_path, write_text_atomic
+from dreamnav_jax.fileio import cached_rows, write_text_atomic
 from dreamnav_jax.models import convert
 from dreamnav_jax.models.vae import VAE, VAEConfig, kl_divergence, sample_posterior
 from dreamnav_jax.pairuav import dataset
@@ -251,31 +251,23 @@ def load_trained(config: VAETrainConfig, workdir: str | Path) -> TrainedVAE:
 def latent_cache(vae: TrainedVAE, index: dataset.PairIndex, *, progress: bool = True,
                  batch_size: int = 32, rebuild: bool = False) -> np.ndarray:
     """The posterior moments (mean ‖ logvar) of every image of `index.images`: (I, h, w, 2·latent_channels)
-    float32, memory-mapped; cached in the VAE's run folder per split, image list and checkpoint. A damaged cache
-    is said so and built again, as on `rebuild` (which also rebuilds the image cache under it)."""
-    from tqdm.auto import tqdm
-
+    float32, memory-mapped; cached in the VAE's run folder per split, image list and checkpoint (resumable after a
+    kill: `fileio.cached_rows`). A damaged cache is said so and built again, as on `rebuild` (which also rebuilds
+    the image cache under it)."""
     # keyed on the image list with each file's size and time: an image edited in place gets new latents
-    key = hashlib.sha1(f"{index.images_digest}:{index.image_files_digest()}".encode()).hexdigest()[:12]
-    path = vae.workdir / f"latents-{index.split}-{key}-step{vae.step}.npy"
+    key = f"{index.images_digest}:{index.image_files_digest()}"
+    short = hashlib.sha1(key.encode()).hexdigest()[:12]
+    path = vae.workdir / f"latents-{index.split}-{short}-step{vae.step}.npy"
     side = vae.config.image_px // vae.config.vae.downsample_factor
     shape = (len(index.images), side, side, 2 * vae.config.vae.latent_channels)
-    if path.exists() and not rebuild:
-        try:
-            cached = np.load(path, mmap_mode="r")
-            if cached.shape == shape and cached.dtype == np.float32:
-                return cached
-            problem = f"holds {cached.dtype} {cached.shape}"
-        except (OSError, ValueError, EOFError) as e:
-            problem = f"cannot be read: {e}"
-        print(f"the latent cache {path} {problem}; building it again")
-    images = image_cache(index, vae.config.image_px, progress=progress, rebuild=rebuild)
     model = nnx.merge(vae.graphdef, vae.params)
-    with atomic_path(path) as tmp:
-        out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=shape)
-        for start in tqdm(range(0, len(images), batch_size), desc=f"latents {index.split}", disable=not progress,
-                          leave=False):
-            out[start:start + batch_size] = np.asarray(_moments(model, to_signed_unit(images[start:start + batch_size])))
-        out.flush()
-        del out
-    return np.load(path, mmap_mode="r")
+    images = []  # the image cache, opened only when latents are built
+
+    def fill(rows):
+        if not images:
+            images.append(image_cache(index, vae.config.image_px, progress=progress, rebuild=rebuild))
+        return np.concatenate([np.asarray(_moments(model, to_signed_unit(images[0][rows[start:start + batch_size]])))
+                               for start in range(0, len(rows), batch_size)])
+
+    return cached_rows(path, shape, np.float32, fill, key=f"{key}:step{vae.step}", desc=f"latents {index.split}",
+                       progress=progress, rebuild=rebuild, chunk_rows=16 * batch_size)
