@@ -14,6 +14,25 @@ from pathlib import Path
 import numpy as np
 
 
+def cpu_env(**extra) -> dict:
+    """The environment of a run's subprocess: this one's, without its XLA, JAX and DREAMNAV settings, on the CPU."""
+    import os
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("XLA_", "JAX_", "DREAMNAV_"))}
+    return {**env, "JAX_PLATFORMS": "cpu", **extra}
+
+
+def make_root(root: Path) -> Path:
+    """Two synthetic buildings at 32 px, with their caches built (before several processes read them)."""
+    from dreamnav_jax.coarse.train import load_data
+    from dreamnav_jax.synth import world
+    from dreamnav_jax.synth.scene import SceneConfig
+
+    world.synth_split(root, buildings=2, split="train", size_px=32, config=SceneConfig(extent_m=128), progress=False)
+    load_data(coarse_config(root), progress=False)
+    return root
+
+
 def coarse_config(root, **parallel):
     from dreamnav_jax.coarse.cues import CueConfig
     from dreamnav_jax.coarse.model import CoarseConfig

@@ -66,8 +66,12 @@ def test_records_hold_paths_and_refuse_what_json_cannot():
 
     record = config_lib.to_record(dataclasses.replace(demo(), data_root=Path("/data/pairUAV")))
     assert record["data_root"] == "/data/pairUAV"
+    with pytest.raises(UserError, match="data_root=<object .* is not allowed: it must be a string"):
+        dataclasses.replace(demo(), data_root=object())  # refused when built
+    unrecordable = demo()
+    object.__setattr__(unrecordable, "data_root", object())  # past the check, as a hand-made record would be
     with pytest.raises(UserError, match="cannot be recorded as JSON"):
-        config_lib.to_record(dataclasses.replace(demo(), data_root=object()))
+        config_lib.to_record(unrecordable)
 
 
 def test_every_config_command_takes_set():

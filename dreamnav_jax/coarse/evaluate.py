@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dreamnav_jax import sharding
 from dreamnav_jax.coarse.train import TrainConfig, load_data, load_trained, predict_rows
 from dreamnav_jax.data import loader
 from dreamnav_jax.errors import DataError, UserError
@@ -78,8 +79,10 @@ def evaluate(config: TrainConfig, workdir: str | Path, split: str = "val", *, pr
     workdir = Path(workdir)
     data, index = _split_data(config, split, progress)
     fns, params = load_trained(config, workdir, data.feature_size_px)
+    dp = sharding.DataParallel(config.parallel, config.batch_size)  # every device of this host splits the batches
+    params = dp.place_state({"params": params})["params"]
     source = loader.PairSource(index, data.images, data.features)
-    pred = predict_rows(fns, params, source, np.arange(len(index)), config.batch_size)
+    pred = predict_rows(fns, params, source, np.arange(len(index)), config.batch_size, dp)
     return report(config.name, workdir, split, index, pred)
 
 
