@@ -169,11 +169,12 @@ def _cmd_train_coarse(args) -> int:
 
 
 def _cmd_eval_coarse(args) -> int:
+    from dreamnav_jax import sharding
     from dreamnav_jax.coarse.evaluate import evaluate, evaluate_snapped
 
     config, workdir = _experiment(args)
     evaluate(config, workdir, args.split, progress=not args.quiet)
-    if args.snap:
+    if args.snap and sharding.is_main_process():  # from the predictions process 0 wrote
         evaluate_snapped(config, workdir, args.split, progress=not args.quiet)
     return 0
 
@@ -371,7 +372,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--set", action="append", metavar="FIELD=VALUE",
                        help="override a config field by its dotted path, e.g. --set coarse.cues.tau=0.3 "
                        "(repeatable; applied after --data and --steps)")
-        if name in ("train-coarse", "train-vae", "train-world"):
+        if name in ("train-coarse", "train-vae", "train-world", "eval-coarse"):
             p.add_argument("--distributed", action="store_true",
                            help="one process of a multi-host run: start JAX's distributed runtime from the environment "
                            "(SLURM's, or DREAMNAV_COORDINATOR, DREAMNAV_NUM_PROCESSES, DREAMNAV_PROCESS_ID); run the "

@@ -231,6 +231,13 @@ def to_record_value(value):
     return json.loads(json.dumps(list(value) if isinstance(value, tuple) else value, default=str))
 
 
+def _without_class(value):
+    """A record value without the class names `to_record` writes into nested sections (`defaults_record` has none)."""
+    if isinstance(value, dict):
+        return {k: _without_class(v) for k, v in value.items() if k != "__class__"}
+    return value
+
+
 def differences(old: dict, new: dict, *, ignore: Iterable[str] = (), defaults: dict | None = None,
                 prefix: str = "") -> list[str]:
     """The dotted fields whose values differ between two records, as "field: old → new" lines.
@@ -248,8 +255,8 @@ def differences(old: dict, new: dict, *, ignore: Iterable[str] = (), defaults: d
         if isinstance(a, dict) and isinstance(b, dict):
             sub = defaults.get(key) if isinstance(defaults.get(key), dict) else {}
             out += differences(a, b, ignore=ignore, defaults=sub, prefix=f"{dotted}.")
-        elif a == "<absent>" and key in defaults and b == defaults[key]:
-            continue
+        elif a == "<absent>" and key in defaults and _without_class(b) == defaults[key]:
+            continue  # a field (or a nested section, all at its defaults) added since the run was recorded
         elif a != b:
             out.append(f"{dotted}: {a!r} → {b!r}")
     return out

@@ -21,11 +21,11 @@ AT_LEAST_ONE = ("batch_size", "log_every", "eval_every", "checkpoint_every", "ma
                 "batch_pairs", "denoise_draws", "lattice_k", "in_channels", "out_channels", "latent_channels",
                 "hint_channels", "hidden", "token_dim", "cross_attention_dim", "groups", "buildings",
                 "train_buildings", "test_buildings", "trajectories", "verify_px", "verify_hypotheses", "batch",
-                "max_timestep", "outputs")
+                "max_timestep", "outputs", "model_axis")
 AT_LEAST_ZERO = ("steps", "warmup_steps", "weight_decay", "val_buildings", "pairs", "pictures", "bootstrap", "seed",
                  "test_seed", "kl_weight", "rot_weight", "weight", "noise_heading_deg", "noise_range_m",
                  "verify_min_inliers", "tree_density", "colour_jitter", "stop_heading_deg", "stop_range_m",
-                 "live_init_std", "sift_contrast_threshold", "labelled_pairs")
+                 "live_init_std", "sift_contrast_threshold", "labelled_pairs", "min_shard_size")
 POSITIVE = ("learning_rate", "grad_clip", "min_snr_gamma", "alpha", "sigma_px", "eps", "norm_eps",
             "transformer_norm_eps", "displacement_scale", "scaling_factor", "range_scale_m", "success_radius_m",
             "extent_m", "scene_extent_m", "cell_m", "max_distance_m", "min_distance_m")

@@ -187,6 +187,9 @@ def cached_rows(path: str | os.PathLike, shape: tuple, dtype, fill: Callable, *,
     path = Path(path)
     dtype = np.dtype(dtype)
     key_path = path.with_suffix(".sha1")
+    import jax
+
+    rebuild = rebuild and jax.process_index() == 0  # one rebuild for a multi-host run: the others wait and read it
 
     def current():
         if rebuild or not (path.exists() and key_path.exists() and key_path.read_text() == key):
@@ -214,7 +217,8 @@ def cached_rows(path: str | os.PathLike, shape: tuple, dtype, fill: Callable, *,
         rows_path = path.with_name(path.name + ".building-rows.npy")
         building_key = path.with_name(path.name + ".building-key")
         done = None
-        if building.exists() and rows_path.exists() and building_key.exists() and building_key.read_text() == key:
+        if not rebuild and building.exists() and rows_path.exists() and building_key.exists() and \
+                building_key.read_text() == key:
             try:
                 array = np.load(building, mmap_mode="r+")
                 done = np.load(rows_path)
@@ -242,8 +246,9 @@ def cached_rows(path: str | os.PathLike, shape: tuple, dtype, fill: Callable, *,
                     np.save(f, done)  # after the flush: a row marked done is on disk
                 bar.update(len(rows))
         del array
+        key_path.unlink(missing_ok=True)  # no moment where new rows sit under the old key
         os.replace(building, path)
-        write_text_atomic(key_path, key)  # after the rename: a kill between the two leaves a mismatch, rebuilt
+        write_text_atomic(key_path, key)  # a kill before this leaves no key: rebuilt, never served wrong
         rows_path.unlink(missing_ok=True)
         building_key.unlink(missing_ok=True)
     return np.load(path, mmap_mode="r")

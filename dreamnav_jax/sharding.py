@@ -125,6 +125,13 @@ class DataParallel:
                             + (f" and {processes} processes" if processes > 1 else "")
                             + f": give a multiple of {math.lcm(self.data_size, processes)} (the per-device batch is "
                             f"{field} / {self.data_size})")
+        if processes > 1:
+            model, local = self.mesh.shape[MODEL], jax.local_device_count()
+            if self.data_size * model != jax.device_count() or local % model:
+                raise UserError(f"ParallelConfig data_axis={config.data_axis}, model_axis={model} on {processes} "
+                                f"processes of {local} device(s) each: with several processes the mesh must take every "
+                                "device, and model_axis must divide each process's device count (each process then "
+                                "loads whole rows of the data axis)")
         self.batch_size = batch_size
         self.batch_sharding = NamedSharding(self.mesh, P(DATA))
         self.replicated = NamedSharding(self.mesh, P())
@@ -205,6 +212,12 @@ def fetch(x: Any) -> np.ndarray:
 
         return np.asarray(multihost_utils.process_allgather(x, tiled=True))
     return np.asarray(x)
+
+
+def to_local(tree):
+    """A pytree of global arrays as this process's own numpy copies when several processes run (for work each
+    process does alone, such as the VAE's validation); the tree itself with one process."""
+    return tree if jax.process_count() == 1 else jax.tree.map(fetch, tree)
 
 
 def sync(name: str) -> None:

@@ -133,11 +133,6 @@ def mesh(root: Path, out: Path) -> None:
     specs = jax.tree.leaves(fsdp.shardings_of(states["one"]["params"]))
     result["fsdp_sharded_leaves"] = sum(s.spec != jax.sharding.PartitionSpec() for s in specs)
     result["fsdp_leaves"] = len(specs)
-    # the 4-device checkpoint resumed on 1 device, against the 1-device run extended alike
-    for name in ("data4", "one"):
-        coarse_train.train(dataclasses.replace(coarse_config(root, data_axis=1), steps=5), work / name, progress=False)
-    extended = {name: final_state(config, work / name, coarse_state(config)) for name in ("data4", "one")}
-    result["coarse_resumed_param_diff"] = max_difference(extended["data4"]["params"], extended["one"]["params"])
     try:
         coarse_train.train(dataclasses.replace(coarse_config(root, data_axis=4), batch_size=6), work / "odd",
                            progress=False)

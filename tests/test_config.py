@@ -153,3 +153,17 @@ def test_fields_that_must_agree_change_together_and_the_last_assignment_wins():
     refine = config_lib.load_experiment(Path(__file__).parent.parent / "experiments" / "synth_refine.py",
                                         data_root="/elsewhere/data")
     assert refine.coarse_workdir == "/elsewhere/synth_demo" and refine.world.data_root == "/elsewhere/data"
+
+
+def test_a_section_added_since_a_run_was_recorded_counts_as_its_defaults():
+    from dreamnav_jax.sharding import ParallelConfig
+
+    config = demo()
+    old = config_lib.to_record(config)
+    del old["parallel"], old["compute_dtype"]  # a run recorded before these fields existed
+    new, defaults = config_lib.to_record(config), config_lib.defaults_record(config)
+    assert config_lib.differences(old, new, defaults=defaults) == []
+    changed = config_lib.to_record(dataclasses.replace(config, parallel=ParallelConfig(model_axis=2)))
+    assert config_lib.differences(old, changed, defaults=defaults) == [
+        "parallel: '<absent>' → {'__class__': 'ParallelConfig', 'data_axis': 0, 'model_axis': 2, "
+        "'min_shard_size': 65536}"]

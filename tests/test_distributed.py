@@ -2,6 +2,8 @@
 compute keeps float32 weights and stays close to float32. Apart from test_parallel.py so that the two test
 workers share the load."""
 
+import dataclasses
+import json
 import socket
 import subprocess
 import sys
@@ -29,33 +31,69 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_two_processes_train_like_one_and_their_checkpoint_restores_on_one(root, tmp_path):
-    from dreamnav_jax.coarse.train import train
-
-    experiment = tmp_path / "tiny_parallel.py"
-    experiment.write_text(f"import sys\nsys.path.insert(0, {str(TESTS)!r})\nfrom parallel_runs import coarse_config\n"
-                          f"def get_config():\n    return coarse_config({str(root)!r})\n")
+def two_processes(*args: str) -> list[str]:
+    """Runs `dreamnav ARGS --distributed --quiet` as processes 0 and 1 of one run on 127.0.0.1; their outputs."""
     port = free_port()
-    workdir = tmp_path / "two"
-    command = [sys.executable, "-m", "dreamnav_jax", "train-coarse", "--config", str(experiment), "--workdir",
-               str(workdir), "--distributed", "--quiet"]
-    procs = [subprocess.Popen(command, env=parallel_runs.cpu_env(DREAMNAV_COORDINATOR=f"127.0.0.1:{port}", DREAMNAV_NUM_PROCESSES="2",
-                                                   DREAMNAV_PROCESS_ID=str(i)),
+    procs = [subprocess.Popen([sys.executable, "-m", "dreamnav_jax", *args, "--distributed", "--quiet"],
+                              env=parallel_runs.cpu_env(DREAMNAV_COORDINATOR=f"127.0.0.1:{port}",
+                                                        DREAMNAV_NUM_PROCESSES="2", DREAMNAV_PROCESS_ID=str(i)),
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(2)]
     outputs = [p.communicate(timeout=600)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], "\n".join(o[-2000:] for o in outputs)
-    # process 0 alone wrote the log (one record per step, not two)
-    assert len(parallel_runs.losses(workdir)) == 3
+    return outputs
 
+
+def experiment_file(path: Path, function: str, root: Path) -> Path:
+    path.write_text(f"import sys\nsys.path.insert(0, {str(TESTS)!r})\nfrom parallel_runs import {function}\n"
+                    f"def get_config():\n    return {function}({str(root)!r})\n")
+    return path
+
+
+def test_two_processes_train_and_evaluate_like_one_and_their_checkpoints_restore_on_one(root, tmp_path):
+    from dreamnav_jax.coarse.evaluate import evaluate
+    from dreamnav_jax.coarse.train import train
+    from dreamnav_jax.pairuav.predictions import load_predictions
+    from dreamnav_jax.refine import autoencoder
+
+    experiment = experiment_file(tmp_path / "tiny_parallel.py", "coarse_config", root)
+    workdir = tmp_path / "two"
+    two_processes("train-coarse", "--config", str(experiment), "--workdir", str(workdir))
+    assert len(parallel_runs.losses(workdir)) == 3  # process 0 alone wrote the log (one record per step, not two)
     config = parallel_runs.coarse_config(root)
     train(config, tmp_path / "one", progress=False)
-    np.testing.assert_allclose(parallel_runs.losses(workdir), parallel_runs.losses(tmp_path / "one"), rtol=1e-5)
+    losses = parallel_runs.losses(workdir), parallel_runs.losses(tmp_path / "one")
+    np.testing.assert_allclose(*losses, rtol=1e-5)
     two = parallel_runs.final_state(config, workdir, parallel_runs.coarse_state(config))  # restored on 1 process
     one = parallel_runs.final_state(config, tmp_path / "one", parallel_runs.coarse_state(config))
     difference = parallel_runs.max_difference(two, one)
-    print(f"2 processes against 1: losses {parallel_runs.losses(workdir)} and {parallel_runs.losses(tmp_path / 'one')}, "
-          f"state max abs difference {difference:.2e}")
     assert difference < 1e-4
+
+    # the two evaluate together: the predictions gathered in the split's order, the files and the table written once
+    outputs = two_processes("eval-coarse", "--config", str(experiment), "--workdir", str(workdir), "--split", "val",
+                            "--set", "batch_size=64")
+    assert "MAE" in outputs[0] and "MAE" not in outputs[1]
+    evaluate(dataclasses.replace(config, batch_size=64), tmp_path / "one", "val", progress=False)
+    gathered = load_predictions(workdir / "predictions-val.npz")
+    alone = load_predictions(tmp_path / "one" / "predictions-val.npz")
+    assert gathered.keys.tolist() == alone.keys.tolist()
+    prediction_difference = float(np.max(np.abs(gathered.heading_deg - alone.heading_deg)))
+    assert prediction_difference < 0.05
+
+    # the VAE: its training, validation and latent scale
+    vae_experiment = experiment_file(tmp_path / "tiny_vae.py", "vae_config", root)
+    two_processes("train-vae", "--config", str(vae_experiment), "--workdir", str(tmp_path / "vae_two"))
+    vae_config = parallel_runs.vae_config(root)
+    autoencoder.train(vae_config, tmp_path / "vae_one", progress=False)
+    _, vae_params, _, _ = autoencoder.init_state(vae_config)
+    vae_two = parallel_runs.final_state(vae_config, tmp_path / "vae_two", {"params": vae_params})
+    vae_one = parallel_runs.final_state(vae_config, tmp_path / "vae_one", {"params": vae_params})
+    vae_difference = parallel_runs.max_difference(vae_two, vae_one)
+    assert vae_difference < 1e-4
+    scales = [json.loads((tmp_path / f"vae_{n}" / "latent_scale.json").read_text())["scaling_factor"]
+              for n in ("two", "one")]
+    np.testing.assert_allclose(*scales, rtol=1e-4)
+    print(f"2 processes against 1: losses {losses}, state max abs difference {difference:.2e}, predictions' heading "
+          f"{prediction_difference:.2e} deg; VAE parameters {vae_difference:.2e}, latent scale {scales}")
 
 
 def _tiny_batch(rng, B, S, k):

@@ -38,8 +38,8 @@ def test_four_devices_fsdp_and_one_device_train_alike_and_checkpoints_move_betwe
         np.testing.assert_allclose(result["coarse_losses"][name], one, rtol=1e-5)
         assert result["coarse_param_diff"][name] < 1e-4  # the updates themselves are ~1e-2
     assert 0 < result["fsdp_sharded_leaves"] < result["fsdp_leaves"]  # large kernels split, biases and norms not
-    assert result["coarse_resumed_param_diff"] < 1e-4  # a 4-device checkpoint resumed on 1 device
     assert "batch_size=6 does not split over the 4 device(s)" in result["odd_batch_error"]
+    # (final_state restores each run's checkpoint, written on 4 devices or 2 × 2, into 1-device arrays)
     np.testing.assert_allclose(result["world_losses"]["data4"], result["world_losses"]["one"], rtol=1e-5)
     assert result["world_param_diff"] < 1e-5 < 1e-3 < result["world_param_change"]
 

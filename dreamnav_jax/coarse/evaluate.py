@@ -75,7 +75,10 @@ def snap_predictions(pred: np.ndarray, validation: dict, *, chunk_rows: int = 65
 
 
 def evaluate(config: TrainConfig, workdir: str | Path, split: str = "val", *, progress: bool = True) -> dict | None:
-    """Predicts every pair of `split` with the newest checkpoint; returns its metrics (None if unlabelled)."""
+    """Predicts every pair of `split` with the newest checkpoint; returns its metrics (None if unlabelled).
+
+    The batches are split over the devices (of every process, with --distributed) and the predictions gathered
+    in the split's order on every process; process 0 writes the files."""
     workdir = Path(workdir)
     data, index = _split_data(config, split, progress)
     fns, params = load_trained(config, workdir, data.feature_size_px)
@@ -83,7 +86,9 @@ def evaluate(config: TrainConfig, workdir: str | Path, split: str = "val", *, pr
     params = dp.place_state({"params": params})["params"]
     source = loader.PairSource(index, data.images, data.features)
     pred = predict_rows(fns, params, source, np.arange(len(index)), config.batch_size, dp)
-    return report(config.name, workdir, split, index, pred)
+    result = report(config.name, workdir, split, index, pred) if sharding.is_main_process() else None
+    sharding.sync("eval-coarse: written")
+    return result
 
 
 def evaluate_snapped(config: TrainConfig, workdir: str | Path, split: str = "val", *,

@@ -188,7 +188,8 @@ def train(config: VAETrainConfig, workdir: str | Path, *, progress: bool = True)
         return compiled(state, batch, np.int32(step))
 
     def validate_fn(state):
-        return validate(graphdef, state["params"], val_images, config.vae.downsample_factor, config.batch_size)
+        return validate(graphdef, sharding.to_local(state["params"]), val_images, config.vae.downsample_factor,
+                        config.batch_size)
 
     if config.steps == 0:  # imported as it is: one validation, checkpoint 0
         last_val = validate_fn(state)
@@ -201,8 +202,8 @@ def train(config: VAETrainConfig, workdir: str | Path, *, progress: bool = True)
         state, last_val = training.train_run(run, config, state, start, step_fn, batches, validate_fn, CURVES,
                                              progress=progress)
     scale_rows = train_rows[np.linspace(0, len(train_rows) - 1, min(256, len(train_rows))).astype(int)]
-    scale = config.vae.scaling_factor or latent_scale(graphdef, state["params"], np.asarray(images[scale_rows]),
-                                                      seed=config.seed)
+    scale = config.vae.scaling_factor or latent_scale(graphdef, sharding.to_local(state["params"]),
+                                                      np.asarray(images[scale_rows]), seed=config.seed)
     if sharding.is_main_process():
         write_text_atomic(run.workdir / SCALE_RECORD, json.dumps({"scaling_factor": scale,
                                                                   "step": run.manager.latest_step()}) + "\n")
@@ -265,7 +266,7 @@ def latent_cache(vae: TrainedVAE, index: dataset.PairIndex, *, progress: bool = 
 
     def fill(rows):
         if not images:
-            images.append(image_cache(index, vae.config.image_px, progress=progress, rebuild=rebuild))
+            images.append(image_cache(index, vae.config.image_px, progress=progress))  # load_data rebuilt it
         return np.concatenate([np.asarray(_moments(model, to_signed_unit(images[0][rows[start:start + batch_size]])))
                                for start in range(0, len(rows), batch_size)])
 

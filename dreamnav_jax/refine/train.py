@@ -237,7 +237,7 @@ def validation_loss(fns, params, source: loader.PairSource, rows, batch_size: in
         if dp is None:
             loss = float(fns.loss(params, {k: jnp.asarray(v) for k, v in batch.items()}, key))
         else:
-            loss = float(loss_fn(params, dp.place_full_batch(batch), np.uint32(seed + 2**20 * i)))
+            loss = float(loss_fn(params, dp.place_full_batch(batch), np.array([seed, i], np.uint32)))
         total, count = total + loss * float(weight.sum()), count + float(weight.sum())
     return total / max(count, 1.0)
 
@@ -246,12 +246,11 @@ _SHARDED: dict = {}
 
 
 def _loss_sharded(fns):
-    """fns.loss in the (params, batch, extra) form `DataParallel.forward` compiles: `extra` carries the seed and
-    batch number as one uint32, so that no host-made key crosses processes."""
+    """fns.loss in the (params, batch, extra) form `DataParallel.forward` compiles: `extra` is (seed, batch number)
+    as uint32, so that no host-made key crosses processes."""
     if fns not in _SHARDED:
-        def loss(params, batch, folded):
-            seed, i = folded % 2**20, folded // 2**20
-            return fns.loss(params, batch, jax.random.fold_in(jax.random.key(seed), i))
+        def loss(params, batch, seed_and_batch):
+            return fns.loss(params, batch, jax.random.fold_in(jax.random.key(seed_and_batch[0]), seed_and_batch[1]))
 
         _SHARDED[fns] = loss
     return _SHARDED[fns]
