@@ -43,7 +43,7 @@ def main():
     from dreamnav_jax.refine import autoencoder
     from dreamnav_jax.refine import train as world_train
     from dreamnav_jax.refine.inference import WorldParams, refine
-    from dreamnav_jax.refine.model import WorldModel, make_functions
+    from dreamnav_jax.refine.model import TRAINABLE, WorldModel, make_functions
     from dreamnav_jax.training import make_optimizer
 
     def report(what, step_flops, steps=None, unit="step"):
@@ -94,7 +94,8 @@ def main():
         lora = config.world.phase == "finetune"
         graphdef, params = nnx.split(nnx.eval_shape(lambda: WorldModel(config.world, nnx.Rngs(0), lora=lora)))
         optimizer = world_train.make_optimizer(config, params)
-        fns = make_functions(graphdef, optimizer, 0.18215, config.world.diffusion)
+        fns = make_functions(graphdef, optimizer, 0.18215, config.world.diffusion,
+                             trainable=TRAINABLE[config.world.phase])
         wbatch = {"src_rgb": S((wb, wpx, wpx, 3), jnp.uint8), "tgt_latent": S((wb, side, side, 2 * channels), jnp.float32),
                   "heading_deg": S((wb,), jnp.float32), "range_m": S((wb,), jnp.float32)}
         report(f"world model {config.world.phase} step ({side}x{side}x{channels} latents, batch {wb})",

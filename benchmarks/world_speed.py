@@ -62,12 +62,15 @@ def main():
     print(f"  eps-network forward: {B / t_fwd:,.0f} latents/s, {flops / B / 1e9:.3f} GFLOP/latent, "
           f"{flops / t_fwd / 1e9:.1f} GFLOP/s = {flops / t_fwd / peak:.0%} of peak")
 
-    for phase in ("pretrain", "finetune"):
+    from dreamnav_jax.refine.model import TRAINABLE
+
+    # the fine-tune twice: differentiating every parameter (masked afterwards) and the trainable ones only
+    for phase, trainable in (("pretrain", None), ("finetune", None), ("finetune", TRAINABLE["finetune"])):
         phase_config = dataclasses.replace(config, world=dataclasses.replace(config.world, phase=phase),
                                            init_from=config.init_from or "unused")
         graphdef, params = world_train.build(phase_config)
         optimizer = world_train.make_optimizer(phase_config, params)
-        step = make_functions(graphdef, optimizer, 1.0, config.world.diffusion).train_step
+        step = make_functions(graphdef, optimizer, 1.0, config.world.diffusion, trainable=trainable).train_step
         state = [params, optimizer.init(params)]
         key = jax.random.key(0)
 
@@ -79,7 +82,8 @@ def main():
 
         run(1)
         t_step = best_of(run) / 3
-        print(f"  train step ({phase}): {B / t_step:,.0f} samples/s ({1000 * t_step:.0f} ms/step)")
+        what = "" if phase == "pretrain" else (", trainable gradients only" if trainable else ", every gradient")
+        print(f"  train step ({phase}{what}): {B / t_step:,.0f} samples/s ({1000 * t_step:.0f} ms/step)")
 
     vae_graphdef, vae_params = nnx.split(VAE(config.vae.vae, nnx.Rngs(0)))
     graphdef, params = world_train.build(config)

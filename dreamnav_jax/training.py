@@ -83,6 +83,16 @@ def make_optimizer(params, *, learning_rate: float, warmup_steps: int, steps: in
     return optax.multi_transform({"train": adamw, "frozen": optax.set_to_zero()}, mask)
 
 
+def stop_frozen_gradients(params, trainable: Sequence[str] | None):
+    """`params` with `jax.lax.stop_gradient` on the leaves `trainable` leaves frozen (`trainable_mask`): inside a
+    loss, autodiff then skips the frozen weights' gradients (their x^T·dy products), while gradients still flow
+    through the frozen layers to what trains before them. None: the params as they are."""
+    if trainable is None:
+        return params
+    return jax.tree.map(lambda x, m: x if m == "train" else jax.lax.stop_gradient(x), params,
+                        trainable_mask(params, trainable))
+
+
 # ----------------------------------------------------------------------------------------------------
 # Mixed precision: float32 master weights, optimizer and loss; the network's arithmetic in bfloat16 on request
 

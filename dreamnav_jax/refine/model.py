@@ -100,7 +100,7 @@ def diffusion_inputs(batch: dict, key, scaling_factor: float, schedule: diffusio
 
 def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_factor: float,
                    config: diffusion.DiffusionConfig, *, min_snr_gamma: float | None = None,
-                   rgb_loss=None, compute_dtype: str = "float32") -> WorldFunctions:
+                   rgb_loss=None, compute_dtype: str = "float32", trainable=None) -> WorldFunctions:
     """The jitted pure functions of the world model, split once into `graphdef` and params.
 
     A batch holds src_rgb (B, H, W, 3) uint8 (the hint), tgt_latent (B, h, w, 2C), heading_deg, range_m (B,)
@@ -108,7 +108,8 @@ def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_fa
     `min_snr_gamma` is set, and adds λ_rgb · L_rgb when `rgb_loss` (a `refine.rgb_loss.RGBLossConfig`) is, with
     the frozen networks it reads passed as `frozen` (`rgb_loss.load_frozen`); `loss` is L_diff alone, never
     weighted (validation stays comparable across runs). `compute_dtype` "bfloat16": the ε-network runs in bfloat16
-    (a cast of the float32 parameters, the latents and the hint); its output, the schedule and the loss stay float32."""
+    (a cast of the float32 parameters, the latents and the hint); its output, the schedule and the loss stay float32.
+    `trainable` (the phase's `TRAINABLE` rules): `train_step` differentiates those parameters only."""
     schedule = diffusion.make_schedule(config)
 
     def predict(params, z_t, t, heading_deg, range_m, hint):
@@ -138,7 +139,9 @@ def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_fa
     def train_step(params, opt_state, batch, key, frozen=None):
         if (frozen is None) != (rgb_loss is None):
             raise ValueError("train_step: pass the frozen networks (rgb_loss.load_frozen) exactly when rgb_loss is set")
-        (loss, parts), grads = jax.value_and_grad(objective, has_aux=True)(params, batch, key, min_snr_gamma, frozen)
+        (loss, parts), grads = jax.value_and_grad(
+            lambda p, *rest: objective(training.stop_frozen_gradients(p, trainable), *rest), has_aux=True)(
+            params, batch, key, min_snr_gamma, frozen)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), **parts}
         return optax.apply_updates(params, updates), opt_state, metrics

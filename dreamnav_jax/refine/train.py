@@ -133,7 +133,8 @@ def functions_for(config: WorldTrainConfig, graphdef, params, scaling_factor: fl
         optimizer = make_optimizer(config, params)
         _FUNCTIONS[key] = optimizer, make_functions(graphdef, optimizer, scaling_factor, config.world.diffusion,
                                                     min_snr_gamma=config.min_snr_gamma, rgb_loss=config.rgb_loss,
-                                                    compute_dtype=config.compute_dtype)
+                                                    compute_dtype=config.compute_dtype,
+                                                    trainable=TRAINABLE[config.world.phase])
     return _FUNCTIONS[key]
 
 
