@@ -82,3 +82,30 @@ def test_checkpoints_without_a_config_record_are_not_resumed(tmp_path):
     training.check_same_run(CoarseConfig(), tmp_path, None, ())  # nothing to resume: fine
     with pytest.raises(UserError, match="no config.json"):
         training.check_same_run(CoarseConfig(), tmp_path, 3, ())
+
+
+def test_frozen_parameters_get_no_gradient_and_cost_no_gradient_product():
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(0)
+    params = {"a": {"kernel": jnp.asarray(rng.normal(size=(4, 8)), jnp.float32)},
+              "b": {"kernel": jnp.asarray(rng.normal(size=(8, 2)), jnp.float32)}}
+    x = jnp.asarray(rng.normal(size=(3, 4)), jnp.float32)
+
+    def loss(p):
+        return jnp.sum(jnp.tanh(x @ p["a"]["kernel"]) @ p["b"]["kernel"])
+
+    def frozen_loss(p):
+        return loss(training.stop_frozen_gradients(p, (r"b/.*",)))
+
+    full, partial = jax.grad(loss)(params), jax.grad(frozen_loss)(params)
+    assert float(jnp.abs(partial["a"]["kernel"]).max()) == 0.0
+    np.testing.assert_allclose(partial["b"]["kernel"], full["b"]["kernel"], rtol=1e-6)
+
+    def products(fn):
+        return str(jax.make_jaxpr(jax.grad(fn))(params)).count("dot_general")
+
+    # 2 forward products; the full gradient adds dy·b^T, and a's x^T·dh, and b's h^T·dy; frozen a needs neither
+    # of the first two (nothing before a trains)
+    assert (products(loss), products(frozen_loss)) == (5, 3)
+    assert training.stop_frozen_gradients(params, None) is params
