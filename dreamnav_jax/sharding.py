@@ -177,18 +177,19 @@ class DataParallel:
         return jax.jit(fn, in_shardings=(self.state_shardings, self.batch_sharding, self.replicated),
                        out_shardings=(self.state_shardings, self.replicated), donate_argnums=(0,))
 
-    def forward(self, fn: Callable) -> Callable:
+    def forward(self, fn: Callable, key: Any = None) -> Callable:
         """`fn(params, batch, extra) -> outputs` (evaluation) compiled with the params' shardings, the batch split
         over "data" and the outputs gathered whole onto every device, so `np.asarray` reads them on any process.
-        Compiled once per `fn` (keep passing the same function)."""
+        Compiled once per `key` (default: `fn` itself) for this placement's life."""
         if self.state_shardings is None:
             raise RuntimeError("place_state() first")
-        if fn not in self._forwards:
+        key = fn if key is None else key
+        if key not in self._forwards:
             params = self.state_shardings.get("params", self.state_shardings) if isinstance(
                 self.state_shardings, dict) else self.state_shardings
-            self._forwards[fn] = jax.jit(fn, in_shardings=(params, self.batch_sharding, self.replicated),
-                                         out_shardings=self.replicated)
-        return self._forwards[fn]
+            self._forwards[key] = jax.jit(fn, in_shardings=(params, self.batch_sharding, self.replicated),
+                                          out_shardings=self.replicated)
+        return self._forwards[key]
 
 
 def place(tree, shardings):

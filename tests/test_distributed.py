@@ -135,11 +135,11 @@ def test_bfloat16_compute_keeps_float32_weights_and_stays_close_to_float32():
     for name, (make_step, p, o, b) in cases.items():
         results = {}
         for dtype in ("float32", "bfloat16"):
-            step = make_step(dtype)
+            lowered = make_step(dtype).lower(p, o, b, jax.random.key(1))  # traced once: its text, then its run
+            assert ("bf16" in lowered.as_text()) == (dtype == "bfloat16"), name  # the arithmetic is in bfloat16
+            step = lowered.compile()
             p1, o1, _ = step(p, o, b, jax.random.key(1))  # the warm-up's first step has a learning rate of 0
             results[dtype] = step(p1, o1, b, jax.random.key(1))
-            hlo = step.lower(p, o, b, jax.random.key(1)).as_text()
-            assert ("bf16" in hlo) == (dtype == "bfloat16"), name  # the arithmetic really is in bfloat16
         (p32, _, m32), (p16, _, m16) = results["float32"], results["bfloat16"]
         assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(p16)), name  # master weights stay float32
         assert np.isfinite(float(m16["loss"])) and np.isfinite(float(m16["grad_norm"])), name

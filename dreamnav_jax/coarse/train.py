@@ -115,7 +115,8 @@ def predict_rows(fns, params, source: loader.PairSource, rows, batch_size: int, 
     """Predictions (N, 2) of (heading_deg, range_m) for `rows` of a source, padding dropped. With `dp` (whose state
     holds `params`) each batch is split over its devices and the predictions gathered on every process."""
     out = []
-    predict = None if dp is None else dp.forward(_predict_sharded(fns))
+    predict = None if dp is None else dp.forward(lambda p, batch, _: fns.predict(p, batch),
+                                                 key=("predict", fns.predict))
     for batch in loader.eval_batches(source, batch_size, rows):
         keep = batch.pop("weight") > 0
         batch.pop("row", None)
@@ -125,16 +126,6 @@ def predict_rows(fns, params, source: loader.PairSource, rows, batch_size: int, 
             heading, range_m = predict(params, dp.place_full_batch(batch), None)
         out.append(np.stack([np.asarray(heading), np.asarray(range_m)], 1)[keep])
     return np.concatenate(out) if out else np.zeros((0, 2))
-
-
-_SHARDED: dict = {}
-
-
-def _predict_sharded(fns):
-    """fns.predict in the (params, batch, extra) form `DataParallel.forward` compiles, one per fns."""
-    if fns not in _SHARDED:
-        _SHARDED[fns] = lambda params, batch, _: fns.predict(params, batch)
-    return _SHARDED[fns]
 
 
 def validate(fns, params, data: Data, rows, batch_size: int, dp: sharding.DataParallel | None = None) -> dict:

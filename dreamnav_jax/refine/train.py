@@ -230,7 +230,7 @@ def validation_loss(fns, params, source: loader.PairSource, rows, batch_size: in
     """Mean L_diff over `rows`, each batch at draws fixed by (seed, batch number). With `dp` (whose state holds
     `params`) each batch is split over its devices."""
     total, count = 0.0, 0
-    loss_fn = None if dp is None else dp.forward(_loss_sharded(fns))
+    loss_fn = None if dp is None else dp.forward(_loss_with_seed(fns), key=("loss", fns.loss))
     for i, batch in enumerate(loader.eval_batches(source, batch_size, rows)):
         weight = batch["weight"]
         key = jax.random.fold_in(jax.random.key(seed), i)
@@ -243,18 +243,13 @@ def validation_loss(fns, params, source: loader.PairSource, rows, batch_size: in
     return total / max(count, 1.0)
 
 
-_SHARDED: dict = {}
-
-
-def _loss_sharded(fns):
+def _loss_with_seed(fns):
     """fns.loss in the (params, batch, extra) form `DataParallel.forward` compiles: `extra` is (seed, batch number)
     as uint32, so that no host-made key crosses processes."""
-    if fns not in _SHARDED:
-        def loss(params, batch, seed_and_batch):
-            return fns.loss(params, batch, jax.random.fold_in(jax.random.key(seed_and_batch[0]), seed_and_batch[1]))
+    def loss(params, batch, seed_and_batch):
+        return fns.loss(params, batch, jax.random.fold_in(jax.random.key(seed_and_batch[0]), seed_and_batch[1]))
 
-        _SHARDED[fns] = loss
-    return _SHARDED[fns]
+    return loss
 
 
 def train(config: WorldTrainConfig, workdir: str | Path, *, progress: bool = True, rebuild: bool = False) -> dict:
