@@ -1,4 +1,5 @@
-"""Errors a user can cause. The CLI prints them as one clear message, without a traceback. `check_fields`: the\ntype and range check of a config dataclass, called by each config class and when an experiment file is loaded."""
+"""Errors a user can cause. The CLI prints them as one clear message, without a traceback. `check_fields`: the
+type and range check of a config dataclass, called by each config class and when an experiment file is loaded."""
 
 import dataclasses
 import os

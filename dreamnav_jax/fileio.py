@@ -181,14 +181,13 @@ def cached_rows(path: str | os.PathLike, shape: tuple, dtype, fill: Callable, *,
     """
     import fcntl
 
+    import jax
     import numpy as np
     from tqdm.auto import tqdm
 
     path = Path(path)
     dtype = np.dtype(dtype)
     key_path = path.with_suffix(".sha1")
-    import jax
-
     rebuild = rebuild and jax.process_index() == 0  # one rebuild for a multi-host run: the others wait and read it
 
     def current():
@@ -208,7 +207,7 @@ def cached_rows(path: str | os.PathLike, shape: tuple, dtype, fill: Callable, *,
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path.with_suffix(".lock"), "a+") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, or when a killed holder dies
-        cached, problem = current() if not rebuild else (None, None)
+        cached, problem = current()
         if cached is not None:  # another process built it while this one waited
             return cached
         if problem:

@@ -165,7 +165,7 @@ class DataParallel:
 
     def place_full_batch(self, full: dict) -> dict:
         """A batch every process holds whole (an evaluation batch of `batch_size` rows) as global arrays."""
-        p, n = self.part
+        p = jax.process_index()
         rows = slice(p * self.local_batch_size, (p + 1) * self.local_batch_size)
         return self.place_batch({k: np.asarray(v)[rows] for k, v in full.items()})
 
@@ -195,12 +195,9 @@ class DataParallel:
 def place(tree, shardings):
     """A pytree of arrays that every process holds whole, laid out by `shardings` (global arrays)."""
     def put(x, sharding):
-        x = np.asarray(x) if not isinstance(x, jax.Array) else x
-        if jax.process_count() == 1:
-            return jax.device_put(x, sharding)
-        host = np.asarray(jax.device_get(x)) if isinstance(x, jax.Array) and x.is_fully_addressable else x
-        if isinstance(host, jax.Array):  # already global: reshard
-            return jax.device_put(host, sharding)
+        if jax.process_count() == 1 or (isinstance(x, jax.Array) and not x.is_fully_addressable):
+            return jax.device_put(x, sharding)  # one process, or already global: (re)shard
+        host = np.asarray(x)  # each process's own copy of the same values
         return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
 
     return jax.tree.map(put, tree, shardings)

@@ -1,7 +1,8 @@
 """Benchmark submissions: `result.txt` in the sorted test-pair order, zipped, and their validation.
 
 The zip's root holds only `result.txt`: one line per test pair, `heading range` separated by one space
-(the protocol accepts one comma instead, so a file may use commas, but one separator throughout), in the order of the test JSON files sorted by (group, file id) as integers,
+(the protocol accepts one comma instead, so a file may use commas, but one separator throughout), in the
+order of the test JSON files sorted by (group, file id) as integers,
 which is `PairIndex` order. The official test split has 2,773,116 pairs.
 """
 
@@ -80,9 +81,10 @@ def read_submission(path: str | os.PathLike, expected_lines: int | None = OFFICI
     other = ("," if separator == " " else " ")
     bad = []
     for i, line in enumerate(lines):
-        parts = line.strip().split(separator)
+        stripped = line.strip()
+        parts = stripped.split(separator)
         try:
-            if len(parts) != 2 or other in line.strip():
+            if len(parts) != 2 or other in stripped:
                 raise ValueError
             h, r = float(parts[0]), float(parts[1])
             if not (math.isfinite(h) and math.isfinite(r)):

@@ -253,8 +253,8 @@ def latent_cache(vae: TrainedVAE, index: dataset.PairIndex, *, progress: bool = 
                  batch_size: int = 32, rebuild: bool = False) -> np.ndarray:
     """The posterior moments (mean ‖ logvar) of every image of `index.images`: (I, h, w, 2·latent_channels)
     float32, memory-mapped; cached in the VAE's run folder per split, image list and checkpoint (resumable after a
-    kill: `fileio.cached_rows`). A damaged cache is said so and built again, as on `rebuild` (which also rebuilds
-    the image cache under it)."""
+    kill: `fileio.cached_rows`). A damaged cache is said so and built again, as on `rebuild` (the image cache under
+    it is the caller's to rebuild: `refine.train.load_data` does)."""
     # keyed on the image list with each file's size and time: an image edited in place gets new latents
     key = f"{index.images_digest}:{index.image_files_digest()}"
     short = hashlib.sha1(key.encode()).hexdigest()[:12]

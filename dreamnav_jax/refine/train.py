@@ -17,7 +17,6 @@ import json
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
@@ -226,19 +225,15 @@ def check_vae(workdir: Path, vae: autoencoder.TrainedVAE, *, write: bool = False
 
 
 def validation_loss(fns, params, source: loader.PairSource, rows, batch_size: int, seed: int,
-                    dp: sharding.DataParallel | None = None) -> float:
-    """Mean L_diff over `rows`, each batch at draws fixed by (seed, batch number). With `dp` (whose state holds
-    `params`) each batch is split over its devices."""
+                    dp: sharding.DataParallel) -> float:
+    """Mean L_diff over `rows`, each batch at draws fixed by (seed, batch number), split over `dp`'s devices (its
+    state holds `params`)."""
     total, count = 0.0, 0
-    loss_fn = None if dp is None else dp.forward(_loss_with_seed(fns), key=("loss", fns.loss))
+    loss_fn = dp.forward(_loss_with_seed(fns), key=("loss", fns.loss))
     for i, batch in enumerate(loader.eval_batches(source, batch_size, rows)):
         weight = batch["weight"]
-        key = jax.random.fold_in(jax.random.key(seed), i)
         batch = {k: v for k, v in batch.items() if k != "row"}
-        if dp is None:
-            loss = float(fns.loss(params, {k: jnp.asarray(v) for k, v in batch.items()}, key))
-        else:
-            loss = float(loss_fn(params, dp.place_full_batch(batch), np.array([seed, i], np.uint32)))
+        loss = float(loss_fn(params, dp.place_full_batch(batch), np.array([seed, i], np.uint32)))
         total, count = total + loss * float(weight.sum()), count + float(weight.sum())
     return total / max(count, 1.0)
 
