@@ -1,0 +1,153 @@
+"""The protocol's warp: exact on a flat scene, better than copying on the synthetic world's renders, jit- and
+vmap-able, the field-of-view fit, the consistent source frames, and bad input."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dreamnav_jax.errors import UserError
+from dreamnav_jax.pairuav import geometry, warp
+from dreamnav_jax.refine import fidelity
+
+PX = 48
+
+
+def flat_view(azimuth_deg, distance_m, size_px=PX, hfov_deg=60.0):
+    """A ray-cast view of the ground plane alone, painted with smooth waves: the scene the plane homography is exact
+    for. (H, H, 3) float32 in [−1, 1]."""
+    position, rotation = geometry.camera_pose(np.float64(azimuth_deg), np.float64(distance_m))
+    K = geometry.camera_intrinsics(size_px, size_px, hfov_deg)
+    centres = np.arange(size_px) + 0.5
+    u, v = np.meshgrid(centres, centres, indexing="xy")
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1) @ rotation.T
+    ground = position + (-position[2] / rays[..., 2])[..., None] * rays
+    x, y = ground[..., 0], ground[..., 1]
+    return np.stack([np.sin(x / 47.0) * np.cos(y / 53.0), np.sin((x + y) / 61.0), np.cos(x / 71.0 - y / 43.0)],
+                    -1).astype(np.float32)
+
+
+@pytest.mark.parametrize("heading_deg", [40.0, -120.0, 180.0])
+def test_a_pure_turn_of_a_flat_scene_is_exact(heading_deg):
+    source, target = flat_view(0.0, 200.0), flat_view(heading_deg, 200.0)
+    warped, valid = (np.asarray(x) for x in warp.warp_image(source, heading_deg, 0.0, 200.0))
+    inside = valid > 0
+    assert inside.mean() > 0.5
+    error = np.abs(warped - target)[inside]
+    assert error.mean() < 0.01 and np.percentile(error, 99) < 0.06  # resampling error only
+    assert np.abs(source - target)[inside].mean() > 0.3  # and the views do differ
+    # a wrong field of view breaks it
+    wrong, _ = warp.warp_image(source, heading_deg, 0.0, 200.0, hfov_deg=45.0)
+    assert np.abs(np.asarray(wrong) - target)[inside].mean() > 5 * error.mean()
+
+
+def test_range_and_turn_together_on_a_flat_scene():
+    source, target = flat_view(0.0, 230.0), flat_view(60.0, 190.0)
+    warped, valid = (np.asarray(x) for x in warp.warp_image(source, 60.0, -40.0, 230.0))
+    assert np.abs(warped - target)[valid > 0].mean() < 0.015
+    # the homography maps the source's image of a ground point onto the target's
+    H = np.asarray(warp.action_homography(60.0, -40.0, 230.0, PX))
+    point = np.array([[12.0, -7.0, 0.0]])
+    pixel_a, _ = geometry.project(point, *geometry.camera_pose(0.0, 230.0), geometry.camera_intrinsics(PX, PX))
+    pixel_b, _ = geometry.project(point, *geometry.camera_pose(60.0, 190.0), geometry.camera_intrinsics(PX, PX))
+    np.testing.assert_allclose(geometry.apply_homography(H, pixel_a), pixel_b, atol=1e-3)
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    """The synthetic world's renders of one building: frame 20 and the views after three actions from it."""
+    from dreamnav_jax.synth import render, world
+    from dreamnav_jax.synth.scene import SceneConfig, generate_scene
+
+    scene = world.to_device(generate_scene(3, "redbrick", SceneConfig(extent_m=256)))
+    actions = np.array([[0.0, 0.0], [20.0, -2.5], [-60.0, -7.5], [100.0, 10.0]], np.float32)
+    azimuth, distance = geometry.apply_action(geometry.orbit_state(20), actions[:, 0], actions[:, 1])
+    views = render.render_orbit(scene, azimuth, distance, size_px=2 * PX, supersample=1)
+    views = jax.image.resize(views, (len(actions), PX, PX, 3), "linear")
+    return np.asarray(views) * 2 - 1, actions, float(geometry.orbit_state(20)[1])
+
+
+def test_the_warp_beats_copying_on_rendered_views(rendered):
+    views, actions, distance = rendered
+    source = views[0]
+    for target, (h, r) in zip(views[1:], actions[1:]):
+        warped, _ = warp.warp_image(source, h, r, distance, fill=source.mean(axis=(0, 1)))
+        ours = float(fidelity.psnr_db(warped[None], target[None])[0])
+        copy = float(fidelity.psnr_db(source[None], target[None])[0])
+        assert ours > copy + 1.0, (h, r, ours, copy)
+    # and as a scorer it ranks the true action first among look-alikes, not knowing the source's frame
+    candidates = jnp.asarray([[-60.0, -7.5], [-40.0, -7.5], [-80.0, -7.5], [-60.0, 37.5], [0.0, 0.0]])
+    scores, frames = warp.warp_scores(source, views[2], candidates)
+    assert int(jnp.argmin(scores)) == 0
+    assert 1 <= int(frames[0]) <= 54
+
+
+def test_jit_and_vmap_equal_a_loop():
+    rng = np.random.default_rng(0)
+    images = rng.uniform(-1, 1, (3, 16, 16, 3)).astype(np.float32)
+    heading, range_m = np.array([10.0, -90.0, 180.0], np.float32), np.array([0.0, -20.0, 35.0], np.float32)
+    distance = np.array([200.0, 150.0, 180.0], np.float32)
+    batched = jax.jit(jax.vmap(warp.warp_image))(images, heading, range_m, distance)
+    for i in range(3):
+        one = warp.warp_image(images[i], heading[i], range_m[i], distance[i])
+        for got, want in zip(batched, one):
+            np.testing.assert_allclose(np.asarray(got[i]), np.asarray(want), atol=1e-4)
+    # the field of view may be traced too (what fit_hfov and a learned one need)
+    traced = jax.jit(lambda h: warp.warp_image(images[0], 30.0, 0.0, 200.0, hfov_deg=h)[0])(jnp.float32(55.0))
+    np.testing.assert_allclose(np.asarray(traced), np.asarray(warp.warp_image(images[0], 30.0, 0.0, 200.0,
+                                                                               hfov_deg=55.0)[0]), atol=1e-4)
+
+
+def test_the_consistent_source_frames():
+    valid, distances = warp.source_frames(jnp.asarray([16.0, 20.0, 0.0, 20.0]), jnp.asarray([-2.0, -2.5, 0.0, -4.0]))
+    valid = np.asarray(valid)
+    assert np.flatnonzero(valid[0]).tolist() == [0]  # D = 4: only frame 1 → 2
+    assert np.flatnonzero(valid[1]).tolist() == list(range(1, 53))  # D = 5: frames 2..53
+    assert valid[2].all()  # the self-pair: any frame
+    assert valid[3].sum() == 52  # D = 8 is not a label: every frame whose moved step stays on the orbit
+    assert float(distances[0]) == 256.0 and float(distances[-1]) == 124.0
+    # the estimate lies in the middle of the distances that keep the target on the orbit
+    assert float(warp.estimated_source_distance(0.0)) == 190.0
+    assert float(warp.estimated_source_distance(-132.0)) == 256.0
+    assert float(warp.estimated_source_distance(100.0)) == pytest.approx((124.0 + 156.0) / 2)
+
+
+def test_the_lattice_scores_equal_the_candidates_scores():
+    rng = np.random.default_rng(1)
+    source, target = (rng.uniform(-1, 1, (8, 8, 3)).astype(np.float32) for _ in range(2))
+    labels = warp.lattice_labels()
+    assert labels.shape == (211, 2)
+    every = np.asarray(warp.lattice_warp_scores(source, target))
+    some = rng.choice(211, 12, replace=False)
+    scores, _ = warp.warp_scores(source, target, jnp.asarray(labels[some]))
+    np.testing.assert_allclose(np.asarray(scores), every[some], rtol=1e-5)
+
+
+def test_the_field_of_view_fit_recovers_the_renderers():
+    rng = np.random.default_rng(2)
+    frames = rng.integers(1, 55, (12, 2))
+    frames = frames[frames[:, 0] != frames[:, 1]]
+    heading, range_m = geometry.pair_label(frames[:, 0], frames[:, 1])
+    az_a, dist_a = geometry.orbit_state(frames[:, 0])
+    sources = np.stack([flat_view(0.0, d, 32) for d in dist_a])
+    targets = np.stack([flat_view(h, d + r, 32) for h, d, r in zip(heading, dist_a, range_m)])
+    fit = warp.fit_hfov(sources, targets, heading, range_m, dist_a, grid_deg=np.arange(40.0, 81.0, 2.0))
+    assert abs(fit["hfov_deg"] - 60.0) < 1.0 and fit["pairs"] == len(frames)
+    with pytest.raises(UserError, match="self-pair"):
+        warp.fit_hfov(sources[:1], sources[:1], [0.0], [0.0], [190.0])
+
+
+def test_bad_input_is_named():
+    image = np.zeros((8, 8, 3), np.float32)
+    with pytest.raises(UserError, match="hfov_deg=150"):
+        warp.check_hfov(150.0)
+    with pytest.raises(UserError, match="hfov_deg=5"):
+        warp.check_hfov(5.0)
+    with pytest.raises(UserError, match="outside the protocol's actions"):
+        warp.check_action(np.array([190.0]), np.array([0.0]))
+    with pytest.raises(UserError, match="outside the protocol's actions"):
+        warp.check_action(0.0, -140.0)
+    with pytest.raises(UserError, match="not a square"):
+        warp.warp_image(np.zeros((8, 6, 3)), 0.0, 0.0, 190.0)
+    with pytest.raises(UserError, match="the target has shape"):
+        warp.warp_scores(image, np.zeros((16, 16, 3), np.float32), jnp.zeros((1, 2)))
