@@ -151,3 +151,27 @@ def test_bad_input_is_named():
         warp.warp_image(np.zeros((8, 6, 3)), 0.0, 0.0, 190.0)
     with pytest.raises(UserError, match="the target has shape"):
         warp.warp_scores(image, np.zeros((16, 16, 3), np.float32), jnp.zeros((1, 2)))
+
+
+def test_refine_with_the_warp_scorer_needs_no_model():
+    from dreamnav_jax.refine import refine, refine_over_lattice
+
+    to_uint8 = lambda x: jnp.asarray(np.round((x + 1) * 127.5), jnp.uint8)  # noqa: E731
+    frame_a, frame_b = 12, 19  # a legal label: 7 frames on
+    truth = np.array(geometry.pair_label(frame_a, frame_b), np.float32)
+    distance = float(geometry.orbit_state(frame_a)[1])
+    src = to_uint8(flat_view(0.0, distance))
+    tgt = to_uint8(flat_view(float(truth[0]), distance + float(truth[1])))
+    candidates = jnp.asarray(truth + np.array([[0.0, 0.0], [10.0, 0.0], [-10.0, 0.0], [0.0, 20.0], [40.0, 0.0]]))
+    candidates = candidates.at[:, 0].set(geometry.wrap180(candidates[:, 0]))
+    result = jax.jit(lambda s, t, c: refine(None, s, t, candidates=c, key=jax.random.key(0), score="warp"))(
+        src, tgt, candidates)
+    assert int(result.index) == 0
+    batched = refine(None, jnp.stack([src, tgt]), jnp.stack([tgt, src]), candidates=candidates,
+                     key=jax.random.key(0), score="warp")
+    np.testing.assert_allclose(np.asarray(batched.scores[0]), np.asarray(result.scores), rtol=1e-5)
+    every = jax.jit(refine_over_lattice)(src, tgt)
+    assert every.scores.shape == (211,)
+    np.testing.assert_allclose(np.asarray(every.action), truth)
+    with pytest.raises(UserError, match="needs the world model's params"):
+        refine(None, src, tgt, candidates=candidates, key=jax.random.key(0), score="denoise")

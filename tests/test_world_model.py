@@ -241,3 +241,32 @@ def test_the_rgb_loss_carries_gradient_to_the_pose_encoder():
         fns.train_step(params, optax.sgd(0.0).init(params), batch, jax.random.key(0))
     with pytest.raises(Exception, match="RGB pair"):
         RGBLossConfig(predictor=TrainConfig(name="cue", data_root="unused"), predictor_workdir="unused")
+
+
+def test_the_warp_condition_reaches_the_prediction():
+    """The geometry-aware builds: the source warped to the pose, beside the latent and as the hint. Only the warp
+    depends on its field of view, so a prediction that moves with it proves the warp is wired in."""
+    import dataclasses
+
+    x = inputs()
+    x["hint"] = (x["hint"] + 1) / 2  # the hint is in [0, 1]
+    x["range_m"] = jnp.asarray([-20.0, 35.0])
+    live = dataclasses.replace(TINY.controlnet, zero_init=False)
+    outputs = {}
+    for name, changes in {"concat": {"concat": "warp"}, "hint": {"hint": "warp"}}.items():
+        for hfov in (60.0, 45.0):
+            config = dataclasses.replace(TINY, controlnet=live, warp_hfov_deg=hfov, **changes)
+            model = WorldModel(config, nnx.Rngs(0))
+            if name == "concat":
+                # the latent's 4 channels, then 2 x 2 pixels x (RGB + mask) of the warp
+                assert model.unet.conv_in.kernel.shape[2] == 4 + 16
+                assert model.controlnet.conv_in.kernel.shape[2] == 4 + 16
+            outputs[name, hfov] = np.asarray(jax.jit(lambda m, v: m(**v))(model, x))
+            assert outputs[name, hfov].shape == x["latents"].shape and np.isfinite(outputs[name, hfov]).all()
+    # the hint's path is scaled by the live zero convs' small initial kernels, hence the smaller bound
+    assert np.abs(outputs["concat", 60.0] - outputs["concat", 45.0]).max() > 1e-3
+    assert np.abs(outputs["hint", 60.0] - outputs["hint", 45.0]).max() > 1e-5
+    with pytest.raises(Exception, match="concat='tiled'"):
+        dataclasses.replace(TINY, concat="tiled")
+    with pytest.raises(Exception, match="warp_hfov_deg=150"):
+        dataclasses.replace(TINY, warp_hfov_deg=150.0)

@@ -9,7 +9,7 @@ import importlib
 
 _PUBLIC = {name: "dreamnav_jax.refine.inference" for name in (
     "refine", "WorldParams", "RefineResult", "load_world_params", "grid_offsets", "grid_candidates",
-    "lattice_candidates")}
+    "lattice_candidates", "refine_over_lattice")}
 
 
 def __getattr__(name: str):

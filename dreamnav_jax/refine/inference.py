@@ -12,6 +12,10 @@ Scorers (lower is better):
   "denoise" — not in the paper: the world model's denoising error on the target's own latent under the
       candidate's condition, averaged over a few (t, ε) draws: the diffusion model used as a likelihood
       ("Your Diffusion Model is Secretly a Zero-Shot Classifier", Li et al. 2023). No sampling loop.
+  "warp" — not in the paper, no learning: the source warped to each candidate by the protocol's ground-plane
+      homography (`pairuav.warp`), pixel MSE to the target, the best over the source frames consistent with the
+      candidate (a masked split hides the source's frame); `params` may be None. `refine_over_lattice` scores
+      all 211 legal labels this way;
   "oracle" — a perfect world model: pixel MSE of the candidates' true views (`views=`), which only the
       synthetic world can render (`refine.evaluate.true_views`); the upper bound at a candidate set.
 
@@ -32,12 +36,12 @@ from flax import nnx, struct
 
 from dreamnav_jax.data.images import to_signed_unit, to_unit_interval
 from dreamnav_jax.errors import UserError
-from dreamnav_jax.pairuav import geometry
+from dreamnav_jax.pairuav import geometry, warp
 from dreamnav_jax.refine import diffusion
 
 GRID_HEADING_DEG = (-10.0, 0.0, 10.0)  # the paper's offsets
 GRID_RANGE_M = (-1.5, 0.0, 1.5)
-SCORES = ("imagine", "denoise", "oracle")
+SCORES = ("imagine", "denoise", "warp", "oracle")
 
 
 def grid_offsets(heading_deg=GRID_HEADING_DEG, range_m=GRID_RANGE_M) -> np.ndarray:
@@ -128,10 +132,14 @@ def denoise_timesteps(draws: int, num_train_steps: int, t_range=(0.0, 1.0)):
     return jnp.asarray(np.minimum((centres * num_train_steps).astype(np.int32), num_train_steps - 1))
 
 
-def _check_inputs(params: WorldParams, src, tgt, candidates, views, score: str):
+def _check_inputs(params: WorldParams | None, src, tgt, candidates, views, score: str):
     if score not in SCORES:
         raise UserError(f"score={score!r} is not one of {SCORES}")
-    want = (params.image_px, params.image_px, 3)
+    if params is None and score != "warp":
+        raise UserError(f"refine: score={score!r} needs the world model's params (load_world_params); only "
+                        "score='warp' works without them")
+    side = src.shape[-2] if params is None else params.image_px
+    want = (side, side, 3)
     for name, image in (("src", src), ("tgt", tgt)):
         if tuple(image.shape[-3:]) != want:
             raise UserError(f"refine: {name} has shape {tuple(image.shape)}; the world model takes images of "
@@ -150,8 +158,8 @@ def _check_inputs(params: WorldParams, src, tgt, candidates, views, score: str):
                             f"{candidates.shape[-2]} candidates")
 
 
-def _refine_pair(params: WorldParams, src, tgt, candidates, key, views, *, score, steps, eta, draws, t_range,
-                 return_images):
+def _refine_pair(params: WorldParams | None, src, tgt, candidates, key, views, *, score, steps, eta, draws, t_range,
+                 return_images, hfov_deg):
     """One pair: src, tgt (H, W, 3) uint8, candidates (K, 2), views (K, H, W, 3) uint8 or None."""
     target = to_signed_unit(tgt)
     images = None
@@ -182,6 +190,11 @@ def _refine_pair(params: WorldParams, src, tgt, candidates, key, views, *, score
             return jnp.mean((eps - noise) ** 2)
 
         scores = jax.vmap(one)(candidates)
+    elif score == "warp":
+        scores = warp.warp_scores(to_signed_unit(src), target, candidates, hfov_deg=hfov_deg)[0]
+        if return_images:
+            images = jax.vmap(lambda c: warp.warp_to_action(to_signed_unit(src), c[0], c[1], hfov_deg=hfov_deg)[0])(
+                candidates)
     else:
         images = to_signed_unit(views)
         scores = jnp.mean((images - target) ** 2, axis=(1, 2, 3))
@@ -190,9 +203,9 @@ def _refine_pair(params: WorldParams, src, tgt, candidates, key, views, *, score
     return RefineResult(action, best, candidates, scores, images if return_images else None)
 
 
-def refine(params: WorldParams, src, tgt, coarse=None, *, key, offsets=None, candidates=None, score: str = "imagine",
-           steps: int = 20, eta: float = 0.0, draws: int = 8, t_range=(0.0, 1.0), views=None,
-           return_images: bool = False) -> RefineResult:
+def refine(params: WorldParams | None, src, tgt, coarse=None, *, key, offsets=None, candidates=None,
+           score: str = "imagine", steps: int = 20, eta: float = 0.0, draws: int = 8, t_range=(0.0, 1.0), views=None,
+           return_images: bool = False, hfov_deg: float = geometry.HFOV_DEG) -> RefineResult:
     """Stage II: the candidate action whose imagined (or denoised, or true) view best matches the target.
 
     src, tgt: (H, W, 3) or (B, H, W, 3) uint8 images at the world model's size. coarse: (2,) or (B, 2)
@@ -201,7 +214,8 @@ def refine(params: WorldParams, src, tgt, coarse=None, *, key, offsets=None, can
     key: a PRNG key, split over the pairs of a batch (so a batch of B equals B calls with
     `jax.random.split(key, B)`); the K candidates of a pair share their draws. steps, eta: DDIM's
     ("imagine"); draws, t_range: the (t, ε) draws of "denoise" and the fraction of the schedule they cover;
-    views: (K, H, W, 3) / (B, K, H, W, 3) uint8 true views ("oracle"). Pure: jit it (with the keyword
+    views: (K, H, W, 3) / (B, K, H, W, 3) uint8 true views ("oracle"); hfov_deg: the cameras' field of view
+    ("warp"; params may be None there, and the images any square size). Pure: jit it (with the keyword
     arguments static) or call it inside jitted code. A NaN coarse action gives a NaN action.
     """
     src, tgt = jnp.asarray(src), jnp.asarray(tgt)
@@ -231,9 +245,11 @@ def refine(params: WorldParams, src, tgt, coarse=None, *, key, offsets=None, can
         candidates = jnp.asarray(candidates, jnp.float32)
         valid = jnp.all(jnp.isfinite(candidates), axis=(-2, -1))
     _check_inputs(params, src, tgt, candidates, views, score)
+    if score == "warp" and not isinstance(hfov_deg, jax.core.Tracer):
+        warp.check_hfov(hfov_deg)
     run = lambda s, t, c, k, v: _refine_pair(  # noqa: E731
         params, s, t, c, k, v, score=score, steps=steps, eta=eta, draws=draws, t_range=t_range,
-        return_images=return_images)
+        return_images=return_images, hfov_deg=hfov_deg)
     if single:
         result = run(src, tgt, candidates, key, views)
     else:
@@ -243,3 +259,18 @@ def refine(params: WorldParams, src, tgt, coarse=None, *, key, offsets=None, can
         result = jax.vmap(run, in_axes=(0, 0, 0, 0, None if views is None else 0))(src, tgt, candidates, keys, views)
     action = jnp.where(valid[..., None], result.action, jnp.nan)
     return result._replace(action=action)
+
+
+def refine_over_lattice(src, tgt, *, hfov_deg: float = geometry.HFOV_DEG) -> RefineResult:
+    """The warp scorer over all 211 legal labels (`pairuav.warp.lattice_warp_scores`, from the 2,916 frame pairs):
+    src, tgt (H, H, 3) or (B, H, H, 3) uint8 → RefineResult with candidates (…, 211, 2). No learning, no prior: the
+    direct alignment every learned row must beat. Pure (jit it with hfov_deg static or traced)."""
+    src, tgt = jnp.asarray(src), jnp.asarray(tgt)
+    labels = jnp.asarray(warp.lattice_labels())
+
+    def one(s, t):
+        scores = warp.lattice_warp_scores(to_signed_unit(s), to_signed_unit(t), hfov_deg=hfov_deg)
+        best = jnp.argmin(scores)
+        return RefineResult(labels[best], best, labels, scores, None)
+
+    return one(src, tgt) if src.ndim == 3 else jax.vmap(one)(src, tgt)

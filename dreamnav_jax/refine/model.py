@@ -4,6 +4,14 @@ Given a noisy target latent z_t, its timestep t, the source image S as the Contr
 action p = (heading_deg, range_m) as pose tokens, it predicts the noise: ε_θ(z_t, t, H_φ(S), E_p(p)).
 The pose tokens reach both the UNet's and the ControlNet's cross-attention.
 
+Past the paper, the network can see the source warped to the candidate's pose (`pairuav.warp`, the protocol's
+ground-plane homography) pixel-aligned with its output: `WorldConfig.concat` puts it (and its validity mask) beside
+the noisy latent, folded onto the latent grid (space-to-depth), as InstructPix2Pix and Zero-1-to-3 concatenate
+their conditions; `WorldConfig.hint` gives the ControlNet the warped source instead of the source (a hint aligned
+with the output, which is what a ControlNet assumes). The paper's build is hint="source", concat="none". Every
+build keeps the pose tokens, and the call takes the same arguments: the warp is computed inside, from the source
+and the candidate's pose, so `refine`, DDIM and training need no change.
+
 Training has two phases (`PHASES`): "pretrain" trains everything (standing in for the pretrained
 generative prior that cannot be downloaded here); "finetune" is the paper's: LoRA adapters are added to
 the ControlNet and the UNet's up blocks, and only the pose encoder, the LoRA adapters, the hint block
@@ -30,10 +38,13 @@ from dreamnav_jax.models.lora import LORA_PARAM_PATTERN, LoRAConfig, add_lora
 from dreamnav_jax.models.pose_encoder import PoseEncoder, PoseEncoderConfig
 from dreamnav_jax.models.unet import UNet, UNetConfig
 from dreamnav_jax.models.vae import sample_posterior
+from dreamnav_jax.pairuav import geometry, warp
 from dreamnav_jax.refine import diffusion
 from dreamnav_jax.refine.rgb_loss import rgb_pose_loss
 
 PHASES = ("pretrain", "finetune")
+HINTS = ("source", "warp")  # what the ControlNet's hint block sees
+CONCATS = ("none", "source", "warp")  # what is concatenated with the noisy latent
 # the parameters each phase trains (regexes over parameter paths); None: all of them
 TRAINABLE = {
     "pretrain": None,
@@ -50,11 +61,45 @@ class WorldConfig:
     lora: LoRAConfig = LoRAConfig()
     diffusion: diffusion.DiffusionConfig = diffusion.DiffusionConfig()  # what the UNet's output means
     phase: str = "pretrain"
+    hint: str = "source"  # the paper's; "warp": the source warped to the candidate's pose
+    concat: str = "none"  # the paper's; "source" or "warp" (+ its validity mask) beside the noisy latent
+    warp_hfov_deg: float = geometry.HFOV_DEG  # the cameras' field of view the warp assumes (dreamnav fit-fov)
 
     def __post_init__(self):
         check_fields(self, type(self).__name__)
         if self.phase not in PHASES:
             raise UserError(f"WorldConfig.phase={self.phase!r} is not one of {PHASES}")
+        if self.hint not in HINTS:
+            raise UserError(f"WorldConfig.hint={self.hint!r} is not one of {HINTS}")
+        if self.concat not in CONCATS:
+            raise UserError(f"WorldConfig.concat={self.concat!r} is not one of {CONCATS}")
+        warp.check_hfov(self.warp_hfov_deg, "WorldConfig.warp_hfov_deg")
+
+    @property
+    def uses_warp(self) -> bool:
+        return self.hint == "warp" or self.concat == "warp"
+
+    @property
+    def concat_channels(self) -> int:
+        """Channels the concatenated condition adds to the UNet's input: 3 (RGB) + 1 (mask, for the warp) per pixel,
+        folded f × f onto the latent grid (f the hint block's factor, the VAE's)."""
+        per_pixel = {"none": 0, "source": 3, "warp": 4}[self.concat]
+        return per_pixel * self.controlnet.hint_downsample_factor ** 2
+
+
+def space_to_depth(images, factor: int):
+    """(B, H, W, C) → (B, H/f, W/f, f·f·C): each f × f block of pixels as channels of one latent cell."""
+    b, h, w, c = images.shape
+    blocks = images.reshape(b, h // factor, factor, w // factor, factor, c)
+    return blocks.transpose(0, 1, 3, 2, 4, 5).reshape(b, h // factor, w // factor, factor * factor * c)
+
+
+def warped_condition(hint, heading_deg, range_m, hfov_deg: float):
+    """The source (B, H, W, 3) in [0, 1] warped to each candidate's pose from the estimated source distance
+    (`pairuav.warp.warp_to_action`): (warped (B, H, W, 3) in [0, 1], validity (B, H, W, 1))."""
+    warped, valid = jax.vmap(lambda image, h, r: warp.warp_to_action(image, h, r, hfov_deg=hfov_deg))(
+        hint, heading_deg, range_m)
+    return warped, valid[..., None]
 
 
 class WorldModel(nnx.Module):
@@ -65,7 +110,10 @@ class WorldModel(nnx.Module):
     def __init__(self, config: WorldConfig, rngs: nnx.Rngs, *, lora: bool | None = None):
         """`lora`: add the adapters (default: when the phase is "finetune")."""
         self.config = config
-        self.unet = UNet(config.unet, rngs)
+        unet_config = config.unet
+        if config.concat_channels:
+            unet_config = dataclasses.replace(unet_config, in_channels=unet_config.in_channels + config.concat_channels)
+        self.unet = UNet(unet_config, rngs)
         self.controlnet = ControlNet.from_unet(self.unet, config.controlnet, rngs)
         self.pose_encoder = PoseEncoder(derive(config.pose, "WorldConfig.pose",
                                                token_dim=config.unet.cross_attention_dim), rngs)
@@ -74,9 +122,18 @@ class WorldModel(nnx.Module):
 
     def __call__(self, latents, timesteps, heading_deg, range_m, hint):
         chex.assert_equal_shape([timesteps, heading_deg, range_m])
+        config = self.config
         context = self.pose_encoder(heading_deg, range_m)
-        down, mid = self.controlnet(latents, timesteps, context, hint)
-        return self.unet(latents, timesteps, context, down, mid)
+        x = latents
+        if config.uses_warp:
+            warped, valid = warped_condition(hint, heading_deg, range_m, config.warp_hfov_deg)
+            warped = warped.astype(hint.dtype)
+        if config.concat != "none":
+            condition = jnp.concatenate([warped, valid.astype(hint.dtype)], -1) if config.concat == "warp" else hint
+            x = jnp.concatenate([latents, space_to_depth(condition, config.controlnet.hint_downsample_factor)
+                                 .astype(latents.dtype)], -1)
+        down, mid = self.controlnet(x, timesteps, context, warped if config.hint == "warp" else hint)
+        return self.unet(x, timesteps, context, down, mid)
 
 
 class WorldFunctions(NamedTuple):

@@ -6,7 +6,8 @@ On a fixed, seeded subset of a labelled split (the same pairs for every row), it
 run, then refines those predictions with each method: a scorer ("imagine", the paper's; "denoise";
 "oracle", the synthetic world's true views: the upper bound of a perfect world model) × a candidate set
 ("grid", the paper's 3×3 offsets; "lattice", the K most likely legal labels under Stage I's prediction;
-"hybrid", the lattice plus the geometric baseline's estimate where it verified a homography). For each row:
+"hybrid", the lattice plus the geometric baseline's estimate where it verified a homography; "all", every one of the
+211 legal labels, for the "warp" scorer only: no learning, no prior). For each row:
 the benchmark's metrics (beside Stage I, its prediction snapped to the label lattice, and the geometric
 baseline), the selector's accuracy (how often it picked the candidate nearest the truth),
 how often the truth was among the candidates, and paired bootstrap intervals of the differences to
@@ -33,12 +34,13 @@ from dreamnav_jax.coarse.train import TrainConfig
 from dreamnav_jax.data.images import from_signed_unit
 from dreamnav_jax.errors import DataError, UserError, check_fields
 from dreamnav_jax.fileio import write_text_atomic
-from dreamnav_jax.pairuav import dataset, metrics
+from dreamnav_jax.pairuav import dataset, geometry, metrics, warp
 from dreamnav_jax.pairuav.predictions import save_predictions
-from dreamnav_jax.refine.inference import SCORES, grid_candidates, grid_offsets, lattice_candidates, refine
+from dreamnav_jax.refine.inference import (SCORES, grid_candidates, grid_offsets, lattice_candidates, refine,
+                                           refine_over_lattice)
 from dreamnav_jax.refine.train import WorldTrainConfig
 
-CANDIDATE_SETS = ("grid", "lattice", "hybrid")
+CANDIDATE_SETS = ("grid", "lattice", "hybrid", "all")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,6 +72,9 @@ class RefineEvalConfig:
             if score not in SCORES or candidates not in CANDIDATE_SETS:
                 raise UserError(f"RefineEvalConfig.methods: {method!r} is not <scorer>/<candidates> with a scorer in "
                                 f"{SCORES} and candidates in {CANDIDATE_SETS}")
+            if candidates == "all" and score != "warp":
+                raise UserError(f"RefineEvalConfig.methods: {method!r}: all 211 labels are scored by the warp only "
+                                "(warp/all); the learned scorers take a candidate set")
         if self.pairs < 0 or self.batch_pairs < 1 or self.lattice_k < 2 or self.denoise_draws < 1:
             raise UserError(f"RefineEvalConfig: pairs={self.pairs} must be >= 0, batch_pairs={self.batch_pairs} >= 1, "
                             f"lattice_k={self.lattice_k} >= 2, denoise_draws={self.denoise_draws} >= 1")
@@ -81,6 +86,8 @@ def candidate_set(kind: str, coarse: np.ndarray, *, lattice_k: int, sigmas: tupl
     where the geometric baseline verified a homography (`fitted`), its estimate (else the lattice's K-th)."""
     if kind == "grid":
         return np.asarray(grid_candidates(coarse, grid_offsets()))
+    if kind == "all":
+        return np.broadcast_to(warp.lattice_labels(), (len(coarse),) + warp.lattice_labels().shape)
     lattice = np.asarray(lattice_candidates(coarse, lattice_k, heading_sigma_deg=sigmas[0], range_sigma_m=sigmas[1]))
     if kind == "lattice":
         return lattice
@@ -90,12 +97,17 @@ def candidate_set(kind: str, coarse: np.ndarray, *, lattice_k: int, sigmas: tupl
 
 
 @functools.lru_cache(maxsize=8)
-def compiled_refine(score: str, steps: int, eta: float, draws: int, t_range: tuple, return_images: bool):
+def compiled_refine(score: str, steps: int, eta: float, draws: int, t_range: tuple, return_images: bool,
+                    hfov_deg: float = geometry.HFOV_DEG, every_label: bool = False):
     """`refine` jitted for (params, src, tgt, candidates, key, views), one compiled function per setting, shared
-    by refine-eval and servo (so the demo compiles each scorer once)."""
+    by refine-eval and servo (so the demo compiles each scorer once). `every_label` (score "warp"):
+    `refine_over_lattice`, the candidates' values ignored (they are the 211 labels)."""
+    if every_label:
+        return jax.jit(lambda params, src, tgt, candidates, key, views: refine_over_lattice(src, tgt,
+                                                                                            hfov_deg=hfov_deg))
     return jax.jit(lambda params, src, tgt, candidates, key, views: refine(
         params, src, tgt, candidates=candidates, key=key, score=score, steps=steps, eta=eta, draws=draws,
-        t_range=t_range, views=views, return_images=return_images))
+        t_range=t_range, views=views, return_images=return_images, hfov_deg=hfov_deg))
 
 
 def _paired_interval(a: np.ndarray, b: np.ndarray, rng: np.random.Generator, resamples: int) -> list[float]:
@@ -173,7 +185,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
         candidates = candidate_set(kind, coarse, lattice_k=config.lattice_k, sigmas=sigmas, geometric=geometric,
                                    fitted=fitted)
         run = compiled_refine(score, config.ddim_steps, config.eta, config.denoise_draws, tuple(config.denoise_t_range),
-                        method == drawn)
+                              method == drawn, world_config.world.warp_hfov_deg, kind == "all")
         chosen = np.zeros((n, 2), np.float32)
         seconds = 0.0  # refine calls and (oracle) renders, not the compilation
         batches = tqdm(range(0, n, config.batch_pairs), desc=f"refine {method}", disable=not progress, leave=False)
