@@ -212,9 +212,12 @@ def _cmd_eval_world(args) -> int:
     from dreamnav_jax.refine.evaluate import evaluate_world
 
     config, workdir = _experiment(args)
-    evaluate_world(config, workdir, args.split, pairs=args.pairs, ddim_steps=args.ddim_steps, seed=args.seed,
+    from dreamnav_jax.refine.evaluate import HELDOUT
+
+    splits = tuple(args.split or ("test_labelled", HELDOUT))
+    evaluate_world(config, workdir, splits, pairs=args.pairs, ddim_steps=args.ddim_steps, seed=args.seed,
                    progress=not args.quiet)
-    print(f"wrote {workdir}/world-{args.split}.json and {workdir}/world-{args.split}.png")
+    print(f"wrote {workdir}/world-eval.json and " + ", ".join(f"{workdir}/world-{s}.png" for s in splits))
     return 0
 
 
@@ -378,7 +381,8 @@ def build_parser() -> argparse.ArgumentParser:
                            "(SLURM's, or DREAMNAV_COORDINATOR, DREAMNAV_NUM_PROCESSES, DREAMNAV_PROCESS_ID); run the "
                            "same command on every host (README: Training on several GPUs or hosts)")
         if name == "eval-world":
-            p.add_argument("--split", default="test_labelled", help="a labelled split with scene files")
+            p.add_argument("--split", action="append", help="a labelled split with scene files, or train_heldout (the "
+                           "training split's held-out buildings); repeatable (default: test_labelled and train_heldout)")
             p.add_argument("--pairs", type=int, default=32, help="seeded pairs to imagine (default 32)")
             p.add_argument("--ddim-steps", type=int, default=20, help="DDIM steps per view (default 20)")
             p.add_argument("--seed", type=int, default=0)

@@ -31,17 +31,25 @@ ROWS = (("(a) RGB ResNet, plain angle", "synth_rgb_resnet_plain.py"),
         ("(c) dual-cue ViT, trig = Stage I", "synth_demo.py"))
 STAGE_I = "synth_demo.py"
 STAGE_II_ROW = "(c) + Stage II: imagine x 3x3 grid = DreamNav"
-# the refine-eval methods the demo reports, and the names of their rows (the paper's method first)
-REFINE_ROWS = (("imagine/grid", STAGE_II_ROW),
-               ("denoise/grid", "(c) + denoise x 3x3 grid"),
-               ("denoise/hybrid", "(c) + denoise x lattice & geometric"),
-               ("oracle/grid", "(c) + oracle x 3x3 grid (a perfect world model)"),
-               ("oracle/hybrid", "(c) + oracle x lattice & geometric (a perfect world model)"))
-PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE", "world model", "refine",
-          "servo", "submission and report")
+# the refine-eval methods the demo reports: (method, row name, world model). "paper": the paper's build (pretrain +
+# the paper's finetune), whose imagine x grid is the paper's row; "geometry": the geometry-aware build
+# (`synth_world_warp.py`), past the paper; the warp and oracle rows use no world model (they run with the latter)
+REFINE_ROWS = (("imagine/grid", STAGE_II_ROW, "paper"),
+               ("denoise/hybrid", "(c) + denoise x lattice & geometric", "paper"),
+               ("imagine/grid", "(c) + geometry-aware imagine x 3x3 grid", "geometry"),
+               ("denoise/hybrid", "(c) + geometry-aware denoise x lattice & geometric", "geometry"),
+               ("warp/grid", "(c) + warp x 3x3 grid (no learning)", "geometry"),
+               ("warp/hybrid", "(c) + warp x lattice & geometric (no learning)", "geometry"),
+               ("warp/all", "warp over all 211 labels (no learning, no Stage I)", "geometry"),
+               ("oracle/grid", "(c) + oracle x 3x3 grid (a perfect world model)", "geometry"),
+               ("oracle/hybrid", "(c) + oracle x lattice & geometric (a perfect world model)", "geometry"))
+WORLD_MODELS = ("pretrain", "finetune", "geometry")  # the world models the demo trains, each given the fidelity test
+PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE", "world model",
+          "geometry-aware world model", "fidelity", "refine", "servo", "submission and report")
 # seconds each phase took in a fresh-clone `make demo` on 2 CPU cores (README), printed as the expectation
 EXPECTED_S = {"data": 90, "check-data": 2, "Stage I training": 1060, "Stage I evaluation": 130, "VAE": 240,
-              "world model": 390, "refine": 215, "servo": 180, "submission and report": 5}
+              "world model": 390, "geometry-aware world model": 330, "fidelity": 240, "refine": 300, "servo": 180,
+              "submission and report": 5}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +69,10 @@ class DemoConfig:
     world_overrides: tuple = ()  # both phases of the world model
     pretrain_overrides: tuple = ("steps=800",)
     finetune_overrides: tuple = ("steps=250", "warmup_steps=25")
+    geometry_overrides: tuple = ("steps=800",)  # the geometry-aware build: the paper's pretraining budget
+    fidelity_pairs: int = 24  # eval-world's pairs per split (no self-pair), for each world model
+    fidelity_ddim_steps: int = 20
+    fidelity_loss_pairs: int = 128  # pairs of the conditioning gains
     refine_overrides: tuple = ()
     servo_overrides: tuple = ("episodes=32",)
     expected_s: tuple = tuple(EXPECTED_S.items())  # (phase, seconds) printed at each phase's start
@@ -79,12 +91,14 @@ class DemoConfig:
                              "world.unet.num_heads=2", "world.unet.cross_attention_dim=8", "world.unet.norm_num_groups=4",
                              "world.controlnet.hint_block_channels=(4, 8, 8)", "world.pose.hidden=16",
                              "world.pose.num_tokens=2", "world.lora.rank=2", "world.lora.alpha=2.0"),
-            pretrain_overrides=steps(30), finetune_overrides=steps(10),
+            pretrain_overrides=steps(30), finetune_overrides=steps(10), geometry_overrides=steps(30),
+            fidelity_pairs=4, fidelity_ddim_steps=4, fidelity_loss_pairs=16,
             refine_overrides=("pairs=8", "ddim_steps=4", "denoise_draws=2", "bootstrap=200", "pictures=2"),
             servo_overrides=("episodes=4", "max_steps=2", "ddim_steps=4", "denoise_draws=2", "batch=8",
                              "trajectories=2"),
             expected_s=(("data", 25), ("check-data", 3), ("Stage I training", 90), ("Stage I evaluation", 40),
-                        ("VAE", 30), ("world model", 90), ("refine", 90), ("servo", 40), ("submission and report", 10)))
+                        ("VAE", 30), ("world model", 90), ("geometry-aware world model", 45), ("fidelity", 60),
+                        ("refine", 120), ("servo", 40), ("submission and report", 10)))
         return dataclasses.replace(config, **changes)
 
 
@@ -113,7 +127,8 @@ def baselines(n: int, seed: int) -> dict[str, np.ndarray]:
 
 def experiments(config: DemoConfig, data_root: Path) -> dict:
     """Every experiment of the demo, loaded from its file with the demo's data root and overrides:
-    {"rows": {file: TrainConfig}, "vae", "pretrain", "finetune", "refine", "servo"}. The world model's and the
+    {"rows": {file: TrainConfig}, "vae", "pretrain", "finetune", "geometry", "refine", "refine_geometry", "servo"}
+    ("refine": with the paper's world model; "refine_geometry": with the geometry-aware one). The world model's and the
     evaluations' nested configs are replaced by the demo's own, so one override reaches every place it matters."""
     from dreamnav_jax.config import apply_overrides, load_experiment
 
@@ -131,15 +146,21 @@ def experiments(config: DemoConfig, data_root: Path) -> dict:
     pretrain = world_phase("synth_world_pretrain.py", config.pretrain_overrides)
     finetune = dataclasses.replace(world_phase("synth_world_finetune.py", config.finetune_overrides),
                                    init_from=str(data_root.parent / pretrain.name))
+    geometry = world_phase("synth_world_warp.py", config.geometry_overrides)
     stage_i = rows[STAGE_I]
     refine = load_experiment(EXPERIMENTS / "synth_refine.py", data_root=root)
-    refine = dataclasses.replace(refine, world=finetune, coarse=stage_i, methods=tuple(m for m, _ in REFINE_ROWS))
+    refine = dataclasses.replace(refine, world=finetune, coarse=stage_i,
+                                 methods=tuple(m for m, _, w in REFINE_ROWS if w == "paper"))
     refine = apply_overrides(refine, config.refine_overrides, source="DemoConfig.refine_overrides")
+    refine_geometry = dataclasses.replace(refine, name=f"{refine.name}_geometry", world=geometry,
+                                          world_workdir=str(data_root.parent / geometry.name),
+                                          methods=tuple(m for m, _, w in REFINE_ROWS if w == "geometry"))
     servo = load_experiment(EXPERIMENTS / "synth_servo.py", data_root=root)
     servo = dataclasses.replace(servo, world=finetune, coarse=stage_i,
                                 policies=("geometric", "stage1", "stage1+imagine/grid", "stage1+denoise/grid"))
     servo = apply_overrides(servo, config.servo_overrides, source="DemoConfig.servo_overrides")
-    return {"rows": rows, "vae": vae, "pretrain": pretrain, "finetune": finetune, "refine": refine, "servo": servo}
+    return {"rows": rows, "vae": vae, "pretrain": pretrain, "finetune": finetune, "geometry": geometry,
+            "refine": refine, "refine_geometry": refine_geometry, "servo": servo}
 
 
 class Phases:
@@ -182,6 +203,7 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     from dreamnav_jax.coarse.train import train as train_coarse
     from dreamnav_jax.refine import autoencoder
     from dreamnav_jax.refine import train as world_train
+    from dreamnav_jax.refine.evaluate import HELDOUT, evaluate_world
     from dreamnav_jax.refine.refine_eval import refine_eval
     from dreamnav_jax.report import write_report
     from dreamnav_jax.servo import servo
@@ -235,12 +257,29 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     for phase in ("pretrain", "finetune"):
         result = world_train.train(exps[phase], out / exps[phase].name, progress=progress)
         print(f"  {exps[phase].name}: validation L_diff {result['val_loss']:.4f}")
+    phases.start("geometry-aware world model", f"{exps['geometry'].name}: the source warped to the candidate's pose "
+                 f"beside the noisy latent and as the hint, {exps['geometry'].steps} steps")
+    result = world_train.train(exps["geometry"], out / exps["geometry"].name, progress=progress)
+    print(f"  {exps['geometry'].name}: validation L_diff {result['val_loss']:.4f}")
 
-    refine_config = exps["refine"]
-    phases.start("refine", f"Stage I refined by the world model on {refine_config.pairs} seeded pairs of "
-                 f"{refine_config.split}, {len(refine_config.methods)} methods")
+    phases.start("fidelity", f"eval-world on each world model: {config.fidelity_pairs} pairs (no self-pair) of the "
+                 "unseen test campuses and of the training campuses' held-out buildings")
+    fidelity = {}
+    for phase in WORLD_MODELS:
+        experiment = exps[phase]
+        print(f"  {experiment.name}:")
+        fidelity[experiment.name] = evaluate_world(
+            experiment, out / experiment.name, ("test_labelled", HELDOUT), pairs=config.fidelity_pairs,
+            ddim_steps=config.fidelity_ddim_steps, loss_pairs=config.fidelity_loss_pairs, pictures=2,
+            progress=progress)
+
+    refine_config, refine_geometry = exps["refine"], exps["refine_geometry"]
+    phases.start("refine", f"Stage I refined on {refine_config.pairs} seeded pairs of {refine_config.split}: "
+                 f"{len(refine_config.methods)} methods with the paper's world model, "
+                 f"{len(refine_geometry.methods)} with the geometry-aware one or none")
     refined = refine_eval(refine_config, out / refine_config.name, progress=progress)
-    subset, predictions = _subset_table(config, exps, out, refined)
+    refined_geometry = refine_eval(refine_geometry, out / refine_geometry.name, progress=progress)
+    subset, predictions = _subset_table(config, exps, out, refined, refined_geometry)
     print(f"\nthe demo's table ({refined['pairs']} seeded pairs of {refine_config.split}, the paper's ablation order, "
           "then the baselines and the rows past the paper):")
     print(metrics.metrics_table(subset))
@@ -261,7 +300,9 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     phases.stop()
     result = {"quick": config.quick, "test": full, "subset": subset, "subset_pairs": refined["pairs"],
               "subset_split": refine_config.split,
-              "refine": {k: v for k, v in refined.items() if k != "predictions"}, "servo": {k: v for k, v in servoed.items() if k != "runs"},
+              "refine": {k: v for k, v in refined.items() if k != "predictions"},
+              "refine_geometry": {k: v for k, v in refined_geometry.items() if k != "predictions"},
+              "world": fidelity, "servo": {k: v for k, v in servoed.items() if k != "runs"},
               "phase_seconds": phases.seconds, "seconds": time.perf_counter() - started,
               "data": [{"split": r.split, "buildings": r.buildings, "images": r.images, "pairs": r.pairs,
                         "image_sizes": sorted({f"{w}x{h}" for w, h in r.image_sizes})} for r in reports]}
@@ -272,32 +313,41 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     return result
 
 
-def _subset_table(config: DemoConfig, exps: dict, out: Path, refined: dict) -> tuple[dict, dict]:
-    """The refine subset's table in the paper's order: rows (a)–(c), (c) + Stage II; the baselines; past the paper.
-    Returns (table {row: metrics}, predictions {row: (N, 2)})."""
+def _subset_table(config: DemoConfig, exps: dict, out: Path, refined: dict, refined_geometry: dict) -> tuple[dict, dict]:
+    """The refine subset's table in the paper's order: rows (a)–(c), (c) + Stage II; the baselines; past the paper
+    (`REFINE_ROWS`, from the two refine-evals: the paper's world model and the geometry-aware one). Both ran on the
+    same seeded pairs. Returns (table {row: metrics}, predictions {row: (N, 2)})."""
+    if refined["rows"] != refined_geometry["rows"]:
+        raise RuntimeError("the two refine-evals ran on different pairs")
     index = dataset.load_index(exps["refine"].data_root, exps["refine"].split, progress=False)
     rows = np.asarray(refined["rows"])
     gt, source_frame = dataset.load_labels(index)
     gt, source_frame = gt[rows], source_frame[rows]
-    refined_pred, refined_table = refined["predictions"], refined["table"]
-    predictions = {}
+    by_world = {"paper": refined, "geometry": refined_geometry}
+    predictions, tables = {}, {}
     for name, filename in config.rows:
         experiment = exps["rows"][filename]
-        predictions[name] = (refined_pred["Stage I"] if filename == STAGE_I else
+        predictions[name] = (refined["predictions"]["Stage I"] if filename == STAGE_I else
                              subset_predictions(experiment, out / experiment.name, exps["refine"].split, rows))
-    renamed = {f"Stage I + {m}": name for m, name in REFINE_ROWS}
-    if "Stage I + imagine/grid" in refined_pred:
-        predictions[STAGE_II_ROW] = refined_pred["Stage I + imagine/grid"]
+        if filename == STAGE_I:
+            tables[name] = refined["table"]["Stage I"]
+    stage_ii = next((r for r in REFINE_ROWS if r[1] == STAGE_II_ROW), None)
+    past = [r for r in REFINE_ROWS if r[1] != STAGE_II_ROW]
+    for method, name, world_model in ([stage_ii] if stage_ii else []):
+        if f"Stage I + {method}" in by_world[world_model]["predictions"]:
+            predictions[name] = by_world[world_model]["predictions"][f"Stage I + {method}"]
+            tables[name] = by_world[world_model]["table"][f"Stage I + {method}"]
     predictions.update(baselines(len(rows), config.seed))
-    predictions["(d) geometric, no training"] = refined_pred["geometric"]
-    predictions["(c) + snap"] = refined_pred["Stage I + snap"]
-    predictions.update({renamed[k]: v for k, v in refined_pred.items() if k in renamed and renamed[k] != STAGE_II_ROW})
-    stage_i_name = next(name for name, f in config.rows if f == STAGE_I)
-    table = {}
-    for name, pred in predictions.items():
-        source = {STAGE_II_ROW: "Stage I + imagine/grid", "(d) geometric, no training": "geometric",
-                  "(c) + snap": "Stage I + snap", stage_i_name: "Stage I",
-                  **{v: k for k, v in renamed.items()}}.get(name)
-        # the refine table's rows carry its extras (selector accuracy, intervals); the others are scored here
-        table[name] = refined_table[source] if source in refined_table else metrics.summarize(pred, gt, source_frame)
+    predictions["(d) geometric, no training"] = refined["predictions"]["geometric"]
+    tables["(d) geometric, no training"] = refined["table"]["geometric"]
+    predictions["(c) + snap"] = refined["predictions"]["Stage I + snap"]
+    tables["(c) + snap"] = refined["table"]["Stage I + snap"]
+    for method, name, world_model in past:
+        source = f"Stage I + {method}"
+        if source in by_world[world_model]["predictions"]:
+            predictions[name] = by_world[world_model]["predictions"][source]
+            tables[name] = by_world[world_model]["table"][source]
+    # the refine tables' rows carry their extras (selector accuracy, intervals); the others are scored here
+    table = {name: tables[name] if name in tables else metrics.summarize(pred, gt, source_frame)
+             for name, pred in predictions.items()}
     return table, predictions

@@ -162,14 +162,33 @@ def _settings(config, exps: dict, result: dict) -> list[str]:
                      f"{e.coarse.image_px} px, {e.coarse.angle_loss} loss |")
     lines.append(f"| VAE | `synth_vae.py` | {vae.steps} | {vae.batch_size} | {vae.image_px} px, channels "
                  f"{tuple(vae.vae.block_out_channels)} |")
-    for label, e in (("world model, pretrain", pre), ("world model, finetune (the paper's)", fine)):
+    for label, e in (("world model, pretrain", pre), ("world model, finetune (the paper's)", fine),
+                     ("geometry-aware world model (past the paper)", exps["geometry"])):
         lines.append(f"| {label} | `{e.name}.py` | {e.steps} | {e.batch_size} | UNet "
                      f"{tuple(e.world.unet.block_out_channels)}, {e.world.diffusion.prediction_type}, LoRA rank "
-                     f"{e.world.lora.rank} |")
+                     f"{e.world.lora.rank}, hint {e.world.hint}, concat {e.world.concat} |")
     lines += ["", f"Refine: {refine.pairs} seeded pairs of `{refine.split}`, DDIM {refine.ddim_steps} steps, "
               f"{refine.denoise_draws} denoising draws, lattice K = {refine.lattice_k}. Servo: {servo.episodes} "
               f"episodes, at most {servo.max_steps} steps, stop below {servo.stop_heading_deg:g}° and "
               f"{servo.stop_range_m:g} m, actuator noise {servo.noise_heading_deg:g}° / {servo.noise_range_m:g} m."]
+    return lines
+
+
+def _fidelity_table(world: dict) -> list[str]:
+    """eval-world's figures of each world model, per split: PSNR and SSIM at the true action beside copying the source,
+    the warp and the VAE, and the pose sensitivity with its interval (the model's, then the warp's)."""
+    if not world:
+        return ["(no fidelity test in this run)"]
+    lines = ["| world model | split | PSNR model / copy / warp / VAE (dB) | SSIM model / copy / warp / VAE | "
+             "pose sensitivity model [95 %] | warp |", "|---|---|---|---|---|---|"]
+    for name, report in world.items():
+        for split, r in report["splits"].items():
+            psnr = " / ".join(f"{r['psnr_db'][k]['mean']:.2f}" for k in ("model", "copy", "warp", "vae"))
+            ssim = " / ".join(f"{r['ssim'][k]['mean']:.3f}" for k in ("model", "copy", "warp", "vae"))
+            sens = r["pose_sensitivity"]
+            lo, hi = sens["model"]["interval_95"]
+            lines.append(f"| {name} | {split} ({r['pairs']} pairs) | {psnr} | {ssim} | {100 * sens['model']['mean']:.1f} "
+                         f"% [{100 * lo:.0f}, {100 * hi:.0f}] | {100 * sens['warp']['mean']:.1f} % |")
     return lines
 
 
@@ -187,7 +206,8 @@ def write_report(out: Path, config, exps: dict, result: dict, predictions: dict[
              "loss", "mae_heading_deg") for name, f in config.rows]
     runs += [("VAE", out / exps["vae"].name, "loss", "psnr_db"),
              ("world model, pretrain", out / exps["pretrain"].name, "loss", "val_loss"),
-             ("world model, finetune", out / exps["finetune"].name, "loss", "val_loss")]
+             ("world model, finetune", out / exps["finetune"].name, "loss", "val_loss"),
+             ("geometry-aware world model", out / exps["geometry"].name, "loss", "val_loss")]
     plot_training_curves(runs, out / "fig-curves.png")
     figures["curves"] = "fig-curves.png"
 
@@ -209,6 +229,8 @@ def write_report(out: Path, config, exps: dict, result: dict, predictions: dict[
         plot_overhead(scenes, shown, drawn, out / "fig-overhead.png")
         figures["overhead"] = "fig-overhead.png"
     for key, source in (("imagination", out / refine.name / f"refine-{refine.split}.png"),
+                        ("world", out / exps["geometry"].name / "world-test_labelled.png"),
+                        ("world-paper", out / exps["finetune"].name / "world-test_labelled.png"),
                         ("servo", out / servo.name / f"servo-{servo.split}.png")):
         if source.is_file():
             shutil.copyfile(source, out / f"fig-{key}.png")
@@ -237,6 +259,7 @@ def write_report(out: Path, config, exps: dict, result: dict, predictions: dict[
               (out / refine.name / f"refine-{refine.split}.txt").read_text().rstrip(), "```", "",
               f"## Stage I on the whole test split ({result['test'][next(iter(result['test']))].get('n', '')} pairs)",
               "", markdown_table(result["test"]), "",
+              "## The world models' fidelity", "", *_fidelity_table(result.get("world", {})), "",
               "## Closed-loop servoing", "", "```", (out / servo.name / f"servo-{servo.split}.txt").read_text().rstrip(),
               "```", "",
               "One-step numbers are the first action of each episode alone (what the benchmark scores); the closed loop "
@@ -249,6 +272,10 @@ def write_report(out: Path, config, exps: dict, result: dict, predictions: dict[
         "imagination": "The paper's 3×3 figure: for a few test pairs, the source and target, the nine imagined views "
                        "(red: chosen; green: nearest the truth; gold: both) and the synthetic world's true views at the same "
                        "nine actions.",
+        "world": "The geometry-aware world model on the unseen test campuses: per pair, the source, the protocol's "
+                 "warp at the true action, the imagined view there, the true view and the VAE's reconstruction of it; "
+                 "below, one wrong action of each kind of the pose test, imagined beside its true render.",
+        "world-paper": "The same for the paper's build (pretrain + the paper's finetune).",
         "overhead": "The overhead figure: the scene from above with the source, the true target and each method's "
                     "predicted target position.",
         "servo": "Closed-loop trajectories on the map: each policy's positions step by step, along the orbit.",

@@ -26,3 +26,23 @@ def test_blurred_copy_keeps_block_means():
     flat = jnp.full_like(a, 0.25)
     np.testing.assert_allclose(np.asarray(fidelity.blurred_copy(flat, 4)), 0.25, atol=1e-6)
     assert float(fidelity.psnr_db(blurred, a)[0]) < 40.0
+
+
+def test_the_fidelity_sample_has_no_self_pair_and_visible_wrong_actions(full_root):
+    from dreamnav_jax.pairuav import dataset, geometry
+    from dreamnav_jax.refine.evaluate import WRONG_ACTIONS, fidelity_sample, wrong_actions
+
+    index = dataset.load_index(full_root, "train", progress=False)
+    rows = fidelity_sample(index, 400, seed=0)
+    assert len(rows) == 400 and len(np.unique(rows)) == 400
+    assert np.all(index.frame_a[rows] != index.frame_b[rows])
+    assert np.array_equal(rows, fidelity_sample(index, 400, seed=0))  # seeded
+    for frame_a, frame_b in ((1, 54), (54, 1), (20, 30), (2, 2)):
+        label = np.array(geometry.pair_label(frame_a, frame_b), np.float32)
+        distance = float(geometry.orbit_state(frame_a)[1])
+        wrong = wrong_actions(label, distance)
+        assert wrong.shape == (2 * len(WRONG_ACTIONS), 2)
+        offsets = np.abs(np.stack([geometry.wrap180(wrong[:, 0] - label[0]), wrong[:, 1] - label[1]], -1))
+        assert np.all((offsets[:, 0] >= 10) | (offsets[:, 1] >= 45))  # none a model could not see
+        assert np.all(np.abs(wrong[:, 1]) <= geometry.MAX_ABS_RANGE_M)
+        assert np.all((distance + wrong[:, 1] >= 124 - 1e-3) & (distance + wrong[:, 1] <= 256 + 1e-3))

@@ -21,7 +21,7 @@ from dreamnav_jax.pairuav import dataset, geometry
 from dreamnav_jax.refine import autoencoder
 from dreamnav_jax.refine import train as world_train
 from dreamnav_jax.refine.diffusion import DiffusionConfig
-from dreamnav_jax.refine.evaluate import evaluate_world
+from dreamnav_jax.refine.evaluate import WRONG_ACTIONS, evaluate_world
 from dreamnav_jax.refine.model import TRAINABLE, WorldConfig
 from dreamnav_jax.synth import world
 from dreamnav_jax.synth.scene import SceneConfig
@@ -131,11 +131,18 @@ def test_world_model_phases_resume_and_freeze(root, trained_vae, trained_world, 
             moved.add(param_path(path))
     assert any("lora_up" in p for p in moved) and any(p.startswith("pose_encoder/") for p in moved)
 
-    report = evaluate_world(finetune, tmp_path / "finetune", "test_labelled", pairs=2, ddim_steps=2, pictures=1,
-                            progress=False)
-    assert 0.0 <= report["pose_sensitivity"] <= 1.0 and np.isfinite(report["psnr_true"])
-    assert report["psnr_vae"] > report["psnr_copy"] - 20  # sane numbers, in dB
-    assert (tmp_path / "finetune" / "world-test_labelled.png").stat().st_size > 1000
+    report = evaluate_world(finetune, tmp_path / "finetune", ("test_labelled", "train_heldout"), pairs=2,
+                            ddim_steps=2, pictures=1, loss_pairs=8, progress=False)
+    assert json.loads((tmp_path / "finetune" / "world-eval.json").read_text()) == report
+    for split in ("test_labelled", "train_heldout"):
+        figures = report["splits"][split]
+        sensitivity = figures["pose_sensitivity"]["model"]
+        assert 0.0 <= sensitivity["interval_95"][0] <= sensitivity["mean"] <= sensitivity["interval_95"][1] <= 1.0
+        assert set(sensitivity["per_kind"]) == set(WRONG_ACTIONS)
+        assert all(np.isfinite(figures["psnr_db"][r]["mean"]) for r in ("model", "copy", "warp", "vae"))
+        assert figures["psnr_db"]["vae"]["mean"] > figures["psnr_db"]["copy"]["mean"] - 20  # sane numbers, in dB
+        assert len(figures["gains"]["x0_by_band"]) == 4
+        assert (tmp_path / "finetune" / f"world-{split}.png").stat().st_size > 1000
     record = tmp_path / "finetune" / "vae.json"  # a world run trained on another VAE (step) is refused
     record.write_text(record.read_text().replace('"step": 400', '"step": 200'))
     with pytest.raises(UserError, match="was trained on the VAE"):

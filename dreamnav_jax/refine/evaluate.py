@@ -2,17 +2,21 @@
 
     dreamnav eval-world --config experiments/synth_world_finetune.py [--split test_labelled] [--pairs 32]
 
-For seeded pairs of a labelled split whose buildings have a `scene.json` (the synthetic world's), it
-imagines (DDIM, η = 0, one initial noise per pair shared by all its candidates) the view after
-  (a) the true action, scored against the target image (PSNR, SSIM), beside two references: "copy the
-      source" (the floor a world model must beat) and the VAE's reconstruction of the target (the
-      ceiling: what the decoder can show at all);
-  (b) each action of the paper's 3×3 grid around the true action (±10°, ±1.5 m), scored against the
-      true render at that action;
-and measures pose sensitivity: the fraction of (pair, wrong action) where the view imagined at the true
-action is closer (MSE) to the target than the one imagined at the wrong action (50 % for a model that
-ignores the pose), the wrong actions being the grid's eight off-centre ones and ±30° of heading.
-Writes `<workdir>/world-<split>.json` and `<workdir>/world-<split>.png`.
+On seeded pairs (never a self-pair) of each split — the unseen test campuses (`test_labelled`) and the held-out
+buildings of the training campuses (`train_heldout`), which separates "cannot use its conditions" from "cannot
+generalise to unseen styles" — it imagines (DDIM, η = 0, one initial noise per pair shared by all its actions)
+the view after
+  (a) the true action, scored against the target (PSNR, SSIM, with bootstrap intervals over pairs), beside three
+      references on the same pairs: "copy the source" (the floor), the protocol's warp (`pairuav.warp`, from the
+      estimated source distance: the zero-learning world model to beat) and the VAE's reconstruction of the
+      target (the ceiling: what the decoder can show at all);
+  (b) eight wrong actions a model can see (`WRONG_ACTIONS`: ±10° and ±30° of heading, the neighbouring frame, the
+      look-alike a turn apart), each scored against its true render;
+and measures pose sensitivity: the fraction of wrong actions whose imagined view is farther (MSE) from the target
+than the true action's (50 % for a model that ignores the pose), per kind, beside the warp's. The conditioning
+gains (the denoising error with another pair's hint or pose over the own) are given in ε space and, per noise
+band, in x₀ space. Writes `<workdir>/world-eval.json` (per split: `psnr_db`, `ssim`, `pose_sensitivity`, each
+per reference with its interval; `gains`) and `<workdir>/world-<split>.png`.
 """
 
 from __future__ import annotations
@@ -31,11 +35,21 @@ from dreamnav_jax.errors import DataError
 from dreamnav_jax.fileio import atomic_path, write_text_atomic
 from dreamnav_jax.pairuav import dataset, geometry
 from dreamnav_jax.refine import autoencoder, fidelity
-from dreamnav_jax.refine.inference import grid_offsets, imagine_views, load_world_params
+from dreamnav_jax.refine.inference import imagine_views, load_world_params
 from dreamnav_jax.refine.model import make_functions
 from dreamnav_jax.refine.train import WorldTrainConfig, load_vae
 
-EXTRA_WRONG_HEADING_DEG = (-30.0, 30.0)
+# the wrong actions of the pose test, by kind: offsets (heading_deg, range_m) from the true action, each one a model
+# can see at 64 px (a ±1.5 m range step rescales the view by under 0.4 px there, so none is that small)
+WRONG_ACTIONS = {
+    "heading ±10°": ((-10.0, 0.0), (10.0, 0.0)),
+    "heading ±30°": ((-30.0, 0.0), (30.0, 0.0)),
+    "next frame (lattice neighbour)": ((-20.0, 2.5), (20.0, -2.5)),  # D ∓ 5: the neighbouring target frame
+    "a turn apart (look-alike)": ((0.0, 45.0), (0.0, -45.0)),  # D ∓ 90: the same heading, 45 m nearer or farther
+}
+# noise-level bands (fractions of the schedule) of the conditioning gains
+BANDS = ((0.0, 0.25), (0.25, 0.5), (0.5, 0.75), (0.75, 1.0))
+HELDOUT = "train_heldout"  # the name of the training split's held-out buildings in the report
 
 
 def make_imagine(*, steps: int, eta: float = 0.0):
@@ -71,137 +85,243 @@ def true_views(root: Path, split: str, building: str, source_frame: int, actions
     return np.stack([cv2.resize(im, (out_px, out_px), interpolation=interpolation) for im in images])
 
 
-def conditioning_losses(fns, params, source, rows, batch_size: int, seed: int, draws: int = 4) -> dict:
-    """L_diff at fixed (t, ε) draws with each pair's own hint and pose, with another pair's hint, and with
-    another pair's pose (rolled by one within the batch; give `rows` in random order, so that the next pair
-    is an unrelated one). A model that uses a condition denoises worse without its own: the ratios say how
-    much each condition is used (1.0: not at all)."""
-    sums = {"own": 0.0, "other_hint": 0.0, "other_pose": 0.0}
+def _band_errors(fns, schedule, scaling_factor: float, prediction_type: str):
+    """errors(params, batch, key, lo, hi) → per-pair (ε error, x₀ error) (B,) each at t uniform in [lo, hi) steps, for
+    the pair's own conditions, another pair's hint and another pair's pose (rolled by one): six arrays."""
+    from dreamnav_jax.data.images import to_unit_interval
+    from dreamnav_jax.models.vae import sample_posterior
+    from dreamnav_jax.refine import diffusion
+
+    @jax.jit
+    def errors(params, batch, key, lo, hi):
+        k_z, k_t, k_eps = jax.random.split(key, 3)
+        mean, logvar = jnp.split(jnp.asarray(batch["tgt_latent"], jnp.float32), 2, axis=-1)
+        z0 = scaling_factor * sample_posterior(k_z, mean, logvar)
+        t = jax.random.randint(k_t, (z0.shape[0],), lo, hi)
+        noise = jax.random.normal(k_eps, z0.shape, z0.dtype)
+        z_t = diffusion.add_noise(schedule, z0, noise, t)
+        hint, heading, range_m = to_unit_interval(batch["src_rgb"]), batch["heading_deg"], batch["range_m"]
+        roll = lambda x: jnp.roll(x, 1, axis=0)  # noqa: E731
+        out = []
+        for h, hd, r in ((hint, heading, range_m), (roll(hint), heading, range_m), (hint, roll(heading), roll(range_m))):
+            x0, eps = diffusion.clean_and_noise(prediction_type, schedule, z_t, fns.predict(params, z_t, t, hd, r, h), t)
+            out += [jnp.mean((eps - noise) ** 2, axis=(1, 2, 3)), jnp.mean((x0 - z0) ** 2, axis=(1, 2, 3))]
+        return tuple(out)
+
+    return errors
+
+
+def conditioning_gains(fns, params, source, rows, batch_size: int, seed: int, *, schedule, scaling_factor: float,
+                       prediction_type: str, bands=BANDS) -> dict:
+    """How much the model uses each condition: its denoising error with another pair's hint, or another pair's pose
+    (rolled by one within the batch; give `rows` in random order, so that the next pair is an unrelated one), over
+    its error with its own, at the same (t, ε) draws (1.0: the condition is not used at all). In ε space over the
+    whole schedule (what L_diff sees), and in x₀ space per noise band: ε space hides the high-noise steps, where √ᾱ
+    scales the conditions' effect on ε away and where the layout is decided. Returns {"eps": {...}, "x0_by_band":
+    [{"t": [lo, hi], "loss_own", "hint", "pose"}, ...]}."""
+    num = schedule.alphas_cumprod.shape[0]
+    errors = _band_errors(fns, schedule, scaling_factor, prediction_type)
+    sums = np.zeros((len(bands), 6))
     count = 0.0
     for i, batch in enumerate(loader.eval_batches(source, batch_size, rows)):
-        weight = float(batch["weight"].sum())
-        batch = {k: jnp.asarray(v) for k, v in batch.items() if k in ("src_rgb", "tgt_latent", "heading_deg",
-                                                                      "range_m", "weight")}
-        roll = lambda x: jnp.roll(x, 1, axis=0)  # noqa: E731
-        variants = {"own": batch, "other_hint": {**batch, "src_rgb": roll(batch["src_rgb"])},
-                    "other_pose": {**batch, "heading_deg": roll(batch["heading_deg"]), "range_m": roll(batch["range_m"])}}
-        for d in range(draws):  # the same (t, ε) draws for the three variants, several per pair
-            key = jax.random.fold_in(jax.random.key(seed), i * draws + d)
-            for name, variant in variants.items():
-                sums[name] += float(fns.noise_loss(params, variant, key)) * weight
-        count += weight * draws
-    means = {f"loss_{name}": total / max(count, 1.0) for name, total in sums.items()}
-    return {**means, "hint_gain": means["loss_other_hint"] / means["loss_own"],
-            "pose_gain": means["loss_other_pose"] / means["loss_own"]}
+        weight = np.asarray(batch["weight"])
+        batch = {k: jnp.asarray(v) for k, v in batch.items() if k in ("src_rgb", "tgt_latent", "heading_deg", "range_m")}
+        for j, (lo, hi) in enumerate(bands):
+            key = jax.random.fold_in(jax.random.key(seed), i * len(bands) + j)
+            out = errors(params, batch, key, int(lo * num), max(int(hi * num), int(lo * num) + 1))
+            sums[j] += [float(np.sum(np.asarray(e) * weight)) for e in out]
+        count += float(weight.sum())
+    means = sums / max(count, 1.0)  # (bands, [eps own, x0 own, eps hint, x0 hint, eps pose, x0 pose])
+    eps_own, eps_hint, eps_pose = means[:, 0].mean(), means[:, 2].mean(), means[:, 4].mean()
+    return {"eps": {"loss_own": float(eps_own), "hint": float(eps_hint / eps_own), "pose": float(eps_pose / eps_own)},
+            "x0_by_band": [{"t": [int(lo * num), int(hi * num)], "loss_own": float(m[1]), "hint": float(m[3] / m[1]),
+                            "pose": float(m[5] / m[1])} for (lo, hi), m in zip(bands, means)]}
 
 
-def evaluate_world(config: WorldTrainConfig, workdir: str | Path, split: str = "test_labelled", *, pairs: int = 32,
-                   ddim_steps: int = 20, seed: int = 0, pictures: int = 3, progress: bool = True) -> dict:
-    """The fidelity report of a trained world model on `pairs` seeded pairs of `split` (see the module)."""
+def _mean_interval(values: np.ndarray, seed: int, resamples: int = 2000) -> dict:
+    """{"mean", "interval_95"} of per-pair values (pairs are the independent units): a percentile bootstrap."""
+    values = np.asarray(values, np.float64)
+    boot = values[np.random.default_rng(seed).integers(0, len(values), (resamples, len(values)))].mean(axis=1)
+    return {"mean": float(values.mean()), "interval_95": [float(v) for v in np.percentile(boot, [2.5, 97.5])]}
+
+
+def wrong_actions(label: np.ndarray, source_distance_m: float) -> np.ndarray:
+    """The pose test's wrong actions for one pair (2 per kind of `WRONG_ACTIONS`, in its order) (8, 2): the truth
+    plus each offset, the heading wrapped; an offset that would leave the protocol's actions or the orbit's
+    distances is replaced by the kind's other one."""
+    out = []
+    near, far = geometry.START_DISTANCE_M - geometry.MAX_ABS_RANGE_M, geometry.START_DISTANCE_M
+    for offsets in WRONG_ACTIONS.values():
+        moved = [np.array([geometry.wrap180(label[0] + h), label[1] + r], np.float32) for h, r in offsets]
+        ok = [abs(m[1]) <= geometry.MAX_ABS_RANGE_M and near <= source_distance_m + m[1] <= far for m in moved]
+        out += [m if ok[i] else moved[1 - i] for i, m in enumerate(moved)]
+    return np.stack(out)
+
+
+def fidelity_sample(index, pairs: int, seed: int) -> np.ndarray:
+    """`pairs` seeded rows of an index, sorted, never a self-pair (its MSE is 0 and its PSNR unbounded: one of
+    them lifts a mean by dB)."""
+    moving = np.flatnonzero(np.asarray(index.frame_a) != np.asarray(index.frame_b))
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(moving, size=min(pairs, len(moving)), replace=False))
+
+
+def _sensitivity(errors: np.ndarray) -> np.ndarray:
+    """errors (9,) MSE to the target of the views at the truth (first) and the 8 wrong actions → per wrong action
+    1 if the truth's view is closer, 0.5 for a tie (views that ignore the pose are identical), else 0."""
+    return (errors[0] < errors[1:]) + 0.5 * (errors[0] == errors[1:])
+
+
+def evaluate_split(config: WorldTrainConfig, world_params, index, rows: np.ndarray, images, split_name: str, *,
+                   tour_split: str, ddim_steps: int, seed: int, pictures: int, progress: bool) -> tuple[dict, list]:
+    """The fidelity figures of one sample of pairs (see `evaluate_world`) and the pairs to draw."""
     from tqdm.auto import tqdm
 
+    from dreamnav_jax.pairuav import warp
+
+    vae = load_vae(config)
+    imagine = make_imagine(steps=ddim_steps)
+    hfov = config.world.warp_hfov_deg
+    warp_views = jax.jit(jax.vmap(lambda s, h, r: warp.warp_to_action(s, h, r, hfov_deg=hfov)[0], (None, 0, 0)))
+    side = config.image_px // config.vae.vae.downsample_factor
+    channels = config.vae.vae.latent_channels
+    render_px = int(np.asarray(dataset.load_image(index.image_path(int(index.image_a[rows[0]])))).shape[0])
+    per_pair = {name: [] for name in ("psnr_model", "ssim_model", "psnr_copy", "ssim_copy", "psnr_warp", "ssim_warp",
+                                      "psnr_vae", "ssim_vae", "psnr_wrong_model", "psnr_wrong_warp", "psnr_wrong_copy")}
+    sensitive = {"model": [], "warp": []}
+    shown = []
+    for row in tqdm(rows, desc=f"eval-world {split_name}", disable=not progress, leave=False):
+        a, b = int(index.image_a[row]), int(index.image_b[row])
+        label = np.array([index.heading_deg[row], index.range_m[row]], np.float32)
+        source_distance = float(geometry.orbit_state(int(index.frame_a[row]))[1])
+        actions = np.concatenate([label[None], wrong_actions(label, source_distance)])  # (9, 2): truth first
+        k = len(actions)
+        source, target = np.asarray(images[a]), np.asarray(images[b])
+        x_T = jnp.broadcast_to(jax.random.normal(jax.random.key(seed * 100_003 + int(row)), (side, side, channels)),
+                               (k, side, side, channels))
+        views = imagine(world_params, jnp.broadcast_to(source, (k,) + source.shape), jnp.asarray(actions[:, 0]),
+                        jnp.asarray(actions[:, 1]), x_T, jax.random.key(int(row)))
+        warped = warp_views(to_signed_unit(source), jnp.asarray(actions[:, 0]), jnp.asarray(actions[:, 1]))
+        truth = to_signed_unit(target)[None]
+        copy = to_signed_unit(source)[None]
+        recon = autoencoder.reconstruct(vae.graphdef, vae.params, truth)
+        for name, image in (("model", views[:1]), ("copy", copy), ("warp", warped[:1]), ("vae", recon)):
+            per_pair[f"psnr_{name}"].append(float(fidelity.psnr_db(image, truth)[0]))
+            per_pair[f"ssim_{name}"].append(float(fidelity.ssim(image, truth)[0]))
+        building = index.buildings[index.building[row]]
+        rendered = true_views(Path(config.data_root), tour_split, building, int(index.frame_a[row]), actions[1:],
+                              render_px, config.image_px)
+        rendered_signed = to_signed_unit(rendered)
+        for name, image in (("model", views[1:]), ("warp", warped[1:]),
+                            ("copy", jnp.broadcast_to(copy, rendered_signed.shape))):
+            per_pair[f"psnr_wrong_{name}"].append(float(jnp.mean(fidelity.psnr_db(image, rendered_signed))))
+        for name, image in (("model", views), ("warp", warped)):
+            sensitive[name].append(_sensitivity(np.asarray(fidelity.mse(image, jnp.broadcast_to(truth, image.shape)))))
+        if len(shown) < pictures:
+            shown.append({"source": source, "target": target, "views": np.asarray(from_signed_unit(views)),
+                          "warped": np.asarray(from_signed_unit(warped)), "rendered": rendered,
+                          "recon": np.asarray(from_signed_unit(recon[0])), "actions": actions, "label": label,
+                          "building": building, "frame": int(index.frame_a[row])})
+    refs = ("model", "copy", "warp", "vae")
+    result = {"split": split_name, "pairs": int(len(rows)), "self_pairs": 0, "ddim_steps": ddim_steps,
+              "psnr_db": {r: _mean_interval(per_pair[f"psnr_{r}"], seed) for r in refs},
+              "ssim": {r: _mean_interval(per_pair[f"ssim_{r}"], seed) for r in refs},
+              "psnr_db_wrong_actions": {r: float(np.mean(per_pair[f"psnr_wrong_{r}"])) for r in ("model", "warp", "copy")},
+              "model_minus_warp_psnr_db": _mean_interval(np.subtract(per_pair["psnr_model"], per_pair["psnr_warp"]), seed),
+              "model_minus_copy_psnr_db": _mean_interval(np.subtract(per_pair["psnr_model"], per_pair["psnr_copy"]), seed),
+              "pose_sensitivity": {}}
+    for name, values in sensitive.items():
+        values = np.asarray(values)  # (pairs, 8): two wrong actions per kind
+        entry = _mean_interval(values.mean(axis=1), seed)
+        entry["per_kind"] = {kind: _mean_interval(values[:, 2 * i:2 * i + 2].mean(axis=1), seed)
+                             for i, kind in enumerate(WRONG_ACTIONS)}
+        result["pose_sensitivity"][name] = entry
+    return result, shown
+
+
+def evaluate_world(config: WorldTrainConfig, workdir: str | Path, splits=("test_labelled", HELDOUT), *,
+                   pairs: int = 32, ddim_steps: int = 20, seed: int = 0, pictures: int = 3, loss_pairs: int = 256,
+                   progress: bool = True) -> dict:
+    """The fidelity report of a trained world model (see the module) on `pairs` seeded pairs (no self-pair) of each
+    split: a labelled split with scene files, or `HELDOUT`, the held-out buildings of the run's training split
+    (its campus styles, buildings it never saw). Writes `<workdir>/world-eval.json` ({"splits": {name: figures}})
+    and `world-<split>.png`; returns the JSON's content."""
     workdir = Path(workdir)
     vae = load_vae(config)
     world_params = load_world_params(config, workdir)
-    graphdef, params = world_params.world_graphdef, world_params.world
-    index = dataset.load_index(config.data_root, split, progress=progress)
-    if not index.labelled:
-        raise DataError(f"split {split!r} of {config.data_root} is unlabelled; eval-world needs labels "
-                        "(the synthetic masked test split has a labelled copy, test_labelled)")
-    images = image_cache(index, config.image_px, progress=progress)
-    rng = np.random.default_rng(seed)
-    rows = np.sort(rng.choice(len(index), size=min(pairs, len(index)), replace=False))
-    imagine = make_imagine(steps=ddim_steps)
-    offsets = grid_offsets()
-    wrong = np.concatenate([offsets[np.arange(9) != 4], [(h, 0.0) for h in EXTRA_WRONG_HEADING_DEG]]).astype(np.float32)
-    actions_per_pair = np.concatenate([offsets, wrong[8:]])  # the grid (centre = truth), then the extra wrong ones
-    k = len(actions_per_pair)
-    side = config.image_px // config.vae.vae.downsample_factor
-    render_px = int(np.asarray(dataset.load_image(index.image_path(int(index.image_a[0])))).shape[0])
-    scores = {name: [] for name in ("psnr_true", "ssim_true", "psnr_copy", "ssim_copy", "psnr_vae", "ssim_vae",
-                                    "psnr_grid", "ssim_grid", "psnr_grid_pose_ignored", "psnr_grid_target_copy")}
-    sensitive, grid_picks_truth, shown = [], [], []
-    for row in tqdm(rows, desc="eval-world", disable=not progress, leave=False):
-        a, b = int(index.image_a[row]), int(index.image_b[row])
-        label = np.array([index.heading_deg[row], index.range_m[row]], np.float32)
-        actions = label[None] + actions_per_pair
-        source, target = np.asarray(images[a]), np.asarray(images[b])
-        x_T = jnp.broadcast_to(jax.random.normal(jax.random.key(seed * 100_003 + int(row)), (side, side,
-                                                 config.world.unet.in_channels)), (k, side, side,
-                                                                                  config.world.unet.in_channels))
-        views = imagine(world_params, jnp.broadcast_to(source, (k,) + source.shape), jnp.asarray(actions[:, 0]),
-                        jnp.asarray(actions[:, 1]), x_T, jax.random.key(int(row)))
-        truth = to_signed_unit(target)[None]
-        at_true = views[4:5]
-        scores["psnr_true"].append(float(fidelity.psnr_db(at_true, truth)[0]))
-        scores["ssim_true"].append(float(fidelity.ssim(at_true, truth)[0]))
-        copy = to_signed_unit(source)[None]
-        scores["psnr_copy"].append(float(fidelity.psnr_db(copy, truth)[0]))
-        scores["ssim_copy"].append(float(fidelity.ssim(copy, truth)[0]))
-        recon = autoencoder.reconstruct(vae.graphdef, vae.params, truth)
-        scores["psnr_vae"].append(float(fidelity.psnr_db(recon, truth)[0]))
-        scores["ssim_vae"].append(float(fidelity.ssim(recon, truth)[0]))
-        building = index.buildings[index.building[row]]
-        rendered = true_views(Path(config.data_root), split, building, int(index.frame_a[row]), actions[:9], render_px,
-                              config.image_px)
-        rendered_signed = to_signed_unit(rendered)
-        scores["psnr_grid"].append(float(jnp.mean(fidelity.psnr_db(views[:9], rendered_signed))))
-        scores["ssim_grid"].append(float(jnp.mean(fidelity.ssim(views[:9], rendered_signed))))
-        # references for the grid: a model that ignores the pose (its true-action view for every candidate),
-        # and the target itself copied to every candidate; the ±10°, ±1.5 m renders are all near the target
-        scores["psnr_grid_pose_ignored"].append(float(jnp.mean(fidelity.psnr_db(
-            jnp.broadcast_to(views[4:5], (9,) + views.shape[1:]), rendered_signed))))
-        scores["psnr_grid_target_copy"].append(float(jnp.mean(fidelity.psnr_db(
-            jnp.broadcast_to(truth, (9,) + truth.shape[1:]), rendered_signed))))
-        errors = np.asarray(fidelity.mse(views, jnp.broadcast_to(truth, views.shape)))
-        others = np.delete(errors, 4)
-        # a tie (views that do not depend on the pose at all are identical) counts half, as a coin would
-        sensitive.append(np.mean((errors[4] < others) + 0.5 * (errors[4] == others)))
-        best = np.flatnonzero(errors[:9] == errors[:9].min())
-        grid_picks_truth.append(float(4 in best) / len(best))
-        if len(shown) < pictures:
-            shown.append({"source": source, "target": target, "views": np.asarray(from_signed_unit(views[:9])),
-                          "rendered": rendered, "recon": np.asarray(from_signed_unit(recon[0])),
-                          "label": label, "building": building, "frame": int(index.frame_a[row])})
-    result = {name: float(np.mean(v)) for name, v in scores.items()}
-    sensitive = np.asarray(sensitive)  # one value per pair: pairs are the independent units
-    boot = np.random.default_rng(seed).choice(len(sensitive), (2000, len(sensitive)))
-    result["pose_sensitivity_95"] = [float(v) for v in np.percentile(sensitive[boot].mean(axis=1), [2.5, 97.5])]
-    latents = autoencoder.latent_cache(vae, index, progress=progress)
-    fns = make_functions(graphdef, None, vae.scaling_factor, config.world.diffusion)
-    # in random order: the pair a condition is borrowed from (the next in the batch) is then another source
-    # frame and another action, not the index's neighbour (the same source, the next target)
-    loss_rows = rng.choice(len(index), size=min(256, len(index)), replace=False)
-    result.update(conditioning_losses(fns, params, loader.PairSource(index, images, latents=latents), loss_rows,
-                                      config.batch_size, seed + 1))
-    result.update(pose_sensitivity=float(np.mean(sensitive)), grid_argmin_is_truth=float(np.mean(grid_picks_truth)),
-                  pairs=len(rows), ddim_steps=ddim_steps, split=split)
-    write_text_atomic(workdir / f"world-{split}.json", json.dumps(result, indent=2) + "\n")
-    plot_world(shown, workdir / f"world-{split}.png", offsets)
-    print(format_report(result))
-    return result
+    fns = make_functions(world_params.world_graphdef, None, vae.scaling_factor, config.world.diffusion)
+    from dreamnav_jax.refine import diffusion
+
+    schedule = diffusion.make_schedule(config.world.diffusion)
+    report = {"splits": {}, "wrong_actions": {k: [list(o) for o in v] for k, v in WRONG_ACTIONS.items()},
+              "build": {"hint": config.world.hint, "concat": config.world.concat,
+                        "warp_hfov_deg": config.world.warp_hfov_deg}}
+    for split in splits:
+        tour_split = config.train_split if split == HELDOUT else split
+        index = dataset.load_index(config.data_root, tour_split, progress=progress)
+        if not index.labelled:
+            raise DataError(f"split {split!r} of {config.data_root} is unlabelled; eval-world needs labels "
+                            "(the synthetic masked test split has a labelled copy, test_labelled)")
+        if split == HELDOUT:
+            held_out = dataset.split_by_building(index, val_buildings=config.val_buildings)[1]
+            candidates = np.flatnonzero(np.isin(index.building, np.unique(held_out.building)))
+        else:
+            candidates = np.arange(len(index))
+        sub = index.select(candidates)
+        rows = candidates[fidelity_sample(sub, pairs, seed)]
+        images = image_cache(index, config.image_px, progress=progress)
+        result, shown = evaluate_split(config, world_params, index, rows, images, split, tour_split=tour_split,
+                                       ddim_steps=ddim_steps, seed=seed, pictures=pictures, progress=progress)
+        latents = autoencoder.latent_cache(vae, index, progress=progress)
+        # in random order: the pair a condition is borrowed from (the next in the batch) is then another source
+        # frame and another action, not the index's neighbour (the same source, the next target)
+        loss_rows = np.random.default_rng(seed + 1).choice(candidates, size=min(loss_pairs, len(candidates)),
+                                                           replace=False)
+        result["gains"] = conditioning_gains(fns, world_params.world, loader.PairSource(index, images, latents=latents),
+                                             loss_rows, config.batch_size, seed + 1, schedule=schedule,
+                                             scaling_factor=vae.scaling_factor,
+                                             prediction_type=config.world.diffusion.prediction_type)
+        report["splits"][split] = result
+        plot_world(shown, workdir / f"world-{split}.png")
+        print(format_report(result))
+    write_text_atomic(workdir / "world-eval.json", json.dumps(report, indent=2) + "\n")
+    return report
 
 
 def format_report(result: dict) -> str:
-    lines = [f"world model on {result['pairs']} pairs of {result['split']} (DDIM {result['ddim_steps']} steps):",
-             f"  PSNR / SSIM at the true action   {result['psnr_true']:6.2f} dB / {result['ssim_true']:.3f}",
-             f"  copy the source (floor)          {result['psnr_copy']:6.2f} dB / {result['ssim_copy']:.3f}",
-             f"  VAE reconstruction (ceiling)     {result['psnr_vae']:6.2f} dB / {result['ssim_vae']:.3f}",
-             f"  3x3 grid vs true renders         {result['psnr_grid']:6.2f} dB / {result['ssim_grid']:.3f}",
-             f"    if the pose were ignored       {result['psnr_grid_pose_ignored']:6.2f} dB; the target copied "
-             f"{result['psnr_grid_target_copy']:6.2f} dB",
-             f"  pose sensitivity                 {100 * result['pose_sensitivity']:5.1f} % (95 % interval "
-             f"{100 * result['pose_sensitivity_95'][0]:.0f}–{100 * result['pose_sensitivity_95'][1]:.0f} %; "
-             "50 % = pose ignored)",
-             f"  grid argmin is the true action   {100 * result['grid_argmin_is_truth']:5.1f} % (11 % = chance)",
-             f"  L_diff own / other hint / other pose  {result['loss_own']:.4f} / {result['loss_other_hint']:.4f} / "
-             f"{result['loss_other_pose']:.4f} (x{result['hint_gain']:.3f}, x{result['pose_gain']:.3f})"]
+    psnr, ssim, sens = result["psnr_db"], result["ssim"], result["pose_sensitivity"]
+
+    def pm(entry, scale=1.0, fmt=".1f"):
+        lo, hi = entry["interval_95"]
+        return f"{scale * entry['mean']:{fmt}} [{scale * lo:{fmt}}, {scale * hi:{fmt}}]"
+
+    lines = [f"world model on {result['pairs']} pairs of {result['split']} (no self-pair; DDIM {result['ddim_steps']} "
+             "steps; 95 % bootstrap intervals over pairs):",
+             f"  {'view at the true action':28s} {'PSNR (dB)':>20s} {'SSIM':>22s}"]
+    for name, title in (("model", "imagined"), ("copy", "copy the source (floor)"), ("warp", "the protocol's warp"),
+                        ("vae", "VAE(target) (ceiling)")):
+        lines.append(f"  {title:28s} {pm(psnr[name], fmt='.2f'):>20s} {pm(ssim[name], fmt='.3f'):>22s}")
+    lines.append(f"  imagined − warp {pm(result['model_minus_warp_psnr_db'], fmt='+.2f')} dB; imagined − copy "
+                 f"{pm(result['model_minus_copy_psnr_db'], fmt='+.2f')} dB")
+    wrong = result["psnr_db_wrong_actions"]
+    lines.append(f"  at the wrong actions, vs their true renders: imagined {wrong['model']:.2f} dB, warp "
+                 f"{wrong['warp']:.2f}, copy {wrong['copy']:.2f}")
+    lines.append("  pose sensitivity (the truth's view nearer the target than a wrong action's; 50 % = pose ignored):")
+    for name in ("model", "warp"):
+        kinds = "; ".join(f"{kind} {pm(e, 100, '.0f')}" for kind, e in sens[name]["per_kind"].items())
+        lines.append(f"    {name:6s} {pm(sens[name], 100)} %  ({kinds})")
+    gains = result.get("gains")
+    if gains:
+        lines.append(f"  conditioning gains (loss with another pair's condition / own; 1 = unused): eps hint "
+                     f"x{gains['eps']['hint']:.3f}, pose x{gains['eps']['pose']:.3f}; x0 by noise band "
+                     + ", ".join(f"t {b['t'][0]}-{b['t'][1]}: hint x{b['hint']:.2f} pose x{b['pose']:.2f}"
+                                 for b in gains["x0_by_band"]))
     return "\n".join(lines)
 
 
-def plot_world(shown: list[dict], path: Path, offsets: np.ndarray) -> None:
-    """Per pair: source, target, imagined at the true action, VAE reconstruction; then the 3×3 imagined grid
-    beside the 3×3 true renders."""
+def plot_world(shown: list[dict], path: Path) -> None:
+    """Per pair, two rows: source, the warp at the true action, the imagined view there, the true view, VAE(true);
+    then one wrong action of each kind, imagined beside its true render."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -209,24 +329,25 @@ def plot_world(shown: list[dict], path: Path, offsets: np.ndarray) -> None:
 
     if not shown:
         return
-    fig, axes = plt.subplots(len(shown) * 3, 10, figsize=(20, 6.3 * len(shown)), squeeze=False)
+    fig, axes = plt.subplots(len(shown) * 2, 8, figsize=(16, 4.4 * len(shown)), squeeze=False)
     for ax in axes.ravel():
         ax.axis("off")
     for p, item in enumerate(shown):
-        top = 3 * p
-        first = [("source", item["source"]), ("target", item["target"]), ("imagined, true action", item["views"][4]),
-                 ("VAE(target)", item["recon"])]
+        top = 2 * p
+        h, r = item["label"]
+        first = [(f"{item['building']} frame {item['frame']}: source\ntrue action {h:.0f} deg, {r:.1f} m",
+                  item["source"]), ("warp, true action", item["warped"][0]), ("imagined, true action", item["views"][0]),
+                 ("true view (target)", item["target"]), ("VAE(target)", item["recon"])]
         for j, (title, image) in enumerate(first):
             axes[top, j].imshow(np.asarray(image).astype(np.uint8))
-            axes[top, j].set_title(title, fontsize=9)
-        axes[top, 0].set_title(f"{item['building']} frame {item['frame']}: source\n"
-                               f"true action {item['label'][0]:.0f} deg, {item['label'][1]:.1f} m", fontsize=9)
-        for c in range(9):
-            r, col = divmod(c, 3)
-            for first_column, key, name in ((4, "views", "imagined"), (7, "rendered", "true")):
-                ax = axes[top + r, first_column + col]
-                ax.imshow(np.asarray(item[key][c]).astype(np.uint8))
-                ax.set_title(f"{name} {offsets[c, 0]:+.0f} deg {offsets[c, 1]:+.1f} m", fontsize=7)
+            axes[top, j].set_title(title, fontsize=8)
+        for i, kind in enumerate(WRONG_ACTIONS):
+            c = 1 + 2 * i  # the kind's first wrong action
+            wh, wr = item["actions"][c]
+            axes[top + 1, 2 * i].imshow(np.asarray(item["views"][c]).astype(np.uint8))
+            axes[top + 1, 2 * i].set_title(f"imagined, {kind}\n{wh:.0f} deg {wr:.1f} m", fontsize=7)
+            axes[top + 1, 2 * i + 1].imshow(np.asarray(item["rendered"][c - 1]).astype(np.uint8))
+            axes[top + 1, 2 * i + 1].set_title("true view there", fontsize=7)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=72)
