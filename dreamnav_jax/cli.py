@@ -208,6 +208,22 @@ def _cmd_train_world(args) -> int:
     return 0
 
 
+def _cmd_fit_fov(args) -> int:
+    import json
+
+    from dreamnav_jax.fileio import write_text_atomic
+    from dreamnav_jax.pairuav.warp import fit_hfov_split
+
+    fit = fit_hfov_split(args.data, args.split, pairs=args.pairs, size_px=args.size, seed=args.seed,
+                         progress=not args.quiet)
+    print(f"field of view {fit['hfov_deg']:.2f} deg (the warp's best fit on {fit['pairs']} pairs of {args.split} at "
+          f"{fit['size_px']} px; the synthetic world renders 60); use it as --set world.warp_hfov_deg={fit['hfov_deg']:.2f}")
+    if args.out:
+        write_text_atomic(args.out, json.dumps(fit, indent=2) + "\n")
+        print(f"wrote {args.out}")
+    return 0
+
+
 def _cmd_eval_world(args) -> int:
     from dreamnav_jax.refine.evaluate import evaluate_world
 
@@ -309,6 +325,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--submission", type=Path, help="submission zip")
     p.add_argument("--extra-rows", choices=("error", "warn"), default="error",
                    help="predictions for pairs outside the split: an error (default), or a warning that counts them")
+
+    p = add("fit-fov", _cmd_fit_fov, "estimate the cameras' field of view from labelled pairs (the warp's one parameter)",
+            "The real renders' field of view is not published. Warps seeded training pairs by the protocol's ground-"
+            "plane homography (pairuav/warp.py) at each field of view from 20 to 100 degrees and keeps the one that "
+            "aligns them best (a parabola through the best three). Give the result to a geometry-aware world model "
+            "as world.warp_hfov_deg; --out records it (e.g. in the run folder).")
+    p.add_argument("--data", type=Path, required=True, help="data root")
+    p.add_argument("--split", default="train", help="a labelled split (default train)")
+    p.add_argument("--pairs", type=int, default=256, help="seeded pairs of two different frames (default 256)")
+    p.add_argument("--size", type=int, default=64, help="image side the pairs are resized to (default 64)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, help="JSON file to write the fit into")
 
     p = add("synth", _cmd_synth, "render a synthetic PairUAV split (or a montage of one building)",
             "Generates procedural campus scenes, renders the 54 orbit frames of each with the JAX ray caster and "

@@ -80,6 +80,10 @@ def test_the_warp_beats_copying_on_rendered_views(rendered):
     scores, frames = warp.warp_scores(source, views[2], candidates)
     assert int(jnp.argmin(scores)) == 0
     assert 1 <= int(frames[0]) <= 54
+    # the field of view the renderer used (60°), recovered from its own views, buildings and all
+    fit = warp.fit_hfov(np.repeat(source[None], 3, 0), views[1:], actions[1:, 0], actions[1:, 1], [distance] * 3,
+                        grid_deg=np.arange(40.0, 81.0, 2.0))
+    assert abs(fit["hfov_deg"] - 60.0) < 2.0, fit["hfov_deg"]
 
 
 def test_jit_and_vmap_equal_a_loop():

@@ -193,9 +193,12 @@ def _pair(source, target):
     return source, target
 
 
-def _masked_mse(source, target, heading_deg, range_m, source_distance_m, hfov_deg):
+def _median_error(source, target, heading_deg, range_m, source_distance_m, hfov_deg):
+    """The median over covered pixels of the warp's absolute error (mean over channels): robust to the buildings,
+    whose parallax the plane's warp gets wrong whatever the field of view."""
     warped, valid = warp_image(source, heading_deg, range_m, source_distance_m, hfov_deg=hfov_deg)
-    return jnp.sum(valid[..., None] * (warped - target) ** 2) / jnp.maximum(3 * jnp.sum(valid), 1.0)
+    error = jnp.mean(jnp.abs(warped - target), axis=-1)
+    return jnp.nanmedian(jnp.where(valid > 0, error, jnp.nan))
 
 
 def warp_scores(source, target, candidates, *, hfov_deg=geometry.HFOV_DEG):
@@ -255,7 +258,8 @@ def fit_hfov(sources, targets, heading_deg, range_m, source_distance_m, *, grid_
 
     sources, targets (N, H, H, 3) uint8 or float (one range), the pairs' labels (N,) and source distances (N,) (a
     training split knows its frames). Searches `grid_deg` (default 20°…100° by 1°), then a parabola through the best
-    three. Self-pairs carry no information and are left out. Returns {"hfov_deg", "pairs", "grid_deg", "mse"}."""
+    three, of the mean over pairs of the median absolute error over covered pixels. Self-pairs carry no information
+    and are left out. Returns {"hfov_deg", "pairs", "grid_deg", "error"}."""
     heading_deg, range_m = np.asarray(heading_deg, np.float32), np.asarray(range_m, np.float32)
     check_action(heading_deg, range_m)
     moving = (np.abs(heading_deg) > 0) | (np.abs(range_m) > 0)
@@ -264,11 +268,12 @@ def fit_hfov(sources, targets, heading_deg, range_m, source_distance_m, *, grid_
     sources = jnp.asarray(np.asarray(sources)[moving], jnp.float32)
     targets = jnp.asarray(np.asarray(targets)[moving], jnp.float32)
     grid = np.arange(20.0, 100.5, 1.0) if grid_deg is None else np.asarray(grid_deg, np.float64)
-    # over the covered pixels only: a filled border's error would change with the coverage, hence with the fov
-    batched = jax.jit(jax.vmap(_masked_mse, in_axes=(0, 0, 0, 0, 0, None)))
+    # over the covered pixels only (a filled border's error would change with the coverage, hence with the fov), and
+    # their median: the mean is pulled towards a smaller fov by the buildings' parallax (58° on the demo's renders)
+    batched = jax.jit(jax.vmap(_median_error, in_axes=(0, 0, 0, 0, 0, None)))
     args = (sources, targets, jnp.asarray(heading_deg[moving]), jnp.asarray(range_m[moving]),
             jnp.asarray(np.asarray(source_distance_m, np.float32)[moving]))
-    mse = np.array([float(jnp.mean(batched(*args, jnp.float32(h)))) for h in grid])
+    mse = np.array([float(jnp.nanmean(batched(*args, jnp.float32(h)))) for h in grid])
     best = int(np.argmin(mse))
     hfov = float(grid[best])
     if 0 < best < len(grid) - 1:  # the vertex of the parabola through the best point and its neighbours
@@ -278,4 +283,28 @@ def fit_hfov(sources, targets, heading_deg, range_m, source_distance_m, *, grid_
         if denom > 0:
             hfov += float(0.5 * step * (y0 - y2) / denom)
     return {"hfov_deg": hfov, "pairs": int(moving.sum()), "grid_deg": [float(grid[0]), float(grid[-1])],
-            "mse": [float(v) for v in mse]}
+            "error": [float(v) for v in mse]}
+
+
+def fit_hfov_split(root, split: str = "train", *, pairs: int = 256, size_px: int = 64, seed: int = 0,
+                   progress: bool = True) -> dict:
+    """`fit_hfov` on `pairs` seeded moving pairs of a labelled split (the training split knows every source frame, so
+    its distance; nothing of a test split is read), at the image cache's `size_px`. Returns fit_hfov's dict plus
+    the split and size."""
+    from dreamnav_jax.data.images import image_cache
+    from dreamnav_jax.errors import DataError
+    from dreamnav_jax.pairuav import dataset
+
+    index = dataset.load_index(root, split, progress=progress)
+    if not index.labelled:
+        raise DataError(f"split {split!r} of {root} is unlabelled: the field-of-view fit needs labelled pairs (train)")
+    moving = np.flatnonzero(np.asarray(index.frame_a) != np.asarray(index.frame_b))
+    if not len(moving):
+        raise DataError(f"split {split!r} of {root} has no pair of two different frames to fit the field of view on")
+    rows = np.sort(np.random.default_rng(seed).choice(moving, size=min(pairs, len(moving)), replace=False))
+    images = image_cache(index, size_px, progress=progress)
+    sources = images[index.image_a[rows]].astype(np.float32) / 127.5 - 1
+    targets = images[index.image_b[rows]].astype(np.float32) / 127.5 - 1
+    distance = geometry.orbit_state(np.asarray(index.frame_a[rows]).astype(np.int64))[1]
+    fit = fit_hfov(sources, targets, index.heading_deg[rows], index.range_m[rows], distance)
+    return {**fit, "split": split, "size_px": int(size_px), "seed": int(seed)}
