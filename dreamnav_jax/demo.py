@@ -70,6 +70,8 @@ class DemoConfig:
     pretrain_overrides: tuple = ("steps=800",)
     finetune_overrides: tuple = ("steps=250", "warmup_steps=25")
     geometry_overrides: tuple = ("steps=800",)  # the geometry-aware build: the paper's pretraining budget
+    fidelity_models: tuple = WORLD_MODELS  # the world models given eval-world's fidelity test
+    fidelity_splits: tuple = ("test_labelled", "train_heldout")  # its splits (refine.evaluate.HELDOUT: the latter)
     fidelity_pairs: int = 24  # eval-world's pairs per split (no self-pair), for each world model
     fidelity_ddim_steps: int = 20
     fidelity_loss_pairs: int = 128  # pairs of the conditioning gains
@@ -203,7 +205,7 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     from dreamnav_jax.coarse.train import train as train_coarse
     from dreamnav_jax.refine import autoencoder
     from dreamnav_jax.refine import train as world_train
-    from dreamnav_jax.refine.evaluate import HELDOUT, evaluate_world
+    from dreamnav_jax.refine.evaluate import evaluate_world
     from dreamnav_jax.refine.refine_eval import refine_eval
     from dreamnav_jax.report import write_report
     from dreamnav_jax.servo import servo
@@ -265,11 +267,11 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     phases.start("fidelity", f"eval-world on each world model: {config.fidelity_pairs} pairs (no self-pair) of the "
                  "unseen test campuses and of the training campuses' held-out buildings")
     fidelity = {}
-    for phase in WORLD_MODELS:
+    for phase in config.fidelity_models:
         experiment = exps[phase]
         print(f"  {experiment.name}:")
         fidelity[experiment.name] = evaluate_world(
-            experiment, out / experiment.name, ("test_labelled", HELDOUT), pairs=config.fidelity_pairs,
+            experiment, out / experiment.name, config.fidelity_splits, pairs=config.fidelity_pairs,
             ddim_steps=config.fidelity_ddim_steps, loss_pairs=config.fidelity_loss_pairs, pictures=2,
             progress=progress)
 

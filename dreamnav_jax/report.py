@@ -176,15 +176,16 @@ def _settings(config, exps: dict, result: dict) -> list[str]:
 
 def _fidelity_table(world: dict) -> list[str]:
     """eval-world's figures of each world model, per split: PSNR and SSIM at the true action beside copying the source,
-    the warp and the VAE, and the pose sensitivity with its interval (the model's, then the warp's)."""
+    the warp, the warp through the VAE and the VAE, and the pose sensitivity with its interval (the model's, then the warp's)."""
     if not world:
         return ["(no fidelity test in this run)"]
-    lines = ["| world model | split | PSNR model / copy / warp / VAE (dB) | SSIM model / copy / warp / VAE | "
+    lines = ["| world model | split | PSNR model / copy / warp / VAE(warp) / VAE (dB) | SSIM model / copy / warp / VAE(warp) / VAE | "
              "pose sensitivity model [95 %] | warp |", "|---|---|---|---|---|---|"]
     for name, report in world.items():
         for split, r in report["splits"].items():
-            psnr = " / ".join(f"{r['psnr_db'][k]['mean']:.2f}" for k in ("model", "copy", "warp", "vae"))
-            ssim = " / ".join(f"{r['ssim'][k]['mean']:.3f}" for k in ("model", "copy", "warp", "vae"))
+            refs = ("model", "copy", "warp", "warp_vae", "vae")
+            psnr = " / ".join(f"{r['psnr_db'][k]['mean']:.2f}" for k in refs)
+            ssim = " / ".join(f"{r['ssim'][k]['mean']:.3f}" for k in refs)
             sens = r["pose_sensitivity"]
             lo, hi = sens["model"]["interval_95"]
             lines.append(f"| {name} | {split} ({r['pairs']} pairs) | {psnr} | {ssim} | {100 * sens['model']['mean']:.1f} "

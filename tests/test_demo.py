@@ -19,7 +19,9 @@ def tiny_config() -> demo.DemoConfig:
         train_buildings=2, val_buildings=1, test_buildings=1, size_px=64, scene_extent_m=128,
         coarse_overrides=(*steps(3), "batch_size=32", "val_pairs=32", "coarse.image_px=64"),  # the test split in 92 batches
         vae_overrides=(*quick.vae_overrides, *steps(3), "batch_size=4"),  # later assignments win
-        pretrain_overrides=steps(3), finetune_overrides=steps(2),
+        pretrain_overrides=steps(3), finetune_overrides=steps(2), geometry_overrides=steps(2),
+        # eval-world compiles DDIM once per world model: the test gives it the geometry-aware one, on one split
+        fidelity_models=("geometry",), fidelity_splits=("test_labelled",), fidelity_pairs=2, fidelity_loss_pairs=4,
         refine_overrides=("pairs=4", "ddim_steps=2", "denoise_draws=2", "bootstrap=50", "pictures=1", "batch_pairs=4",
                           "lattice_k=4"),
         # the servo's batch is refine's, so that its Stage II policies reuse refine's compiled functions
@@ -43,13 +45,24 @@ def test_the_table_holds_every_row_in_the_papers_order(finished):
     out, config, result = finished
     names = list(result["subset"])
     assert names[:len(config.rows) + 1] == [name for name, _ in config.rows] + [demo.STAGE_II_ROW]
-    expected = {"no motion (0, 0)", "(d) geometric, no training", "(c) + snap", *(n for _, n in demo.REFINE_ROWS)}
+    expected = {"no motion (0, 0)", "(d) geometric, no training", "(c) + snap", *(n for _, n, _ in demo.REFINE_ROWS)}
     assert expected <= set(names)
     assert all(row["n"] == 4 for row in result["subset"].values())
     assert all(0 <= row["sr_polar"] <= 1 for row in result["subset"].values())
     assert {"(a) RGB ResNet, plain angle + snap", "(d) geometric, no training"} <= set(result["test"])
     saved = json.loads((out / "metrics.json").read_text())
     assert list(saved["subset"]) == names
+
+
+def test_the_fidelity_test_is_recorded(finished):
+    out, _, result = finished
+    saved = json.loads((out / "metrics.json").read_text())
+    figures = saved["world"]["synth_world_warp"]["splits"]["test_labelled"]
+    assert figures["pairs"] == 2 and figures["self_pairs"] == 0
+    for reference in ("model", "copy", "warp", "vae"):
+        assert np.isfinite(figures["psnr_db"][reference]["mean"]) and np.isfinite(figures["ssim"][reference]["mean"])
+    assert 0 <= figures["pose_sensitivity"]["model"]["mean"] <= 1
+    assert "## The world models' fidelity" in (out / "report.md").read_text()
 
 
 def test_servo_and_the_submission(finished):
@@ -67,7 +80,7 @@ def test_the_report_links_every_figure_and_says_it_is_a_toy(finished):
     out, _, _ = finished
     report = (out / "report.md").read_text()
     assert "QUICK run" in report and "## Closed-loop servoing" in report and demo.STAGE_II_ROW in report
-    for figure in ("curves", "errors", "imagination", "overhead", "servo"):
+    for figure in ("curves", "errors", "imagination", "overhead", "servo", "world"):
         assert f"(fig-{figure}.png)" in report
         assert (out / f"fig-{figure}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -316,3 +316,38 @@ def test_stable_diffusion_weights_start_the_vae_and_the_world_model(root, tmp_pa
         dataclasses.replace(config, init_from=str(workdir))
     with pytest.raises(UserError, match="steps=0: train at least one step, or set init_from"):
         vae_config(root, steps=0)
+
+
+def test_the_moving_average_is_what_a_run_samples_with(root, trained_vae, tmp_path):
+    """ema_decay keeps an average beside the weights: load_trained returns it (what sampling and refine use), and it
+    follows the warmed-up update rule; high-noise timestep sampling draws more of the noisiest steps."""
+    from dreamnav_jax.refine import diffusion
+    from dreamnav_jax.refine.model import diffusion_inputs
+
+    config = world_config(root, trained_vae[0], name="tiny_ema", ema_decay=0.9, timestep_sampling="high_noise",
+                          world=dataclasses.replace(world_config(root, trained_vae[0]).world, concat="warp"))
+    world_train.train(config, tmp_path / "ema", progress=False)
+    _, averaged = world_train.load_trained(config, tmp_path / "ema")
+    manager = checkpoint_manager(tmp_path / "ema")
+    raw = restore_latest(manager, {"params": averaged})[0]["params"]
+    differs = [not np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(jax.tree.leaves(averaged),
+                                                                                  jax.tree.leaves(raw))]
+    assert any(differs)
+    x = {"w": np.ones(3, np.float32)}
+    step0 = world_train.ema_update({"w": np.zeros(3, np.float32)}, x, 0.999, 0)  # decay 1/10 at the first step
+    np.testing.assert_allclose(np.asarray(step0["w"]), 0.9)
+    late = world_train.ema_update({"w": np.zeros(3, np.float32)}, x, 0.999, 10**6)
+    np.testing.assert_allclose(np.asarray(late["w"]), 0.001, rtol=1e-3)
+    schedule = diffusion.make_schedule(config.world.diffusion)
+    batch = {"tgt_latent": np.zeros((4096, 1, 1, 8), np.float32)}
+    uniform = np.asarray(diffusion_inputs(batch, jax.random.key(0), 1.0, schedule)[1])
+    high = np.asarray(diffusion_inputs(batch, jax.random.key(0), 1.0, schedule, "high_noise")[1])
+    assert 0.45 < np.mean(uniform >= 500) < 0.55 and 0.7 < np.mean(high >= 500) < 0.8  # 1 − 0.5² = 75 %
+    with pytest.raises(UserError, match="ema_decay=1.5"):
+        dataclasses.replace(config, ema_decay=1.5)
+    # a run of one build resumed or evaluated with another build's config is refused, naming the field
+    paper = dataclasses.replace(config, world=dataclasses.replace(config.world, concat="none"))
+    with pytest.raises(UserError, match="world.concat"):
+        world_train.train(paper, tmp_path / "ema", progress=False)
+    with pytest.raises(UserError, match="world.concat"):
+        world_train.load_trained(paper, tmp_path / "ema")

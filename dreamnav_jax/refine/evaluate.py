@@ -8,8 +8,9 @@ generalise to unseen styles" — it imagines (DDIM, η = 0, one initial noise pe
 the view after
   (a) the true action, scored against the target (PSNR, SSIM, with bootstrap intervals over pairs), beside three
       references on the same pairs: "copy the source" (the floor), the protocol's warp (`pairuav.warp`, from the
-      estimated source distance: the zero-learning world model to beat) and the VAE's reconstruction of the
-      target (the ceiling: what the decoder can show at all);
+      estimated source distance: the zero-learning world model to beat), the warp through the VAE (what a latent
+      model that copied the warp exactly would show) and the VAE's reconstruction of the target (the ceiling: what
+      the decoder can show at all);
   (b) eight wrong actions a model can see (`WRONG_ACTIONS`: ±10° and ±30° of heading, the neighbouring frame, the
       look-alike a turn apart), each scored against its true render;
 and measures pose sensitivity: the fraction of wrong actions whose imagined view is farther (MSE) from the target
@@ -187,7 +188,8 @@ def evaluate_split(config: WorldTrainConfig, world_params, index, rows: np.ndarr
     channels = config.vae.vae.latent_channels
     render_px = int(np.asarray(dataset.load_image(index.image_path(int(index.image_a[rows[0]])))).shape[0])
     per_pair = {name: [] for name in ("psnr_model", "ssim_model", "psnr_copy", "ssim_copy", "psnr_warp", "ssim_warp",
-                                      "psnr_vae", "ssim_vae", "psnr_wrong_model", "psnr_wrong_warp", "psnr_wrong_copy")}
+                                      "psnr_vae", "ssim_vae", "psnr_warp_vae", "ssim_warp_vae", "psnr_wrong_model",
+                                      "psnr_wrong_warp", "psnr_wrong_copy")}
     sensitive = {"model": [], "warp": []}
     shown = []
     for row in tqdm(rows, desc=f"eval-world {split_name}", disable=not progress, leave=False):
@@ -205,7 +207,9 @@ def evaluate_split(config: WorldTrainConfig, world_params, index, rows: np.ndarr
         truth = to_signed_unit(target)[None]
         copy = to_signed_unit(source)[None]
         recon = autoencoder.reconstruct(vae.graphdef, vae.params, truth)
-        for name, image in (("model", views[:1]), ("copy", copy), ("warp", warped[:1]), ("vae", recon)):
+        warp_vae = autoencoder.reconstruct(vae.graphdef, vae.params, warped[:1])  # the warp as a latent model shows it
+        for name, image in (("model", views[:1]), ("copy", copy), ("warp", warped[:1]), ("vae", recon),
+                            ("warp_vae", warp_vae)):
             per_pair[f"psnr_{name}"].append(float(fidelity.psnr_db(image, truth)[0]))
             per_pair[f"ssim_{name}"].append(float(fidelity.ssim(image, truth)[0]))
         building = index.buildings[index.building[row]]
@@ -222,7 +226,7 @@ def evaluate_split(config: WorldTrainConfig, world_params, index, rows: np.ndarr
                           "warped": np.asarray(from_signed_unit(warped)), "rendered": rendered,
                           "recon": np.asarray(from_signed_unit(recon[0])), "actions": actions, "label": label,
                           "building": building, "frame": int(index.frame_a[row])})
-    refs = ("model", "copy", "warp", "vae")
+    refs = ("model", "copy", "warp", "vae", "warp_vae")
     result = {"split": split_name, "pairs": int(len(rows)), "self_pairs": 0, "ddim_steps": ddim_steps,
               "psnr_db": {r: _mean_interval(per_pair[f"psnr_{r}"], seed) for r in refs},
               "ssim": {r: _mean_interval(per_pair[f"ssim_{r}"], seed) for r in refs},
@@ -299,7 +303,7 @@ def format_report(result: dict) -> str:
              "steps; 95 % bootstrap intervals over pairs):",
              f"  {'view at the true action':28s} {'PSNR (dB)':>20s} {'SSIM':>22s}"]
     for name, title in (("model", "imagined"), ("copy", "copy the source (floor)"), ("warp", "the protocol's warp"),
-                        ("vae", "VAE(target) (ceiling)")):
+                        ("warp_vae", "VAE(warp)"), ("vae", "VAE(target) (ceiling)")):
         lines.append(f"  {title:28s} {pm(psnr[name], fmt='.2f'):>20s} {pm(ssim[name], fmt='.3f'):>22s}")
     lines.append(f"  imagined − warp {pm(result['model_minus_warp_psnr_db'], fmt='+.2f')} dB; imagined − copy "
                  f"{pm(result['model_minus_copy_psnr_db'], fmt='+.2f')} dB")

@@ -144,20 +144,31 @@ class WorldFunctions(NamedTuple):
     noise_loss: Callable  # (params, batch, key) -> ‖ε − ε̂‖² in ε space whatever the model predicts: builds compare
 
 
-def diffusion_inputs(batch: dict, key, scaling_factor: float, schedule: diffusion.Schedule):
+TIMESTEP_SAMPLING = ("uniform", "high_noise")
+
+
+def diffusion_inputs(batch: dict, key, scaling_factor: float, schedule: diffusion.Schedule,
+                     timestep_sampling: str = "uniform"):
     """(z_t, t, ε, z₀) of a batch: z₀ a posterior sample of the target's latent (`tgt_latent`: mean ‖ logvar),
-    scaled; t uniform over the schedule; ε standard normal. All drawn from `key`."""
+    scaled; t uniform over the schedule, or for "high_noise" with density rising linearly to twice the uniform's at
+    the noisiest step (t = T·√u: half the draws in the noisiest 29 %, where the layout, hence the conditions'
+    effect, is decided); ε standard normal. All drawn from `key`."""
     k_z, k_t, k_eps = jax.random.split(key, 3)
     mean, logvar = jnp.split(jnp.asarray(batch["tgt_latent"], jnp.float32), 2, axis=-1)
     z0 = scaling_factor * sample_posterior(k_z, mean, logvar)
-    t = jax.random.randint(k_t, (z0.shape[0],), 0, schedule.alphas_cumprod.shape[0])
+    num = schedule.alphas_cumprod.shape[0]
+    if timestep_sampling == "uniform":
+        t = jax.random.randint(k_t, (z0.shape[0],), 0, num)
+    else:
+        t = jnp.minimum(jnp.floor(num * jnp.sqrt(jax.random.uniform(k_t, (z0.shape[0],)))), num - 1).astype(jnp.int32)
     noise = jax.random.normal(k_eps, z0.shape, z0.dtype)
     return diffusion.add_noise(schedule, z0, noise, t), t, noise, z0
 
 
 def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_factor: float,
                    config: diffusion.DiffusionConfig, *, min_snr_gamma: float | None = None,
-                   rgb_loss=None, compute_dtype: str = "float32", trainable=None) -> WorldFunctions:
+                   rgb_loss=None, compute_dtype: str = "float32", trainable=None,
+                   timestep_sampling: str = "uniform") -> WorldFunctions:
     """The jitted pure functions of the world model, split once into `graphdef` and params.
 
     A batch holds src_rgb (B, H, W, 3) uint8 (the hint), tgt_latent (B, h, w, 2C), heading_deg, range_m (B,)
@@ -166,7 +177,8 @@ def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_fa
     the frozen networks it reads passed as `frozen` (`rgb_loss.load_frozen`); `loss` is L_diff alone, never
     weighted (validation stays comparable across runs). `compute_dtype` "bfloat16": the ε-network runs in bfloat16
     (a cast of the float32 parameters, the latents and the hint); its output, the schedule and the loss stay float32.
-    `trainable` (the phase's `TRAINABLE` rules): `train_step` differentiates those parameters only."""
+    `trainable` (the phase's `TRAINABLE` rules): `train_step` differentiates those parameters only.
+    `timestep_sampling` (`diffusion_inputs`): how `train_step` draws t; `loss` always draws uniformly."""
     schedule = diffusion.make_schedule(config)
 
     def predict(params, z_t, t, heading_deg, range_m, hint):
@@ -179,8 +191,8 @@ def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_fa
         output = predict(params, z_t, t, heading_deg, range_m, hint)
         return diffusion.clean_and_noise(config.prediction_type, schedule, z_t, output, t)[1]
 
-    def objective(params, batch, key, gamma=None, frozen=None):
-        z_t, t, noise, z0 = diffusion_inputs(batch, key, scaling_factor, schedule)
+    def objective(params, batch, key, gamma=None, frozen=None, sampling="uniform"):
+        z_t, t, noise, z0 = diffusion_inputs(batch, key, scaling_factor, schedule, sampling)
         output = predict(params, z_t, t, batch["heading_deg"], batch["range_m"], to_unit_interval(batch["src_rgb"]))
         target = diffusion.training_target(config.prediction_type, schedule, z0, noise, t)
         weights = None if gamma is None else diffusion.loss_weights(schedule, t, config.prediction_type, gamma)
@@ -198,7 +210,7 @@ def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_fa
             raise ValueError("train_step: pass the frozen networks (rgb_loss.load_frozen) exactly when rgb_loss is set")
         (loss, parts), grads = jax.value_and_grad(
             lambda p, *rest: objective(training.stop_frozen_gradients(p, trainable), *rest), has_aux=True)(
-            params, batch, key, min_snr_gamma, frozen)
+            params, batch, key, min_snr_gamma, frozen, timestep_sampling)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), **parts}
         return optax.apply_updates(params, updates), opt_state, metrics

@@ -17,6 +17,7 @@ import json
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
@@ -31,7 +32,7 @@ from dreamnav_jax.models.controlnet import ControlNet
 from dreamnav_jax.models.lora import add_lora
 from dreamnav_jax.pairuav import dataset
 from dreamnav_jax.refine import autoencoder
-from dreamnav_jax.refine.model import TRAINABLE, WorldConfig, WorldModel, make_functions
+from dreamnav_jax.refine.model import TIMESTEP_SAMPLING, TRAINABLE, WorldConfig, WorldModel, make_functions
 from dreamnav_jax.refine.rgb_loss import RGBLossConfig, load_frozen
 
 
@@ -68,6 +69,10 @@ class WorldTrainConfig:
     weight_decay: float = 0.0
     grad_clip: float = 1.0
     min_snr_gamma: float | None = None  # min-SNR-γ loss weighting (Hang et al. 2023); None: the paper's plain loss
+    timestep_sampling: str = "uniform"  # or "high_noise" (refine.model.diffusion_inputs): more draws where layout forms
+    # an exponential moving average of the weights, used for sampling and evaluation (its decay warms up as
+    # min(decay, (1 + step) / (10 + step))); None: the trained weights themselves
+    ema_decay: float | None = None
     rgb_loss: RGBLossConfig | None = None  # the paper's L_rgb (refine.rgb_loss); None: L_diff alone
     seed: int = 0
     log_every: int = 10
@@ -80,6 +85,11 @@ class WorldTrainConfig:
     def __post_init__(self):
         check_fields(self, type(self).__name__)
         training.check_compute_dtype(self.compute_dtype, type(self).__name__)
+        if self.timestep_sampling not in TIMESTEP_SAMPLING:
+            raise UserError(f"{type(self).__name__}.timestep_sampling={self.timestep_sampling!r} is not one of "
+                            f"{TIMESTEP_SAMPLING}")
+        if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
+            raise UserError(f"{type(self).__name__}.ema_decay={self.ema_decay!r} must lie in (0, 1), or be None")
         hint, vae = self.world.controlnet.hint_downsample_factor, self.vae.vae.downsample_factor
         if hint != vae:
             raise UserError(f"the hint block downsamples by {hint} (controlnet.hint_block_channels), the VAE by {vae}: "
@@ -133,7 +143,8 @@ def functions_for(config: WorldTrainConfig, graphdef, params, scaling_factor: fl
         _FUNCTIONS[key] = optimizer, make_functions(graphdef, optimizer, scaling_factor, config.world.diffusion,
                                                     min_snr_gamma=config.min_snr_gamma, rgb_loss=config.rgb_loss,
                                                     compute_dtype=config.compute_dtype,
-                                                    trainable=TRAINABLE[config.world.phase])
+                                                    trainable=TRAINABLE[config.world.phase],
+                                                    timestep_sampling=config.timestep_sampling)
     return _FUNCTIONS[key]
 
 
@@ -168,8 +179,10 @@ def pretrained_params(config: WorldTrainConfig):
         raise UserError(f"init_from={config.init_from!r}: no checkpoint there; run the pretraining phase first")
     model = WorldModel(dataclasses.replace(config.world, phase="pretrain"), nnx.Rngs(config.seed))
     base_graphdef, base = nnx.split(model)
-    restored, step = training.restore_latest(manager, {"params": base})
-    nnx.update(model, restored["params"])
+    record = config_lib.read_record(source) or {}
+    key = "ema" if record.get("ema_decay") is not None else "params"  # a pretraining run's average, if it kept one
+    restored, step = training.restore_latest(manager, {key: base})
+    nnx.update(model, restored[key])
     model.lora_layers = tuple(add_lora(model, config.world.lora, nnx.Rngs(config.seed + 1)))
     print(f"finetune starts from {source} (step {step}), LoRA on {len(model.lora_layers)} layers")
     return nnx.split(model)
@@ -260,7 +273,10 @@ def train(config: WorldTrainConfig, workdir: str | Path, *, progress: bool = Tru
     else:
         graphdef, params = build(config)
     optimizer, fns = functions_for(config, graphdef, params, vae.scaling_factor)
-    state = dp.place_state({"params": params, "opt_state": optimizer.init(params)})
+    fresh = {"params": params, "opt_state": optimizer.init(params)}
+    if config.ema_decay is not None:
+        fresh["ema"] = jax.tree.map(jnp.array, params)  # a copy, not shared buffers
+    state = dp.place_state(fresh)
     state, start = training.resume(run, state)
     rng = np.random.default_rng(config.seed)
     val_rows = np.sort(rng.choice(len(val_index), size=min(config.val_pairs, len(val_index)), replace=False))
@@ -278,7 +294,10 @@ def train(config: WorldTrainConfig, workdir: str | Path, *, progress: bool = Tru
         step, frozen = extra
         params, opt_state, m = fns.train_step(state["params"], state["opt_state"], batch, jax.random.fold_in(key, step),
                                               frozen)
-        return {"params": params, "opt_state": opt_state}, m
+        new = {"params": params, "opt_state": opt_state}
+        if "ema" in state:
+            new["ema"] = ema_update(state["ema"], params, config.ema_decay, step)
+        return new, m
 
     compiled = dp.step(one_step)
 
@@ -286,20 +305,29 @@ def train(config: WorldTrainConfig, workdir: str | Path, *, progress: bool = Tru
         return compiled(state, batch, (np.int32(step), frozen))
 
     def validate_fn(state):
-        return {"val_loss": validation_loss(fns, state["params"], val_source, val_rows, config.batch_size,
-                                            config.seed + 1, dp)}
+        return {"val_loss": validation_loss(fns, state.get("ema", state["params"]), val_source, val_rows,
+                                            config.batch_size, config.seed + 1, dp)}
 
     return training.train_run(run, config, state, start, step_fn, batches, validate_fn, CURVES, progress=progress)[1]
 
 
+def ema_update(ema, params, decay: float, step):
+    """The moving average after `step` (0-based): decay warmed up as min(decay, (1 + step) / (10 + step)), so the
+    early, far-from-trained weights leave it quickly."""
+    d = jnp.minimum(decay, (1.0 + step) / (10.0 + step))
+    return jax.tree.map(lambda e, p: d * e + (1.0 - d) * p, ema, params)
+
+
 def load_trained(config: WorldTrainConfig, workdir: str | Path):
-    """(graphdef, params) of the newest checkpoint of a world-model run; refuses another config's run."""
+    """(graphdef, params) of the newest checkpoint of a world-model run (its moving average when the run keeps one:
+    what sampling uses); refuses another config's run."""
     workdir = Path(workdir)
     manager = training.checkpoint_manager(workdir)
     training.check_same_run(config, workdir, manager.latest_step(), EVALUABLE_FIELDS, purpose="evaluate")
     check_vae(workdir, load_vae(config))
     graphdef, params = build(config)
-    restored = training.restore_latest(manager, {"params": params})
+    key = "params" if config.ema_decay is None else "ema"
+    restored = training.restore_latest(manager, {key: params})
     if restored is None:
         raise UserError(f"no checkpoint in {workdir / 'checkpoints'}; train first (dreamnav train-world)")
-    return graphdef, restored[0]["params"]
+    return graphdef, restored[0][key]
