@@ -154,3 +154,21 @@ def test_bad_input_is_refused(params, pairs):
         refine(params, src, tgt, coarse, key=key, score="clip")
     nan = denoise_jit(params, src, tgt, coarse.at[1, 0].set(jnp.nan), key)
     assert np.isnan(np.asarray(nan.action[1])).all() and np.isfinite(np.asarray(nan.action)[[0, 2]]).all()
+
+
+def test_warp_and_inpaint_keeps_the_warp_where_it_is_valid(params, pairs):
+    from dreamnav_jax.pairuav import warp
+    from dreamnav_jax.refine.inference import imagine_views
+
+    src, _, coarse = pairs
+    x_T = jax.random.normal(jax.random.key(0), (3, PX // 2, PX // 2, 4))
+    run = jax.jit(lambda p, c: imagine_views(p, src, coarse[:, 0], coarse[:, 1], x_T, jax.random.key(1), steps=2,
+                                             composite=c), static_argnums=1)
+    decoded, composed = np.asarray(run(params, False)), np.asarray(run(params, True))
+    for i in range(3):
+        warped, valid = (np.asarray(x) for x in warp.warp_to_action(np.asarray(src[i], np.float32) / 255.0,
+                                                                     coarse[i, 0], coarse[i, 1]))
+        inside = valid > 0
+        assert 0 < inside.mean() < 1
+        np.testing.assert_allclose(composed[i][inside], 2 * warped[inside] - 1, atol=1e-5)
+        np.testing.assert_allclose(composed[i][~inside], decoded[i][~inside], atol=1e-6)

@@ -53,11 +53,11 @@ BANDS = ((0.0, 0.25), (0.25, 0.5), (0.5, 0.75), (0.75, 1.0))
 HELDOUT = "train_heldout"  # the name of the training split's held-out buildings in the report
 
 
-def make_imagine(*, steps: int, eta: float = 0.0):
+def make_imagine(*, steps: int, eta: float = 0.0, composite: bool | None = None):
     """imagine(params: WorldParams, hint (B, H, W, 3) uint8, heading_deg (B,), range_m (B,), x_T (B, h, w, C), key)
     → views (B, H, W, 3) in [−1, 1]: `refine.imagine_views`, jitted (the weights are arguments, not constants
     baked into the compiled function)."""
-    return jax.jit(functools.partial(imagine_views, steps=steps, eta=eta))
+    return jax.jit(functools.partial(imagine_views, steps=steps, eta=eta, composite=composite))
 
 
 @functools.lru_cache(maxsize=4)
@@ -181,14 +181,15 @@ def evaluate_split(config: WorldTrainConfig, world_params, index, rows: np.ndarr
     from dreamnav_jax.pairuav import warp
 
     vae = load_vae(config)
-    imagine = make_imagine(steps=ddim_steps)
+    imagine = make_imagine(steps=ddim_steps, composite=False)  # the decoded views; the composite is made below
     hfov = config.world.warp_hfov_deg
-    warp_views = jax.jit(jax.vmap(lambda s, h, r: warp.warp_to_action(s, h, r, hfov_deg=hfov)[0], (None, 0, 0)))
+    warp_views = jax.jit(jax.vmap(lambda s, h, r: warp.warp_to_action(s, h, r, hfov_deg=hfov), (None, 0, 0)))
     side = config.image_px // config.vae.vae.downsample_factor
     channels = config.vae.vae.latent_channels
     render_px = int(np.asarray(dataset.load_image(index.image_path(int(index.image_a[rows[0]])))).shape[0])
     per_pair = {name: [] for name in ("psnr_model", "ssim_model", "psnr_copy", "ssim_copy", "psnr_warp", "ssim_warp",
-                                      "psnr_vae", "ssim_vae", "psnr_warp_vae", "ssim_warp_vae", "psnr_wrong_model",
+                                      "psnr_vae", "ssim_vae", "psnr_warp_vae", "ssim_warp_vae", "psnr_decoded", "ssim_decoded",
+                                      "psnr_wrong_model",
                                       "psnr_wrong_warp", "psnr_wrong_copy")}
     sensitive = {"model": [], "warp": []}
     shown = []
@@ -203,13 +204,16 @@ def evaluate_split(config: WorldTrainConfig, world_params, index, rows: np.ndarr
                                (k, side, side, channels))
         views = imagine(world_params, jnp.broadcast_to(source, (k,) + source.shape), jnp.asarray(actions[:, 0]),
                         jnp.asarray(actions[:, 1]), x_T, jax.random.key(int(row)))
-        warped = warp_views(to_signed_unit(source), jnp.asarray(actions[:, 0]), jnp.asarray(actions[:, 1]))
+        warped, valid = warp_views(to_signed_unit(source), jnp.asarray(actions[:, 0]), jnp.asarray(actions[:, 1]))
+        decoded = views
+        if config.world.composite:  # warp and inpaint: what the build imagines (imagine_views' composite)
+            views = valid[..., None] * warped + (1 - valid[..., None]) * decoded
         truth = to_signed_unit(target)[None]
         copy = to_signed_unit(source)[None]
         recon = autoencoder.reconstruct(vae.graphdef, vae.params, truth)
         warp_vae = autoencoder.reconstruct(vae.graphdef, vae.params, warped[:1])  # the warp as a latent model shows it
         for name, image in (("model", views[:1]), ("copy", copy), ("warp", warped[:1]), ("vae", recon),
-                            ("warp_vae", warp_vae)):
+                            ("warp_vae", warp_vae), ("decoded", decoded[:1])):
             per_pair[f"psnr_{name}"].append(float(fidelity.psnr_db(image, truth)[0]))
             per_pair[f"ssim_{name}"].append(float(fidelity.ssim(image, truth)[0]))
         building = index.buildings[index.building[row]]
@@ -226,7 +230,7 @@ def evaluate_split(config: WorldTrainConfig, world_params, index, rows: np.ndarr
                           "warped": np.asarray(from_signed_unit(warped)), "rendered": rendered,
                           "recon": np.asarray(from_signed_unit(recon[0])), "actions": actions, "label": label,
                           "building": building, "frame": int(index.frame_a[row])})
-    refs = ("model", "copy", "warp", "vae", "warp_vae")
+    refs = ("model", "copy", "warp", "vae", "warp_vae", "decoded")
     result = {"split": split_name, "pairs": int(len(rows)), "self_pairs": 0, "ddim_steps": ddim_steps,
               "psnr_db": {r: _mean_interval(per_pair[f"psnr_{r}"], seed) for r in refs},
               "ssim": {r: _mean_interval(per_pair[f"ssim_{r}"], seed) for r in refs},
@@ -302,7 +306,8 @@ def format_report(result: dict) -> str:
     lines = [f"world model on {result['pairs']} pairs of {result['split']} (no self-pair; DDIM {result['ddim_steps']} "
              "steps; 95 % bootstrap intervals over pairs):",
              f"  {'view at the true action':28s} {'PSNR (dB)':>20s} {'SSIM':>22s}"]
-    for name, title in (("model", "imagined"), ("copy", "copy the source (floor)"), ("warp", "the protocol's warp"),
+    for name, title in (("model", "imagined"), ("decoded", "  (decoded, before any composite)"),
+                        ("copy", "copy the source (floor)"), ("warp", "the protocol's warp"),
                         ("warp_vae", "VAE(warp)"), ("vae", "VAE(target) (ceiling)")):
         lines.append(f"  {title:28s} {pm(psnr[name], fmt='.2f'):>20s} {pm(ssim[name], fmt='.3f'):>22s}")
     lines.append(f"  imagined − warp {pm(result['model_minus_warp_psnr_db'], fmt='+.2f')} dB; imagined − copy "

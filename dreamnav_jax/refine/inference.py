@@ -38,6 +38,7 @@ from dreamnav_jax.data.images import to_signed_unit, to_unit_interval
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.pairuav import geometry, warp
 from dreamnav_jax.refine import diffusion
+from dreamnav_jax.refine.model import warped_condition
 
 GRID_HEADING_DEG = (-10.0, 0.0, 10.0)  # the paper's offsets
 GRID_RANGE_M = (-1.5, 0.0, 1.5)
@@ -101,11 +102,14 @@ def grid_candidates(coarse, offsets):
                       jnp.clip(raw[..., 1], -geometry.MAX_ABS_RANGE_M, geometry.MAX_ABS_RANGE_M)], axis=-1)
 
 
-def imagine_views(params: WorldParams, hint, heading_deg, range_m, x_T, key, *, steps: int, eta: float = 0.0):
+def imagine_views(params: WorldParams, hint, heading_deg, range_m, x_T, key, *, steps: int, eta: float = 0.0,
+                  composite: bool | None = None):
     """The imagined views of N conditions: hint (N, H, W, 3) uint8 source images, heading_deg, range_m (N,),
     x_T (N, h, w, C) initial noise → (N, H, W, 3) in [−1, 1] (clipped, as diffusers clamps its decoder).
-    DDIM in latent space, then the VAE's decoder."""
+    DDIM in latent space, then the VAE's decoder; with `composite` (default: the world config's), the source's warp
+    where it is valid and the decoded view elsewhere."""
     model = nnx.merge(params.world_graphdef, params.world)
+    composite = model.config.composite if composite is None else composite
     unit_hint = to_unit_interval(hint)
 
     def predict(x, t):
@@ -114,8 +118,11 @@ def imagine_views(params: WorldParams, hint, heading_deg, range_m, x_T, key, *, 
     z0 = diffusion.ddim_sample(predict, diffusion.make_schedule(params.diffusion), x_T, key,
                                num_inference_steps=steps, eta=eta, spacing=params.diffusion.timestep_spacing,
                                prediction_type=params.diffusion.prediction_type)
-    decoded = nnx.merge(params.vae_graphdef, params.vae).decode(z0 / params.scaling_factor)
-    return jnp.clip(decoded, -1.0, 1.0)
+    decoded = jnp.clip(nnx.merge(params.vae_graphdef, params.vae).decode(z0 / params.scaling_factor), -1.0, 1.0)
+    if composite:
+        warped, valid = warped_condition(unit_hint, heading_deg, range_m, model.config.warp_hfov_deg)
+        decoded = valid * (2.0 * warped - 1.0) + (1.0 - valid) * decoded
+    return decoded
 
 
 def latent_shape(params: WorldParams) -> tuple[int, int, int]:

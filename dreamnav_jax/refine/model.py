@@ -8,7 +8,8 @@ Past the paper, the network can see the source warped to the candidate's pose (`
 ground-plane homography) pixel-aligned with its output: `WorldConfig.concat` puts it (and its validity mask) beside
 the noisy latent, folded onto the latent grid (space-to-depth), as InstructPix2Pix and Zero-1-to-3 concatenate
 their conditions; `WorldConfig.hint` gives the ControlNet the warped source instead of the source (a hint aligned
-with the output, which is what a ControlNet assumes). The paper's build is hint="source", concat="none". Every
+with the output, which is what a ControlNet assumes); `WorldConfig.composite` keeps the warp where it is valid in
+the imagined view (warp and inpaint). The paper's build is hint="source", concat="none", no composite. Every
 build keeps the pose tokens, and the call takes the same arguments: the warp is computed inside, from the source
 and the candidate's pose, so `refine`, DDIM and training need no change.
 
@@ -64,6 +65,10 @@ class WorldConfig:
     hint: str = "source"  # the paper's; "warp": the source warped to the candidate's pose
     concat: str = "none"  # the paper's; "source" or "warp" (+ its validity mask) beside the noisy latent
     warp_hfov_deg: float = geometry.HFOV_DEG  # the cameras' field of view the warp assumes (dreamnav fit-fov)
+    # warp-and-inpaint: the imagined view keeps the source's warp where it is valid and shows the decoded view only
+    # where the warp has nothing (refine.inference.imagine_views); the latent model then cannot blur what the warp
+    # already has sharp, and imagines what the source never saw
+    composite: bool = False
 
     def __post_init__(self):
         check_fields(self, type(self).__name__)

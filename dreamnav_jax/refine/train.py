@@ -111,7 +111,9 @@ class WorldTrainConfig:
         return self.vae.image_px
 
 
+# world.composite is how the imagined view is shown (refine.inference.imagine_views), not what is trained
 RESUMABLE_FIELDS = ("steps", "data_root", "vae_workdir", "init_from", "pretrained", "vae.init_from", "vae.data_root",
+                    "world.composite",
                     "log_every", "eval_every", "checkpoint_every", "val_pairs", "parallel", "vae.parallel", "compute_dtype")
 EVALUABLE_FIELDS = RESUMABLE_FIELDS + ("batch_size",)
 CURVES = {"train_keys": {"loss": "L (L_diff, + λ_rgb·L_rgb when set)", "loss_rgb": "L_rgb"},
