@@ -43,7 +43,7 @@ REFINE_ROWS = (("imagine/grid", STAGE_II_ROW, "paper"),
                ("warp/all", "warp over all 211 labels (no learning, no Stage I)", "geometry"),
                ("oracle/grid", "(c) + oracle x 3x3 grid (a perfect world model)", "geometry"),
                ("oracle/hybrid", "(c) + oracle x lattice & geometric (a perfect world model)", "geometry"))
-WORLD_MODELS = ("pretrain", "finetune", "geometry")  # the world models the demo trains, each given the fidelity test
+WORLD_MODELS = ("pretrain", "finetune", "geometry")  # the world models the demo trains (DemoConfig.fidelity_models)
 PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE", "world model",
           "geometry-aware world model", "fidelity", "refine", "servo", "submission and report")
 # seconds each phase took in a fresh-clone `make demo` on 2 CPU cores (README), printed as the expectation
@@ -64,19 +64,21 @@ class DemoConfig:
     rows: tuple = ROWS
     # dotted-path overrides ("steps=40") of the experiment files. The defaults fit the whole demo in 45 minutes on
     # 2 CPU cores: fewer steps than the files (which `make train-coarse` / `train-world` run, continuing these runs)
-    coarse_overrides: tuple = ("steps=1100", "warmup_steps=110")  # every Stage I row, the same budget for each
+    coarse_overrides: tuple = ("steps=800", "warmup_steps=80")  # every Stage I row, the same budget for each
     vae_overrides: tuple = ("steps=300",)
     world_overrides: tuple = ()  # both phases of the world model
     pretrain_overrides: tuple = ("steps=800",)
     finetune_overrides: tuple = ("steps=250", "warmup_steps=25")
     geometry_overrides: tuple = ("steps=800",)  # the geometry-aware build: the paper's pretraining budget
-    fidelity_models: tuple = WORLD_MODELS  # the world models given eval-world's fidelity test
+    # the world models given eval-world's fidelity test: the paper's build as it is used (after its finetune) and the
+    # geometry-aware one (the pretraining phase too, "pretrain", outside the demo's 45 minutes)
+    fidelity_models: tuple = ("finetune", "geometry")
     fidelity_splits: tuple = ("test_labelled", "train_heldout")  # its splits (refine.evaluate.HELDOUT: the latter)
-    fidelity_pairs: int = 24  # eval-world's pairs per split (no self-pair), for each world model
+    fidelity_pairs: int = 16  # eval-world's pairs per split (no self-pair), for each world model
     fidelity_ddim_steps: int = 20
-    fidelity_loss_pairs: int = 128  # pairs of the conditioning gains
+    fidelity_loss_pairs: int = 96  # pairs of the conditioning gains
     refine_overrides: tuple = ()
-    servo_overrides: tuple = ("episodes=32",)
+    servo_overrides: tuple = ("episodes=24",)
     expected_s: tuple = tuple(EXPECTED_S.items())  # (phase, seconds) printed at each phase's start
     quick: bool = False  # a toy run: the report says its numbers mean nothing
 
