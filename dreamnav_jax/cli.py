@@ -212,7 +212,7 @@ def _cmd_fit_fov(args) -> int:
     import json
 
     from dreamnav_jax.fileio import write_text_atomic
-    from dreamnav_jax.pairuav.warp import fit_hfov_split
+    from dreamnav_jax.data.fov import fit_hfov_split
 
     fit = fit_hfov_split(args.data, args.split, pairs=args.pairs, size_px=args.size, seed=args.seed,
                          progress=not args.quiet)
