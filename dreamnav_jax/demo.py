@@ -46,9 +46,11 @@ REFINE_ROWS = (("imagine/grid", STAGE_II_ROW, "paper"),
 WORLD_MODELS = ("pretrain", "finetune", "geometry")  # the world models the demo trains (DemoConfig.fidelity_models)
 PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE", "world model",
           "geometry-aware world model", "fidelity", "refine", "servo", "submission and report")
-# seconds each phase took in a fresh-clone `make demo` on 2 CPU cores (README), printed as the expectation
-EXPECTED_S = {"data": 90, "check-data": 2, "Stage I training": 1060, "Stage I evaluation": 130, "VAE": 240,
-              "world model": 390, "geometry-aware world model": 330, "fidelity": 240, "refine": 300, "servo": 180,
+# seconds each phase is expected to take on 2 CPU cores, printed at its start: a fresh-clone `make demo` measured
+# the unchanged phases before the geometry-aware model (Stage I then at 1,100 steps, scaled here to 800); the new
+# phases' figures are estimates from runs that shared the cores (README)
+EXPECTED_S = {"data": 90, "check-data": 2, "Stage I training": 800, "Stage I evaluation": 130, "VAE": 240,
+              "world model": 390, "geometry-aware world model": 330, "fidelity": 240, "refine": 300, "servo": 140,
               "submission and report": 5}
 
 
