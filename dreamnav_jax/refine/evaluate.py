@@ -173,14 +173,13 @@ def _sensitivity(errors: np.ndarray) -> np.ndarray:
     return (errors[0] < errors[1:]) + 0.5 * (errors[0] == errors[1:])
 
 
-def evaluate_split(config: WorldTrainConfig, world_params, index, rows: np.ndarray, images, split_name: str, *,
+def evaluate_split(config: WorldTrainConfig, world_params, vae, index, rows: np.ndarray, images, split_name: str, *,
                    tour_split: str, ddim_steps: int, seed: int, pictures: int, progress: bool) -> tuple[dict, list]:
     """The fidelity figures of one sample of pairs (see `evaluate_world`) and the pairs to draw."""
     from tqdm.auto import tqdm
 
     from dreamnav_jax.pairuav import warp
 
-    vae = load_vae(config)
     imagine = make_imagine(steps=ddim_steps, composite=False)  # the decoded views; the composite is made below
     hfov = config.world.warp_hfov_deg
     warp_views = jax.jit(jax.vmap(lambda s, h, r: warp.warp_to_action(s, h, r, hfov_deg=hfov), (None, 0, 0)))
@@ -278,7 +277,7 @@ def evaluate_world(config: WorldTrainConfig, workdir: str | Path, splits=("test_
         sub = index.select(candidates)
         rows = candidates[fidelity_sample(sub, pairs, seed)]
         images = image_cache(index, config.image_px, progress=progress)
-        result, shown = evaluate_split(config, world_params, index, rows, images, split, tour_split=tour_split,
+        result, shown = evaluate_split(config, world_params, vae, index, rows, images, split, tour_split=tour_split,
                                        ddim_steps=ddim_steps, seed=seed, pictures=pictures, progress=progress)
         latents = autoencoder.latent_cache(vae, index, progress=progress)
         # in random order: the pair a condition is borrowed from (the next in the batch) is then another source
