@@ -270,3 +270,55 @@ def test_the_warp_condition_reaches_the_prediction():
         dataclasses.replace(TINY, concat="tiled")
     with pytest.raises(Exception, match="warp_hfov_deg=150"):
         dataclasses.replace(TINY, warp_hfov_deg=150.0)
+
+
+def test_dropped_conditions_and_guidance():
+    """keep = 0 drops the hint, the warp, its mask and the pose (the unconditional model of classifier-free
+    guidance); guided_output mixes the two as uncond + s · (cond − uncond)."""
+    import dataclasses
+
+    from dreamnav_jax.refine.inference import guided_output
+
+    config = dataclasses.replace(TINY, controlnet=dataclasses.replace(TINY.controlnet, zero_init=False),
+                                 concat="warp", hint="warp")
+    model = WorldModel(config, nnx.Rngs(0))
+    x = inputs()
+    x["hint"] = (x["hint"] + 1) / 2
+    other = {**x, "hint": 1.0 - x["hint"], "heading_deg": x["heading_deg"] + 40.0, "range_m": -x["range_m"]}
+    call = jax.jit(lambda m, v, keep: m(**v, keep=keep))
+    keep = jnp.asarray([1.0, 0.0])
+    a, b = np.asarray(call(model, x, keep)), np.asarray(call(model, other, keep))
+    assert np.abs(a[0] - b[0]).max() > 1e-3  # the kept example follows its conditions
+    np.testing.assert_allclose(a[1], b[1], atol=1e-6)  # the dropped one sees none of them
+    cond = np.asarray(call(model, x, jnp.ones(2)))
+    uncond = np.asarray(call(model, x, jnp.zeros(2)))
+    guided = jax.jit(guided_output, static_argnums=6)
+    np.testing.assert_allclose(np.asarray(guided(model, *x.values(), 1.0)), cond, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(guided(model, *x.values(), 0.0)), uncond, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(guided(model, *x.values(), 2.5)), uncond + 2.5 * (cond - uncond), atol=1e-4)
+    with pytest.raises(Exception, match="guidance_scale=-1"):
+        dataclasses.replace(TINY, guidance_scale=-1.0)
+
+
+def test_self_pairs_train_on_the_source_at_the_null_action():
+    """With every example made a self-pair, a training step is the step on the batch whose target is the source
+    at (0°, 0 m): the same (t, ε) draws, the same loss."""
+    from dreamnav_jax.refine.model import make_functions, with_self_pairs
+
+    graphdef, params = nnx.split(WorldModel(TINY, nnx.Rngs(0)))
+    rng = np.random.default_rng(7)
+    x = inputs(batch=2)
+    batch = {"src_rgb": jnp.asarray(rng.integers(0, 256, (2, 16, 16, 3)), jnp.uint8),
+             "src_latent": jnp.asarray(rng.normal(size=(2, 8, 8, 8)), jnp.float32),
+             "tgt_latent": jnp.asarray(rng.normal(size=(2, 8, 8, 8)), jnp.float32),
+             "heading_deg": x["heading_deg"], "range_m": x["range_m"]}
+    selfed = {**batch, "tgt_latent": batch["src_latent"], "heading_deg": jnp.zeros(2), "range_m": jnp.zeros(2)}
+    key = jax.random.key(3)
+    always = make_functions(graphdef, optax.sgd(0.0), 0.5, TINY.diffusion, self_pair_fraction=1.0)
+    plain = make_functions(graphdef, optax.sgd(0.0), 0.5, TINY.diffusion)
+    state = optax.sgd(0.0).init(params)
+    loss_self = float(always.train_step(params, state, batch, key)[2]["loss"])
+    assert loss_self == pytest.approx(float(plain.train_step(params, state, selfed, key)[2]["loss"]), rel=1e-5)
+    assert loss_self != pytest.approx(float(plain.train_step(params, state, batch, key)[2]["loss"]), rel=1e-3)
+    untouched = with_self_pairs(batch, jax.random.key(0), 0.0)
+    np.testing.assert_array_equal(np.asarray(untouched["tgt_latent"]), np.asarray(batch["tgt_latent"]))

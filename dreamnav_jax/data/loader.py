@@ -19,7 +19,7 @@ class PairSource:
     """Random access to pair i of an index as a dict of arrays (a grain data source).
 
     Keys: src_rgb, tgt_rgb (S, S, 3) uint8; with features also kp_src, desc_src, valid_src, kp_tgt,
-    desc_tgt, valid_tgt; with latents (one row per image, e.g. a VAE's posterior moments) tgt_latent;
+    desc_tgt, valid_tgt; with latents (one row per image, e.g. a VAE's posterior moments) src_latent, tgt_latent;
     and heading_deg, range_m (NaN when unlabelled), source_frame, row (the index row).
     """
 
@@ -40,7 +40,7 @@ class PairSource:
             item.update(kp_src=f.keypoints_px[a], desc_src=f.descriptors[a], valid_src=f.valid[a],
                         kp_tgt=f.keypoints_px[b], desc_tgt=f.descriptors[b], valid_tgt=f.valid[b])
         if self.latents is not None:
-            item["tgt_latent"] = np.asarray(self.latents[b])
+            item["src_latent"], item["tgt_latent"] = np.asarray(self.latents[a]), np.asarray(self.latents[b])
         return item
 
 

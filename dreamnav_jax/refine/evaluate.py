@@ -262,7 +262,8 @@ def evaluate_world(config: WorldTrainConfig, workdir: str | Path, splits=("test_
     schedule = diffusion.make_schedule(config.world.diffusion)
     report = {"splits": {}, "wrong_actions": {k: [list(o) for o in v] for k, v in WRONG_ACTIONS.items()},
               "build": {"hint": config.world.hint, "concat": config.world.concat,
-                        "warp_hfov_deg": config.world.warp_hfov_deg, "composite": config.world.composite}}
+                        "warp_hfov_deg": config.world.warp_hfov_deg, "composite": config.world.composite,
+                        "guidance_scale": config.world.guidance_scale}}
     for split in splits:
         tour_split = config.train_split if split == HELDOUT else split
         index = dataset.load_index(config.data_root, tour_split, progress=progress)

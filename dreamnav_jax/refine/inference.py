@@ -102,18 +102,34 @@ def grid_candidates(coarse, offsets):
                       jnp.clip(raw[..., 1], -geometry.MAX_ABS_RANGE_M, geometry.MAX_ABS_RANGE_M)], axis=-1)
 
 
+def guided_output(model, x, timesteps, heading_deg, range_m, hint, guidance_scale: float):
+    """The world model's output under classifier-free guidance: uncond + scale · (cond − uncond), uncond with every
+    condition dropped (`WorldModel`'s keep = 0); scale 1 is the conditional output alone (one call, not two).
+    x (B, h, w, C), timesteps, heading_deg, range_m (B,), hint (B, H, W, 3) in [0, 1] → (B, h, w, C)."""
+    if guidance_scale == 1.0:
+        return model(x, timesteps, heading_deg, range_m, hint)
+    batch = x.shape[0]
+    keep = jnp.concatenate([jnp.ones((batch,), jnp.float32), jnp.zeros((batch,), jnp.float32)])
+    both = model(*(jnp.concatenate([v, v]) for v in (x, timesteps, heading_deg, range_m, hint)), keep)
+    cond, uncond = both[:batch], both[batch:]
+    return uncond + guidance_scale * (cond - uncond)
+
+
 def imagine_views(params: WorldParams, hint, heading_deg, range_m, x_T, key, *, steps: int, eta: float = 0.0,
-                  composite: bool | None = None):
+                  composite: bool | None = None, guidance_scale: float | None = None):
     """The imagined views of N conditions: hint (N, H, W, 3) uint8 source images, heading_deg, range_m (N,),
     x_T (N, h, w, C) initial noise → (N, H, W, 3) in [−1, 1] (clipped, as diffusers clamps its decoder).
     DDIM in latent space, then the VAE's decoder; with `composite` (default: the world config's), the source's warp
-    where it is valid and the decoded view elsewhere."""
+    where it is valid and the decoded view elsewhere; `guidance_scale` (default: the world config's) is
+    classifier-free guidance (`guided_output`)."""
     model = nnx.merge(params.world_graphdef, params.world)
     composite = model.config.composite if composite is None else composite
+    guidance_scale = model.config.guidance_scale if guidance_scale is None else guidance_scale
     unit_hint = to_unit_interval(hint)
 
     def predict(x, t):
-        return model(x, jnp.full((x.shape[0],), t, jnp.int32), heading_deg, range_m, unit_hint)
+        return guided_output(model, x, jnp.full((x.shape[0],), t, jnp.int32), heading_deg, range_m, unit_hint,
+                             guidance_scale)
 
     z0 = diffusion.ddim_sample(predict, diffusion.make_schedule(params.diffusion), x_T, key,
                                num_inference_steps=steps, eta=eta, spacing=params.diffusion.timestep_spacing,

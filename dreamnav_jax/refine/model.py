@@ -69,6 +69,10 @@ class WorldConfig:
     # where the warp has nothing (refine.inference.imagine_views); the latent model then cannot blur what the warp
     # already has sharp, and imagines what the source never saw
     composite: bool = False
+    # classifier-free guidance of the imagined view (refine.inference.imagine_views): the output is
+    # uncond + scale · (cond − uncond), uncond the model with every condition dropped (`WorldModel(..., keep=0)`);
+    # 1 is the conditional model alone. Meaningful for a model trained with WorldTrainConfig.condition_dropout > 0
+    guidance_scale: float = 1.0
 
     def __post_init__(self):
         check_fields(self, type(self).__name__)
@@ -79,6 +83,8 @@ class WorldConfig:
         if self.concat not in CONCATS:
             raise UserError(f"WorldConfig.concat={self.concat!r} is not one of {CONCATS}")
         warp.check_hfov(self.warp_hfov_deg, "WorldConfig.warp_hfov_deg")
+        if not 0.0 <= self.guidance_scale <= 20.0:
+            raise UserError(f"WorldConfig.guidance_scale={self.guidance_scale!r} must lie in [0, 20] (1: no guidance)")
 
     @property
     def uses_warp(self) -> bool:
@@ -125,7 +131,9 @@ class WorldModel(nnx.Module):
         with_lora = config.phase == "finetune" if lora is None else lora
         self.lora_layers = tuple(add_lora(self, config.lora, rngs)) if with_lora else ()
 
-    def __call__(self, latents, timesteps, heading_deg, range_m, hint):
+    def __call__(self, latents, timesteps, heading_deg, range_m, hint, keep=None):
+        """`keep` (B,) 1 or 0 (default all 1): 0 drops every condition of that example (the hint, the warp and its
+        mask, the pose tokens: all zeros), the unconditional model of classifier-free guidance."""
         chex.assert_equal_shape([timesteps, heading_deg, range_m])
         config = self.config
         context = self.pose_encoder(heading_deg, range_m)
@@ -133,6 +141,13 @@ class WorldModel(nnx.Module):
         if config.uses_warp:
             warped, valid = warped_condition(hint, heading_deg, range_m, config.warp_hfov_deg)
             warped = warped.astype(hint.dtype)
+        if keep is not None:
+            chex.assert_equal_shape([keep, timesteps])
+            def dropped(value):
+                return value * keep.astype(value.dtype).reshape((-1,) + (1,) * (value.ndim - 1))
+            context, hint = dropped(context), dropped(hint)
+            if config.uses_warp:
+                warped, valid = dropped(warped), dropped(valid)
         if config.concat != "none":
             condition = jnp.concatenate([warped, valid.astype(hint.dtype)], -1) if config.concat == "warp" else hint
             x = jnp.concatenate([latents, space_to_depth(condition, config.controlnet.hint_downsample_factor)
@@ -170,10 +185,23 @@ def diffusion_inputs(batch: dict, key, scaling_factor: float, schedule: diffusio
     return diffusion.add_noise(schedule, z0, noise, t), t, noise, z0
 
 
+def with_self_pairs(batch: dict, key, fraction: float) -> dict:
+    """The batch with each example, with probability `fraction` (drawn from `key`), made a self-pair: its target
+    latent the source's (`src_latent`, (B, h, w, 2C)), its action (0°, 0 m)."""
+    if "src_latent" not in batch:
+        raise ValueError("self-pairs need the source's latent in the batch (src_latent)")
+    is_self = jax.random.uniform(key, batch["heading_deg"].shape) < fraction
+    zero = jnp.zeros_like(batch["heading_deg"])
+    return {**batch, "tgt_latent": jnp.where(is_self[:, None, None, None], batch["src_latent"], batch["tgt_latent"]),
+            "heading_deg": jnp.where(is_self, zero, batch["heading_deg"]),
+            "range_m": jnp.where(is_self, zero, batch["range_m"])}
+
+
 def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_factor: float,
                    config: diffusion.DiffusionConfig, *, min_snr_gamma: float | None = None,
                    rgb_loss=None, compute_dtype: str = "float32", trainable=None,
-                   timestep_sampling: str = "uniform") -> WorldFunctions:
+                   timestep_sampling: str = "uniform", condition_dropout: float = 0.0,
+                   self_pair_fraction: float = 0.0) -> WorldFunctions:
     """The jitted pure functions of the world model, split once into `graphdef` and params.
 
     A batch holds src_rgb (B, H, W, 3) uint8 (the hint), tgt_latent (B, h, w, 2C), heading_deg, range_m (B,)
@@ -183,22 +211,32 @@ def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_fa
     weighted (validation stays comparable across runs). `compute_dtype` "bfloat16": the ε-network runs in bfloat16
     (a cast of the float32 parameters, the latents and the hint); its output, the schedule and the loss stay float32.
     `trainable` (the phase's `TRAINABLE` rules): `train_step` differentiates those parameters only.
-    `timestep_sampling` (`diffusion_inputs`): how `train_step` draws t; `loss` always draws uniformly."""
+    `timestep_sampling` (`diffusion_inputs`): how `train_step` draws t; `loss` always draws uniformly.
+    `train_step` only, each example on its own draw: with probability `self_pair_fraction` it becomes a self-pair
+    (the target is the source, from `src_latent`, the action (0°, 0 m): the copy path), and with probability
+    `condition_dropout` its conditions are dropped (`WorldModel`'s keep = 0: what classifier-free guidance needs).
+    Both draws come from keys folded off `key`, so the (t, ε) draws are those of a run without them."""
     schedule = diffusion.make_schedule(config)
 
-    def predict(params, z_t, t, heading_deg, range_m, hint):
+    def predict(params, z_t, t, heading_deg, range_m, hint, keep=None):
         if compute_dtype != "float32":
             params = training.cast_floating(params, compute_dtype)
             z_t, hint = z_t.astype(compute_dtype), hint.astype(compute_dtype)
-        return nnx.merge(graphdef, params)(z_t, t, heading_deg, range_m, hint).astype(jnp.float32)
+        return nnx.merge(graphdef, params)(z_t, t, heading_deg, range_m, hint, keep).astype(jnp.float32)
 
     def predict_noise(params, z_t, t, heading_deg, range_m, hint):
         output = predict(params, z_t, t, heading_deg, range_m, hint)
         return diffusion.clean_and_noise(config.prediction_type, schedule, z_t, output, t)[1]
 
-    def objective(params, batch, key, gamma=None, frozen=None, sampling="uniform"):
+    def objective(params, batch, key, gamma=None, frozen=None, sampling="uniform", augment=False):
+        keep = None
+        if augment and self_pair_fraction > 0:
+            batch = with_self_pairs(batch, jax.random.fold_in(key, 1), self_pair_fraction)
+        if augment and condition_dropout > 0:
+            keep = jax.random.uniform(jax.random.fold_in(key, 2), batch["heading_deg"].shape) >= condition_dropout
         z_t, t, noise, z0 = diffusion_inputs(batch, key, scaling_factor, schedule, sampling)
-        output = predict(params, z_t, t, batch["heading_deg"], batch["range_m"], to_unit_interval(batch["src_rgb"]))
+        output = predict(params, z_t, t, batch["heading_deg"], batch["range_m"], to_unit_interval(batch["src_rgb"]),
+                         keep)
         target = diffusion.training_target(config.prediction_type, schedule, z0, noise, t)
         weights = None if gamma is None else diffusion.loss_weights(schedule, t, config.prediction_type, gamma)
         l_diff = diffusion.diffusion_loss(output, target, batch.get("weight"), weights)
@@ -215,7 +253,7 @@ def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_fa
             raise ValueError("train_step: pass the frozen networks (rgb_loss.load_frozen) exactly when rgb_loss is set")
         (loss, parts), grads = jax.value_and_grad(
             lambda p, *rest: objective(training.stop_frozen_gradients(p, trainable), *rest), has_aux=True)(
-            params, batch, key, min_snr_gamma, frozen, timestep_sampling)
+            params, batch, key, min_snr_gamma, frozen, timestep_sampling, True)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), **parts}
         return optax.apply_updates(params, updates), opt_state, metrics

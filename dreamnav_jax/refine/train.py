@@ -73,6 +73,11 @@ class WorldTrainConfig:
     # an exponential moving average of the weights, used for sampling and evaluation (its decay warms up as
     # min(decay, (1 + step) / (10 + step))); None: the trained weights themselves
     ema_decay: float | None = None
+    # the recipe's copy path and guidance (refine.model.make_functions): the fraction of training examples made
+    # self-pairs (target = source, action (0°, 0 m)), and the fraction whose conditions are dropped (needed by
+    # world.guidance_scale ≠ 1)
+    self_pair_fraction: float = 0.0
+    condition_dropout: float = 0.0
     rgb_loss: RGBLossConfig | None = None  # the paper's L_rgb (refine.rgb_loss); None: L_diff alone
     seed: int = 0
     log_every: int = 10
@@ -88,6 +93,9 @@ class WorldTrainConfig:
         if self.timestep_sampling not in TIMESTEP_SAMPLING:
             raise UserError(f"{type(self).__name__}.timestep_sampling={self.timestep_sampling!r} is not one of "
                             f"{TIMESTEP_SAMPLING}")
+        for name in ("self_pair_fraction", "condition_dropout"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise UserError(f"{type(self).__name__}.{name}={getattr(self, name)!r} must lie in [0, 1)")
         if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
             raise UserError(f"{type(self).__name__}.ema_decay={self.ema_decay!r} must lie in (0, 1), or be None")
         hint, vae = self.world.controlnet.hint_downsample_factor, self.vae.vae.downsample_factor
@@ -111,9 +119,10 @@ class WorldTrainConfig:
         return self.vae.image_px
 
 
-# world.composite is how the imagined view is shown (refine.inference.imagine_views), not what is trained
+# world.composite and world.guidance_scale are how the imagined view is made (refine.inference.imagine_views), not
+# what is trained
 RESUMABLE_FIELDS = ("steps", "data_root", "vae_workdir", "init_from", "pretrained", "vae.init_from", "vae.data_root",
-                    "world.composite",
+                    "world.composite", "world.guidance_scale",
                     "log_every", "eval_every", "checkpoint_every", "val_pairs", "parallel", "vae.parallel", "compute_dtype")
 EVALUABLE_FIELDS = RESUMABLE_FIELDS + ("batch_size",)
 CURVES = {"train_keys": {"loss": "L (L_diff, + λ_rgb·L_rgb when set)", "loss_rgb": "L_rgb"},
@@ -146,7 +155,9 @@ def functions_for(config: WorldTrainConfig, graphdef, params, scaling_factor: fl
                                                     min_snr_gamma=config.min_snr_gamma, rgb_loss=config.rgb_loss,
                                                     compute_dtype=config.compute_dtype,
                                                     trainable=TRAINABLE[config.world.phase],
-                                                    timestep_sampling=config.timestep_sampling)
+                                                    timestep_sampling=config.timestep_sampling,
+                                                    condition_dropout=config.condition_dropout,
+                                                    self_pair_fraction=config.self_pair_fraction)
     return _FUNCTIONS[key]
 
 
@@ -284,7 +295,7 @@ def train(config: WorldTrainConfig, workdir: str | Path, *, progress: bool = Tru
     val_rows = np.sort(rng.choice(len(val_index), size=min(config.val_pairs, len(val_index)), replace=False))
     source = loader.PairSource(train_index, images, latents=latents)
     val_source = loader.PairSource(val_index, images, latents=latents)
-    keep = ("src_rgb", "tgt_latent", "heading_deg", "range_m")
+    keep = ("src_rgb", "tgt_latent", "heading_deg", "range_m") + (("src_latent",) if config.self_pair_fraction else ())
     batches = (dp.place_batch({k: batch[k] for k in keep})
                for batch in loader.train_batches(source, config.batch_size, seed=config.seed, start_step=start,
                                                  part=dp.part))
