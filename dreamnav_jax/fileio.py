@@ -68,6 +68,20 @@ def writable_folder(path: str | os.PathLike, what: str) -> Path:
     return path
 
 
+def open_no_follow(path: str | os.PathLike, flags: int, what: str) -> int:
+    """`os.open(path, flags | O_NOFOLLOW | O_CREAT)`: a descriptor of a file the tools create or reuse, never of what a
+    symbolic link at `path` points to (a copied run folder or data set can carry a link to a user's file, which a
+    lock would empty). A link, or another OS error, is a UserError naming the path."""
+    path = Path(path)
+    if path.is_symlink():
+        raise UserError(f"{what} {path} is a symbolic link; the tools never write through a link they did not make: "
+                        "remove it and run again")
+    try:
+        return os.open(path, flags | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o666 & ~_umask())
+    except OSError as e:
+        raise UserError(f"cannot open {what} {path} ({e.strerror or e})") from None
+
+
 _HELD_LOCKS: dict[Path, int] = {}  # folder -> the open lock file's descriptor, for as long as this process lives
 LOCK_NAME = ".dreamnav.lock"
 
@@ -82,7 +96,7 @@ def lock_folder(path: str | os.PathLike, what: str) -> None:
     if path in _HELD_LOCKS:
         return
     lock = path / LOCK_NAME
-    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+    fd = open_no_follow(lock, os.O_RDWR, f"the lock file of {what}")
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
@@ -145,7 +159,11 @@ def load_npz(path: str | os.PathLike, *, what: str, required: Iterable[str] = ()
         if not isinstance(loaded, np.lib.npyio.NpzFile):  # a .npy array
             raise ValueError("an .npy array, not an .npz archive")
         with loaded as z:
-            arrays = {name: z[name] for name in z.files}
+            names = list(z.files)
+            twice = sorted({name for name in names if names.count(name) > 1})
+            if twice:  # a zip may hold a member twice; which one np.load returns is an accident
+                raise error(f"{what} {path} holds the array {twice[0]!r} more than once; write each array once")
+            arrays = {name: z[name] for name in names}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
         raise error(f"{what} {path} is not a readable .npz ({type(e).__name__}: {e})") from None
     missing = sorted(set(required) - set(arrays))
@@ -205,7 +223,7 @@ def cached_rows(path: str | os.PathLike, shape: tuple, dtype, fill: Callable, *,
     if cached is not None:
         return cached
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path.with_suffix(".lock"), "a+") as lock:
+    with os.fdopen(open_no_follow(path.with_suffix(".lock"), os.O_RDWR, "the cache's lock file"), "r+") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, or when a killed holder dies
         cached, problem = current()
         if cached is not None:  # another process built it while this one waited

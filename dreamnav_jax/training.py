@@ -22,7 +22,7 @@ import optax
 from dreamnav_jax import config as config_lib
 from dreamnav_jax import sharding
 from dreamnav_jax.errors import UserError
-from dreamnav_jax.fileio import atomic_path, lock_folder, writable_folder, write_text_atomic
+from dreamnav_jax.fileio import atomic_path, lock_folder, open_no_follow, writable_folder, write_text_atomic
 
 # ----------------------------------------------------------------------------------------------------
 # Parameter rules: one mechanism for weight decay now, freezing and LoRA later
@@ -225,7 +225,7 @@ def append_log(path: Path, record: dict) -> None:
     bad = [k for k, v in record.items() if isinstance(v, float) and not math.isfinite(v)]
     if bad:
         record = {**{k: (None if k in bad else v) for k, v in record.items()}, "non_finite": bad}
-    with open(path, "a") as f:
+    with os.fdopen(open_no_follow(path, os.O_WRONLY | os.O_APPEND, "the run's log"), "a") as f:
         f.write(json.dumps(record, allow_nan=False) + "\n")
 
 

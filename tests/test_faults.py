@@ -377,3 +377,54 @@ def test_a_killed_cache_build_resumes_where_it_stopped_and_builders_take_turns(t
         (tmp_path / "cache.sha1").write_text("k2")  # the holder finished the same cache
     waiter.join(10)
     assert not waiter.is_alive() and filled == [] and result[0].shape == (10, 2, 3)
+
+
+# ----------------------------------------------------------------------------------------------------
+# the second probe's faults (issue 24)
+
+def test_a_lock_or_log_that_is_a_link_is_refused_and_its_target_left_alone(tmp_path):
+    victim = tmp_path / "users_file.txt"
+    victim.write_text("precious")
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / fileio.LOCK_NAME).symlink_to(victim)
+    with pytest.raises(UserError, match=r"\.dreamnav\.lock is a symbolic link"):
+        fileio.lock_folder(folder, "the workdir")
+    (folder / "log.jsonl").symlink_to(victim)
+    with pytest.raises(UserError, match=r"log\.jsonl is a symbolic link"):
+        training.append_log(folder / "log.jsonl", {"step": 1})
+    cache = tmp_path / "cache.npy"
+    cache.with_suffix(".lock").symlink_to(victim)
+    with pytest.raises(UserError, match=r"cache\.lock is a symbolic link"):
+        fileio.cached_rows(cache, (2, 1), np.float32, lambda rows: np.zeros((len(rows), 1)), key="k", desc="d",
+                           progress=False)
+    assert victim.read_text() == "precious"
+
+
+def test_a_predictions_file_with_a_member_twice_is_refused(small_root, tmp_path, capsys):
+    import zipfile
+
+    index = dataset.load_index(small_root, "train", progress=False)
+    path = _predictions(tmp_path, index)
+    with zipfile.ZipFile(path, "a") as z, pytest.warns(UserWarning, match="Duplicate name"):
+        z.writestr("heading_deg.npy", z.read("range_m.npy"))
+    assert main(["score", "--data", str(small_root), "--split", "train", "--quiet", "--pred", str(path)]) == 2
+    assert "holds the array 'heading_deg' more than once" in capsys.readouterr().err
+
+
+def test_pair_files_that_parse_badly_are_reported_not_raised(small_root, capsys):
+    group = small_root / "train" / "0001"
+    good = json.loads((group / "01_02.json").read_text())
+    (group / "01_03.json").write_text('{"image_a": "0001/image-01.png", "image_b": "0001/image-03.png", '
+                                      '"heading_num": 1' + "0" * 400 + ', "range_num": 0}')
+    (group / "02_01.json").write_text("[" * 100_000 + "]" * 100_000)
+    (group / "02_03.json").write_text(json.dumps({**good, "image_a": "0001/ima\u0000ge-02.png"}))
+    (group / "3_1.json").write_text(json.dumps(good))  # 03_01 and 3_1: the same ids read as numbers
+    _, problems = dataset.scan_split(small_root, "train", progress=False)
+    found = {p.path.rsplit("/", 1)[-1]: (p.kind, p.message) for p in problems}
+    assert found["01_03.json"][0] == "json_schema"  # a 400-digit label is no float
+    assert found["02_01.json"] == ("json_parse", "does not parse as JSON (nesting too deep)")
+    assert found["02_03.json"][0] == "json_schema" and "NUL" in found["02_03.json"][1]
+    assert found["3_1.json"][0] == "ambiguous_order" and "03_01.json" in found["3_1.json"][1]
+    assert main(["check-data", str(small_root), "--quiet"]) != 0
+    assert "ambiguous_order" in capsys.readouterr().out

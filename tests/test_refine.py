@@ -172,3 +172,14 @@ def test_warp_and_inpaint_keeps_the_warp_where_it_is_valid(params, pairs):
         assert 0 < inside.mean() < 1
         np.testing.assert_allclose(composed[i][inside], 2 * warped[inside] - 1, atol=1e-5)
         np.testing.assert_allclose(composed[i][~inside], decoded[i][~inside], atol=1e-6)
+
+
+def test_the_design_cards_four_argument_call(params, pairs):
+    """refine(params, src, tgt, coarse), jitted and not: a fixed default key, so the same answer every time."""
+    src, tgt, coarse = pairs
+    eager = refine(params, src[0], tgt[0], coarse[0])
+    jitted = jax.jit(lambda p, s, t, c: refine(p, s, t, c))(params, src[0], tgt[0], coarse[0])
+    explicit = jax.jit(lambda p, s, t, c: refine(p, s, t, c, key=jax.random.key(0)))(params, src[0], tgt[0], coarse[0])
+    np.testing.assert_allclose(np.asarray(eager.scores), np.asarray(jitted.scores), rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(jitted.scores), np.asarray(explicit.scores))
+    np.testing.assert_array_equal(np.asarray(eager.action), np.asarray(jitted.action))

@@ -279,3 +279,15 @@ def test_sd15_manifest_maps_onto_our_models_at_sd15_sizes():
             assert paths["ldm"][ldm_name] == path
             converted = convert.to_ours(np.broadcast_to(np.float32(0), torch_shape), shapes[path]).shape
             assert converted == shapes[path], (name, torch_shape, shapes[path])
+
+
+def test_weights_with_non_finite_values_are_refused_by_name_and_nothing_is_loaded():
+    tensors = convert.read_safetensors(FIXTURES / "tiny_vae.safetensors")
+    name = sorted(tensors)[3]
+    tensors[name] = np.where(np.arange(tensors[name].size).reshape(tensors[name].shape) == 0, np.nan,
+                             tensors[name]).astype(tensors[name].dtype)
+    vae = initialised(abstract(lambda: VAE(vae_config(RECORD["vae"]["config"]), nnx.Rngs(0))))
+    before = params_of(vae)
+    with pytest.raises(UserError, match=rf"tensor {name} holds 1 non-finite value\(s\)"):
+        convert.load_weights(vae, tensors, kind="vae")
+    assert all(np.array_equal(v, before[k]) for k, v in params_of(vae).items())

@@ -194,7 +194,12 @@ def load_weights(module: nnx.Module, weights: str | os.PathLike | dict, *, kind:
             used.add(source)
             value = to_ours(tensors[source], target.shape)
             if value.shape == target.shape:
-                new_values[key_path] = np.asarray(value, np.float32).astype(target.dtype)
+                value = np.asarray(value, np.float32)
+                if not np.isfinite(value).all():  # a NaN or inf would train and report nan, and exit 0
+                    bad = int(value.size - np.isfinite(value).sum())
+                    raise UserError(f"{where}: tensor {source} holds {bad} non-finite value(s) (NaN or inf) of "
+                                    f"{value.size}; these weights cannot be used")
+                new_values[key_path] = value.astype(target.dtype)
                 report["loaded"] += 1
                 continue
             problem, entry = "mismatched", f"{ours}: file {source} {tuple(tensors[source].shape)}, model {tuple(target.shape)}"

@@ -60,6 +60,7 @@ ERROR_KINDS = {
     "image_unreadable": "image file unreadable",
     "image_truncated": "image file cut short (its format's end marker is missing)",
     "no_pairs": "split folder without pair files",
+    "ambiguous_order": "two pair files of a group whose ids are the same number (5.json, 05.json)",
 }
 WARNING_KINDS = {
     "incomplete_building": "building without all ordered pairs of its frames",
@@ -278,12 +279,10 @@ def clean_relative_path(path: str) -> str | None:
 def _as_label(value) -> float | None:
     if isinstance(value, bool):
         return None
-    if isinstance(value, (int, float)):
-        return float(value)
-    if isinstance(value, str):  # lenient: a label written as a numeric string
+    if isinstance(value, (int, float, str)):  # lenient: a label written as a numeric string
         try:
             return float(value)
-        except ValueError:
+        except (ValueError, OverflowError):  # OverflowError: an integer of hundreds of digits
             return None
     return None
 
@@ -293,13 +292,20 @@ def _parse_group(args) -> tuple[list, list[Problem]]:
     root, split, group, stems = args
     rows, problems = [], []
     folder = Path(root) / split / group
+    numbered: dict[tuple, str] = {}  # the submission's order is the ids' numeric order: two equal ids have none
     for stem in stems:
         rel = posixpath.join(split, group, stem + ".json")
+        first = numbered.setdefault(natural_key(stem), stem)
+        if first != stem:
+            problems.append(Problem("ambiguous_order", rel, f"has the same id as {first}.json read as a number, so "
+                                    "the pairs' order (a submission's line order) is undefined; rename one"))
+            continue
         try:
             with open(folder / (stem + ".json"), "rb") as f:
                 obj = json.loads(f.read())
-        except (OSError, ValueError) as e:
-            problems.append(Problem("json_parse", rel, f"does not parse as JSON ({e})"))
+        except (OSError, ValueError, RecursionError) as e:  # RecursionError: nesting deeper than the parser goes
+            reason = "nesting too deep" if isinstance(e, RecursionError) else e
+            problems.append(Problem("json_parse", rel, f"does not parse as JSON ({reason})"))
             continue
         if not isinstance(obj, dict):
             problems.append(Problem("json_schema", rel, f"holds a {type(obj).__name__}, not an object"))
@@ -309,6 +315,11 @@ def _parse_group(args) -> tuple[list, list[Problem]]:
             value = obj.get(key)
             if not isinstance(value, str) or not value:
                 problems.append(Problem("json_schema", rel, f"has no string field {key!r}"))
+                bad = True
+                continue
+            if "\0" in value or len(value) > 4096:
+                problems.append(Problem("json_schema", rel, f"{key} is not a usable path "
+                                        f"({'a NUL character in it' if chr(0) in value else f'{len(value)} characters'})"))
                 bad = True
                 continue
             clean = clean_relative_path(value)

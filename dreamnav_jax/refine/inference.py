@@ -226,7 +226,7 @@ def _refine_pair(params: WorldParams | None, src, tgt, candidates, key, views, *
     return RefineResult(action, best, candidates, scores, images if return_images else None)
 
 
-def refine(params: WorldParams | None, src, tgt, coarse=None, *, key, offsets=None, candidates=None,
+def refine(params: WorldParams | None, src, tgt, coarse=None, *, key=None, offsets=None, candidates=None,
            score: str = "imagine", steps: int = 20, eta: float = 0.0, draws: int = 8, t_range=(0.0, 1.0), views=None,
            return_images: bool = False, hfov_deg: float = geometry.HFOV_DEG) -> RefineResult:
     """Stage II: the candidate action whose imagined (or denoised, or true) view best matches the target.
@@ -235,7 +235,8 @@ def refine(params: WorldParams | None, src, tgt, coarse=None, *, key, offsets=No
     Stage I's (heading_deg, range_m). Candidates: `coarse` + `offsets` (K, 2) (default: the paper's 3×3
     grid, ±10° × ±1.5 m), or `candidates` (K, 2) / (B, K, 2) given directly (e.g. `lattice_candidates`).
     key: a PRNG key, split over the pairs of a batch (so a batch of B equals B calls with
-    `jax.random.split(key, B)`); the K candidates of a pair share their draws. steps, eta: DDIM's
+    `jax.random.split(key, B)`); the K candidates of a pair share their draws. Default `jax.random.key(0)`: the
+    design card's four-argument call `refine(params, src, tgt, coarse)` is deterministic. steps, eta: DDIM's
     ("imagine"); draws, t_range: the (t, ε) draws of "denoise" and the fraction of the schedule they cover;
     views: (K, H, W, 3) / (B, K, H, W, 3) uint8 true views ("oracle"); hfov_deg: the cameras' field of view
     ("warp"; params may be None there, and the images any square size). Pure: jit it (with the keyword
@@ -243,6 +244,7 @@ def refine(params: WorldParams | None, src, tgt, coarse=None, *, key, offsets=No
     """
     src, tgt = jnp.asarray(src), jnp.asarray(tgt)
     single = src.ndim == 3
+    key = jax.random.key(0) if key is None else key
     if candidates is None:
         if coarse is None:
             raise UserError("refine: give coarse (with offsets, default the 3x3 grid) or candidates")
