@@ -376,6 +376,45 @@ def check_finite(metrics: dict, step: int, manager) -> None:
                              "data, then run the same command to resume from that checkpoint")
 
 
+class CheckpointSaveError(UserError):
+    """A checkpoint could not be written (no space, no permission): training stopped; older checkpoints are intact."""
+
+
+def _save_failure(manager, step: int, error: BaseException) -> CheckpointSaveError:
+    """The one-line error of a failed save: the step (read from the failed folder's name when the failure surfaced
+    later, orbax writing in the background), the reason, and the newest intact checkpoint."""
+    text = str(error)
+    failed = re.search(r"checkpoints/(\d+)\.orbax-checkpoint-tmp", text)
+    step = int(failed.group(1)) if failed else step
+    cause = error
+    while cause is not None and not isinstance(cause, OSError):
+        cause = cause.__cause__ or cause.__context__
+    if cause is not None and cause.strerror:
+        reason = f"{cause.strerror}" + (f" ({cause.filename})" if cause.filename else "")
+    else:
+        known = re.search(r"(No space left on device|Permission denied|Read-only file system|File name too long"
+                          r"|Disk quota exceeded)", text)
+        reason = known.group(1) if known else (text.splitlines() or [type(error).__name__])[0][:300]
+    with contextlib.suppress(Exception):  # let the saves in flight end, so that they count as intact
+        manager.wait_until_finished()
+    try:
+        kept = checkpoint_manager(Path(manager.directory).parent).latest_step()  # a fresh look at the folder
+    except Exception:  # noqa: BLE001 - the folder itself may be what failed
+        kept = None
+    where = f"the newest intact checkpoint is step {kept}" if kept is not None else "no checkpoint was written yet"
+    return CheckpointSaveError(f"could not save step {step} in {manager.directory}: {reason}; {where}. Free space or "
+                               "fix the folder's permissions, then run the same command to resume")
+
+
+class _QuietSaveThreads:
+    """Drops orbax's own logged tracebacks of a failed background save while `fit` runs: `fit` reports the
+    failure itself, in one line (`_save_failure`)."""
+
+    def filter(self, record) -> bool:
+        message = record.getMessage()
+        return not ("background save thread" in message or "Save Finalize thread" in message)
+
+
 def fit(state, train_step: Callable, batches: Iterator[dict], *, start: int, steps: int, batch_size: int,
         log_every: int, eval_every: int, checkpoint_every: int, validate: Callable, manager, log_path: Path,
         desc: str, progress: bool = True):
@@ -397,6 +436,18 @@ def fit(state, train_step: Callable, batches: Iterator[dict], *, start: int, ste
     wait_s = step_s = 0.0
     window_steps, window_start = 0, time.perf_counter()
     bar = tqdm(range(start, steps), initial=start, total=steps, desc=desc, disable=not progress)
+    saving = start
+
+    def finish_saves():
+        try:
+            manager.wait_until_finished()
+        except Exception as e:  # noqa: BLE001 - whatever orbax raises for a failed write
+            raise _save_failure(manager, saving, e) from None
+
+    import logging
+
+    quiet = _QuietSaveThreads()
+    logging.getLogger("absl").addFilter(quiet)
     try:
         for step in bar:
             t0 = time.perf_counter()
@@ -425,10 +476,16 @@ def fit(state, train_step: Callable, batches: Iterator[dict], *, start: int, ste
                     append_log(log_path, {"kind": "val", "step": done, **last_val})
                 window_steps, window_start = 0, time.perf_counter()
             if done % checkpoint_every == 0 or done == steps:
-                save_checkpoint(manager, done, state)
+                try:
+                    save_checkpoint(manager, done, state)
+                except Exception as e:  # noqa: BLE001 - this save's, or (surfacing now) the previous one's failure
+                    raise _save_failure(manager, done, e) from None
+                saving = done
+        finish_saves()
     except BaseException:  # an interrupted run (Ctrl-C) still completes the checkpoint it was writing
         with contextlib.suppress(Exception):  # ... without hiding why it stopped
             manager.wait_until_finished()
         raise
-    manager.wait_until_finished()
+    finally:
+        logging.getLogger("absl").removeFilter(quiet)
     return state, last_val

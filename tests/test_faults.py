@@ -428,3 +428,44 @@ def test_pair_files_that_parse_badly_are_reported_not_raised(small_root, capsys)
     assert found["3_1.json"][0] == "ambiguous_order" and "03_01.json" in found["3_1.json"][1]
     assert main(["check-data", str(small_root), "--quiet"]) != 0
     assert "ambiguous_order" in capsys.readouterr().out
+
+
+def test_a_checkpoint_that_cannot_be_saved_is_one_line_naming_the_step_and_the_intact_one(tmp_path, monkeypatch):
+    real = training.save_checkpoint
+
+    def full_disk(manager, step, state):
+        if step >= 4:
+            raise OSError(28, "No space left on device", str(manager.directory / str(step)))
+        real(manager, step, state)
+
+    monkeypatch.setattr(training, "save_checkpoint", full_disk)
+    with pytest.raises(training.CheckpointSaveError, match=r"could not save step 4 in .*checkpoints: No space left on "
+                                                           r"device \(.*checkpoints/4\); the newest intact checkpoint "
+                                                           r"is step 2\."):
+        _fit(tmp_path, [0.5, 0.4, 0.3, 0.2])
+    assert training.checkpoint_manager(tmp_path).all_steps() == [2]
+
+
+def test_an_os_error_no_check_foresaw_is_one_line_naming_the_path(monkeypatch, capsys):
+    from dreamnav_jax import cli
+
+    def fail(args):
+        raise OSError(36, "File name too long", "/data/" + "x" * 300)
+
+    parser = cli.build_parser
+    monkeypatch.setattr(cli, "build_parser", lambda: _with_func(parser(), fail))
+    assert main(["check-data", "/nowhere"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: /data/xxx") and "File name too long" in err
+
+
+def _with_func(parser, func):
+    real = parser.parse_args
+
+    def parse_args(argv=None):
+        args = real(argv)
+        args.func = func
+        return args
+
+    parser.parse_args = parse_args
+    return parser
