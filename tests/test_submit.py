@@ -113,3 +113,41 @@ def test_bad_predictions_file(tmp_path, capsys):
     (tmp_path / "p.npz").write_bytes(b"junk")
     with pytest.raises(UserError, match="p.npz"):
         load_predictions(tmp_path / "p.npz")
+
+
+def test_submissions_that_cannot_be_written_or_unpacked_are_one_line(tmp_path):
+    import zipfile
+
+    from dreamnav_jax.pairuav.submit import SubmissionError, read_submission, write_submission
+
+    with pytest.raises(SubmissionError, match="is a folder; name the .zip file to write"):
+        write_submission(tmp_path, np.zeros(2), np.zeros(2))
+    (tmp_path / "a_file").write_text("x")
+    with pytest.raises(SubmissionError, match="a_file is a file, not a folder"):
+        write_submission(tmp_path / "a_file" / "sub.zip", np.zeros(2), np.zeros(2))
+    bomb = tmp_path / "bomb.zip"  # 10 lines expected; a few kB unpacking to 3 MB
+    with zipfile.ZipFile(bomb, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        z.writestr("result.txt", "0 0\n" * 750_000)
+    assert bomb.stat().st_size < 20_000
+    with pytest.raises(SubmissionError, match="unpacks to more than 1,664 bytes, more than 10 lines can need"):
+        read_submission(bomb, expected_lines=10)
+    odd = tmp_path / "bzip2.zip"
+    with zipfile.ZipFile(odd, "w", compression=zipfile.ZIP_BZIP2) as z:
+        z.writestr("result.txt", "0 0\n")
+    data = bytearray(odd.read_bytes())
+    for start in (data.find(b"PK\x03\x04"), data.find(b"PK\x01\x02")):  # the method field: 12 (bzip2) -> 99 (AES)
+        offset = start + (8 if data[start + 2] == 3 else 10)
+        data[offset:offset + 2] = (99).to_bytes(2, "little")
+    odd.write_bytes(bytes(data))
+    with pytest.raises(SubmissionError, match="result.txt cannot be unpacked"):
+        read_submission(odd, expected_lines=1)
+    locked = tmp_path / "encrypted.zip"
+    with zipfile.ZipFile(locked, "w") as z:
+        z.writestr("result.txt", "0 0\n")
+    data = bytearray(locked.read_bytes())
+    for start in (data.find(b"PK\x03\x04"), data.find(b"PK\x01\x02")):  # general-purpose flag bit 0: encrypted
+        offset = start + (6 if data[start + 2] == 3 else 8)
+        data[offset] |= 1
+    locked.write_bytes(bytes(data))
+    with pytest.raises(SubmissionError, match="result.txt cannot be unpacked .*encrypted"):
+        read_submission(locked, expected_lines=1)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import os
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,7 @@ from dreamnav_jax.pairuav import geometry
 
 OFFICIAL_TEST_PAIRS = 2_773_116
 RESULT_NAME = "result.txt"
+MAX_LINE_BYTES = 64  # a line of two numbers, generously: "-179.123456789 -131.123456789\n" is 30
 _SEPARATORS = {" ": "a space", ",": "a comma"}
 
 
@@ -44,6 +46,11 @@ def write_submission(path: str | os.PathLike, heading_deg, range_m) -> Path:
     """Writes the submission zip (only result.txt at its root) atomically; returns its path."""
     text = format_result(heading_deg, range_m)
     path = Path(path)
+    if path.is_dir():
+        raise SubmissionError(f"{path} is a folder; name the .zip file to write (e.g. {path / 'submission.zip'})")
+    blocker = next((p for p in path.parents if p.exists() and not p.is_dir()), None)
+    if blocker is not None:
+        raise SubmissionError(f"cannot write {path}: {blocker} is a file, not a folder")
     with atomic_path(path) as tmp:
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as z:
             z.writestr(RESULT_NAME, text)
@@ -66,9 +73,20 @@ def read_submission(path: str | os.PathLike, expected_lines: int | None = OFFICI
             names = [n for n in z.namelist() if not n.endswith("/")]
             if names != [RESULT_NAME]:
                 raise SubmissionError(f"{path}: the zip's root must hold only {RESULT_NAME}; it holds {names[:5]}")
-            raw = z.read(RESULT_NAME)
+            # what the split can need (a line is two numbers of at most MAX_LINE_BYTES together), read no further:
+            # a small zip can unpack to gigabytes, and its header's size can lie
+            cap = MAX_LINE_BYTES * (expected_lines or OFFICIAL_TEST_PAIRS) + 1024
+            with z.open(RESULT_NAME) as member:
+                raw = member.read(cap + 1)
+            if len(raw) > cap:
+                raise SubmissionError(f"{path}: {RESULT_NAME} unpacks to more than {cap:,} bytes, more than "
+                                      f"{expected_lines or OFFICIAL_TEST_PAIRS:,} lines can need; refused unread")
     except zipfile.BadZipFile as e:
         raise SubmissionError(f"{path} is not a zip file ({e})") from None
+    except (RuntimeError, NotImplementedError, EOFError, OSError, zlib.error) as e:
+        # an encrypted member (RuntimeError), a compression method zipfile lacks (NotImplementedError), a cut stream
+        raise SubmissionError(f"{path}: {RESULT_NAME} cannot be unpacked ({e}); zip it again without a password, "
+                              "stored or deflated") from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:
