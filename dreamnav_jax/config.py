@@ -39,6 +39,9 @@ def load_experiment(path: str | os.PathLike, *, overrides: Sequence[str] = (), *
     module = importlib.util.module_from_spec(spec)
     try:
         spec.loader.exec_module(module)
+    except SystemExit as e:  # exiting 0 would look like success having done nothing
+        raise UserError(f"experiment config {path} called sys.exit({e.code!r}) while loading; a config file "
+                        "defines get_config() and does nothing else") from None
     except Exception as e:  # a user's config file: say which file broke, and how
         raise UserError(f"experiment config {path} failed to load: {type(e).__name__}: {e}") from None
     if not hasattr(module, "get_config"):
@@ -50,10 +53,14 @@ def load_experiment(path: str | os.PathLike, *, overrides: Sequence[str] = (), *
         config = module.get_config(data_root=data_root) if takes_root else module.get_config()
     except UserError as e:  # a config class's own check: say which file made it
         raise UserError(f"experiment config {path}: {e}") from None
+    except SystemExit as e:
+        raise UserError(f"experiment config {path}: get_config() called sys.exit({e.code!r})") from None
     except Exception as e:  # e.g. a field name that does not exist (TypeError)
         raise UserError(f"experiment config {path}: get_config() failed: {type(e).__name__}: {e}") from None
-    if not dataclasses.is_dataclass(config):
-        raise UserError(f"experiment config {path}: get_config() returned a {type(config).__name__}, not a dataclass")
+    if not dataclasses.is_dataclass(config) or isinstance(config, type):
+        what = f"the class {config.__name__}" if isinstance(config, type) else f"a {type(config).__name__}"
+        raise UserError(f"experiment config {path}: get_config() returned {what}, not a config (an instance of a "
+                        "config dataclass, e.g. TrainConfig(name=..., data_root=...))")
     unknown = {k for k, v in fields.items() if v is not None} - {f.name for f in dataclasses.fields(config)}
     if unknown:
         raise UserError(f"unknown config field(s) {sorted(unknown)} for {path}")

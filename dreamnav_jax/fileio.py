@@ -155,6 +155,8 @@ def load_npz(path: str | os.PathLike, *, what: str, required: Iterable[str] = ()
     if not path.is_file():
         raise error(f"{what} {path} does not exist")
     try:
+        if zipfile.is_zipfile(path):
+            _check_npy_headers(path, what, error)
         loaded = np.load(path, allow_pickle=False)
         if not isinstance(loaded, np.lib.npyio.NpzFile):  # a .npy array
             raise ValueError("an .npy array, not an .npz archive")
@@ -164,12 +166,34 @@ def load_npz(path: str | os.PathLike, *, what: str, required: Iterable[str] = ()
             if twice:  # a zip may hold a member twice; which one np.load returns is an accident
                 raise error(f"{what} {path} holds the array {twice[0]!r} more than once; write each array once")
             arrays = {name: z[name] for name in names}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, RuntimeError, NotImplementedError) as e:
+        # RuntimeError: an encrypted member; NotImplementedError: a compression method zipfile lacks
         raise error(f"{what} {path} is not a readable .npz ({type(e).__name__}: {e})") from None
     missing = sorted(set(required) - set(arrays))
     if missing:
         raise error(f"{what} {path} lacks array(s) {missing}")
     return arrays
+
+
+def _check_npy_headers(path: Path, what: str, error: type[Exception]) -> None:
+    """Refuses an .npz member whose .npy header claims more data than the member holds (a header can claim 10¹³
+    values, which np.load would try to allocate before it finds the data missing)."""
+    import math
+
+    import numpy as np
+
+    with zipfile.ZipFile(path) as z:
+        for info in z.infolist():
+            if not info.filename.endswith(".npy"):
+                continue
+            with z.open(info) as member:
+                version = np.lib.format.read_magic(member)
+                read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                shape, _, dtype = read(member)
+                claimed = math.prod(shape) * dtype.itemsize
+                if claimed > info.file_size:
+                    raise error(f"{what} {path}: array {info.filename[:-4]!r} claims shape {shape} ({claimed:,} bytes) "
+                                f"but its member holds {info.file_size:,} bytes; the file is damaged")
 
 
 def map_threads(fn: Callable, items: Sequence, *, desc: str, progress: bool = True, unit: str = "img") -> Iterator:

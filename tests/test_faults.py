@@ -469,3 +469,63 @@ def _with_func(parser, func):
 
     parser.parse_args = parse_args
     return parser
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"seed": "7"}, "seed = '7' is not a number"),
+    ({"cell_m": 0}, "cell_m = 0 is not a number in"),
+    ({"extent_m": 10 ** 9}, "extent_m = 1000000000 is not a number in"),
+    ({"extent_m": 8192, "cell_m": 0.05}, "cells a side, more than 4096"),
+    ({"style": "gothic"}, "style 'gothic' is not one of"),
+])
+def test_a_scene_file_of_bad_values_is_refused_before_any_memory_is_asked_for(tmp_path, change, message):
+    from dreamnav_jax.synth import world
+
+    record = {"generator_version": 1, "seed": 3, "style": "redbrick", "size_px": 64, "supersample": 1,
+              "extent_m": 768, "cell_m": 1.0, **change}
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps(record))
+    with pytest.raises(UserError, match=message):
+        world.load_scene(path)
+
+
+def test_untrusted_predictions_and_configs_are_validated_by_value(small_root, tmp_path, capsys):
+    import io
+    import zipfile
+
+    index = dataset.load_index(small_root, "train", progress=False)
+    score = ["score", "--data", str(small_root), "--split", "train", "--quiet", "--pred"]
+    text = tmp_path / "text.npz"
+    np.savez(text, heading_deg=np.array(["a"] * len(index)), range_m=np.zeros(len(index)), keys=index.keys,
+             split=np.str_("train"))
+    assert main(score + [str(text)]) == 2
+    assert "heading_deg is stored as <U1 (text), not as numbers" in capsys.readouterr().err
+    huge = tmp_path / "huge.npz"  # a header claiming 10¹³ values: refused before np.load allocates 36 TiB
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f4", "fortran_order": False, "shape": (10 ** 13,)})
+    with zipfile.ZipFile(huge, "w") as z:
+        z.writestr("heading_deg.npy", header.getvalue() + bytes(64))
+    assert main(score + [str(huge)]) == 2
+    assert "array 'heading_deg' claims shape (10000000000000,)" in capsys.readouterr().err
+    for body, message in (("from dreamnav_jax.coarse.train import TrainConfig\ndef get_config():\n    return TrainConfig\n",
+                           "returned the class TrainConfig, not a config"),
+                          ("import sys\nsys.exit(0)\n", r"called sys.exit\(0\) while loading")):
+        path = tmp_path / "exp.py"
+        path.write_text(body)
+        with pytest.raises(UserError, match=message):
+            config_lib.load_experiment(path)
+
+
+def test_pair_files_with_a_folder_for_an_image_or_a_name_not_utf8_are_reported(small_root, capsys):
+    group = small_root / "train" / "0001"
+    good = json.loads((group / "01_02.json").read_text())
+    folder_image = good["image_b"].replace("image-02", "image-09")
+    (small_root / "train_tour" / folder_image).mkdir()
+    (group / "01_09.json").write_text(json.dumps({**good, "image_b": folder_image}))
+    os.close(os.open(os.fsencode(group) + b"/\xff\xfe.json", os.O_CREAT | os.O_WRONLY))
+    with open(os.fsencode(group) + b"/\xff\xfe.json", "w") as f:
+        f.write(json.dumps(good))
+    assert main(["check-data", str(small_root), "--quiet"]) == 1
+    out = capsys.readouterr().out
+    assert "is referenced by a pair file but is a folder, not an image file" in out
+    assert "train/0001/\\xff\\xfe.json: is not a UTF-8 file name; rename it" in out

@@ -291,3 +291,18 @@ def test_weights_with_non_finite_values_are_refused_by_name_and_nothing_is_loade
     with pytest.raises(UserError, match=rf"tensor {name} holds 1 non-finite value\(s\)"):
         convert.load_weights(vae, tensors, kind="vae")
     assert all(np.array_equal(v, before[k]) for k, v in params_of(vae).items())
+
+
+@pytest.mark.parametrize("entry", [
+    {"dtype": "F32", "shape": [2], "data_offsets": [-8, 0]},
+    {"dtype": "F32", "shape": [2], "data_offsets": ["0", "8"]},
+    {"dtype": "F32", "shape": ["2"], "data_offsets": [0, 8]},
+    {"dtype": "F32", "shape": [2 ** 40, 2 ** 40, 2 ** 40], "data_offsets": [0, 8]},
+    {"dtype": "F32", "shape": [-2, -1], "data_offsets": [0, 8]},
+], ids=["negative_offset", "textual_offsets", "textual_shape", "overflowing_shape", "negative_shape"])
+def test_a_safetensors_header_of_bad_values_is_refused_in_words(tmp_path, entry):
+    header = json.dumps({"w": entry}).encode()
+    path = tmp_path / "weights.safetensors"
+    path.write_bytes(len(header).to_bytes(8, "little") + header + bytes(8))
+    with pytest.raises(UserError, match=r"weights.safetensors: tensor 'w' (has a shape|needs bytes)"):
+        convert.read_safetensors(path)

@@ -21,6 +21,7 @@ context tokens are not SD's 768 wide), which keep their initial values and are r
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 from pathlib import Path
@@ -86,8 +87,13 @@ def read_safetensors(path: str | os.PathLike) -> dict[str, np.ndarray]:
         try:
             dtype, shape, (begin, end) = np.dtype(_DTYPES[info["dtype"]]), tuple(info["shape"]), info["data_offsets"]
         except (KeyError, TypeError, ValueError):
-            raise UserError(f"{path}: tensor {name!r} has an unreadable entry {info!r}") from None
-        if end > data.size or end - begin != dtype.itemsize * int(np.prod(shape, dtype=np.int64)):
+            raise UserError(f"{path}: tensor {name!r} has an unreadable entry {str(info)[:200]}") from None
+        def natural(value):
+            return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+        if not (all(map(natural, shape)) and natural(begin) and natural(end) and begin <= end):
+            raise UserError(f"{path}: tensor {name!r} has a shape {list(shape)[:8]} or offsets {[begin, end]} that are "
+                            "not whole numbers >= 0 in order; the file is damaged")
+        if end > data.size or end - begin != dtype.itemsize * math.prod(shape):  # Python ints: no overflow
             raise UserError(f"{path}: tensor {name!r} needs bytes {begin}..{end} of {data.size}: the file is "
                             "truncated or damaged; download it again")
         out[name] = data[begin:end].view(dtype).reshape(shape)

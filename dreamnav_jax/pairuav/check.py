@@ -65,7 +65,8 @@ def _check_images(index: PairIndex, progress: bool) -> tuple[list[Problem], Coun
         if status == "ok":
             sizes[size] += 1
         elif status == "image_missing":
-            problems.append(Problem(status, rel, "is referenced by a pair file but does not exist"))
+            problems.append(Problem(status, rel, "is referenced by a pair file but is a folder, not an image file"
+                                    if path.is_dir() else "is referenced by a pair file but does not exist"))
         elif status == "image_truncated":
             problems.append(Problem(status, rel, f"is cut short ({image_truncation(path)}): copy or download it again"))
         else:

@@ -61,6 +61,7 @@ ERROR_KINDS = {
     "image_truncated": "image file cut short (its format's end marker is missing)",
     "no_pairs": "split folder without pair files",
     "ambiguous_order": "two pair files of a group whose ids are the same number (5.json, 05.json)",
+    "file_name": "pair file or folder whose name is not UTF-8",
 }
 WARNING_KINDS = {
     "incomplete_building": "building without all ordered pairs of its frames",
@@ -276,6 +277,19 @@ def clean_relative_path(path: str) -> str | None:
     return norm
 
 
+def _is_utf8(name: str) -> bool:
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
+def shown_name(name: str) -> str:
+    """A file name as it can be printed: bytes that are not UTF-8 as escapes (\\xff)."""
+    return name.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+
+
 def _as_label(value) -> float | None:
     if isinstance(value, bool):
         return None
@@ -295,6 +309,9 @@ def _parse_group(args) -> tuple[list, list[Problem]]:
     numbered: dict[tuple, str] = {}  # the submission's order is the ids' numeric order: two equal ids have none
     for stem in stems:
         rel = posixpath.join(split, group, stem + ".json")
+        if not _is_utf8(rel):  # os.walk gives undecodable bytes as surrogates, which no index or report can hold
+            problems.append(Problem("file_name", shown_name(rel), "is not a UTF-8 file name; rename it"))
+            continue
         first = numbered.setdefault(natural_key(stem), stem)
         if first != stem:
             problems.append(Problem("ambiguous_order", rel, f"has the same id as {first}.json read as a number, so "

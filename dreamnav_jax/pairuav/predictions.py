@@ -39,6 +39,13 @@ def save_predictions(path: str | os.PathLike, index: PairIndex, heading_deg, ran
 
 def load_predictions(path: str | os.PathLike) -> Predictions:
     z = load_npz(path, what="predictions file", required=("heading_deg", "range_m", "keys", "split"))
+    for name in ("heading_deg", "range_m"):
+        if not (np.issubdtype(z[name].dtype, np.floating) or np.issubdtype(z[name].dtype, np.integer)):
+            raise UserError(f"predictions file {path}: {name} is stored as {z[name].dtype} "
+                            f"({'text' if z[name].dtype.kind in 'US' else z[name].dtype.kind}), not as numbers")
+    if z["keys"].dtype.kind not in "SU" or z["split"].dtype.kind not in "SU":
+        raise UserError(f"predictions file {path}: keys and split must be text (bytes or str), not "
+                        f"{z['keys'].dtype} and {z['split'].dtype}")
     pred = Predictions(z["heading_deg"].astype(np.float32), z["range_m"].astype(np.float32), z["keys"].astype(bytes),
                        str(z["split"]))
     if not (pred.heading_deg.shape == pred.range_m.shape == pred.keys.shape) or pred.keys.ndim != 1:

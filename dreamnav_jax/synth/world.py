@@ -80,10 +80,32 @@ def load_scene(path: str | Path) -> tuple[Scene, dict]:
     path = Path(path)
     try:
         record = json.loads(path.read_text())
-        config = SceneConfig(extent_m=record["extent_m"], cell_m=record["cell_m"])
-        return generate_scene(record["seed"], record["style"], config), record
-    except (OSError, ValueError, KeyError) as e:
-        raise UserError(f"{path} is not a readable scene file ({e})") from None
+    except (OSError, ValueError, RecursionError) as e:
+        raise UserError(f"{path} is not a readable scene file ({type(e).__name__}: {str(e)[:200]})") from None
+    if not isinstance(record, dict):
+        raise UserError(f"{path} is not a scene file: it holds a {type(record).__name__}, not an object")
+    config = SceneConfig(extent_m=_scene_field(path, record, "extent_m", int, 16, MAX_SCENE_EXTENT_M),
+                         cell_m=_scene_field(path, record, "cell_m", (int, float), 0.05, 64.0))
+    cells = round(config.extent_m / config.cell_m)
+    if cells > MAX_SCENE_CELLS:  # the maps are cells x cells: bound the memory a file can ask for
+        raise UserError(f"{path}: extent_m / cell_m = {cells} cells a side, more than {MAX_SCENE_CELLS}")
+    seed = _scene_field(path, record, "seed", int, 0, 2 ** 63 - 1)
+    style = record.get("style")
+    if style not in STYLES:
+        raise UserError(f"{path}: style {str(style)[:40]!r} is not one of {sorted(STYLES)}")
+    return generate_scene(seed, style, config), record
+
+
+MAX_SCENE_EXTENT_M = 8192
+MAX_SCENE_CELLS = 4096
+
+
+def _scene_field(path: Path, record: dict, name: str, kind, low, high):
+    """record[name] if it is a number of `kind` (never a bool) in [low, high]; else a UserError naming it."""
+    value = record.get(name)
+    if isinstance(value, bool) or not isinstance(value, kind) or not low <= value <= high:
+        raise UserError(f"{path}: {name} = {repr(value)[:40]} is not a number in [{low}, {high}]")
+    return value
 
 
 def synth_split(out: str | Path, *, buildings: int, split: str = "train", style: str = "mix", seed: int = 0,
