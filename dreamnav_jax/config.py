@@ -214,9 +214,13 @@ def read_record(workdir: str | os.PathLike) -> dict | None:
     if not path.is_file():
         return None
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
+        record = json.loads(path.read_text())
+    except (json.JSONDecodeError, RecursionError) as e:
         raise UserError(f"{path} is not JSON ({e}); it is the config record of the run in {path.parent}") from None
+    if not isinstance(record, dict):
+        raise UserError(f"{path} holds a {type(record).__name__}, not the object of a config record (the run in "
+                        f"{path.parent}); remove it only if that folder holds no run you want")
+    return record
 
 
 def defaults_record(config) -> dict:

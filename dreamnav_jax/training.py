@@ -242,11 +242,20 @@ def read_log(log_path: Path) -> list[dict]:
         if not line.strip():
             continue
         try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
+            record = json.loads(line)
+        except (json.JSONDecodeError, RecursionError):
             if number == len(lines) and not text.endswith("\n"):
                 break  # a torn last write
             raise UserError(f"{log_path}, line {number}: not JSON") from None
+        step = record.get("step") if isinstance(record, dict) else None
+        if not isinstance(step, int) or isinstance(step, bool) or step < 0 or not isinstance(record.get("kind"), str):
+            raise UserError(f"{log_path}, line {number}: not a log record (an object with a text 'kind' and a whole "
+                            f"'step' >= 0): {line[:80]}")
+        odd = [k for k, v in record.items() if k not in ("kind", "non_finite")
+               and (isinstance(v, bool) or not isinstance(v, (int, float, type(None))))]
+        if odd:  # every other field is a measured number (null: not finite)
+            raise UserError(f"{log_path}, line {number}: field {odd[0]!r} is {str(record[odd[0]])[:40]!r}, not a number")
+        records.append(record)
     return records
 
 

@@ -284,7 +284,7 @@ def test_a_damaged_or_escaping_index_cache_is_rebuilt(small_root, capsys):
     ("VAETrainConfig(name='v', data_root='/d', learning_rate=0.0)", r"learning_rate=0.0 is not allowed: it must be greater than 0"),
     ("VAETrainConfig(name='v', data_root='/d', eval_every=0)", r"eval_every=0 is not allowed: it must be at least 1"),
     ("VAETrainConfig(name='v', data_root='/d', grad_clip=float('nan'))", r"grad_clip=nan is not allowed: it must be greater than 0"),
-    ("{'name': 'v'}", r"get_config\(\) returned a dict, not a dataclass"),
+    ("{'name': 'v'}", r"get_config\(\) returned a dict, not a config"),
 ])
 def test_a_bad_config_is_refused_at_load_naming_the_field(tmp_path, body, message):
     experiment = tmp_path / "exp.py"
@@ -529,3 +529,34 @@ def test_pair_files_with_a_folder_for_an_image_or_a_name_not_utf8_are_reported(s
     out = capsys.readouterr().out
     assert "is referenced by a pair file but is a folder, not an image file" in out
     assert "train/0001/\\xff\\xfe.json: is not a UTF-8 file name; rename it" in out
+
+
+@pytest.mark.parametrize("line, message", [
+    ('["a list"]', "not a log record"),
+    ('{"kind": "train", "step": "3", "loss": 0.5}', "not a log record"),
+    ('{"kind": "train", "step": 3, "loss": "low"}', "field 'loss' is 'low', not a number"),
+])
+def test_a_log_line_of_the_wrong_types_is_named(tmp_path, line, message):
+    log = tmp_path / "log.jsonl"
+    log.write_text('{"kind": "train", "step": 1, "loss": 0.9}\n' + line + "\n")
+    with pytest.raises(UserError, match=rf"log.jsonl, line 2: {message}"):
+        training.read_log(log)
+
+
+def test_a_config_record_or_an_index_cache_of_the_wrong_types_is_refused_or_rebuilt(small_root, tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / config_lib.RECORD_NAME).write_text("[1, 2]")
+    with pytest.raises(UserError, match="holds a list, not the object of a config record"):
+        config_lib.read_record(run)
+    index = dataset.load_index(small_root, "train", progress=False)
+    cache = dataset.index_cache_path(small_root, "train")
+    with np.load(cache) as z:
+        fields = {k: z[k] for k in z.files}
+    np.savez(cache, **{**fields, "heading_deg": fields["heading_deg"].astype(str)})
+    rebuilt = dataset.load_index(small_root, "train", progress=False)
+    assert "heading_deg (<U" in capsys.readouterr().out
+    np.testing.assert_array_equal(rebuilt.heading_deg, index.heading_deg)
+    np.savez(cache, **{**fields, "image_a": fields["image_a"] + 1000})
+    dataset.load_index(small_root, "train", progress=False)
+    assert "rows that point past its building or image lists" in capsys.readouterr().out

@@ -186,6 +186,18 @@ class PairIndex:
                 raise ValueError(f"index version {int(z['version'])}, expected {INDEX_VERSION}")
             fields = {f: z[f] for f in ("buildings", "images", *cls._PAIR_FIELDS)}
             split, fingerprint = str(z["split"]), str(z["fingerprint"])
+        kinds = {"buildings": "U", "images": "U", "building": "iu", "pair_name": "S", "image_a": "iu", "image_b": "iu",
+                 "frame_a": "iu", "frame_b": "iu", "heading_deg": "f", "range_m": "f"}
+        wrong = [f"{name} ({value.dtype}, {value.ndim}-D)" for name, value in fields.items()
+                 if value.dtype.kind not in kinds[name] or value.ndim != 1]
+        if wrong:  # a cache of other types (edited, or another tool's) would fail far from here
+            raise ValueError(f"fields of the wrong type or shape: {', '.join(wrong)}")
+        n = len(fields["building"])
+        if any(len(fields[f]) != n for f in cls._PAIR_FIELDS) or (n and (
+                fields["building"].max() >= len(fields["buildings"]) or fields["building"].min() < 0
+                or max(fields["image_a"].max(), fields["image_b"].max()) >= len(fields["images"])
+                or min(fields["image_a"].min(), fields["image_b"].min()) < 0)):
+            raise ValueError("pair fields of unequal lengths, or rows that point past its building or image lists")
         # the cache is a file like any other: its paths must pass the escape rule the pair files passed
         escaping = [p for p in fields["images"].tolist() if clean_relative_path(p) != p]
         escaping += [b for b in fields["buildings"].tolist() if b and clean_relative_path(b) != b]
