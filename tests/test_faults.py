@@ -560,3 +560,28 @@ def test_a_config_record_or_an_index_cache_of_the_wrong_types_is_refused_or_rebu
     np.savez(cache, **{**fields, "image_a": fields["image_a"] + 1000})
     dataset.load_index(small_root, "train", progress=False)
     assert "rows that point past its building or image lists" in capsys.readouterr().out
+
+
+def _png_claiming(width: int, height: int, *, cut: bool = False) -> bytes:
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    body = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
+    body += chunk(b"IDAT", zlib.compress(bytes(1000)))
+    return body if cut else body + chunk(b"IEND", b"")
+
+
+@pytest.mark.parametrize("cut", [False, True], ids=["whole", "cut_short"])
+def test_an_image_whose_header_claims_60000_squared_pixels_is_refused_unread(small_root, cut, capsys):
+    group = small_root / "train" / "0001"
+    good = json.loads((group / "01_02.json").read_text())
+    bomb = good["image_b"].rsplit(".", 1)[0].replace("image-02", "image-07") + ".png"
+    (small_root / "train_tour" / bomb).write_bytes(_png_claiming(60000, 60000, cut=cut))
+    (group / "01_07.json").write_text(json.dumps({**good, "image_b": bomb}))
+    with pytest.raises(UserError, match=r"image-07.png cannot be used: its header claims"):
+        dataset.load_image(small_root / "train_tour" / bomb)
+    assert main(["check-data", str(small_root), "--quiet"]) == 1
+    assert "image_oversized" in capsys.readouterr().out

@@ -19,6 +19,7 @@ from dreamnav_jax.pairuav.dataset import (
     PairIndex,
     Problem,
     find_splits,
+    image_oversized,
     image_truncation,
     index_cache_path,
     scan_split,
@@ -46,6 +47,8 @@ def _read_image_size(path: Path) -> tuple[str, tuple[int, int] | None]:
 
     if not path.is_file():
         return "image_missing", None
+    if image_oversized(path):
+        return "image_oversized", None
     if image_truncation(path):
         return "image_truncated", None
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
@@ -67,6 +70,8 @@ def _check_images(index: PairIndex, progress: bool) -> tuple[list[Problem], Coun
         elif status == "image_missing":
             problems.append(Problem(status, rel, "is referenced by a pair file but is a folder, not an image file"
                                     if path.is_dir() else "is referenced by a pair file but does not exist"))
+        elif status == "image_oversized":
+            problems.append(Problem(status, rel, image_oversized(path)))
         elif status == "image_truncated":
             problems.append(Problem(status, rel, f"is cut short ({image_truncation(path)}): copy or download it again"))
         else:

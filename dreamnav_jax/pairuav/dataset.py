@@ -59,6 +59,7 @@ ERROR_KINDS = {
     "image_missing": "image file missing",
     "image_unreadable": "image file unreadable",
     "image_truncated": "image file cut short (its format's end marker is missing)",
+    "image_oversized": "image whose header claims more pixels than may be decoded (a decompression bomb)",
     "no_pairs": "split folder without pair files",
     "ambiguous_order": "two pair files of a group whose ids are the same number (5.json, 05.json)",
     "file_name": "pair file or folder whose name is not UTF-8",
@@ -523,6 +524,26 @@ def split_by_building(index: PairIndex, *, val_buildings: int = 70, seed: int | 
 # Images
 
 
+MAX_IMAGE_PIXELS = 100_000_000  # 10000 x 10000: far past any camera frame of the benchmark, far below a decoder's limit
+
+
+def image_oversized(path: str | os.PathLike) -> str | None:
+    """Why an image's header claims too many pixels to decode (a decompression bomb: a small file whose header says
+    60000 x 60000), or None. Reads the header only."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as image:
+            width, height = image.size
+    except Image.DecompressionBombError as e:
+        return f"its header claims more pixels than Pillow decodes ({e})"
+    except (OSError, SyntaxError, ValueError):  # not an image Pillow knows: the decoder says what it can
+        return None
+    if width * height > MAX_IMAGE_PIXELS:
+        return f"its header claims {width} x {height} pixels, more than the {MAX_IMAGE_PIXELS:,} allowed"
+    return None
+
+
 def image_truncation(path: str | os.PathLike) -> str | None:
     """Why an image file is cut short, or None. Decoders fill a cut JPEG's missing rows with grey and only warn, so
     the end of the file is checked: JPEG's end-of-image marker (FF D9), PNG's IEND chunk, WebP's RIFF length. A JPEG
@@ -552,7 +573,7 @@ def image_truncation(path: str | os.PathLike) -> str | None:
     try:
         with Image.open(path) as image:
             image.load()
-    except (OSError, SyntaxError) as e:
+    except (OSError, SyntaxError, Image.DecompressionBombError) as e:
         return f"no {kind} at its end; {e}"
     return None
 
@@ -564,7 +585,10 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
 
     path = Path(path)
     if not path.is_file():
-        raise DataError(f"image {path} does not exist")
+        raise DataError(f"image {path} is a folder, not an image file" if path.is_dir() else f"image {path} does not exist")
+    oversized = image_oversized(path)
+    if oversized:
+        raise DataError(f"image {path} cannot be used: {oversized}")
     truncated = image_truncation(path)
     if truncated:
         raise DataError(f"image {path} is cut short ({truncated}): copy or download it again")
