@@ -585,3 +585,11 @@ def test_an_image_whose_header_claims_60000_squared_pixels_is_refused_unread(sma
         dataset.load_image(small_root / "train_tour" / bomb)
     assert main(["check-data", str(small_root), "--quiet"]) == 1
     assert "image_oversized" in capsys.readouterr().out
+
+
+def test_a_split_smaller_than_one_batch_is_one_line():
+    from dreamnav_jax.data import loader
+
+    with pytest.raises(UserError, match=r"holds 3 example\(s\), which cannot fill one batch of 8: set batch_size to at "
+                                        r"most 3"):
+        loader.train_batches([{"x": np.zeros(1)}] * 3, 8, seed=0)

@@ -12,6 +12,7 @@ import grain
 import numpy as np
 
 from dreamnav_jax.data.features import Features
+from dreamnav_jax.errors import UserError
 from dreamnav_jax.pairuav.dataset import PairIndex
 
 
@@ -67,10 +68,12 @@ def train_batches(source, batch_size: int, *, seed: int, start_step: int = 0, pr
     p·b .. (p+1)·b − 1, b = batch_size / n), so n processes together read exactly the one-process batches.
     """
     if len(source) < batch_size:
-        raise ValueError(f"{len(source)} pairs cannot fill one batch of {batch_size}")
+        raise UserError(f"the training split holds {len(source)} example(s), which cannot fill one batch of "
+                        f"{batch_size}: set batch_size to at most {max(len(source), 1)} (--set batch_size=...), or "
+                        "train on more data")
     process, processes = part
     if batch_size % processes:
-        raise ValueError(f"a batch of {batch_size} does not split over {processes} processes")
+        raise UserError(f"batch_size={batch_size} does not split over {processes} processes")
     dataset = grain.MapDataset.source(source).shuffle(seed=seed).repeat().batch(batch_size // processes,
                                                                                 drop_remainder=True)
     options = grain.ReadOptions(num_threads=2, prefetch_buffer_size=prefetch)
