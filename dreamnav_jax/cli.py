@@ -113,6 +113,48 @@ CONFIG_CLASSES = {"features": "coarse", "train-coarse": "coarse", "eval-coarse":
                   "servo": "servo"}
 
 
+# the commands that evaluate a finished run: with --workdir alone they read the config the run recorded
+EVALUATING = ("eval-coarse", "eval-world", "refine-eval", "servo")
+
+
+def _config_class(command: str):
+    kind = CONFIG_CLASSES.get(command)
+    if kind == "coarse":
+        from dreamnav_jax.coarse.train import TrainConfig as wanted
+    elif kind == "vae":
+        from dreamnav_jax.refine.autoencoder import VAETrainConfig as wanted
+    elif kind == "refine":
+        from dreamnav_jax.refine.refine_eval import RefineEvalConfig as wanted
+    elif kind == "servo":
+        from dreamnav_jax.servo import ServoConfig as wanted
+    elif kind == "world":
+        from dreamnav_jax.refine.train import WorldTrainConfig as wanted
+    else:
+        return None
+    return wanted
+
+
+def recorded_config(workdir: Path, wanted, *, data_root: str | None = None, overrides=()):
+    """The config a run folder recorded (`config.json`), as a `wanted` instance; `data_root` (another data set to
+    evaluate on) replaces the top level's only: the runs a config names (a refine config's world model and Stage I)
+    stay where they were trained. `overrides`: "dotted.path=value" assignments applied after."""
+    import dataclasses
+
+    from dreamnav_jax import config as config_lib
+
+    record = config_lib.read_record(workdir)
+    if record is None:
+        raise UserError(f"{workdir} holds no config.json: give --config (the experiment file the run was made with), "
+                        "or a --workdir of a finished run")
+    if record.get("__class__") != wanted.__name__:
+        raise UserError(f"{workdir}/config.json records a {record.get('__class__')}; this command needs a "
+                        f"{wanted.__name__} (a run of another command?)")
+    config = config_lib.from_record(record, wanted, where=f"{workdir}/config.json")
+    if data_root is not None:
+        config = dataclasses.replace(config, data_root=data_root)
+    return config_lib.apply_overrides(config, overrides, source=f"{workdir}/config.json")
+
+
 def _experiment(args):
     from dreamnav_jax.config import load_experiment
 
@@ -120,20 +162,14 @@ def _experiment(args):
         from dreamnav_jax import sharding
 
         sharding.initialize()
-    config = load_experiment(args.config, data_root=None if args.data is None else str(args.data), steps=args.steps,
-                             overrides=args.set or ())
-    kind = CONFIG_CLASSES.get(args.command)
-    if kind is not None:
-        if kind == "coarse":
-            from dreamnav_jax.coarse.train import TrainConfig as wanted
-        elif kind == "vae":
-            from dreamnav_jax.refine.autoencoder import VAETrainConfig as wanted
-        elif kind == "refine":
-            from dreamnav_jax.refine.refine_eval import RefineEvalConfig as wanted
-        elif kind == "servo":
-            from dreamnav_jax.servo import ServoConfig as wanted
-        else:
-            from dreamnav_jax.refine.train import WorldTrainConfig as wanted
+    wanted = _config_class(args.command)
+    data_root = None if args.data is None else str(args.data)
+    if args.config is None:  # an evaluating command on a finished run (EVALUATING)
+        if args.workdir is None:
+            raise UserError(f"dreamnav {args.command}: give --config, or --workdir of a finished run (its config.json)")
+        return recorded_config(args.workdir, wanted, data_root=data_root, overrides=args.set or ()), args.workdir
+    config = load_experiment(args.config, data_root=data_root, steps=args.steps, overrides=args.set or ())
+    if wanted is not None:
         if not isinstance(config, wanted):
             raise UserError(f"{args.config} holds a {type(config).__name__}; dreamnav {args.command} needs a "
                             f"{wanted.__name__} (see experiments/README.md for which file is which)")
@@ -396,7 +432,11 @@ def build_parser() -> argparse.ArgumentParser:
          "repeats until the action is below the stop thresholds or the step limit; reports one-step and closed-loop "
          "success within 10 m in 3-D, the final error and the steps (servo-<split>.json, .txt, .png).")):
         p = add(name, func, help_text, description)
-        p.add_argument("--config", type=Path, required=True, help="experiment file, e.g. experiments/synth_demo.py")
+        evaluates = name in EVALUATING
+        p.add_argument("--config", type=Path, required=not evaluates,
+                       help="experiment file, e.g. experiments/synth_demo.py"
+                       + ("; default: the config recorded in --workdir (its config.json), as the run was made"
+                          if evaluates else ""))
         p.add_argument("--workdir", type=Path, help="run folder (default runs/<config name>)")
         p.add_argument("--data", type=Path, help="data root (default: the config's)")
         p.add_argument("--steps", type=int, help="training steps (default: the config's)")

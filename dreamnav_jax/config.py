@@ -223,6 +223,39 @@ def read_record(workdir: str | os.PathLike) -> dict | None:
     return record
 
 
+def from_record(record: dict, cls: type, *, where: str = "the record"):
+    """The config of class `cls` a `to_record` record describes: nested sections built as their classes (an optional
+    section, `X | None`, by the class name the record gives it), lists made tuples again, fields the record lacks
+    (recorded before they existed) at their defaults. A record of another class, or fields the class lacks, is a
+    UserError naming `where`."""
+    import typing
+
+    def build(value, kind, dotted):
+        if not isinstance(value, dict):
+            raise UserError(f"{where}: {dotted or 'the record'} is not a section (an object)")
+        if value.get("__class__", kind.__name__) != kind.__name__:
+            raise UserError(f"{where}: {dotted or 'the record'} is a {value['__class__']}, not a {kind.__name__}")
+        hints = typing.get_type_hints(kind)
+        names = {f.name for f in dataclasses.fields(kind)}
+        unknown = sorted(set(value) - names - {"__class__"})
+        if unknown:
+            raise UserError(f"{where}: {kind.__name__} has no field(s) {unknown} (a record of another version?)")
+        return kind(**{name: convert(v, hints[name], f"{dotted}.{name}" if dotted else name)
+                       for name, v in value.items() if name != "__class__"})
+
+    def convert(value, annotation, dotted):
+        classes = [a for a in (typing.get_args(annotation) or (annotation,)) if dataclasses.is_dataclass(a)]
+        if isinstance(value, dict) and classes:
+            named = [c for c in classes if c.__name__ == value.get("__class__", classes[0].__name__)]
+            return build(value, (named or classes)[0], dotted)
+        return tuples(value)
+
+    def tuples(value):
+        return tuple(tuples(v) for v in value) if isinstance(value, list) else value
+
+    return build(record, cls, "")
+
+
 def defaults_record(config) -> dict:
     """Like `to_record`, but each field holds its class default (nested sections: their own defaults);
     fields without a default are left out."""

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dreamnav_jax import config as config_lib
 from dreamnav_jax.coarse.train import TrainConfig
 from dreamnav_jax.errors import UserError, check_fields
 from dreamnav_jax.fileio import atomic_path, map_threads, write_text_atomic
@@ -302,6 +303,7 @@ def servo(config: ServoConfig, workdir: str | Path, *, progress: bool = True) ->
               "frame_b": frame_b.tolist(), "table": table, "runs": runs}
     text = format_servo(result)
     workdir.mkdir(parents=True, exist_ok=True)
+    config_lib.write_record(workdir, config)  # so that `servo --workdir` alone can run it again
     write_text_atomic(workdir / f"servo-{config.split}.json", json.dumps(result) + "\n")
     write_text_atomic(workdir / f"servo-{config.split}.txt", text + "\n")
     print(text)

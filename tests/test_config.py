@@ -167,3 +167,27 @@ def test_a_section_added_since_a_run_was_recorded_counts_as_its_defaults():
     assert config_lib.differences(old, changed, defaults=defaults) == [
         "parallel: '<absent>' → {'__class__': 'ParallelConfig', 'data_axis': 0, 'model_axis': 2, "
         "'min_shard_size': 65536}"]
+
+
+def test_a_recorded_config_is_built_again_as_its_classes():
+    import dataclasses
+
+    from dreamnav_jax import config as config_lib
+    from dreamnav_jax.errors import UserError
+    from dreamnav_jax.refine.autoencoder import VAETrainConfig
+    from dreamnav_jax.refine.train import PretrainedWeights, WorldTrainConfig
+
+    vae = VAETrainConfig(name="v", data_root="d", init_from="sd.safetensors")
+    vae = dataclasses.replace(vae, vae=dataclasses.replace(vae.vae, scaling_factor=0.18215))
+    config = WorldTrainConfig(name="w", data_root="d", vae=vae, vae_workdir="v",
+                              pretrained=PretrainedWeights(unet="u.safetensors", allow=(r".*to_k",)),
+                              timestep_sampling="high_noise")
+    record = config_lib.to_record(config)
+    rebuilt = config_lib.from_record(record, WorldTrainConfig)
+    assert rebuilt == config and hash(rebuilt) == hash(config)  # tuples again: hashable, as compiled-function keys
+    old = {k: v for k, v in record.items() if k != "timestep_sampling"}  # recorded before the field existed
+    assert config_lib.from_record(old, WorldTrainConfig).timestep_sampling == "uniform"
+    with pytest.raises(UserError, match="is a WorldTrainConfig, not a VAETrainConfig"):
+        config_lib.from_record(record, VAETrainConfig)
+    with pytest.raises(UserError, match=r"has no field\(s\) \['colour'\]"):
+        config_lib.from_record({**record, "colour": 1}, WorldTrainConfig)

@@ -104,3 +104,13 @@ def test_the_readme_real_data_commands_run_end_to_end(real_layout, tmp_path):
     with zipfile.ZipFile(rebuilt) as z, zipfile.ZipFile(refined / "submission-test-denoise-hybrid.zip") as y:
         assert [z.read(n) for n in z.namelist()] == [y.read(n) for n in y.namelist()]
     assert len(dataset.load_index(root, "test", progress=False)) == TEST_PAIRS
+
+    # a finished run scored on another data root from its folder alone: no --config, no --set; a refine run's world
+    # model and Stage I are found where they were trained
+    other = tmp_path / "other_copy"
+    shutil.copytree(root, other, ignore=shutil.ignore_patterns(".dreamnav"))
+    _cli("eval-coarse", "--workdir", runs / "pairuav_vit_s", "--data", other, "--split", "test")
+    _cli("refine-eval", "--workdir", refined, "--data", other)
+    again, _, _ = submit.read_submission(paper_zip, expected_lines=TEST_PAIRS)
+    np.testing.assert_allclose(again, heading, atol=1e-3)  # the same images: the same refined actions
+    assert cli.main(["eval-coarse", "--workdir", str(tmp_path / "nothing_here"), "--quiet"]) == 2

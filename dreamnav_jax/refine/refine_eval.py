@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dreamnav_jax import config as config_lib
 from dreamnav_jax.coarse.train import TrainConfig
 from dreamnav_jax.data.images import from_signed_unit
 from dreamnav_jax.errors import DataError, UserError, check_fields
@@ -229,6 +230,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
             extra[name].update(selector_accuracy=float(np.mean(np.isclose(picked, errors.min(axis=1), atol=1e-3))),
                                truth_in_candidates=float(np.mean(errors.min(axis=1) < 1e-3)))
     workdir.mkdir(parents=True, exist_ok=True)
+    config_lib.write_record(workdir, config)  # so that `refine-eval --workdir` alone can run it again
     if gt is None:
         return _write_unlabelled(config, workdir, index, subset, predictions, extra)
 
