@@ -134,27 +134,6 @@ def _config_class(command: str):
     return wanted
 
 
-def recorded_config(workdir: Path, wanted, *, data_root: str | None = None, overrides=()):
-    """The config a run folder recorded (`config.json`), as a `wanted` instance; `data_root` (another data set to
-    evaluate on) replaces the top level's only: the runs a config names (a refine config's world model and Stage I)
-    stay where they were trained. `overrides`: "dotted.path=value" assignments applied after."""
-    import dataclasses
-
-    from dreamnav_jax import config as config_lib
-
-    record = config_lib.read_record(workdir)
-    if record is None:
-        raise UserError(f"{workdir} holds no config.json: give --config (the experiment file the run was made with), "
-                        "or a --workdir of a finished run")
-    if record.get("__class__") != wanted.__name__:
-        raise UserError(f"{workdir}/config.json records a {record.get('__class__')}; this command needs a "
-                        f"{wanted.__name__} (a run of another command?)")
-    config = config_lib.from_record(record, wanted, where=f"{workdir}/config.json")
-    if data_root is not None:
-        config = dataclasses.replace(config, data_root=data_root)
-    return config_lib.apply_overrides(config, overrides, source=f"{workdir}/config.json")
-
-
 def _experiment(args):
     from dreamnav_jax.config import load_experiment
 
@@ -167,7 +146,9 @@ def _experiment(args):
     if args.config is None:  # an evaluating command on a finished run (EVALUATING)
         if args.workdir is None:
             raise UserError(f"dreamnav {args.command}: give --config, or --workdir of a finished run (its config.json)")
-        return recorded_config(args.workdir, wanted, data_root=data_root, overrides=args.set or ()), args.workdir
+        from dreamnav_jax.config import load_recorded
+
+        return load_recorded(args.workdir, wanted, data_root=data_root, overrides=args.set or ()), args.workdir
     config = load_experiment(args.config, data_root=data_root, steps=args.steps, overrides=args.set or ())
     if wanted is not None:
         if not isinstance(config, wanted):
@@ -294,6 +275,57 @@ def _cmd_servo(args) -> int:
                                  ("noise_heading_deg", args.noise_heading_deg), ("noise_range_m", args.noise_range_m))
                if v is not None}
     servo(dataclasses.replace(config, **changes), workdir, progress=not args.quiet)
+    return 0
+
+
+def _cmd_predict(args) -> int:
+    import json
+
+    import numpy as np
+
+    from dreamnav_jax.fileio import save_npz_atomic
+    from dreamnav_jax.pairuav.dataset import load_image
+    from dreamnav_jax.predict import load_predictor, read_pairs_file, to_json
+
+    if (args.pairs is None) == (args.src is None or args.tgt is None):
+        raise UserError("dreamnav predict: give SRC TGT (two image files), or --pairs FILE, not both")
+    if args.out is not None and args.pairs is None:
+        raise UserError("dreamnav predict: --out writes the rows of --pairs; for one pair use --json")
+    pairs = read_pairs_file(args.pairs) if args.pairs else [(args.src, args.tgt)]
+    for src, tgt in pairs:  # every file checked before any model loads
+        for path in (src, tgt):
+            if not Path(path).is_file():
+                raise UserError(f"image {path} " + ("is a folder, not an image file" if Path(path).is_dir()
+                                                    else "does not exist"))
+    predictor = load_predictor(args.run, args.refine, method=args.method, snap=args.snap)
+    rows = []
+    for number, (src, tgt) in enumerate(pairs, 1):
+        src_image, tgt_image = load_image(src), load_image(tgt)
+        result = predictor(src_image, tgt_image)
+        rows.append(result.action)
+        if args.json:
+            sizes = ((src_image.shape[1], src_image.shape[0]), (tgt_image.shape[1], tgt_image.shape[0]))
+            record = to_json(result, src=src, tgt=tgt, sizes=sizes, predictor=predictor)
+            print(json.dumps({"line": number, **record} if args.pairs else record))
+        elif args.pairs:
+            print(f"{number}\t{result.action[0]:.2f}\t{result.action[1]:.2f}\t{src}\t{tgt}")
+        else:
+            print(f"heading_deg {result.action[0]:.2f}  range_m {result.action[1]:.2f}")
+            print(f"  Stage I ({predictor.coarse_run}): {result.stage_i[0]:.2f} deg, {result.stage_i[1]:.2f} m")
+            if result.snapped is not None:
+                print(f"  snapped to the label lattice: {result.snapped[0]:.2f} deg, {result.snapped[1]:.2f} m")
+            if result.refined is not None:
+                print(f"  Stage II ({result.method}, {predictor.refine_run}): {result.refined[0]:.2f} deg, "
+                      f"{result.refined[1]:.2f} m; {len(result.scores)} candidates, lower scores better:")
+                order = np.argsort(result.scores)[:9]
+                for i in order:
+                    print(f"    {result.candidates[i][0]:8.2f} deg {result.candidates[i][1]:8.2f} m  "
+                          f"score {result.scores[i]:.5f}")
+    if args.out is not None:
+        actions = np.stack(rows)
+        save_npz_atomic(args.out, heading_deg=actions[:, 0], range_m=actions[:, 1],
+                        line=np.arange(1, len(rows) + 1, dtype=np.int64))
+        print(f"wrote {args.out} ({len(rows)} rows: heading_deg, range_m, line = the pairs file's pair number)")
     return 0
 
 
@@ -477,6 +509,24 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--snap", action="store_true",
                            help="also report the predictions snapped to the protocol's label lattice, heading and "
                            "range weighted by the run's last validation MAEs (files with a -snapped suffix)")
+
+    p = add("predict", _cmd_predict, "the trained method on your own image pair: the action from SRC's view to TGT's",
+            "Prints the action (heading_deg, range_m) that takes the drone from the view SRC to the view TGT: Stage I "
+            "of --run, snapped to the label lattice with --snap, refined by Stage II with --refine (a refine-eval "
+            "run folder; its best method, or --method). Any image OpenCV reads (JPEG, PNG, WebP; any size; grey or "
+            "with alpha) is resized as the runs' caches resize; SIFT runs on the fly, nothing is written but --out.")
+    p.add_argument("src", type=Path, nargs="?", help="the current view (an image file)")
+    p.add_argument("tgt", type=Path, nargs="?", help="the target view")
+    p.add_argument("--run", type=Path, help="a Stage I run folder, e.g. runs/demo/synth_demo (default with --refine: "
+                   "the Stage I the refine run used)")
+    p.add_argument("--refine", type=Path, help="a refine-eval run folder, e.g. runs/demo/synth_refine_geometry")
+    p.add_argument("--method", help="Stage II's scorer/candidates, e.g. warp/all or denoise/hybrid (default: the "
+                   "refine run's best)")
+    p.add_argument("--snap", action="store_true", help="snap Stage I's action to the nearest likely label")
+    p.add_argument("--json", action="store_true", help="one JSON object per pair (actions, candidates, scores, "
+                   "image sizes, runs)")
+    p.add_argument("--pairs", type=Path, help="a text file of SRC TGT lines (paths relative to it): one row each")
+    p.add_argument("--out", type=Path, help="with --pairs: write the rows to this .npz (heading_deg, range_m, line)")
 
     p = add("demo", _cmd_demo, "run the main job end to end on a small example it makes itself",
             "Renders a small synthetic data set in the PairUAV layout (reused on later runs), checks it, trains "

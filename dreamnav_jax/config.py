@@ -256,6 +256,24 @@ def from_record(record: dict, cls: type, *, where: str = "the record"):
     return build(record, cls, "")
 
 
+def load_recorded(workdir: Path, wanted, *, data_root: str | None = None, overrides=()):
+    """The config a run folder recorded (`config.json`), as a `wanted` instance; `data_root` (another data set to
+    evaluate on) replaces the top level's only: the runs a config names (a refine config's world model and Stage I)
+    stay where they were trained. `overrides`: "dotted.path=value" assignments applied after."""
+    workdir = Path(workdir)
+    record = read_record(workdir)
+    if record is None:
+        raise UserError(f"{workdir} holds no config.json: give --config (the experiment file the run was made with), "
+                        "or a --workdir of a finished run")
+    if record.get("__class__") != wanted.__name__:
+        raise UserError(f"{workdir}/config.json records a {record.get('__class__')}; this command needs a "
+                        f"{wanted.__name__} (a run of another command?)")
+    config = from_record(record, wanted, where=f"{workdir}/config.json")
+    if data_root is not None:
+        config = dataclasses.replace(config, data_root=data_root)
+    return apply_overrides(config, overrides, source=f"{workdir}/config.json")
+
+
 def defaults_record(config) -> dict:
     """Like `to_record`, but each field holds its class default (nested sections: their own defaults);
     fields without a default are left out."""

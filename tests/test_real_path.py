@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from dreamnav_jax import cli
-from dreamnav_jax.pairuav import dataset, submit
+from dreamnav_jax.pairuav import dataset, predictions, submit
 from dreamnav_jax.synth import world
 from dreamnav_jax.synth.scene import SceneConfig
 
@@ -57,7 +57,7 @@ def _sets(*groups, prefix=""):
     return [arg for group in groups for assignment in group for arg in ("--set", prefix + assignment)]
 
 
-def test_the_readme_real_data_commands_run_end_to_end(real_layout, tmp_path):
+def test_the_readme_real_data_commands_run_end_to_end(real_layout, tmp_path, capsys):
     root, runs = real_layout, tmp_path / "runs"
     assert not list(root.rglob(world.SCENE_FILE)) and not (root / "test_key.npz").exists()
     assert {p.suffix for p in (root / "test_tour").iterdir()} == {".webp"}
@@ -114,3 +114,55 @@ def test_the_readme_real_data_commands_run_end_to_end(real_layout, tmp_path):
     again, _, _ = submit.read_submission(paper_zip, expected_lines=TEST_PAIRS)
     np.testing.assert_allclose(again, heading, atol=1e-3)  # the same images: the same refined actions
     assert cli.main(["eval-coarse", "--workdir", str(tmp_path / "nothing_here"), "--quiet"]) == 2
+
+    # dreamnav predict on a user's own files: the same action as eval-coarse (and refine-eval) for that pair
+    test_index = dataset.load_index(root, "test", progress=False)
+    src, tgt = (test_index.image_path(int(test_index.image_a[0])), test_index.image_path(int(test_index.image_b[0])))
+    stage_i = predictions.load_predictions(runs / "pairuav_vit_s" / "predictions-test.npz")
+    want_h, want_r = predictions.align(stage_i, test_index)
+    got = _predict_json(capsys, src, tgt, "--run", runs / "pairuav_vit_s")
+    assert got["stage_i"] == pytest.approx({"heading_deg": float(want_h[0]), "range_m": float(want_r[0])}, abs=1e-3)
+    assert set(got) == {"action", "stage_i", "snapped", "refined", "method", "candidates", "scores", "images", "runs"}
+    assert got["images"]["source"]["size_px"] == [64, 64] and got["runs"]["feature_size_px"] == [64, 64]
+    warp_run = tmp_path / "refine_warp"  # the refine run again, with a deterministic scorer only
+    warp_run.mkdir()
+    shutil.copy(refined / "config.json", warp_run / "config.json")
+    _cli("refine-eval", "--workdir", warp_run, "--set", "methods=('warp/lattice',)")
+    want = predictions.align(predictions.load_predictions(warp_run / "predictions-test-warp-lattice.npz"), test_index)
+    got = _predict_json(capsys, src, tgt, "--refine", warp_run)
+    assert got["method"] == "warp/lattice" and len(got["candidates"]) == len(got["scores"]) == 4
+    assert got["refined"] == pytest.approx({"heading_deg": float(want[0][0]), "range_m": float(want[1][0])}, abs=1e-3)
+    assert got["action"] == got["refined"]
+    # a JPEG, and a PNG of another size with an alpha channel: read, resized as the caches resize, near the same answer
+    import cv2
+
+    pixels = dataset.load_image(src)
+    cv2.imwrite(str(tmp_path / "src.jpeg"), pixels[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
+    big = cv2.resize(dataset.load_image(tgt), (128, 128), interpolation=cv2.INTER_CUBIC)
+    cv2.imwrite(str(tmp_path / "tgt.png"), np.concatenate([big[..., ::-1], np.full((128, 128, 1), 255, np.uint8)], -1))
+    other = _predict_json(capsys, tmp_path / "src.jpeg", tmp_path / "tgt.png", "--run", runs / "pairuav_vit_s")
+    assert other["images"]["target"]["size_px"] == [128, 128]
+    assert abs(other["stage_i"]["range_m"] - float(want_r[0])) < 20.0
+    # --pairs: one row per line, and the .npz keyed by line number
+    (tmp_path / "pairs.txt").write_text(f"# two pairs\n{src} {tgt}\nsrc.jpeg tgt.png\n")
+    _cli("predict", "--pairs", tmp_path / "pairs.txt", "--run", runs / "pairuav_vit_s", "--out", tmp_path / "p.npz")
+    with np.load(tmp_path / "p.npz") as z:
+        assert z["line"].tolist() == [1, 2] and z["heading_deg"][0] == pytest.approx(got["stage_i"]["heading_deg"])
+    # bad input: one line, exit 2
+    shutil.copytree(runs / "pairuav_vit_s", tmp_path / "vit_copy")
+    (tmp_path / "cut.jpeg").write_bytes((tmp_path / "src.jpeg").read_bytes()[:300])
+    for argv, message in (([tmp_path / "cut.jpeg", tgt, "--run", runs / "pairuav_vit_s"], "cut.jpeg is cut short"),
+                          ([src, tgt, "--run", tmp_path / "refine_warp"], "records a RefineEvalConfig"),
+                          ([src, tgt, "--run", tmp_path / "other_copy"], "holds no config.json"),
+                          ([src, tgt, "--run", tmp_path / "vit_copy", "--refine", warp_run], "refines Stage I of")):
+        capsys.readouterr()
+        assert cli.main([str(a) for a in ["predict", *argv, "--quiet"]]) == 2, argv
+        assert message in capsys.readouterr().err
+
+
+def _predict_json(capsys, *argv) -> dict:
+    import json
+
+    capsys.readouterr()
+    assert cli.main(["predict", *map(str, argv), "--json", "--quiet"]) == 0, argv
+    return json.loads(capsys.readouterr().out)

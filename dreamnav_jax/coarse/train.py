@@ -10,6 +10,7 @@ It writes into the workdir: `config.json`, `checkpoints/`, `log.jsonl` and `curv
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import jax
@@ -23,6 +24,7 @@ from dreamnav_jax.data import loader
 from dreamnav_jax.data.features import FeatureConfig, load_features
 from dreamnav_jax.data.images import image_cache
 from dreamnav_jax.errors import UserError, check_fields
+from dreamnav_jax.fileio import write_text_atomic
 from dreamnav_jax.pairuav import dataset, metrics
 
 
@@ -140,6 +142,9 @@ RESUMABLE_FIELDS = ("steps", "data_root", "log_every", "eval_every", "checkpoint
                     "compute_dtype")
 # what evaluation may change besides: how many pairs a forward pass takes
 EVALUABLE_FIELDS = RESUMABLE_FIELDS + ("batch_size",)
+# a run's record of the size (width, height) of the images its features were taken from, which the keypoints'
+# coordinates are in: what `dreamnav predict` resizes a user's image to before SIFT
+INPUTS_NAME = "inputs.json"
 CURVES = {"train_keys": {"loss": "loss", "loss_range": "range (eq. 4)", "loss_rot": "rotation"},
           "val_keys": {"mae_heading_deg": "validation MAE_H (deg)", "mae_range_m": "validation MAE_R (m)"}}
 
@@ -149,6 +154,9 @@ def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) ->
     dp = sharding.DataParallel(config.parallel, config.batch_size)  # a batch that cannot split: refused first
     run = training.open_run(config, workdir, RESUMABLE_FIELDS)
     data = load_data(config, progress=progress)
+    if data.feature_size_px is not None and sharding.is_main_process():
+        write_text_atomic(Path(workdir) / INPUTS_NAME, json.dumps(
+            {"feature_size_px": [int(v) for v in np.asarray(data.feature_size_px)]}) + "\n")
     graphdef, params, optimizer, opt_state = init_state(config, pretrained=run.latest_step is None)
     fns = make_functions(config.coarse, graphdef, optimizer, data.feature_size_px, config.compute_dtype)
     state = dp.place_state({"params": params, "opt_state": opt_state})

@@ -1,0 +1,263 @@
+"""The trained method on a user's own image pair: the drone's current view and the target view → the action.
+
+    dreamnav predict SRC TGT --run runs/demo/synth_demo [--refine runs/demo/synth_refine_geometry] [--snap] [--json]
+    dreamnav predict --pairs pairs.txt --run ... [--out predictions.npz]
+
+From Python: `predict(src_image, tgt_image, coarse_run=..., refine_run=...)`, or `load_predictor(...)` once and call
+it per pair. No data root is needed and no cache is written: each image is resized as the run's caches resize (the
+features are SIFT at the size of the images the run was trained on, `<run>/inputs.json`; the model's inputs at its
+`coarse.image_px`, the world model's at its own size), and SIFT runs on the fly.
+
+Stage II takes a refine-eval run folder (its `config.json` names the world model and Stage I it used). Its method
+(`scorer/candidates`, as refine-eval names them) is `method`, or by default the run's best row by SR polar when it
+was scored with labels, else the first of its methods; the oracle needs the true views and is refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dreamnav_jax.config import load_recorded
+from dreamnav_jax.errors import UserError
+
+
+
+def resize_like_cache(image: np.ndarray, size_px: int) -> np.ndarray:
+    """(H, W, 3) uint8 → (size_px, size_px, 3), as `data.images.image_cache` resizes (area when shrinking)."""
+    import cv2
+
+    if image.shape[:2] == (size_px, size_px):
+        return image
+    interpolation = cv2.INTER_AREA if image.shape[0] > size_px else cv2.INTER_LINEAR
+    return cv2.resize(image, (size_px, size_px), interpolation=interpolation)
+
+
+def as_rgb(image, what: str) -> np.ndarray:
+    """Any (H, W), (H, W, 1), (H, W, 3) or (H, W, 4) uint8 image as RGB (H, W, 3); a UserError naming `what`."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8:
+        raise UserError(f"{what}: an image of uint8 pixels is needed, not {image.dtype}")
+    if image.ndim == 2:
+        image = image[..., None]
+    if image.ndim != 3 or image.shape[2] not in (1, 3, 4) or min(image.shape[:2]) < 16:
+        raise UserError(f"{what}: shape {image.shape} is not an image of at least 16 x 16 pixels (H, W[, 1|3|4])")
+    if image.shape[2] == 1:
+        return np.repeat(image, 3, axis=2)
+    return np.ascontiguousarray(image[..., :3])
+
+
+def feature_size_of_run(config, workdir: Path) -> tuple[int, int]:
+    """(width, height) of the images a Stage I run's features were extracted from: its `inputs.json`, or (runs
+    made before it existed) the first image of its training split."""
+    from dreamnav_jax.coarse.train import INPUTS_NAME
+    from dreamnav_jax.pairuav import dataset
+
+    record = workdir / INPUTS_NAME
+    if record.is_file():
+        try:
+            width, height = json.loads(record.read_text())["feature_size_px"]
+            return int(width), int(height)
+        except (ValueError, KeyError, TypeError) as e:
+            raise UserError(f"{record} is not a record of the run's input sizes ({e})") from None
+    try:
+        index = dataset.load_index(config.data_root, config.train_split, progress=False)
+        image = dataset.load_image(index.image_path(0))
+    except UserError as e:
+        raise UserError(f"{workdir} has no {INPUTS_NAME} (a run made before it was recorded), and its training data "
+                        f"cannot say the size its features were taken at: {e}") from None
+    return int(image.shape[1]), int(image.shape[0])
+
+
+@dataclasses.dataclass
+class Prediction:
+    """One pair's answer. Actions are (heading_deg, range_m) float32 arrays (2,); `candidates` (K, 2) and `scores`
+    (K,) (lower is better) are Stage II's, None without it."""
+
+    action: np.ndarray
+    stage_i: np.ndarray
+    snapped: np.ndarray | None = None
+    refined: np.ndarray | None = None
+    method: str | None = None
+    candidates: np.ndarray | None = None
+    scores: np.ndarray | None = None
+
+
+class Predictor:
+    """Loaded runs, ready for pairs: `predictor(src, tgt)` → `Prediction`. Build it with `load_predictor`."""
+
+    def __init__(self, coarse_run: Path, refine_run: Path | None, method: str | None, snap: bool):
+        from dreamnav_jax.coarse.train import TrainConfig, load_trained
+        from dreamnav_jax.training import last_validation
+
+        self.coarse_run, self.refine_run, self.snap = Path(coarse_run), refine_run, snap
+        self.coarse_config = load_recorded(self.coarse_run, TrainConfig)
+        self.feature_size_px = feature_size_of_run(self.coarse_config, self.coarse_run)
+        self.fns, self.coarse_params = load_trained(self.coarse_config, self.coarse_run,
+                                                    jnp.asarray(self.feature_size_px, jnp.float32))
+        self.validation = last_validation(self.coarse_run)
+        self.method = None
+        if refine_run is not None:
+            self._load_refine(Path(refine_run), method)
+
+    def _load_refine(self, refine_run: Path, method: str | None) -> None:
+        from dreamnav_jax.refine.inference import load_world_params
+        from dreamnav_jax.refine.refine_eval import RefineEvalConfig
+
+        config = load_recorded(refine_run, RefineEvalConfig)
+        if Path(config.coarse_workdir).resolve() != self.coarse_run.resolve():
+            raise UserError(f"the refine run {refine_run} refines Stage I of {config.coarse_workdir}, not {self.coarse_run}; "
+                            f"give --run {config.coarse_workdir} (or leave --run out)")
+        self.method = method or best_method(config, refine_run)
+        score, _, kind = self.method.partition("/")
+        if score == "oracle":
+            raise UserError(f"method {self.method!r}: the oracle scores with the true views, which a user's pair has not")
+        RefineEvalConfig(**{**{f.name: getattr(config, f.name) for f in dataclasses.fields(config)},
+                            "methods": (self.method,)})  # checked as refine-eval checks its methods
+        self.refine_config = config
+        self.world_config = dataclasses.replace(config.world, data_root=config.data_root)
+        self.world_params = None if score == "warp" else load_world_params(self.world_config, config.world_workdir)
+
+    def __call__(self, src, tgt) -> Prediction:
+        from dreamnav_jax.coarse.evaluate import snap_predictions
+        from dreamnav_jax.data.features import extract_padded
+
+        src, tgt = as_rgb(src, "the source image"), as_rgb(tgt, "the target image")
+        config = self.coarse_config
+        width, height = self.feature_size_px
+        batch = {"src_rgb": resize_like_cache(src, config.coarse.image_px)[None],
+                 "tgt_rgb": resize_like_cache(tgt, config.coarse.image_px)[None]}
+        features = {}
+        for side, image in (("src", src), ("tgt", tgt)):
+            at_size = image if image.shape[:2] == (height, width) else _resize_to(image, width, height)
+            kp, desc, _, valid = extract_padded(at_size, config.features)
+            features[side] = (kp, desc, valid)
+            batch.update({f"kp_{side}": kp[None], f"desc_{side}": desc[None], f"valid_{side}": valid[None]})
+        heading, range_m = self.fns.predict(self.coarse_params, {k: jnp.asarray(v) for k, v in batch.items()})
+        stage_i = np.array([float(heading[0]), float(range_m[0])], np.float32)
+        snapped = snap_predictions(stage_i[None], self.validation)[0].astype(np.float32) if self.snap else None
+        out = Prediction(action=stage_i if snapped is None else snapped, stage_i=stage_i, snapped=snapped)
+        if self.method is None:
+            return out
+        candidates, scores, refined = self._refine(src, tgt, stage_i, features)
+        out.refined, out.method, out.candidates, out.scores, out.action = refined, self.method, candidates, scores, refined
+        return out
+
+    def _refine(self, src, tgt, stage_i, features):
+        from dreamnav_jax.coarse import homography
+        from dreamnav_jax.refine.refine_eval import candidate_set, compiled_refine
+
+        config, score, kind = self.refine_config, *self.method.split("/")
+        sigmas = (float(self.validation["mae_heading_deg"]), float(self.validation["mae_range_m"]))
+        (kp_a, desc_a, valid_a), (kp_b, desc_b, valid_b) = features["src"], features["tgt"]
+        geometric, fitted = homography.predict_features(
+            homography.GeometricBaseline(*self.feature_size_px), self.coarse_config.coarse.cues, kp_a[None],
+            desc_a[None], valid_a[None], kp_b[None], desc_b[None], valid_b[None])
+        candidates = candidate_set(kind, stage_i[None], lattice_k=config.lattice_k, sigmas=sigmas,
+                                   geometric=np.asarray(geometric, np.float32), fitted=np.asarray(fitted, bool))
+        run = compiled_refine(score, config.ddim_steps, config.eta, config.denoise_draws, tuple(config.denoise_t_range),
+                              False, self.world_config.world.warp_hfov_deg, kind == "all")
+        size = self.world_config.image_px
+        result = run(self.world_params, jnp.asarray(resize_like_cache(src, size))[None],
+                     jnp.asarray(resize_like_cache(tgt, size))[None], jnp.asarray(candidates),
+                     jax.random.fold_in(jax.random.key(config.seed), 0), None)
+        scores = np.asarray(result.scores)[0]
+        shown = np.asarray(result.candidates)[0] if kind == "all" else np.asarray(candidates)[0]
+        return shown.astype(np.float32), scores.astype(np.float32), np.asarray(result.action)[0].astype(np.float32)
+
+
+def _resize_to(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    import cv2
+
+    interpolation = cv2.INTER_AREA if image.shape[0] > height else cv2.INTER_LINEAR
+    return cv2.resize(image, (width, height), interpolation=interpolation)
+
+
+def best_method(config, refine_run: Path) -> str:
+    """A refine run's best non-oracle method by SR polar on its labelled split, else its first non-oracle method."""
+    methods = [m for m in config.methods if not m.startswith("oracle/")]
+    if not methods:
+        raise UserError(f"the refine run {refine_run} has only oracle methods; name one with --method")
+    table_path = refine_run / f"refine-{config.split}.json"
+    try:
+        table = json.loads(table_path.read_text()).get("table", {})
+        scored = {m: float(table[f"Stage I + {m}"]["sr_polar"]) for m in methods if f"Stage I + {m}" in table}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        scored = {}
+    return max(scored, key=scored.get) if scored else methods[0]
+
+
+@functools.lru_cache(maxsize=4)
+def _cached_predictor(coarse_run: str, refine_run: str | None, method: str | None, snap: bool) -> Predictor:
+    return Predictor(Path(coarse_run), None if refine_run is None else Path(refine_run), method, snap)
+
+
+def load_predictor(coarse_run=None, refine_run=None, *, method: str | None = None, snap: bool = False) -> Predictor:
+    """The runs loaded once (cached per arguments in this process). `coarse_run`: a Stage I run folder (default, with
+    `refine_run`: the one the refine run used); `refine_run`: a refine-eval run folder, for Stage II."""
+    if coarse_run is None:
+        if refine_run is None:
+            raise UserError("predict: give a Stage I run (--run) or a refine run (--refine)")
+        from dreamnav_jax.refine.refine_eval import RefineEvalConfig
+
+        coarse_run = load_recorded(Path(refine_run), RefineEvalConfig).coarse_workdir
+    return _cached_predictor(str(coarse_run), None if refine_run is None else str(refine_run), method, snap)
+
+
+def predict(src_image, tgt_image, *, coarse_run=None, refine_run=None, method: str | None = None,
+            snap: bool = False) -> Prediction:
+    """The action that takes the drone from the view `src_image` to the view `tgt_image` (each (H, W[, C]) uint8,
+    any size, grey, RGB or RGBA): `Prediction` (action, Stage I's, the snapped and refined ones, Stage II's
+    candidates and scores)."""
+    return load_predictor(coarse_run, refine_run, method=method, snap=snap)(src_image, tgt_image)
+
+
+def read_pairs_file(path: Path) -> list[tuple[Path, Path]]:
+    """The `SRC TGT` lines of a text file (blank lines and `#` comments skipped; paths relative to the file's folder,
+    no spaces in them, or quoted with double quotes)."""
+    import shlex
+
+    try:
+        text = Path(path).read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise UserError(f"pairs file {path} cannot be read ({e})") from None
+    pairs = []
+    for number, line in enumerate(text.splitlines(), 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        try:
+            fields = shlex.split(line)
+        except ValueError as e:
+            raise UserError(f"pairs file {path}, line {number}: {e}") from None
+        if len(fields) != 2:
+            raise UserError(f"pairs file {path}, line {number}: {len(fields)} field(s), not SRC TGT")
+        pairs.append(tuple(p if Path(p).is_absolute() else Path(path).parent / p for p in map(Path, fields)))
+    if not pairs:
+        raise UserError(f"pairs file {path} names no pair (lines of SRC TGT)")
+    return pairs
+
+
+def to_json(prediction: Prediction, *, src: Path | None = None, tgt: Path | None = None,
+            sizes: tuple | None = None, predictor: Predictor | None = None) -> dict:
+    """The JSON object `dreamnav predict --json` prints."""
+    def action(value):
+        return None if value is None else {"heading_deg": float(value[0]), "range_m": float(value[1])}
+
+    out = {"action": action(prediction.action), "stage_i": action(prediction.stage_i),
+           "snapped": action(prediction.snapped), "refined": action(prediction.refined), "method": prediction.method,
+           "candidates": None if prediction.candidates is None else prediction.candidates.tolist(),
+           "scores": None if prediction.scores is None else prediction.scores.tolist()}
+    if sizes is not None:
+        out["images"] = {"source": {"path": str(src), "size_px": list(sizes[0])},
+                         "target": {"path": str(tgt), "size_px": list(sizes[1])}}
+    if predictor is not None:
+        out["runs"] = {"coarse": str(predictor.coarse_run), "feature_size_px": list(predictor.feature_size_px),
+                       "refine": None if predictor.refine_run is None else str(predictor.refine_run),
+                       "world": None if predictor.method is None else predictor.refine_config.world_workdir}
+    return out
