@@ -11,11 +11,11 @@ The folders follow the data flow; nothing imports from a folder further down thi
   config, training  experiment files (load, dotted overrides, JSON records); the generic training
                   machinery (parameter rules, checkpoints, resume, log.jsonl, curves)
   coarse/         Stage I: cues, losses, model, train, evaluate, homography (the geometric baseline)
-  predict         the trained method on a user's own image pair (`dreamnav predict`)
+  predictor       the trained method on a user's own image pair (`dreamnav predict`, `dreamnav_jax.predict`)
   demo, cli       the main job and the `dreamnav` command
 
 What users call is importable from here: `from dreamnav_jax import geometry, metrics, predict` (`predict` is the
-function `dreamnav_jax.predict.predict`). These are
+function `dreamnav_jax.predictor.predict`). These are
 imported on first use, so that `dreamnav --help` stays fast.
 """
 
@@ -34,7 +34,7 @@ _PUBLIC = {
 
 def __getattr__(name: str):
     if name == "predict":  # the function: dreamnav_jax.predict(src, tgt, coarse_run=...)
-        return importlib.import_module("dreamnav_jax.predict").predict
+        return importlib.import_module("dreamnav_jax.predictor").predict
     if name in _PUBLIC:
         return importlib.import_module(_PUBLIC[name])
     raise AttributeError(f"module 'dreamnav_jax' has no attribute {name!r}")

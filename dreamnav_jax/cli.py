@@ -285,10 +285,12 @@ def _cmd_predict(args) -> int:
 
     from dreamnav_jax.fileio import save_npz_atomic
     from dreamnav_jax.pairuav.dataset import load_image
-    from dreamnav_jax.predict import load_predictor, read_pairs_file, to_json
+    from dreamnav_jax.predictor import load_predictor, read_pairs_file, to_json
 
-    if (args.pairs is None) == (args.src is None or args.tgt is None):
+    if args.pairs is not None and args.src is not None:
         raise UserError("dreamnav predict: give SRC TGT (two image files), or --pairs FILE, not both")
+    if args.pairs is None and (args.src is None or args.tgt is None):
+        raise UserError("dreamnav predict: give two image files, SRC TGT (or --pairs FILE of SRC TGT lines)")
     if args.out is not None and args.pairs is None:
         raise UserError("dreamnav predict: --out writes the rows of --pairs; for one pair use --json")
     pairs = read_pairs_file(args.pairs) if args.pairs else [(args.src, args.tgt)]

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import functools
 import importlib.util
 import inspect
 import json
@@ -202,8 +203,17 @@ def to_record(config) -> dict:
 
 
 def write_record(workdir: str | os.PathLike, config) -> Path:
-    """Writes `<workdir>/config.json`, atomically; returns its path."""
+    """Writes `<workdir>/config.json`, atomically; returns its path. A record of another config class there (the
+    folder of another command's run) is refused, not overwritten: its run checks and resumes by it."""
     path = Path(workdir) / RECORD_NAME
+    if path.is_file():
+        try:
+            existing = json.loads(path.read_text()).get("__class__")
+        except (ValueError, AttributeError, OSError):
+            existing = None
+        if existing is not None and existing != type(config).__name__:
+            raise UserError(f"{path} records a {existing} (another command's run); give this {type(config).__name__} "
+                            "its own --workdir")
     write_text_atomic(path, json.dumps(to_record(config), indent=2) + "\n")
     return path
 
@@ -240,20 +250,42 @@ def from_record(record: dict, cls: type, *, where: str = "the record"):
         unknown = sorted(set(value) - names - {"__class__"})
         if unknown:
             raise UserError(f"{where}: {kind.__name__} has no field(s) {unknown} (a record of another version?)")
-        return kind(**{name: convert(v, hints[name], f"{dotted}.{name}" if dotted else name)
-                       for name, v in value.items() if name != "__class__"})
+        try:
+            return kind(**{name: convert(v, hints[name], f"{dotted}.{name}" if dotted else name)
+                           for name, v in value.items() if name != "__class__"})
+        except TypeError as e:  # a required field missing from the record
+            raise UserError(f"{where}: {dotted or 'the record'} ({kind.__name__}) cannot be built: {e}") from None
 
     def convert(value, annotation, dotted):
         classes = [a for a in (typing.get_args(annotation) or (annotation,)) if dataclasses.is_dataclass(a)]
         if isinstance(value, dict) and classes:
             named = [c for c in classes if c.__name__ == value.get("__class__", classes[0].__name__)]
             return build(value, (named or classes)[0], dotted)
+        if isinstance(value, dict) and value.get("__class__") in config_classes():  # a field typed Any
+            return build(value, config_classes()[value["__class__"]], dotted)
         return tuples(value)
 
     def tuples(value):
         return tuple(tuples(v) for v in value) if isinstance(value, list) else value
 
     return build(record, cls, "")
+
+
+# the modules whose dataclasses are configs: what a section of a field typed Any (e.g. RGBLossConfig.predictor) can be
+CONFIG_MODULES = ("dreamnav_jax.coarse.train", "dreamnav_jax.coarse.model", "dreamnav_jax.refine.train",
+                  "dreamnav_jax.refine.autoencoder", "dreamnav_jax.refine.refine_eval", "dreamnav_jax.refine.rgb_loss",
+                  "dreamnav_jax.servo")
+
+
+@functools.lru_cache(maxsize=1)
+def config_classes() -> dict:
+    """{class name: class} of the dataclasses in `CONFIG_MODULES` and the modules they import them from."""
+    out = {}
+    for name in CONFIG_MODULES:
+        for value in vars(importlib.import_module(name)).values():
+            if isinstance(value, type) and dataclasses.is_dataclass(value):
+                out.setdefault(value.__name__, value)
+    return out
 
 
 def load_recorded(workdir: Path, wanted, *, data_root: str | None = None, overrides=()):

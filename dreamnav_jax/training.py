@@ -398,21 +398,24 @@ def _save_failure(manager, step: int, error: BaseException) -> CheckpointSaveErr
     cause = error
     while cause is not None and not isinstance(cause, OSError):
         cause = cause.__cause__ or cause.__context__
+    known = None
     if cause is not None and cause.strerror:
-        reason = f"{cause.strerror}" + (f" ({cause.filename})" if cause.filename else "")
+        reason = known = f"{cause.strerror}" + (f" ({cause.filename})" if cause.filename else "")
     else:
         known = re.search(r"(No space left on device|Permission denied|Read-only file system|File name too long"
                           r"|Disk quota exceeded)", text)
         reason = known.group(1) if known else (text.splitlines() or [type(error).__name__])[0][:300]
     with contextlib.suppress(Exception):  # let the saves in flight end, so that they count as intact
         manager.wait_until_finished()
-    try:
-        kept = checkpoint_manager(Path(manager.directory).parent).latest_step()  # a fresh look at the folder
-    except Exception:  # noqa: BLE001 - the folder itself may be what failed
-        kept = None
-    where = f"the newest intact checkpoint is step {kept}" if kept is not None else "no checkpoint was written yet"
-    return CheckpointSaveError(f"could not save step {step} in {manager.directory}: {reason}; {where}. Free space or "
-                               "fix the folder's permissions, then run the same command to resume")
+    folder = Path(manager.directory)
+    try:  # orbax names a finished checkpoint by its step alone (an unfinished one has a suffix)
+        steps = sorted(int(p.name) for p in folder.iterdir() if p.name.isdigit() and p.is_dir())
+    except OSError:
+        steps = []
+    where = f"the newest intact checkpoint is step {steps[-1]}" if steps else "no checkpoint was written yet"
+    advice = "Free space or fix the folder's permissions" if known else "Fix the cause"
+    return CheckpointSaveError(f"could not save step {step} in {folder}: {reason}; {where}. {advice}, then run the "
+                               "same command to resume")
 
 
 class _QuietSaveThreads:

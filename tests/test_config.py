@@ -191,3 +191,23 @@ def test_a_recorded_config_is_built_again_as_its_classes():
         config_lib.from_record(record, VAETrainConfig)
     with pytest.raises(UserError, match=r"has no field\(s\) \['colour'\]"):
         config_lib.from_record({**record, "colour": 1}, WorldTrainConfig)
+
+
+def test_every_experiment_file_round_trips_through_its_record(tmp_path):
+    """config.json → the same config, sections typed Any included (RGBLossConfig.predictor); a record of another
+    class is never overwritten."""
+    from pathlib import Path
+
+    from dreamnav_jax.errors import UserError
+
+    files = sorted((Path(__file__).resolve().parent.parent / "experiments").glob("*.py"))
+    assert any("rgb" in f.name and "world" in f.name for f in files)
+    for path in files:
+        config = config_lib.load_experiment(path)
+        assert config_lib.from_record(config_lib.to_record(config), type(config)) == config, path.name
+    broken = {k: v for k, v in config_lib.to_record(config).items() if k != "name"}
+    with pytest.raises(UserError, match="cannot be built"):
+        config_lib.from_record(broken, type(config))
+    config_lib.write_record(tmp_path, config)
+    with pytest.raises(UserError, match=f"records a {type(config).__name__} .*its own --workdir"):
+        config_lib.write_record(tmp_path, TrainConfig(name="x", data_root="d"))

@@ -105,7 +105,9 @@ def grid_candidates(coarse, offsets):
 def guided_output(model, x, timesteps, heading_deg, range_m, hint, guidance_scale: float):
     """The world model's output under classifier-free guidance: uncond + scale · (cond − uncond), uncond with every
     condition dropped (`WorldModel`'s keep = 0); scale 1 is the conditional output alone (one call, not two).
-    x (B, h, w, C), timesteps, heading_deg, range_m (B,), hint (B, H, W, 3) in [0, 1] → (B, h, w, C)."""
+    x (B, h, w, C), timesteps, heading_deg, range_m (B,), hint (B, H, W, 3) in [0, 1] → (B, h, w, C).
+    `guidance_scale` is a Python float (the world config's, static in the compiled function), never traced."""
+    guidance_scale = float(guidance_scale)
     if guidance_scale == 1.0:
         return model(x, timesteps, heading_deg, range_m, hint)
     batch = x.shape[0]

@@ -243,8 +243,11 @@ def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_fa
         if frozen is None:
             return l_diff, {}
         x0 = diffusion.clean_and_noise(config.prediction_type, schedule, z_t, output, t)[0]
+        weight = batch.get("weight")
+        if keep is not None:  # an example whose conditions were dropped has no pose to be consistent with
+            weight = keep.astype(jnp.float32) * (1.0 if weight is None else weight)
         l_rgb = rgb_pose_loss(rgb_loss, frozen, x0, scaling_factor, batch["src_rgb"], batch["heading_deg"],
-                              batch["range_m"], t, batch.get("weight"))
+                              batch["range_m"], t, weight)
         return l_diff + rgb_loss.weight * l_rgb, {"loss_diff": l_diff, "loss_rgb": l_rgb}
 
     @jax.jit

@@ -91,7 +91,7 @@ def load_scene(path: str | Path) -> tuple[Scene, dict]:
         raise UserError(f"{path}: extent_m / cell_m = {cells} cells a side, more than {MAX_SCENE_CELLS}")
     seed = _scene_field(path, record, "seed", int, 0, 2 ** 63 - 1)
     style = record.get("style")
-    if style not in STYLES:
+    if not isinstance(style, str) or style not in STYLES:
         raise UserError(f"{path}: style {str(style)[:40]!r} is not one of {sorted(STYLES)}")
     return generate_scene(seed, style, config), record
 

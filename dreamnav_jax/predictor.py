@@ -5,8 +5,9 @@
 
 From Python: `predict(src_image, tgt_image, coarse_run=..., refine_run=...)`, or `load_predictor(...)` once and call
 it per pair. No data root is needed and no cache is written: each image is resized as the run's caches resize (the
-features are SIFT at the size of the images the run was trained on, `<run>/inputs.json`; the model's inputs at its
-`coarse.image_px`, the world model's at its own size), and SIFT runs on the fly.
+features are SIFT at the size of the images the run was trained on, `<run>/inputs.json`, whose keypoint statistics the
+model learnt, where `eval-coarse` on a data root of other-sized images extracts at their own size; the model's inputs
+at its `coarse.image_px`, the world model's at its own size), and SIFT runs on the fly.
 
 Stage II takes a refine-eval run folder (its `config.json` names the world model and Stage I it used). Its method
 (`scorer/candidates`, as refine-eval names them) is `method`, or by default the run's best row by SR polar when it
@@ -98,18 +99,27 @@ class Predictor:
 
         self.coarse_run, self.refine_run, self.snap = Path(coarse_run), refine_run, snap
         self.coarse_config = load_recorded(self.coarse_run, TrainConfig)
-        self.feature_size_px = feature_size_of_run(self.coarse_config, self.coarse_run)
-        self.fns, self.coarse_params = load_trained(self.coarse_config, self.coarse_run,
-                                                    jnp.asarray(self.feature_size_px, jnp.float32))
-        self.validation = last_validation(self.coarse_run)
+        self.uses_features = self.coarse_config.coarse.inputs == "dual_cue"
+        # SIFT at the size the run's features were taken at (an RGB run has none: the image's own size, for the
+        # geometric estimate of the hybrid candidates)
+        self.feature_size_px = feature_size_of_run(self.coarse_config, self.coarse_run) if self.uses_features else None
+        self.fns, self.coarse_params = load_trained(
+            self.coarse_config, self.coarse_run,
+            None if self.feature_size_px is None else jnp.asarray(self.feature_size_px, jnp.float32))
         self.method = None
         if refine_run is not None:
             self._load_refine(Path(refine_run), method)
+        needs_sigmas = snap or (self.method is not None and self.method.split("/")[1] in ("lattice", "hybrid"))
+        self.validation = last_validation(self.coarse_run) if needs_sigmas else None
 
     def _load_refine(self, refine_run: Path, method: str | None) -> None:
         from dreamnav_jax.refine.inference import load_world_params
         from dreamnav_jax.refine.refine_eval import RefineEvalConfig
 
+        if not (refine_run / "config.json").is_file():
+            raise UserError(f"the refine run {refine_run} has no config.json (refine-eval records it since this version): "
+                            "run refine-eval on it again, e.g. dreamnav refine-eval --config <its experiment file> "
+                            f"--workdir {refine_run}")
         config = load_recorded(refine_run, RefineEvalConfig)
         if Path(config.coarse_workdir).resolve() != self.coarse_run.resolve():
             raise UserError(f"the refine run {refine_run} refines Stage I of {config.coarse_workdir}, not {self.coarse_run}; "
@@ -130,15 +140,19 @@ class Predictor:
 
         src, tgt = as_rgb(src, "the source image"), as_rgb(tgt, "the target image")
         config = self.coarse_config
-        width, height = self.feature_size_px
         batch = {"src_rgb": resize_like_cache(src, config.coarse.image_px)[None],
                  "tgt_rgb": resize_like_cache(tgt, config.coarse.image_px)[None]}
+        hybrid = self.method is not None and self.method.endswith("/hybrid")
         features = {}
-        for side, image in (("src", src), ("tgt", tgt)):
-            at_size = image if image.shape[:2] == (height, width) else _resize_to(image, width, height)
-            kp, desc, _, valid = extract_padded(at_size, config.features)
-            features[side] = (kp, desc, valid)
-            batch.update({f"kp_{side}": kp[None], f"desc_{side}": desc[None], f"valid_{side}": valid[None]})
+        if self.uses_features or hybrid:
+            width, height = self.feature_size_px or (src.shape[1], src.shape[0])
+            for side, image in (("src", src), ("tgt", tgt)):
+                at_size = image if image.shape[:2] == (height, width) else _resize_to(image, width, height)
+                kp, desc, _, valid = extract_padded(at_size, config.features)
+                features[side] = (kp, desc, valid)
+                if self.uses_features:
+                    batch.update({f"kp_{side}": kp[None], f"desc_{side}": desc[None], f"valid_{side}": valid[None]})
+            features["size_px"] = (width, height)
         heading, range_m = self.fns.predict(self.coarse_params, {k: jnp.asarray(v) for k, v in batch.items()})
         stage_i = np.array([float(heading[0]), float(range_m[0])], np.float32)
         snapped = snap_predictions(stage_i[None], self.validation)[0].astype(np.float32) if self.snap else None
@@ -154,13 +168,17 @@ class Predictor:
         from dreamnav_jax.refine.refine_eval import candidate_set, compiled_refine
 
         config, score, kind = self.refine_config, *self.method.split("/")
-        sigmas = (float(self.validation["mae_heading_deg"]), float(self.validation["mae_range_m"]))
-        (kp_a, desc_a, valid_a), (kp_b, desc_b, valid_b) = features["src"], features["tgt"]
-        geometric, fitted = homography.predict_features(
-            homography.GeometricBaseline(*self.feature_size_px), self.coarse_config.coarse.cues, kp_a[None],
-            desc_a[None], valid_a[None], kp_b[None], desc_b[None], valid_b[None])
+        sigmas = None if self.validation is None else (float(self.validation["mae_heading_deg"]),
+                                                        float(self.validation["mae_range_m"]))
+        geometric, fitted = None, None
+        if kind == "hybrid":  # the geometric baseline's estimate, where it verifies a homography
+            (kp_a, desc_a, valid_a), (kp_b, desc_b, valid_b) = features["src"], features["tgt"]
+            geometric, fitted = homography.predict_features(
+                homography.GeometricBaseline(*features["size_px"]), self.coarse_config.coarse.cues, kp_a[None],
+                desc_a[None], valid_a[None], kp_b[None], desc_b[None], valid_b[None])
+            geometric, fitted = np.asarray(geometric, np.float32), np.asarray(fitted, bool)
         candidates = candidate_set(kind, stage_i[None], lattice_k=config.lattice_k, sigmas=sigmas,
-                                   geometric=np.asarray(geometric, np.float32), fitted=np.asarray(fitted, bool))
+                                   geometric=geometric, fitted=fitted)
         run = compiled_refine(score, config.ddim_steps, config.eta, config.denoise_draws, tuple(config.denoise_t_range),
                               False, self.world_config.world.warp_hfov_deg, kind == "all")
         size = self.world_config.image_px
@@ -257,7 +275,8 @@ def to_json(prediction: Prediction, *, src: Path | None = None, tgt: Path | None
         out["images"] = {"source": {"path": str(src), "size_px": list(sizes[0])},
                          "target": {"path": str(tgt), "size_px": list(sizes[1])}}
     if predictor is not None:
-        out["runs"] = {"coarse": str(predictor.coarse_run), "feature_size_px": list(predictor.feature_size_px),
+        out["runs"] = {"coarse": str(predictor.coarse_run),
+                       "feature_size_px": None if predictor.feature_size_px is None else list(predictor.feature_size_px),
                        "refine": None if predictor.refine_run is None else str(predictor.refine_run),
                        "world": None if predictor.method is None else predictor.refine_config.world_workdir}
     return out
