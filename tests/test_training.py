@@ -73,7 +73,7 @@ def test_read_log_drops_a_torn_last_line_and_names_a_corrupt_one(tmp_path):
     assert training.last_validation(tmp_path)["step"] == 2
     training.truncate_log(log, 1)  # resuming from step 1 also repairs the torn line
     assert training.read_log(log) == good[:1] and log.read_text().endswith("\n")
-    log.write_text('{"step": 1}\nnot json\n{"step": 2}\n')
+    log.write_text('{"kind": "train", "step": 1}\nnot json\n{"kind": "train", "step": 2}\n')
     with pytest.raises(UserError, match=r"log.jsonl, line 2: not JSON"):
         training.read_log(log)
 
