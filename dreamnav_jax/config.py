@@ -271,7 +271,8 @@ def from_record(record: dict, cls: type, *, where: str = "the record"):
     return build(record, cls, "")
 
 
-# the modules whose dataclasses are configs: what a section of a field typed Any (e.g. RGBLossConfig.predictor) can be
+# the modules whose dataclasses are configs: what a section of a field typed Any (e.g. RGBLossConfig.predictor) can be;
+# imported by name when a record needs them, so that this module stays below the layers whose configs it rebuilds
 CONFIG_MODULES = ("dreamnav_jax.coarse.train", "dreamnav_jax.coarse.model", "dreamnav_jax.refine.train",
                   "dreamnav_jax.refine.autoencoder", "dreamnav_jax.refine.refine_eval", "dreamnav_jax.refine.rgb_loss",
                   "dreamnav_jax.servo")
