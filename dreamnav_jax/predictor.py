@@ -26,18 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from dreamnav_jax.config import load_recorded
+from dreamnav_jax.data.images import resize_image
 from dreamnav_jax.errors import UserError
-
-
-
-def resize_like_cache(image: np.ndarray, size_px: int) -> np.ndarray:
-    """(H, W, 3) uint8 → (size_px, size_px, 3), as `data.images.image_cache` resizes (area when shrinking)."""
-    import cv2
-
-    if image.shape[:2] == (size_px, size_px):
-        return image
-    interpolation = cv2.INTER_AREA if image.shape[0] > size_px else cv2.INTER_LINEAR
-    return cv2.resize(image, (size_px, size_px), interpolation=interpolation)
 
 
 def as_rgb(image, what: str) -> np.ndarray:
@@ -140,14 +130,14 @@ class Predictor:
 
         src, tgt = as_rgb(src, "the source image"), as_rgb(tgt, "the target image")
         config = self.coarse_config
-        batch = {"src_rgb": resize_like_cache(src, config.coarse.image_px)[None],
-                 "tgt_rgb": resize_like_cache(tgt, config.coarse.image_px)[None]}
+        batch = {"src_rgb": resize_image(src, config.coarse.image_px, config.coarse.image_px)[None],
+                 "tgt_rgb": resize_image(tgt, config.coarse.image_px, config.coarse.image_px)[None]}
         hybrid = self.method is not None and self.method.endswith("/hybrid")
         features = {}
         if self.uses_features or hybrid:
             width, height = self.feature_size_px or (src.shape[1], src.shape[0])
             for side, image in (("src", src), ("tgt", tgt)):
-                at_size = image if image.shape[:2] == (height, width) else _resize_to(image, width, height)
+                at_size = resize_image(image, width, height)
                 kp, desc, _, valid = extract_padded(at_size, config.features)
                 features[side] = (kp, desc, valid)
                 if self.uses_features:
@@ -182,19 +172,12 @@ class Predictor:
         run = compiled_refine(score, config.ddim_steps, config.eta, config.denoise_draws, tuple(config.denoise_t_range),
                               False, self.world_config.world.warp_hfov_deg, kind == "all")
         size = self.world_config.image_px
-        result = run(self.world_params, jnp.asarray(resize_like_cache(src, size))[None],
-                     jnp.asarray(resize_like_cache(tgt, size))[None], jnp.asarray(candidates),
+        result = run(self.world_params, jnp.asarray(resize_image(src, size, size))[None],
+                     jnp.asarray(resize_image(tgt, size, size))[None], jnp.asarray(candidates),
                      jax.random.fold_in(jax.random.key(config.seed), 0), None)
         scores = np.asarray(result.scores)[0]
         shown = np.asarray(result.candidates)[0] if kind == "all" else np.asarray(candidates)[0]
         return shown.astype(np.float32), scores.astype(np.float32), np.asarray(result.action)[0].astype(np.float32)
-
-
-def _resize_to(image: np.ndarray, width: int, height: int) -> np.ndarray:
-    import cv2
-
-    interpolation = cv2.INTER_AREA if image.shape[0] > height else cv2.INTER_LINEAR
-    return cv2.resize(image, (width, height), interpolation=interpolation)
 
 
 def best_method(config, refine_run: Path) -> str:

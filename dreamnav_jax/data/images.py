@@ -36,6 +36,17 @@ def image_cache_path(index: PairIndex, size_px: int) -> Path:
     return index_cache_path(index.root, index.split).with_name(f"images-{index.split}-{size_px}px.npy")
 
 
+def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(H, W, C) uint8 → (height, width, C): area averaging when shrinking, bilinear when growing (the caches' rule,
+    also what `dreamnav predict` applies to a user's image); the image itself if it has that size."""
+    import cv2
+
+    if image.shape[:2] == (height, width):
+        return image
+    interpolation = cv2.INTER_AREA if image.shape[0] > height else cv2.INTER_LINEAR
+    return cv2.resize(image, (width, height), interpolation=interpolation)
+
+
 def image_cache(index: PairIndex, size_px: int, *, progress: bool = True, rebuild: bool = False) -> np.ndarray:
     """Every image of `index.images`, resized to (size_px, size_px): a read-only memmap (I, S, S, 3) uint8.
 
@@ -43,14 +54,8 @@ def image_cache(index: PairIndex, size_px: int, *, progress: bool = True, rebuil
     image list, or any image file's size or modification time, changes, when the cache file is damaged (cut short,
     not an array, another shape), or on `rebuild`.
     """
-    import cv2
-
     def load(i):
-        image = load_image(index.image_path(int(i)))
-        if image.shape[:2] != (size_px, size_px):
-            interpolation = cv2.INTER_AREA if image.shape[0] > size_px else cv2.INTER_LINEAR
-            image = cv2.resize(image, (size_px, size_px), interpolation=interpolation)
-        return image
+        return resize_image(load_image(index.image_path(int(i))), size_px, size_px)
 
     def fill(rows):
         return np.stack(list(map_threads(load, rows, desc="", progress=False)))
