@@ -7,6 +7,11 @@
 2. Batched refine (`--pairs` pairs per call), pairs/s for each scorer: "denoise" against "imagine".
 3. The ε-network's share of the measured matmul peak inside refine: FLOPs of the compiled imagine call
    (XLA's cost analysis) per second.
+4. More candidates at the same cost ("denoise", `--pairs` pairs per call, one compiled function per K): seconds per
+   pair at K = 11, 29 and 56 (the prior<9>, prior<27> and prior<54> sets of refine-eval), one-way in ε space and
+   bidirectional, and at K = 29 and 56 pruned in two rounds (half the draws on every candidate, the other half on
+   the best third), as ratios to K = 11 one-way with all the draws: the issue's bound is 3x for 27 candidates.
+   (`--skip-grid` runs this part only.)
 """
 
 import argparse
@@ -24,6 +29,7 @@ def main():
     parser.add_argument("--pairs", type=int, default=8)
     parser.add_argument("--ddim-steps", type=int, default=20)
     parser.add_argument("--draws", type=int, default=8)
+    parser.add_argument("--skip-grid", action="store_true", help="only part 4, the candidate counts")
     args = parser.parse_args()
 
     from dreamnav_jax.config import load_experiment
@@ -45,6 +51,8 @@ def main():
     print(f"{args.config}: {px} px views, DDIM {steps} steps, {args.draws} denoising draws; "
           f"measured matmul peak {peak / 1e9:.0f} GFLOP/s")
 
+    if args.skip_grid:
+        return candidate_counts(wp, src, tgt, args.draws)
     # 1. one pair: vmapped in one compiled call, against nine compiled single-candidate calls
     one_pair = jax.jit(lambda p, s, t, c, k: refine(p, s, t, c, key=k, steps=steps).action)
     jax.block_until_ready(one_pair(wp, src[0], tgt[0], coarse[0], key))
@@ -88,6 +96,31 @@ def main():
     flops = (cost[0] if isinstance(cost, list) else cost).get("flops", float("nan")) * steps
     print(f"  imagine: the eps-network's {flops / 1e9:.1f} GFLOP per call in {imagine_seconds:.2f} s = "
           f"{flops / imagine_seconds / peak:.0%} of the matmul peak (decoder and scoring included in the time)")
+    candidate_counts(wp, src, tgt, args.draws)
+
+
+def candidate_counts(wp, src, tgt, draws: int) -> None:
+    """Part 4: "denoise" seconds per pair against the number of candidates, one-way, bidirectional and pruned."""
+    from dreamnav_jax.pairuav import warp
+    from dreamnav_jax.refine.inference import refine
+
+    labels = jnp.asarray(warp.lattice_labels())
+    B = src.shape[0]
+    base = None
+    print(f"  denoise, {draws} draws, {B} pairs per call: seconds per pair by candidates (ratio to K = 11 one-way)")
+    settings = [(11, {}), (29, {}), (56, {}), (11, {"bidirectional": True}), (29, {"bidirectional": True}),
+                (29, {"prune_keep": 10}), (56, {"prune_keep": 19}), (29, {"prune_keep": 10, "bidirectional": True})]
+    for k, options in settings:
+        candidates = jnp.broadcast_to(labels[jnp.arange(k) * (211 // k)], (B, k, 2))
+        split = {"draws": draws // 2, "prune_draws": draws - draws // 2} if "prune_keep" in options else {"draws": draws}
+        run = jax.jit(lambda p, s, t, c, k_: refine(p, s, t, candidates=c, key=k_, score="denoise", **split,
+                                                    **options).action)
+        jax.block_until_ready(run(wp, src, tgt, candidates, jax.random.key(0)))
+        seconds = best_of(lambda: jax.block_until_ready(run(wp, src, tgt, candidates, jax.random.key(0))),
+                          repeats=2) / B
+        base = seconds if base is None else base
+        label = ", ".join(f"{name}={value}" for name, value in options.items()) or "one-way, every draw"
+        print(f"    K = {k:2d} ({label}): {seconds:.3f} s/pair  x{seconds / base:.2f}")
 
 
 if __name__ == "__main__":

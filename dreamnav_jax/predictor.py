@@ -118,6 +118,9 @@ class Predictor:
         score, _, kind = self.method.partition("/")
         if score == "oracle":
             raise UserError(f"method {self.method!r}: the oracle scores with the true views, which a user's pair has not")
+        if not predictable(self.method):
+            raise UserError(f"method {self.method!r}: predict runs the grid, lattice, hybrid and all candidate sets; "
+                            "the prior<K> / top<K> sets and the posterior are refine-eval's only in this version")
         RefineEvalConfig(**{**{f.name: getattr(config, f.name) for f in dataclasses.fields(config)},
                             "methods": (self.method,)})  # checked as refine-eval checks its methods
         self.refine_config = config
@@ -180,11 +183,21 @@ class Predictor:
         return shown.astype(np.float32), scores.astype(np.float32), np.asarray(result.action)[0].astype(np.float32)
 
 
+def predictable(method: str) -> bool:
+    """Whether `Predictor` runs a refine-eval method: not the oracle, and a candidate set of Stage I's action alone."""
+    from dreamnav_jax.refine.refine_eval import parse_method
+
+    score, kind, _, posterior = parse_method(method)
+    return score not in ("oracle", "prior") and kind in ("grid", "lattice", "hybrid", "all") and not posterior
+
+
 def best_method(config, refine_run: Path) -> str:
-    """A refine run's best non-oracle method by SR polar on its labelled split, else its first non-oracle method."""
-    methods = [m for m in config.methods if not m.startswith("oracle/")]
+    """A refine run's best method that `predict` runs (`predictable`) by SR polar on its labelled split, else its first
+    such method."""
+    methods = [m for m in config.methods if predictable(m)]
     if not methods:
-        raise UserError(f"the refine run {refine_run} has only oracle methods; name one with --method")
+        raise UserError(f"the refine run {refine_run} has no method predict runs (only oracle, prior<K> or posterior "
+                        "ones); name one with --method")
     table_path = refine_run / f"refine-{config.split}.json"
     try:
         table = json.loads(table_path.read_text()).get("table", {})

@@ -183,3 +183,75 @@ def test_the_design_cards_four_argument_call(params, pairs):
     np.testing.assert_allclose(np.asarray(eager.scores), np.asarray(jitted.scores), rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(jitted.scores), np.asarray(explicit.scores))
     np.testing.assert_array_equal(np.asarray(eager.action), np.asarray(jitted.action))
+
+
+# the posterior and the discriminating denoiser (issue 23)
+posterior_jit = jax.jit(lambda p, s, t, c, k, prior, w: refine(p, s, t, candidates=c, key=k, score="denoise", draws=2,
+                                                                 log_prior=prior, likelihood_weight=w))
+
+
+def test_the_posterior_follows_the_prior_or_the_likelihood_when_the_other_is_flat(params, pairs):
+    src, tgt, _ = pairs
+    candidates = jnp.asarray(geometry_labels()[[3, 40, 77, 120, 160]])
+    key = jax.random.key(5)
+    scores = np.asarray(posterior_jit(params, src[0], tgt[0], candidates, key, jnp.zeros(5), 1.0).scores)
+    likelihood_choice = int(np.argmin(scores))
+    prior = jnp.log(jnp.asarray([0.05, 0.1, 0.05, 0.7, 0.1]))
+    flat_likelihood = posterior_jit(params, src[0], tgt[0], candidates, key, prior, 0.0)  # weight 0: the prior alone
+    assert int(flat_likelihood.index) == 3
+    flat_prior = posterior_jit(params, src[0], tgt[0], candidates, key, jnp.full(5, -np.log(5.0)), 1.0)
+    assert int(flat_prior.index) == likelihood_choice
+    # a prior that is sure enough wins against the likelihood; a weak one does not
+    sure = jnp.full(5, -1e4).at[(likelihood_choice + 1) % 5].set(0.0)
+    assert int(posterior_jit(params, src[0], tgt[0], candidates, key, sure, 1.0).index) == (likelihood_choice + 1) % 5
+    from dreamnav_jax.refine.inference import posterior_objective
+
+    objective = np.asarray(posterior_objective(jnp.asarray([1.0, jnp.inf, 3.0]), jnp.asarray([0.0, 50.0, 0.0]), 1.0))
+    assert objective[1] == np.inf and objective[0] == 1.0  # a pruned candidate stays out, whatever its prior
+
+
+def geometry_labels():
+    from dreamnav_jax.pairuav import warp
+
+    return warp.lattice_labels()
+
+
+@pytest.mark.parametrize("space", ["eps", "x0", "v"])
+def test_the_bidirectional_score_is_symmetric_under_swapping_the_pair(params, pairs, space):
+    src, tgt, _ = pairs
+    candidates = jnp.asarray(geometry_labels()[[10, 55, 105, 150]])
+    run = jax.jit(lambda s, t, c: refine(params, s, t, candidates=c, key=jax.random.key(2), score="denoise", draws=3,
+                                         space=space, bidirectional=True).scores)
+    forward = np.asarray(run(src[0], tgt[0], candidates))
+    backward = np.asarray(run(tgt[0], src[0], -candidates))
+    np.testing.assert_allclose(forward, backward, rtol=1e-5)
+    one_way = np.asarray(refine(params, src[0], tgt[0], candidates=candidates, key=jax.random.key(2), score="denoise",
+                                draws=3, space=space).scores)
+    assert np.all(forward > one_way)  # the second direction adds its own error
+    assert len(np.unique(forward)) == 4
+
+
+def test_pruning_in_rounds_keeps_the_choice_of_scoring_everything(params, pairs):
+    src, tgt, _ = pairs
+    candidates = jnp.asarray(geometry_labels()[np.arange(0, 211, 21)])  # 11 candidates
+    key = jax.random.key(9)
+    every = refine(params, src[1], tgt[1], candidates=candidates, key=key, score="denoise", draws=6, space="x0")
+    pruned = refine(params, src[1], tgt[1], candidates=candidates, key=key, score="denoise", draws=3, space="x0",
+                    prune_keep=4, prune_draws=3)
+    every_scores, pruned_scores = np.asarray(every.scores), np.asarray(pruned.scores)
+    kept = np.isfinite(pruned_scores)
+    assert kept.sum() == 4
+    np.testing.assert_allclose(pruned_scores[kept], every_scores[kept], rtol=1e-5)  # all six draws, as unpruned
+    # a prior that separates the candidates well: the best four by it are kept, and the choice is the same
+    prior = jnp.asarray(-10.0 * np.arange(11), jnp.float32)
+    with_prior = dict(log_prior=prior, likelihood_weight=1.0)
+    every = refine(params, src[1], tgt[1], candidates=candidates, key=key, score="denoise", draws=6, space="x0",
+                   **with_prior)
+    pruned = refine(params, src[1], tgt[1], candidates=candidates, key=key, score="denoise", draws=3, space="x0",
+                    prune_keep=4, prune_draws=3, **with_prior)
+    np.testing.assert_array_equal(np.isfinite(np.asarray(pruned.scores)), np.arange(11) < 4)
+    assert int(pruned.index) == int(every.index)
+    with pytest.raises(UserError, match="prune_draws"):
+        refine(params, src[1], tgt[1], candidates=candidates, score="denoise", prune_keep=2)
+    with pytest.raises(UserError, match="space='z'"):
+        refine(params, src[1], tgt[1], candidates=candidates, score="denoise", space="z")

@@ -227,3 +227,20 @@ def test_init_from_big_vision_weights(tiny_root, tmp_path):
     assert not np.array_equal(value(fresh["Transformer"]["blocks"][0]["MlpBlock_0"]["Dense_0"]["kernel"]), block)
     with pytest.raises(UserError, match="backbone"):
         init_state(dataclasses.replace(config, coarse=dataclasses.replace(config.coarse, backbone="resnet")), pretrained=True)
+
+
+def test_a_lattice_head_run_validates_and_reports_its_head(tiny_root, tmp_path):
+    config = tiny_config(tiny_root, steps=3, eval_every=3, checkpoint_every=3)
+    config = dataclasses.replace(config, coarse=dataclasses.replace(config.coarse, lattice_weight=1.0))
+    train(config, tmp_path, progress=False)
+    record = last_validation(tmp_path)
+    assert {"lattice_top1", "lattice_top9", "lattice_top27", "lattice_top54", "lattice_nll", "lattice_ece"} <= set(record)
+    assert 0 <= record["lattice_top1"] <= record["lattice_top9"] <= record["lattice_top54"] <= 1
+    logged = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert any("loss_lattice" in r for r in logged if r["kind"] == "train")
+    evaluate(config, tmp_path, "val", progress=False)
+    metrics_lattice = json.loads((tmp_path / "metrics-val-lattice.json").read_text())
+    assert metrics_lattice["lattice_n"] == metrics_lattice["n"] > 0
+    assert (tmp_path / "reliability-val.png").stat().st_size > 1000
+    stored = np.load(tmp_path / "predictions-val-lattice.npz")
+    assert np.all(geometry.label_index(stored["heading_deg"], stored["range_m"]) >= 0)  # every argmax is a legal label

@@ -7,7 +7,8 @@
 `<workdir>/metrics-<split>.json`; an unlabelled split also gets `<workdir>/submission-<split>.zip`.
 With `--snap`, the same predictions snapped to the protocol's label lattice (`geometry.snap_to_lattice`,
 weighted by the run's last validation MAE_H and MAE_R) are reported too, in the same files with a
-`-snapped` suffix on the split.
+`-snapped` suffix on the split. A run with a lattice head (`CoarseConfig.lattice_weight`) also gets its argmax
+row (`-lattice`), its calibration and `reliability-<split>.png`.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from dreamnav_jax import sharding
-from dreamnav_jax.coarse.train import TrainConfig, load_data, load_trained, predict_rows
+from dreamnav_jax.coarse.train import TrainConfig, lattice_rows, load_data, load_trained, predict_rows
 from dreamnav_jax.data import loader
 from dreamnav_jax.errors import DataError, UserError
 from dreamnav_jax.fileio import write_text_atomic
@@ -87,8 +88,71 @@ def evaluate(config: TrainConfig, workdir: str | Path, split: str = "val", *, pr
     source = loader.PairSource(index, data.images, data.features)
     pred = predict_rows(fns, params, source, np.arange(len(index)), config.batch_size, dp)
     result = report(config.name, workdir, split, index, pred) if sharding.is_main_process() else None
+    if fns.lattice_logprobs is not None:
+        log_probs = lattice_rows(fns, params, source, np.arange(len(index)), config.batch_size, dp)
+        if sharding.is_main_process():
+            report_lattice(config.name, workdir, split, index, log_probs)
     sharding.sync("eval-coarse: written")
     return result
+
+
+def report_lattice(name: str, workdir: Path, split: str, index, log_probs: np.ndarray) -> dict | None:
+    """The lattice head's row: its argmax label as the prediction (`predictions-<split>-lattice.npz`, and the
+    metrics or the submission as `report` writes them), and on a labelled split its calibration beside the metrics
+    (truth in the top 1 / 9 / 27 / 54, NLL, ECE: `metrics.lattice_summary`) and the reliability figure
+    `reliability-<split>.png`."""
+    from dreamnav_jax.pairuav.warp import lattice_labels
+
+    pred = lattice_labels()[np.argmax(log_probs, axis=1)]
+    result = report(f"{name} lattice head", workdir, split, index, pred, suffix="-lattice")
+    if result is None:
+        return None
+    gt, _ = dataset.load_labels(index)
+    result.update(metrics.lattice_summary(log_probs, gt))
+    write_text_atomic(workdir / f"metrics-{split}-lattice.json", json.dumps(result, indent=2))
+    truth = np.asarray(geometry.label_index(gt[:, 0], gt[:, 1]))
+    keep = truth >= 0
+    confidence, correct = metrics.reliability(log_probs[keep], truth[keep])
+    plot_reliability(confidence, correct, workdir / f"reliability-{split}.png",
+                     title=f"{name} lattice head on {split}: ECE {result['lattice_ece']:.3f}")
+    print(f"lattice head on {split}: truth in the top 1 / 9 / 27 / 54: "
+          + " / ".join(f"{result[f'lattice_top{k}']:.1%}" for k in metrics.LATTICE_TOP_K)
+          + f"; NLL {result['lattice_nll']:.2f}, ECE {result['lattice_ece']:.3f} (reliability-{split}.png)")
+    return result
+
+
+def plot_reliability(confidence: np.ndarray, correct: np.ndarray, path: Path, *, title: str, bins: int = 15) -> None:
+    """The reliability diagram: per bin of top-1 probability, the accuracy against the mean confidence (the
+    diagonal is perfect calibration), with the share of pairs in each bin below."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from dreamnav_jax.fileio import atomic_path
+
+    which = np.minimum((confidence * bins).astype(int), bins - 1)
+    centres = (np.arange(bins) + 0.5) / bins
+    filled = [b for b in range(bins) if np.any(which == b)]
+    accuracy = [correct[which == b].mean() for b in filled]
+    mean_confidence = [confidence[which == b].mean() for b in filled]
+    share = np.bincount(which, minlength=bins) / max(len(which), 1)
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(5, 6), gridspec_kw={"height_ratios": [3, 1]}, sharex=True)
+    top.plot([0, 1], [0, 1], color="grey", linestyle="--", label="perfect calibration")
+    top.bar(centres[filled], accuracy, width=1 / bins, alpha=0.6, edgecolor="black", label="accuracy")
+    top.plot(mean_confidence, accuracy, marker="o", color="tab:red", label="(mean confidence, accuracy)")
+    top.set_ylabel("top-1 accuracy")
+    top.set_ylim(0, 1)
+    top.set_title(title, fontsize=9)
+    top.legend(fontsize=8)
+    bottom.bar(centres, share, width=1 / bins, color="tab:blue", alpha=0.6)
+    bottom.set_xlabel("top-1 probability")
+    bottom.set_ylabel("share of pairs")
+    bottom.set_xlim(0, 1)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=80)
+    plt.close(fig)
 
 
 def evaluate_snapped(config: TrainConfig, workdir: str | Path, split: str = "val", *,

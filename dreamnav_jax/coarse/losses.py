@@ -77,6 +77,25 @@ def coarse_loss(outputs, heading_deg, range_m, weight=None, *, angle_loss: str =
     return mean(l_dist + rot_weight * l_rot), {"loss_range": mean(l_dist), "loss_rot": mean(l_rot)}
 
 
+def lattice_loss(logits, heading_deg, range_m, weight=None):
+    """The lattice head's cross-entropy: logits (B, 211) over `geometry.legal_step_differences`, labels (B,) each,
+    weight (B,) (0 for padding rows; a label the protocol cannot give also counts 0). Returns (weighted mean
+    cross-entropy, weighted top-1 accuracy)."""
+    import optax
+
+    from dreamnav_jax.pairuav.geometry import label_index
+
+    chex.assert_rank(logits, 2)
+    index = label_index(heading_deg, range_m)
+    weight = jnp.ones_like(logits[:, 0]) if weight is None else jnp.asarray(weight, logits.dtype)
+    weight = jnp.where(index >= 0, weight, 0.0)
+    index = jnp.maximum(index, 0)
+    per_row = optax.softmax_cross_entropy_with_integer_labels(logits, index)
+    total = jnp.sum(weight)
+    mean = lambda v: jnp.sum(weight * v) / jnp.where(total > 0, total, 1.0)  # noqa: E731
+    return mean(per_row), mean((jnp.argmax(logits, axis=-1) == index).astype(logits.dtype))
+
+
 def wrap_heading_deg(heading_deg):
     """Degrees wrapped into [−180, 180)."""
     wrapped = jnp.mod(heading_deg + 180.0, 360.0) - 180.0

@@ -44,6 +44,12 @@ class CoarseConfig:
     channel_shuffle: bool = False  # a random permutation of R, G, B
     rot_weight: float = 1.0  # λ of eq. 6
     range_scale_m: float = losses.RANGE_SCALE_M  # γ of eq. 4
+    # Past the paper: a second head, 211 logits over the label lattice (every label is one step difference D of
+    # `geometry.legal_step_differences`), trained by cross-entropy with this weight beside eq. 6 (0: no head, the
+    # paper's model). Headings have look-alikes a turn apart where a regressor averages two modes; the head's
+    # softmax is a distribution over the legal labels: Stage II's prior and its candidates (`lattice_logprobs`).
+    lattice_weight: float = 0.0
+    regression_weight: float = 1.0  # the weight of eq. 6; 0 with a lattice head: the head trained alone
 
     def __post_init__(self):
         check_fields(self, type(self).__name__)
@@ -51,13 +57,22 @@ class CoarseConfig:
                                ("angle_loss", ("trig", "plain"))):
             if getattr(self, field) not in allowed:
                 raise UserError(f"CoarseConfig.{field}={getattr(self, field)!r} is not one of {allowed}")
+        if self.lattice_weight < 0 or self.regression_weight < 0 or self.lattice_weight == self.regression_weight == 0:
+            raise UserError(f"CoarseConfig: lattice_weight={self.lattice_weight} and regression_weight="
+                            f"{self.regression_weight} must be >= 0 and not both 0")
 
     @property
     def in_channels(self) -> int:
         return 5 if self.inputs == "dual_cue" else 6
 
+    @property
+    def outputs(self) -> int:
+        """The head's width: the regression's 3, then the lattice's 211 logits when it has one."""
+        return OUTPUTS + (LATTICE_LABELS if self.lattice_weight > 0 else 0)
+
 
 OUTPUTS = 3  # (d̂, ŝ, ĉ), or (d̂, heading/180, unused) for the plain angle loss
+LATTICE_LABELS = 211  # len(geometry.legal_step_differences())
 
 
 def build_model(config: CoarseConfig, seed: int = 0) -> nnx.Module:
@@ -66,8 +81,9 @@ def build_model(config: CoarseConfig, seed: int = 0) -> nnx.Module:
     rngs = nnx.Rngs(seed)
     if config.backbone == "vit":
         return ViT(derive(config.vit, "CoarseConfig.vit", in_channels=config.in_channels, image_px=config.image_px,
-                          outputs=OUTPUTS), rngs)
-    return ResNet(derive(config.resnet, "CoarseConfig.resnet", in_channels=config.in_channels, outputs=OUTPUTS), rngs)
+                          outputs=config.outputs), rngs)
+    return ResNet(derive(config.resnet, "CoarseConfig.resnet", in_channels=config.in_channels, outputs=config.outputs),
+                  rngs)
 
 
 def jitter_colours(key, images, *, strength: float, grey_prob: float, channel_shuffle: bool):
@@ -114,13 +130,16 @@ def model_inputs(config: CoarseConfig, batch: dict, feature_size_px=None):
 
 
 def outputs_to_pose(config: CoarseConfig, outputs):
-    """(heading_deg (B,), range_m (B,)) from the head's outputs (B, 3), bounded (`losses.decode_outputs`)."""
-    return losses.decode_outputs(outputs, angle_loss=config.angle_loss, scale_m=config.range_scale_m)
+    """(heading_deg (B,), range_m (B,)) from the head's outputs (B, config.outputs), bounded
+    (`losses.decode_outputs` of the regression's first 3)."""
+    return losses.decode_outputs(outputs[:, :OUTPUTS], angle_loss=config.angle_loss, scale_m=config.range_scale_m)
 
 
 class CoarseFunctions(NamedTuple):
     predict: Callable  # (params, batch) -> (heading_deg (B,), range_m (B,))
     train_step: Callable  # (params, opt_state, batch, key) -> (params, opt_state, metrics)
+    # (params, batch) -> log-probabilities (B, 211) over `geometry.legal_step_differences`; None without the head
+    lattice_logprobs: Callable | None = None
 
 
 def make_functions(config: CoarseConfig, graphdef, optimizer: optax.GradientTransformation,
@@ -147,13 +166,24 @@ def make_functions(config: CoarseConfig, graphdef, optimizer: optax.GradientTran
         batch = augment(config, key, batch)
 
         def objective(p):
-            return losses.coarse_loss(forward(p, batch), batch["heading_deg"], batch["range_m"], weight,
-                                      angle_loss=config.angle_loss, rot_weight=config.rot_weight,
-                                      scale_m=config.range_scale_m)
+            outputs = forward(p, batch)
+            loss, parts = losses.coarse_loss(outputs[:, :OUTPUTS], batch["heading_deg"], batch["range_m"], weight,
+                                             angle_loss=config.angle_loss, rot_weight=config.rot_weight,
+                                             scale_m=config.range_scale_m)
+            if config.lattice_weight == 0:
+                return loss, parts
+            cross_entropy, top1 = losses.lattice_loss(outputs[:, OUTPUTS:], batch["heading_deg"], batch["range_m"],
+                                                      weight)
+            return (config.regression_weight * loss + config.lattice_weight * cross_entropy,
+                    {**parts, "loss_lattice": cross_entropy, "lattice_top1": top1})
 
         (loss, parts), grads = jax.value_and_grad(objective, has_aux=True)(params)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
         return params, opt_state, {"loss": loss, "grad_norm": optax.tree.norm(grads), **parts}
 
-    return CoarseFunctions(predict, train_step)
+    @jax.jit
+    def lattice_logprobs(params, batch):
+        return jax.nn.log_softmax(forward(params, batch)[:, OUTPUTS:], axis=-1)
+
+    return CoarseFunctions(predict, train_step, lattice_logprobs if config.lattice_weight > 0 else None)

@@ -113,28 +113,47 @@ def init_state(config: TrainConfig, *, pretrained: bool = False):
     return graphdef, params, optimizer, optimizer.init(params)
 
 
-def predict_rows(fns, params, source: loader.PairSource, rows, batch_size: int, dp: sharding.DataParallel | None = None):
-    """Predictions (N, 2) of (heading_deg, range_m) for `rows` of a source, padding dropped. With `dp` (whose state
-    holds `params`) each batch is split over its devices and the predictions gathered on every process."""
+def _forward_rows(fn, params, source: loader.PairSource, rows, batch_size: int, dp: sharding.DataParallel | None):
+    """fn(params, batch) → (B, ...) over `rows` of a source, in batches, padding dropped: (N, ...)."""
     out = []
-    predict = None if dp is None else dp.forward(lambda p, batch, _: fns.predict(p, batch),
-                                                 key=("predict", fns.predict))
+    forward = None if dp is None else dp.forward(lambda p, batch, _: fn(p, batch), key=("rows", fn))
     for batch in loader.eval_batches(source, batch_size, rows):
         keep = batch.pop("weight") > 0
         batch.pop("row", None)
         if dp is None:
-            heading, range_m = fns.predict(params, {k: jnp.asarray(v) for k, v in batch.items()})
+            value = fn(params, {k: jnp.asarray(v) for k, v in batch.items()})
         else:
-            heading, range_m = predict(params, dp.place_full_batch(batch), None)
-        out.append(np.stack([np.asarray(heading), np.asarray(range_m)], 1)[keep])
-    return np.concatenate(out) if out else np.zeros((0, 2))
+            value = forward(params, dp.place_full_batch(batch), None)
+        out.append(np.asarray(value)[keep])
+    return np.concatenate(out) if out else None
+
+
+def predict_rows(fns, params, source: loader.PairSource, rows, batch_size: int, dp: sharding.DataParallel | None = None):
+    """Predictions (N, 2) of (heading_deg, range_m) for `rows` of a source, padding dropped. With `dp` (whose state
+    holds `params`) each batch is split over its devices and the predictions gathered on every process."""
+    out = _forward_rows(lambda p, batch: jnp.stack(fns.predict(p, batch), axis=1), params, source, rows, batch_size,
+                        dp)
+    return np.zeros((0, 2)) if out is None else out
+
+
+def lattice_rows(fns, params, source: loader.PairSource, rows, batch_size: int,
+                 dp: sharding.DataParallel | None = None) -> np.ndarray:
+    """The lattice head's log-probabilities (N, 211) over `geometry.legal_step_differences` for `rows` of a
+    source (a run with `CoarseConfig.lattice_weight > 0`)."""
+    if fns.lattice_logprobs is None:
+        raise UserError("this Stage I run has no lattice head (CoarseConfig.lattice_weight = 0)")
+    out = _forward_rows(fns.lattice_logprobs, params, source, rows, batch_size, dp)
+    return np.zeros((0, 211), np.float32) if out is None else out
 
 
 def validate(fns, params, data: Data, rows, batch_size: int, dp: sharding.DataParallel | None = None) -> dict:
     source = loader.PairSource(data.val, data.images, data.features)
     pred = predict_rows(fns, params, source, rows, batch_size, dp)
     gt = np.stack([data.val.heading_deg[rows], data.val.range_m[rows]], 1)
-    return metrics.summarize(pred, gt, data.val.frame_a[rows])
+    result = metrics.summarize(pred, gt, data.val.frame_a[rows])
+    if fns.lattice_logprobs is not None:
+        result.update(metrics.lattice_summary(lattice_rows(fns, params, source, rows, batch_size, dp), gt))
+    return result
 
 
 # what a resumed run may change: how long it trains, where the data lives, how often it logs and saves
@@ -145,7 +164,8 @@ EVALUABLE_FIELDS = RESUMABLE_FIELDS + ("batch_size",)
 # a run's record of the size (width, height) of the images its features were taken from, which the keypoints'
 # coordinates are in: what `dreamnav predict` resizes a user's image to before SIFT
 INPUTS_NAME = "inputs.json"
-CURVES = {"train_keys": {"loss": "loss", "loss_range": "range (eq. 4)", "loss_rot": "rotation"},
+CURVES = {"train_keys": {"loss": "loss", "loss_range": "range (eq. 4)", "loss_rot": "rotation",
+                        "loss_lattice": "lattice cross-entropy"},
           "val_keys": {"mae_heading_deg": "validation MAE_H (deg)", "mae_range_m": "validation MAE_R (m)"}}
 
 

@@ -121,6 +121,21 @@ def legal_step_differences() -> np.ndarray:
     return np.unique(frame_step(frame_b) - frame_step(frame_a))
 
 
+def label_index(heading_deg, range_m):
+    """The index (...) int32 into `legal_step_differences` of labels (heading_deg, range_m) (...), numpy or JAX; −1
+    where a label is not one the protocol can give (its range is not −0.5·D of a legal D, or its heading is not
+    wrap180(4·D) to within 0.01°, or it is not finite). The class a lattice head is trained on."""
+    xp = _xp(heading_deg, range_m)
+    heading_deg, range_m = xp.asarray(heading_deg, dtype=xp.float32), xp.asarray(range_m, dtype=xp.float32)
+    legal = xp.asarray(legal_step_differences(), dtype=xp.float32)
+    finite = xp.isfinite(heading_deg) & xp.isfinite(range_m)
+    d_step = xp.round(-xp.where(finite, range_m, 0.0) / DISTANCE_M_PER_STEP)
+    index = xp.clip(xp.searchsorted(legal, d_step), 0, len(legal) - 1)
+    ok = (finite & (legal[index] == d_step) & (xp.abs(-DISTANCE_M_PER_STEP * d_step - range_m) < 1e-3)
+          & (xp.abs(wrap180(AZIMUTH_DEG_PER_STEP * d_step - xp.where(finite, heading_deg, 0.0))) < 1e-2))
+    return xp.where(ok, index, -1).astype(xp.int32)
+
+
 def _lattice_cost(heading_deg, range_m, heading_sigma_deg, range_sigma_m):
     """(the legal D (211,) as floats, the cost of each for each prediction (..., 211))."""
     xp = _xp(heading_deg, range_m)
@@ -144,6 +159,17 @@ def lattice_hypotheses(heading_deg, range_m, k: int, *, heading_sigma_deg, range
     finite = xp.isfinite(xp.asarray(heading_deg)) & xp.isfinite(xp.asarray(range_m))
     best = xp.where(finite[..., None], best, xp.nan)
     return wrap180(AZIMUTH_DEG_PER_STEP * best), -DISTANCE_M_PER_STEP * best
+
+
+def lattice_log_prior(heading_deg, range_m, *, heading_sigma_deg, range_sigma_m):
+    """The snap's metric as a distribution: log-probabilities (..., 211) over `legal_step_differences` of
+    independent Gaussian errors around a prediction, log softmax(−cost / 2). numpy or JAX. A regression head's
+    prior over the labels (the lattice head gives its own)."""
+    xp = _xp(heading_deg, range_m)
+    _, cost = _lattice_cost(heading_deg, range_m, heading_sigma_deg, range_sigma_m)
+    logits = -0.5 * cost
+    top = xp.max(logits, axis=-1, keepdims=True)
+    return logits - top - xp.log(xp.sum(xp.exp(logits - top), axis=-1, keepdims=True))
 
 
 def snap_to_lattice(heading_deg, range_m, *, heading_sigma_deg, range_sigma_m):

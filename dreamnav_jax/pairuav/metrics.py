@@ -113,6 +113,47 @@ def summarize(pred, gt, source_frame=None, *, success_radius_m=SUCCESS_RADIUS_M,
     return out
 
 
+LATTICE_TOP_K = (1, 9, 27, 54)
+
+
+def lattice_summary(log_probs, gt, *, top_k=LATTICE_TOP_K, bins: int = 15) -> dict:
+    """How well a distribution over the 211 legal labels (log-probabilities (N, 211), in the order of
+    `geometry.legal_step_differences`) predicts truths (N, 2): `lattice_top<k>` (the truth among the k most
+    probable labels), `lattice_nll` (mean −log p(truth)) and `lattice_ece` (expected calibration error of the top-1
+    probability over `bins` equal-width bins). Pairs whose truth is not a legal label are left out."""
+    log_probs, gt = np.asarray(log_probs, np.float64), np.asarray(gt, np.float64)
+    truth = np.asarray(geometry.label_index(gt[:, 0], gt[:, 1]))
+    keep = truth >= 0
+    log_probs, truth = log_probs[keep], truth[keep]
+    if not len(truth):
+        return {"lattice_n": 0}
+    truth_lp = log_probs[np.arange(len(truth)), truth]
+    rank = np.sum(log_probs > truth_lp[:, None], axis=1)  # 0 = the most probable label
+    out = {"lattice_n": int(len(truth)), "lattice_nll": float(-truth_lp.mean())}
+    out.update({f"lattice_top{k}": float(np.mean(rank < k)) for k in top_k})
+    confidence, correct = reliability(log_probs, truth)
+    out["lattice_ece"] = expected_calibration_error(confidence, correct, bins)
+    return out
+
+
+def reliability(log_probs, truth_index):
+    """(the top-1 probability (N,), whether it is the truth (N,) bool) of log-probabilities (N, L)."""
+    log_probs = np.asarray(log_probs, np.float64)
+    return np.exp(log_probs.max(axis=1)), np.argmax(log_probs, axis=1) == np.asarray(truth_index)
+
+
+def expected_calibration_error(confidence, correct, bins: int = 15) -> float:
+    """Σ_bins (share of pairs in the bin) · |accuracy − mean confidence|, bins of equal width over [0, 1]."""
+    confidence, correct = np.asarray(confidence, np.float64), np.asarray(correct, np.float64)
+    which = np.minimum((confidence * bins).astype(int), bins - 1)
+    total = 0.0
+    for b in range(bins):
+        inside = which == b
+        if inside.any():
+            total += inside.mean() * abs(correct[inside].mean() - confidence[inside].mean())
+    return float(total)
+
+
 METRIC_COLUMNS = (  # (key, header, format): the table every report prints
     ("mae_range_m", "MAE_R (m)", "{:.2f}"),
     ("mae_heading_deg", "MAE_H (deg)", "{:.2f}"),

@@ -183,9 +183,11 @@ def _check_inputs(params: WorldParams | None, src, tgt, candidates, views, score
                             f"{candidates.shape[-2]} candidates")
 
 
-def _refine_pair(params: WorldParams | None, src, tgt, candidates, key, views, *, score, steps, eta, draws, t_range,
-                 return_images, hfov_deg):
-    """One pair: src, tgt (H, W, 3) uint8, candidates (K, 2), views (K, H, W, 3) uint8 or None."""
+def _refine_pair(params: WorldParams | None, src, tgt, candidates, key, views, log_prior, likelihood_weight, *, score,
+                 steps, eta, draws, t_range, return_images, hfov_deg, space="eps", bidirectional=False, prune_keep=0,
+                 prune_draws=0):
+    """One pair: src, tgt (H, W, 3) uint8, candidates (K, 2), views (K, H, W, 3) uint8 or None, log_prior (K,) or
+    None."""
     target = to_signed_unit(tgt)
     images = None
     if score == "imagine":
@@ -200,21 +202,9 @@ def _refine_pair(params: WorldParams | None, src, tgt, candidates, key, views, *
         images = jax.vmap(one)(candidates)
         scores = jnp.mean((images - target) ** 2, axis=(1, 2, 3))
     elif score == "denoise":
-        vae = nnx.merge(params.vae_graphdef, params.vae)
-        z0 = params.scaling_factor * vae.encode(target[None])[0][0]  # the posterior mean: no draw to share
-        schedule = diffusion.make_schedule(params.diffusion)
-        t = denoise_timesteps(draws, schedule.alphas_cumprod.shape[0], t_range)
-        noise = jax.random.normal(key, (draws,) + z0.shape, jnp.float32)
-        z_t = diffusion.add_noise(schedule, jnp.broadcast_to(z0, noise.shape), noise, t)
-        model = nnx.merge(params.world_graphdef, params.world)
-        hint = jnp.broadcast_to(to_unit_interval(src), (draws,) + src.shape)
-
-        def one(action):
-            output = model(z_t, t, jnp.full((draws,), action[0]), jnp.full((draws,), action[1]), hint)
-            eps = diffusion.clean_and_noise(params.diffusion.prediction_type, schedule, z_t, output, t)[1]
-            return jnp.mean((eps - noise) ** 2)
-
-        scores = jax.vmap(one)(candidates)
+        scores = _denoise_scores(params, src, tgt, candidates, key, log_prior, likelihood_weight, draws=draws,
+                                 t_range=t_range, space=space, bidirectional=bidirectional, prune_keep=prune_keep,
+                                 prune_draws=prune_draws)
     elif score == "warp":
         scores = warp.warp_scores(to_signed_unit(src), target, candidates, hfov_deg=hfov_deg)[0]
         if return_images:
@@ -223,14 +213,90 @@ def _refine_pair(params: WorldParams | None, src, tgt, candidates, key, views, *
     else:
         images = to_signed_unit(views)
         scores = jnp.mean((images - target) ** 2, axis=(1, 2, 3))
-    best = jnp.argmin(scores)
+    best = jnp.argmin(posterior_objective(scores, log_prior, likelihood_weight))
     action = candidates[best]
     return RefineResult(action, best, candidates, scores, images if return_images else None)
 
 
+def posterior_objective(scores, log_prior=None, likelihood_weight=1.0):
+    """What the choice minimises: likelihood_weight · score − log prior, i.e. minus the log posterior with the
+    score read as a negative log-likelihood at temperature 1 / likelihood_weight. scores (..., K); log_prior (..., K)
+    or None (the likelihood alone); likelihood_weight a scalar (0: the prior alone). A score of +inf (a candidate
+    pruned) is never chosen, whatever its prior."""
+    if log_prior is None:
+        return scores
+    objective = likelihood_weight * scores - log_prior
+    return jnp.where(jnp.isinf(scores), jnp.inf, objective)
+
+
+def inverse_action(action):
+    """The action that takes the target back to the source: (..., 2) → (..., 2), (−heading, −range). Exact on the
+    protocol's orbit (`geometry.wrap180` is odd, so the label of (b, a) is minus the label of (a, b))."""
+    return -jnp.asarray(action)
+
+
+DENOISE_SPACES = ("eps", "x0", "v")
+
+
+def _denoise_errors(params: WorldParams, model, schedule, hint, z0, z_t, noise, t, action, space: str):
+    """The per-draw denoising error (n,) of the latent z0 (h, w, C) under one action (2,) given the hint (H, W, 3)
+    uint8: z_t, noise (n, h, w, C) and t (n,) the shared draws; the error in ε, x₀ or v space."""
+    n = t.shape[0]
+    unit_hint = jnp.broadcast_to(to_unit_interval(hint), (n,) + hint.shape)
+    output = model(z_t, t, jnp.full((n,), action[0]), jnp.full((n,), action[1]), unit_hint)
+    x0_hat, eps_hat = diffusion.clean_and_noise(params.diffusion.prediction_type, schedule, z_t, output, t)
+    if space == "eps":
+        error = (eps_hat - noise) ** 2
+    elif space == "x0":
+        error = (x0_hat - z0) ** 2
+    else:  # v = √ᾱ·ε − √(1 − ᾱ)·x₀, the same for the prediction and the truth
+        alpha_bar = schedule.alphas_cumprod[t][:, None, None, None]
+        error = (jnp.sqrt(alpha_bar) * (eps_hat - noise) - jnp.sqrt(1.0 - alpha_bar) * (x0_hat - z0)) ** 2
+    return jnp.mean(error, axis=(1, 2, 3))
+
+
+def _denoise_scores(params: WorldParams, src, tgt, candidates, key, log_prior, likelihood_weight, *, draws: int,
+                    t_range, space: str, bidirectional: bool, prune_keep: int, prune_draws: int):
+    """The "denoise" scores (K,) of one pair: the mean denoising error of the target's latent under each candidate
+    given the source (and, `bidirectional`, plus the source's under the inverse action given the target, with the
+    same draws, so that swapping the pair and inverting the action gives the same score). All candidates share the
+    (t, ε) draws: `draws` + `prune_draws` stratified timesteps over `t_range`. With `prune_keep` > 0 the candidates
+    are scored in two rounds: all of them with `draws` of the draws (every other stratum, spread over the band),
+    then the `prune_keep` of least posterior objective with the other `prune_draws` too; their score is the mean
+    over all the draws (what scoring every candidate with all of them gives), the others' +inf."""
+    vae = nnx.merge(params.vae_graphdef, params.vae)
+    model = nnx.merge(params.world_graphdef, params.world)
+    schedule = diffusion.make_schedule(params.diffusion)
+    total = draws + (prune_draws if prune_keep else 0)
+    t = denoise_timesteps(total, schedule.alphas_cumprod.shape[0], t_range)
+    directions = [(src, to_signed_unit(tgt), 1.0)] + ([(tgt, to_signed_unit(src), -1.0)] if bidirectional else [])
+    latents = [params.scaling_factor * vae.encode(image[None])[0][0] for _, image, _ in directions]  # posterior means
+    noise = jax.random.normal(key, (total,) + latents[0].shape, jnp.float32)  # one set for both directions
+    noisy = [diffusion.add_noise(schedule, jnp.broadcast_to(z0, noise.shape), noise, t) for z0 in latents]
+
+    def errors(action, draw):  # (len(draw),) summed over the directions
+        return sum(_denoise_errors(params, model, schedule, hint, z0, z_t[draw], noise[draw], t[draw], sign * action,
+                                   space) for (hint, _, sign), z0, z_t in zip(directions, latents, noisy))
+
+    if not prune_keep:
+        return jax.vmap(lambda a: jnp.mean(errors(a, np.arange(total))))(candidates)
+    first = np.sort(np.linspace(0, total - 1, draws).round().astype(int))
+    first = np.unique(first)
+    rest = np.setdiff1d(np.arange(total), first)
+    round_one = jax.vmap(lambda a: errors(a, first))(candidates)  # (K, draws)
+    keep = min(int(prune_keep), candidates.shape[0])
+    objective = posterior_objective(jnp.mean(round_one, axis=1), log_prior, likelihood_weight)
+    kept = jax.lax.top_k(-objective, keep)[1]
+    round_two = jax.vmap(lambda a: errors(a, rest))(candidates[kept])  # (keep, prune_draws)
+    mean = (jnp.sum(round_one[kept], axis=1) + jnp.sum(round_two, axis=1)) / total
+    return jnp.full((candidates.shape[0],), jnp.inf, jnp.float32).at[kept].set(mean)
+
+
 def refine(params: WorldParams | None, src, tgt, coarse=None, *, key=None, offsets=None, candidates=None,
            score: str = "imagine", steps: int = 20, eta: float = 0.0, draws: int = 8, t_range=(0.0, 1.0), views=None,
-           return_images: bool = False, hfov_deg: float = geometry.HFOV_DEG) -> RefineResult:
+           return_images: bool = False, hfov_deg: float = geometry.HFOV_DEG, log_prior=None,
+           likelihood_weight=1.0, space: str = "eps", bidirectional: bool = False, prune_keep: int = 0,
+           prune_draws: int = 0) -> RefineResult:
     """Stage II: the candidate action whose imagined (or denoised, or true) view best matches the target.
 
     src, tgt: (H, W, 3) or (B, H, W, 3) uint8 images at the world model's size. coarse: (2,) or (B, 2)
@@ -241,8 +307,16 @@ def refine(params: WorldParams | None, src, tgt, coarse=None, *, key=None, offse
     design card's four-argument call `refine(params, src, tgt, coarse)` is deterministic. steps, eta: DDIM's
     ("imagine"); draws, t_range: the (t, ε) draws of "denoise" and the fraction of the schedule they cover;
     views: (K, H, W, 3) / (B, K, H, W, 3) uint8 true views ("oracle"); hfov_deg: the cameras' field of view
-    ("warp"; params may be None there, and the images any square size). Pure: jit it (with the keyword
-    arguments static) or call it inside jitted code. A NaN coarse action gives a NaN action.
+    ("warp"; params may be None there, and the images any square size).
+    Posterior selection (past the paper): `log_prior` (K,) / (B, K), the log-probability of each candidate under
+    Stage I (`geometry.lattice_log_prior`, or the lattice head's), makes the choice the least
+    `likelihood_weight · score − log_prior` (`posterior_objective`); without it, the least score.
+    "denoise" only: `space` ("eps", "x0", "v") is where the denoising error is measured (in ε space the high-noise
+    draws, where the conditions decide, weigh little); `bidirectional` adds the source's error under the inverse
+    action given the target; `prune_keep` > 0 scores in two rounds, the best `prune_keep` of the first getting
+    `prune_draws` more draws (`_denoise_scores`).
+    Pure: jit it (with the keyword arguments but `log_prior` and `likelihood_weight` static) or call it inside
+    jitted code. One compiled function serves any batch of the same K. A NaN coarse action gives a NaN action.
     """
     src, tgt = jnp.asarray(src), jnp.asarray(tgt)
     single = src.ndim == 3
@@ -272,18 +346,32 @@ def refine(params: WorldParams | None, src, tgt, coarse=None, *, key=None, offse
         candidates = jnp.asarray(candidates, jnp.float32)
         valid = jnp.all(jnp.isfinite(candidates), axis=(-2, -1))
     _check_inputs(params, src, tgt, candidates, views, score)
+    if space not in DENOISE_SPACES:
+        raise UserError(f"refine: space={space!r} is not one of {DENOISE_SPACES}")
+    if prune_keep < 0 or (prune_keep and prune_draws < 1):
+        raise UserError(f"refine: prune_keep={prune_keep} must be >= 0, and pruning needs prune_draws >= 1 "
+                        f"(got {prune_draws})")
+    if log_prior is not None:
+        log_prior = jnp.asarray(log_prior, jnp.float32)
+        if log_prior.shape != candidates.shape[:-1] and log_prior.shape != candidates.shape[-2:-1]:
+            raise UserError(f"refine: log_prior has shape {tuple(log_prior.shape)}, not the candidates' "
+                            f"{tuple(candidates.shape[:-1])}")
     if score == "warp" and not isinstance(hfov_deg, jax.core.Tracer):
         warp.check_hfov(hfov_deg)
-    run = lambda s, t, c, k, v: _refine_pair(  # noqa: E731
-        params, s, t, c, k, v, score=score, steps=steps, eta=eta, draws=draws, t_range=t_range,
-        return_images=return_images, hfov_deg=hfov_deg)
+    run = lambda s, t, c, k, v, p: _refine_pair(  # noqa: E731
+        params, s, t, c, k, v, p, likelihood_weight, score=score, steps=steps, eta=eta, draws=draws, t_range=t_range,
+        return_images=return_images, hfov_deg=hfov_deg, space=space, bidirectional=bidirectional,
+        prune_keep=prune_keep, prune_draws=prune_draws)
     if single:
-        result = run(src, tgt, candidates, key, views)
+        result = run(src, tgt, candidates, key, views, log_prior)
     else:
         if candidates.ndim == 2:
             candidates = jnp.broadcast_to(candidates, (src.shape[0],) + candidates.shape)
+        if log_prior is not None and log_prior.ndim == 1:
+            log_prior = jnp.broadcast_to(log_prior, candidates.shape[:-1])
         keys = jax.random.split(key, src.shape[0])
-        result = jax.vmap(run, in_axes=(0, 0, 0, 0, None if views is None else 0))(src, tgt, candidates, keys, views)
+        result = jax.vmap(run, in_axes=(0, 0, 0, 0, None if views is None else 0, None if log_prior is None else 0))(
+            src, tgt, candidates, keys, views, log_prior)
     action = jnp.where(valid[..., None], result.action, jnp.nan)
     return result._replace(action=action)
 
