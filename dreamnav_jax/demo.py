@@ -30,6 +30,11 @@ ROWS = (("(a) RGB ResNet, plain angle", "synth_rgb_resnet_plain.py"),
         ("(b) RGB ResNet, trig", "synth_rgb_resnet_trig.py"),
         ("(c) dual-cue ViT, trig = Stage I", "synth_demo.py"))
 STAGE_I = "synth_demo.py"
+# past the paper: Stage I with the lattice head (the same model, data and steps as row (c), plus a 211-way head over
+# the label lattice), whose softmax is the prior and the candidates of the posterior refine rows
+LATTICE_STAGE_I = "synth_demo_lattice.py"
+LATTICE_ROW = "(c') dual-cue ViT + lattice head: regression"
+LATTICE_ARGMAX_ROW = "(c') lattice head: argmax label"
 STAGE_II_ROW = "(c) + Stage II: imagine x 3x3 grid = DreamNav"
 # the refine-eval methods the demo reports: (method, row name, world model). "paper": the paper's build (pretrain +
 # the paper's finetune), whose imagine x grid is the paper's row; "geometry": the geometry-aware build
@@ -42,15 +47,20 @@ REFINE_ROWS = (("imagine/grid", STAGE_II_ROW, "paper"),
                ("warp/hybrid", "(c) + warp x lattice & geometric (no learning)", "geometry"),
                ("warp/all", "warp over all 211 labels (no learning, no Stage I)", "geometry"),
                ("oracle/grid", "(c) + oracle x 3x3 grid (a perfect world model)", "geometry"),
-               ("oracle/hybrid", "(c) + oracle x lattice & geometric (a perfect world model)", "geometry"))
+               ("oracle/hybrid", "(c) + oracle x lattice & geometric (a perfect world model)", "geometry"),
+               # Stage I's lattice head as the prior (its 27 most probable labels, ± the geometric and warp estimates)
+               ("warp/top27", "(c') + warp x the head's top 27 (no learning in the scorer)", "posterior"),
+               ("denoise/top27", "(c') + geometry-aware denoise x the head's top 27", "posterior"),
+               ("denoise/top27:posterior", "(c') + geometry-aware denoise x top 27, posterior", "posterior"),
+               ("denoise/prior27:posterior", "(c') + denoise x top 27 & geometric & warp, posterior", "posterior"))
 WORLD_MODELS = ("pretrain", "finetune", "geometry")  # the world models the demo trains (DemoConfig.fidelity_models)
 PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE", "world model",
           "geometry-aware world model", "fidelity", "refine", "servo", "submission and report")
 # seconds each phase is expected to take on 2 CPU cores, printed at its start: a fresh-clone `make demo` measured
 # the unchanged phases before the geometry-aware model (Stage I then at 1,100 steps, scaled here to 800); the new
 # phases' figures are estimates from runs that shared the cores (README)
-EXPECTED_S = {"data": 90, "check-data": 2, "Stage I training": 800, "Stage I evaluation": 130, "VAE": 240,
-              "world model": 390, "geometry-aware world model": 330, "fidelity": 240, "refine": 300, "servo": 140,
+EXPECTED_S = {"data": 90, "check-data": 2, "Stage I training": 1100, "Stage I evaluation": 170, "VAE": 240,
+              "world model": 390, "geometry-aware world model": 330, "fidelity": 240, "refine": 600, "servo": 300,
               "submission and report": 5}
 
 
@@ -133,8 +143,9 @@ def baselines(n: int, seed: int) -> dict[str, np.ndarray]:
 
 def experiments(config: DemoConfig, data_root: Path) -> dict:
     """Every experiment of the demo, loaded from its file with the demo's data root and overrides:
-    {"rows": {file: TrainConfig}, "vae", "pretrain", "finetune", "geometry", "refine", "refine_geometry", "servo"}
-    ("refine": with the paper's world model; "refine_geometry": with the geometry-aware one). The world model's and the
+    {"rows": {file: TrainConfig}, "lattice", "vae", "pretrain", "finetune", "geometry", "refine", "refine_geometry",
+    "refine_posterior", "servo", "servo_posterior"} ("refine": with the paper's world model; "refine_geometry": with the
+    geometry-aware one; "refine_posterior": the lattice Stage I's prior with the geometry-aware one). The world model's and the
     evaluations' nested configs are replaced by the demo's own, so one override reaches every place it matters."""
     from dreamnav_jax.config import apply_overrides, load_experiment
 
@@ -154,6 +165,8 @@ def experiments(config: DemoConfig, data_root: Path) -> dict:
                                    init_from=str(data_root.parent / pretrain.name))
     geometry = world_phase("synth_world_warp.py", config.geometry_overrides)
     stage_i = rows[STAGE_I]
+    lattice = load_experiment(EXPERIMENTS / LATTICE_STAGE_I, data_root=root, val_buildings=config.val_buildings,
+                              overrides=config.coarse_overrides)
     refine = load_experiment(EXPERIMENTS / "synth_refine.py", data_root=root)
     refine = dataclasses.replace(refine, world=finetune, coarse=stage_i,
                                  methods=tuple(m for m, _, w in REFINE_ROWS if w == "paper"))
@@ -161,12 +174,23 @@ def experiments(config: DemoConfig, data_root: Path) -> dict:
     refine_geometry = dataclasses.replace(refine, name=f"{refine.name}_geometry", world=geometry,
                                           world_workdir=str(data_root.parent / geometry.name),
                                           methods=tuple(m for m, _, w in REFINE_ROWS if w == "geometry"))
+    refine_posterior = dataclasses.replace(refine, name=f"{refine.name}_posterior", world=geometry,
+                                           world_workdir=str(data_root.parent / geometry.name), coarse=lattice,
+                                           coarse_workdir=str(data_root.parent / lattice.name), pictures=0,
+                                           methods=tuple(m for m, _, w in REFINE_ROWS if w == "posterior"))
     servo = load_experiment(EXPERIMENTS / "synth_servo.py", data_root=root)
     servo = dataclasses.replace(servo, world=finetune, coarse=stage_i,
                                 policies=("geometric", "stage1", "stage1+imagine/grid", "stage1+denoise/grid"))
     servo = apply_overrides(servo, config.servo_overrides, source="DemoConfig.servo_overrides")
-    return {"rows": rows, "vae": vae, "pretrain": pretrain, "finetune": finetune, "geometry": geometry,
-            "refine": refine, "refine_geometry": refine_geometry, "servo": servo}
+    # the best refine policy in the loop: the lattice Stage I, the geometry-aware world model, the posterior (its
+    # weight is refine-eval's choice, filled in by the demo once refine_posterior has run)
+    servo_posterior = dataclasses.replace(servo, name=f"{servo.name}_posterior", coarse=lattice,
+                                          coarse_workdir=str(data_root.parent / lattice.name), world=geometry,
+                                          world_workdir=str(data_root.parent / geometry.name),
+                                          policies=("stage1", "stage1+denoise/top27"))
+    return {"rows": rows, "lattice": lattice, "vae": vae, "pretrain": pretrain, "finetune": finetune,
+            "geometry": geometry, "refine": refine, "refine_geometry": refine_geometry,
+            "refine_posterior": refine_posterior, "servo": servo, "servo_posterior": servo_posterior}
 
 
 class Phases:
@@ -239,6 +263,9 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
         t = time.perf_counter()
         train_coarse(experiment, out / experiment.name, progress=progress)
         print(f"  {name}: {experiment.name}, {experiment.steps} steps ({time.perf_counter() - t:.0f} s)")
+    t = time.perf_counter()
+    train_coarse(exps["lattice"], out / exps["lattice"].name, progress=progress)
+    print(f"  {LATTICE_ROW}: {exps['lattice'].name}, {exps['lattice'].steps} steps ({time.perf_counter() - t:.0f} s)")
 
     phases.start("Stage I evaluation", "every row and the baselines on the masked test split (unseen campuses), "
                  "scored with its answer key")
@@ -253,6 +280,8 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     for name, filename in config.rows:  # (d) is on the lattice already
         experiment = exps["rows"][filename]
         full[f"{name} + snap"] = evaluate_snapped(experiment, out / experiment.name, "test", progress=progress)
+    full[LATTICE_ROW] = evaluate(exps["lattice"], out / exps["lattice"].name, "test", progress=progress)
+    full[LATTICE_ARGMAX_ROW] = json.loads((out / exps["lattice"].name / "metrics-test-lattice.json").read_text())
     print(f"\nStage I's table (the whole test split, {len(test)} pairs):")
     print(metrics.metrics_table(full))
 
@@ -285,7 +314,9 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
                  f"{len(refine_geometry.methods)} with the geometry-aware one or none")
     refined = refine_eval(refine_config, out / refine_config.name, progress=progress)
     refined_geometry = refine_eval(refine_geometry, out / refine_geometry.name, progress=progress)
-    subset, predictions = _subset_table(config, exps, out, refined, refined_geometry)
+    refine_posterior = exps["refine_posterior"]
+    refined_posterior = refine_eval(refine_posterior, out / refine_posterior.name, progress=progress)
+    subset, predictions = _subset_table(config, exps, out, refined, refined_geometry, refined_posterior)
     print(f"\nthe demo's table ({refined['pairs']} seeded pairs of {refine_config.split}, the paper's ablation order, "
           "then the baselines and the rows past the paper):")
     print(metrics.metrics_table(subset))
@@ -294,6 +325,13 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     phases.start("servo", f"{servo_config.episodes} episodes, at most {servo_config.max_steps} steps, "
                  f"{len(servo_config.policies)} policies")
     servoed = servo(servo_config, out / servo_config.name, progress=progress)
+    servo_posterior = exps["servo_posterior"]
+    weight = refined_posterior["table"].get("Stage I + denoise/top27:posterior", {}).get("likelihood_weight")
+    if weight is not None:  # the posterior in the loop, at refine-eval's weight
+        servo_posterior = dataclasses.replace(servo_posterior, likelihood_weight=weight,
+                                              policies=servo_posterior.policies + ("stage1+denoise/top27:posterior",))
+    exps["servo_posterior"] = servo_posterior
+    servoed_posterior = servo(servo_posterior, out / servo_posterior.name, progress=progress)
 
     phases.start("submission and report")
     stage_i = exps["rows"][STAGE_I]
@@ -308,7 +346,9 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
               "subset_split": refine_config.split,
               "refine": {k: v for k, v in refined.items() if k != "predictions"},
               "refine_geometry": {k: v for k, v in refined_geometry.items() if k != "predictions"},
+              "refine_posterior": {k: v for k, v in refined_posterior.items() if k != "predictions"},
               "world": fidelity, "servo": {k: v for k, v in servoed.items() if k != "runs"},
+              "servo_posterior": {k: v for k, v in servoed_posterior.items() if k != "runs"},
               "phase_seconds": phases.seconds, "seconds": time.perf_counter() - started,
               "data": [{"split": r.split, "buildings": r.buildings, "images": r.images, "pairs": r.pairs,
                         "image_sizes": sorted({f"{w}x{h}" for w, h in r.image_sizes})} for r in reports]}
@@ -319,17 +359,19 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     return result
 
 
-def _subset_table(config: DemoConfig, exps: dict, out: Path, refined: dict, refined_geometry: dict) -> tuple[dict, dict]:
+def _subset_table(config: DemoConfig, exps: dict, out: Path, refined: dict, refined_geometry: dict,
+                  refined_posterior: dict) -> tuple[dict, dict]:
     """The refine subset's table in the paper's order: rows (a)–(c), (c) + Stage II; the baselines; past the paper
-    (`REFINE_ROWS`, from the two refine-evals: the paper's world model and the geometry-aware one). Both ran on the
-    same seeded pairs. Returns (table {row: metrics}, predictions {row: (N, 2)})."""
-    if refined["rows"] != refined_geometry["rows"]:
-        raise RuntimeError("the two refine-evals ran on different pairs")
+    (`REFINE_ROWS`, from the three refine-evals: the paper's world model, the geometry-aware one, and the latter with
+    the lattice Stage I's prior). All ran on the same seeded pairs. Returns (table {row: metrics}, predictions
+    {row: (N, 2)})."""
+    if not refined["rows"] == refined_geometry["rows"] == refined_posterior["rows"]:
+        raise RuntimeError("the refine-evals ran on different pairs")
     index = dataset.load_index(exps["refine"].data_root, exps["refine"].split, progress=False)
     rows = np.asarray(refined["rows"])
     gt, source_frame = dataset.load_labels(index)
     gt, source_frame = gt[rows], source_frame[rows]
-    by_world = {"paper": refined, "geometry": refined_geometry}
+    by_world = {"paper": refined, "geometry": refined_geometry, "posterior": refined_posterior}
     predictions, tables = {}, {}
     for name, filename in config.rows:
         experiment = exps["rows"][filename]
@@ -348,6 +390,10 @@ def _subset_table(config: DemoConfig, exps: dict, out: Path, refined: dict, refi
     tables["(d) geometric, no training"] = refined["table"]["geometric"]
     predictions["(c) + snap"] = refined["predictions"]["Stage I + snap"]
     tables["(c) + snap"] = refined["table"]["Stage I + snap"]
+    for name, source in ((LATTICE_ROW, "Stage I"), (LATTICE_ARGMAX_ROW, "Stage I lattice head")):
+        if source in refined_posterior["predictions"]:
+            predictions[name] = refined_posterior["predictions"][source]
+            tables[name] = refined_posterior["table"][source]
     for method, name, world_model in past:
         source = f"Stage I + {method}"
         if source in by_world[world_model]["predictions"]:

@@ -99,7 +99,7 @@ class Predictor:
         self.method = None
         if refine_run is not None:
             self._load_refine(Path(refine_run), method)
-        needs_sigmas = snap or (self.method is not None and self.method.split("/")[1] in ("lattice", "hybrid"))
+        needs_sigmas = snap or (self.method is not None and not self.method.endswith(("/grid", "/all")))
         self.validation = last_validation(self.coarse_run) if needs_sigmas else None
 
     def _load_refine(self, refine_run: Path, method: str | None) -> None:
@@ -118,14 +118,20 @@ class Predictor:
         score, _, kind = self.method.partition("/")
         if score == "oracle":
             raise UserError(f"method {self.method!r}: the oracle scores with the true views, which a user's pair has not")
-        if not predictable(self.method):
-            raise UserError(f"method {self.method!r}: predict runs the grid, lattice, hybrid and all candidate sets; "
-                            "the prior<K> / top<K> sets and the posterior are refine-eval's only in this version")
+        self.likelihood_weight = None
+        if self.method.endswith(":posterior"):  # the weight refine-eval chose on held-out buildings
+            row = _table_row(config, refine_run, self.method)
+            if not isinstance(row.get("likelihood_weight"), (int, float)):
+                raise UserError(f"{refine_run / f'refine-{config.split}.json'} has no likelihood_weight for "
+                                f"{self.method!r} (the posterior's weight is chosen when refine-eval runs on a "
+                                "labelled split): run refine-eval on one, or name another --method")
+            self.likelihood_weight = float(row["likelihood_weight"])
         RefineEvalConfig(**{**{f.name: getattr(config, f.name) for f in dataclasses.fields(config)},
                             "methods": (self.method,)})  # checked as refine-eval checks its methods
         self.refine_config = config
         self.world_config = dataclasses.replace(config.world, data_root=config.data_root)
-        self.world_params = None if score == "warp" else load_world_params(self.world_config, config.world_workdir)
+        self.world_params = (None if score in ("warp", "prior") else
+                             load_world_params(self.world_config, config.world_workdir))
 
     def __call__(self, src, tgt) -> Prediction:
         from dreamnav_jax.coarse.evaluate import snap_predictions
@@ -135,7 +141,7 @@ class Predictor:
         config = self.coarse_config
         batch = {"src_rgb": resize_image(src, config.coarse.image_px, config.coarse.image_px)[None],
                  "tgt_rgb": resize_image(tgt, config.coarse.image_px, config.coarse.image_px)[None]}
-        hybrid = self.method is not None and self.method.endswith("/hybrid")
+        hybrid = self.method is not None and ("/hybrid" in self.method or "/prior" in self.method)
         features = {}
         if self.uses_features or hybrid:
             width, height = self.feature_size_px or (src.shape[1], src.shape[0])
@@ -152,43 +158,84 @@ class Predictor:
         out = Prediction(action=stage_i if snapped is None else snapped, stage_i=stage_i, snapped=snapped)
         if self.method is None:
             return out
-        candidates, scores, refined = self._refine(src, tgt, stage_i, features)
+        candidates, scores, refined = self._refine(src, tgt, stage_i, features, batch)
         out.refined, out.method, out.candidates, out.scores, out.action = refined, self.method, candidates, scores, refined
         return out
 
-    def _refine(self, src, tgt, stage_i, features):
+    def _refine(self, src, tgt, stage_i, features, batch):
         from dreamnav_jax.coarse import homography
-        from dreamnav_jax.refine.refine_eval import candidate_set, compiled_refine
+        from dreamnav_jax.pairuav import geometry
+        from dreamnav_jax.pairuav.warp import lattice_labels
+        from dreamnav_jax.refine.refine_eval import candidate_set, compiled_refine, parse_method, prior_candidates
 
-        config, score, kind = self.refine_config, *self.method.split("/")
+        config = self.refine_config
+        score, kind, k, posterior = parse_method(self.method)
         sigmas = None if self.validation is None else (float(self.validation["mae_heading_deg"]),
                                                         float(self.validation["mae_range_m"]))
         geometric, fitted = None, None
-        if kind == "hybrid":  # the geometric baseline's estimate, where it verifies a homography
+        if kind in ("hybrid", "prior"):  # the geometric baseline's estimate, where it verifies a homography
             (kp_a, desc_a, valid_a), (kp_b, desc_b, valid_b) = features["src"], features["tgt"]
             geometric, fitted = homography.predict_features(
                 homography.GeometricBaseline(*features["size_px"]), self.coarse_config.coarse.cues, kp_a[None],
                 desc_a[None], valid_a[None], kp_b[None], desc_b[None], valid_b[None])
             geometric, fitted = np.asarray(geometric, np.float32), np.asarray(fitted, bool)
-        candidates = candidate_set(kind, stage_i[None], lattice_k=config.lattice_k, sigmas=sigmas,
-                                   geometric=geometric, fitted=fitted)
-        run = compiled_refine(score, config.ddim_steps, config.eta, config.denoise_draws, tuple(config.denoise_t_range),
-                              False, self.world_config.world.warp_hfov_deg, kind == "all")
         size = self.world_config.image_px
-        result = run(self.world_params, jnp.asarray(resize_image(src, size, size))[None],
-                     jnp.asarray(resize_image(tgt, size, size))[None], jnp.asarray(candidates),
-                     jax.random.fold_in(jax.random.key(config.seed), 0), None)
+        world_src = jnp.asarray(resize_image(src, size, size))[None]
+        world_tgt = jnp.asarray(resize_image(tgt, size, size))[None]
+        key = jax.random.fold_in(jax.random.key(config.seed), 0)
+        log_prior = None
+        if kind in ("top", "prior"):
+            prior_kind = config.prior if config.prior != "auto" else (
+                "lattice" if self.fns.lattice_logprobs else "gaussian")
+            if prior_kind == "lattice" and self.fns.lattice_logprobs is None:
+                raise UserError(f"method {self.method!r} takes the lattice head's prior, which {self.coarse_run} "
+                                "has not")
+            if prior_kind == "lattice":
+                full = np.asarray(self.fns.lattice_logprobs(self.coarse_params,
+                                                            {k_: jnp.asarray(v) for k_, v in batch.items()}))
+            else:
+                full = np.asarray(geometry.lattice_log_prior(stage_i[None, 0], stage_i[None, 1],
+                                                             heading_sigma_deg=sigmas[0], range_sigma_m=sigmas[1]))
+            if kind == "top":
+                order = np.argsort(-full, axis=1, kind="stable")[:, :k]
+                candidates, log_prior = lattice_labels()[order], np.take_along_axis(full, order, axis=1)
+            else:
+                every = compiled_refine("warp", 0, 0.0, 1, (0.0, 1.0), False, self.world_config.world.warp_hfov_deg,
+                                        True)(None, world_src, world_tgt, None, key, None)
+                candidates, log_prior = prior_candidates(full, k, geometric=geometric, fitted=fitted,
+                                                         warp_best=np.asarray(every.action), sigmas=sigmas)
+        else:
+            candidates = candidate_set(kind, stage_i[None], lattice_k=config.lattice_k, sigmas=sigmas,
+                                       geometric=geometric, fitted=fitted)
+        if score == "prior":  # the prior's favourite: no world model
+            best = int(np.argmax(log_prior[0]))
+            return candidates[0].astype(np.float32), (-log_prior[0]).astype(np.float32), candidates[0, best]
+        run = compiled_refine(score, config.ddim_steps, config.eta, config.denoise_draws, tuple(config.denoise_t_range),
+                              False, self.world_config.world.warp_hfov_deg, kind == "all", config.denoise_space,
+                              config.bidirectional, config.prune_keep, config.prune_draws)
+        result = run(self.world_params, world_src, world_tgt, jnp.asarray(candidates), key, None)
         scores = np.asarray(result.scores)[0]
         shown = np.asarray(result.candidates)[0] if kind == "all" else np.asarray(candidates)[0]
-        return shown.astype(np.float32), scores.astype(np.float32), np.asarray(result.action)[0].astype(np.float32)
+        action = np.asarray(result.action)[0]
+        if posterior:  # as refine-eval selects: the scores without the prior, then the weighted sum
+            objective = np.where(np.isinf(scores), np.inf, self.likelihood_weight * scores - log_prior[0])
+            action = shown[int(np.argmin(objective))]
+        return shown.astype(np.float32), scores.astype(np.float32), np.asarray(action, np.float32)
 
 
 def predictable(method: str) -> bool:
-    """Whether `Predictor` runs a refine-eval method: not the oracle, and a candidate set of Stage I's action alone."""
+    """Whether `Predictor` runs a refine-eval method: every one but the oracle's."""
     from dreamnav_jax.refine.refine_eval import parse_method
 
-    score, kind, _, posterior = parse_method(method)
-    return score not in ("oracle", "prior") and kind in ("grid", "lattice", "hybrid", "all") and not posterior
+    return parse_method(method)[0] != "oracle"
+
+
+def _table_row(config, refine_run: Path, method: str) -> dict:
+    """A method's row of a refine run's labelled table ({} when there is none)."""
+    try:
+        return json.loads((refine_run / f"refine-{config.split}.json").read_text())["table"][f"Stage I + {method}"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
 
 
 def best_method(config, refine_run: Path) -> str:
@@ -196,8 +243,7 @@ def best_method(config, refine_run: Path) -> str:
     such method."""
     methods = [m for m in config.methods if predictable(m)]
     if not methods:
-        raise UserError(f"the refine run {refine_run} has no method predict runs (only oracle, prior<K> or posterior "
-                        "ones); name one with --method")
+        raise UserError(f"the refine run {refine_run} has only oracle methods; name one with --method")
     table_path = refine_run / f"refine-{config.split}.json"
     try:
         table = json.loads(table_path.read_text()).get("table", {})

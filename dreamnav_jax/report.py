@@ -162,6 +162,10 @@ def _settings(config, exps: dict, result: dict) -> list[str]:
                      f"{e.coarse.image_px} px, {e.coarse.angle_loss} loss |")
     lines.append(f"| VAE | `synth_vae.py` | {vae.steps} | {vae.batch_size} | {vae.image_px} px, channels "
                  f"{tuple(vae.vae.block_out_channels)} |")
+    if "lattice" in exps:
+        e = exps["lattice"]
+        lines.append(f"| (c') + lattice head (past the paper) | `{e.name}.py` | {e.steps} | {e.batch_size} | as (c), "
+                     f"cross-entropy weight {e.coarse.lattice_weight:g} |")
     for label, e in (("world model, pretrain", pre), ("world model, finetune (the paper's)", fine),
                      ("geometry-aware world model (past the paper)", exps["geometry"])):
         lines.append(f"| {label} | `{e.name}.py` | {e.steps} | {e.batch_size} | UNet "
@@ -191,6 +195,13 @@ def _fidelity_table(world: dict) -> list[str]:
             lines.append(f"| {name} | {split} ({r['pairs']} pairs) | {psnr} | {ssim} | {100 * sens['model']['mean']:.1f} "
                          f"% [{100 * lo:.0f}, {100 * hi:.0f}] | {100 * sens['warp']['mean']:.1f} % |")
     return lines
+
+
+def _extra_block(out: Path, exps: dict, key: str, filename: str, caption: str) -> list[str]:
+    """A caption and the text table of a run beside the main ones (`exps[key]`'s workdir), when it has one."""
+    if key not in exps or not (out / exps[key].name / filename).is_file():
+        return []
+    return [caption, "", "```", (out / exps[key].name / filename).read_text().rstrip(), "```", ""]
 
 
 def write_report(out: Path, config, exps: dict, result: dict, predictions: dict[str, np.ndarray]) -> Path:
@@ -232,7 +243,9 @@ def write_report(out: Path, config, exps: dict, result: dict, predictions: dict[
     for key, source in (("imagination", out / refine.name / f"refine-{refine.split}.png"),
                         ("world", out / exps["geometry"].name / "world-test_labelled.png"),
                         ("world-paper", out / exps["finetune"].name / "world-test_labelled.png"),
-                        ("servo", out / servo.name / f"servo-{servo.split}.png")):
+                        ("servo", out / servo.name / f"servo-{servo.split}.png"),
+                        ("reliability", out / exps["lattice"].name / "reliability-test.png" if "lattice" in exps
+                         else out / "none")):
         if source.is_file():
             shutil.copyfile(source, out / f"fig-{key}.png")
             figures[key] = f"fig-{key}.png"
@@ -258,11 +271,18 @@ def write_report(out: Path, config, exps: dict, result: dict, predictions: dict[
               "Stage II's details (selector accuracy, whether the truth was among the candidates, seconds per pair, "
               "paired bootstrap intervals of each change against Stage I):", "", "```",
               (out / refine.name / f"refine-{refine.split}.txt").read_text().rstrip(), "```", "",
+              *_extra_block(out, exps, "refine_posterior", f"refine-{refine.split}.txt",
+                            "The posterior rows' own refine-eval (the lattice Stage I (c') as the prior and its "
+                            "candidates, the geometry-aware world model; the intervals are against (c')'s regression, "
+                            "the posterior's weight chosen on held-out training buildings):"),
               f"## Stage I on the whole test split ({result['test'][next(iter(result['test']))].get('n', '')} pairs)",
               "", markdown_table(result["test"]), "",
               "## The world models' fidelity", "", *_fidelity_table(result.get("world", {})), "",
               "## Closed-loop servoing", "", "```", (out / servo.name / f"servo-{servo.split}.txt").read_text().rstrip(),
               "```", "",
+              *_extra_block(out, exps, "servo_posterior", f"servo-{servo.split}.txt",
+                            "The same episodes with the lattice Stage I (c') and the best refine policy (the posterior "
+                            "over its top 27 labels, the geometry-aware world model's denoising error):"),
               "One-step numbers are the first action of each episode alone (what the benchmark scores); the closed loop "
               "executes actions until one is below the stop thresholds or the step limit.", "", "## Figures", ""]
     captions = {
@@ -280,6 +300,8 @@ def write_report(out: Path, config, exps: dict, result: dict, predictions: dict[
         "overhead": "The overhead figure: the scene from above with the source, the true target and each method's "
                     "predicted target position.",
         "servo": "Closed-loop trajectories on the map: each policy's positions step by step, along the orbit.",
+        "reliability": "Calibration of the lattice head (c') on the whole test split: per bin of top-1 probability, "
+                       "its accuracy against the mean confidence (the diagonal is perfect calibration).",
     }
     for key, name in figures.items():
         lines += [f"![{key}]({name})", "", captions[key], ""]

@@ -14,9 +14,14 @@ Policies (`ServoConfig.policies`):
   "geometric"          — the training-free baseline (`coarse.homography`), on the same SIFT matches;
   "stage1"             — the Stage I run;
   "stage1+<scorer>/grid" — Stage I refined by the world model over the paper's 3×3 grid, scorer "imagine"
-                         (the paper's) or "denoise" (`refine.inference`).
-The lattice candidate sets of refine-eval assume a pair of protocol frames, which a closed loop leaves after its
-first step, so they are not offered here.
+                         (the paper's) or "denoise" (`refine.inference`);
+  "stage1+<scorer>/top<K>[:posterior]" — past the paper: the K labels Stage I's distribution over the lattice likes
+                         best (its lattice head, or a Gaussian around its regression), chosen by the scorer alone or
+                         by the posterior with `likelihood_weight` (refine-eval's choice on held-out buildings).
+                         Its candidates are legal labels; after an off-lattice step the truth is not, so the loop's
+                         later steps get the label nearest to it at best.
+The "warp" scorer and refine-eval's other lattice sets assume a pair of protocol frames (the source's frame is one of
+54), which a closed loop leaves after its first step, so they are not offered here.
 
 The current views are rendered without the data's JPEG encoding and encoded the way the labelled split's images
 were (JPEG 95), so the policies see what they saw in training. Distances are clipped to
@@ -67,6 +72,8 @@ class ServoConfig:
     ddim_steps: int = 20
     denoise_draws: int = 8
     batch: int = 8  # episodes per compiled policy call (padded)
+    likelihood_weight: float | None = None  # the ":posterior" policies' weight (refine-eval's `likelihood_weight`)
+    prior: str = "auto"  # the top<K> policies' distribution over the labels, as refine-eval's `prior`
     seed: int = 0
     trajectories: int = 4  # episodes drawn on the map
 
@@ -75,18 +82,37 @@ class ServoConfig:
         for policy in self.policies:
             if policy in ("geometric", "stage1"):
                 continue
-            score, _, candidates = policy.removeprefix(REFINED_PREFIX).partition("/")
-            if not policy.startswith(REFINED_PREFIX) or score not in REFINE_SCORERS or candidates != "grid":
-                raise UserError(f"ServoConfig.policies: {policy!r} is not 'geometric', 'stage1' or "
-                                f"'stage1+<scorer>/grid' with a scorer in {REFINE_SCORERS}")
+            score, kind, k, posterior = parse_policy(policy)
+            if posterior and not (self.likelihood_weight is not None and self.likelihood_weight > 0):
+                raise UserError(f"ServoConfig.policies: {policy!r} needs likelihood_weight > 0 (the posterior's "
+                                "weight refine-eval chose on held-out buildings), not "
+                                f"{self.likelihood_weight}")
             if self.world is None or self.world_workdir is None:
                 raise UserError(f"ServoConfig.policies: {policy!r} needs world and world_workdir")
+        if self.prior not in ("auto", "gaussian", "lattice"):
+            raise UserError(f"ServoConfig.prior={self.prior!r} is not one of ('auto', 'gaussian', 'lattice')")
         if self.episodes < 1 or self.max_steps < 1 or self.batch < 1:
             raise UserError(f"ServoConfig: episodes={self.episodes}, max_steps={self.max_steps} and batch="
                             f"{self.batch} must be at least 1")
         if not 0 < self.min_distance_m < self.max_distance_m:
             raise UserError(f"ServoConfig: need 0 < min_distance_m ({self.min_distance_m}) < max_distance_m "
                             f"({self.max_distance_m})")
+
+
+def parse_policy(policy: str) -> tuple[str, str, int, bool]:
+    """(scorer, candidates, K, posterior) of a "stage1+<scorer>/<grid | top<K>>[:posterior]" policy."""
+    from dreamnav_jax.refine.refine_eval import parse_method
+
+    try:
+        if not policy.startswith(REFINED_PREFIX):
+            raise UserError(policy)
+        score, kind, k, posterior = parse_method(policy.removeprefix(REFINED_PREFIX))
+        if score not in REFINE_SCORERS or kind not in ("grid", "top"):
+            raise UserError(policy)
+    except UserError:
+        raise UserError(f"ServoConfig.policies: {policy!r} is not 'geometric', 'stage1', 'stage1+<scorer>/grid' or "
+                        f"'stage1+<scorer>/top<K>[:posterior]' with a scorer in {REFINE_SCORERS}") from None
+    return score, kind, k, posterior
 
 
 def as_captured(images: np.ndarray, quality: int = CAPTURE_QUALITY) -> np.ndarray:
@@ -166,6 +192,7 @@ class Policies:
                 self.baseline, self.coarse_config.coarse.cues, features["kp"], features["desc"], features["valid"],
                 t["kp"][episodes], t["desc"][episodes], t["valid"][episodes])
             return pred.astype(np.float32)
+        self._last_features = features  # the current views' features, for the lattice head of a top<K> policy
         coarse = self._stage1(views, features, episodes)
         if policy == "stage1":
             return coarse
@@ -194,16 +221,54 @@ class Policies:
         from dreamnav_jax.refine.inference import grid_candidates, grid_offsets
         from dreamnav_jax.refine.refine_eval import compiled_refine
 
-        score = policy.removeprefix(REFINED_PREFIX).partition("/")[0]
+        score, kind, k, posterior = parse_policy(policy)
         run = compiled_refine(score, self.config.ddim_steps, 0.0, self.config.denoise_draws, (0.0, 1.0), False)
         current = resize(views, self.world_params.image_px)
-        candidates = np.asarray(grid_candidates(coarse, grid_offsets()))
+        log_prior = None
+        if kind == "grid":
+            candidates = np.asarray(grid_candidates(coarse, grid_offsets()))
+        else:
+            candidates, log_prior = self._top(views, episodes, coarse, k)
         out = np.zeros((len(views), 2), np.float32)
+        weight = float(self.config.likelihood_weight) if posterior else 1.0
         for number, (chunk, padded) in enumerate(_padded(len(views), self.config.batch)):
+            prior = None if log_prior is None or not posterior else jnp.asarray(log_prior[padded])
             result = run(self.world_params, jnp.asarray(current[padded]), jnp.asarray(self.targets_world[episodes[padded]]),
-                         jnp.asarray(candidates[padded]), jax.random.fold_in(key, number), None)
+                         jnp.asarray(candidates[padded]), jax.random.fold_in(key, number), None, prior, weight)
             out[chunk] = np.asarray(result.action)[: len(chunk)]
         return out
+
+    def _top(self, views, episodes, coarse, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The K most probable labels under Stage I's distribution (its head, or the Gaussian of refine-eval's
+        `stage_one_log_prior`) and their log prior: (E, K, 2), (E, K)."""
+        import jax.numpy as jnp
+
+        from dreamnav_jax.pairuav.warp import lattice_labels
+
+        use_head = self.config.prior == "lattice" or (self.config.prior == "auto" and self.coarse_fns.lattice_logprobs)
+        if use_head:
+            if self.coarse_fns.lattice_logprobs is None:
+                raise UserError(f"ServoConfig.prior='lattice', but {self.config.coarse_workdir} has no lattice head")
+            features, t = self._last_features, self.target_features
+            log_prior = np.zeros((len(views), 211), np.float32)
+            current = resize(views, self.coarse_config.coarse.image_px)
+            for chunk, padded in _padded(len(views), self.config.batch):
+                e = episodes[padded]
+                batch = {"src_rgb": current[padded], "tgt_rgb": self.targets_coarse[e],
+                         "kp_src": features["kp"][padded], "desc_src": features["desc"][padded],
+                         "valid_src": features["valid"][padded], "kp_tgt": t["kp"][e], "desc_tgt": t["desc"][e],
+                         "valid_tgt": t["valid"][e]}
+                log_prior[chunk] = np.asarray(self.coarse_fns.lattice_logprobs(
+                    self.coarse_params, {key: jnp.asarray(v) for key, v in batch.items()}))[: len(chunk)]
+        else:
+            from dreamnav_jax.training import last_validation
+
+            validation = last_validation(self.config.coarse_workdir)
+            log_prior = np.asarray(geometry.lattice_log_prior(
+                coarse[:, 0], coarse[:, 1], heading_sigma_deg=float(validation["mae_heading_deg"]),
+                range_sigma_m=float(validation["mae_range_m"])), np.float32)
+        order = np.argsort(-log_prior, axis=1, kind="stable")[:, :k]
+        return lattice_labels()[order], np.take_along_axis(log_prior, order, axis=1)
 
 
 def run_episodes(config: ServoConfig, policy: str, policies: Policies, scenes: dict, building: np.ndarray,

@@ -45,11 +45,16 @@ def test_the_table_holds_every_row_in_the_papers_order(finished):
     out, config, result = finished
     names = list(result["subset"])
     assert names[:len(config.rows) + 1] == [name for name, _ in config.rows] + [demo.STAGE_II_ROW]
-    expected = {"no motion (0, 0)", "(d) geometric, no training", "(c) + snap", *(n for _, n, _ in demo.REFINE_ROWS)}
+    expected = {"no motion (0, 0)", "(d) geometric, no training", "(c) + snap", demo.LATTICE_ROW,
+                demo.LATTICE_ARGMAX_ROW, *(n for _, n, _ in demo.REFINE_ROWS)}
     assert expected <= set(names)
     assert all(row["n"] == 4 for row in result["subset"].values())
     assert all(0 <= row["sr_polar"] <= 1 for row in result["subset"].values())
-    assert {"(a) RGB ResNet, plain angle + snap", "(d) geometric, no training"} <= set(result["test"])
+    assert {"(a) RGB ResNet, plain angle + snap", "(d) geometric, no training", demo.LATTICE_ROW,
+            demo.LATTICE_ARGMAX_ROW} <= set(result["test"])
+    assert 0 <= result["test"][demo.LATTICE_ARGMAX_ROW]["lattice_top9"] <= 1
+    posterior = result["refine_posterior"]["table"]["Stage I + denoise/top27:posterior"]
+    assert posterior["likelihood_weight"] > 0 and posterior["candidates"] == 27
     saved = json.loads((out / "metrics.json").read_text())
     assert list(saved["subset"]) == names
 
@@ -69,7 +74,9 @@ def test_servo_and_the_submission(finished):
     out, _, result = finished
     table = result["servo"]["table"]
     assert list(table) == ["geometric", "stage1", "stage1+imagine/grid", "stage1+denoise/grid"]
-    for row in table.values():
+    posterior = result["servo_posterior"]["table"]
+    assert list(posterior) == ["stage1", "stage1+denoise/top27", "stage1+denoise/top27:posterior"]
+    for row in [*table.values(), *posterior.values()]:
         assert 0 <= row["closed_loop_success"] <= 1 and 1 <= row["mean_steps"] <= 2 and row["final_error_m"] >= 0
     n = result["test"]["no motion (0, 0)"]["n"]
     heading, range_m, _ = submit.read_submission(out / "submission.zip", expected_lines=n)
@@ -80,7 +87,8 @@ def test_the_report_links_every_figure_and_says_it_is_a_toy(finished):
     out, _, _ = finished
     report = (out / "report.md").read_text()
     assert "QUICK run" in report and "## Closed-loop servoing" in report and demo.STAGE_II_ROW in report
-    for figure in ("curves", "errors", "imagination", "overhead", "servo", "world"):
+    assert "The posterior rows' own refine-eval" in report and "the best refine policy" in report
+    for figure in ("curves", "errors", "imagination", "overhead", "servo", "world", "reliability"):
         assert f"(fig-{figure}.png)" in report
         assert (out / f"fig-{figure}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

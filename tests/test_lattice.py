@@ -140,4 +140,4 @@ def test_the_likelihood_weight_is_chosen_where_it_helps():
     # a likelihood that is wrong everywhere: the smallest weight (the prior's choice) wins
     weight, stats = choose_likelihood_weight(scores[:, ::-1].copy(), np.log(np.array([[0.1, 0.1, 0.8]] * 4)),
                                              candidates, gt)
-    assert weight < 0.1 and stats["sr_polar"] == 0.5
+    assert weight < np.log(8.0) and stats["sr_polar"] == 0.5  # inside the range where the prior decides

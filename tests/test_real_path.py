@@ -133,6 +133,14 @@ def test_the_readme_real_data_commands_run_end_to_end(real_layout, tmp_path, cap
     assert got["method"] == "warp/lattice" and len(got["candidates"]) == len(got["scores"]) == 4
     assert got["refined"] == pytest.approx({"heading_deg": float(want[0][0]), "range_m": float(want[1][0])}, abs=1e-3)
     assert got["action"] == got["refined"]
+    # the prior's candidates (Stage I's Gaussian over the lattice, its best labels, the geometric and warp estimates)
+    _cli("refine-eval", "--workdir", warp_run, "--set", "methods=('warp/prior5', 'prior/top4')")
+    for method, slug, count in (("warp/prior5", "warp-prior5", 7), ("prior/top4", "prior-top4", 4)):
+        want = predictions.align(predictions.load_predictions(warp_run / f"predictions-test-{slug}.npz"), test_index)
+        got = _predict_json(capsys, src, tgt, "--refine", warp_run, "--method", method)
+        assert got["method"] == method and len(got["candidates"]) == count
+        assert got["refined"] == pytest.approx({"heading_deg": float(want[0][0]), "range_m": float(want[1][0])},
+                                               abs=1e-3)
     # a JPEG, and a PNG of another size with an alpha channel: read, resized as the caches resize, near the same answer
     import cv2
 

@@ -116,6 +116,12 @@ def test_bad_configs_and_splits_without_scenes_are_refused(split, tmp_path):
         config(split["root"], policies=("stage1+imagine/grid",))
     with pytest.raises(UserError, match="lattice|not 'geometric'"):
         config(split["root"], policies=("stage1+denoise/lattice",))
+    with pytest.raises(UserError, match="not 'geometric'"):
+        config(split["root"], policies=("stage1+warp/top9",))  # the warp needs a protocol frame as the source
+    with pytest.raises(UserError, match="needs likelihood_weight > 0"):
+        config(split["root"], policies=("stage1+denoise/top9:posterior",))
+    with pytest.raises(UserError, match="needs world"):
+        config(split["root"], policies=("stage1+denoise/top9:posterior",), likelihood_weight=10.0)
     root = tmp_path / "data"
     shutil.copytree(split["root"], root)
     scene_file = next((root / "test_labelled_tour").glob(f"*/{world.SCENE_FILE}"))

@@ -221,19 +221,20 @@ def choose_likelihood_weight(scores: np.ndarray, log_prior: np.ndarray, candidat
     labelled pairs (held-out training buildings, never the test pairs): the most successes (SR polar), then the least
     mean polar error. scores, log_prior (N, K), candidates (N, K, 2), gt (N, 2). Returns (w, {"sr_polar",
     "mean_polar_error_m", "selector_accuracy"} of the pairs at w)."""
-    best, best_key, best_stats = None, None, None
     errors = metrics.polar_error_m(candidates.reshape(-1, 2), np.repeat(gt, candidates.shape[1], axis=0))
     errors = errors.reshape(candidates.shape[:2])
+    results = []
     for w in weights:
         objective = np.where(np.isinf(scores), np.inf, w * scores - log_prior)
         picked = errors[np.arange(len(gt)), np.argmin(objective, axis=1)]
         stats = {"sr_polar": float(np.mean(picked < metrics.SUCCESS_RADIUS_M)),
                  "mean_polar_error_m": float(np.mean(picked)),
                  "selector_accuracy": float(np.mean(np.isclose(picked, errors.min(axis=1), atol=1e-3)))}
-        key = (stats["sr_polar"], -stats["mean_polar_error_m"])
-        if best_key is None or key > best_key:
-            best, best_key, best_stats = float(w), key, stats
-    return best, best_stats
+        results.append(((stats["sr_polar"], -round(stats["mean_polar_error_m"], 6)), float(w), stats))
+    best_key = max(key for key, _, _ in results)
+    tied = [(w, stats) for key, w, stats in results if key == best_key]
+    # a few held-out pairs leave a range of weights equally good: its middle (in log terms), not an end of it
+    return tied[len(tied) // 2]
 
 
 def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool = True) -> dict:
