@@ -177,6 +177,8 @@ def experiments(config: DemoConfig, data_root: Path) -> dict:
     refine_posterior = dataclasses.replace(refine, name=f"{refine.name}_posterior", world=geometry,
                                            world_workdir=str(data_root.parent / geometry.name), coarse=lattice,
                                            coarse_workdir=str(data_root.parent / lattice.name), pictures=0,
+                                           # x0 space: measured best on these pairs (README), at one direction's cost
+                                           denoise_space="x0",
                                            methods=tuple(m for m, _, w in REFINE_ROWS if w == "posterior"))
     servo = load_experiment(EXPERIMENTS / "synth_servo.py", data_root=root)
     servo = dataclasses.replace(servo, world=finetune, coarse=stage_i,
@@ -187,7 +189,7 @@ def experiments(config: DemoConfig, data_root: Path) -> dict:
     servo_posterior = dataclasses.replace(servo, name=f"{servo.name}_posterior", coarse=lattice,
                                           coarse_workdir=str(data_root.parent / lattice.name), world=geometry,
                                           world_workdir=str(data_root.parent / geometry.name),
-                                          policies=("stage1", "stage1+denoise/top27"))
+                                          policies=("stage1",), denoise_space="x0")
     return {"rows": rows, "lattice": lattice, "vae": vae, "pretrain": pretrain, "finetune": finetune,
             "geometry": geometry, "refine": refine, "refine_geometry": refine_geometry,
             "refine_posterior": refine_posterior, "servo": servo, "servo_posterior": servo_posterior}

@@ -74,6 +74,7 @@ class ServoConfig:
     batch: int = 8  # episodes per compiled policy call (padded)
     likelihood_weight: float | None = None  # the ":posterior" policies' weight (refine-eval's `likelihood_weight`)
     prior: str = "auto"  # the top<K> policies' distribution over the labels, as refine-eval's `prior`
+    denoise_space: str = "eps"  # where "denoise" measures its error, as refine-eval's `denoise_space`
     seed: int = 0
     trajectories: int = 4  # episodes drawn on the map
 
@@ -89,6 +90,8 @@ class ServoConfig:
                                 f"{self.likelihood_weight}")
             if self.world is None or self.world_workdir is None:
                 raise UserError(f"ServoConfig.policies: {policy!r} needs world and world_workdir")
+        if self.denoise_space not in ("eps", "x0", "v"):
+            raise UserError(f"ServoConfig.denoise_space={self.denoise_space!r} is not one of ('eps', 'x0', 'v')")
         if self.prior not in ("auto", "gaussian", "lattice"):
             raise UserError(f"ServoConfig.prior={self.prior!r} is not one of ('auto', 'gaussian', 'lattice')")
         if self.episodes < 1 or self.max_steps < 1 or self.batch < 1:
@@ -222,7 +225,9 @@ class Policies:
         from dreamnav_jax.refine.refine_eval import compiled_refine
 
         score, kind, k, posterior = parse_policy(policy)
-        run = compiled_refine(score, self.config.ddim_steps, 0.0, self.config.denoise_draws, (0.0, 1.0), False)
+        # positionally as refine-eval calls it, so that a demo's servo reuses refine-eval's compiled functions
+        run = compiled_refine(score, self.config.ddim_steps, 0.0, self.config.denoise_draws, (0.0, 1.0), False,
+                              self.config.world.world.warp_hfov_deg, False, self.config.denoise_space, False, 0, 0)
         current = resize(views, self.world_params.image_px)
         log_prior = None
         if kind == "grid":

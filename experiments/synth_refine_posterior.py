@@ -25,4 +25,4 @@ def get_config(data_root: str = "runs/demo/data") -> RefineEvalConfig:
         methods=("warp/all", "prior/prior27", "warp/prior27", "warp/prior27:posterior", "denoise/prior27",
                  "denoise/prior27:posterior", "warp/top27", "warp/top27:posterior", "denoise/top27",
                  "denoise/top27:posterior", "denoise/hybrid"),
-        denoise_draws=8, val_pairs=48)
+        denoise_draws=8, denoise_space="x0", val_pairs=48)

@@ -75,7 +75,7 @@ def test_servo_and_the_submission(finished):
     table = result["servo"]["table"]
     assert list(table) == ["geometric", "stage1", "stage1+imagine/grid", "stage1+denoise/grid"]
     posterior = result["servo_posterior"]["table"]
-    assert list(posterior) == ["stage1", "stage1+denoise/top27", "stage1+denoise/top27:posterior"]
+    assert list(posterior) == ["stage1", "stage1+denoise/top27:posterior"]
     for row in [*table.values(), *posterior.values()]:
         assert 0 <= row["closed_loop_success"] <= 1 and 1 <= row["mean_steps"] <= 2 and row["final_error_m"] >= 0
     n = result["test"]["no motion (0, 0)"]["n"]
