@@ -51,8 +51,9 @@ REFINE_ROWS = (("imagine/grid", STAGE_II_ROW, "paper"),
                # Stage I's lattice head as the prior (its 27 most probable labels, ± the geometric and warp estimates)
                ("warp/top27", "(c') + warp x the head's top 27 (no learning in the scorer)", "posterior"),
                ("denoise/top27", "(c') + geometry-aware denoise x the head's top 27", "posterior"),
-               ("denoise/top27:posterior", "(c') + geometry-aware denoise x top 27, posterior", "posterior"),
-               ("denoise/prior27:posterior", "(c') + denoise x top 27 & geometric & warp, posterior", "posterior"))
+               ("warp/top54", "(c') + warp x the head's top 54 (no learning in the scorer)", "posterior"),
+               ("denoise/top54", "(c') + geometry-aware denoise x the head's top 54", "posterior"),
+               ("denoise/top54:posterior", "(c') + geometry-aware denoise x top 54, posterior", "posterior"))
 WORLD_MODELS = ("pretrain", "finetune", "geometry")  # the world models the demo trains (DemoConfig.fidelity_models)
 PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE", "world model",
           "geometry-aware world model", "fidelity", "refine", "servo", "submission and report")
@@ -328,10 +329,14 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
                  f"{len(servo_config.policies)} policies")
     servoed = servo(servo_config, out / servo_config.name, progress=progress)
     servo_posterior = exps["servo_posterior"]
-    weight = refined_posterior["table"].get("Stage I + denoise/top27:posterior", {}).get("likelihood_weight")
-    if weight is not None:  # the posterior in the loop, at refine-eval's weight
+    weight = refined_posterior["table"].get("Stage I + denoise/top54:posterior", {}).get("likelihood_weight")
+    # the weight scales scores built as servo builds them: the same draws, band and space, one way, unpruned
+    same_scores = (refine_posterior.denoise_draws == servo_posterior.denoise_draws
+                   and tuple(refine_posterior.denoise_t_range) == (0.0, 1.0) and not refine_posterior.bidirectional
+                   and not refine_posterior.prune_keep and refine_posterior.denoise_space == servo_posterior.denoise_space)
+    if weight is not None and same_scores:  # the posterior in the loop, at refine-eval's weight
         servo_posterior = dataclasses.replace(servo_posterior, likelihood_weight=weight,
-                                              policies=servo_posterior.policies + ("stage1+denoise/top27:posterior",))
+                                              policies=servo_posterior.policies + ("stage1+denoise/top54:posterior",))
     exps["servo_posterior"] = servo_posterior
     servoed_posterior = servo(servo_posterior, out / servo_posterior.name, progress=progress)
 

@@ -282,7 +282,7 @@ def write_report(out: Path, config, exps: dict, result: dict, predictions: dict[
               "```", "",
               *_extra_block(out, exps, "servo_posterior", f"servo-{servo.split}.txt",
                             "The same episodes with the lattice Stage I (c') and the best refine policy (the posterior "
-                            "over its top 27 labels, the geometry-aware world model's denoising error):"),
+                            "over its top 54 labels, the geometry-aware world model's denoising error in x0 space):"),
               "One-step numbers are the first action of each episode alone (what the benchmark scores); the closed loop "
               "executes actions until one is below the stop thresholds or the step limit.", "", "## Figures", ""]
     captions = {

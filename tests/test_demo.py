@@ -53,8 +53,8 @@ def test_the_table_holds_every_row_in_the_papers_order(finished):
     assert {"(a) RGB ResNet, plain angle + snap", "(d) geometric, no training", demo.LATTICE_ROW,
             demo.LATTICE_ARGMAX_ROW} <= set(result["test"])
     assert 0 <= result["test"][demo.LATTICE_ARGMAX_ROW]["lattice_top9"] <= 1
-    posterior = result["refine_posterior"]["table"]["Stage I + denoise/top27:posterior"]
-    assert posterior["likelihood_weight"] > 0 and posterior["candidates"] == 27
+    posterior = result["refine_posterior"]["table"]["Stage I + denoise/top54:posterior"]
+    assert posterior["likelihood_weight"] > 0 and posterior["candidates"] == 54
     saved = json.loads((out / "metrics.json").read_text())
     assert list(saved["subset"]) == names
 
@@ -75,7 +75,7 @@ def test_servo_and_the_submission(finished):
     table = result["servo"]["table"]
     assert list(table) == ["geometric", "stage1", "stage1+imagine/grid", "stage1+denoise/grid"]
     posterior = result["servo_posterior"]["table"]
-    assert list(posterior) == ["stage1", "stage1+denoise/top27:posterior"]
+    assert list(posterior) == ["stage1", "stage1+denoise/top54:posterior"]
     for row in [*table.values(), *posterior.values()]:
         assert 0 <= row["closed_loop_success"] <= 1 and 1 <= row["mean_steps"] <= 2 and row["final_error_m"] >= 0
     n = result["test"]["no motion (0, 0)"]["n"]

@@ -99,7 +99,7 @@ def test_refine_eval_methods_parse_and_bad_ones_are_refused():
     assert parse_method("prior/top54") == ("prior", "top", 54, False)
     assert parse_method("imagine/grid") == ("imagine", "grid", 0, False)
     for bad in ("denoise/grid:posterior", "prior/lattice", "prior/prior9:posterior", "denoise/all", "warp/prior1",
-                "warp/prior210", "denoise/prior27:map", "guess/prior9"):
+                "warp/prior210", "denoise/prior27:map", "guess/prior9", "oracle/top9:posterior"):
         with pytest.raises(UserError, match="RefineEvalConfig.methods"):
             parse_method(bad)
 

@@ -322,3 +322,40 @@ def test_self_pairs_train_on_the_source_at_the_null_action():
     assert loss_self != pytest.approx(float(plain.train_step(params, state, batch, key)[2]["loss"]), rel=1e-3)
     untouched = with_self_pairs(batch, jax.random.key(0), 0.0)
     np.testing.assert_array_equal(np.asarray(untouched["tgt_latent"]), np.asarray(batch["tgt_latent"]))
+
+
+def test_the_ranking_term_rewards_the_true_action_first():
+    from dreamnav_jax.refine import diffusion
+    from dreamnav_jax.refine.model import RankingConfig, ranking_loss
+
+    schedule = diffusion.make_schedule(diffusion.DiffusionConfig(prediction_type="epsilon"))
+    rng = np.random.default_rng(0)
+    noise = jnp.asarray(rng.normal(size=(3, 4, 4, 2)), jnp.float32)
+    z0 = jnp.asarray(rng.normal(size=(3, 4, 4, 2)), jnp.float32)
+    t = jnp.asarray([10, 500, 900])
+    z_t = diffusion.add_noise(schedule, z0, noise, t)
+    heading, range_m = jnp.asarray([8.0, -160.0, -24.0]), jnp.asarray([-1.0, 20.0, -132.0])  # the last at the range limit
+    ranking = RankingConfig(weight=1.0, space="eps", temperature=0.05)
+    seen = []
+
+    def wrong_elsewhere(h, r):  # ε̂ exact at the truth only: every negative's energy is 1
+        seen.append((np.asarray(h), np.asarray(r)))
+        return noise + 1.0
+
+    loss, accuracy = ranking_loss(wrong_elsewhere, noise, z_t, t, noise, z0, heading, range_m, jnp.ones(3), ranking,
+                                  "epsilon", schedule)
+    assert float(loss) < 1e-6 and float(accuracy) == 1.0
+    h, r = seen[1]  # offset +90 steps: the look-alike a turn away, same heading, range 45 m lower
+    np.testing.assert_allclose(h[:2], np.asarray(heading)[:2], atol=1e-4)
+    np.testing.assert_allclose(r[:2], np.asarray(range_m)[:2] - 45.0)
+    loss, accuracy = ranking_loss(lambda h, r: noise, noise + 1.0, z_t, t, noise, z0, heading, range_m, jnp.ones(3),
+                                  ranking, "epsilon", schedule)  # the truth is the worst
+    assert float(accuracy) == 0.0 and float(loss) > 15.0
+    # negatives clipped onto the truth (the last example, D = 264: offsets +90 and +5) are left out: 2 there, not 4
+    loss_one, _ = ranking_loss(lambda h, r: noise[2:], noise[2:] + 1.0, z_t[2:], t[2:], noise[2:], z0[2:], heading[2:],
+                               range_m[2:], jnp.ones(1), ranking, "epsilon", schedule)
+    np.testing.assert_allclose(float(loss_one), 1.0 / 0.05 + np.log(2.0), rtol=1e-4)
+    from dreamnav_jax.errors import UserError
+
+    with pytest.raises(UserError, match="offsets_steps"):
+        RankingConfig(weight=1.0, offsets_steps=(0, 5))

@@ -109,6 +109,9 @@ def report_lattice(name: str, workdir: Path, split: str, index, log_probs: np.nd
         return None
     gt, _ = dataset.load_labels(index)
     result.update(metrics.lattice_summary(log_probs, gt))
+    if not result["lattice_n"]:  # no truth on the lattice (not the protocol's labels): the argmax row only
+        write_text_atomic(workdir / f"metrics-{split}-lattice.json", json.dumps(result, indent=2))
+        return result
     write_text_atomic(workdir / f"metrics-{split}-lattice.json", json.dumps(result, indent=2))
     truth = np.asarray(geometry.label_index(gt[:, 0], gt[:, 1]))
     keep = truth >= 0

@@ -49,7 +49,9 @@ class CoarseConfig:
     # paper's model). Headings have look-alikes a turn apart where a regressor averages two modes; the head's
     # softmax is a distribution over the legal labels: Stage II's prior and its candidates (`lattice_logprobs`).
     lattice_weight: float = 0.0
-    regression_weight: float = 1.0  # the weight of eq. 6; 0 with a lattice head: the head trained alone
+    # the weight of eq. 6; 0 with a lattice head: the head trained alone (the regression's outputs, which `predict`
+    # still returns, are then untrained: use the head's argmax, eval-coarse's "-lattice" row)
+    regression_weight: float = 1.0
 
     def __post_init__(self):
         check_fields(self, type(self).__name__)
@@ -171,7 +173,7 @@ def make_functions(config: CoarseConfig, graphdef, optimizer: optax.GradientTran
                                              angle_loss=config.angle_loss, rot_weight=config.rot_weight,
                                              scale_m=config.range_scale_m)
             if config.lattice_weight == 0:
-                return loss, parts
+                return config.regression_weight * loss, parts
             cross_entropy, top1 = losses.lattice_loss(outputs[:, OUTPUTS:], batch["heading_deg"], batch["range_m"],
                                                       weight)
             return (config.regression_weight * loss + config.lattice_weight * cross_entropy,

@@ -113,10 +113,12 @@ def init_state(config: TrainConfig, *, pretrained: bool = False):
     return graphdef, params, optimizer, optimizer.init(params)
 
 
-def _forward_rows(fn, params, source: loader.PairSource, rows, batch_size: int, dp: sharding.DataParallel | None):
-    """fn(params, batch) → (B, ...) over `rows` of a source, in batches, padding dropped: (N, ...)."""
+def _forward_rows(fn, params, source: loader.PairSource, rows, batch_size: int, dp: sharding.DataParallel | None,
+                  key):
+    """fn(params, batch) → (B, ...) over `rows` of a source, in batches, padding dropped: (N, ...). `key` names fn
+    in the data-parallel cache of compiled forwards (one that stays the same from call to call)."""
     out = []
-    forward = None if dp is None else dp.forward(lambda p, batch, _: fn(p, batch), key=("rows", fn))
+    forward = None if dp is None else dp.forward(lambda p, batch, _: fn(p, batch), key=key)
     for batch in loader.eval_batches(source, batch_size, rows):
         keep = batch.pop("weight") > 0
         batch.pop("row", None)
@@ -132,7 +134,7 @@ def predict_rows(fns, params, source: loader.PairSource, rows, batch_size: int, 
     """Predictions (N, 2) of (heading_deg, range_m) for `rows` of a source, padding dropped. With `dp` (whose state
     holds `params`) each batch is split over its devices and the predictions gathered on every process."""
     out = _forward_rows(lambda p, batch: jnp.stack(fns.predict(p, batch), axis=1), params, source, rows, batch_size,
-                        dp)
+                        dp, ("predict", fns.predict))
     return np.zeros((0, 2)) if out is None else out
 
 
@@ -142,7 +144,7 @@ def lattice_rows(fns, params, source: loader.PairSource, rows, batch_size: int,
     source (a run with `CoarseConfig.lattice_weight > 0`)."""
     if fns.lattice_logprobs is None:
         raise UserError("this Stage I run has no lattice head (CoarseConfig.lattice_weight = 0)")
-    out = _forward_rows(fns.lattice_logprobs, params, source, rows, batch_size, dp)
+    out = _forward_rows(fns.lattice_logprobs, params, source, rows, batch_size, dp, ("lattice", fns.lattice_logprobs))
     return np.zeros((0, 211), np.float32) if out is None else out
 
 

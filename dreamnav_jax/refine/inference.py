@@ -261,7 +261,8 @@ def _denoise_scores(params: WorldParams, src, tgt, candidates, key, log_prior, l
     given the source (and, `bidirectional`, plus the source's under the inverse action given the target, with the
     same draws, so that swapping the pair and inverting the action gives the same score). All candidates share the
     (t, ε) draws: `draws` + `prune_draws` stratified timesteps over `t_range`. With `prune_keep` > 0 the candidates
-    are scored in two rounds: all of them with `draws` of the draws (every other stratum, spread over the band),
+    are scored in two rounds: all of them with `draws` of the draws (the strata nearest `draws` even centres,
+    spread over the band),
     then the `prune_keep` of least posterior objective with the other `prune_draws` too; their score is the mean
     over all the draws (what scoring every candidate with all of them gives), the others' +inf."""
     vae = nnx.merge(params.vae_graphdef, params.vae)
@@ -280,8 +281,7 @@ def _denoise_scores(params: WorldParams, src, tgt, candidates, key, log_prior, l
 
     if not prune_keep:
         return jax.vmap(lambda a: jnp.mean(errors(a, np.arange(total))))(candidates)
-    first = np.sort(np.linspace(0, total - 1, draws).round().astype(int))
-    first = np.unique(first)
+    first = np.unique(((np.arange(draws) + 0.5) * total / draws).astype(int))
     rest = np.setdiff1d(np.arange(total), first)
     round_one = jax.vmap(lambda a: errors(a, first))(candidates)  # (K, draws)
     keep = min(int(prune_keep), candidates.shape[0])
@@ -353,9 +353,11 @@ def refine(params: WorldParams | None, src, tgt, coarse=None, *, key=None, offse
                         f"(got {prune_draws})")
     if log_prior is not None:
         log_prior = jnp.asarray(log_prior, jnp.float32)
-        if log_prior.shape != candidates.shape[:-1] and log_prior.shape != candidates.shape[-2:-1]:
-            raise UserError(f"refine: log_prior has shape {tuple(log_prior.shape)}, not the candidates' "
-                            f"{tuple(candidates.shape[:-1])}")
+        allowed = {tuple(candidates.shape[-2:-1])} | ({tuple(src.shape[:1] + candidates.shape[-2:-1])} if not single
+                                                      else set())
+        if tuple(log_prior.shape) not in allowed:
+            raise UserError(f"refine: log_prior has shape {tuple(log_prior.shape)}, not one of {sorted(allowed)} "
+                            "(one log-probability per candidate)")
     if score == "warp" and not isinstance(hfov_deg, jax.core.Tracer):
         warp.check_hfov(hfov_deg)
     run = lambda s, t, c, k, v, p: _refine_pair(  # noqa: E731

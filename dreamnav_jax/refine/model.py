@@ -156,6 +156,61 @@ class WorldModel(nnx.Module):
         return self.unet(x, timesteps, context, down, mid)
 
 
+@dataclasses.dataclass(frozen=True)
+class RankingConfig:
+    """The ranking fine-tune's term (past the paper): the world model's denoising error as an energy, the true action
+    against negatives, softmax(−E / temperature) cross-entropy. Negatives are the true step difference D moved by
+    `offsets_steps` (±90: the look-alike a turn away, same heading, range ±45 m; ±5: the neighbouring frames, ±20°
+    and ∓2.5 m), clipped to the protocol's ±264 steps (a negative equal to the truth is left out)."""
+
+    weight: float = 0.0  # 0: off
+    offsets_steps: tuple = (-90, 90, -5, 5)
+    temperature: float = 0.05
+    space: str = "x0"  # where the energy is measured, as refine's `space`
+
+    def __post_init__(self):
+        check_fields(self, type(self).__name__)
+        if self.weight < 0 or self.temperature <= 0 or not self.offsets_steps or 0 in self.offsets_steps:
+            raise UserError(f"RankingConfig: weight={self.weight} must be >= 0, temperature={self.temperature} > 0, "
+                            f"offsets_steps={self.offsets_steps} non-empty without 0")
+        if self.space not in ("eps", "x0", "v"):
+            raise UserError(f"RankingConfig.space={self.space!r} is not one of ('eps', 'x0', 'v')")
+
+
+def ranking_loss(model_at, positive_output, z_t, t, noise, z0, heading_deg, range_m, weight, ranking: RankingConfig,
+                 prediction_type: str, schedule):
+    """(weighted mean cross-entropy, weighted accuracy) of ranking the true action first among it and its negatives
+    (`RankingConfig`) by the denoising error at the shared draw: model_at(heading_deg (B,), range_m (B,)) → the
+    model's output (B, h, w, C) at (z_t, t); positive_output the output at the true action (already computed for
+    L_diff). All (B, ...) / (B,)."""
+    d_step = jnp.round(-range_m / geometry.DISTANCE_M_PER_STEP)
+    limit = geometry.MAX_ABS_RANGE_M / geometry.DISTANCE_M_PER_STEP
+
+    def energy(output):
+        x0_hat, eps_hat = diffusion.clean_and_noise(prediction_type, schedule, z_t, output, t)
+        if ranking.space == "eps":
+            error = (eps_hat - noise) ** 2
+        elif ranking.space == "x0":
+            error = (x0_hat - z0) ** 2
+        else:
+            alpha_bar = schedule.alphas_cumprod[t][:, None, None, None]
+            error = (jnp.sqrt(alpha_bar) * (eps_hat - noise) - jnp.sqrt(1.0 - alpha_bar) * (x0_hat - z0)) ** 2
+        return jnp.mean(error, axis=(1, 2, 3))
+
+    energies, valid = [energy(positive_output)], [jnp.ones_like(range_m, bool)]
+    for offset in ranking.offsets_steps:
+        other = jnp.clip(d_step + offset, -limit, limit)
+        energies.append(energy(model_at(geometry.wrap180(geometry.AZIMUTH_DEG_PER_STEP * other),
+                                        -geometry.DISTANCE_M_PER_STEP * other)))
+        valid.append(other != d_step)
+    logits = jnp.where(jnp.stack(valid, 1), -jnp.stack(energies, 1) / ranking.temperature, -jnp.inf)  # (B, 1 + M)
+    per_example = -jax.nn.log_softmax(logits, axis=1)[:, 0]
+    correct = (jnp.argmax(logits, axis=1) == 0).astype(jnp.float32)
+    total = jnp.sum(weight)
+    mean = lambda v: jnp.sum(weight * v) / jnp.where(total > 0, total, 1.0)  # noqa: E731
+    return mean(per_example), mean(correct)
+
+
 class WorldFunctions(NamedTuple):
     train_step: Callable  # (params, opt_state, batch, key[, frozen]) -> (params, opt_state, metrics)
     loss: Callable  # (params, batch, key) -> mean L_diff (unweighted) of the batch at the key's (t, ε) draws
@@ -201,7 +256,7 @@ def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_fa
                    config: diffusion.DiffusionConfig, *, min_snr_gamma: float | None = None,
                    rgb_loss=None, compute_dtype: str = "float32", trainable=None,
                    timestep_sampling: str = "uniform", condition_dropout: float = 0.0,
-                   self_pair_fraction: float = 0.0) -> WorldFunctions:
+                   self_pair_fraction: float = 0.0, ranking=None) -> WorldFunctions:
     """The jitted pure functions of the world model, split once into `graphdef` and params.
 
     A batch holds src_rgb (B, H, W, 3) uint8 (the hint), tgt_latent (B, h, w, 2C), heading_deg, range_m (B,)
@@ -215,7 +270,9 @@ def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_fa
     `train_step` only, each example on its own draw: with probability `self_pair_fraction` it becomes a self-pair
     (the target is the source, from `src_latent`, the action (0°, 0 m): the copy path), and with probability
     `condition_dropout` its conditions are dropped (`WorldModel`'s keep = 0: what classifier-free guidance needs).
-    Both draws come from keys folded off `key`, so the (t, ε) draws are those of a run without them."""
+    Both draws come from keys folded off `key`, so the (t, ε) draws are those of a run without them.
+    `ranking` (a `RankingConfig`): `train_step` adds its weight times `ranking_loss`, the true action against
+    its look-alikes and neighbours with the denoising error as the energy, at the example's own (t, ε) draw."""
     schedule = diffusion.make_schedule(config)
 
     def predict(params, z_t, t, heading_deg, range_m, hint, keep=None):
@@ -240,15 +297,25 @@ def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_fa
         target = diffusion.training_target(config.prediction_type, schedule, z0, noise, t)
         weights = None if gamma is None else diffusion.loss_weights(schedule, t, config.prediction_type, gamma)
         l_diff = diffusion.diffusion_loss(output, target, batch.get("weight"), weights)
+        parts, total = {}, l_diff
+        if augment and ranking is not None and ranking.weight > 0:
+            rank_weight = batch.get("weight", jnp.ones_like(batch["heading_deg"]))
+            if keep is not None:  # a dropped example has no condition to rank
+                rank_weight = rank_weight * keep.astype(jnp.float32)
+            l_rank, accuracy = ranking_loss(
+                lambda h, r: predict(params, z_t, t, h, r, to_unit_interval(batch["src_rgb"])), output, z_t, t, noise,
+                z0, batch["heading_deg"], batch["range_m"], rank_weight, ranking, config.prediction_type, schedule)
+            parts = {"loss_diff": l_diff, "loss_rank": l_rank, "rank_accuracy": accuracy}
+            total = l_diff + ranking.weight * l_rank
         if frozen is None:
-            return l_diff, {}
+            return total, parts
         x0 = diffusion.clean_and_noise(config.prediction_type, schedule, z_t, output, t)[0]
         weight = batch.get("weight")
         if keep is not None:  # an example whose conditions were dropped has no pose to be consistent with
             weight = keep.astype(jnp.float32) * (1.0 if weight is None else weight)
         l_rgb = rgb_pose_loss(rgb_loss, frozen, x0, scaling_factor, batch["src_rgb"], batch["heading_deg"],
                               batch["range_m"], t, weight)
-        return l_diff + rgb_loss.weight * l_rgb, {"loss_diff": l_diff, "loss_rgb": l_rgb}
+        return total + rgb_loss.weight * l_rgb, {**parts, "loss_diff": l_diff, "loss_rgb": l_rgb}
 
     @jax.jit
     def train_step(params, opt_state, batch, key, frozen=None):

@@ -7,7 +7,11 @@ run, then refines those predictions with each method: a scorer ("imagine", the p
 "oracle", the synthetic world's true views: the upper bound of a perfect world model) × a candidate set
 ("grid", the paper's 3×3 offsets; "lattice", the K most likely legal labels under Stage I's prediction;
 "hybrid", the lattice plus the geometric baseline's estimate where it verified a homography; "all", every one of the
-211 legal labels, for the "warp" scorer only: no learning, no prior). For each row:
+211 legal labels, for the "warp" scorer only: no learning, no prior; past the paper, from Stage I's distribution over
+the labels (`prior`: its lattice head, or a Gaussian around its regression): "top<K>", its K most probable labels,
+and "prior<K>", those plus the geometric estimate snapped to the lattice and the warp's best label). The scorer
+"prior" picks the candidate the prior likes best; a method ending in ":posterior" picks the least
+w · score − log prior, w chosen on `val_pairs` pairs of the training split's held-out buildings. For each row:
 the benchmark's metrics (beside Stage I, its prediction snapped to the label lattice, and the geometric
 baseline), the selector's accuracy (how often it picked the candidate nearest the truth),
 how often the truth was among the candidates, and paired bootstrap intervals of the differences to
@@ -43,7 +47,7 @@ from dreamnav_jax.refine.train import WorldTrainConfig
 
 CANDIDATE_SETS = ("grid", "lattice", "hybrid", "all", "prior<K>", "top<K>")
 PRIORS = ("auto", "gaussian", "lattice")
-# the likelihood weights the posterior rows choose among on validation pairs (0: the prior alone is also a row)
+# the likelihood weights the posterior rows choose among on held-out pairs (the prior alone is the scorer "prior")
 LIKELIHOOD_WEIGHTS = tuple(float(w) for w in np.logspace(-2, 5, 36))
 
 
@@ -59,7 +63,8 @@ def parse_method(method: str) -> tuple[str, str, int, bool]:
     from_prior = kind in ("prior", "top")
     ok = (score in SCORES + ("prior",) and (kind in CANDIDATE_SETS[:4] or (from_prior and 2 <= k <= 209))
           and selection in ("", "posterior") and (score != "prior" or (from_prior and not selection))
-          and (from_prior or not selection) and (kind != "all" or score == "warp"))
+          and (from_prior or not selection) and (kind != "all" or score == "warp")
+          and not (score == "oracle" and selection))  # the held-out buildings have no scenes to render
     if not ok:
         raise UserError(f"RefineEvalConfig.methods: {method!r} is not <scorer>/<candidates>[:posterior] with a scorer "
                         f"in {SCORES + ('prior',)} and candidates in {CANDIDATE_SETS} (K in 2..209). All 211 labels "
@@ -107,6 +112,13 @@ class RefineEvalConfig:
             parse_method(method)
         if self.prior not in PRIORS:
             raise UserError(f"RefineEvalConfig.prior={self.prior!r} is not one of {PRIORS}")
+        from dreamnav_jax.refine.inference import DENOISE_SPACES
+
+        if self.denoise_space not in DENOISE_SPACES:
+            raise UserError(f"RefineEvalConfig.denoise_space={self.denoise_space!r} is not one of {DENOISE_SPACES}")
+        if self.prune_keep < 0 or (self.prune_keep and self.prune_draws < 1):
+            raise UserError(f"RefineEvalConfig: prune_keep={self.prune_keep} must be >= 0, and pruning needs "
+                            f"prune_draws >= 1 (got {self.prune_draws})")
         if self.pairs < 0 or self.batch_pairs < 1 or self.lattice_k < 2 or self.denoise_draws < 1 or self.val_pairs < 1:
             raise UserError(f"RefineEvalConfig: pairs={self.pairs} must be >= 0, batch_pairs={self.batch_pairs} >= 1, "
                             f"lattice_k={self.lattice_k} >= 2, denoise_draws={self.denoise_draws} >= 1, "
@@ -179,6 +191,7 @@ class PairSet:
     geometric: np.ndarray
     fitted: np.ndarray
     warp_best: np.ndarray | None = None
+    warp_seconds_per_pair: float = 0.0  # what finding `warp_best` cost, part of every prior<K> row's cost
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -289,7 +302,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
                        labels, frames, coarse, log_prior, geometric.astype(np.float32), fitted)
 
     test = pair_set(config.split, data, data.index, rows, gt, source_frame)
-    needs_val = gt is not None and any(posterior for *_, posterior in parsed.values())
+    needs_val = any(posterior for *_, posterior in parsed.values())
     val = None
     if needs_val:  # the posterior's weight is chosen on the held-out training buildings
         val_data = load_data(coarse_config, progress=progress, features=True)
@@ -397,7 +410,8 @@ class _Context:
             return _lattice_labels()[order], np.take_along_axis(pairs.log_prior, order, axis=1)
         if kind == "prior":
             if pairs.warp_best is None:
-                pairs.warp_best = self.score(pairs, "warp", "all", 0)["chosen"]
+                every = self.score(pairs, "warp", "all", 0)
+                pairs.warp_best, pairs.warp_seconds_per_pair = every["chosen"], every["seconds_per_pair"]
             return prior_candidates(pairs.log_prior, k, geometric=pairs.geometric, fitted=pairs.fitted,
                                     warp_best=pairs.warp_best, sigmas=self.sigmas)
         return candidate_set(kind, pairs.coarse, lattice_k=self.config.lattice_k, sigmas=self.sigmas,
@@ -418,7 +432,8 @@ class _Context:
         if score == "prior":
             best = np.argmax(log_prior, axis=1)
             out = {"candidates": candidates, "log_prior": log_prior, "scores": -log_prior, "index": best,
-                   "chosen": candidates[np.arange(n), best], "seconds_per_pair": 0.0}
+                   "chosen": candidates[np.arange(n), best],
+                   "seconds_per_pair": pairs.warp_seconds_per_pair if kind == "prior" else 0.0}
             self._kept[key_] = out
             return out
         run = compiled_refine(score, config.ddim_steps, config.eta, config.denoise_draws, tuple(config.denoise_t_range),
@@ -464,8 +479,9 @@ class _Context:
                         "title": f"{building} frame {int(pairs.source_frame[i])}"})
         if kind == "all":
             candidates = np.broadcast_to(_lattice_labels(), (n, 211, 2))
+        seconds_per_pair = seconds / max(n, 1) + (pairs.warp_seconds_per_pair if kind == "prior" else 0.0)
         out = {"candidates": candidates, "log_prior": log_prior, "scores": scores, "index": best,
-               "chosen": candidates[np.arange(n), best], "seconds_per_pair": seconds / max(n, 1)}
+               "chosen": candidates[np.arange(n), best], "seconds_per_pair": seconds_per_pair}
         self._kept[key_] = out
         return out
 

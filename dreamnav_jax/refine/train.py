@@ -32,7 +32,8 @@ from dreamnav_jax.models.controlnet import ControlNet
 from dreamnav_jax.models.lora import add_lora
 from dreamnav_jax.pairuav import dataset
 from dreamnav_jax.refine import autoencoder
-from dreamnav_jax.refine.model import TIMESTEP_SAMPLING, TRAINABLE, WorldConfig, WorldModel, make_functions
+from dreamnav_jax.refine.model import (TIMESTEP_SAMPLING, TRAINABLE, RankingConfig, WorldConfig, WorldModel,
+                                       make_functions)
 from dreamnav_jax.refine.rgb_loss import RGBLossConfig, load_frozen
 
 
@@ -79,6 +80,9 @@ class WorldTrainConfig:
     self_pair_fraction: float = 0.0
     condition_dropout: float = 0.0
     rgb_loss: RGBLossConfig | None = None  # the paper's L_rgb (refine.rgb_loss); None: L_diff alone
+    # past the paper: the ranking term (refine.model.ranking_loss), the true action against its look-alikes and
+    # neighbours with the denoising error as the energy; a fine-tune phase of its own (weight 0: off)
+    ranking: RankingConfig = RankingConfig()
     seed: int = 0
     log_every: int = 10
     eval_every: int = 250
@@ -125,7 +129,8 @@ RESUMABLE_FIELDS = ("steps", "data_root", "vae_workdir", "init_from", "pretraine
                     "world.composite", "world.guidance_scale",
                     "log_every", "eval_every", "checkpoint_every", "val_pairs", "parallel", "vae.parallel", "compute_dtype")
 EVALUABLE_FIELDS = RESUMABLE_FIELDS + ("batch_size",)
-CURVES = {"train_keys": {"loss": "L (L_diff, + λ_rgb·L_rgb when set)", "loss_rgb": "L_rgb"},
+CURVES = {"train_keys": {"loss": "L (L_diff, + λ_rgb·L_rgb, + the ranking term when set)", "loss_rgb": "L_rgb",
+                        "loss_rank": "ranking cross-entropy"},
           "val_keys": {"val_loss": "validation L_diff (fixed draws)"}}
 
 
@@ -157,7 +162,8 @@ def functions_for(config: WorldTrainConfig, graphdef, params, scaling_factor: fl
                                                     trainable=TRAINABLE[config.world.phase],
                                                     timestep_sampling=config.timestep_sampling,
                                                     condition_dropout=config.condition_dropout,
-                                                    self_pair_fraction=config.self_pair_fraction)
+                                                    self_pair_fraction=config.self_pair_fraction,
+                                                    ranking=config.ranking if config.ranking.weight > 0 else None)
     return _FUNCTIONS[key]
 
 
