@@ -201,19 +201,26 @@ class Policies:
             return coarse
         return self._refined(policy, views, episodes, coarse, key)
 
-    def _stage1(self, views, features, episodes) -> np.ndarray:
+    def _coarse_batches(self, views, features, episodes):
+        """Stage I's batches of the current views (E, S, S, 3) against their episodes' targets: [(chunk, batch)],
+        each batch padded to `config.batch` (`_padded`) and its arrays JAX's."""
         import jax.numpy as jnp
 
-        t, size = self.target_features, self.coarse_config.coarse.image_px
-        current = resize(views, size)
-        out = np.zeros((len(views), 2), np.float32)
+        t, current = self.target_features, resize(views, self.coarse_config.coarse.image_px)
+        out = []
         for chunk, padded in _padded(len(views), self.config.batch):
             e = episodes[padded]
             batch = {"src_rgb": current[padded], "tgt_rgb": self.targets_coarse[e],
                      "kp_src": features["kp"][padded], "desc_src": features["desc"][padded],
                      "valid_src": features["valid"][padded], "kp_tgt": t["kp"][e], "desc_tgt": t["desc"][e],
                      "valid_tgt": t["valid"][e]}
-            heading, range_m = self.coarse_fns.predict(self.coarse_params, {k: jnp.asarray(v) for k, v in batch.items()})
+            out.append((chunk, {k: jnp.asarray(v) for k, v in batch.items()}))
+        return out
+
+    def _stage1(self, views, features, episodes) -> np.ndarray:
+        out = np.zeros((len(views), 2), np.float32)
+        for chunk, batch in self._coarse_batches(views, features, episodes):
+            heading, range_m = self.coarse_fns.predict(self.coarse_params, batch)
             out[chunk] = np.stack([np.asarray(heading), np.asarray(range_m)], axis=1)[: len(chunk)]
         return out
 
@@ -246,25 +253,15 @@ class Policies:
     def _top(self, views, episodes, coarse, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The K most probable labels under Stage I's distribution (its head, or the Gaussian of refine-eval's
         `stage_one_log_prior`) and their log prior: (E, K, 2), (E, K)."""
-        import jax.numpy as jnp
-
         from dreamnav_jax.pairuav.warp import lattice_labels
 
         use_head = self.config.prior == "lattice" or (self.config.prior == "auto" and self.coarse_fns.lattice_logprobs)
         if use_head:
             if self.coarse_fns.lattice_logprobs is None:
                 raise UserError(f"ServoConfig.prior='lattice', but {self.config.coarse_workdir} has no lattice head")
-            features, t = self._last_features, self.target_features
             log_prior = np.zeros((len(views), 211), np.float32)
-            current = resize(views, self.coarse_config.coarse.image_px)
-            for chunk, padded in _padded(len(views), self.config.batch):
-                e = episodes[padded]
-                batch = {"src_rgb": current[padded], "tgt_rgb": self.targets_coarse[e],
-                         "kp_src": features["kp"][padded], "desc_src": features["desc"][padded],
-                         "valid_src": features["valid"][padded], "kp_tgt": t["kp"][e], "desc_tgt": t["desc"][e],
-                         "valid_tgt": t["valid"][e]}
-                log_prior[chunk] = np.asarray(self.coarse_fns.lattice_logprobs(
-                    self.coarse_params, {key: jnp.asarray(v) for key, v in batch.items()}))[: len(chunk)]
+            for chunk, batch in self._coarse_batches(views, self._last_features, episodes):
+                log_prior[chunk] = np.asarray(self.coarse_fns.lattice_logprobs(self.coarse_params, batch))[: len(chunk)]
         else:
             from dreamnav_jax.training import last_validation
 
