@@ -165,8 +165,8 @@ class Predictor:
     def _refine(self, src, tgt, stage_i, features, batch):
         from dreamnav_jax.coarse import homography
         from dreamnav_jax.pairuav import geometry
-        from dreamnav_jax.pairuav.warp import lattice_labels
-        from dreamnav_jax.refine.refine_eval import candidate_set, compiled_refine, parse_method, prior_candidates
+        from dreamnav_jax.refine.refine_eval import (candidate_set, compiled_refine, parse_method, prior_candidates,
+                                                     select, top_candidates)
 
         config = self.refine_config
         score, kind, k, posterior = parse_method(self.method)
@@ -197,8 +197,7 @@ class Predictor:
                 full = np.asarray(geometry.lattice_log_prior(stage_i[None, 0], stage_i[None, 1],
                                                              heading_sigma_deg=sigmas[0], range_sigma_m=sigmas[1]))
             if kind == "top":
-                order = np.argsort(-full, axis=1, kind="stable")[:, :k]
-                candidates, log_prior = lattice_labels()[order], np.take_along_axis(full, order, axis=1)
+                candidates, log_prior = top_candidates(full, k)
             else:
                 every = compiled_refine("warp", 0, 0.0, 1, (0.0, 1.0), False, self.world_config.world.warp_hfov_deg,
                                         True)(None, world_src, world_tgt, None, key, None)
@@ -218,8 +217,7 @@ class Predictor:
         shown = np.asarray(result.candidates)[0] if kind == "all" else np.asarray(candidates)[0]
         action = np.asarray(result.action)[0]
         if posterior:  # as refine-eval selects: the scores without the prior, then the weighted sum
-            objective = np.where(np.isinf(scores), np.inf, self.likelihood_weight * scores - log_prior[0])
-            action = shown[int(np.argmin(objective))]
+            action = shown[int(select(scores[None], log_prior, self.likelihood_weight)[0])]
         return shown.astype(np.float32), scores.astype(np.float32), np.asarray(action, np.float32)
 
 

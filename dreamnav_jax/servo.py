@@ -253,7 +253,7 @@ class Policies:
     def _top(self, views, episodes, coarse, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The K most probable labels under Stage I's distribution (its head, or the Gaussian of refine-eval's
         `stage_one_log_prior`) and their log prior: (E, K, 2), (E, K)."""
-        from dreamnav_jax.pairuav.warp import lattice_labels
+        from dreamnav_jax.refine.refine_eval import top_candidates
 
         use_head = self.config.prior == "lattice" or (self.config.prior == "auto" and self.coarse_fns.lattice_logprobs)
         if use_head:
@@ -269,8 +269,7 @@ class Policies:
             log_prior = np.asarray(geometry.lattice_log_prior(
                 coarse[:, 0], coarse[:, 1], heading_sigma_deg=float(validation["mae_heading_deg"]),
                 range_sigma_m=float(validation["mae_range_m"])), np.float32)
-        order = np.argsort(-log_prior, axis=1, kind="stable")[:, :k]
-        return lattice_labels()[order], np.take_along_axis(log_prior, order, axis=1)
+        return top_candidates(log_prior, k)
 
 
 def run_episodes(config: ServoConfig, policy: str, policies: Policies, scenes: dict, building: np.ndarray,

@@ -209,14 +209,27 @@ def stage_one_log_prior(kind: str, fns, params, source, rows, batch_size: int, c
                                                  range_sigma_m=sigmas[1]), np.float32)
 
 
+def top_candidates(log_prior: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The top<K> set: per pair, the K labels of highest prior, best first (ties in label order): (candidates
+    (N, K, 2), their log prior (N, K)) of log-probabilities (N, 211) over `geometry.legal_step_differences`."""
+    order = np.argsort(-log_prior, axis=1, kind="stable")[:, :k]
+    return warp.lattice_labels()[order], np.take_along_axis(log_prior, order, axis=1)
+
+
+def select(scores: np.ndarray, log_prior: np.ndarray | None = None, likelihood_weight: float = 1.0) -> np.ndarray:
+    """The chosen candidate's index (N,) of scores (N, K): the least score, or with a log prior (N, K) the least
+    `posterior_objective` (numpy's, as `refine` computes it in JAX)."""
+    if log_prior is None:
+        return np.argmin(scores, axis=1)
+    return np.argmin(np.where(np.isinf(scores), np.inf, likelihood_weight * scores - log_prior), axis=1)
+
+
 def prior_candidates(log_prior: np.ndarray, k: int, *, geometric: np.ndarray, fitted: np.ndarray,
                      warp_best: np.ndarray, sigmas: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
     """The prior<K> set: per pair, the K labels of highest prior, then the geometric baseline's estimate snapped to the
     lattice where it verified a homography (else the prior's (K+1)-th), then the warp's best label over all 211:
     (candidates (N, K + 2, 2), their log prior (N, K + 2)). Every candidate is a legal label."""
-    from dreamnav_jax.pairuav.warp import lattice_labels
-
-    labels = lattice_labels()
+    labels = warp.lattice_labels()
     order = np.argsort(-log_prior, axis=1, kind="stable")
     snapped = np.stack(geometry.snap_to_lattice(geometric[:, 0], geometric[:, 1], heading_sigma_deg=sigmas[0],
                                                 range_sigma_m=sigmas[1]), axis=1)
@@ -238,8 +251,7 @@ def choose_likelihood_weight(scores: np.ndarray, log_prior: np.ndarray, candidat
     errors = errors.reshape(candidates.shape[:2])
     results = []
     for w in weights:
-        objective = np.where(np.isinf(scores), np.inf, w * scores - log_prior)
-        picked = errors[np.arange(len(gt)), np.argmin(objective, axis=1)]
+        picked = errors[np.arange(len(gt)), select(scores, log_prior, w)]
         stats = {"sr_polar": float(np.mean(picked < metrics.SUCCESS_RADIUS_M)),
                  "mean_polar_error_m": float(np.mean(picked)),
                  "selector_accuracy": float(np.mean(np.isclose(picked, errors.min(axis=1), atol=1e-3)))}
@@ -291,7 +303,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
                         "head (CoarseConfig.lattice_weight = 0): use prior='gaussian' or 'auto'")
 
     def pair_set(name, loaded, data_index, pair_rows, labels, frames):
-        features = loaded.features
+        features = loaded.features  # the split's whole feature table, shared by its sub-indices
         source = loader.PairSource(data_index, loaded.images, features)
         coarse = predict_rows(fns, coarse_params, source, pair_rows, coarse_config.batch_size).astype(np.float32)
         log_prior = stage_one_log_prior(prior_kind, fns, coarse_params, source, pair_rows, coarse_config.batch_size,
@@ -322,9 +334,8 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
 
     predictions = {"Stage I": test.coarse, "Stage I + snap": snap_predictions(test.coarse, validation),
                    "geometric": test.geometric}
-    labels = _lattice_labels()
     if prior_kind == "lattice":
-        predictions["Stage I lattice head"] = labels[np.argmax(test.log_prior, axis=1)]
+        predictions["Stage I lattice head"] = warp.lattice_labels()[np.argmax(test.log_prior, axis=1)]
     extra: dict[str, dict] = {}
     shown: list[dict] = []
     drawn = next((m for m in methods if m == "imagine/grid"), None) if config.pictures and gt is not None else None
@@ -339,8 +350,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
             on_val = context.score(val, score, kind, k)
             weight, val_stats = choose_likelihood_weight(on_val["scores"], on_val["log_prior"], on_val["candidates"],
                                                          val.gt)
-            objective = np.where(np.isinf(result["scores"]), np.inf, weight * result["scores"] - result["log_prior"])
-            chosen_index = np.argmin(objective, axis=1)
+            chosen_index = select(result["scores"], result["log_prior"], weight)
             extra[name].update(likelihood_weight=weight, val_pairs=len(val), **{f"val_{k_}": v for k_, v in
                                                                                  val_stats.items()})
         candidates = result["candidates"]
@@ -388,12 +398,6 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     return {**result, "predictions": predictions}
 
 
-def _lattice_labels() -> np.ndarray:
-    from dreamnav_jax.pairuav.warp import lattice_labels
-
-    return lattice_labels()
-
-
 class _Context:
     """Scores a pair set's candidates with one scorer, batch by batch, one compiled function per setting; the
     scores of a (pair set, scorer, candidates) are kept, so a posterior row reuses its likelihood row's."""
@@ -406,8 +410,7 @@ class _Context:
 
     def candidates(self, pairs: PairSet, kind: str, k: int) -> tuple[np.ndarray, np.ndarray | None]:
         if kind == "top":
-            order = np.argsort(-pairs.log_prior, axis=1, kind="stable")[:, :k]
-            return _lattice_labels()[order], np.take_along_axis(pairs.log_prior, order, axis=1)
+            return top_candidates(pairs.log_prior, k)
         if kind == "prior":
             if pairs.warp_best is None:
                 every = self.score(pairs, "warp", "all", 0)
@@ -478,7 +481,7 @@ class _Context:
                                                self.world_config.image_px) if self.scenes else None,
                         "title": f"{building} frame {int(pairs.source_frame[i])}"})
         if kind == "all":
-            candidates = np.broadcast_to(_lattice_labels(), (n, 211, 2))
+            candidates = np.broadcast_to(warp.lattice_labels(), (n, 211, 2))
         seconds_per_pair = seconds / max(n, 1) + (pairs.warp_seconds_per_pair if kind == "prior" else 0.0)
         out = {"candidates": candidates, "log_prior": log_prior, "scores": scores, "index": best,
                "chosen": candidates[np.arange(n), best], "seconds_per_pair": seconds_per_pair}
