@@ -243,6 +243,8 @@ def test_refine_eval_on_the_same_pairs_as_stage_one(root, trained_world, tmp_pat
     assert list(table) == ["Stage I", "Stage I + snap", "geometric", "Stage I + imagine/grid", "Stage I + denoise/lattice",
                            "Stage I + oracle/lattice", "Stage I + oracle/hybrid"]
     assert all(row["n"] == 5 for row in table.values())
+    index = dataset.load_index(root, "test_labelled", progress=False)
+    assert result["self_pairs"] == 0 and np.all(index.image_a[result["rows"]] != index.image_b[result["rows"]])
     # Stage I's row is eval-coarse's predictions on the same pairs
     evaluate(coarse, tmp_path / "coarse", "test_labelled", progress=False)
     full = load_predictions(tmp_path / "coarse" / "predictions-test_labelled.npz")

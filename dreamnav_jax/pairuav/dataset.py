@@ -503,6 +503,14 @@ def load_labels(index: PairIndex) -> tuple[np.ndarray, np.ndarray]:
 # Splits
 
 
+def sample_moving_pairs(index: PairIndex, pairs: int, seed: int) -> np.ndarray:
+    """`pairs` seeded rows of an index, sorted, never a self-pair (an image with itself: its MSE is 0, its PSNR
+    unbounded and its action (0°, 0 m) free, so one of them moves a sample's mean by dB or points)."""
+    moving = np.flatnonzero(np.asarray(index.image_a) != np.asarray(index.image_b))
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(moving, size=min(pairs, len(moving)), replace=False))
+
+
 def split_by_building(index: PairIndex, *, val_buildings: int = 70, seed: int | None = None) -> tuple[PairIndex, PairIndex]:
     """(train, validation) indices over disjoint whole buildings.
 

@@ -159,14 +159,6 @@ def wrong_actions(label: np.ndarray, source_distance_m: float) -> np.ndarray:
     return np.stack(out)
 
 
-def fidelity_sample(index, pairs: int, seed: int) -> np.ndarray:
-    """`pairs` seeded rows of an index, sorted, never a self-pair (its MSE is 0 and its PSNR unbounded: one of
-    them lifts a mean by dB)."""
-    moving = np.flatnonzero(np.asarray(index.frame_a) != np.asarray(index.frame_b))
-    rng = np.random.default_rng(seed)
-    return np.sort(rng.choice(moving, size=min(pairs, len(moving)), replace=False))
-
-
 def _sensitivity(errors: np.ndarray) -> np.ndarray:
     """errors (9,) MSE to the target of the views at the truth (first) and the 8 wrong actions → per wrong action
     1 if the truth's view is closer, 0.5 for a tie (views that ignore the pose are identical), else 0."""
@@ -276,7 +268,7 @@ def evaluate_world(config: WorldTrainConfig, workdir: str | Path, splits=("test_
         else:
             candidates = np.arange(len(index))
         sub = index.select(candidates)
-        rows = candidates[fidelity_sample(sub, pairs, seed)]
+        rows = candidates[dataset.sample_moving_pairs(sub, pairs, seed)]
         images = image_cache(index, config.image_px, progress=progress)
         result, shown = evaluate_split(config, world_params, vae, index, rows, images, split, tour_split=tour_split,
                                        ddim_steps=ddim_steps, seed=seed, pictures=pictures, progress=progress)

@@ -2,7 +2,8 @@
 
     dreamnav refine-eval --config experiments/synth_refine.py [--split test_labelled] [--pairs 64]
 
-On a fixed, seeded subset of a labelled split (the same pairs for every row), it predicts with the Stage I
+On a fixed, seeded subset of a labelled split (the same pairs for every row, none of them an image with itself:
+its action (0°, 0 m) comes free and one such pair moves a 64-pair mean by points), it predicts with the Stage I
 run, then refines those predictions with each method: a scorer ("imagine", the paper's; "denoise";
 "oracle", the synthetic world's true views: the upper bound of a perfect world model) × a candidate set
 ("grid", the paper's 3×3 offsets; "lattice", the K most likely legal labels under Stage I's prediction;
@@ -83,7 +84,7 @@ class RefineEvalConfig:
     coarse: TrainConfig  # Stage I's experiment
     coarse_workdir: str
     split: str = "test_labelled"  # labelled (metrics); the oracle rows also need the synthetic world's scenes
-    pairs: int = 64  # the seeded subset; 0: every pair
+    pairs: int = 64  # the seeded subset, never a self-pair; 0: every pair, self-pairs included
     seed: int = 0
     methods: tuple = ("imagine/grid", "denoise/grid", "denoise/lattice", "denoise/hybrid", "oracle/grid",
                       "oracle/lattice", "oracle/hybrid")  # scorer/candidates
@@ -281,9 +282,10 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     learned = any(score not in ("warp", "prior") for score, *_ in parsed.values())
     world_params = load_world_params(world_config, config.world_workdir) if learned else None
     index = dataset.load_index(config.data_root, config.split, progress=progress)
-    rng = np.random.default_rng(config.seed)
-    n = len(index) if config.pairs == 0 else min(config.pairs, len(index))
-    rows = np.sort(rng.choice(len(index), size=n, replace=False))
+    # a sample leaves out the self-pairs (an image with itself, action (0°, 0 m) for free); the whole split keeps them
+    rows = (np.arange(len(index)) if config.pairs == 0 else dataset.sample_moving_pairs(index, config.pairs, config.seed))
+    n = len(rows)
+    self_pairs = int(np.sum(index.image_a[rows] == index.image_b[rows]))
     try:
         gt_all, source_frame_all = dataset.load_labels(index)
         gt, source_frame = gt_all[rows], source_frame_all[rows]
@@ -318,8 +320,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     val = None
     if needs_val:  # the posterior's weight is chosen on the held-out training buildings
         val_data = load_data(coarse_config, progress=progress, features=True)
-        val_rows = np.sort(np.random.default_rng(config.seed + 2).choice(
-            len(val_data.val), size=min(config.val_pairs, len(val_data.val)), replace=False))
+        val_rows = dataset.sample_moving_pairs(val_data.val, config.val_pairs, config.seed + 2)
         val_gt = np.stack([val_data.val.heading_deg[val_rows], val_data.val.range_m[val_rows]], 1)
         val = pair_set(HELDOUT, val_data, val_data.val, val_rows, val_gt, val_data.val.frame_a[val_rows])
 
@@ -384,7 +385,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     prior_summary = {config.split: metrics.lattice_summary(test.log_prior, gt)}
     if val is not None:
         prior_summary[HELDOUT] = metrics.lattice_summary(val.log_prior, val.gt)
-    result = {"split": config.split, "pairs": int(n), "rows": [int(r) for r in rows], "lattice_sigmas": list(sigmas),
+    result = {"split": config.split, "pairs": int(n), "self_pairs": self_pairs, "rows": [int(r) for r in rows], "lattice_sigmas": list(sigmas),
               "geometric_fitted": float(np.mean(test.fitted)), "ddim_steps": config.ddim_steps,
               "denoise_draws": config.denoise_draws, "prior": prior_kind, "prior_summary": prior_summary,
               "table": table}
@@ -564,7 +565,8 @@ def _slug(name: str) -> str:
 
 def format_report(result: dict) -> str:
     table = result["table"]
-    lines = [f"refine on {result['pairs']} seeded pairs of {result['split']} (the same pairs for every row; DDIM "
+    kept = (f"{result['self_pairs']} of them self-pairs" if result.get("self_pairs") else "no self-pair")
+    lines = [f"refine on {result['pairs']} seeded pairs of {result['split']} ({kept}; the same pairs for every row; DDIM "
              f"{result['ddim_steps']} steps, {result['denoise_draws']} denoising draws; lattice sigmas "
              f"{result['lattice_sigmas'][0]:.1f} deg, {result['lattice_sigmas'][1]:.1f} m; geometric fit on "
              f"{result['geometric_fitted']:.0%} of the pairs)",
