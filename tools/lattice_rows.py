@@ -1,0 +1,166 @@
+"""The refine rows that need no sampling loop, on a whole split: Stage I's lattice head alone (its argmax), and the
+warp over the head's top K labels (K = 9, 27, 54), alone and as the posterior with the head as its prior (the
+weight chosen on held-out training buildings, as refine-eval chooses it), beside Stage I, its snap and the warp over
+all 211 labels. The warp of a label does not depend on the other candidates, so each pair's 211 labels are warped
+once and every K is read off them (refine-eval warps each row's candidates again, which is what its s/pair counts).
+
+    .venv/bin/python tools/lattice_rows.py --config experiments/synth_refine_posterior.py --out runs/demo/lattice_rows
+
+Self-pairs (an image with itself: action (0°, 0 m)) are left out of the table and reported apart. Writes
+`<out>/lattice-rows-<split>.json` and `.txt`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from dreamnav_jax.coarse.evaluate import snap_predictions
+from dreamnav_jax.coarse.train import load_data, load_trained, predict_rows
+from dreamnav_jax.config import load_experiment
+from dreamnav_jax.data import loader
+from dreamnav_jax.data.images import image_cache
+from dreamnav_jax.fileio import write_text_atomic
+from dreamnav_jax.pairuav import dataset, metrics, warp
+from dreamnav_jax.refine.inference import refine_over_lattice
+from dreamnav_jax.refine.refine_eval import (_paired_interval, choose_likelihood_weight, per_pair_errors, select,
+                                             stage_one_log_prior)
+from dreamnav_jax.training import last_validation
+
+KS = (9, 27, 54)
+
+
+def warp_scores(index, rows: np.ndarray, images: np.ndarray, hfov_deg: float, batch: int) -> tuple[np.ndarray, float]:
+    """The warp's scores (N, 211) of every legal label for the pairs `rows`, and the seconds per pair (no compile)."""
+    from tqdm.auto import tqdm
+
+    run = jax.jit(lambda s, t: refine_over_lattice(s, t, hfov_deg=hfov_deg).scores)
+    out = np.zeros((len(rows), 211), np.float32)
+    seconds = 0.0
+    for number, start in enumerate(tqdm(range(0, len(rows), batch), desc="warp over 211 labels", leave=False)):
+        part = np.arange(start, min(start + batch, len(rows)))
+        pad = np.concatenate([part, np.full(batch - len(part), part[-1])])
+        a, b = images[index.image_a[rows[pad]]], images[index.image_b[rows[pad]]]
+        if number == 0:
+            jax.block_until_ready(run(a, b))
+        started = time.perf_counter()
+        out[part] = np.asarray(run(a, b))[: len(part)]
+        seconds += time.perf_counter() - started
+    return out, seconds / max(len(rows), 1)
+
+
+def stage_one(config, coarse_config, split: str | None, rows_of, progress: bool):
+    """(index, rows, Stage I's predictions (N, 2), its log prior (N, 211), labels (N, 2), source frames (N,))."""
+    data = load_data(coarse_config, progress=progress, features=True, **({"split": split} if split else {}))
+    fns, params = load_trained(coarse_config, config.coarse_workdir, data.feature_size_px)
+    if fns.lattice_logprobs is None:
+        sys.exit(f"{config.coarse_workdir}: this Stage I run has no lattice head (CoarseConfig.lattice_weight = 0)")
+    index = data.index if split else data.val
+    rows = rows_of(index)
+    source = loader.PairSource(index, data.images, data.features)
+    coarse = predict_rows(fns, params, source, rows, coarse_config.batch_size).astype(np.float32)
+    log_prior = stage_one_log_prior("lattice", fns, params, source, rows, coarse_config.batch_size, coarse, (1.0, 1.0))
+    gt = np.stack([index.heading_deg[rows], index.range_m[rows]], 1).astype(np.float32)
+    if not np.isfinite(gt).all():
+        sys.exit(f"{split or 'the training split'}: has pairs without labels; the table needs a labelled split")
+    return index, rows, coarse, log_prior, gt, index.frame_a[rows]
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", required=True, help="a refine-eval experiment with a lattice Stage I")
+    parser.add_argument("--data", default=None, help="data root (default: the config's)")
+    parser.add_argument("--split", default=None, help="a labelled split (default: the config's)")
+    parser.add_argument("--out", required=True, help="folder for lattice-rows-<split>.json and .txt")
+    parser.add_argument("--pairs", type=int, default=0, help="a seeded sample of this many pairs (0: the whole split)")
+    parser.add_argument("--batch", type=int, default=8)
+    args = parser.parse_args(argv)
+    config = load_experiment(args.config, data_root=args.data)
+    split = args.split or config.split
+    coarse_config = dataclasses.replace(config.coarse, data_root=config.data_root)
+    hfov_deg = config.world.world.warp_hfov_deg
+
+    index, rows, coarse, log_prior, gt, frames = stage_one(
+        config, coarse_config, split,
+        lambda ix: dataset.sample_moving_pairs(ix, args.pairs, config.seed) if args.pairs else np.arange(len(ix)),
+        progress=True)
+    images = image_cache(index, config.world.image_px, progress=True)
+    scores, seconds_per_pair = warp_scores(index, rows, images, hfov_deg, args.batch)
+    val_index, val_rows, _, val_prior, val_gt, _ = stage_one(
+        config, coarse_config, None, lambda ix: dataset.sample_moving_pairs(ix, config.val_pairs, config.seed + 2),
+        progress=True)
+    val_images = image_cache(val_index, config.world.image_px, progress=True)
+    val_scores, _ = warp_scores(val_index, val_rows, val_images, hfov_deg, args.batch)
+
+    labels = warp.lattice_labels()
+    order, val_order = np.argsort(-log_prior, axis=1, kind="stable"), np.argsort(-val_prior, axis=1, kind="stable")
+    predictions = {"Stage I": coarse, "Stage I + snap": snap_predictions(coarse, last_validation(config.coarse_workdir)),
+                   "lattice head (argmax)": labels[order[:, 0]]}
+    extra: dict[str, dict] = {}
+    for k in KS:
+        take = lambda a, o: np.take_along_axis(a, o[:, :k], axis=1)  # noqa: E731
+        candidates = labels[order[:, :k]]
+        chosen = select(take(scores, order))
+        weight, val_stats = choose_likelihood_weight(take(val_scores, val_order), take(val_prior, val_order),
+                                                     labels[val_order[:, :k]], val_gt)
+        posterior = select(take(scores, order), take(log_prior, order), weight)
+        errors = metrics.polar_error_m(candidates.reshape(-1, 2), np.repeat(gt, k, axis=0)).reshape(-1, k)
+        for name, picked in ((f"warp x top {k}", chosen), (f"warp x top {k}: posterior", posterior)):
+            predictions[name] = candidates[np.arange(len(rows)), picked]
+            extra[name] = {"truth_in_candidates": float(np.mean(errors.min(axis=1) < 1e-3)),
+                           "selector_accuracy": float(np.mean(np.isclose(errors[np.arange(len(rows)), picked],
+                                                                         errors.min(axis=1), atol=1e-3)))}
+        extra[f"warp x top {k}: posterior"].update(likelihood_weight=weight, **{f"val_{s}": v for s, v in
+                                                                             val_stats.items()})
+    predictions["warp over all 211 labels"] = labels[np.argmin(scores, axis=1)]
+
+    moving = index.image_a[rows] != index.image_b[rows]
+    rng = np.random.default_rng(config.seed + 1)
+    base = per_pair_errors(coarse[moving], gt[moving])
+    table, self_pairs = {}, {}
+    for name, pred in predictions.items():
+        row = metrics.summarize(pred[moving], gt[moving], frames[moving])
+        row.update(extra.get(name, {}))
+        if name != "Stage I":
+            ours = per_pair_errors(pred[moving], gt[moving])
+            row["vs_stage1_95"] = {m: _paired_interval(ours[m], base[m], rng, 2000) for m in base}
+        table[name] = row
+        if (~moving).any():
+            self_pairs[name] = float(np.mean(metrics.polar_error_m(pred[~moving], gt[~moving])
+                                             < metrics.SUCCESS_RADIUS_M))
+    result = {"split": split, "pairs": int(moving.sum()), "self_pairs": int((~moving).sum()),
+              "warp_seconds_per_pair": seconds_per_pair, "val_pairs": int(len(val_rows)),
+              "prior_summary": metrics.lattice_summary(log_prior[moving], gt[moving]), "table": table,
+              "self_pairs_sr_polar": self_pairs}
+    lines = [f"{split}: {result['pairs']} pairs, no self-pair (the {result['self_pairs']} self-pairs apart); the warp "
+             f"over 211 labels {seconds_per_pair:.3f} s/pair; posterior weights chosen on {len(val_rows)} held-out "
+             "pairs", metrics.metrics_table(table), "",
+             f"{'':30s} {'selector':>9s} {'in set':>7s}   95 % interval vs Stage I: MAE_H, MAE_R, SR polar (points)"]
+    for name, row in table.items():
+        ci = row.get("vs_stage1_95")
+        if ci is None:
+            continue
+        sel = f"{row['selector_accuracy']:9.1%} {row['truth_in_candidates']:7.1%}" if "selector_accuracy" in row else " " * 17
+        lines.append(f"{name:30s} {sel}   [{ci['mae_heading_deg'][0]:+.1f}, {ci['mae_heading_deg'][1]:+.1f}] "
+                     f"[{ci['mae_range_m'][0]:+.1f}, {ci['mae_range_m'][1]:+.1f}] "
+                     f"[{100 * ci['sr_polar'][0]:+.1f}, {100 * ci['sr_polar'][1]:+.1f}]"
+                     + (f"  weight {row['likelihood_weight']:.3g}" if "likelihood_weight" in row else ""))
+    if self_pairs:
+        lines.append("self-pairs, SR polar: " + ", ".join(f"{n} {v:.0%}" for n, v in self_pairs.items()))
+    text = "\n".join(lines)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out / f"lattice-rows-{split}.json", json.dumps(result, indent=2) + "\n")
+    write_text_atomic(out / f"lattice-rows-{split}.txt", text + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
