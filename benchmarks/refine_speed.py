@@ -8,9 +8,10 @@
 3. The ε-network's share of the measured matmul peak inside refine: FLOPs of the compiled imagine call
    (XLA's cost analysis) per second.
 4. More candidates at the same cost ("denoise", `--pairs` pairs per call, one compiled function per K): seconds per
-   pair at K = 11, 29 and 56 (the prior<9>, prior<27> and prior<54> sets of refine-eval), one-way in ε space and
-   bidirectional, and at K = 29 and 56 pruned in two rounds (half the draws on every candidate, the other half on
-   the best third), as ratios to K = 11 one-way with all the draws: the issue's bound is 3x for 27 candidates.
+   pair at K = 9 (the 3×3 grid's count, and the lattice sets'), 27 and 54 (the top<K> sets of refine-eval), 29 and 56
+   (prior<27>, prior<54>), one-way in ε space and bidirectional, and at K = 27 and 54 pruned in two rounds (half the
+   draws on every candidate, the other half on the best third), as ratios to K = 9 one-way with all the draws: the
+   bound is 3x for 27 candidates.
    (`--skip-grid` runs this part only.)
 """
 
@@ -107,9 +108,11 @@ def candidate_counts(wp, src, tgt, draws: int) -> None:
     labels = jnp.asarray(warp.lattice_labels())
     B = src.shape[0]
     base = None
-    print(f"  denoise, {draws} draws, {B} pairs per call: seconds per pair by candidates (ratio to K = 11 one-way)")
-    settings = [(11, {}), (29, {}), (56, {}), (11, {"bidirectional": True}), (29, {"bidirectional": True}),
-                (29, {"prune_keep": 10}), (56, {"prune_keep": 19}), (29, {"prune_keep": 10, "bidirectional": True})]
+    print(f"  denoise, {draws} draws, {B} pairs per call: seconds per pair by candidates (ratio to K = 9 one-way, "
+          "the paper's grid and the demo's lattice sets)")
+    settings = [(9, {}), (27, {}), (29, {}), (54, {}), (56, {}), (9, {"bidirectional": True}),
+                (27, {"bidirectional": True}), (27, {"prune_keep": 9}), (54, {"prune_keep": 18}),
+                (27, {"prune_keep": 9, "bidirectional": True})]
     for k, options in settings:
         candidates = jnp.broadcast_to(labels[jnp.arange(k) * (211 // k)], (B, k, 2))
         split = {"draws": draws // 2, "prune_draws": draws - draws // 2} if "prune_keep" in options else {"draws": draws}

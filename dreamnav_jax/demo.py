@@ -260,7 +260,8 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     if any(r.errors for r in reports):
         raise RuntimeError("the demo data set failed its own check")
 
-    phases.start("Stage I training", f"features, then {len(config.rows)} rows; checkpoints in {out}/<experiment>")
+    phases.start("Stage I training", f"features, then {len(config.rows)} rows and (c'), the lattice head; checkpoints "
+                 f"in {out}/<experiment>")
     for name, filename in config.rows:
         experiment = exps["rows"][filename]
         t = time.perf_counter()
