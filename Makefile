@@ -7,7 +7,7 @@ QUICK ?=
 DEMO_OUT ?= $(if $(QUICK),runs/demo-quick,runs/demo)
 DEMO_FLAGS := $(if $(QUICK),--quick,)
 
-.PHONY: demo test install check-data clean-demo demo-data train-coarse eval-coarse train-vae train-world eval-world \
+.PHONY: demo test test-numerics install check-data clean-demo demo-data train-coarse eval-coarse train-vae train-world eval-world \
         refine-eval servo
 
 # The stamp is remade whenever pyproject.toml changes, so a new dependency installs itself.
@@ -32,6 +32,20 @@ test: install
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile $(PYTEST_ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests"; exit 0; fi; \
 	exit $$rc
+
+# The suite as another machine computes it (not part of `make test`): XLA's code limited to SSE4.2 and its older
+# fusion emitters, LAPACK on OpenBLAS's Prescott kernels (jnp.linalg.inv runs scipy's OpenBLAS, which picks its
+# kernels by the CPU whatever XLA's flags say). A tolerance tighter than the float32 error of its paths fails here
+# before it fails on a user's machine; tools/tolerance_margins.py then lists the comparisons nearest their
+# tolerance. x86-64 only (the flags name x86 instruction sets); NUMERICS_XLA_FLAGS tries others.
+NUMERICS_XLA_FLAGS ?= --xla_cpu_max_isa=SSE4_2 --xla_cpu_use_fusion_emitters=false
+NUMERICS_OPENBLAS  ?= Prescott
+NUMERICS_DIR       ?= runs/test-numerics
+test-numerics: install
+	rm -rf $(NUMERICS_DIR)
+	XLA_FLAGS="$(NUMERICS_XLA_FLAGS)" OPENBLAS_CORETYPE=$(NUMERICS_OPENBLAS) TOLERANCE_MARGINS_DIR=$(NUMERICS_DIR) \
+	PYTHONPATH=tools $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile -p tolerance_margins $(PYTEST_ARGS); rc=$$?; \
+	$(PY) tools/tolerance_margins.py $(NUMERICS_DIR) --top 20; exit $$rc
 
 # Stage I on an experiment config (default: the CPU-sized synthetic demo, whose data `demo-data` renders).
 # The workdir defaults to the one `make demo` uses, so the two share checkpoints.

@@ -50,3 +50,23 @@ def ddim_reference(predict_noise, alphas_cumprod, x_T, noise, *, num_inference_s
         if eta > 0:
             sample = sample + std_dev_t * np.asarray(noise[i], np.float64)
     return sample
+
+
+def plane_warp_source_px(heading_deg, range_m, source_distance_m, size_px, hfov_deg):
+    """The protocol's warp by ray casting, in float64: for each target pixel centre (H, H), the source pixel
+    (x, y) (pixel-corner coordinates, (H, H, 2)) that sees the same point of the ground plane z = 0, and where that
+    point lies in front of both cameras (H, H) bool. No homography and no inverse: the reference for the warp's
+    coordinates (`pairuav.warp.warp_image`)."""
+    from dreamnav_jax.pairuav import geometry
+
+    source_position, source_rotation = geometry.camera_pose(0.0, float(source_distance_m))
+    target_position, target_rotation = geometry.camera_pose(float(heading_deg),
+                                                            float(source_distance_m) + float(range_m))
+    intrinsics = geometry.camera_intrinsics(size_px, size_px, hfov_deg)
+    centres = np.arange(size_px) + 0.5
+    u, v = np.meshgrid(centres, centres, indexing="xy")
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(intrinsics).T @ target_rotation.T  # world
+    along = -target_position[2] / rays[..., 2]
+    ground = target_position + along[..., None] * rays
+    source_px, source_depth = geometry.project(ground, source_position, source_rotation, intrinsics)
+    return source_px, (along > 0) & (source_depth > 0)

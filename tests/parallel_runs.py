@@ -95,10 +95,21 @@ def losses(workdir) -> list[float]:
 
 
 def max_difference(a, b) -> float:
+    return float(np.max(_differences(a, b)))
+
+
+def bulk_difference(a, b) -> float:
+    """The 99.9th percentile over every parameter value of |a − b|: what the bulk of two runs' parameters differ
+    by, past the few near-zero-gradient components Adam may move by a whole step in one run and not the other
+    (numerics.adam_atol)."""
+    return float(np.quantile(_differences(a, b), 0.999))
+
+
+def _differences(a, b) -> np.ndarray:
     import jax
 
-    return max(float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64))))
-               for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    return np.concatenate([np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64)).ravel()
+                           for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b))])
 
 
 def coarse_state(config):
@@ -129,6 +140,9 @@ def mesh(root: Path, out: Path) -> None:
     result["coarse_losses"] = {name: losses(work / name) for name in runs}
     result["coarse_param_diff"] = {name: max_difference(states[name]["params"], states["one"]["params"])
                                    for name in runs}
+    result["coarse_param_bulk_diff"] = {name: bulk_difference(states[name]["params"], states["one"]["params"])
+                                        for name in runs}
+    result["coarse_optimizer"] = {"learning_rate": config.learning_rate, "steps": config.steps}
     fsdp = sharding.DataParallel(sharding.ParallelConfig(data_axis=2, model_axis=2, min_shard_size=256), 8)
     specs = jax.tree.leaves(fsdp.shardings_of(states["one"]["params"]))
     result["fsdp_sharded_leaves"] = sum(s.spec != jax.sharding.PartitionSpec() for s in specs)
@@ -153,6 +167,8 @@ def mesh(root: Path, out: Path) -> None:
     wstates = {name: final_state(wconfig, work / f"world_{name}", init) for name in world_runs}
     result["world_losses"] = {name: losses(work / f"world_{name}") for name in world_runs}
     result["world_param_diff"] = max_difference(wstates["data4"]["params"], wstates["one"]["params"])
+    result["world_param_bulk_diff"] = bulk_difference(wstates["data4"]["params"], wstates["one"]["params"])
+    result["world_optimizer"] = {"learning_rate": wconfig.learning_rate, "steps": wconfig.steps}
     result["world_param_change"] = max_difference(wstates["one"]["params"], jax.tree.map(np.asarray, params))
     out.write_text(json.dumps(result, indent=1))
 

@@ -11,6 +11,7 @@ from dreamnav_jax.errors import UserError
 from dreamnav_jax.pairuav import dataset
 from dreamnav_jax.pairuav.geometry import apply_homography
 
+from numerics import EPS32
 from oracles import splat_displacements_reference
 
 
@@ -32,7 +33,12 @@ def test_pure_translation_gives_a_constant_field():
     points = np.stack([xs.ravel(), ys.ravel()], -1).astype(np.float32) + 0.3
     disp = np.tile(np.array([[4.0, -2.5]], np.float32), (len(points), 1))
     field = np.asarray(cues.splat_displacements(points, disp, np.ones(len(points), np.float32), 24, 32, sigma_px=3.0))
-    np.testing.assert_allclose(field, np.broadcast_to([4.0, -2.5], field.shape), rtol=1e-3)
+    # constant up to eq. 1's ε, which shrinks the field by ε/(Σκ + ε) where the kernels' sum Σκ is smallest (the
+    # corners; from the float64 reference): that, plus float32 rounding of the two sums over K points (γ_K each)
+    shrink = 1.0 - splat_displacements_reference(points, np.ones_like(disp), np.ones(len(points)), 24, 32,
+                                                 sigma_px=3.0)
+    rtol = shrink.max() + 2 * len(points) * EPS32
+    np.testing.assert_allclose(field, np.broadcast_to([4.0, -2.5], field.shape), rtol=rtol)
     # a field far from any match shrinks to zero, as eq. 1 intends
     lonely = np.asarray(cues.splat_displacements(points[:1], disp[:1], np.ones(1, np.float32), 24, 32, sigma_px=1.0))
     assert np.abs(lonely[-1, -1]).max() < 1e-3 and np.abs(lonely[2, 2] - [4.0, -2.5]).max() < 1e-2

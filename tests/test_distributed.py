@@ -17,6 +17,8 @@ from dreamnav_jax.errors import UserError
 sys.path.insert(0, str(Path(__file__).parent))
 import parallel_runs  # noqa: E402
 
+from numerics import adam_atol, bulk_atol  # noqa: E402
+
 TESTS = Path(__file__).parent
 
 
@@ -65,8 +67,12 @@ def test_two_processes_train_and_evaluate_like_one_and_their_checkpoints_restore
     np.testing.assert_allclose(*losses, rtol=1e-5)
     two = parallel_runs.final_state(config, workdir, parallel_runs.coarse_state(config))  # restored on 1 process
     one = parallel_runs.final_state(config, tmp_path / "one", parallel_runs.coarse_state(config))
+    # one process against two: the all-reduce sums the gradients in another order, and Adam's normalised steps
+    # can turn that rounding into a whole step for a near-zero-gradient component (numerics.adam_atol)
     difference = parallel_runs.max_difference(two, one)
-    assert difference < 1e-4
+    bulk = parallel_runs.bulk_difference(two, one)
+    assert difference <= adam_atol(config.learning_rate, config.steps)
+    assert bulk <= bulk_atol(config.learning_rate, config.steps), bulk
 
     # the two evaluate together: the predictions gathered in the split's order, the files and the table written once
     outputs = two_processes("eval-coarse", "--config", str(experiment), "--workdir", str(workdir), "--split", "val",
@@ -87,13 +93,16 @@ def test_two_processes_train_and_evaluate_like_one_and_their_checkpoints_restore
     _, vae_params, _, _ = autoencoder.init_state(vae_config)
     vae_two = parallel_runs.final_state(vae_config, tmp_path / "vae_two", {"params": vae_params})
     vae_one = parallel_runs.final_state(vae_config, tmp_path / "vae_one", {"params": vae_params})
-    vae_difference = parallel_runs.max_difference(vae_two, vae_one)
-    assert vae_difference < 1e-4
+    vae_difference = parallel_runs.max_difference(vae_two, vae_one)  # 1.2e-4 seen under fast-math numerics
+    vae_bulk = parallel_runs.bulk_difference(vae_two, vae_one)
+    assert vae_difference <= adam_atol(vae_config.learning_rate, vae_config.steps)
+    assert vae_bulk <= bulk_atol(vae_config.learning_rate, vae_config.steps), vae_bulk
     scales = [json.loads((tmp_path / f"vae_{n}" / "latent_scale.json").read_text())["scaling_factor"]
               for n in ("two", "one")]
     np.testing.assert_allclose(*scales, rtol=1e-4)
-    print(f"2 processes against 1: losses {losses}, state max abs difference {difference:.2e}, predictions' heading "
-          f"{prediction_difference:.2e} deg; VAE parameters {vae_difference:.2e}, latent scale {scales}")
+    print(f"2 processes against 1: losses {losses}, state max abs difference {difference:.2e} (99.9 % within "
+          f"{bulk:.2e}), predictions' heading {prediction_difference:.2e} deg; VAE parameters {vae_difference:.2e} "
+          f"(99.9 % within {vae_bulk:.2e}), latent scale {scales}")
 
 
 def _tiny_batch(rng, B, S, k):

@@ -5,6 +5,8 @@ import pytest
 
 from dreamnav_jax.coarse import losses
 
+from numerics import EPS32
+
 
 def test_log_range_values_and_exact_inverse():
     d = jnp.array([-132.0, -22.5, -0.5, 0.0, 0.5, 10.0, 132.0])
@@ -34,7 +36,11 @@ def test_trig_loss_is_continuous_across_180():
     # the same label written as +180 or -180 gives the same loss and gradient
     g_plus = jax.grad(losses.trig_loss, argnums=(0, 1))(0.1, -0.9, 180.0)
     g_minus = jax.grad(losses.trig_loss, argnums=(0, 1))(0.1, -0.9, -180.0)
-    np.testing.assert_allclose(g_plus, g_minus, atol=1e-6)
+    # the gradient is 2(ŝ − sin θ), 2(ĉ − cos θ): float32 θ = ±π is off π by up to an ulp of π on each side, and
+    # sin's range reduction near π adds up to 2 EPS32·π, so the sine parts may differ by 2·2·(ulp(π) + 2 EPS32·π)
+    # = 3.9e-6 (cos is even: equal); 3.5e-7 seen
+    pi_ulp = float(np.spacing(np.float32(np.pi)))
+    np.testing.assert_allclose(g_plus, g_minus, rtol=0, atol=4 * (pi_ulp + 2 * EPS32 * np.pi))
     # as a function of the predicted angle, loss is smooth through the wrap: equal slopes either side
     loss_at = lambda a: losses.trig_loss(jnp.sin(jnp.deg2rad(a)), jnp.cos(jnp.deg2rad(a)), 180.0)  # noqa: E731
     assert float(loss_at(179.9)) == pytest.approx(float(loss_at(-179.9)), rel=1e-3)

@@ -30,12 +30,16 @@ def test_vit_shapes_and_zero_head():
 def test_vit_is_a_pure_function_of_its_params():
     model = vit.ViT(TINY, nnx.Rngs(0))
     graphdef, params = nnx.split(model, nnx.Param)
-    params = jax.tree.map(lambda p: p + 0.01, params)  # move the zero head
+    # move the zero head by random amounts: a uniform shift (+0.01 everywhere) makes the head's output the same for
+    # every input (LayerNorm's features sum to zero), and the two samples below then differed only by rounding
+    leaves, treedef = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.key(2), len(leaves))
+    params = jax.tree.unflatten(treedef, [p + 0.01 * jax.random.normal(k, p.shape) for p, k in zip(leaves, keys)])
     apply = jax.jit(lambda p, x: nnx.merge(graphdef, p)(x))
     x = jax.random.normal(jax.random.key(1), (2, 32, 32, 5))
     a, b = apply(params, x), apply(params, x)
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert not np.allclose(np.asarray(a[0]), np.asarray(a[1]))
+    assert np.abs(np.asarray(a[0]) - np.asarray(a[1])).max() > 1e-3  # another input, another output
 
 
 def test_big_vision_npz_round_trip_widens_rgb_to_five_channels(tmp_path):

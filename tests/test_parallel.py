@@ -17,6 +17,8 @@ from dreamnav_jax.errors import UserError
 sys.path.insert(0, str(Path(__file__).parent))
 import parallel_runs  # noqa: E402
 
+from numerics import adam_atol, bulk_atol  # noqa: E402
+
 TESTS = Path(__file__).parent
 
 
@@ -36,12 +38,16 @@ def test_four_devices_fsdp_and_one_device_train_alike_and_checkpoints_move_betwe
     one = result["coarse_losses"]["one"]
     for name in ("data4", "fsdp2x2"):
         np.testing.assert_allclose(result["coarse_losses"][name], one, rtol=1e-5)
-        assert result["coarse_param_diff"][name] < 1e-4  # the updates themselves are ~1e-2
+        # another order of summation, through Adam (numerics.adam_atol); the updates themselves are ~1e-2
+        assert result["coarse_param_diff"][name] <= adam_atol(**result["coarse_optimizer"])
+        assert result["coarse_param_bulk_diff"][name] <= bulk_atol(**result["coarse_optimizer"])
     assert 0 < result["fsdp_sharded_leaves"] < result["fsdp_leaves"]  # large kernels split, biases and norms not
     assert "batch_size=6 does not split over the 4 device(s)" in result["odd_batch_error"]
     # (final_state restores each run's checkpoint, written on 4 devices or 2 × 2, into 1-device arrays)
     np.testing.assert_allclose(result["world_losses"]["data4"], result["world_losses"]["one"], rtol=1e-5)
-    assert result["world_param_diff"] < 1e-5 < 1e-3 < result["world_param_change"]
+    assert result["world_param_diff"] <= adam_atol(**result["world_optimizer"])
+    assert result["world_param_change"] > 1e-3  # it trained
+    assert result["world_param_bulk_diff"] <= bulk_atol(**result["world_optimizer"])
 
 
 def test_distributed_without_its_environment_is_a_clear_error(monkeypatch):

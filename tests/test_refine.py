@@ -21,6 +21,8 @@ from dreamnav_jax.refine.model import WorldConfig, WorldModel
 from dreamnav_jax.synth import render, world
 from dreamnav_jax.synth.scene import SceneConfig, generate_scene
 
+from numerics import EPS32, assert_same_pick
+
 PX = 16  # images; the VAE's factor 2 gives 8x8 latents
 
 TINY = WorldConfig(
@@ -61,7 +63,10 @@ def test_a_batch_equals_a_loop_over_pairs(params, pairs, scorer):
     keys = jax.random.split(key, 3)
     for i in range(3):
         one = scorer(params, src[i], tgt[i], coarse[i], keys[i])
+        # one pair against a batch of three: XLA vectorises the batch, so the UNet's sums round in another order;
+        # at most 2.4 % of this tolerance was used under the three numerics of `make test-numerics` and here
         np.testing.assert_allclose(np.asarray(one.scores), np.asarray(batched.scores[i]), rtol=1e-5, atol=1e-6)
+        assert_same_pick(one.scores, batched.scores[i], one.index, batched.index[i], rtol=1e-5, atol=1e-6)
         np.testing.assert_array_equal(np.asarray(one.action), np.asarray(batched.action[i]))
     # jit(vmap(refine)) from other JAX code: the same numbers again
     vmapped = jax.jit(jax.vmap(lambda s, t, c, k: scorer(params, s, t, c, k).scores))(src, tgt, coarse, keys)
@@ -157,21 +162,35 @@ def test_bad_input_is_refused(params, pairs):
 
 
 def test_warp_and_inpaint_keeps_the_warp_where_it_is_valid(params, pairs):
-    from dreamnav_jax.pairuav import warp
+    """The composite is the protocol's warp where it is valid and the decoded view elsewhere.
+
+    Both sides come out of one compiled program, so the warp inside the composite and the warp it is compared with
+    are the same float32 computation: inside, valid·(2w − 1) + (1 − valid)·decoded with valid = 1 differs from
+    2w − 1 by the rounding of 2w − 1 at most (exact for w ≥ 1/4, half an ulp of 1 below), 2 EPS32 with a second
+    order of operations; outside it is the decoded view exactly. (Compared with an eager warp instead, the bound is
+    the warp's own float32 error, numerics.warp_atol: 2.4e-4 here, ~2e-5 seen; an atol of 1e-5 failed on an
+    AVX-512 Xeon, issue 30.) That warped_condition is the protocol's warp, batched: test_warp's jit-and-vmap test."""
+    from dreamnav_jax.data.images import to_unit_interval
     from dreamnav_jax.refine.inference import imagine_views
+    from dreamnav_jax.refine.model import warped_condition
 
     src, _, coarse = pairs
     x_T = jax.random.normal(jax.random.key(0), (3, PX // 2, PX // 2, 4))
-    run = jax.jit(lambda p, c: imagine_views(p, src, coarse[:, 0], coarse[:, 1], x_T, jax.random.key(1), steps=2,
-                                             composite=c), static_argnums=1)
-    decoded, composed = np.asarray(run(params, False)), np.asarray(run(params, True))
+
+    @jax.jit
+    def views(p):
+        decoded, composed = (imagine_views(p, src, coarse[:, 0], coarse[:, 1], x_T, jax.random.key(1), steps=2,
+                                           composite=c) for c in (False, True))
+        return decoded, composed, *warped_condition(to_unit_interval(src), coarse[:, 0], coarse[:, 1],
+                                                    TINY.warp_hfov_deg)
+
+    decoded, composed, warped, valid = (np.asarray(x) for x in views(params))
     for i in range(3):
-        warped, valid = (np.asarray(x) for x in warp.warp_to_action(np.asarray(src[i], np.float32) / 255.0,
-                                                                     coarse[i, 0], coarse[i, 1]))
-        inside = valid > 0
+        inside = valid[i, ..., 0] > 0
         assert 0 < inside.mean() < 1
-        np.testing.assert_allclose(composed[i][inside], 2 * warped[inside] - 1, atol=1e-5)
-        np.testing.assert_allclose(composed[i][~inside], decoded[i][~inside], atol=1e-6)
+        np.testing.assert_allclose(composed[i][inside], 2 * warped[i][inside] - 1, rtol=0, atol=2 * EPS32)
+        np.testing.assert_array_equal(composed[i][~inside], decoded[i][~inside])
+        assert np.abs(decoded[i][inside] - composed[i][inside]).max() > 0.1  # the decoded view is not the warp
 
 
 def test_the_design_cards_four_argument_call(params, pairs):
@@ -181,7 +200,8 @@ def test_the_design_cards_four_argument_call(params, pairs):
     jitted = jax.jit(lambda p, s, t, c: refine(p, s, t, c))(params, src[0], tgt[0], coarse[0])
     explicit = jax.jit(lambda p, s, t, c: refine(p, s, t, c, key=jax.random.key(0)))(params, src[0], tgt[0], coarse[0])
     np.testing.assert_allclose(np.asarray(eager.scores), np.asarray(jitted.scores), rtol=1e-5, atol=1e-6)
-    np.testing.assert_array_equal(np.asarray(jitted.scores), np.asarray(explicit.scores))
+    np.testing.assert_array_equal(np.asarray(jitted.scores), np.asarray(explicit.scores))  # one program, one key
+    assert_same_pick(eager.scores, jitted.scores, eager.index, jitted.index, rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(eager.action), np.asarray(jitted.action))
 
 

@@ -10,6 +10,9 @@ from dreamnav_jax.errors import UserError
 from dreamnav_jax.pairuav import geometry, warp
 from dreamnav_jax.refine import fidelity
 
+from numerics import EPS32, WARP_COORD_EPS, warp_atol
+from oracles import plane_warp_source_px
+
 PX = 48
 
 
@@ -94,12 +97,51 @@ def test_jit_and_vmap_equal_a_loop():
     batched = jax.jit(jax.vmap(warp.warp_image))(images, heading, range_m, distance)
     for i in range(3):
         one = warp.warp_image(images[i], heading[i], range_m[i], distance[i])
-        for got, want in zip(batched, one):
-            np.testing.assert_allclose(np.asarray(got[i]), np.asarray(want), atol=1e-4)
+        # the validity mask may differ only where a sample lies within rounding of the source image's edge
+        want_px, _ = plane_warp_source_px(heading[i], range_m[i], distance[i], 16, geometry.HFOV_DEG)
+        near_edge = np.any((np.abs(want_px) < 1e-3) | (np.abs(want_px - 16) < 1e-3), axis=-1)
+        same = np.asarray(batched[1][i]) == np.asarray(one[1])
+        assert (same | near_edge).all()
+        # two float32 paths of one warp: their coordinates' rounding times the noise image's steepest step
+        # (numerics.warp_atol: 2.4e-4 here, for an observed ~2e-5)
+        np.testing.assert_allclose(np.asarray(batched[0][i])[same], np.asarray(one[0])[same], rtol=0,
+                                   atol=warp_atol(images[i]))
     # the field of view may be traced too (what fit_hfov and a learned one need)
     traced = jax.jit(lambda h: warp.warp_image(images[0], 30.0, 0.0, 200.0, hfov_deg=h)[0])(jnp.float32(55.0))
     np.testing.assert_allclose(np.asarray(traced), np.asarray(warp.warp_image(images[0], 30.0, 0.0, 200.0,
-                                                                               hfov_deg=55.0)[0]), atol=1e-4)
+                                                                               hfov_deg=55.0)[0]),
+                               rtol=0, atol=warp_atol(images[0]))
+
+
+@pytest.mark.parametrize("size_px", [16, 64])
+def test_the_warps_float32_coordinates_stay_within_the_error_the_tolerances_assume(size_px):
+    """The warp's sample coordinates, eager and jit-vmapped, against a float64 ray cast through the ground plane
+    (oracles.plane_warp_source_px): within WARP_COORD_EPS·EPS32·size_px, the bound numerics.warp_atol builds on,
+    on whatever machine runs this. A warp of the wrong geometry misses by pixels, not by 1e-5."""
+    rng = np.random.default_rng(7)
+    n = 24
+    heading = rng.uniform(-180, 180, n).astype(np.float32)
+    range_m = rng.uniform(-60, 60, n).astype(np.float32)
+    distance = (190.0 - range_m / 2).astype(np.float32)
+    # a coordinate image: bilinear sampling of a linear ramp returns the sample position itself
+    ramp = np.zeros((size_px, size_px, 3), np.float32)
+    ramp[..., 0], ramp[..., 1] = np.arange(size_px)[None, :], np.arange(size_px)[:, None]
+    batched = np.asarray(jax.jit(jax.vmap(lambda h, r, d: warp.warp_image(ramp, h, r, d)[0]))(heading, range_m,
+                                                                                              distance))
+    bound_px = WARP_COORD_EPS * EPS32 * size_px
+    interior_pixels = 0
+    for i in range(n):
+        want_px, in_front = plane_warp_source_px(heading[i], range_m[i], distance[i], size_px, geometry.HFOV_DEG)
+        # away from the edge, where the sampler clamps and the ramp stops being linear
+        interior = in_front & np.all((want_px >= 0.5) & (want_px <= size_px - 0.5), axis=-1)
+        interior_pixels += int(interior.sum())
+        eager = np.asarray(warp.warp_image(ramp, heading[i], range_m[i], distance[i])[0])
+        for name, got in (("eager", eager), ("jit-vmapped", batched[i])):
+            error_px = np.abs(got[..., :2] - (want_px - 0.5))[interior]
+            assert error_px.max(initial=0.0) <= bound_px, (
+                f"{name} warp of action {i}: coordinates off by {error_px.max():.3g} px, over the "
+                f"{bound_px:.3g} px tests/numerics.py assumes: raise WARP_COORD_EPS, and every tolerance built on it")
+    assert interior_pixels > n * size_px ** 2 // 4  # the check saw most of the images
 
 
 def test_the_consistent_source_frames():

@@ -16,6 +16,8 @@ from dreamnav_jax.models.pose_encoder import PoseEncoder, PoseEncoderConfig
 from dreamnav_jax.models.vae import VAE, VAEConfig, kl_divergence
 from dreamnav_jax.refine.model import TRAINABLE, WorldConfig, WorldModel
 
+from numerics import EPS32, network_atol
+
 TINY = WorldConfig(
     unet=unet_lib.UNetConfig(block_out_channels=(8, 16), attention=(False, True), layers_per_block=1, num_heads=2,
                              cross_attention_dim=8, norm_num_groups=4),
@@ -88,10 +90,17 @@ def test_the_hint_and_the_pose_change_the_prediction(world):
 
 def test_pose_tokens_are_periodic_in_heading():
     encoder = PoseEncoder(PoseEncoderConfig(hidden=16, num_tokens=3, token_dim=8), nnx.Rngs(1))
-    a = encoder(jnp.array([180.0, 10.0]), jnp.array([-20.0, 5.0]))
-    b = encoder(jnp.array([-180.0, 370.0]), jnp.array([-20.0, 5.0]))
+    heading, same_heading, range_m = jnp.array([180.0, 10.0]), jnp.array([-180.0, 370.0]), jnp.array([-20.0, 5.0])
+    a, b = encoder(heading, range_m), encoder(same_heading, range_m)
     assert a.shape == (2, 3, 8)
-    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+    # One pose written two ways reaches the features through float32 radians: each side's θ (and kθ) is off by
+    # at most 2 ulps of its largest |θ|, so the tokens may differ by their slope in θ times 4 ulps, plus the MLP
+    # and LayerNorm's own rounding (16 EPS32 of the tokens' scale): 3.2e-5 and 1.5e-5 here, for 4.9e-6 and 1e-6 seen
+    slope_per_rad = np.abs(np.asarray(jax.jacfwd(lambda h: encoder(h, range_m))(heading))).max(axis=(1, 2))
+    slope_per_rad = np.diagonal(slope_per_rad) * 180 / np.pi  # each example's own heading
+    largest_rad = np.deg2rad(np.maximum(np.abs(heading), np.abs(same_heading)))
+    atol = slope_per_rad * 4 * np.spacing(largest_rad.astype(np.float32)) + 16 * EPS32 * np.abs(np.asarray(a)).max()
+    assert np.all(np.abs(np.asarray(a) - np.asarray(b)).max(axis=(1, 2)) <= atol), atol
     c = encoder(jnp.array([170.0, 10.0]), jnp.array([-20.0, 6.5]))
     assert np.abs(np.asarray(a) - np.asarray(c)).max(axis=(1, 2)).min() > 1e-3  # another pose, other tokens
 
@@ -107,8 +116,10 @@ def test_lora_at_zero_is_the_base_model_and_adds_only_adapters(world):
     lora_paths = {training.param_path(p) for p, _ in jax.tree_util.tree_flatten_with_path(lora_params)[0]}
     assert base_paths < lora_paths  # every base parameter keeps its path (pretrained names still apply)
     assert all("/lora_" in p for p in lora_paths - base_paths)
-    np.testing.assert_allclose(np.asarray(apply_jit(lora_graphdef, lora_params, x)),
-                               np.asarray(apply_jit(graphdef, params, x)), atol=1e-6)
+    # the adapters add exactly 0 (B = 0); the two programs differ in what XLA fuses and in what order it sums
+    base = np.asarray(apply_jit(graphdef, params, x))
+    np.testing.assert_allclose(np.asarray(apply_jit(lora_graphdef, lora_params, x)), base, rtol=0,
+                               atol=network_atol(base, params))
     # an adapter that moves changes the output
     up = lora_params["unet"]["up_blocks_0"]["attentions_0"]["transformer_blocks_0"]["attn2"]["to_v"]["lora_up"]["kernel"]
     up.set_value(up.get_value() + 0.5)

@@ -27,6 +27,8 @@ from dreamnav_jax.synth import world
 from dreamnav_jax.synth.scene import SceneConfig
 from dreamnav_jax.training import checkpoint_manager, param_path, restore_latest, trainable_mask
 
+from numerics import EPS32
+
 
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
@@ -337,7 +339,8 @@ def test_the_moving_average_is_what_a_run_samples_with(root, trained_vae, tmp_pa
     assert any(differs)
     x = {"w": np.ones(3, np.float32)}
     step0 = world_train.ema_update({"w": np.zeros(3, np.float32)}, x, 0.999, 0)  # decay 1/10 at the first step
-    np.testing.assert_allclose(np.asarray(step0["w"]), 0.9)
+    # float32: 0.9 itself is off by half an ulp, and 1 − 1/10 and the blend round once each
+    np.testing.assert_allclose(np.asarray(step0["w"]), 0.9, rtol=2 * EPS32)
     late = world_train.ema_update({"w": np.zeros(3, np.float32)}, x, 0.999, 10**6)
     np.testing.assert_allclose(np.asarray(late["w"]), 0.001, rtol=1e-3)
     schedule = diffusion.make_schedule(config.world.diffusion)
