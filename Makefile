@@ -33,19 +33,30 @@ test: install
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests"; exit 0; fi; \
 	exit $$rc
 
-# The suite as another machine computes it (not part of `make test`): XLA's code limited to SSE4.2 and its older
-# fusion emitters, LAPACK on OpenBLAS's Prescott kernels (jnp.linalg.inv runs scipy's OpenBLAS, which picks its
-# kernels by the CPU whatever XLA's flags say). A tolerance tighter than the float32 error of its paths fails here
-# before it fails on a user's machine; tools/tolerance_margins.py then lists the comparisons nearest their
-# tolerance. x86-64 only (the flags name x86 instruction sets); NUMERICS_XLA_FLAGS tries others.
-NUMERICS_XLA_FLAGS ?= --xla_cpu_max_isa=SSE4_2 --xla_cpu_use_fusion_emitters=false
-NUMERICS_OPENBLAS  ?= Prescott
-NUMERICS_DIR       ?= runs/test-numerics
+# The suite as another machine computes it (not part of `make test`), once per variant: "isa" limits XLA's code to
+# SSE4.2 with its older fusion emitters, "fastmath" lets XLA reorder sums (SSE4.2, fast math); both run LAPACK on
+# OpenBLAS's Prescott kernels (jnp.linalg.inv runs scipy's OpenBLAS, which picks its kernels by the CPU whatever
+# XLA's flags say). A tolerance tighter than the float32 error of its paths fails here before it fails on a
+# user's machine; tools/tolerance_margins.py then lists the comparisons nearest their tolerance. x86-64 only (the
+# flags name x86 instruction sets). NUMERICS_VARIANTS=isa runs one.
+NUMERICS_VARIANTS ?= isa fastmath
+NUMERICS_OPENBLAS ?= Prescott
+NUMERICS_DIR      ?= runs/test-numerics
 test-numerics: install
-	rm -rf $(NUMERICS_DIR)
-	XLA_FLAGS="$(NUMERICS_XLA_FLAGS)" OPENBLAS_CORETYPE=$(NUMERICS_OPENBLAS) TOLERANCE_MARGINS_DIR=$(NUMERICS_DIR) \
-	PYTHONPATH=tools $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile -p tolerance_margins $(PYTEST_ARGS); rc=$$?; \
-	$(PY) tools/tolerance_margins.py $(NUMERICS_DIR) --top 20; exit $$rc
+	@rm -rf $(NUMERICS_DIR); failed=""; \
+	for variant in $(NUMERICS_VARIANTS); do \
+	  case $$variant in \
+	    isa) flags="--xla_cpu_max_isa=SSE4_2 --xla_cpu_use_fusion_emitters=false" ;; \
+	    fastmath) flags="--xla_cpu_max_isa=SSE4_2 --xla_cpu_enable_fast_math=true" ;; \
+	    *) echo "make test-numerics: NUMERICS_VARIANTS holds '$$variant', not isa or fastmath"; exit 2 ;; \
+	  esac; \
+	  echo "== test-numerics $$variant: XLA_FLAGS='$$flags' OPENBLAS_CORETYPE=$(NUMERICS_OPENBLAS)"; \
+	  XLA_FLAGS="$$flags" OPENBLAS_CORETYPE=$(NUMERICS_OPENBLAS) TOLERANCE_MARGINS_DIR=$(NUMERICS_DIR)/$$variant \
+	  PYTHONPATH=tools $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile -p tolerance_margins $(PYTEST_ARGS); \
+	  rc=$$?; if [ $$rc -ne 0 ] && [ $$rc -ne 5 ]; then failed="$$failed $$variant"; fi; \
+	  $(PY) tools/tolerance_margins.py $(NUMERICS_DIR)/$$variant --top 20; \
+	done; \
+	if [ -n "$$failed" ]; then echo "make test-numerics: failures under:$$failed"; exit 1; fi
 
 # Stage I on an experiment config (default: the CPU-sized synthetic demo, whose data `demo-data` renders).
 # The workdir defaults to the one `make demo` uses, so the two share checkpoints.
