@@ -11,10 +11,12 @@ their own order. A tolerance is therefore derived from the computation, never fr
   6–8 against a float64 ray cast over 64 random actions at 8–256 px, and checked on every machine by
   `test_warp.test_the_warps_float32_coordinates_stay_within_the_error_the_tolerances_assume`); bilinear
   sampling turns a coordinate error δ into a value error of at most `steepest_step · (|δx| + |δy|)`, where
-  `steepest_step` is the largest difference between neighbouring pixels. `warp_atol` puts these together.
-
+  `steepest_step` is the largest difference between neighbouring pixels. `warp_atol` puts these together;
 - a network computed by two programs (another fusion, another order of summation): `network_atol`, the standard
-  worst-case estimate of depth × fan-in × EPS32 at the output's scale.
+  worst-case estimate of depth × fan-in × EPS32 at the output's scale;
+- training with Adam on one device against several, or one process against two: `adam_atol` for any parameter,
+  `bulk_atol` for 99.9 % of them;
+- a pick (an argmin) compared exactly between two paths only where the winner leads clearly: `assert_same_pick`.
 
 `make test-numerics` runs the suite as another machine would compute it (tools/tolerance_margins.py reports how
 close each comparison came to its tolerance).
