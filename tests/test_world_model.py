@@ -95,7 +95,7 @@ def test_pose_tokens_are_periodic_in_heading():
     assert a.shape == (2, 3, 8)
     # One pose written two ways reaches the features through float32 radians: each side's θ (and kθ) is off by
     # at most 2 ulps of its largest |θ|, so the tokens may differ by their slope in θ times 4 ulps, plus the MLP
-    # and LayerNorm's own rounding (16 EPS32 of the tokens' scale): 3.2e-5 and 1.5e-5 here, for 4.9e-6 and 1e-6 seen
+    # and LayerNorm's own rounding (16 EPS32 of the tokens' scale): 3.2e-5 and 1.7e-5 here, for 4.9e-6 and 1e-6 seen
     slope_per_rad = np.abs(np.asarray(jax.jacfwd(lambda h: encoder(h, range_m))(heading))).max(axis=(1, 2))
     slope_per_rad = np.diagonal(slope_per_rad) * 180 / np.pi  # each example's own heading
     largest_rad = np.deg2rad(np.maximum(np.abs(heading), np.abs(same_heading)))

@@ -32,7 +32,8 @@ _current_test = ["?"]
 
 
 def _share(actual, desired, rtol, atol) -> float:
-    """The worst element's |actual − desired| / (atol + rtol·|desired|); NaN where both are NaN counts 0."""
+    """The worst element's |actual − desired| / (atol + rtol·|desired|); NaN where both are NaN counts 0, NaN against
+    a number is a failure (inf) when nothing else is measurable."""
     try:
         a = np.asarray(actual, np.float64)
         d = np.asarray(desired, np.float64)
@@ -48,7 +49,7 @@ def _share(actual, desired, rtol, atol) -> float:
     bound = atol + rtol * np.abs(np.where(np.isfinite(d), d, 0.0))
     with np.errstate(divide="ignore", invalid="ignore"):
         share = np.where(diff == 0, 0.0, diff / bound)
-    return float(np.nanmax(share)) if np.isfinite(share).any() or np.isinf(share).any() else 0.0
+    return float(np.nanmax(share)) if not np.isnan(share).all() else float("inf")  # NaN: one side NaN, the other not
 
 
 def _call_site() -> str:
