@@ -149,6 +149,7 @@ def experiments(config: DemoConfig, data_root: Path) -> dict:
     geometry-aware one; "refine_posterior": the lattice Stage I's prior with the geometry-aware one). The world model's and the
     evaluations' nested configs are replaced by the demo's own, so one override reaches every place it matters."""
     from dreamnav_jax.config import apply_overrides, load_experiment
+    from dreamnav_jax.refine.pipeline import ScorerSettings
 
     root = str(data_root)
     rows = {f: load_experiment(EXPERIMENTS / f, data_root=root, val_buildings=config.val_buildings,
@@ -189,8 +190,9 @@ def experiments(config: DemoConfig, data_root: Path) -> dict:
     # weight is refine-eval's choice, filled in by the demo once refine_posterior has run)
     servo_posterior = dataclasses.replace(servo, name=f"{servo.name}_posterior", coarse=lattice,
                                           coarse_workdir=str(data_root.parent / lattice.name), world=geometry,
-                                          world_workdir=str(data_root.parent / geometry.name),
-                                          policies=("stage1",), denoise_space="x0")
+                                          world_workdir=str(data_root.parent / geometry.name), policies=("stage1",),
+                                          # refine-eval's scorer, whose scores the weight was chosen on
+                                          **dataclasses.asdict(ScorerSettings.of(refine_posterior)))
     return {"rows": rows, "lattice": lattice, "vae": vae, "pretrain": pretrain, "finetune": finetune,
             "geometry": geometry, "refine": refine, "refine_geometry": refine_geometry,
             "refine_posterior": refine_posterior, "servo": servo, "servo_posterior": servo_posterior}
@@ -331,11 +333,7 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     servoed = servo(servo_config, out / servo_config.name, progress=progress)
     servo_posterior = exps["servo_posterior"]
     weight = refined_posterior["table"].get("Stage I + denoise/top54:posterior", {}).get("likelihood_weight")
-    # the weight scales scores built as servo builds them: the same draws, band and space, one way, unpruned
-    same_scores = (refine_posterior.denoise_draws == servo_posterior.denoise_draws
-                   and tuple(refine_posterior.denoise_t_range) == (0.0, 1.0) and not refine_posterior.bidirectional
-                   and not refine_posterior.prune_keep and refine_posterior.denoise_space == servo_posterior.denoise_space)
-    if weight is not None and same_scores:  # the posterior in the loop, at refine-eval's weight
+    if weight is not None:  # the posterior in the loop, at refine-eval's weight, on scores computed as its own
         servo_posterior = dataclasses.replace(servo_posterior, likelihood_weight=weight,
                                               policies=servo_posterior.policies + ("stage1+denoise/top54:posterior",))
     exps["servo_posterior"] = servo_posterior

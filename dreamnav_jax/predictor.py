@@ -21,7 +21,6 @@ import functools
 import json
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -101,6 +100,17 @@ class Predictor:
             self._load_refine(Path(refine_run), method)
         needs_sigmas = snap or (self.method is not None and not self.method.endswith(("/grid", "/all")))
         self.validation = last_validation(self.coarse_run) if needs_sigmas else None
+        self.pipeline = None
+        if self.method is not None:
+            from dreamnav_jax.refine.pipeline import Pipeline, Plan, ScorerSettings, resolve_prior
+
+            config = self.refine_config
+            sigmas = None if self.validation is None else (float(self.validation["mae_heading_deg"]),
+                                                            float(self.validation["mae_range_m"]))
+            self.prior = resolve_prior(config.prior, self.fns.lattice_logprobs is not None, "RefineEvalConfig")
+            plan = Plan.build(self.method, ScorerSettings.of(config), hfov_deg=self.world_config.world.warp_hfov_deg,
+                              lattice_k=config.lattice_k, sigmas=sigmas, likelihood_weight=self.likelihood_weight)
+            self.pipeline = Pipeline(plan, self.world_params, batch_pairs=1)
 
     def _load_refine(self, refine_run: Path, method: str | None) -> None:
         from dreamnav_jax.refine.inference import load_world_params
@@ -115,8 +125,9 @@ class Predictor:
             raise UserError(f"the refine run {refine_run} refines Stage I of {config.coarse_workdir}, not {self.coarse_run}; "
                             f"give --run {config.coarse_workdir} (or leave --run out)")
         self.method = method or best_method(config, refine_run)
-        score, _, kind = self.method.partition("/")
-        if score == "oracle":
+        from dreamnav_jax.refine.pipeline import parse_method
+
+        if parse_method(self.method).score == "oracle":
             raise UserError(f"method {self.method!r}: the oracle scores with the true views, which a user's pair has not")
         self.likelihood_weight = None
         if self.method.endswith(":posterior"):  # the weight refine-eval chose on held-out buildings
@@ -130,10 +141,12 @@ class Predictor:
                             "methods": (self.method,)})  # checked as refine-eval checks its methods
         self.refine_config = config
         self.world_config = dataclasses.replace(config.world, data_root=config.data_root)
-        self.world_params = (None if score in ("warp", "prior") else
-                             load_world_params(self.world_config, config.world_workdir))
+        self.world_params = (load_world_params(self.world_config, config.world_workdir)
+                             if parse_method(self.method).learned else None)
 
-    def __call__(self, src, tgt) -> Prediction:
+    def __call__(self, src, tgt, *, key=None) -> Prediction:
+        """The pair's `Prediction`; `key` (a PRNG key) gives Stage II's draws, by default `pipeline.pair_keys(seed,
+        [0])` of the refine run's seed."""
         from dreamnav_jax.coarse.evaluate import snap_predictions
         from dreamnav_jax.data.features import extract_padded
 
@@ -158,74 +171,43 @@ class Predictor:
         out = Prediction(action=stage_i if snapped is None else snapped, stage_i=stage_i, snapped=snapped)
         if self.method is None:
             return out
-        candidates, scores, refined = self._refine(src, tgt, stage_i, features, batch)
+        candidates, scores, refined = self._refine(src, tgt, stage_i, features, batch, key)
         out.refined, out.method, out.candidates, out.scores, out.action = refined, self.method, candidates, scores, refined
         return out
 
-    def _refine(self, src, tgt, stage_i, features, batch):
+    def _refine(self, src, tgt, stage_i, features, batch, key):
         from dreamnav_jax.coarse import homography
-        from dreamnav_jax.pairuav import geometry
-        from dreamnav_jax.refine.refine_eval import (candidate_set, compiled_refine, parse_method, prior_candidates,
-                                                     select, top_candidates)
+        from dreamnav_jax.refine.pipeline import Pairs, gaussian_log_prior, pair_keys
 
-        config = self.refine_config
-        score, kind, k, posterior = parse_method(self.method)
-        sigmas = None if self.validation is None else (float(self.validation["mae_heading_deg"]),
-                                                        float(self.validation["mae_range_m"]))
+        method = self.pipeline.plan.method
         geometric, fitted = None, None
-        if kind in ("hybrid", "prior"):  # the geometric baseline's estimate, where it verifies a homography
+        if method.needs_geometric:  # the geometric baseline's estimate, where it verifies a homography
             (kp_a, desc_a, valid_a), (kp_b, desc_b, valid_b) = features["src"], features["tgt"]
             geometric, fitted = homography.predict_features(
                 homography.GeometricBaseline(*features["size_px"]), self.coarse_config.coarse.cues, kp_a[None],
                 desc_a[None], valid_a[None], kp_b[None], desc_b[None], valid_b[None])
             geometric, fitted = np.asarray(geometric, np.float32), np.asarray(fitted, bool)
-        size = self.world_config.image_px
-        world_src = jnp.asarray(resize_image(src, size, size))[None]
-        world_tgt = jnp.asarray(resize_image(tgt, size, size))[None]
-        key = jax.random.fold_in(jax.random.key(config.seed), 0)
         log_prior = None
-        if kind in ("top", "prior"):
-            prior_kind = config.prior if config.prior != "auto" else (
-                "lattice" if self.fns.lattice_logprobs else "gaussian")
-            if prior_kind == "lattice" and self.fns.lattice_logprobs is None:
-                raise UserError(f"method {self.method!r} takes the lattice head's prior, which {self.coarse_run} "
-                                "has not")
-            if prior_kind == "lattice":
-                full = np.asarray(self.fns.lattice_logprobs(self.coarse_params,
-                                                            {k_: jnp.asarray(v) for k_, v in batch.items()}))
+        if method.needs_prior:
+            if self.prior == "lattice":
+                log_prior = np.asarray(self.fns.lattice_logprobs(self.coarse_params,
+                                                                 {k: jnp.asarray(v) for k, v in batch.items()}))
             else:
-                full = np.asarray(geometry.lattice_log_prior(stage_i[None, 0], stage_i[None, 1],
-                                                             heading_sigma_deg=sigmas[0], range_sigma_m=sigmas[1]))
-            if kind == "top":
-                candidates, log_prior = top_candidates(full, k)
-            else:
-                every = compiled_refine("warp", 0, 0.0, 1, (0.0, 1.0), False, self.world_config.world.warp_hfov_deg,
-                                        True)(None, world_src, world_tgt, None, key, None)
-                candidates, log_prior = prior_candidates(full, k, geometric=geometric, fitted=fitted,
-                                                         warp_best=np.asarray(every.action), sigmas=sigmas)
-        else:
-            candidates = candidate_set(kind, stage_i[None], lattice_k=config.lattice_k, sigmas=sigmas,
-                                       geometric=geometric, fitted=fitted)
-        if score == "prior":  # the prior's favourite: no world model
-            best = int(np.argmax(log_prior[0]))
-            return candidates[0].astype(np.float32), (-log_prior[0]).astype(np.float32), candidates[0, best]
-        run = compiled_refine(score, config.ddim_steps, config.eta, config.denoise_draws, tuple(config.denoise_t_range),
-                              False, self.world_config.world.warp_hfov_deg, kind == "all", config.denoise_space,
-                              config.bidirectional, config.prune_keep, config.prune_draws)
-        result = run(self.world_params, world_src, world_tgt, jnp.asarray(candidates), key, None)
-        scores = np.asarray(result.scores)[0]
-        shown = np.asarray(result.candidates)[0] if kind == "all" else np.asarray(candidates)[0]
-        action = np.asarray(result.action)[0]
-        if posterior:  # as refine-eval selects: the scores without the prior, then the weighted sum
-            action = shown[int(select(scores[None], log_prior, self.likelihood_weight)[0])]
-        return shown.astype(np.float32), scores.astype(np.float32), np.asarray(action, np.float32)
+                log_prior = gaussian_log_prior(stage_i[None], self.pipeline.plan.sigmas)
+        size = self.world_config.image_px
+        images = np.stack([resize_image(src, size, size), resize_image(tgt, size, size)])
+        keys = pair_keys(self.refine_config.seed, [0]) if key is None else jnp.asarray(key)[None]
+        pairs = Pairs(images, np.array([0]), np.array([1]), stage_i[None], keys, log_prior, geometric, fitted)
+        result = self.pipeline(pairs)
+        return (result.candidates[0].astype(np.float32), result.scores[0].astype(np.float32),
+                result.action[0].astype(np.float32))
 
 
 def predictable(method: str) -> bool:
     """Whether `Predictor` runs a refine-eval method: every one but the oracle's."""
-    from dreamnav_jax.refine.refine_eval import parse_method
+    from dreamnav_jax.refine.pipeline import parse_method
 
-    return parse_method(method)[0] != "oracle"
+    return parse_method(method).score != "oracle"
 
 
 def _table_row(config, refine_run: Path, method: str) -> dict:

@@ -69,12 +69,19 @@ class ServoConfig:
     success_radius_m: float = 10.0  # the benchmark's SR 3-D radius
     min_distance_m: float = 60.0
     max_distance_m: float = 400.0
+    # the scorer's settings, under refine-eval's names (`refine.pipeline.ScorerSettings`): a ":posterior" policy's
+    # weight scales scores computed as refine-eval computed those it was chosen on only when these are refine-eval's
     ddim_steps: int = 20
+    eta: float = 0.0
     denoise_draws: int = 8
+    denoise_t_range: tuple = (0.0, 1.0)
+    denoise_space: str = "eps"
+    bidirectional: bool = False
+    prune_keep: int = 0
+    prune_draws: int = 0
     batch: int = 8  # episodes per compiled policy call (padded)
     likelihood_weight: float | None = None  # the ":posterior" policies' weight (refine-eval's `likelihood_weight`)
     prior: str = "auto"  # the top<K> policies' distribution over the labels, as refine-eval's `prior`
-    denoise_space: str = "eps"  # where "denoise" measures its error, as refine-eval's `denoise_space`
     seed: int = 0
     trajectories: int = 4  # episodes drawn on the map
 
@@ -83,17 +90,17 @@ class ServoConfig:
         for policy in self.policies:
             if policy in ("geometric", "stage1"):
                 continue
-            score, kind, k, posterior = parse_policy(policy)
-            if posterior and not (self.likelihood_weight is not None and self.likelihood_weight > 0):
+            if parse_policy(policy).posterior and not (self.likelihood_weight is not None and self.likelihood_weight > 0):
                 raise UserError(f"ServoConfig.policies: {policy!r} needs likelihood_weight > 0 (the posterior's "
                                 "weight refine-eval chose on held-out buildings), not "
                                 f"{self.likelihood_weight}")
             if self.world is None or self.world_workdir is None:
                 raise UserError(f"ServoConfig.policies: {policy!r} needs world and world_workdir")
-        if self.denoise_space not in ("eps", "x0", "v"):
-            raise UserError(f"ServoConfig.denoise_space={self.denoise_space!r} is not one of ('eps', 'x0', 'v')")
-        if self.prior not in ("auto", "gaussian", "lattice"):
-            raise UserError(f"ServoConfig.prior={self.prior!r} is not one of ('auto', 'gaussian', 'lattice')")
+        from dreamnav_jax.refine.pipeline import PRIORS, ScorerSettings
+
+        ScorerSettings.of(self).check("ServoConfig")
+        if self.prior not in PRIORS:
+            raise UserError(f"ServoConfig.prior={self.prior!r} is not one of {PRIORS}")
         if self.episodes < 1 or self.max_steps < 1 or self.batch < 1:
             raise UserError(f"ServoConfig: episodes={self.episodes}, max_steps={self.max_steps} and batch="
                             f"{self.batch} must be at least 1")
@@ -103,19 +110,19 @@ class ServoConfig:
 
 
 def parse_policy(policy: str) -> tuple[str, str, int, bool]:
-    """(scorer, candidates, K, posterior) of a "stage1+<scorer>/<grid | top<K>>[:posterior]" policy."""
-    from dreamnav_jax.refine.refine_eval import parse_method
+    """The `refine.pipeline.Method` of a "stage1+<scorer>/<grid | top<K>>[:posterior]" policy."""
+    from dreamnav_jax.refine.pipeline import parse_method
 
     try:
         if not policy.startswith(REFINED_PREFIX):
             raise UserError(policy)
-        score, kind, k, posterior = parse_method(policy.removeprefix(REFINED_PREFIX))
-        if score not in REFINE_SCORERS or kind not in ("grid", "top"):
+        method = parse_method(policy.removeprefix(REFINED_PREFIX))
+        if method.score not in REFINE_SCORERS or method.candidates not in ("grid", "top"):
             raise UserError(policy)
     except UserError:
         raise UserError(f"ServoConfig.policies: {policy!r} is not 'geometric', 'stage1', 'stage1+<scorer>/grid' or "
                         f"'stage1+<scorer>/top<K>[:posterior]' with a scorer in {REFINE_SCORERS}") from None
-    return score, kind, k, posterior
+    return method
 
 
 def as_captured(images: np.ndarray, quality: int = CAPTURE_QUALITY) -> np.ndarray:
@@ -195,11 +202,10 @@ class Policies:
                 self.baseline, self.coarse_config.coarse.cues, features["kp"], features["desc"], features["valid"],
                 t["kp"][episodes], t["desc"][episodes], t["valid"][episodes])
             return pred.astype(np.float32)
-        self._last_features = features  # the current views' features, for the lattice head of a top<K> policy
         coarse = self._stage1(views, features, episodes)
         if policy == "stage1":
             return coarse
-        return self._refined(policy, views, episodes, coarse, key)
+        return self._refined(policy, views, features, episodes, coarse, key)
 
     def _coarse_batches(self, views, features, episodes):
         """Stage I's batches of the current views (E, S, S, 3) against their episodes' targets: [(chunk, batch)],
@@ -224,52 +230,43 @@ class Policies:
             out[chunk] = np.stack([np.asarray(heading), np.asarray(range_m)], axis=1)[: len(chunk)]
         return out
 
-    def _refined(self, policy, views, episodes, coarse, key) -> np.ndarray:
-        import jax
-        import jax.numpy as jnp
+    def _refined(self, policy, views, features, episodes, coarse, key) -> np.ndarray:
+        from dreamnav_jax.refine.pipeline import pair_keys
 
-        from dreamnav_jax.refine.inference import grid_candidates, grid_offsets
-        from dreamnav_jax.refine.refine_eval import compiled_refine
+        return self.refined(policy, views, episodes, pair_keys(key, episodes), features=features, coarse=coarse).action
 
-        score, kind, k, posterior = parse_policy(policy)
-        # positionally as refine-eval calls it, so that a demo's servo reuses refine-eval's compiled functions
-        run = compiled_refine(score, self.config.ddim_steps, 0.0, self.config.denoise_draws, (0.0, 1.0), False,
-                              self.config.world.world.warp_hfov_deg, False, self.config.denoise_space, False, 0, 0)
+    def refined(self, policy: str, views: np.ndarray, episodes: np.ndarray, keys, *, features=None, coarse=None):
+        """A "stage1+..." policy's `refine.pipeline.Refined` for the current views (E, S, S, 3) uint8 of `episodes`
+        (E,), with one PRNG key per episode (E,) (the loop's: `pair_keys(fold_in(key(seed), step), episodes)`)."""
+        from dreamnav_jax.refine.pipeline import Pairs, Pipeline, Plan, ScorerSettings
+
+        method = parse_policy(policy)
+        features = extract(views, self.coarse_config.features) if features is None else features
+        coarse = self._stage1(views, features, episodes) if coarse is None else coarse
+        plan = Plan.build(policy.removeprefix(REFINED_PREFIX), ScorerSettings.of(self.config),
+                          hfov_deg=self.config.world.world.warp_hfov_deg,
+                          likelihood_weight=self.config.likelihood_weight if method.posterior else None)
+        log_prior = self._log_prior(views, features, episodes, coarse) if method.needs_prior else None
         current = resize(views, self.world_params.image_px)
-        log_prior = None
-        if kind == "grid":
-            candidates = np.asarray(grid_candidates(coarse, grid_offsets()))
-        else:
-            candidates, log_prior = self._top(views, episodes, coarse, k)
-        out = np.zeros((len(views), 2), np.float32)
-        weight = float(self.config.likelihood_weight) if posterior else 1.0
-        for number, (chunk, padded) in enumerate(_padded(len(views), self.config.batch)):
-            prior = None if log_prior is None or not posterior else jnp.asarray(log_prior[padded])
-            result = run(self.world_params, jnp.asarray(current[padded]), jnp.asarray(self.targets_world[episodes[padded]]),
-                         jnp.asarray(candidates[padded]), jax.random.fold_in(key, number), None, prior, weight)
-            out[chunk] = np.asarray(result.action)[: len(chunk)]
-        return out
+        images = np.concatenate([current, self.targets_world])
+        pairs = Pairs(images, np.arange(len(views)), len(views) + np.asarray(episodes), coarse, keys, log_prior)
+        return Pipeline(plan, self.world_params, batch_pairs=self.config.batch)(pairs)
 
-    def _top(self, views, episodes, coarse, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """The K most probable labels under Stage I's distribution (its head, or the Gaussian of refine-eval's
-        `stage_one_log_prior`) and their log prior: (E, K, 2), (E, K)."""
-        from dreamnav_jax.refine.refine_eval import top_candidates
+    def _log_prior(self, views, features, episodes, coarse) -> np.ndarray:
+        """Stage I's distribution over the 211 labels (E, 211) for the current views: its lattice head, or the
+        Gaussian around its regression (`refine.pipeline.gaussian_log_prior`, as refine-eval's prior)."""
+        from dreamnav_jax.refine.pipeline import gaussian_log_prior, resolve_prior
 
-        use_head = self.config.prior == "lattice" or (self.config.prior == "auto" and self.coarse_fns.lattice_logprobs)
-        if use_head:
-            if self.coarse_fns.lattice_logprobs is None:
-                raise UserError(f"ServoConfig.prior='lattice', but {self.config.coarse_workdir} has no lattice head")
-            log_prior = np.zeros((len(views), 211), np.float32)
-            for chunk, batch in self._coarse_batches(views, self._last_features, episodes):
-                log_prior[chunk] = np.asarray(self.coarse_fns.lattice_logprobs(self.coarse_params, batch))[: len(chunk)]
-        else:
+        kind = resolve_prior(self.config.prior, self.coarse_fns.lattice_logprobs is not None, "ServoConfig")
+        if kind == "gaussian":
             from dreamnav_jax.training import last_validation
 
             validation = last_validation(self.config.coarse_workdir)
-            log_prior = np.asarray(geometry.lattice_log_prior(
-                coarse[:, 0], coarse[:, 1], heading_sigma_deg=float(validation["mae_heading_deg"]),
-                range_sigma_m=float(validation["mae_range_m"])), np.float32)
-        return top_candidates(log_prior, k)
+            return gaussian_log_prior(coarse, (float(validation["mae_heading_deg"]), float(validation["mae_range_m"])))
+        log_prior = np.zeros((len(views), 211), np.float32)
+        for chunk, batch in self._coarse_batches(views, features, episodes):
+            log_prior[chunk] = np.asarray(self.coarse_fns.lattice_logprobs(self.coarse_params, batch))[: len(chunk)]
+        return log_prior
 
 
 def run_episodes(config: ServoConfig, policy: str, policies: Policies, scenes: dict, building: np.ndarray,

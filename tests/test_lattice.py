@@ -93,19 +93,19 @@ def test_lattice_head_weights_are_checked():
 
 
 def test_refine_eval_methods_parse_and_bad_ones_are_refused():
-    from dreamnav_jax.refine.refine_eval import parse_method
+    from dreamnav_jax.refine.pipeline import parse_method
 
     assert parse_method("denoise/prior27:posterior") == ("denoise", "prior", 27, True)
     assert parse_method("prior/top54") == ("prior", "top", 54, False)
     assert parse_method("imagine/grid") == ("imagine", "grid", 0, False)
     for bad in ("denoise/grid:posterior", "prior/lattice", "prior/prior9:posterior", "denoise/all", "warp/prior1",
                 "warp/prior210", "denoise/prior27:map", "guess/prior9", "oracle/top9:posterior"):
-        with pytest.raises(UserError, match="RefineEvalConfig.methods"):
+        with pytest.raises(UserError, match=f"method '{bad}' is not <scorer>/<candidates>"):
             parse_method(bad)
 
 
 def test_prior_candidates_are_the_priors_best_then_the_geometric_and_warp_estimates():
-    from dreamnav_jax.refine.refine_eval import prior_candidates
+    from dreamnav_jax.refine.pipeline import prior_candidates
 
     labels = warp.lattice_labels()
     rng = np.random.default_rng(0)
@@ -127,7 +127,7 @@ def test_prior_candidates_are_the_priors_best_then_the_geometric_and_warp_estima
 
 
 def test_the_likelihood_weight_is_chosen_where_it_helps():
-    from dreamnav_jax.refine.refine_eval import choose_likelihood_weight
+    from dreamnav_jax.refine.pipeline import choose_likelihood_weight
 
     labels = warp.lattice_labels()
     candidates = np.broadcast_to(labels[[0, 50, 150]], (4, 3, 2)).copy()

@@ -30,8 +30,8 @@ from dreamnav_jax.data.images import image_cache
 from dreamnav_jax.fileio import write_text_atomic
 from dreamnav_jax.pairuav import dataset, metrics, warp
 from dreamnav_jax.refine.inference import refine_over_lattice
-from dreamnav_jax.refine.refine_eval import (_paired_interval, choose_likelihood_weight, per_pair_errors, select,
-                                             stage_one_log_prior)
+from dreamnav_jax.refine.pipeline import choose_likelihood_weight, select
+from dreamnav_jax.refine.refine_eval import _paired_interval, per_pair_errors, stage_one_log_prior
 from dreamnav_jax.training import last_validation
 
 KS = (9, 27, 54)

@@ -1,0 +1,439 @@
+"""One refine pipeline: Stage I's prediction and distribution → candidates → scorer → selection.
+
+refine-eval (batches of a split's pairs), servo (every step of every episode) and predict (a user's pairs) all
+refine through `Pipeline`, built from a `Plan`: a method string such as "denoise/top54:posterior" parsed once
+(`parse_method`), the scorer's settings as refine-eval records them (`ScorerSettings`, the same field names in
+`RefineEvalConfig` and `ServoConfig`), the field of view the warp assumes, the lattice sets' K and sigmas, and the
+posterior's weight. Each caller prepares `Pairs` (the images at the world model's size, Stage I's prediction, its
+distribution over the 211 labels, the geometric estimate and one PRNG key per pair) its own way; from there the
+candidates, their scores and the pick are computed here, the same for the same pair, method and key whatever the
+caller or its batch (each pair's draws come from its own key, `pair_keys`).
+
+Methods are "<scorer>/<candidates>[:posterior]":
+  scorers: "imagine", "denoise", "warp", "oracle" (`refine.inference`), and "prior" (the candidate the prior likes
+      best, no world model);
+  candidates: "grid" (the paper's 3×3 offsets), "lattice" (the K most likely labels around Stage I's regression),
+      "hybrid" (the lattice's best K − 1 and the geometric estimate where it verified a homography), "all" (every
+      one of the 211 labels, "warp" only), "top<K>" (Stage I's distribution's K most probable labels) and
+      "prior<K>" (those, the geometric estimate snapped to the lattice and the warp's best label over all 211);
+  ":posterior": the least `likelihood_weight · score − log prior` (`refine.inference.posterior_objective`), the
+      weight chosen on held-out training buildings (`choose_likelihood_weight`). With pruning, the prior and the
+      weight go into the first round too, so the prior can keep a candidate the likelihood alone would prune.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dreamnav_jax.errors import UserError
+from dreamnav_jax.pairuav import geometry, metrics, warp
+from dreamnav_jax.refine.inference import (DENOISE_SPACES, SCORES, grid_candidates, grid_offsets, lattice_candidates,
+                                           refine, refine_over_lattice)
+
+CANDIDATE_SETS = ("grid", "lattice", "hybrid", "all", "prior<K>", "top<K>")
+PRIORS = ("auto", "gaussian", "lattice")
+# the likelihood weights the posterior rows choose among on held-out pairs (the prior alone is the scorer "prior")
+LIKELIHOOD_WEIGHTS = tuple(float(w) for w in np.logspace(-2, 5, 36))
+
+
+class Method(NamedTuple):
+    """A parsed method: the scorer, the candidate set ("grid", "lattice", "hybrid", "all", "prior", "top"), the K of
+    a prior<K> / top<K> set (else 0) and whether the posterior selects."""
+
+    score: str
+    candidates: str
+    k: int
+    posterior: bool
+
+    @property
+    def needs_prior(self) -> bool:
+        """Whether Stage I's distribution over the labels is needed (the top/prior sets, the posterior)."""
+        return self.candidates in ("prior", "top")
+
+    @property
+    def needs_sigmas(self) -> bool:
+        """Whether Stage I's validation MAEs are needed (the lattice around its regression, the snap)."""
+        return self.candidates in ("lattice", "hybrid", "prior")
+
+    @property
+    def needs_geometric(self) -> bool:
+        return self.candidates in ("hybrid", "prior")
+
+    @property
+    def learned(self) -> bool:
+        """Whether the world model scores (not the warp, not the prior alone)."""
+        return self.score not in ("warp", "prior")
+
+
+def parse_method(method: str) -> Method:
+    """The `Method` of "<scorer>/<candidates>[:posterior]" (the module's list), or a UserError naming it."""
+    body, _, selection = method.partition(":")
+    score, _, kind = body.partition("/")
+    k = 0
+    for prefix in ("prior", "top"):
+        if kind.startswith(prefix) and kind[len(prefix):].isdigit():
+            kind, k = prefix, int(kind[len(prefix):])
+    from_prior = kind in ("prior", "top")
+    ok = (score in SCORES + ("prior",) and (kind in CANDIDATE_SETS[:4] or (from_prior and 2 <= k <= 209))
+          and selection in ("", "posterior") and (score != "prior" or (from_prior and not selection))
+          and (from_prior or not selection) and (kind != "all" or score == "warp")
+          and not (score == "oracle" and selection))  # the held-out buildings have no scenes to render
+    if not ok:
+        raise UserError(f"method {method!r} is not <scorer>/<candidates>[:posterior] with a scorer "
+                        f"in {SCORES + ('prior',)} and candidates in {CANDIDATE_SETS} (K in 2..209). All 211 labels "
+                        "are scored by the warp only (warp/all); the scorer 'prior' and the ':posterior' selection "
+                        "take a prior<K> set (Stage I's K most probable labels, the geometric and the warp estimates) "
+                        "or a top<K> set (the K most probable labels alone)")
+    return Method(score, kind, k, selection == "posterior")
+
+
+@dataclasses.dataclass(frozen=True)
+class ScorerSettings:
+    """The scorer's settings (`refine`'s keyword arguments), under the names `RefineEvalConfig` and `ServoConfig`
+    both carry, so that a weight refine-eval chose scales the scores servo and predict compute."""
+
+    ddim_steps: int = 20  # "imagine": DDIM's steps and η
+    eta: float = 0.0
+    denoise_draws: int = 8  # "denoise": (t, ε) draws, the band of the schedule they cover, where the error is measured
+    denoise_t_range: tuple = (0.0, 1.0)
+    denoise_space: str = "eps"
+    bidirectional: bool = False  # both directions (the source's error under the inverse action too)
+    prune_keep: int = 0  # two rounds: the best prune_keep of the first get prune_draws more draws
+    prune_draws: int = 0
+
+    def __post_init__(self):
+        object.__setattr__(self, "denoise_t_range", tuple(float(t) for t in self.denoise_t_range))
+
+    @classmethod
+    def of(cls, config) -> ScorerSettings:
+        """The settings of a config holding these fields (a `RefineEvalConfig`, a `ServoConfig`)."""
+        return cls(**{f.name: getattr(config, f.name) for f in dataclasses.fields(cls)})
+
+    def check(self, owner: str) -> None:
+        """A UserError naming `owner`'s field that is out of range."""
+        lo, hi = self.denoise_t_range
+        if self.denoise_space not in DENOISE_SPACES:
+            raise UserError(f"{owner}.denoise_space={self.denoise_space!r} is not one of {DENOISE_SPACES}")
+        if self.prune_keep < 0 or (self.prune_keep and self.prune_draws < 1):
+            raise UserError(f"{owner}: prune_keep={self.prune_keep} must be >= 0, and pruning needs prune_draws >= 1 "
+                            f"(got {self.prune_draws})")
+        if self.denoise_draws < 1 or self.ddim_steps < 1 or not 0.0 <= lo < hi <= 1.0:
+            raise UserError(f"{owner}: denoise_draws={self.denoise_draws} and ddim_steps={self.ddim_steps} must be "
+                            f">= 1, and denoise_t_range={self.denoise_t_range} a band 0 <= lo < hi <= 1")
+
+    def unpruned(self) -> ScorerSettings:
+        """Every candidate scored with all the draws pruning gives the candidates it keeps (the same scores, no +inf):
+        what the posterior's weight is chosen on."""
+        if not self.prune_keep:
+            return self
+        return dataclasses.replace(self, denoise_draws=self.denoise_draws + self.prune_draws, prune_keep=0,
+                                   prune_draws=0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """Everything a method needs besides the pairs: the method, the scorer's settings, the field of view the warp
+    assumes (the world model's `warp_hfov_deg`), the K of the "lattice" and "hybrid" sets, Stage I's validation MAEs
+    (heading_deg, range_m) for the sets around its regression, and the posterior's weight."""
+
+    method: Method
+    scorer: ScorerSettings
+    hfov_deg: float
+    lattice_k: int = 9
+    sigmas: tuple | None = None
+    likelihood_weight: float | None = None
+
+    @classmethod
+    def build(cls, method: str, scorer: ScorerSettings, *, hfov_deg: float, lattice_k: int = 9,
+              sigmas: tuple | None = None, likelihood_weight: float | None = None) -> Plan:
+        parsed = parse_method(method)
+        if parsed.needs_sigmas and sigmas is None:
+            raise UserError(f"method {method!r} needs Stage I's validation MAEs (the run's last validation)")
+        return cls(parsed, scorer, float(hfov_deg), int(lattice_k),
+                   None if sigmas is None else (float(sigmas[0]), float(sigmas[1])),
+                   None if likelihood_weight is None else float(likelihood_weight))
+
+    def with_weight(self, likelihood_weight: float) -> Plan:
+        return dataclasses.replace(self, likelihood_weight=float(likelihood_weight))
+
+    def likelihood_only(self) -> Plan:
+        """The same candidates and scorer, picked by the score alone, with every candidate scored in full: the scores
+        a posterior's weight is chosen on."""
+        method = self.method._replace(posterior=False)
+        return dataclasses.replace(self, method=method, scorer=self.scorer.unpruned(), likelihood_weight=None)
+
+    @property
+    def scores_key(self) -> tuple:
+        """Plans of equal keys give equal scores on the same pairs (they differ in the pick alone)."""
+        return (self.method._replace(posterior=False), self.scorer, self.hfov_deg, self.lattice_k, self.sigmas,
+                self.likelihood_weight if self.prior_in_scores else None)
+
+    @property
+    def prior_in_scores(self) -> bool:
+        """Whether the scores themselves depend on the prior (the posterior's pruning), not the pick alone."""
+        return self.method.posterior and self.method.score == "denoise" and self.scorer.prune_keep > 0
+
+
+def pair_keys(seed: int, ids) -> jax.Array:
+    """One PRNG key per pair (N,): `fold_in(key(seed), id)`, so a pair's draws do not depend on its batch. refine-eval
+    folds in the pair's row of its split, servo the step and then the episode, predict 0 by default."""
+    base = jax.random.key(seed) if isinstance(seed, (int, np.integer)) else seed
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(np.asarray(ids, np.uint32)))
+
+
+@dataclasses.dataclass
+class Pairs:
+    """What refine is given per pair: images (I, S, S, 3) uint8 at the world model's size and each pair's source and
+    target among them, image_a, image_b (N,) (so a split's pairs share its images); Stage I's predictions coarse (N, 2)
+    (heading_deg, range_m); keys (N,) (`pair_keys`); Stage I's log-probabilities (N, 211) over
+    `geometry.legal_step_differences` (the top/prior sets, the posterior); the geometric baseline's estimates (N, 2)
+    and where it verified a homography (N,) (the hybrid/prior sets); for the oracle, `views(i, candidates (K, 2))`
+    → pair i's true views (K, S, S, 3) uint8. `warp_best` (N, 2), the warp's best label over all 211, is filled on
+    first use (the prior<K> sets)."""
+
+    images: np.ndarray
+    image_a: np.ndarray
+    image_b: np.ndarray
+    coarse: np.ndarray
+    keys: jax.Array
+    log_prior: np.ndarray | None = None
+    geometric: np.ndarray | None = None
+    fitted: np.ndarray | None = None
+    views: Callable | None = None
+    warp_best: np.ndarray | None = None
+    warp_seconds_per_pair: float = 0.0  # what finding `warp_best` cost, part of every prior<K> row's cost
+
+    def __len__(self) -> int:
+        return len(self.image_a)
+
+
+class Refined(NamedTuple):
+    """Per pair: the candidates (N, K, 2), their log prior (N, K) (None without one), their scores (N, K) (lower is
+    better; +inf pruned), the chosen index (N,) and action (N, 2) (NaN where Stage I's is), the seconds per pair
+    (refine calls and renders, not the compilation) and the first pairs' images [(K, S, S, 3) in [−1, 1]] when
+    asked for."""
+
+    candidates: np.ndarray
+    log_prior: np.ndarray | None
+    scores: np.ndarray
+    index: np.ndarray
+    action: np.ndarray
+    seconds_per_pair: float
+    images: list
+
+
+def select(scores: np.ndarray, log_prior: np.ndarray | None = None, likelihood_weight: float = 1.0) -> np.ndarray:
+    """The chosen candidate's index (N,) of scores (N, K): the least score, or with a log prior (N, K) the least
+    `posterior_objective` (numpy's, as `refine` computes it in JAX). A pair whose every candidate scores +inf (all
+    pruned: a broken scorer) is an error, not a silent index 0; NaN scores (a NaN Stage I action's candidates) pick
+    as numpy's argmin does, and the pair's action stays NaN (`Pipeline`)."""
+    objective = scores if log_prior is None else np.where(np.isinf(scores), np.inf,
+                                                          likelihood_weight * scores - log_prior)
+    hopeless = np.all(objective == np.inf, axis=1)
+    if hopeless.any():
+        raise ValueError(f"refine: every candidate scores +inf for pairs {np.flatnonzero(hopeless)[:8].tolist()}")
+    return np.argmin(objective, axis=1)
+
+
+def choose_likelihood_weight(scores: np.ndarray, log_prior: np.ndarray, candidates: np.ndarray, gt: np.ndarray,
+                             weights=LIKELIHOOD_WEIGHTS) -> tuple[float, dict]:
+    """The weight w of the posterior `w · score − log prior` (`refine.inference.posterior_objective`) that does best on
+    labelled pairs (held-out training buildings, never the test pairs): the most successes (SR polar), then the least
+    mean polar error. scores, log_prior (N, K), candidates (N, K, 2), gt (N, 2). Returns (w, {"sr_polar",
+    "mean_polar_error_m", "selector_accuracy"} of the pairs at w)."""
+    errors = metrics.polar_error_m(candidates.reshape(-1, 2), np.repeat(gt, candidates.shape[1], axis=0))
+    errors = errors.reshape(candidates.shape[:2])
+    results = []
+    for w in weights:
+        picked = errors[np.arange(len(gt)), select(scores, log_prior, w)]
+        stats = {"sr_polar": float(np.mean(picked < metrics.SUCCESS_RADIUS_M)),
+                 "mean_polar_error_m": float(np.mean(picked)),
+                 "selector_accuracy": float(np.mean(np.isclose(picked, errors.min(axis=1), atol=1e-3)))}
+        results.append(((stats["sr_polar"], -round(stats["mean_polar_error_m"], 6)), float(w), stats))
+    best_key = max(key for key, _, _ in results)
+    tied = [(w, stats) for key, w, stats in results if key == best_key]
+    # a few held-out pairs leave a range of weights equally good: its middle (in log terms), not an end of it
+    return tied[len(tied) // 2]
+
+
+def resolve_prior(kind: str, has_head: bool, owner: str) -> str:
+    """"lattice" or "gaussian" for a config's `prior` ("auto": the lattice head where the Stage I run has one)."""
+    if kind not in PRIORS:
+        raise UserError(f"{owner}.prior={kind!r} is not one of {PRIORS}")
+    resolved = kind if kind != "auto" else ("lattice" if has_head else "gaussian")
+    if resolved == "lattice" and not has_head:
+        raise UserError(f"{owner}.prior='lattice', but the Stage I run has no lattice head (CoarseConfig.lattice_weight "
+                        "= 0): use prior='gaussian' or 'auto'")
+    return resolved
+
+
+def gaussian_log_prior(coarse: np.ndarray, sigmas: tuple[float, float]) -> np.ndarray:
+    """A Gaussian around Stage I's regression (N, 2) with its validation MAEs as sigmas: (N, 211) log-probabilities."""
+    return np.asarray(geometry.lattice_log_prior(coarse[:, 0], coarse[:, 1], heading_sigma_deg=sigmas[0],
+                                                 range_sigma_m=sigmas[1]), np.float32)
+
+
+def top_candidates(log_prior: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The top<K> set: per pair, the K labels of highest prior, best first (ties in label order): (candidates
+    (N, K, 2), their log prior (N, K)) of log-probabilities (N, 211) over `geometry.legal_step_differences`."""
+    order = np.argsort(-log_prior, axis=1, kind="stable")[:, :k]
+    return warp.lattice_labels()[order], np.take_along_axis(log_prior, order, axis=1)
+
+
+def prior_candidates(log_prior: np.ndarray, k: int, *, geometric: np.ndarray, fitted: np.ndarray,
+                     warp_best: np.ndarray, sigmas: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """The prior<K> set: per pair, the K labels of highest prior, then the geometric baseline's estimate snapped to the
+    lattice where it verified a homography (else the prior's (K+1)-th), then the warp's best label over all 211:
+    (candidates (N, K + 2, 2), their log prior (N, K + 2)). Every candidate is a legal label."""
+    labels = warp.lattice_labels()
+    order = np.argsort(-log_prior, axis=1, kind="stable")
+    snapped = np.stack(geometry.snap_to_lattice(geometric[:, 0], geometric[:, 1], heading_sigma_deg=sigmas[0],
+                                                range_sigma_m=sigmas[1]), axis=1)
+    geometric_label = np.where(fitted, geometry.label_index(snapped[:, 0], snapped[:, 1]), -1)
+    geometric_label = np.where(geometric_label >= 0, geometric_label, order[:, k])
+    warp_label = np.asarray(geometry.label_index(warp_best[:, 0], warp_best[:, 1]))
+    warp_label = np.where(warp_label >= 0, warp_label, order[:, min(k + 1, 210)])
+    chosen = np.concatenate([order[:, :k], geometric_label[:, None], warp_label[:, None]], axis=1)
+    return labels[chosen], np.take_along_axis(log_prior, chosen, axis=1)
+
+
+def candidate_set(kind: str, coarse: np.ndarray, *, lattice_k: int, sigmas: tuple[float, float] | None,
+                  geometric: np.ndarray | None = None, fitted: np.ndarray | None = None) -> np.ndarray:
+    """Candidates (N, K, 2) of a set that needs no prior ("grid", "all", "lattice", "hybrid") for Stage I's
+    predictions (N, 2). "hybrid": the lattice's best K − 1 and, where the geometric baseline verified a homography
+    (`fitted`), its estimate (else the lattice's K-th)."""
+    if kind == "grid":
+        return np.asarray(grid_candidates(coarse, grid_offsets()))
+    if kind == "all":
+        return np.broadcast_to(warp.lattice_labels(), (len(coarse),) + warp.lattice_labels().shape)
+    lattice = np.asarray(lattice_candidates(coarse, lattice_k, heading_sigma_deg=sigmas[0], range_sigma_m=sigmas[1]))
+    if kind == "lattice":
+        return lattice
+    out = lattice.copy()
+    out[fitted, -1] = np.asarray(grid_candidates(geometric[fitted], np.zeros((1, 2))))[:, 0]  # wrapped, clipped
+    return out
+
+
+@functools.lru_cache(maxsize=32)
+def compiled_scorer(score: str, scorer: ScorerSettings, hfov_deg: float, every_label: bool, return_images: bool):
+    """`refine` of one pair vmapped over a batch and jitted, for (params, src (B, S, S, 3), tgt, candidates
+    (B, K, 2), keys (B,), views (B, K, S, S, 3) or None, log_prior (B, K) or None, likelihood_weight), one compiled
+    function per setting and shape, shared by every caller (the demo compiles each scorer once). `every_label`
+    (score "warp"): `refine_over_lattice`, the candidates ignored (they are the 211 labels)."""
+
+    def one(params, src, tgt, candidates, key, views, log_prior, likelihood_weight):
+        if every_label:
+            return refine_over_lattice(src, tgt, hfov_deg=hfov_deg)
+        return refine(params, src, tgt, candidates=candidates, key=key, score=score, steps=scorer.ddim_steps,
+                      eta=scorer.eta, draws=scorer.denoise_draws, t_range=scorer.denoise_t_range, views=views,
+                      return_images=return_images, hfov_deg=hfov_deg, log_prior=log_prior,
+                      likelihood_weight=likelihood_weight, space=scorer.denoise_space,
+                      bidirectional=scorer.bidirectional, prune_keep=scorer.prune_keep, prune_draws=scorer.prune_draws)
+
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0, 0, None)))
+
+
+class Pipeline:
+    """A `Plan` applied to `Pairs`: candidates, scores and the pick, in batches of `batch_pairs` (the last one padded,
+    so one compiled shape serves every batch; a pair's result does not depend on its batch)."""
+
+    def __init__(self, plan: Plan, world_params=None, *, batch_pairs: int = 8, progress: str | None = None):
+        if plan.method.learned and world_params is None:
+            raise UserError(f"method {plan_text(plan)!r} needs the world model's params")
+        if plan.method.posterior and plan.likelihood_weight is None:
+            raise UserError(f"method {plan_text(plan)!r} needs the posterior's likelihood_weight (refine-eval's choice "
+                            "on held-out buildings)")
+        self.plan, self.world_params, self.batch_pairs, self.progress = plan, world_params, int(batch_pairs), progress
+
+    def candidates(self, pairs: Pairs) -> tuple[np.ndarray, np.ndarray | None]:
+        """(candidates (N, K, 2), their log prior (N, K) or None)."""
+        method, plan = self.plan.method, self.plan
+        if method.needs_prior and pairs.log_prior is None:
+            raise UserError(f"method {plan_text(plan)!r} needs Stage I's distribution over the labels (Pairs.log_prior)")
+        if method.needs_geometric and pairs.geometric is None:
+            raise UserError(f"method {plan_text(plan)!r} needs the geometric baseline's estimates (Pairs.geometric)")
+        if method.candidates == "top":
+            return top_candidates(pairs.log_prior, method.k)
+        if method.candidates == "prior":
+            if pairs.warp_best is None:
+                every = Pipeline(Plan.build("warp/all", plan.scorer, hfov_deg=plan.hfov_deg),
+                                 batch_pairs=self.batch_pairs)(pairs)
+                pairs.warp_best, pairs.warp_seconds_per_pair = every.action, every.seconds_per_pair
+            return prior_candidates(pairs.log_prior, method.k, geometric=pairs.geometric, fitted=pairs.fitted,
+                                    warp_best=pairs.warp_best, sigmas=plan.sigmas)
+        return candidate_set(method.candidates, pairs.coarse, lattice_k=plan.lattice_k, sigmas=plan.sigmas,
+                             geometric=pairs.geometric, fitted=pairs.fitted), None
+
+    def __call__(self, pairs: Pairs, *, images: int = 0, scored: Refined | None = None) -> Refined:
+        """The plan's result on every pair; `images` > 0 keeps the first that many pairs' candidate views. `scored`: a
+        result on the same pairs whose scores this plan's are (`scores_key` equal), picked again under this plan."""
+        method, plan, n = self.plan.method, self.plan, len(pairs)
+        if scored is not None:
+            index = select(scored.scores, scored.log_prior if method.posterior else None,
+                           plan.likelihood_weight or 1.0)
+            return scored._replace(index=index, action=self._action(pairs, scored.candidates, index))
+        candidates, log_prior = self.candidates(pairs)
+        extra_seconds = pairs.warp_seconds_per_pair if method.candidates == "prior" else 0.0
+        if method.score == "prior":
+            index = np.argmax(log_prior, axis=1)
+            return Refined(candidates, log_prior, -log_prior, index, self._action(pairs, candidates, index),
+                           extra_seconds, [])
+        scores, seconds, shown = self._score(pairs, candidates, log_prior if plan.prior_in_scores else None, images)
+        if method.candidates == "all":
+            candidates = np.broadcast_to(warp.lattice_labels(), (n, 211, 2))
+        index = select(scores, log_prior if method.posterior else None, plan.likelihood_weight or 1.0)
+        return Refined(candidates, log_prior, scores, index, self._action(pairs, candidates, index),
+                       seconds + extra_seconds, shown)
+
+    def _action(self, pairs: Pairs, candidates: np.ndarray, index: np.ndarray) -> np.ndarray:
+        chosen = candidates[np.arange(len(index)), index].astype(np.float32)
+        if self.plan.method.candidates == "all":  # the warp alone: no Stage I in the choice
+            return chosen
+        return np.where(np.isfinite(pairs.coarse).all(axis=1, keepdims=True), chosen, np.nan).astype(np.float32)
+
+    def _score(self, pairs: Pairs, candidates, log_prior, images: int):
+        from tqdm.auto import tqdm
+
+        method, plan, n, size = self.plan.method, self.plan, len(pairs), self.batch_pairs
+        every_label = method.candidates == "all"
+        run = compiled_scorer(method.score, plan.scorer, plan.hfov_deg, every_label, images > 0)
+        scores = np.zeros((n, 211) if every_label else candidates.shape[:2], np.float32)
+        weight = jnp.float32(plan.likelihood_weight if log_prior is not None else 1.0)
+        seconds, shown = 0.0, []
+        batches = tqdm(range(0, n, size), desc=f"refine {plan_text(plan)}", disable=self.progress is None,
+                       leave=False) if self.progress is not None else range(0, n, size)
+        for number, start in enumerate(batches):
+            started = time.perf_counter()
+            batch = np.arange(start, min(start + size, n))
+            pad = np.concatenate([batch, np.full(size - len(batch), batch[-1])])  # one compiled shape
+            views = None
+            if method.score == "oracle":
+                views = jnp.asarray(np.stack([pairs.views(int(i), candidates[i]) for i in pad]))
+            args = (self.world_params, jnp.asarray(pairs.images[pairs.image_a[pad]]),
+                    jnp.asarray(pairs.images[pairs.image_b[pad]]),
+                    None if every_label else jnp.asarray(candidates[pad], jnp.float32), pairs.keys[pad], views,
+                    None if log_prior is None else jnp.asarray(log_prior[pad], jnp.float32), weight)
+            if number == 0:  # compile on the first batch, outside the timing
+                prepared = time.perf_counter() - started
+                jax.block_until_ready(run(*args))
+                started = time.perf_counter() - prepared
+            result = run(*args)
+            scores[batch] = np.asarray(result.scores)[: len(batch)]
+            seconds += time.perf_counter() - started
+            for j in range(min(len(batch), images - len(shown))):
+                shown.append(np.asarray(result.images[j]))
+        return scores, seconds / max(n, 1), shown
+
+
+def plan_text(plan: Plan) -> str:
+    """The method string of a plan ("denoise/top54:posterior")."""
+    m = plan.method
+    kind = f"{m.candidates}{m.k}" if m.k else m.candidates
+    return f"{m.score}/{kind}" + (":posterior" if m.posterior else "")
