@@ -275,3 +275,41 @@ def test_pruning_in_rounds_keeps_the_choice_of_scoring_everything(params, pairs)
         refine(params, src[1], tgt[1], candidates=candidates, score="denoise", prune_keep=2)
     with pytest.raises(UserError, match="space='z'"):
         refine(params, src[1], tgt[1], candidates=candidates, score="denoise", space="z")
+
+
+def test_the_pipelines_posterior_prunes_by_the_posterior_and_a_pairs_draws_are_its_own(params, pairs):
+    """`refine.pipeline`: with a prior, pruning's first round ranks by the posterior, so the prior keeps a candidate
+    the likelihood alone prunes; and each pair's draws come from its own key, whatever its batch."""
+    from dreamnav_jax.refine.pipeline import Pairs, Pipeline, Plan, ScorerSettings, pair_keys
+
+    src, tgt, coarse = pairs
+    images = np.concatenate([np.asarray(src[:2]), np.asarray(tgt[:2])])
+    labels = np.array([5, 60, 150])  # three legal labels: the top-3 set of every prior below
+
+    def pairs_with(prior_of_labels):
+        log_prior = np.full((2, 211), -1000.0, np.float32)
+        log_prior[:, labels] = prior_of_labels
+        return Pairs(images, np.array([0, 1]), np.array([2, 3]), np.asarray(coarse[:2]), pair_keys(4, [10, 11]),
+                     log_prior)
+
+    scorer = ScorerSettings(denoise_draws=2, denoise_space="x0", prune_keep=1, prune_draws=1)
+    plan = Plan.build("denoise/top3", scorer.unpruned(), hfov_deg=60.0)
+    every = Pipeline(plan, params, batch_pairs=2)(pairs_with([-1.0, -2.0, -3.0]))
+    alone = Pipeline(plan, params, batch_pairs=1)(pairs_with([-1.0, -2.0, -3.0]))
+    np.testing.assert_allclose(alone.scores, every.scores, rtol=1e-5)  # batches of 1 or 2: the same draws
+    worst = np.argmax(every.scores, axis=1)  # per pair, the likelihood's worst candidate...
+    favourite = labels[worst]
+    prior = np.full((2, 3), -100.0, np.float32)
+    prior[np.arange(2), worst] = 0.0  # ...is the prior's favourite by far
+    pruned_pairs = pairs_with(prior)
+    posterior = Pipeline(Plan.build("denoise/top3:posterior", scorer, hfov_deg=60.0, likelihood_weight=1.0),
+                         params, batch_pairs=2)(pruned_pairs)
+    likelihood = Pipeline(Plan.build("denoise/top3", scorer, hfov_deg=60.0), params, batch_pairs=2)(pruned_pairs)
+    geometry_lattice = geometry_labels()
+    for i in range(2):
+        kept = np.isfinite(posterior.scores[i])
+        assert kept.sum() == 1 and np.allclose(posterior.candidates[i][kept][0], geometry_lattice[favourite[i]])
+        np.testing.assert_allclose(posterior.action[i], geometry_lattice[favourite[i]])
+        # pruned on the likelihood alone, the prior's favourite is gone
+        assert not np.isfinite(likelihood.scores[i][posterior.candidates[i].tolist().index(
+            geometry_lattice[favourite[i]].tolist())])

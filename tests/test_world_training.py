@@ -356,3 +356,87 @@ def test_the_moving_average_is_what_a_run_samples_with(root, trained_vae, tmp_pa
         world_train.train(paper, tmp_path / "ema", progress=False)
     with pytest.raises(UserError, match="world.concat"):
         world_train.load_trained(paper, tmp_path / "ema")
+
+
+def test_refine_eval_servo_and_predict_give_one_pair_the_same_candidates_scores_and_pick(root, trained_world, tmp_path):
+    """One refine pipeline: the same pair, method and key through refine-eval (a batch of 2), servo (the policy of a
+    closed loop's step) and predict (the pair's two image files) give the same candidates, scores and pick, with every
+    scorer option refine-eval takes (a noise band, both directions, pruning in two rounds, the posterior)."""
+    from dreamnav_jax.coarse.cues import CueConfig
+    from dreamnav_jax.coarse.model import CoarseConfig
+    from dreamnav_jax.coarse.train import TrainConfig, train
+    from dreamnav_jax.data.features import FeatureConfig
+    from dreamnav_jax.models.vit import ViTConfig
+    from dreamnav_jax.predictor import Predictor
+    from dreamnav_jax.refine.inference import load_world_params
+    from dreamnav_jax.refine.pipeline import ScorerSettings, pair_keys
+    from dreamnav_jax.refine.refine_eval import RefineEvalConfig, refine_eval
+    from dreamnav_jax.servo import Policies, ServoConfig
+
+    from numerics import assert_same_pick, network_atol
+
+    coarse = TrainConfig(name="tiny_lattice", data_root=str(root),
+                         coarse=CoarseConfig(image_px=32, vit=ViTConfig(variant="nano", patch_px=8),
+                                             cues=CueConfig(sigma_px=3.0), lattice_weight=1.0),
+                         features=FeatureConfig(max_keypoints=64), val_buildings=1, batch_size=8, steps=60,
+                         learning_rate=3e-3, warmup_steps=1, log_every=60, eval_every=60, checkpoint_every=60,
+                         val_pairs=16)  # trained enough that its prior is not flat: picks with a clear winner
+    train(coarse, tmp_path / "coarse", progress=False)
+    world_cfg, world_dir, _ = trained_world
+    methods = ("denoise/top5:posterior", "imagine/grid")
+    config = RefineEvalConfig(name="tiny_refine", data_root=str(root), world=world_cfg, world_workdir=str(world_dir),
+                              coarse=coarse, coarse_workdir=str(tmp_path / "coarse"), pairs=6, methods=methods,
+                              ddim_steps=2, denoise_draws=2, denoise_t_range=(0.1, 0.9), bidirectional=True,
+                              prune_keep=2, prune_draws=1, val_pairs=4, batch_pairs=4, bootstrap=50, pictures=0,
+                              seed=3)
+    result = refine_eval(config, tmp_path / "refine", progress=False)
+    index = dataset.load_index(root, "test_labelled", progress=False)
+    world_params = load_world_params(dataclasses.replace(world_cfg, data_root=str(root)), world_dir)
+
+    def objective(name, i):  # what the pick minimises, and its float32 tolerance
+        mine, row = result["refined"][name], result["table"][name]
+        scores, weight = mine.scores[i], row.get("likelihood_weight")
+        kept = np.isfinite(scores)
+        atol = network_atol(scores[kept], world_params.world)
+        if weight is None:
+            return scores, atol
+        return np.where(kept, weight * scores - mine.log_prior[i], np.inf), weight * atol
+
+    def lead(i):  # how many tolerances the best candidate leads the runner-up by, in the worse of the two rows
+        leads = []
+        for method in methods:
+            values, atol = objective(f"Stage I + {method}", i)
+            best, runner_up = np.sort(values)[:2]
+            leads.append((runner_up - best) / atol)
+        return min(leads)
+
+    # the pair whose picks rounding cannot swap (an untrained head's prior is nearly flat), the padded batch's if it can
+    i = max(range(len(result["rows"])), key=lambda j: (lead(j) > 2, j))
+    row = result["rows"][i]
+    key = pair_keys(config.seed, [row])[0]
+    src = dataset.load_image(index.image_path(int(index.image_a[row])))
+    tgt = dataset.load_image(index.image_path(int(index.image_b[row])))
+    for method in methods:
+        name = f"Stage I + {method}"
+        mine, weight = result["refined"][name], result["table"][name].get("likelihood_weight")
+        servo_config = ServoConfig(name="servo", data_root=str(root), coarse=coarse, coarse_workdir=str(tmp_path / "coarse"),
+                                   world=world_cfg, world_workdir=str(world_dir), policies=(f"stage1+{method}",),
+                                   likelihood_weight=weight, batch=1, **dataclasses.asdict(ScorerSettings.of(config)))
+        policies = Policies(servo_config, tgt[None], src.shape[0])
+        servoed = policies.refined(f"stage1+{method}", src[None], np.array([0]), key[None])
+        predicted = Predictor(tmp_path / "coarse", tmp_path / "refine", method, False)(src, tgt, key=key)
+        candidates, scores = mine.candidates[i], mine.scores[i]
+        kept = np.isfinite(scores)
+        values, atol = objective(name, i)
+        for other_candidates, other_scores, action in ((servoed.candidates[0], servoed.scores[0], servoed.action[0]),
+                                                       (predicted.candidates, predicted.scores, predicted.refined)):
+            np.testing.assert_allclose(other_candidates, candidates, atol=1e-4)  # Stage I's rounding, on the grid
+            np.testing.assert_array_equal(np.isfinite(other_scores), kept)  # pruned alike
+            np.testing.assert_allclose(other_scores[kept], scores[kept], atol=network_atol(scores[kept],
+                                                                                           world_params.world))
+            other_values = other_scores if weight is None else np.where(
+                kept, weight * other_scores - mine.log_prior[i], np.inf)
+            other_pick = int(np.argmin(np.abs(other_candidates - action[None]).sum(axis=1)))
+            assert_same_pick(values, other_values, int(mine.index[i]), other_pick, rtol=0.0, atol=atol)
+        if weight is not None:  # two rounds: the posterior's best 2 of the first kept, the rest +inf
+            assert kept.sum() == 2
