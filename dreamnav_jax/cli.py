@@ -92,17 +92,20 @@ def _cmd_score(args) -> int:
 def _cmd_synth(args) -> int:
     from dreamnav_jax.synth import world
 
+    from dreamnav_jax.synth.capture import parse_world_options
+
+    scene_config, capture = parse_world_options(args.world, args.world_preset)
     if args.montage is not None:
         style = args.style if args.style != "mix" else world.styles_for(args.split, "mix")[0]
         path = world.write_montage(args.montage, seed=args.seed, style=style, size_px=args.size,
-                                   supersample=args.supersample)
+                                   supersample=args.supersample, config=scene_config, capture=capture)
         print(f"wrote {path}")
         return 0
     if args.out is None:
         raise UserError("dreamnav synth: give --out DIR to write a data set, or --montage FILE.png")
     counts = world.synth_split(args.out, buildings=args.buildings, split=args.split, style=args.style, seed=args.seed,
                                size_px=args.size, supersample=args.supersample, masked=args.masked,
-                               progress=not args.quiet)
+                               config=scene_config, capture=capture, progress=not args.quiet)
     print(f"{args.out}: {counts['written']} building(s) rendered, {counts['skipped']} already there")
     return 0
 
@@ -425,6 +428,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--supersample", type=int, default=1, help="k x k rays per pixel (anti-aliasing, k^2 the cost)")
     p.add_argument("--masked", action="store_true", help="also write the name-masked test layout")
     p.add_argument("--montage", type=Path, metavar="FILE.png", help="write a montage of building --seed instead")
+    p.add_argument("--world-preset", default="protocol", help="protocol (low buildings, the protocol's camera, exact "
+                   "poses; the default) or harder (towers and tall trees, another camera, auto exposure, pose noise, "
+                   "WebP 75 test images): synth.capture.WORLD_PRESETS")
+    p.add_argument("--world", action="append", metavar="FIELD=VALUE", help="a world option over the preset, e.g. "
+                   "height_scale=2.5, tower_share=0.1, tree_height_m=4,20, hfov_deg=52, pitch_deg=40, "
+                   "distance_model=altitude, exposure_sigma=0.1, white_balance_sigma=0.03, pose_heading_sigma_deg=1, "
+                   "pose_range_sigma_m=2, test_quality=75 (repeatable; recorded in every scene.json)")
 
     for name, func, help_text, description in (
         ("train-coarse", _cmd_train_coarse, "train Stage I (dual-cue ViT) or an ablation, resuming if interrupted",

@@ -270,7 +270,8 @@ class Policies:
 
 
 def run_episodes(config: ServoConfig, policy: str, policies: Policies, scenes: dict, building: np.ndarray,
-                 start_state: np.ndarray, render_px: int, supersample: dict, *, progress: bool = True) -> dict:
+                 start_state: np.ndarray, render_px: int, supersample: dict, *, captures: dict | None = None,
+                 progress: bool = True) -> dict:
     """One policy's closed loop over every episode; returns states (steps + 1, E, 2) (azimuth_deg, distance_m;
     rows past an episode's end repeat its final state), steps (E,), stopped (E,) bool and seconds."""
     import jax
@@ -296,7 +297,8 @@ def run_episodes(config: ServoConfig, policy: str, policies: Policies, scenes: d
             for chunk, padded in _padded(len(members), config.batch):
                 s = state[live[members[padded]]]
                 images = to_uint8(render_orbit(scenes[b], s[:, 0], s[:, 1], size_px=render_px,
-                                               supersample=supersample[b]))
+                                               supersample=supersample[b],
+                                               capture=None if captures is None else captures[b]))
                 views[members[chunk]] = images[: len(chunk)]
         action = policies(policy, as_captured(views), live, jax.random.fold_in(key, step)).astype(np.float64)
         action = np.where(np.isfinite(action), action, 0.0)  # a policy that gives up does not move
@@ -324,7 +326,7 @@ def servo(config: ServoConfig, workdir: str | Path, *, progress: bool = True) ->
     rows = np.sort(rng.choice(moving, size=min(config.episodes, len(moving)), replace=False))
     tour = Path(config.data_root) / f"{config.split}{dataset.TOUR_SUFFIX}"
     building = index.building[rows]
-    scenes, supersample = {}, {}
+    scenes, supersample, captures = {}, {}, {}
     for b in np.unique(building):
         path = tour / index.buildings[b] / world.SCENE_FILE
         if not path.is_file():
@@ -332,18 +334,24 @@ def servo(config: ServoConfig, workdir: str | Path, *, progress: bool = True) ->
                             "a synthetic split with its scene files (a real PairUAV split has none)")
         scene, record = world.load_scene(path)
         scenes[b], supersample[b] = world.to_device(scene), int(record.get("supersample", 1))
+        captures[b] = world.load_capture(path, record)
+    if len({(c.pitch_deg, c.distance_model) for c in captures.values()}) > 1:
+        raise UserError(f"{tour}: the buildings' cameras differ (pitch or distance model); servo measures its errors "
+                        "in one camera's 3-D positions")
+    camera = next(iter(captures.values())).camera()  # the world's true camera: where the drone really is
     targets = np.stack([dataset.load_image(index.image_path(int(i))) for i in index.image_b[rows]])
     render_px = int(targets.shape[1])
     frame_a, frame_b = index.frame_a[rows], index.frame_b[rows]
     start = np.stack(geometry.orbit_state(frame_a), axis=1).astype(np.float64)
     target_state = np.stack(geometry.orbit_state(frame_b), axis=1).astype(np.float64)
-    target_position = geometry.camera_position(target_state[:, 0], target_state[:, 1])
+    target_position = geometry.camera_position(target_state[:, 0], target_state[:, 1], **camera)
 
     policies = Policies(config, targets, render_px)
     table, runs = {}, {}
     for policy in config.policies:
-        run = run_episodes(config, policy, policies, scenes, building, start, render_px, supersample, progress=progress)
-        error = np.linalg.norm(geometry.camera_position(run["states"][..., 0], run["states"][..., 1])
+        run = run_episodes(config, policy, policies, scenes, building, start, render_px, supersample,
+                           captures=captures, progress=progress)
+        error = np.linalg.norm(geometry.camera_position(run["states"][..., 0], run["states"][..., 1], **camera)
                                - target_position[None], axis=-1)  # (steps + 1, E)
         final, first = error[-1], error[1]
         runs[policy] = {"states": run["states"].tolist(), "error_m": error.tolist(), "steps": run["steps"].tolist()}
@@ -360,7 +368,7 @@ def servo(config: ServoConfig, workdir: str | Path, *, progress: bool = True) ->
     result = {"split": config.split, "episodes": len(rows), "rows": rows.tolist(), "max_steps": config.max_steps,
               "stop": [config.stop_heading_deg, config.stop_range_m],
               "noise": [config.noise_heading_deg, config.noise_range_m], "success_radius_m": config.success_radius_m,
-              "start_error_m": float(np.mean(np.linalg.norm(geometry.camera_position(start[:, 0], start[:, 1])
+              "start_error_m": float(np.mean(np.linalg.norm(geometry.camera_position(start[:, 0], start[:, 1], **camera)
                                                             - target_position, axis=-1))),
               "buildings": [index.buildings[b] for b in building], "frame_a": frame_a.tolist(),
               "frame_b": frame_b.tolist(), "table": table, "runs": runs}

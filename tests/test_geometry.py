@@ -166,13 +166,14 @@ def test_camera_pose_under_jit_and_vmap():
     np.testing.assert_allclose(np.asarray(rot_j), rot, atol=1e-5)
 
 
-def test_altitude_distance_model(monkeypatch):
-    monkeypatch.setattr(g, "DISTANCE_MODEL", "altitude")
-    pos = g.camera_position(0.0, 150.0)
+def test_altitude_distance_model_and_another_pitch():
+    pos = g.camera_position(0.0, 150.0, distance_model="altitude")
     np.testing.assert_allclose(pos, [150.0, 0.0, 150.0])  # pitch 45: as far out as it is high
-    monkeypatch.setattr(g, "DISTANCE_MODEL", "bogus")
-    with pytest.raises(ValueError, match="DISTANCE_MODEL"):
-        g.camera_position(0.0, 150.0)
+    np.testing.assert_allclose(g.camera_position(90.0, 100.0, pitch_deg=30.0), [0.0, 86.6025, 50.0], atol=1e-4)
+    position, rotation = g.camera_pose(0.0, 100.0, pitch_deg=30.0)
+    np.testing.assert_allclose(np.rad2deg(np.arcsin(-rotation[2, 2])), 30.0, atol=1e-6)  # looks 30° down
+    with pytest.raises(ValueError, match="distance_model"):
+        g.camera_position(0.0, 150.0, distance_model="bogus")
 
 
 def test_apply_homography_numpy_and_jax_agree_and_stay_finite():

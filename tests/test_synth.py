@@ -191,3 +191,104 @@ def test_texture_hash_varies_on_negative_coordinates():
 
     values = _hash01(jnp.arange(-20.0, 0.0), jnp.full(20, -7.0), 1)
     assert len(np.unique(np.asarray(values))) > 15  # grain everywhere, not only where x, y > 0
+
+
+HARDER = dict(height_scale=2.5, tower_share=0.3, tree_height_m=(5.0, 25.0))
+
+
+def test_the_harder_worlds_options_reach_scene_json_round_trip_and_check_data_says_them(tmp_path):
+    from dreamnav_jax.errors import UserError
+    from dreamnav_jax.synth.capture import Capture
+
+    config = SceneConfig(extent_m=128, **HARDER)
+    capture = Capture(hfov_deg=50.0, distance_model="altitude", exposure_sigma=0.2, white_balance_sigma=0.05,
+                      pose_heading_sigma_deg=1.0, pose_range_sigma_m=2.0, test_quality=60)
+    world.synth_split(tmp_path, buildings=1, split="test", size_px=32, masked=True, config=config, capture=capture,
+                      progress=False)
+    path = tmp_path / "test_labelled_tour" / world.building_id(0, 0) / world.SCENE_FILE
+    scene, record = world.load_scene(path)
+    assert record["scene_options"] == {"height_scale": 2.5, "tower_share": 0.3, "tree_height_m": [5.0, 25.0]}
+    assert world.load_capture(path, record) == capture
+    # the scene read back is the one rendered: the frames render again from it (JPEG loss only)
+    again = world.render_frames(scene, [7], 32, capture=capture, scene_seed=record["seed"])[7]
+    written = dataset.load_image(path.parent / "image-07.jpeg")
+    assert np.abs(again.astype(int) - written.astype(int)).mean() < 4
+    text = "\n".join(line for r in check_data(tmp_path, progress=False) for line in [str(r.worlds)])
+    assert '"hfov_deg": 50.0' in text and '"height_scale": 2.5' in text and '"distance_model": "altitude"' in text
+    # resuming with another world is refused, naming both
+    with pytest.raises(UserError, match="rendered with scene_options .* not"):
+        world.synth_split(tmp_path, buildings=2, split="test_labelled", size_px=32, config=SceneConfig(extent_m=128),
+                          capture=capture, progress=False)
+    # a damaged record names the file and the field
+    record["capture"]["hfov_deg"] = 150
+    path.write_text(json.dumps(record))
+    with pytest.raises(UserError, match=r"scene\.json: Capture\.hfov_deg = 150 is not in \(10, 120\)"):
+        world.load_scene(path)
+
+
+@pytest.mark.parametrize("style", ["redbrick", "modern"])
+def test_the_height_scale_raises_the_buildings_and_nothing_else(style):
+    protocol = generate_scene(11, style)
+    taller = generate_scene(11, style, SceneConfig(height_scale=2.5))
+    building = protocol.window > 0  # façade cells: the buildings' (trees and cars have none)
+    assert building.sum() > 1000
+    assert np.all(taller.height_m[building] > protocol.height_m[building] + 1.0)
+    np.testing.assert_array_equal(taller.height_m[~building], protocol.height_m[~building])  # the same campus
+    towers = generate_scene(11, style, SceneConfig(tower_share=1.0))  # every block's building a tower
+    assert np.percentile(towers.height_m[building], 99) > 2 * np.percentile(protocol.height_m[building], 99)
+
+
+def test_a_capture_moves_and_relights_each_frame_the_same_way_every_time():
+    from dreamnav_jax.synth.capture import Capture, frame_gains, frame_states
+
+    frames = np.arange(1, 55)
+    nominal = geometry.orbit_state(frames)
+    assert all(np.array_equal(a, b) for a, b in zip(frame_states(Capture(), 3, frames), nominal))
+    assert np.all(frame_gains(Capture(), 3, frames) == 1.0)
+    noisy = Capture(pose_heading_sigma_deg=1.5, pose_range_sigma_m=2.0, exposure_sigma=0.2, white_balance_sigma=0.05)
+    azimuth, distance = frame_states(noisy, 3, frames)
+    # per frame, about the nominal orbit with the asked spread, drawn from (scene, frame) alone
+    assert 0.8 < np.std(azimuth - nominal[0]) / 1.5 < 1.25 and 0.8 < np.std(distance - nominal[1]) / 2.0 < 1.25
+    np.testing.assert_array_equal(frame_states(noisy, 3, frames[::-1])[0], azimuth[::-1])
+    assert not np.allclose(frame_states(noisy, 4, frames)[0], azimuth)
+    gains = frame_gains(noisy, 3, frames)
+    assert 0.12 < np.std(np.log(gains).mean(axis=1)) < 0.3  # the exposure, about exp(0.2 · N(0, 1))
+    assert np.std(np.log(gains) - np.log(gains).mean(axis=1, keepdims=True)) > 0.02  # and the white balance
+    # a frame is rendered where the capture put it, then scaled by its gains
+    scene = generate_scene(3, "garden", SMALL)
+    image = world.render_frames(scene, [9], 32, capture=noisy, scene_seed=3)[9]
+    direct = render_orbit(world.to_device(scene), azimuth[8:9], distance[8:9], size_px=32, capture=noisy)
+    differ = np.abs(image.astype(int) - to_uint8(np.asarray(direct) * gains[8])[0].astype(int)) > 1
+    assert differ.mean() < 0.01  # another batch shape: a ray grazing a cell's edge may hit its neighbour
+
+
+def test_the_capture_camera_is_the_one_the_warp_needs():
+    """A flat world seen by a 50° camera: the protocol's warp maps one frame onto another best with 50°."""
+    from dreamnav_jax.pairuav import warp
+    from dreamnav_jax.synth.capture import Capture
+
+    scene = flat_scene(marker_centre_m=(30.0, -20.0), marker_half_m=6.0, extent_m=160)
+    capture = Capture(hfov_deg=50.0)
+    a, b = world.render_frames(scene, [20, 24], 64, capture=capture).values()
+    heading, range_m = geometry.pair_label(20, 24)
+    distance = geometry.orbit_state(20)[1]
+    errors = {}
+    for hfov in (40.0, 45.0, 50.0, 55.0, 60.0):
+        warped, valid = warp.warp_image(jnp.asarray(a, jnp.float32) / 255, heading, range_m, distance, hfov_deg=hfov)
+        errors[hfov] = float(np.sum(np.asarray(valid)[..., None] * (np.asarray(warped) - b / 255) ** 2)
+                             / max(float(np.sum(valid)), 1))
+    assert min(errors, key=errors.get) == 50.0, errors
+
+
+def test_world_options_out_of_range_are_one_line_naming_them(tmp_path, capsys):
+    from dreamnav_jax import cli
+
+    for setting, message in (("hfov_deg=130", "Capture.hfov_deg = 130 is not in (10, 120)"),
+                             ("height_scale=-1", "SceneConfig.height_scale = -1 is not in (0, 10]"),
+                             ("tree_height_m=30,10", "SceneConfig.tree_height_m"),
+                             ("distance_model=sideways", "Capture.distance_model = 'sideways'"),
+                             ("height_scale=tall", "--world"), ("colour=red", "--world 'colour=red' is not FIELD=VALUE")):
+        assert cli.main(["synth", "--out", str(tmp_path / "x"), "--buildings", "1", "--world", setting, "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, (setting, err)
+    assert not (tmp_path / "x").exists()

@@ -35,6 +35,8 @@ class SplitReport:
     labelled_pairs: int
     image_sizes: Counter  # (width, height) -> count of decoded images
     problems: list[Problem]
+    # a synthetic split's world as its buildings' scene.json record it: [(scene_options, capture) JSON text, count]
+    worlds: list = dataclasses.field(default_factory=list)
 
     @property
     def errors(self) -> list[Problem]:
@@ -133,6 +135,26 @@ def _check_folders(index: PairIndex) -> list[Problem]:
     return problems
 
 
+def synthetic_worlds(root: Path, split: str) -> list[tuple[str, int]]:
+    """The distinct worlds (scene options and capture, as JSON text) of a synthetic split's scene files, with the number
+    of buildings of each, most common first; [] for a real split (no scene files). A masked test split's are its
+    labelled sibling's."""
+    import json
+
+    tour = Path(root) / f"{split}{TOUR_SUFFIX}"
+    if not (tour.is_dir() and any(tour.glob("*/scene.json"))):
+        tour = Path(root) / f"{split}_labelled{TOUR_SUFFIX}"
+    worlds: Counter = Counter()
+    for path in sorted(tour.glob("*/scene.json")) if tour.is_dir() else []:
+        try:
+            record = json.loads(path.read_text())
+            worlds[json.dumps({"scene_options": record.get("scene_options", "default"),
+                               "capture": record.get("capture", "default")}, sort_keys=True)] += 1
+        except (OSError, ValueError, AttributeError):
+            worlds["unreadable scene.json"] += 1
+    return worlds.most_common()
+
+
 def check_split(root: str | os.PathLike, split: str, *, images: bool = True, progress: bool = True) -> SplitReport:
     index, problems = scan_split(root, split, progress=progress)
     if not any(p.kind in ERROR_KINDS for p in problems):
@@ -144,7 +166,8 @@ def check_split(root: str | os.PathLike, split: str, *, images: bool = True, pro
     problems += _check_labels(index) + _check_completeness(index) + _check_folders(index)
     used_images = len(np.unique(np.concatenate([index.image_a, index.image_b]))) if len(index) else 0
     return SplitReport(split=split, buildings=len(np.unique(index.building)), images=used_images, pairs=len(index),
-                       labelled_pairs=int(np.isfinite(index.heading_deg).sum()), image_sizes=sizes, problems=problems)
+                       labelled_pairs=int(np.isfinite(index.heading_deg).sum()), image_sizes=sizes, problems=problems,
+                       worlds=synthetic_worlds(Path(root), split))
 
 
 def check_data(root: str | os.PathLike, splits: list[str] | None = None, *, images: bool = True,
@@ -165,6 +188,9 @@ def format_report(reports: list[SplitReport], examples: int = 3) -> str:
     for r in reports:
         sizes = ", ".join(f"{w}x{h} ({n})" for (w, h), n in r.image_sizes.most_common(3)) or "-"
         lines.append(f"{r.split:<12}{r.buildings:>10}{r.images:>10}{r.pairs:>12}{r.labelled_pairs:>12}  {sizes}")
+    for r in reports:  # a synthetic world's options: what the pipeline is never told, said once per split
+        for world, count in r.worlds:
+            lines.append(f"synthetic world of {r.split} ({count} building{'s' if count != 1 else ''}): {world}")
     problems = [p for r in reports for p in r.problems]
     if not problems:
         lines.append("\nno problems found")

@@ -206,18 +206,19 @@ def apply_action(state, heading_deg, range_m):
     return azimuth_deg + heading_deg, distance_m + range_m
 
 
-def camera_position(azimuth_deg, distance_m):
-    """3-D camera position (..., 3) in metres for an orbit state, aim point at the origin."""
+def camera_position(azimuth_deg, distance_m, *, pitch_deg: float = PITCH_DEG, distance_model: str = DISTANCE_MODEL):
+    """3-D camera position (..., 3) in metres for an orbit state, aim point at the origin. The protocol's camera by
+    default; the synthetic world can render with another (`synth.capture.Capture`), which the pipeline is not told."""
     xp = _xp(azimuth_deg, distance_m)
     az = xp.deg2rad(xp.asarray(azimuth_deg, dtype=float) if xp is np else azimuth_deg)
     distance_m = xp.asarray(distance_m)
-    pitch = np.deg2rad(PITCH_DEG)
-    if DISTANCE_MODEL == "slant":
+    pitch = np.deg2rad(pitch_deg)
+    if distance_model == "slant":
         height_m, horizontal_m = distance_m * np.sin(pitch), distance_m * np.cos(pitch)
-    elif DISTANCE_MODEL == "altitude":
+    elif distance_model == "altitude":
         height_m, horizontal_m = distance_m, distance_m / np.tan(pitch)
     else:
-        raise ValueError(f"DISTANCE_MODEL must be 'slant' or 'altitude', not {DISTANCE_MODEL!r}")
+        raise ValueError(f"distance_model must be 'slant' or 'altitude', not {distance_model!r}")
     az, height_m, horizontal_m = xp.broadcast_arrays(az, height_m, horizontal_m)
     return xp.stack([horizontal_m * xp.cos(az), horizontal_m * xp.sin(az), height_m], axis=-1)
 
@@ -239,9 +240,9 @@ def look_at(position, target=(0.0, 0.0, 0.0)):
     return xp.stack([right, down, forward], axis=-1)
 
 
-def camera_pose(azimuth_deg, distance_m):
-    """`(position (..., 3), world_from_camera (..., 3, 3))` of an orbit state: pitch 45°, aimed at the origin."""
-    position = camera_position(azimuth_deg, distance_m)
+def camera_pose(azimuth_deg, distance_m, *, pitch_deg: float = PITCH_DEG, distance_model: str = DISTANCE_MODEL):
+    """`(position (..., 3), world_from_camera (..., 3, 3))` of an orbit state, aimed at the origin (`camera_position`)."""
+    position = camera_position(azimuth_deg, distance_m, pitch_deg=pitch_deg, distance_model=distance_model)
     return position, look_at(position)
 
 

@@ -62,15 +62,18 @@ def make_imagine(*, steps: int, eta: float = 0.0, composite: bool | None = None)
 
 @functools.lru_cache(maxsize=4)
 def _device_scene(scene_path: str):
+    """(the scene on the device, its capture) of a building's scene.json."""
     from dreamnav_jax.synth import world
 
-    return world.to_device(world.load_scene(scene_path)[0])
+    scene, record = world.load_scene(scene_path)
+    return world.to_device(scene), world.load_capture(scene_path, record)
 
 
 def true_views(root: Path, split: str, building: str, source_frame: int, actions: np.ndarray, size_px: int,
                out_px: int) -> np.ndarray:
-    """The synthetic world's renders after `actions` (K, 2) from a source frame: (K, out_px, out_px, 3) uint8,
-    rendered at the data's size and resized as the image cache resizes."""
+    """The synthetic world's renders after `actions` (K, 2) from a source frame's nominal orbit state: (K, out_px,
+    out_px, 3) uint8, with the data set's camera (not its per-frame pose noise or gains), rendered at the data's size
+    and resized as the image cache resizes."""
     import cv2
 
     from dreamnav_jax.synth.render import render_orbit, to_uint8
@@ -79,9 +82,9 @@ def true_views(root: Path, split: str, building: str, source_frame: int, actions
     if not scene_path.is_file():
         raise DataError(f"{scene_path} does not exist: eval-world needs the synthetic world's scene files "
                         "(a real PairUAV split has none)")
-    scene = _device_scene(str(scene_path))
+    scene, capture = _device_scene(str(scene_path))
     azimuth, distance = geometry.apply_action(geometry.orbit_state(source_frame), actions[:, 0], actions[:, 1])
-    images = to_uint8(render_orbit(scene, azimuth, distance, size_px=size_px))
+    images = to_uint8(render_orbit(scene, azimuth, distance, size_px=size_px, capture=capture))
     interpolation = cv2.INTER_AREA if size_px > out_px else cv2.INTER_LINEAR  # as data.images.image_cache
     return np.stack([cv2.resize(im, (out_px, out_px), interpolation=interpolation) for im in images])
 

@@ -210,10 +210,16 @@ def render(scene: Scene, position, world_from_camera, *, size_px: int = 256, hfo
     return image
 
 
-def render_orbit(scene: Scene, azimuth_deg, distance_m, *, size_px: int = 256, supersample: int = 1):
-    """Images (B, size_px, size_px, 3) of orbit states (B,): pitch 45°, aimed at the target."""
-    position, rotation = geometry.camera_pose(jnp.asarray(azimuth_deg, jnp.float32), jnp.asarray(distance_m, jnp.float32))
-    batched = jax.vmap(functools.partial(render, size_px=size_px, supersample=supersample), in_axes=(None, 0, 0))
+def render_orbit(scene: Scene, azimuth_deg, distance_m, *, size_px: int = 256, supersample: int = 1, capture=None):
+    """Images (B, size_px, size_px, 3) of orbit states (B,), aimed at the target, seen by the camera of `capture`
+    (`synth.capture.Capture`: field of view, pitch, distance model; default the protocol's)."""
+    from dreamnav_jax.synth.capture import Capture
+
+    capture = Capture() if capture is None else capture
+    position, rotation = geometry.camera_pose(jnp.asarray(azimuth_deg, jnp.float32),
+                                              jnp.asarray(distance_m, jnp.float32), **capture.camera())
+    batched = jax.vmap(functools.partial(render, size_px=size_px, supersample=supersample,
+                                         hfov_deg=float(capture.hfov_deg)), in_axes=(None, 0, 0))
     return batched(scene, position, rotation)
 
 

@@ -81,6 +81,28 @@ class SceneConfig:
     extent_m: int = 768  # side of the square grid; beyond it the ground is flat and empty
     cell_m: float = 1.0
     target_clearance_m: float = 12.0  # open ground around the target building
+    # how far the scene stands off the ground plane, so how wrong a plane's warp of it is (parallax)
+    height_scale: float = 1.0  # every building's height, the target's included, times this
+    tower_share: float = 0.0  # the share of the other blocks' buildings that rise as towers (3-6x the style's median)
+    tree_height_m: tuple = (6.0, 14.0)  # the canopies' heights are drawn uniformly in this range
+
+    def __post_init__(self):
+        from dreamnav_jax.errors import UserError
+
+        lo, hi = (tuple(self.tree_height_m) + (None, None))[:2]
+        checks = (("height_scale", 0.0 < self.height_scale <= 10.0, "in (0, 10]"),
+                  ("tower_share", 0.0 <= self.tower_share <= 1.0, "in [0, 1]"),
+                  ("tree_height_m", len(tuple(self.tree_height_m)) == 2 and lo is not None and 0.5 <= lo <= hi <= 60.0,
+                   "a range (lo, hi) with 0.5 <= lo <= hi <= 60 m"))
+        for name, ok, want in checks:
+            if not ok:
+                raise UserError(f"SceneConfig.{name} = {getattr(self, name)!r} is not {want}")
+        object.__setattr__(self, "tree_height_m", (float(lo), float(hi)))
+
+    def options(self) -> dict:
+        """What `scene.json` records of the world's shape (beside extent_m and cell_m)."""
+        return {"height_scale": float(self.height_scale), "tower_share": float(self.tower_share),
+                "tree_height_m": list(self.tree_height_m)}
 
 
 def _noise(rng: np.random.Generator, shape: tuple[int, int], scales=(64, 16, 4), amplitude=(1.0, 0.5, 0.25)) -> np.ndarray:
@@ -137,11 +159,15 @@ def _footprint(rng, kind: int, w: int, d: int) -> np.ndarray:
     return mask
 
 
-def _building(canvas: _Canvas, rng, style: Style, x0: int, y0: int, w: int, d: int, height: float | None = None):
-    """Paints one building whose footprint fits the cell box (x0, y0, w, d)."""
+def _building(canvas: _Canvas, rng, style: Style, x0: int, y0: int, w: int, d: int, height: float | None = None,
+              config: SceneConfig = SceneConfig()):
+    """Paints one building whose footprint fits the cell box (x0, y0, w, d); a given `height` is the target's."""
     kind = int(rng.choice(4, p=np.asarray(style.footprint_weights) / sum(style.footprint_weights)))
     median, sigma, lo, hi = style.height_m
     h = float(np.clip(median * np.exp(sigma * rng.normal()), lo, hi)) if height is None else height
+    if height is None and config.tower_share and canvas.tower_rng.random() < config.tower_share:
+        h = median * canvas.tower_rng.uniform(3.0, 6.0)  # its own draws: the campus's layout stays the same
+    h *= config.height_scale
     mask = _footprint(rng, kind, w, d)
     roof = _jitter(rng, style.roof_palette[rng.integers(len(style.roof_palette))])
     wall = _jitter(rng, style.wall_palette[rng.integers(len(style.wall_palette))])
@@ -149,7 +175,7 @@ def _building(canvas: _Canvas, rng, style: Style, x0: int, y0: int, w: int, d: i
     mask = mask[: region[0].stop - region[0].start, : region[1].stop - region[1].start]
     heights = np.where(mask, h, canvas.height[region])
     if kind == 3 and min(w, d) >= 12:  # a tower on a podium: low base, tall narrow block
-        heights = np.where(mask, min(h, 4.0 + 4.0 * rng.random()), heights)
+        heights = np.where(mask, min(h, (4.0 + 4.0 * rng.random()) * config.height_scale), heights)
         tw, td = max(6, int(w * rng.uniform(0.35, 0.6))), max(6, int(d * rng.uniform(0.35, 0.6)))
         tx, ty = rng.integers(0, w - tw + 1), rng.integers(0, d - td + 1)
         tower = np.zeros_like(mask)
@@ -194,14 +220,15 @@ def _parking(canvas: _Canvas, rng, style: Style, x0, y0, x1, y1):
                 canvas.wall[car] = colour * 0.8
 
 
-def _trees(canvas: _Canvas, rng, style: Style, density: float, region_mask: np.ndarray):
+def _trees(canvas: _Canvas, rng, style: Style, density: float, region_mask: np.ndarray,
+           height_m: tuple = (6.0, 14.0)):
     free = np.argwhere(region_mask & ~canvas.occupied)
     if len(free) == 0:
         return
     count = rng.poisson(density * len(free))
     for cx, cy in free[rng.choice(len(free), size=min(count, len(free)), replace=False)]:
         r = rng.uniform(2.0, 5.0)
-        h = rng.uniform(6.0, 14.0)
+        h = rng.uniform(*height_m)
         ri = int(np.ceil(r))
         xs, ys = np.arange(cx - ri, cx + ri + 1), np.arange(cy - ri, cy + ri + 1)
         gx, gy = np.meshgrid(xs, ys, indexing="ij")
@@ -259,6 +286,7 @@ def generate_scene(seed: int, style: str | Style = "redbrick", config: SceneConf
     rng = np.random.default_rng(seed)
     n = int(round(config.extent_m / config.cell_m))
     canvas = _Canvas(n, style, rng)
+    canvas.tower_rng = np.random.default_rng([seed, 3])
     to_cell = lambda metres: metres / config.cell_m  # noqa: E731
     centre = n / 2
 
@@ -301,11 +329,11 @@ def generate_scene(seed: int, style: str | Style = "redbrick", config: SceneConf
             elif use < style.parking_share + style.park_share:
                 _paths(canvas, rng, style, x0, y0, x1, y1, count=int(rng.integers(2, 5)))
             else:
-                _block_of_buildings(canvas, rng, style, x0, y0, x1, y1)
+                _block_of_buildings(canvas, rng, style, x0, y0, x1, y1, config)
                 _paths(canvas, rng, style, x0, y0, x1, y1, count=int(rng.integers(0, 2)))
             density = style.tree_density * (3.0 if not is_target_block and use >= style.parking_share
                                             and use < style.parking_share + style.park_share else 1.0)
-            _trees(canvas, rng, style, density, block_mask)
+            _trees(canvas, rng, style, density, block_mask, config.tree_height_m)
 
     elevation = np.deg2rad(rng.uniform(*style.sun_elevation_deg))
     azimuth = rng.uniform(0, 2 * np.pi)
@@ -319,7 +347,7 @@ def generate_scene(seed: int, style: str | Style = "redbrick", config: SceneConf
     )
 
 
-def _block_of_buildings(canvas, rng, style, x0, y0, x1, y1):
+def _block_of_buildings(canvas, rng, style, x0, y0, x1, y1, config: SceneConfig = SceneConfig()):
     """Up to a few buildings in a block, placed by rejection so they do not overlap."""
     placed = []
     for _ in range(int(rng.integers(style.buildings_per_block[0], style.buildings_per_block[1] + 1)) * 4):
@@ -332,7 +360,7 @@ def _block_of_buildings(canvas, rng, style, x0, y0, x1, y1):
         if any(bx < px + pw + 6 and px < bx + w + 6 and by < py + pd + 6 and py < by + d + 6 for px, py, pw, pd in placed):
             continue
         placed.append((bx, by, w, d))
-        _building(canvas, rng, style, int(bx), int(by), w, d)
+        _building(canvas, rng, style, int(bx), int(by), w, d, config=config)
 
 
 def _target_block(canvas, rng, style, config, x0, y0, x1, y1):
@@ -347,4 +375,4 @@ def _target_block(canvas, rng, style, config, x0, y0, x1, y1):
     median, sigma, lo, hi = style.height_m
     height = float(np.clip(1.3 * median * np.exp(0.4 * sigma * rng.normal()), lo + 4, hi))
     _building(canvas, rng, style, int(round(centre - half_w)), int(round(centre - half_d)),
-              int(round(2 * half_w)), int(round(2 * half_d)), height=height)
+              int(round(2 * half_w)), int(round(2 * half_d)), height=height, config=config)

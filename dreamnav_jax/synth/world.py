@@ -26,6 +26,7 @@ from dreamnav_jax.fileio import (
     write_text_atomic,
 )
 from dreamnav_jax.pairuav import dataset, geometry
+from dreamnav_jax.synth.capture import Capture, frame_gains, frame_states
 from dreamnav_jax.synth.render import render_orbit, to_uint8
 from dreamnav_jax.synth.scene import SPLIT_STYLES, STYLES, Scene, SceneConfig, generate_scene
 
@@ -56,27 +57,40 @@ def to_device(scene: Scene) -> Scene:
     return jax.tree.map(jnp.asarray, scene)
 
 
-def render_frames(scene: Scene, frames, size_px: int, supersample: int = 1) -> dict[int, np.ndarray]:
-    """{frame: RGB uint8 (size_px, size_px, 3)} for orbit frames of a scene."""
+def render_frames(scene: Scene, frames, size_px: int, supersample: int = 1, capture: Capture = Capture(),
+                  scene_seed: int = 0) -> dict[int, np.ndarray]:
+    """{frame: RGB uint8 (size_px, size_px, 3)} for orbit frames of a scene, as `capture` takes them: its camera, each
+    frame's pose noise and gains (`synth.capture`, drawn from `scene_seed` and the frame)."""
     frames = [int(f) for f in frames]
     scene = to_device(scene)
     out = {}
     for i in range(0, len(frames), FRAMES_PER_CALL):
         chunk = frames[i:i + FRAMES_PER_CALL]
         chunk_padded = chunk + [chunk[-1]] * (FRAMES_PER_CALL - len(chunk))  # one compiled batch shape
-        azimuth, distance = geometry.orbit_state(np.array(chunk_padded))
-        images = to_uint8(render_orbit(scene, azimuth, distance, size_px=size_px, supersample=supersample))
-        out.update(zip(chunk, images[: len(chunk)]))
+        azimuth, distance = frame_states(capture, scene_seed, chunk_padded)
+        images = render_orbit(scene, azimuth, distance, size_px=size_px, supersample=supersample, capture=capture)
+        gains = frame_gains(capture, scene_seed, chunk_padded)
+        if not np.all(gains == 1.0):
+            images = np.asarray(images) * gains[:, None, None, :].astype(np.float32)
+        out.update(zip(chunk, to_uint8(images)[: len(chunk)]))
     return out
 
 
-def scene_record(seed: int, style: str, config: SceneConfig, size_px: int, supersample: int) -> dict:
+def scene_record(seed: int, style: str, config: SceneConfig, size_px: int, supersample: int,
+                 capture: Capture = Capture()) -> dict:
     return {"generator_version": GENERATOR_VERSION, "seed": seed, "style": style, "size_px": size_px,
-            "supersample": supersample, "extent_m": config.extent_m, "cell_m": config.cell_m}
+            "supersample": supersample, "extent_m": config.extent_m, "cell_m": config.cell_m,
+            "scene_options": config.options(), "capture": capture.as_record()}
+
+
+def load_capture(path: str | Path, record: dict) -> Capture:
+    """How a written building's frames were captured (`scene.json`'s "capture"; the protocol's when absent)."""
+    return Capture.from_record(record.get("capture"), str(path))
 
 
 def load_scene(path: str | Path) -> tuple[Scene, dict]:
-    """The scene of a written building again, from its `scene.json`: `(scene, record)`."""
+    """The scene of a written building again, from its `scene.json`: `(scene, record)` (its capture:
+    `load_capture(path, record)`, checked here too)."""
     path = Path(path)
     try:
         record = json.loads(path.read_text())
@@ -84,8 +98,16 @@ def load_scene(path: str | Path) -> tuple[Scene, dict]:
         raise UserError(f"{path} is not a readable scene file ({type(e).__name__}: {str(e)[:200]})") from None
     if not isinstance(record, dict):
         raise UserError(f"{path} is not a scene file: it holds a {type(record).__name__}, not an object")
-    config = SceneConfig(extent_m=_scene_field(path, record, "extent_m", int, 16, MAX_SCENE_EXTENT_M),
-                         cell_m=_scene_field(path, record, "cell_m", (int, float), 0.05, 64.0))
+    options = record.get("scene_options", {})  # absent: a data set written before the options existed
+    if not isinstance(options, dict) or set(options) - {"height_scale", "tower_share", "tree_height_m"}:
+        raise UserError(f"{path}: scene_options {str(options)[:80]} is not an object of height_scale, tower_share and "
+                        "tree_height_m")
+    try:
+        config = SceneConfig(extent_m=_scene_field(path, record, "extent_m", int, 16, MAX_SCENE_EXTENT_M),
+                             cell_m=_scene_field(path, record, "cell_m", (int, float), 0.05, 64.0),
+                             **{k: tuple(v) if k == "tree_height_m" else v for k, v in options.items()})
+    except (TypeError, ValueError) as e:
+        raise UserError(f"{path}: scene_options {str(options)[:80]} cannot be read ({e})") from None
     cells = round(config.extent_m / config.cell_m)
     if cells > MAX_SCENE_CELLS:  # the maps are cells x cells: bound the memory a file can ask for
         raise UserError(f"{path}: extent_m / cell_m = {cells} cells a side, more than {MAX_SCENE_CELLS}")
@@ -93,6 +115,7 @@ def load_scene(path: str | Path) -> tuple[Scene, dict]:
     style = record.get("style")
     if not isinstance(style, str) or style not in STYLES:
         raise UserError(f"{path}: style {str(style)[:40]!r} is not one of {sorted(STYLES)}")
+    load_capture(path, record)
     return generate_scene(seed, style, config), record
 
 
@@ -110,8 +133,9 @@ def _scene_field(path: Path, record: dict, name: str, kind, low, high):
 
 def synth_split(out: str | Path, *, buildings: int, split: str = "train", style: str = "mix", seed: int = 0,
                 size_px: int = 256, supersample: int = 1, masked: bool = False, config: SceneConfig = SceneConfig(),
-                progress: bool = True) -> dict:
-    """Renders and writes a split; returns counts {'written', 'skipped'}. Re-runs skip finished buildings."""
+                capture: Capture = Capture(), progress: bool = True) -> dict:
+    """Renders and writes a split; returns counts {'written', 'skipped'}. Re-runs skip finished buildings. `config`
+    shapes the scenes, `capture` takes their frames (both recorded in every building's scene.json)."""
     from tqdm.auto import tqdm
 
     if buildings < 1:
@@ -137,10 +161,16 @@ def synth_split(out: str | Path, *, buildings: int, split: str = "train", style:
     finished = [bid for _, bid, _, _ in plan if dataset.building_complete(out, labelled_split, bid)]
     if finished:  # resuming: a split must not mix image sizes
         scene_file = out / (labelled_split + dataset.TOUR_SUFFIX) / finished[0] / SCENE_FILE
-        written_px = json.loads(scene_file.read_text()).get("size_px") if scene_file.is_file() else size_px
+        written = json.loads(scene_file.read_text()) if scene_file.is_file() else {}
+        written_px = written.get("size_px", size_px)
         if written_px != size_px:
             raise UserError(f"{out / labelled_split} was rendered at {written_px} px, not {size_px}; "
                             f"use --size {written_px}, or remove the split to render it again")
+        for name, mine in (("scene_options", config.options()), ("capture", capture.as_record())):
+            theirs = written.get(name, mine)
+            if theirs != mine:  # resuming: a split must not mix worlds
+                raise UserError(f"{out / labelled_split} was rendered with {name} {theirs}, not {mine}; use the same "
+                                "options, or remove the split to render it again")
 
     def write(bid, frames, record):
         dataset.write_building(out, labelled_split, bid, frames)
@@ -151,10 +181,11 @@ def synth_split(out: str | Path, *, buildings: int, split: str = "train", style:
         pending = None
         for b, bid, s_seed, s_style in tqdm(todo, desc=f"synth {labelled_split}", unit="building", disable=not progress):
             frames = render_frames(generate_scene(s_seed, s_style, config), range(1, geometry.NUM_FRAMES + 1),
-                                   size_px, supersample)
+                                   size_px, supersample, capture, s_seed)
             if pending is not None:
                 pending.result()
-            pending = writer.submit(write, bid, frames, scene_record(s_seed, s_style, config, size_px, supersample))
+            pending = writer.submit(write, bid, frames, scene_record(s_seed, s_style, config, size_px, supersample,
+                                                                     capture))
         if pending is not None:
             pending.result()
 
@@ -162,7 +193,7 @@ def synth_split(out: str | Path, *, buildings: int, split: str = "train", style:
         tour = out / (labelled_split + dataset.TOUR_SUFFIX)
         stream = ((bid, {f: dataset.load_image(tour / bid / f"image-{f:02d}.jpeg") for f in range(1, geometry.NUM_FRAMES + 1)})
                   for _, bid, _, _ in plan)
-        dataset.write_masked_test(out, stream, seed=seed, split=split)
+        dataset.write_masked_test(out, stream, seed=seed, split=split, quality=capture.test_quality)
     return {"written": len(todo), "skipped": len(plan) - len(todo)}
 
 
@@ -178,7 +209,8 @@ def draw_map(ax, scene: Scene) -> None:
 
 
 def write_montage(path: str | Path, *, seed: int, style: str, size_px: int = 256, supersample: int = 1,
-                  frames=(1, 10, 20, 30, 40, 54), config: SceneConfig = SceneConfig()) -> Path:
+                  frames=(1, 10, 20, 30, 40, 54), config: SceneConfig = SceneConfig(),
+                  capture: Capture = Capture()) -> Path:
     """A PNG of one building: the listed orbit frames and a top-down map with the orbit drawn on it."""
     import matplotlib
 
@@ -190,7 +222,7 @@ def write_montage(path: str | Path, *, seed: int, style: str, size_px: int = 256
     if style not in STYLES:
         raise UserError(f"--style {style!r} is not one of: {', '.join(STYLES)}")
     scene = generate_scene(seed, style, config)
-    images = render_frames(scene, frames, size_px, supersample)
+    images = render_frames(scene, frames, size_px, supersample, capture, seed)
     fig, axes = plt.subplots(2, 4, figsize=(16, 9))
     for ax, f in zip(axes.ravel()[:6], frames):
         azimuth, distance = geometry.orbit_state(f)
