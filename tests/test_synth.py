@@ -1,5 +1,6 @@
 """The synthetic world: geometry of the renderer, determinism, scene content, and the written split."""
 
+import dataclasses
 import json
 
 import jax
@@ -292,3 +293,30 @@ def test_world_options_out_of_range_are_one_line_naming_them(tmp_path, capsys):
         err = capsys.readouterr().err
         assert message in err and "Traceback" not in err, (setting, err)
     assert not (tmp_path / "x").exists()
+
+
+def test_the_fit_recovers_a_cameras_field_of_view_from_a_harder_worlds_training_pairs(tmp_path):
+    """The renderer's camera (50°, the distance read as the altitude), never told to the fit, recovered from labelled
+    pairs of the harder world (towers, tall trees, auto exposure, pose noise); the warp with the fitted camera is the
+    warp with the true one. The towers' parallax biases the fit low: 2.2° on this small world, 1.2° on the demo's
+    harder world at 54°, 0.4° on the protocol's low one (measured on training splits)."""
+    from dreamnav_jax.data.fov import fit_hfov_split
+    from dreamnav_jax.pairuav import warp
+    from dreamnav_jax.synth.capture import WORLD_PRESETS
+
+    scene_config, capture = WORLD_PRESETS["harder"]
+    capture = dataclasses.replace(capture, hfov_deg=50.0)
+    world.synth_split(tmp_path, buildings=2, split="train", size_px=64,
+                      config=dataclasses.replace(scene_config, extent_m=256), capture=capture, progress=False)
+    fit = fit_hfov_split(tmp_path, "train", pairs=96, size_px=64, progress=False)
+    assert abs(fit["hfov_deg"] - 50.0) < 3.0, fit["hfov_deg"]
+    assert fit["pairs"] == 96 and "not identifiable" in fit["distance_model"]
+    index = dataset.load_index(tmp_path, "train", progress=False)
+    row = int(np.flatnonzero((index.frame_a == 20) & (index.frame_b == 23))[0])
+    source = dataset.load_image(index.image_path(int(index.image_a[row]))).astype(np.float32) / 255
+    distance = geometry.orbit_state(20)[1]
+    fitted, valid_fit = warp.warp_image(source, index.heading_deg[row], index.range_m[row], distance,
+                                        hfov_deg=fit["hfov_deg"])
+    true, valid_true = warp.warp_image(source, index.heading_deg[row], index.range_m[row], distance, hfov_deg=50.0)
+    both = (np.asarray(valid_fit) * np.asarray(valid_true)) > 0
+    assert both.mean() > 0.5 and np.abs(np.asarray(fitted) - np.asarray(true))[both].mean() < 0.02

@@ -221,3 +221,36 @@ def test_refine_with_the_warp_scorer_needs_no_model():
     np.testing.assert_allclose(np.asarray(every.action), truth)
     with pytest.raises(UserError, match="needs the world model's params"):
         refine(None, src, tgt, candidates=candidates, key=jax.random.key(0), score="denoise")
+
+
+def test_reading_the_distance_as_the_altitude_leaves_the_plane_warp_unchanged():
+    """Why the distance model cannot be fitted from the warp, and need not be: altitude scales every camera position
+    about the aim point, which moves each plane point's image (the plane-to-image homography gains a scaling of the
+    plane) but leaves every frame-to-frame homography, the warp, the same."""
+    azimuth, distance = (np.asarray(v, np.float64) for v in geometry.orbit_state(np.arange(1, 55)))
+    K = geometry.camera_intrinsics(64, 64, 50.0)
+
+    def plane_to_image(model):
+        position, rotation = geometry.camera_pose(azimuth, distance, distance_model=model)
+        r = np.swapaxes(rotation, -1, -2)  # camera from world
+        t = -np.einsum("nij,nj->ni", r, position)
+        H = np.einsum("ij,njk->nik", K, np.stack([r[:, :, 0], r[:, :, 1], t], axis=-1))
+        return H / H[:, 2:3, 2:3]
+
+    def frame_to_frame(model):  # frame a's image to frame b's, for every ordered pair (a, b)
+        H = plane_to_image(model)
+        out = np.einsum("bij,ajk->abik", H, np.linalg.inv(H))
+        return out / out[..., 2:3, 2:3]
+
+    positions = [geometry.camera_position(azimuth, distance, distance_model=m) for m in ("slant", "altitude")]
+    np.testing.assert_allclose(positions[1], positions[0] / np.sin(np.deg2rad(geometry.PITCH_DEG)), rtol=1e-12)
+    assert not np.allclose(plane_to_image("altitude"), plane_to_image("slant"), atol=1e-3)  # each view differs...
+    np.testing.assert_allclose(frame_to_frame("altitude"), frame_to_frame("slant"), rtol=1e-7, atol=1e-9)  # the warp not
+
+
+def test_a_fit_on_pairs_that_cannot_constrain_the_camera_says_what_it_needs():
+    image = np.zeros((3, 8, 8, 3), np.float32)
+    with pytest.raises(UserError, match="needs at least 3"):
+        warp.fit_hfov(image[:2], image[:2], [4.0, 8.0], [-2.0, -4.5], [200.0, 200.0])
+    with pytest.raises(UserError, match="one frame distance; the field of view needs pairs of at least two"):
+        warp.fit_hfov(image, image, [20.0, 20.0, 20.0], [-2.5, -2.5, -2.5], [250.0, 200.0, 150.0])

@@ -1,5 +1,16 @@
-"""The warp's field of view fitted on a split of labelled pairs (`dreamnav fit-fov`): the real renders' is not
-published, and a geometry-aware world model (`world.warp_hfov_deg`) and the warp scorer need it."""
+"""The camera fitted on a split of labelled pairs (`dreamnav fit-fov`): the real renders' field of view is not
+published, and the warp scorer, the geometric baseline and a geometry-aware world model (`world.warp_hfov_deg`) need
+it. Nothing here reads the renderer's camera: `geometry.HFOV_DEG` is the fit's search range's middle at most.
+
+What the labelled pairs can and cannot say about the camera:
+  - the field of view: identified (`warp.fit_hfov`, the median of the warp's error over covered pixels after a
+    per-channel gain, robust to exposure and to most parallax; towers bias it low, by 1.5 to 2 degrees measured);
+  - the pitch: the protocol publishes it (45° below the horizon, `geometry.PITCH_DEG`), so it is taken as given;
+  - the distance model (the orbit's distance read as the slant distance or the altitude): not identifiable from the
+    ground plane's warp, and not needed by it. Reading the distance as the altitude scales every camera position
+    about the aim point by 1 / sin(pitch); the ground plane through the aim point is unchanged by that scaling, so
+    every plane-to-image homography, and with them the warp, stays the same (`tests/test_warp.py` checks it).
+"""
 
 from __future__ import annotations
 
@@ -12,9 +23,10 @@ from dreamnav_jax.pairuav import dataset, geometry, warp
 
 def fit_hfov_split(root, split: str = "train", *, pairs: int = 256, size_px: int = 64, seed: int = 0,
                    progress: bool = True) -> dict:
-    """`fit_hfov` on `pairs` seeded moving pairs of a labelled split (the training split knows every source frame, so
-    its distance; nothing of a test split is read), at the image cache's `size_px`. Returns fit_hfov's dict plus
-    the split and size."""
+    """The camera of a labelled split: `fit_hfov` on `pairs` seeded moving pairs (the training split knows every
+    source frame, so its distance; nothing of a test split is read), at the image cache's `size_px`. Returns
+    fit_hfov's dict plus the split, the size, and what the fit says of the pitch and the distance model (the module's
+    note)."""
     index = dataset.load_index(root, split, progress=progress)
     if not index.labelled:
         raise DataError(f"split {split!r} of {root} is unlabelled: the field-of-view fit needs labelled pairs (train)")
@@ -23,8 +35,11 @@ def fit_hfov_split(root, split: str = "train", *, pairs: int = 256, size_px: int
         raise DataError(f"split {split!r} of {root} has no pair of two different frames to fit the field of view on")
     rows = np.sort(np.random.default_rng(seed).choice(moving, size=min(pairs, len(moving)), replace=False))
     images = image_cache(index, size_px, progress=progress)
-    sources = images[index.image_a[rows]].astype(np.float32) / 127.5 - 1
-    targets = images[index.image_b[rows]].astype(np.float32) / 127.5 - 1
+    sources = images[index.image_a[rows]].astype(np.float32) / 255  # [0, 1]: an exposure is a gain there
+    targets = images[index.image_b[rows]].astype(np.float32) / 255
     distance = geometry.orbit_state(np.asarray(index.frame_a[rows]).astype(np.int64))[1]
     fit = warp.fit_hfov(sources, targets, index.heading_deg[rows], index.range_m[rows], distance)
-    return {**fit, "split": split, "size_px": int(size_px), "seed": int(seed)}
+    return {**fit, "split": split, "size_px": int(size_px), "seed": int(seed),
+            "pitch_deg": float(geometry.PITCH_DEG), "pitch": "the protocol's, published (not fitted)",
+            "distance_model": "not identifiable from the ground plane's warp, and not needed by it (either model "
+                              "gives the same warp)"}
