@@ -203,7 +203,8 @@ def _cmd_eval_geometric(args) -> int:
     from dreamnav_jax.coarse.evaluate import evaluate_geometric
 
     config, _ = _experiment(args)
-    evaluate_geometric(config, args.workdir or Path("runs") / "geometric", args.split, progress=not args.quiet)
+    evaluate_geometric(config, args.workdir or Path("runs") / "geometric", args.split, hfov_deg=args.hfov_deg,
+                       progress=not args.quiet)
     return 0
 
 
@@ -517,6 +518,9 @@ def build_parser() -> argparse.ArgumentParser:
         elif name in ("eval-coarse", "eval-geometric"):
             p.add_argument("--split", default="val", help="val (held-out training buildings), or a split folder "
                            "such as test_labelled or test")
+        if name == "eval-geometric":
+            p.add_argument("--hfov-deg", type=float, default=60.0, help="the cameras' field of view the model "
+                           "homographies assume (default 60, the protocol's stand-in; fit yours: dreamnav fit-fov)")
         if name == "eval-coarse":
             p.add_argument("--snap", action="store_true",
                            help="also report the predictions snapped to the protocol's label lattice, heading and "

@@ -72,6 +72,10 @@ class DemoConfig:
     test_buildings: int = 2
     size_px: int = 256  # rendered size; the models see 128 px (Stage I) and 64 px (Stage II), SIFT matches at 256
     scene_extent_m: int = SceneConfig.extent_m
+    # the synthetic world (`synth.capture.WORLD_PRESETS`: "protocol" or "harder") and FIELD=VALUE options over it;
+    # train and test share its camera, as real renders do, and no run is told it (the camera is fitted)
+    world: str = "protocol"
+    world_options: tuple = ()
     seed: int = 0
     test_seed: int = 1
     rows: tuple = ROWS
@@ -119,14 +123,23 @@ class DemoConfig:
         return dataclasses.replace(config, **changes)
 
 
+def world_options(config: DemoConfig) -> tuple[SceneConfig, object]:
+    """(SceneConfig, synth.capture.Capture) of the demo's world."""
+    from dreamnav_jax.synth.capture import parse_world_options
+
+    scene_config, capture = parse_world_options(config.world_options, config.world)
+    return dataclasses.replace(scene_config, extent_m=config.scene_extent_m), capture
+
+
 def make_demo_data(data_root: Path, config: DemoConfig, progress: bool = True) -> None:
     """Renders the demo data set into `data_root`, skipping what a previous run finished."""
-    scene_config = SceneConfig(extent_m=config.scene_extent_m)
+    scene_config, capture = world_options(config)
     world.synth_split(data_root, buildings=config.train_buildings, split="train", seed=config.seed,
-                      size_px=config.size_px, config=scene_config, progress=progress)
+                      size_px=config.size_px, config=scene_config, capture=capture, progress=progress)
     if not (data_root / "test").is_dir():  # the masked split is written whole, from test_labelled/
         world.synth_split(data_root, buildings=config.test_buildings, split="test", seed=config.test_seed,
-                          size_px=config.size_px, masked=True, config=scene_config, progress=progress)
+                          size_px=config.size_px, masked=True, config=scene_config, capture=capture,
+                          progress=progress)
 
 
 def baselines(n: int, seed: int) -> dict[str, np.ndarray]:
@@ -142,7 +155,7 @@ def baselines(n: int, seed: int) -> dict[str, np.ndarray]:
     }
 
 
-def experiments(config: DemoConfig, data_root: Path) -> dict:
+def experiments(config: DemoConfig, data_root: Path, hfov_deg: float | None = None) -> dict:
     """Every experiment of the demo, loaded from its file with the demo's data root and overrides:
     {"rows": {file: TrainConfig}, "lattice", "vae", "pretrain", "finetune", "geometry", "refine", "refine_geometry",
     "refine_posterior", "servo", "servo_posterior"} ("refine": with the paper's world model; "refine_geometry": with the
@@ -151,7 +164,14 @@ def experiments(config: DemoConfig, data_root: Path) -> dict:
     from dreamnav_jax.config import apply_overrides, load_experiment
     from dreamnav_jax.refine.pipeline import ScorerSettings
 
+    from dreamnav_jax.data.fov import fitted_camera
+    from dreamnav_jax.pairuav.geometry import HFOV_DEG as PROTOCOL_HFOV_DEG
+
     root = str(data_root)
+    if hfov_deg is None:
+        has_data = (Path(data_root) / "train").is_dir()
+        hfov_deg = fitted_camera(data_root, progress=False)["hfov_deg"] if has_data else PROTOCOL_HFOV_DEG
+    camera = (f"world.warp_hfov_deg={float(hfov_deg)!r}",)  # the fitted camera, in every world model's config
     rows = {f: load_experiment(EXPERIMENTS / f, data_root=root, val_buildings=config.val_buildings,
                                overrides=config.coarse_overrides) for _, f in config.rows}
     vae = load_experiment(EXPERIMENTS / "synth_vae.py", data_root=root, val_buildings=config.val_buildings,
@@ -159,7 +179,7 @@ def experiments(config: DemoConfig, data_root: Path) -> dict:
 
     def world_phase(filename, overrides):
         loaded = load_experiment(EXPERIMENTS / filename, data_root=root, val_buildings=config.val_buildings,
-                                 overrides=config.world_overrides + overrides)
+                                 overrides=camera + config.world_overrides + overrides)
         return dataclasses.replace(loaded, vae=vae, vae_workdir=str(data_root.parent / vae.name))
 
     pretrain = world_phase("synth_world_pretrain.py", config.pretrain_overrides)
@@ -254,13 +274,21 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
                  f"(unseen styles {', '.join(world.styles_for('test', 'mix'))}), {config.size_px} px, in {data_root}; "
                  "reused if already there")
     make_demo_data(data_root, config, progress)
-    exps = experiments(config, data_root)
 
-    phases.start("check-data")
+    phases.start("check-data", "and the camera fitted on the training split (no run is told the renderer's)")
     reports = check.check_data(data_root, progress=progress)
     print(check.format_report(reports))
     if any(r.errors for r in reports):
         raise RuntimeError("the demo data set failed its own check")
+    from dreamnav_jax.data.fov import fitted_camera
+
+    camera_fit = fitted_camera(data_root, progress=progress)
+    scene_config, capture = world_options(config)
+    camera_fit = {**camera_fit, "true_hfov_deg": capture.hfov_deg, "true_distance_model": capture.distance_model,
+                  "true_pitch_deg": capture.pitch_deg}
+    print(f"camera fitted on {camera_fit['pairs']} training pairs: field of view {camera_fit['hfov_deg']:.2f} deg "
+          f"(the renderer's, never used: {capture.hfov_deg:.1f}); distance model: {camera_fit['distance_model']}")
+    exps = experiments(config, data_root, camera_fit["hfov_deg"])
 
     phases.start("Stage I training", f"features, then {len(config.rows)} rows and (c'), the lattice head; checkpoints "
                  f"in {out}/<experiment>")
@@ -282,7 +310,7 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
         experiment = exps["rows"][filename]
         full[name] = evaluate(experiment, out / experiment.name, "test", progress=progress)
     full["(d) geometric, no training"] = evaluate_geometric(exps["rows"][STAGE_I], out / "geometric", "test",
-                                                            progress=progress)
+                                                            hfov_deg=camera_fit["hfov_deg"], progress=progress)
     for name, filename in config.rows:  # (d) is on the lattice already
         experiment = exps["rows"][filename]
         full[f"{name} + snap"] = evaluate_snapped(experiment, out / experiment.name, "test", progress=progress)
@@ -355,6 +383,9 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
               "refine_posterior": {k: v for k, v in refined_posterior.items() if k != "predictions"},
               "world": fidelity, "servo": {k: v for k, v in servoed.items() if k != "runs"},
               "servo_posterior": {k: v for k, v in servoed_posterior.items() if k != "runs"},
+              "scene_options": {"world": config.world, "options": list(config.world_options),
+                                **scene_config.options(), "capture": capture.as_record()},
+              "camera_fit": camera_fit,
               "phase_seconds": phases.seconds, "seconds": time.perf_counter() - started,
               "data": [{"split": r.split, "buildings": r.buildings, "images": r.images, "pairs": r.pairs,
                         "image_sizes": sorted({f"{w}x{h}" for w, h in r.image_sizes})} for r in reports]}

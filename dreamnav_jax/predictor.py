@@ -184,7 +184,8 @@ class Predictor:
         if method.needs_geometric:  # the geometric baseline's estimate, where it verifies a homography
             (kp_a, desc_a, valid_a), (kp_b, desc_b, valid_b) = features["src"], features["tgt"]
             geometric, fitted = homography.predict_features(
-                homography.GeometricBaseline(*features["size_px"]), self.coarse_config.coarse.cues, kp_a[None],
+                homography.GeometricBaseline(*features["size_px"], self.world_config.world.warp_hfov_deg),
+                self.coarse_config.coarse.cues, kp_a[None],
                 desc_a[None], valid_a[None], kp_b[None], desc_b[None], valid_b[None])
             geometric, fitted = np.asarray(geometric, np.float32), np.asarray(fitted, bool)
         log_prior = None

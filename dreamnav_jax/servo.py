@@ -182,7 +182,9 @@ class Policies:
         self.targets = targets
         self.target_features = extract(targets, self.coarse_config.features)
         self.targets_coarse = resize(targets, self.coarse_config.coarse.image_px)
-        self.baseline = homography.GeometricBaseline(render_px, render_px)
+        # the field of view the world model's warp assumes (the fitted one), else the protocol's stand-in
+        hfov_deg = geometry.HFOV_DEG if config.world is None else config.world.world.warp_hfov_deg
+        self.baseline = homography.GeometricBaseline(render_px, render_px, hfov_deg)
         self.world_params = None
         if any(p.startswith(REFINED_PREFIX) for p in config.policies):
             from dreamnav_jax.refine.inference import load_world_params

@@ -172,12 +172,14 @@ def evaluate_snapped(config: TrainConfig, workdir: str | Path, split: str = "val
     return report(f"{config.name} snapped", workdir, split, index, pred, suffix="-snapped")
 
 
-def evaluate_geometric(config: TrainConfig, workdir: str | Path, split: str = "val", *,
+def evaluate_geometric(config: TrainConfig, workdir: str | Path, split: str = "val", *, hfov_deg: float = geometry.HFOV_DEG,
                        progress: bool = True) -> dict | None:
-    """The training-free geometric baseline (`coarse.homography`) on a split, from the config's features."""
+    """The training-free geometric baseline (`coarse.homography`) on a split, from the config's features, with the
+    cameras' field of view `hfov_deg` (fitted on the training split: `dreamnav fit-fov`)."""
     from dreamnav_jax.coarse import homography
 
     data, index = _split_data(config, split, progress, images=False, features=True)
-    pred, fitted = homography.predict_pairs(index, data.features, config.coarse.cues, progress=progress)
+    pred, fitted = homography.predict_pairs(index, data.features, config.coarse.cues, hfov_deg=hfov_deg,
+                                            progress=progress)
     print(f"geometric baseline: no homography for {1 - fitted.mean():.1%} of the pairs (predicted as no motion)")
     return report("geometric", Path(workdir), split, index, pred)

@@ -95,14 +95,16 @@ def predict_features(baseline: GeometricBaseline, cue_config, kp_a, desc_a, vali
     return out, fitted
 
 
-def predict_pairs(index, features, cue_config, rows=None, *, batch_size: int = 256, progress: bool = True):
+def predict_pairs(index, features, cue_config, rows=None, *, hfov_deg: float = geometry.HFOV_DEG, batch_size: int = 256,
+                  progress: bool = True):
     """Predictions (N, 2) for `rows` of a PairIndex, and whether each had a verified fit (N,) bool (the others
-    are predicted as no motion)."""
+    are predicted as no motion). `hfov_deg`: the cameras' field of view the model homographies assume (fit it:
+    `dreamnav fit-fov`)."""
     from tqdm.auto import tqdm
 
     rows = np.arange(len(index)) if rows is None else np.asarray(rows)
     width, height = (int(v) for v in np.unique(features.image_size_px, axis=0)[0])
-    baseline = GeometricBaseline(width, height)
+    baseline = GeometricBaseline(width, height, hfov_deg)
     out, fitted = np.zeros((len(rows), 2)), np.zeros(len(rows), bool)
     f = features
     for start in tqdm(range(0, len(rows), batch_size), desc="geometric baseline", disable=not progress, leave=False):

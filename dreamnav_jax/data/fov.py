@@ -43,3 +43,30 @@ def fit_hfov_split(root, split: str = "train", *, pairs: int = 256, size_px: int
             "pitch_deg": float(geometry.PITCH_DEG), "pitch": "the protocol's, published (not fitted)",
             "distance_model": "not identifiable from the ground plane's warp, and not needed by it (either model "
                               "gives the same warp)"}
+
+
+CAMERA_FIT_SUFFIX = "_camera_fit.json"
+
+
+def fitted_camera(root, split: str = "train", *, pairs: int = 256, size_px: int = 64, seed: int = 0,
+                  progress: bool = True) -> dict:
+    """`fit_hfov_split`, kept beside the data (`<root>/<split>_camera_fit.json`, like the other caches) and fitted
+    again when the split's pairs or the fit's settings change: the camera every run on this data root uses."""
+    import json
+    from pathlib import Path
+
+    from dreamnav_jax.fileio import write_text_atomic
+
+    path = Path(root) / f"{split}{CAMERA_FIT_SUFFIX}"
+    fingerprint = dataset.load_index(root, split, progress=progress).fingerprint
+    settings = {"split": split, "pairs": int(pairs), "size_px": int(size_px), "seed": int(seed)}
+    try:
+        kept = json.loads(path.read_text())
+        if kept.get("fingerprint") == fingerprint and all(kept.get("settings", {}).get(k) == v
+                                                          for k, v in settings.items()):
+            return kept["fit"]
+    except (OSError, ValueError, AttributeError, KeyError):
+        pass  # absent or damaged: fit again
+    fit = fit_hfov_split(root, split, pairs=pairs, size_px=size_px, seed=seed, progress=progress)
+    write_text_atomic(path, json.dumps({"fingerprint": fingerprint, "settings": settings, "fit": fit}, indent=1))
+    return fit

@@ -185,7 +185,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
         log_prior = stage_one_log_prior(prior_kind, fns, coarse_params, source, pair_rows, coarse_config.batch_size,
                                         coarse, sigmas)
         geometric, fitted = homography.predict_pairs(data_index, features, coarse_config.coarse.cues, pair_rows,
-                                                     progress=progress)
+                                                     hfov_deg=world_config.world.warp_hfov_deg, progress=progress)
 
         def views(i, candidates):  # the oracle's: the synthetic world's true views at the candidates
             building = data_index.buildings[data_index.building[pair_rows[i]]]
