@@ -10,8 +10,8 @@ model learnt, where `eval-coarse` on a data root of other-sized images extracts 
 at its `coarse.image_px`, the world model's at its own size), and SIFT runs on the fly.
 
 Stage II takes a refine-eval run folder (its `config.json` names the world model and Stage I it used). Its method
-(`scorer/candidates`, as refine-eval names them) is `method`, or by default the run's best row by SR polar when it
-was scored with labels, else the first of its methods; the oracle needs the true views and is refused.
+(`scorer/candidates`, as refine-eval names them) is `method`, or by default the one refine-eval chose on held-out
+training buildings (`best_method`), else the first of its methods; the oracle needs the true views and is refused.
 """
 
 from __future__ import annotations
@@ -132,6 +132,8 @@ class Predictor:
         self.likelihood_weight = None
         if self.method.endswith(":posterior"):  # the weight refine-eval chose on held-out buildings
             row = _table_row(config, refine_run, self.method)
+            recorded = _choices(config, refine_run).get(f"likelihood_weight {self.method}", {}).get("value")
+            row = {"likelihood_weight": recorded} if isinstance(recorded, (int, float)) else row
             if not isinstance(row.get("likelihood_weight"), (int, float)):
                 raise UserError(f"{refine_run / f'refine-{config.split}.json'} has no likelihood_weight for "
                                 f"{self.method!r} (the posterior's weight is chosen when refine-eval runs on a "
@@ -219,19 +221,26 @@ def _table_row(config, refine_run: Path, method: str) -> dict:
         return {}
 
 
+def _choices(config, refine_run: Path) -> dict:
+    """A refine run's choices made on held-out buildings ({} when it recorded none)."""
+    try:
+        choices = json.loads((refine_run / f"refine-{config.split}.json").read_text()).get("choices", {})
+        return choices if isinstance(choices, dict) else {}
+    except (OSError, ValueError, AttributeError):
+        return {}
+
+
 def best_method(config, refine_run: Path) -> str:
-    """A refine run's best method that `predict` runs (`predictable`) by SR polar on its labelled split, else its first
-    such method."""
+    """A refine run's default method for `predict`: the one refine-eval chose on held-out training buildings
+    (`choices.predict_method` of its refine-<split>.json, never the test pairs' table), else (a run made without the
+    choice) its first method that `predict` runs (`predictable`)."""
     methods = [m for m in config.methods if predictable(m)]
     if not methods:
         raise UserError(f"the refine run {refine_run} has only oracle methods; name one with --method")
-    table_path = refine_run / f"refine-{config.split}.json"
-    try:
-        table = json.loads(table_path.read_text()).get("table", {})
-        scored = {m: float(table[f"Stage I + {m}"]["sr_polar"]) for m in methods if f"Stage I + {m}" in table}
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
-        scored = {}
-    return max(scored, key=scored.get) if scored else methods[0]
+    chosen = _choices(config, refine_run).get("predict_method")
+    if isinstance(chosen, dict) and chosen.get("value") in methods:
+        return chosen["value"]
+    return methods[0]
 
 
 @functools.lru_cache(maxsize=4)

@@ -392,6 +392,20 @@ def test_refine_eval_servo_and_predict_give_one_pair_the_same_candidates_scores_
     result = refine_eval(config, tmp_path / "refine", progress=False)
     index = dataset.load_index(root, "test_labelled", progress=False)
     world_params = load_world_params(dataclasses.replace(world_cfg, data_root=str(root)), world_dir)
+    # every choice is made on the held-out buildings' pairs and recorded with the figures it was made by
+    from dreamnav_jax.predictor import best_method
+    from dreamnav_jax.refine.evaluate import HELDOUT
+
+    choices = json.loads((tmp_path / "refine" / "refine-test_labelled.json").read_text())["choices"]
+    chosen = choices["predict_method"]
+    assert chosen["chosen_on"] == HELDOUT and set(chosen["figures"]) == set(methods)
+    figures = chosen["figures"]
+    assert chosen["value"] == max(methods, key=lambda m: (figures[m]["sr_polar"], -figures[m]["mean_polar_error_m"]))
+    assert all(f["pairs"] == 4 for f in figures.values())
+    assert best_method(config, tmp_path / "refine") == chosen["value"]
+    weight_choice = choices["likelihood_weight denoise/top5:posterior"]
+    assert weight_choice["chosen_on"] == HELDOUT and weight_choice["value"] == result["table"][
+        "Stage I + denoise/top5:posterior"]["likelihood_weight"] and "sr_polar" in weight_choice["figures"]
 
     def objective(name, i):  # what the pick minimises, and its float32 tolerance
         mine, row = result["refined"][name], result["table"][name]

@@ -73,6 +73,9 @@ class RefineEvalConfig:
     # MAEs), "auto" (the head where the run has one)
     prior: str = "auto"
     val_pairs: int = 48  # held-out training buildings' pairs: where the posterior's weight is chosen
+    # score every method `predict` can run on those pairs too, and record the best as predict's default method (the
+    # test pairs only score: `choices` in refine-<split>.json)
+    choose_on_heldout: bool = True
     batch_pairs: int = 8
     bootstrap: int = 2000
     pictures: int = 3  # pairs drawn in refine-<split>.png (from the first "imagine/grid" method, if any)
@@ -198,7 +201,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
         return PairSet(name, data_index, pair_rows, labels, frames, pairs)
 
     test = pair_set(config.split, data, data.index, rows, gt, source_frame)
-    needs_val = any(m.posterior for m in parsed.values())
+    needs_val = config.choose_on_heldout or any(m.posterior for m in parsed.values())
     val = None
     if needs_val:  # the posterior's weight is chosen on the held-out training buildings
         val_data = load_data(coarse_config, progress=progress, features=True)
@@ -233,6 +236,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
         kept[key_] = result
         return result
 
+    heldout: dict[str, dict] = {}  # each method's figures on the held-out buildings' pairs
     for method in methods:
         plan = Plan.build(method, scorer, hfov_deg=world_config.world.warp_hfov_deg, lattice_k=config.lattice_k,
                           sigmas=sigmas)
@@ -244,6 +248,11 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
             plan = plan.with_weight(weight)
             extra[name].update(likelihood_weight=weight, val_pairs=len(val), **{f"val_{k_}": v for k_, v in
                                                                                  val_stats.items()})
+        if config.choose_on_heldout and plan.method.score != "oracle":  # no scenes of held-out buildings to render
+            on_val = run(val, plan)
+            picked = metrics.polar_error_m(on_val.action, val.gt)
+            heldout[method] = {"sr_polar": float(np.mean(picked < metrics.SUCCESS_RADIUS_M)),
+                               "mean_polar_error_m": float(np.nanmean(picked)), "pairs": len(val)}
         result = run(test, plan, images=config.pictures if method == drawn else 0)
         refined[name] = result
         extra[name]["seconds_per_pair"] = result.seconds_per_pair
@@ -258,10 +267,17 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
             extra[name].update(selector_accuracy=float(np.mean(np.isclose(picked, errors.min(axis=1), atol=1e-3))),
                                truth_in_candidates=float(np.mean(errors.min(axis=1) < 1e-3)),
                                candidates=int(candidates.shape[1]))
+    choices = {f"likelihood_weight {m}": {"value": extra[f"Stage I + {m}"]["likelihood_weight"], "chosen_on": HELDOUT,
+                                          "figures": {k_.removeprefix("val_"): v for k_, v in
+                                                      extra[f"Stage I + {m}"].items() if k_.startswith("val_")}}
+               for m in methods if parsed[m].posterior}
+    if heldout:  # the most successes on held-out pairs, then the least mean polar error
+        best = max(heldout, key=lambda m: (heldout[m]["sr_polar"], -heldout[m]["mean_polar_error_m"]))
+        choices["predict_method"] = {"value": best, "chosen_on": HELDOUT, "figures": heldout}
     workdir.mkdir(parents=True, exist_ok=True)
     config_lib.write_record(workdir, config)  # so that `refine-eval --workdir` alone can run it again
     if gt is None:
-        return _write_unlabelled(config, workdir, index, subset, predictions, extra)
+        return _write_unlabelled(config, workdir, index, subset, predictions, extra, choices)
 
     rng = np.random.default_rng(config.seed + 1)
     base = per_pair_errors(test.pairs.coarse, gt)
@@ -280,7 +296,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     result = {"split": config.split, "pairs": int(n), "self_pairs": self_pairs, "rows": [int(r) for r in rows], "lattice_sigmas": list(sigmas),
               "geometric_fitted": float(np.mean(test.pairs.fitted)), "ddim_steps": config.ddim_steps,
               "denoise_draws": config.denoise_draws, "prior": prior_kind, "prior_summary": prior_summary,
-              "table": table}
+              "table": table, "choices": choices}
     text = format_report(result)
     write_text_atomic(workdir / f"refine-{config.split}.json", json.dumps(result, indent=2) + "\n")
     write_text_atomic(workdir / f"refine-{config.split}.txt", text + "\n")
@@ -304,7 +320,8 @@ def _pictures(test: PairSet, result: Refined, scenes: bool) -> list[dict]:
     return out
 
 
-def _write_unlabelled(config: RefineEvalConfig, workdir: Path, index, subset, predictions: dict, extra: dict) -> dict:
+def _write_unlabelled(config: RefineEvalConfig, workdir: Path, index, subset, predictions: dict, extra: dict,
+                      choices: dict) -> dict:
     """An unlabelled split (the benchmark's test): each row's predictions and, when the subset is the whole split,
     its submission zip (`submission-<split>-<row>.zip`, the split's order)."""
     from dreamnav_jax.pairuav import submit
@@ -316,7 +333,7 @@ def _write_unlabelled(config: RefineEvalConfig, workdir: Path, index, subset, pr
         if whole:
             submit.write_submission(workdir / f"submission-{stem}.zip", pred[:, 0], pred[:, 1])
     result = {"split": config.split, "pairs": len(subset), "labelled": False,
-              "seconds_per_pair": {name: e["seconds_per_pair"] for name, e in extra.items()}}
+              "seconds_per_pair": {name: e["seconds_per_pair"] for name, e in extra.items()}, "choices": choices}
     write_text_atomic(workdir / f"refine-{config.split}.json", json.dumps(result, indent=2) + "\n")
     print(f"{config.split} is unlabelled: wrote each row's predictions-{config.split}-<row>.npz in {workdir}"
           + (f" and its submission-{config.split}-<row>.zip ({len(subset)} lines)" if whole else
@@ -400,6 +417,12 @@ def format_report(result: dict) -> str:
             line += (f"   weight {row['likelihood_weight']:.3g} (on {row['val_pairs']} held-out pairs: SR polar "
                      f"{row['val_sr_polar']:.1%}, selector {row['val_selector_accuracy']:.1%})")
         lines.append(line)
+    chosen = result.get("choices", {}).get("predict_method")
+    if chosen:
+        figures = chosen["figures"][chosen["value"]]
+        lines.append(f"predict's default method, chosen on {figures['pairs']} pairs of {chosen['chosen_on']} (never the "
+                     f"test pairs): {chosen['value']} (SR polar {figures['sr_polar']:.1%} there, mean polar error "
+                     f"{figures['mean_polar_error_m']:.1f} m)")
     for split, summary in result.get("prior_summary", {}).items():
         if summary.get("lattice_n"):
             lines.append(f"Stage I's prior ({result.get('prior')}) on {split}: truth in the top 1 / 9 / 27 / 54 "
