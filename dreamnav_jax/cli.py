@@ -232,29 +232,18 @@ def _cmd_train_world(args) -> int:
 def _cmd_fit_fov(args) -> int:
     import json
 
+    from dreamnav_jax.data.fov import CAMERA_FIT_SUFFIX, fitted_camera
     from dreamnav_jax.fileio import write_text_atomic
-    from dreamnav_jax.data.fov import fit_hfov_split
 
-    fit = fit_hfov_split(args.data, args.split, pairs=args.pairs, size_px=args.size, seed=args.seed,
-                         progress=not args.quiet)
+    fit = fitted_camera(args.data, args.split, pairs=args.pairs, size_px=args.size, seed=args.seed,
+                        progress=not args.quiet)
     print(f"field of view {fit['hfov_deg']:.2f} deg (the warp's best fit on {fit['pairs']} pairs of {args.split} at "
-          f"{fit['size_px']} px; the synthetic world renders 60); use it as --set world.warp_hfov_deg={fit['hfov_deg']:.2f}")
+          f"{fit['size_px']} px); pitch {fit['pitch_deg']:.0f} deg ({fit['pitch']}); distance model: "
+          f"{fit['distance_model']}. Recorded in {args.data / (args.split + CAMERA_FIT_SUFFIX)}: refine-eval and servo "
+          f"on this data root refuse a world model of another camera; set --set world.warp_hfov_deg={fit['hfov_deg']:.2f}")
     if args.out:
         write_text_atomic(args.out, json.dumps(fit, indent=2) + "\n")
         print(f"wrote {args.out}")
-    return 0
-
-
-def _cmd_eval_world(args) -> int:
-    from dreamnav_jax.refine.evaluate import evaluate_world
-
-    config, workdir = _experiment(args)
-    from dreamnav_jax.refine.evaluate import HELDOUT
-
-    splits = tuple(args.split or ("test_labelled", HELDOUT))
-    evaluate_world(config, workdir, splits, pairs=args.pairs, ddim_steps=args.ddim_steps, seed=args.seed,
-                   progress=not args.quiet)
-    print(f"wrote {workdir}/world-eval.json and " + ", ".join(f"{workdir}/world-{s}.png" for s in splits))
     return 0
 
 

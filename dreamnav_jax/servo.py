@@ -348,6 +348,10 @@ def servo(config: ServoConfig, workdir: str | Path, *, progress: bool = True) ->
     target_state = np.stack(geometry.orbit_state(frame_b), axis=1).astype(np.float64)
     target_position = geometry.camera_position(target_state[:, 0], target_state[:, 1], **camera)
 
+    if config.world is not None:
+        from dreamnav_jax.data.fov import check_camera
+
+        check_camera(config.data_root, config.world.world.warp_hfov_deg, f"the world model of {config.world_workdir}")
     policies = Policies(config, targets, render_px)
     table, runs = {}, {}
     for policy in config.policies:

@@ -300,7 +300,8 @@ def test_the_fit_recovers_a_cameras_field_of_view_from_a_harder_worlds_training_
     pairs of the harder world (towers, tall trees, auto exposure, pose noise); the warp with the fitted camera is the
     warp with the true one. The towers' parallax biases the fit low: 2.2° on this small world, 1.2° on the demo's
     harder world at 54°, 0.4° on the protocol's low one (measured on training splits)."""
-    from dreamnav_jax.data.fov import fit_hfov_split
+    from dreamnav_jax.data.fov import check_camera, fitted_camera
+    from dreamnav_jax.errors import UserError
     from dreamnav_jax.pairuav import warp
     from dreamnav_jax.synth.capture import WORLD_PRESETS
 
@@ -308,8 +309,14 @@ def test_the_fit_recovers_a_cameras_field_of_view_from_a_harder_worlds_training_
     capture = dataclasses.replace(capture, hfov_deg=50.0)
     world.synth_split(tmp_path, buildings=2, split="train", size_px=64,
                       config=dataclasses.replace(scene_config, extent_m=256), capture=capture, progress=False)
-    fit = fit_hfov_split(tmp_path, "train", pairs=96, size_px=64, progress=False)
+    fit = fitted_camera(tmp_path, "train", pairs=96, size_px=64, progress=False)
     assert abs(fit["hfov_deg"] - 50.0) < 3.0, fit["hfov_deg"]
+    assert fitted_camera(tmp_path, "train", pairs=96, size_px=64, progress=False) == fit  # kept beside the data
+    # a run of another camera is named, with both values
+    check_camera(tmp_path, fit["hfov_deg"] + 0.5, "the world model of runs/x")
+    with pytest.raises(UserError, match=rf"runs/x assumes a 60.00 deg field of view, but the camera fitted on .* has "
+                                        rf"{fit['hfov_deg']:.2f} deg"):
+        check_camera(tmp_path, 60.0, "the world model of runs/x")
     assert fit["pairs"] == 96 and "not identifiable" in fit["distance_model"]
     index = dataset.load_index(tmp_path, "train", progress=False)
     row = int(np.flatnonzero((index.frame_a == 20) & (index.frame_b == 23))[0])

@@ -70,3 +70,26 @@ def fitted_camera(root, split: str = "train", *, pairs: int = 256, size_px: int 
     fit = fit_hfov_split(root, split, pairs=pairs, size_px=size_px, seed=seed, progress=progress)
     write_text_atomic(path, json.dumps({"fingerprint": fingerprint, "settings": settings, "fit": fit}, indent=1))
     return fit
+
+
+CAMERA_TOLERANCE_DEG = 1.0  # a run's field of view this far from the data's fitted one is another camera
+
+
+def check_camera(root, hfov_deg: float, what: str, split: str = "train") -> None:
+    """A UserError naming `what` and both values when a data root's recorded camera fit (`fitted_camera`'s file,
+    written by `dreamnav fit-fov` and `make demo`) differs from `hfov_deg` by more than `CAMERA_TOLERANCE_DEG`; nothing
+    when the data root has no fit recorded."""
+    import json
+    from pathlib import Path
+
+    from dreamnav_jax.errors import UserError
+
+    path = Path(root) / f"{split}{CAMERA_FIT_SUFFIX}"
+    try:
+        fitted = float(json.loads(path.read_text())["fit"]["hfov_deg"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return
+    if abs(fitted - float(hfov_deg)) > CAMERA_TOLERANCE_DEG:
+        raise UserError(f"{what} assumes a {float(hfov_deg):.2f} deg field of view, but the camera fitted on {root}'s "
+                        f"{split} split ({path}) has {fitted:.2f} deg: set world.warp_hfov_deg={fitted:.2f} (and train "
+                        "the world model with it), or fit again with dreamnav fit-fov")

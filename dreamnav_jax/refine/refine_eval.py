@@ -155,6 +155,9 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     workdir = Path(workdir)
     world_config = dataclasses.replace(config.world, data_root=config.data_root,
                                        vae=dataclasses.replace(config.world.vae, data_root=config.data_root))
+    from dreamnav_jax.data.fov import check_camera
+
+    check_camera(config.data_root, world_config.world.warp_hfov_deg, f"the world model of {config.world_workdir}")
     parsed = {m: parse_method(m) for m in config.methods}
     learned = any(m.learned for m in parsed.values())
     world_params = load_world_params(world_config, config.world_workdir) if learned else None
