@@ -247,6 +247,19 @@ def _cmd_fit_fov(args) -> int:
     return 0
 
 
+def _cmd_eval_world(args) -> int:
+    from dreamnav_jax.refine.evaluate import evaluate_world
+
+    config, workdir = _experiment(args)
+    from dreamnav_jax.refine.evaluate import HELDOUT
+
+    splits = tuple(args.split or ("test_labelled", HELDOUT))
+    evaluate_world(config, workdir, splits, pairs=args.pairs, ddim_steps=args.ddim_steps, seed=args.seed,
+                   progress=not args.quiet)
+    print(f"wrote {workdir}/world-eval.json and " + ", ".join(f"{workdir}/world-{s}.png" for s in splits))
+    return 0
+
+
 def _cmd_refine_eval(args) -> int:
     import dataclasses
 
