@@ -298,8 +298,8 @@ def test_world_options_out_of_range_are_one_line_naming_them(tmp_path, capsys):
 def test_the_fit_recovers_a_cameras_field_of_view_from_a_harder_worlds_training_pairs(tmp_path):
     """The renderer's camera (50°, the distance read as the altitude), never told to the fit, recovered from labelled
     pairs of the harder world (towers, tall trees, auto exposure, pose noise); the warp with the fitted camera is the
-    warp with the true one. The towers' parallax biases the fit low: 2.2° on this small world, 1.2° on the demo's
-    harder world at 54°, 0.4° on the protocol's low one (measured on training splits)."""
+    warp with the true one. The towers' parallax biases the fit low: 2.1° on this small world, 2.1° on the demo's
+    harder world at 54°, 0.4° on a low world (measured on training splits)."""
     from dreamnav_jax.data.fov import check_camera, fitted_camera
     from dreamnav_jax.errors import UserError
     from dreamnav_jax.pairuav import warp

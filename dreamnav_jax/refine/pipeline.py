@@ -403,7 +403,9 @@ class Pipeline:
 
         method, plan, n, size = self.plan.method, self.plan, len(pairs), self.batch_pairs
         every_label = method.candidates == "all"
-        run = compiled_scorer(method.score, plan.scorer, plan.hfov_deg, every_label, images > 0)
+        # the warp and the oracle take none of the scorer's settings: one compiled function for any of them
+        scorer = plan.scorer if method.score in ("imagine", "denoise") else ScorerSettings()
+        run = compiled_scorer(method.score, scorer, plan.hfov_deg, every_label, images > 0)
         scores = np.zeros((n, 211) if every_label else candidates.shape[:2], np.float32)
         weight = jnp.float32(plan.likelihood_weight if log_prior is not None else 1.0)
         seconds, shown = 0.0, []

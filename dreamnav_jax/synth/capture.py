@@ -134,10 +134,13 @@ def _presets() -> dict:
         "protocol": (SceneConfig(), Capture()),
         # what real renders carry: towers and tall canopies (parallax near the aim point), a camera that is not the
         # protocol's (its field of view, and the distance read as altitude), auto exposure and white balance frame to
-        # frame, a flight's pose noise about the planned orbit, and a masked test split compressed harder
-        "harder": (SceneConfig(height_scale=2.5, tower_share=0.15, tree_height_m=(5.0, 25.0)),
-                   Capture(hfov_deg=54.0, distance_model="altitude", exposure_sigma=0.15, white_balance_sigma=0.04,
-                           pose_heading_sigma_deg=1.0, pose_range_sigma_m=1.5, test_quality=75)),
+        # frame, a flight's pose noise about the planned orbit, and a masked test split compressed harder. Measured at
+        # the demo's scale (8 train, 2 test buildings, 300 test pairs): the warp over all 211 labels with the camera
+        # fitted on the training split scores 68 % SR polar (the protocol world: 100 %); at heights x 2.5, 15 % towers,
+        # pose noise 1 deg and 1.5 m and exposure 0.15 it still scored 83 %
+        "harder": (SceneConfig(height_scale=3.0, tower_share=0.25, tree_height_m=(5.0, 25.0)),
+                   Capture(hfov_deg=54.0, distance_model="altitude", exposure_sigma=0.2, white_balance_sigma=0.05,
+                           pose_heading_sigma_deg=1.5, pose_range_sigma_m=2.0, test_quality=75)),
     }
 
 
