@@ -131,14 +131,14 @@ class Predictor:
             raise UserError(f"method {self.method!r}: the oracle scores with the true views, which a user's pair has not")
         self.likelihood_weight = None
         if self.method.endswith(":posterior"):  # the weight refine-eval chose on held-out buildings
-            row = _table_row(config, refine_run, self.method)
             recorded = _choices(config, refine_run).get(f"likelihood_weight {self.method}", {}).get("value")
-            row = {"likelihood_weight": recorded} if isinstance(recorded, (int, float)) else row
-            if not isinstance(row.get("likelihood_weight"), (int, float)):
+            weight = recorded if recorded is not None else _table_row(config, refine_run, self.method).get(
+                "likelihood_weight")  # runs made before the choices were recorded
+            if isinstance(weight, bool) or not isinstance(weight, (int, float)):
                 raise UserError(f"{refine_run / f'refine-{config.split}.json'} has no likelihood_weight for "
                                 f"{self.method!r} (the posterior's weight is chosen when refine-eval runs on a "
                                 "labelled split): run refine-eval on one, or name another --method")
-            self.likelihood_weight = float(row["likelihood_weight"])
+            self.likelihood_weight = float(weight)
         RefineEvalConfig(**{**{f.name: getattr(config, f.name) for f in dataclasses.fields(config)},
                             "methods": (self.method,)})  # checked as refine-eval checks its methods
         self.refine_config = config

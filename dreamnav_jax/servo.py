@@ -32,6 +32,7 @@ Writes `<workdir>/servo-<split>.json`, `.txt` (the table) and `.png` (trajectori
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from pathlib import Path
@@ -254,6 +255,14 @@ class Policies:
         pairs = Pairs(images, np.arange(len(views)), len(views) + np.asarray(episodes), coarse, keys, log_prior)
         return Pipeline(plan, self.world_params, batch_pairs=self.config.batch)(pairs)
 
+    @functools.cached_property
+    def _sigmas(self) -> tuple[float, float]:
+        """Stage I's validation MAEs (heading_deg, range_m), read once: the Gaussian prior's sigmas."""
+        from dreamnav_jax.training import last_validation
+
+        validation = last_validation(self.config.coarse_workdir)
+        return float(validation["mae_heading_deg"]), float(validation["mae_range_m"])
+
     def _log_prior(self, views, features, episodes, coarse) -> np.ndarray:
         """Stage I's distribution over the 211 labels (E, 211) for the current views: its lattice head, or the
         Gaussian around its regression (`refine.pipeline.gaussian_log_prior`, as refine-eval's prior)."""
@@ -261,10 +270,7 @@ class Policies:
 
         kind = resolve_prior(self.config.prior, self.coarse_fns.lattice_logprobs is not None, "ServoConfig")
         if kind == "gaussian":
-            from dreamnav_jax.training import last_validation
-
-            validation = last_validation(self.config.coarse_workdir)
-            return gaussian_log_prior(coarse, (float(validation["mae_heading_deg"]), float(validation["mae_range_m"])))
+            return gaussian_log_prior(coarse, self._sigmas)
         log_prior = np.zeros((len(views), 211), np.float32)
         for chunk, batch in self._coarse_batches(views, features, episodes):
             log_prior[chunk] = np.asarray(self.coarse_fns.lattice_logprobs(self.coarse_params, batch))[: len(chunk)]

@@ -409,8 +409,9 @@ class Pipeline:
         scores = np.zeros((n, 211) if every_label else candidates.shape[:2], np.float32)
         weight = jnp.float32(plan.likelihood_weight if log_prior is not None else 1.0)
         seconds, shown = 0.0, []
-        batches = tqdm(range(0, n, size), desc=f"refine {plan_text(plan)}", disable=self.progress is None,
-                       leave=False) if self.progress is not None else range(0, n, size)
+        batches = range(0, n, size)
+        if self.progress is not None:  # a label of the pairs ("on test_labelled"), or no progress bar
+            batches = tqdm(batches, desc=f"refine {plan_text(plan)} {self.progress}", leave=False)
         for number, start in enumerate(batches):
             started = time.perf_counter()
             batch = np.arange(start, min(start + size, n))
