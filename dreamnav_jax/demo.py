@@ -164,14 +164,9 @@ def experiments(config: DemoConfig, data_root: Path, hfov_deg: float | None = No
     from dreamnav_jax.config import apply_overrides, load_experiment
     from dreamnav_jax.refine.pipeline import ScorerSettings
 
-    from dreamnav_jax.data.fov import fitted_camera
-    from dreamnav_jax.pairuav.geometry import HFOV_DEG as PROTOCOL_HFOV_DEG
-
     root = str(data_root)
-    if hfov_deg is None:
-        has_data = (Path(data_root) / "train").is_dir()
-        hfov_deg = fitted_camera(data_root, progress=False)["hfov_deg"] if has_data else PROTOCOL_HFOV_DEG
-    camera = (f"world.warp_hfov_deg={float(hfov_deg)!r}",)  # the fitted camera, in every world model's config
+    # the fitted camera, in every world model's config (None: each fits it from the data root when it runs)
+    camera = () if hfov_deg is None else (f"world.warp_hfov_deg={float(hfov_deg)!r}",)
     rows = {f: load_experiment(EXPERIMENTS / f, data_root=root, val_buildings=config.val_buildings,
                                overrides=config.coarse_overrides) for _, f in config.rows}
     vae = load_experiment(EXPERIMENTS / "synth_vae.py", data_root=root, val_buildings=config.val_buildings,

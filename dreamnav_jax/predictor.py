@@ -142,7 +142,10 @@ class Predictor:
         RefineEvalConfig(**{**{f.name: getattr(config, f.name) for f in dataclasses.fields(config)},
                             "methods": (self.method,)})  # checked as refine-eval checks its methods
         self.refine_config = config
-        self.world_config = dataclasses.replace(config.world, data_root=config.data_root)
+        from dreamnav_jax.data.fov import with_fitted_camera
+
+        # the camera the world model recorded (trained with); a run recorded without one: its data root's fit
+        self.world_config = with_fitted_camera(dataclasses.replace(config.world, data_root=config.data_root))
         self.world_params = (load_world_params(self.world_config, config.world_workdir)
                              if parse_method(self.method).learned else None)
 

@@ -176,6 +176,12 @@ class Policies:
         from dreamnav_jax.coarse import homography
         from dreamnav_jax.coarse.train import load_trained
 
+        from dreamnav_jax.data.fov import fitted_camera, with_fitted_camera
+
+        if config.world is not None:  # the camera the world model was trained with, else the fitted one
+            config = dataclasses.replace(config, world=with_fitted_camera(config.world))
+        hfov_deg = (config.world.world.warp_hfov_deg if config.world is not None
+                    else float(fitted_camera(config.data_root, progress=False)["hfov_deg"]))
         self.config = config
         self.coarse_config = dataclasses.replace(config.coarse, data_root=config.data_root)
         self.feature_size = jnp.asarray([render_px, render_px], jnp.float32)
@@ -183,8 +189,6 @@ class Policies:
         self.targets = targets
         self.target_features = extract(targets, self.coarse_config.features)
         self.targets_coarse = resize(targets, self.coarse_config.coarse.image_px)
-        # the field of view the world model's warp assumes (the fitted one), else the protocol's stand-in
-        hfov_deg = geometry.HFOV_DEG if config.world is None else config.world.world.warp_hfov_deg
         self.baseline = homography.GeometricBaseline(render_px, render_px, hfov_deg)
         self.world_params = None
         if any(p.startswith(REFINED_PREFIX) for p in config.policies):
@@ -354,9 +358,10 @@ def servo(config: ServoConfig, workdir: str | Path, *, progress: bool = True) ->
     target_state = np.stack(geometry.orbit_state(frame_b), axis=1).astype(np.float64)
     target_position = geometry.camera_position(target_state[:, 0], target_state[:, 1], **camera)
 
-    if config.world is not None:
-        from dreamnav_jax.data.fov import check_camera
+    from dreamnav_jax.data.fov import check_camera, with_fitted_camera
 
+    if config.world is not None:
+        config = dataclasses.replace(config, world=with_fitted_camera(config.world))
         check_camera(config.data_root, config.world.world.warp_hfov_deg, f"the world model of {config.world_workdir}")
     policies = Policies(config, targets, render_px)
     table, runs = {}, {}

@@ -137,7 +137,7 @@ def test_camera_pose_follows_the_protocol():
 
 
 def test_target_projects_to_image_centre_and_down_is_down():
-    K = g.camera_intrinsics(256, 256)
+    K = g.camera_intrinsics(256, 256, g.HFOV_DEG)
     for frame in (1, 17, 54):
         pos, rot = g.camera_pose(*g.orbit_state(frame))
         pixel, depth = g.project(np.zeros(3), pos, rot, K)

@@ -7,13 +7,13 @@ from dreamnav_jax.pairuav import geometry
 
 @pytest.fixture(scope="module")
 def baseline():
-    return homography.GeometricBaseline(128, 128)
+    return homography.GeometricBaseline(128, 128, geometry.HFOV_DEG)
 
 
 def views_of_ground_points(a, b, n=60, noise_px=0.3, outliers=0.2, seed=0):
     """Matched pixels of random ground points seen from frames a and b, with noise and wrong matches."""
     rng = np.random.default_rng(seed)
-    K = geometry.camera_intrinsics(128, 128)
+    K = geometry.camera_intrinsics(128, 128, geometry.HFOV_DEG)
     heading, _ = geometry.pair_label(a, b)
     points = np.concatenate([rng.uniform(-60, 60, (n, 2)), np.zeros((n, 1))], 1)
     # the scene's absolute azimuth does not matter: put frame a at an arbitrary one
@@ -28,7 +28,7 @@ def views_of_ground_points(a, b, n=60, noise_px=0.3, outliers=0.2, seed=0):
 
 
 def test_model_homographies_are_exact():
-    frame_a, frame_b, H = homography.orbit_homographies(128, 128)
+    frame_a, frame_b, H = homography.orbit_homographies(128, 128, geometry.HFOV_DEG)
     assert H.shape == (2916, 3, 3)
     for i in (0, 100, 1500, 2915):
         pa, pb = views_of_ground_points(frame_a[i], frame_b[i], noise_px=0.0, outliers=0.0)

@@ -37,3 +37,35 @@ def test_public_modules_import_from_the_package_and_the_cli_stays_light():
     assert callable(predictions.align) and callable(submit.write_submission)
     code = "import sys, dreamnav_jax.cli; sys.exit('jax' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0  # `dreamnav --help` does not load JAX
+
+
+# where the renderer's field of view may be read: its definition, and the synthetic world that renders with it. Every
+# other module takes the cameras' field of view as an argument, fitted on training pairs (`data.fov`)
+RENDERER_CAMERA_READERS = ("pairuav/geometry.py", "synth/")
+
+
+def renderer_camera_reads(package: Path) -> list[str]:
+    """'<file>:<line>' of every name or attribute `HFOV_DEG` outside `RENDERER_CAMERA_READERS`."""
+    reads = []
+    for path in sorted(package.rglob("*.py")):
+        relative = path.relative_to(package).as_posix()
+        if relative.startswith(RENDERER_CAMERA_READERS):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            name = node.id if isinstance(node, ast.Name) else node.attr if isinstance(node, ast.Attribute) else None
+            alias = isinstance(node, ast.alias) and node.name == "HFOV_DEG"
+            if name == "HFOV_DEG" or alias:
+                reads.append(f"{relative}:{getattr(node, 'lineno', '?')}")
+    return reads
+
+
+def test_no_run_time_path_reads_the_renderers_field_of_view(tmp_path):
+    assert renderer_camera_reads(PACKAGE) == []
+    # the check itself finds a read: a default argument, an import under another name, an attribute
+    (tmp_path / "refine").mkdir()
+    (tmp_path / "refine" / "a.py").write_text("from dreamnav_jax.pairuav import geometry\n"
+                                              "def f(h=geometry.HFOV_DEG):\n    return h\n")
+    (tmp_path / "b.py").write_text("from dreamnav_jax.pairuav.geometry import HFOV_DEG as H\n")
+    (tmp_path / "synth").mkdir()
+    (tmp_path / "synth" / "c.py").write_text("from dreamnav_jax.pairuav.geometry import HFOV_DEG\n")
+    assert renderer_camera_reads(tmp_path) == ["b.py:1", "refine/a.py:2"]

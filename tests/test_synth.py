@@ -62,7 +62,7 @@ def test_ground_point_moves_as_the_camera_predicts():
     point = np.array([30.0, -20.0, 0.0])
     frames = np.array([1, 7, 19, 33, 54])
     images = render_frames_of(flat_scene(marker_centre_m=point[:2]), frames)
-    K = geometry.camera_intrinsics(SIZE, SIZE)
+    K = geometry.camera_intrinsics(SIZE, SIZE, geometry.HFOV_DEG)
     for frame, (centroid, _) in zip(frames, bright_pixels(images)):
         position, rotation = geometry.camera_pose(*geometry.orbit_state(frame))
         expected, _ = geometry.project(point, position, rotation, K)

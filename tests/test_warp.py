@@ -1,6 +1,8 @@
 """The protocol's warp: exact on a flat scene, better than copying on the synthetic world's renders, jit- and
 vmap-able, the field-of-view fit, the consistent source frames, and bad input."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,6 +16,7 @@ from numerics import EPS32, WARP_COORD_EPS, warp_atol
 from oracles import plane_warp_source_px
 
 PX = 48
+HFOV = geometry.HFOV_DEG  # the renderer's, which these flat views are drawn with
 
 
 def flat_view(azimuth_deg, distance_m, size_px=PX, hfov_deg=60.0):
@@ -33,7 +36,7 @@ def flat_view(azimuth_deg, distance_m, size_px=PX, hfov_deg=60.0):
 @pytest.mark.parametrize("heading_deg", [40.0, -120.0, 180.0])
 def test_a_pure_turn_of_a_flat_scene_is_exact(heading_deg):
     source, target = flat_view(0.0, 200.0), flat_view(heading_deg, 200.0)
-    warped, valid = (np.asarray(x) for x in warp.warp_image(source, heading_deg, 0.0, 200.0))
+    warped, valid = (np.asarray(x) for x in warp.warp_image(source, heading_deg, 0.0, 200.0, hfov_deg=HFOV))
     inside = valid > 0
     assert inside.mean() > 0.5
     error = np.abs(warped - target)[inside]
@@ -46,13 +49,13 @@ def test_a_pure_turn_of_a_flat_scene_is_exact(heading_deg):
 
 def test_range_and_turn_together_on_a_flat_scene():
     source, target = flat_view(0.0, 230.0), flat_view(60.0, 190.0)
-    warped, valid = (np.asarray(x) for x in warp.warp_image(source, 60.0, -40.0, 230.0))
+    warped, valid = (np.asarray(x) for x in warp.warp_image(source, 60.0, -40.0, 230.0, hfov_deg=HFOV))
     assert np.abs(warped - target)[valid > 0].mean() < 0.015
     # the homography maps the source's image of a ground point onto the target's
-    H = np.asarray(warp.action_homography(60.0, -40.0, 230.0, PX))
+    H = np.asarray(warp.action_homography(60.0, -40.0, 230.0, PX, HFOV))
     point = np.array([[12.0, -7.0, 0.0]])
-    pixel_a, _ = geometry.project(point, *geometry.camera_pose(0.0, 230.0), geometry.camera_intrinsics(PX, PX))
-    pixel_b, _ = geometry.project(point, *geometry.camera_pose(60.0, 190.0), geometry.camera_intrinsics(PX, PX))
+    pixel_a, _ = geometry.project(point, *geometry.camera_pose(0.0, 230.0), geometry.camera_intrinsics(PX, PX, HFOV))
+    pixel_b, _ = geometry.project(point, *geometry.camera_pose(60.0, 190.0), geometry.camera_intrinsics(PX, PX, HFOV))
     np.testing.assert_allclose(geometry.apply_homography(H, pixel_a), pixel_b, atol=1e-3)
 
 
@@ -74,13 +77,13 @@ def test_the_warp_beats_copying_on_rendered_views(rendered):
     views, actions, distance = rendered
     source = views[0]
     for target, (h, r) in zip(views[1:], actions[1:]):
-        warped, _ = warp.warp_image(source, h, r, distance, fill=source.mean(axis=(0, 1)))
+        warped, _ = warp.warp_image(source, h, r, distance, hfov_deg=HFOV, fill=source.mean(axis=(0, 1)))
         ours = float(fidelity.psnr_db(warped[None], target[None])[0])
         copy = float(fidelity.psnr_db(source[None], target[None])[0])
         assert ours > copy + 1.0, (h, r, ours, copy)
     # and as a scorer it ranks the true action first among look-alikes, not knowing the source's frame
     candidates = jnp.asarray([[-60.0, -7.5], [-40.0, -7.5], [-80.0, -7.5], [-60.0, 37.5], [0.0, 0.0]])
-    scores, frames = warp.warp_scores(source, views[2], candidates)
+    scores, frames = warp.warp_scores(source, views[2], candidates, hfov_deg=HFOV)
     assert int(jnp.argmin(scores)) == 0
     assert 1 <= int(frames[0]) <= 54
     # the field of view the renderer used (60°), recovered from its own views, buildings and all
@@ -94,9 +97,9 @@ def test_jit_and_vmap_equal_a_loop():
     images = rng.uniform(-1, 1, (3, 16, 16, 3)).astype(np.float32)
     heading, range_m = np.array([10.0, -90.0, 180.0], np.float32), np.array([0.0, -20.0, 35.0], np.float32)
     distance = np.array([200.0, 150.0, 180.0], np.float32)
-    batched = jax.jit(jax.vmap(warp.warp_image))(images, heading, range_m, distance)
+    batched = jax.jit(jax.vmap(functools.partial(warp.warp_image, hfov_deg=HFOV)))(images, heading, range_m, distance)
     for i in range(3):
-        one = warp.warp_image(images[i], heading[i], range_m[i], distance[i])
+        one = warp.warp_image(images[i], heading[i], range_m[i], distance[i], hfov_deg=HFOV)
         # the validity mask may differ only where a sample lies within rounding of the source image's edge
         want_px, _ = plane_warp_source_px(heading[i], range_m[i], distance[i], 16, geometry.HFOV_DEG)
         near_edge = np.any((np.abs(want_px) < 1e-3) | (np.abs(want_px - 16) < 1e-3), axis=-1)
@@ -126,7 +129,7 @@ def test_the_warps_float32_coordinates_stay_within_the_error_the_tolerances_assu
     # a coordinate image: bilinear sampling of a linear ramp returns the sample position itself
     ramp = np.zeros((size_px, size_px, 3), np.float32)
     ramp[..., 0], ramp[..., 1] = np.arange(size_px)[None, :], np.arange(size_px)[:, None]
-    batched = np.asarray(jax.jit(jax.vmap(lambda h, r, d: warp.warp_image(ramp, h, r, d)[0]))(heading, range_m,
+    batched = np.asarray(jax.jit(jax.vmap(lambda h, r, d: warp.warp_image(ramp, h, r, d, hfov_deg=HFOV)[0]))(heading, range_m,
                                                                                               distance))
     bound_px = WARP_COORD_EPS * EPS32 * size_px
     interior_pixels = 0
@@ -135,7 +138,7 @@ def test_the_warps_float32_coordinates_stay_within_the_error_the_tolerances_assu
         # away from the edge, where the sampler clamps and the ramp stops being linear
         interior = in_front & np.all((want_px >= 0.5) & (want_px <= size_px - 0.5), axis=-1)
         interior_pixels += int(interior.sum())
-        eager = np.asarray(warp.warp_image(ramp, heading[i], range_m[i], distance[i])[0])
+        eager = np.asarray(warp.warp_image(ramp, heading[i], range_m[i], distance[i], hfov_deg=HFOV)[0])
         for name, got in (("eager", eager), ("jit-vmapped", batched[i])):
             error_px = np.abs(got[..., :2] - (want_px - 0.5))[interior]
             assert error_px.max(initial=0.0) <= bound_px, (
@@ -163,9 +166,9 @@ def test_the_lattice_scores_equal_the_candidates_scores():
     source, target = (rng.uniform(-1, 1, (8, 8, 3)).astype(np.float32) for _ in range(2))
     labels = warp.lattice_labels()
     assert labels.shape == (211, 2)
-    every = np.asarray(warp.lattice_warp_scores(source, target))
+    every = np.asarray(warp.lattice_warp_scores(source, target, hfov_deg=HFOV))
     some = rng.choice(211, 12, replace=False)
-    scores, _ = warp.warp_scores(source, target, jnp.asarray(labels[some]))
+    scores, _ = warp.warp_scores(source, target, jnp.asarray(labels[some]), hfov_deg=HFOV)
     np.testing.assert_allclose(np.asarray(scores), every[some], rtol=1e-5)
 
 
@@ -194,9 +197,9 @@ def test_bad_input_is_named():
     with pytest.raises(UserError, match="outside the protocol's actions"):
         warp.check_action(0.0, -140.0)
     with pytest.raises(UserError, match="not a square"):
-        warp.warp_image(np.zeros((8, 6, 3)), 0.0, 0.0, 190.0)
+        warp.warp_image(np.zeros((8, 6, 3)), 0.0, 0.0, 190.0, hfov_deg=HFOV)
     with pytest.raises(UserError, match="the target has shape"):
-        warp.warp_scores(image, np.zeros((16, 16, 3), np.float32), jnp.zeros((1, 2)))
+        warp.warp_scores(image, np.zeros((16, 16, 3), np.float32), jnp.zeros((1, 2)), hfov_deg=HFOV)
 
 
 def test_refine_with_the_warp_scorer_needs_no_model():
@@ -210,17 +213,57 @@ def test_refine_with_the_warp_scorer_needs_no_model():
     tgt = to_uint8(flat_view(float(truth[0]), distance + float(truth[1])))
     candidates = jnp.asarray(truth + np.array([[0.0, 0.0], [10.0, 0.0], [-10.0, 0.0], [0.0, 20.0], [40.0, 0.0]]))
     candidates = candidates.at[:, 0].set(geometry.wrap180(candidates[:, 0]))
-    result = jax.jit(lambda s, t, c: refine(None, s, t, candidates=c, key=jax.random.key(0), score="warp"))(
-        src, tgt, candidates)
+    result = jax.jit(lambda s, t, c: refine(None, s, t, candidates=c, key=jax.random.key(0), score="warp",
+                                            hfov_deg=HFOV))(src, tgt, candidates)
     assert int(result.index) == 0
     batched = refine(None, jnp.stack([src, tgt]), jnp.stack([tgt, src]), candidates=candidates,
-                     key=jax.random.key(0), score="warp")
+                     key=jax.random.key(0), score="warp", hfov_deg=HFOV)
     np.testing.assert_allclose(np.asarray(batched.scores[0]), np.asarray(result.scores), rtol=1e-5)
-    every = jax.jit(refine_over_lattice)(src, tgt)
+    every = jax.jit(functools.partial(refine_over_lattice, hfov_deg=HFOV))(src, tgt)
     assert every.scores.shape == (211,)
     np.testing.assert_allclose(np.asarray(every.action), truth)
     with pytest.raises(UserError, match="needs the world model's params"):
         refine(None, src, tgt, candidates=candidates, key=jax.random.key(0), score="denoise")
+    with pytest.raises(UserError, match="needs hfov_deg"):
+        refine(None, src, tgt, candidates=candidates, key=jax.random.key(0), score="warp")
+
+
+def test_the_gain_and_robust_warp_scorers_hold_where_the_light_and_parallax_change():
+    """A flat scene's true label against wrong ones, the target's exposure changed (every channel × 0.55 in [0, 1]
+    and a white-balance shift) and then a third of it overwritten by a bright block (what the plane cannot explain,
+    as a tower's parallax). Under the exposure the plain MSE barely tells the truth from a wrong label and the gain
+    scorer clearly does; under the block too, the plain MSE picks a wrong label and the robust scorer the truth."""
+    from dreamnav_jax.refine import refine
+
+    frame_a, frame_b = 12, 19
+    truth = np.array(geometry.pair_label(frame_a, frame_b), np.float32)
+    distance = float(geometry.orbit_state(frame_a)[1])
+    src = flat_view(0.0, distance)
+    tgt = flat_view(float(truth[0]), distance + float(truth[1]))
+    unit = (tgt + 1) / 2 * 0.55 * np.array([1.0, 0.9, 1.1], np.float32)  # darker and tinted
+    dark = unit * 2 - 1
+    to_uint8 = lambda x: jnp.asarray(np.round((np.clip(x, -1, 1) + 1) * 127.5), jnp.uint8)  # noqa: E731
+    candidates = np.array(truth + np.array([[0.0, 0.0], [20.0, 0.0], [-20.0, 0.0], [0.0, 30.0], [60.0, 0.0]]),
+                          np.float32)
+    candidates[:, 0] = geometry.wrap180(candidates[:, 0])
+
+    def scores(score, target):
+        return np.asarray(refine(None, to_uint8(src), to_uint8(target), candidates=jnp.asarray(candidates),
+                                 score=score, hfov_deg=HFOV).scores)
+
+    gain = scores("warp-gain", dark)
+    plain = scores("warp", dark)
+    margin = lambda s: np.sort(s)[1] / s[0]  # noqa: E731  (the runner-up's score over the truth's)
+    assert np.argmin(gain) == 0 and gain[0] < 0.2 * plain[0]  # the exposure undone at the truth
+    assert margin(gain) > 1.2 > 1.1 > margin(plain)  # the plain MSE barely tells the truth from a wrong label
+    ratio = gain / scores("warp-gain", tgt)  # the ranking does not see the exposure: the scores only scale with
+    assert np.ptp(ratio) < 0.05 * ratio.mean()  # the target's contrast
+    blocked = dark.copy()
+    blocked[: PX // 3 + 4] = 0.9  # a bright third of the view
+    robust = scores("warp-robust", blocked)
+    assert np.argmin(robust) == 0
+    assert robust[0] < 0.75 * np.sort(robust)[1]  # by a margin (the block costs the truth as much as the others)
+    assert np.argmin(scores("warp", blocked)) != 0  # the plain MSE is fooled
 
 
 def test_reading_the_distance_as_the_altitude_leaves_the_plane_warp_unchanged():

@@ -172,7 +172,7 @@ def evaluate_snapped(config: TrainConfig, workdir: str | Path, split: str = "val
     return report(f"{config.name} snapped", workdir, split, index, pred, suffix="-snapped")
 
 
-def evaluate_geometric(config: TrainConfig, workdir: str | Path, split: str = "val", *, hfov_deg: float = geometry.HFOV_DEG,
+def evaluate_geometric(config: TrainConfig, workdir: str | Path, split: str = "val", *, hfov_deg: float,
                        progress: bool = True) -> dict | None:
     """The training-free geometric baseline (`coarse.homography`) on a split, from the config's features, with the
     cameras' field of view `hfov_deg` (fitted on the training split: `dreamnav fit-fov`)."""

@@ -22,7 +22,7 @@ from dreamnav_jax.pairuav import geometry
 MIN_MATCHES = 8
 
 
-def orbit_homographies(width_px: int, height_px: int, hfov_deg: float = geometry.HFOV_DEG):
+def orbit_homographies(width_px: int, height_px: int, hfov_deg: float):
     """Ground-plane homographies (2916, 3, 3) from frame a's image to frame b's, for every ordered pair.
 
     Only the relative azimuth matters (the plane is symmetric about the aim point), so frame a sits at
@@ -47,7 +47,7 @@ def orbit_homographies(width_px: int, height_px: int, hfov_deg: float = geometry
 class GeometricBaseline:
     """Predicts (heading_deg, range_m) of a pair from its matched keypoints."""
 
-    def __init__(self, width_px: int, height_px: int, hfov_deg: float = geometry.HFOV_DEG, ransac_px: float | None = None):
+    def __init__(self, width_px: int, height_px: int, hfov_deg: float, ransac_px: float | None = None):
         self.frame_a, self.frame_b, self.model_h = orbit_homographies(width_px, height_px, hfov_deg)
         heading, range_m = geometry.pair_label(self.frame_a, self.frame_b)
         self.labels = np.stack([heading, range_m], axis=1)
@@ -95,7 +95,7 @@ def predict_features(baseline: GeometricBaseline, cue_config, kp_a, desc_a, vali
     return out, fitted
 
 
-def predict_pairs(index, features, cue_config, rows=None, *, hfov_deg: float = geometry.HFOV_DEG, batch_size: int = 256,
+def predict_pairs(index, features, cue_config, rows=None, *, hfov_deg: float, batch_size: int = 256,
                   progress: bool = True):
     """Predictions (N, 2) for `rows` of a PairIndex, and whether each had a verified fit (N,) bool (the others
     are predicted as no motion). `hfov_deg`: the cameras' field of view the model homographies assume (fit it:

@@ -93,3 +93,20 @@ def check_camera(root, hfov_deg: float, what: str, split: str = "train") -> None
         raise UserError(f"{what} assumes a {float(hfov_deg):.2f} deg field of view, but the camera fitted on {root}'s "
                         f"{split} split ({path}) has {fitted:.2f} deg: set world.warp_hfov_deg={fitted:.2f} (and train "
                         "the world model with it), or fit again with dreamnav fit-fov")
+
+
+def with_fitted_camera(world_train_config, split: str = "train", progress: bool = False):
+    """A `WorldTrainConfig` whose `world.warp_hfov_deg` is a number: its own where set, else the camera fitted on its
+    data root's `split` (`fitted_camera`, cached). A world model's field of view is never the renderer's constant."""
+    import dataclasses
+    from pathlib import Path
+
+    world = world_train_config.world
+    if world.warp_hfov_deg is not None:
+        return world_train_config
+    root = Path(world_train_config.data_root)
+    if not (root / split).is_dir():
+        raise DataError(f"world.warp_hfov_deg is not set and {root} has no {split} split to fit the cameras' field of "
+                        "view on: set it (dreamnav fit-fov on the training data prints it)")
+    hfov = float(fitted_camera(root, split, progress=progress)["hfov_deg"])
+    return dataclasses.replace(world_train_config, world=dataclasses.replace(world, warp_hfov_deg=hfov))

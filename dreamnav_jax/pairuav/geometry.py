@@ -246,7 +246,7 @@ def camera_pose(azimuth_deg, distance_m, *, pitch_deg: float = PITCH_DEG, distan
     return position, look_at(position)
 
 
-def camera_intrinsics(width_px: int, height_px: int, hfov_deg: float = HFOV_DEG) -> np.ndarray:
+def camera_intrinsics(width_px: int, height_px: int, hfov_deg: float) -> np.ndarray:
     """Pinhole matrix K (3, 3) with the principal point at the image centre and square pixels."""
     focal_px = 0.5 * width_px / np.tan(np.deg2rad(hfov_deg) / 2)
     return np.array([[focal_px, 0.0, width_px / 2], [0.0, focal_px, height_px / 2], [0.0, 0.0, 1.0]])

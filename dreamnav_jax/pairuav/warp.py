@@ -41,8 +41,7 @@ def check_hfov(hfov_deg: float, name: str = "hfov_deg") -> float:
     value = float(hfov_deg)
     if not MIN_HFOV_DEG < value < MAX_HFOV_DEG:
         raise UserError(f"{name}={hfov_deg!r} is outside ({MIN_HFOV_DEG:.0f}, {MAX_HFOV_DEG:.0f}) degrees: the warp "
-                        "needs the cameras' horizontal field of view (60 in the synthetic world; fit it on real "
-                        "data: dreamnav fit-fov)")
+                        "needs the cameras' horizontal field of view (fit it on the training split: dreamnav fit-fov)")
     return value
 
 
@@ -93,7 +92,7 @@ def _plane_maps(heading_deg, range_m, source_distance_m, size_px: int, hfov_deg)
     return _plane_to_image(jnp.zeros_like(heading), source, K), _plane_to_image(heading, target, K)
 
 
-def action_homography(heading_deg, range_m, source_distance_m, size_px: int, hfov_deg=geometry.HFOV_DEG):
+def action_homography(heading_deg, range_m, source_distance_m, size_px: int, hfov_deg):
     """H (…, 3, 3) mapping source pixels to target pixels (pixel-corner coordinates, `geometry.project`'s) for
     the action (heading_deg, range_m) (…) from a source at `source_distance_m` (…). Only the relative azimuth
     matters: the plane is symmetric about the aim point."""
@@ -116,7 +115,7 @@ def _bilinear(image, rows, cols):
     return top * (1 - fr) + bottom * fr
 
 
-def warp_image(image, heading_deg, range_m, source_distance_m, *, hfov_deg=geometry.HFOV_DEG, fill=0.0):
+def warp_image(image, heading_deg, range_m, source_distance_m, *, hfov_deg, fill=0.0):
     """The source image (H, H, C) (float, any range) seen after an action, by the ground plane's homography.
 
     heading_deg, range_m, source_distance_m: scalars (vmap for batches). Returns (warped (H, H, C) float32, valid
@@ -170,7 +169,7 @@ def estimated_source_distance(range_m):
     return jnp.where(lo <= hi, 0.5 * (lo + hi), 0.5 * (near + far))
 
 
-def warp_to_action(image, heading_deg, range_m, *, hfov_deg=geometry.HFOV_DEG):
+def warp_to_action(image, heading_deg, range_m, *, hfov_deg):
     """`warp_image` from the estimated source distance, invalid pixels filled with the source's mean colour:
     the protocol's warp as a world model (what the geometry-aware one is conditioned on). image (H, H, C)."""
     image = jnp.asarray(image, jnp.float32)
@@ -182,6 +181,67 @@ def _fill_mse(source, target, heading_deg, range_m, source_distance_m, hfov_deg)
     warped, _ = warp_image(source, heading_deg, range_m, source_distance_m, hfov_deg=hfov_deg,
                            fill=jnp.mean(source, axis=(0, 1)))
     return jnp.mean((warped - target) ** 2)
+
+
+def _fit_affine(warped, target, weight):
+    """Per channel (a, b) of the least-squares a·warped + b ≈ target over pixels weighted by `weight` (H, H, 1)."""
+    count = jnp.maximum(jnp.sum(weight), 1.0)
+    mean_w = jnp.sum(weight * warped, axis=(0, 1)) / count
+    mean_t = jnp.sum(weight * target, axis=(0, 1)) / count
+    cov = jnp.sum(weight * (warped - mean_w) * (target - mean_t), axis=(0, 1)) / count
+    var = jnp.sum(weight * (warped - mean_w) ** 2, axis=(0, 1)) / count
+    gain = jnp.clip(cov / jnp.maximum(var, 1e-6), 0.0, 4.0)  # a negative or huge gain is no exposure change
+    return gain, mean_t - gain * mean_w
+
+
+def _affine_corrected(source, target, heading_deg, range_m, source_distance_m, hfov_deg, robust: bool = False):
+    """The source warped (uncovered pixels: its mean colour) and mapped per channel by the affine a·x + b that best
+    fits the target over the covered pixels (least squares): a flight's auto exposure and white balance undone, in
+    any intensity range. `robust`: fitted again twice over the covered pixels whose residual is within
+    `ROBUST_REFIT` times the median one, so that what the plane cannot explain does not bend the fit. Returns
+    (corrected (H, H, C), valid (H, H))."""
+    warped, valid = warp_image(source, heading_deg, range_m, source_distance_m, hfov_deg=hfov_deg,
+                               fill=jnp.mean(source, axis=(0, 1)))
+    weight = valid[..., None]
+    gain, offset = _fit_affine(warped, target, weight)
+    for _ in range(2 if robust else 0):
+        residual = jnp.mean(jnp.abs(gain * warped + offset - target), axis=-1)
+        typical = jnp.nanmedian(jnp.where(valid > 0, residual, jnp.nan))
+        inlier = (residual <= ROBUST_REFIT * typical + 1e-6)[..., None]
+        gain, offset = _fit_affine(warped, target, weight * inlier)
+    return gain * warped + offset, valid
+
+
+def _gain_mse(source, target, heading_deg, range_m, source_distance_m, hfov_deg):
+    corrected, _ = _affine_corrected(source, target, heading_deg, range_m, source_distance_m, hfov_deg)
+    return jnp.mean((corrected - target) ** 2)
+
+
+ROBUST_TRUNCATION = 0.1  # of the intensity range's half (13 grey levels in [-1, 1]): beyond it, a pixel is an outlier
+ROBUST_REFIT = 2.5  # the robust affine's inliers: residuals within this many times the median one
+
+
+def _robust_error(source, target, heading_deg, range_m, source_distance_m, hfov_deg):
+    """The mean over every pixel of the affine-corrected absolute error (mean over channels), truncated at
+    `ROBUST_TRUNCATION` · the target's range: a pixel the plane's warp gets wrong (a tower's parallax, what the source
+    never saw) costs the same under every candidate, so the others decide; uncovered pixels still count (a median
+    would let a candidate with little coverage win)."""
+    corrected, _ = _affine_corrected(source, target, heading_deg, range_m, source_distance_m, hfov_deg, robust=True)
+    scale = 0.5 * (jnp.max(target) - jnp.min(target))
+    error = jnp.mean(jnp.abs(corrected - target), axis=-1)
+    return jnp.mean(jnp.minimum(error, ROBUST_TRUNCATION * jnp.maximum(scale, 1e-6)))
+
+
+# the warp scorer's per-candidate error (lower is better): "mse" the protocol's plain pixel MSE; "gain" the MSE after
+# a per-channel affine fitted over the covered pixels (light); "robust" the truncated absolute error after it (light
+# and parallax)
+WARP_ERRORS = {"mse": _fill_mse, "gain": _gain_mse, "robust": _robust_error}
+
+
+def _error_fn(error: str):
+    if error not in WARP_ERRORS:
+        raise UserError(f"warp: error={error!r} is not one of {tuple(WARP_ERRORS)}")
+    return WARP_ERRORS[error]
 
 
 def _pair(source, target):
@@ -207,12 +267,13 @@ def _median_error(source, target, heading_deg, range_m, source_distance_m, hfov_
     return jnp.nanmedian(jnp.where(valid > 0, error, jnp.nan))
 
 
-def warp_scores(source, target, candidates, *, hfov_deg=geometry.HFOV_DEG):
-    """The warp as a scorer (lower is better): for each candidate (K, 2) (heading_deg, range_m), the least pixel MSE
-    between the target and the source warped under it, over the source frames consistent with it
-    (`source_frames`); uncovered pixels count as the source's mean colour. source, target (H, H, 3) float in one
-    range. Returns (scores (K,), the best source frame per candidate (K,) int, 1-based)."""
+def warp_scores(source, target, candidates, *, hfov_deg, error: str = "mse"):
+    """The warp as a scorer (lower is better): for each candidate (K, 2) (heading_deg, range_m), the least error
+    (`WARP_ERRORS[error]`, default the pixel MSE) between the target and the source warped under it, over the source
+    frames consistent with it (`source_frames`); uncovered pixels count as the source's mean colour. source, target
+    (H, H, 3) float in one range. Returns (scores (K,), the best source frame per candidate (K,) int, 1-based)."""
     source, target = _pair(source, target)
+    error_fn = _error_fn(error)
     if candidates.ndim != 2 or candidates.shape[-1] != 2:
         raise UserError(f"warp_scores: candidates have shape {tuple(candidates.shape)}, not (K, 2) (heading_deg, "
                         "range_m)")
@@ -220,7 +281,7 @@ def warp_scores(source, target, candidates, *, hfov_deg=geometry.HFOV_DEG):
     valid, distances = source_frames(candidates[:, 0], candidates[:, 1])  # (K, 54), (54,)
 
     def per_candidate(action, ok):
-        errors = jax.vmap(lambda d: _fill_mse(source, target, action[0], action[1], d, hfov_deg))(distances)
+        errors = jax.vmap(lambda d: error_fn(source, target, action[0], action[1], d, hfov_deg))(distances)
         errors = jnp.where(ok, errors, jnp.inf)
         return jnp.min(errors), jnp.argmin(errors) + 1
 
@@ -245,15 +306,16 @@ def lattice_labels() -> np.ndarray:
     return np.stack([heading, range_m], axis=1).astype(np.float32)
 
 
-def lattice_warp_scores(source, target, *, hfov_deg=geometry.HFOV_DEG, chunk: int = 243):
+def lattice_warp_scores(source, target, *, hfov_deg, error: str = "mse", chunk: int = 243):
     """`warp_scores` of all 211 legal labels at once (211,), from the 2,916 ordered frame pairs (a source at frame
     a warped to frame b; each label's score is the best over its pairs): a quarter of the warps that 211 × 54
     masked candidates would take. source, target (H, H, 3) float in one range. `chunk` pairs are warped at a time
     (memory)."""
     source, target = _pair(source, target)
+    error_fn = _error_fn(error)
     _check_concrete(hfov_deg, 0.0, 0.0)
     heading, range_m, distance, label = (jnp.asarray(x) for x in _frame_pairs())
-    one = lambda h, r, d: _fill_mse(source, target, h, r, d, hfov_deg)  # noqa: E731
+    one = lambda h, r, d: error_fn(source, target, h, r, d, hfov_deg)  # noqa: E731
     errors = jax.lax.map(lambda hrd: jax.vmap(one)(*hrd), (heading.reshape(-1, chunk), range_m.reshape(-1, chunk),
                                                             distance.reshape(-1, chunk))).reshape(-1)
     return jax.ops.segment_min(errors, label, num_segments=len(geometry.legal_step_differences()))

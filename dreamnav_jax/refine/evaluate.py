@@ -248,7 +248,10 @@ def evaluate_world(config: WorldTrainConfig, workdir: str | Path, splits=("test_
     split: a labelled split with scene files, or `HELDOUT`, the held-out buildings of the run's training split
     (its campus styles, buildings it never saw). Writes `<workdir>/world-eval.json` ({"splits": {name: figures}})
     and `world-<split>.png`; returns the JSON's content."""
+    from dreamnav_jax.data.fov import with_fitted_camera
+
     workdir = Path(workdir)
+    config = with_fitted_camera(config)
     vae = load_vae(config)
     world_params = load_world_params(config, workdir)
     fns = make_functions(world_params.world_graphdef, None, vae.scaling_factor, config.world.diffusion)

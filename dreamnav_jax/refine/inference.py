@@ -15,7 +15,9 @@ Scorers (lower is better):
   "warp" — not in the paper, no learning: the source warped to each candidate by the protocol's ground-plane
       homography (`pairuav.warp`), pixel MSE to the target, the best over the source frames consistent with the
       candidate (a masked split hides the source's frame); `params` may be None. `refine_over_lattice` scores
-      all 211 legal labels this way;
+      all 211 legal labels this way. "warp-gain" fits a per-channel affine (exposure, white balance) over the
+      covered pixels first; "warp-robust" then truncates each pixel's absolute error, so that the pixels of
+      high parallax (towers, trees) cost the same under every candidate (`WARP_SCORES`);
   "oracle" — a perfect world model: pixel MSE of the candidates' true views (`views=`), which only the
       synthetic world can render (`refine.evaluate.true_views`); the upper bound at a candidate set.
 
@@ -42,7 +44,10 @@ from dreamnav_jax.refine.model import warped_condition
 
 GRID_HEADING_DEG = (-10.0, 0.0, 10.0)  # the paper's offsets
 GRID_RANGE_M = (-1.5, 0.0, 1.5)
-SCORES = ("imagine", "denoise", "warp", "oracle")
+# the warp scorers and the error each takes (`pairuav.warp.WARP_ERRORS`): the protocol's plain MSE, the MSE after a
+# per-channel affine (a flight's auto exposure), the truncated absolute error after it (parallax too)
+WARP_SCORES = {"warp": "mse", "warp-gain": "gain", "warp-robust": "robust"}
+SCORES = ("imagine", "denoise", *WARP_SCORES, "oracle")
 
 
 def grid_offsets(heading_deg=GRID_HEADING_DEG, range_m=GRID_RANGE_M) -> np.ndarray:
@@ -66,8 +71,10 @@ class WorldParams:
 
 def load_world_params(config, workdir: str | Path) -> WorldParams:
     """The `WorldParams` of a trained world-model run (`refine.train.WorldTrainConfig` and its workdir)."""
+    from dreamnav_jax.data.fov import with_fitted_camera
     from dreamnav_jax.refine import train as world_train
 
+    config = with_fitted_camera(config)  # the warp inside a geometry-aware model needs the cameras' field of view
     graphdef, params = world_train.load_trained(config, workdir)
     vae = world_train.load_vae(config)
     return WorldParams(params, vae.params, graphdef, vae.graphdef, float(vae.scaling_factor), config.world.diffusion,
@@ -160,9 +167,9 @@ def denoise_timesteps(draws: int, num_train_steps: int, t_range=(0.0, 1.0)):
 def _check_inputs(params: WorldParams | None, src, tgt, candidates, views, score: str):
     if score not in SCORES:
         raise UserError(f"score={score!r} is not one of {SCORES}")
-    if params is None and score != "warp":
-        raise UserError(f"refine: score={score!r} needs the world model's params (load_world_params); only "
-                        "score='warp' works without them")
+    if params is None and score not in WARP_SCORES:
+        raise UserError(f"refine: score={score!r} needs the world model's params (load_world_params); only the "
+                        f"warp scorers {tuple(WARP_SCORES)} work without them")
     side = src.shape[-2] if params is None else params.image_px
     want = (side, side, 3)
     for name, image in (("src", src), ("tgt", tgt)):
@@ -205,8 +212,9 @@ def _refine_pair(params: WorldParams | None, src, tgt, candidates, key, views, l
         scores = _denoise_scores(params, src, tgt, candidates, key, log_prior, likelihood_weight, draws=draws,
                                  t_range=t_range, space=space, bidirectional=bidirectional, prune_keep=prune_keep,
                                  prune_draws=prune_draws)
-    elif score == "warp":
-        scores = warp.warp_scores(to_signed_unit(src), target, candidates, hfov_deg=hfov_deg)[0]
+    elif score in WARP_SCORES:
+        scores = warp.warp_scores(to_signed_unit(src), target, candidates, hfov_deg=hfov_deg,
+                                  error=WARP_SCORES[score])[0]
         if return_images:
             images = jax.vmap(lambda c: warp.warp_to_action(to_signed_unit(src), c[0], c[1], hfov_deg=hfov_deg)[0])(
                 candidates)
@@ -294,7 +302,7 @@ def _denoise_scores(params: WorldParams, src, tgt, candidates, key, log_prior, l
 
 def refine(params: WorldParams | None, src, tgt, coarse=None, *, key=None, offsets=None, candidates=None,
            score: str = "imagine", steps: int = 20, eta: float = 0.0, draws: int = 8, t_range=(0.0, 1.0), views=None,
-           return_images: bool = False, hfov_deg: float = geometry.HFOV_DEG, log_prior=None,
+           return_images: bool = False, hfov_deg: float | None = None, log_prior=None,
            likelihood_weight=1.0, space: str = "eps", bidirectional: bool = False, prune_keep: int = 0,
            prune_draws: int = 0) -> RefineResult:
     """Stage II: the candidate action whose imagined (or denoised, or true) view best matches the target.
@@ -306,8 +314,9 @@ def refine(params: WorldParams | None, src, tgt, coarse=None, *, key=None, offse
     `jax.random.split(key, B)`); the K candidates of a pair share their draws. Default `jax.random.key(0)`: the
     design card's four-argument call `refine(params, src, tgt, coarse)` is deterministic. steps, eta: DDIM's
     ("imagine"); draws, t_range: the (t, ε) draws of "denoise" and the fraction of the schedule they cover;
-    views: (K, H, W, 3) / (B, K, H, W, 3) uint8 true views ("oracle"); hfov_deg: the cameras' field of view
-    ("warp"; params may be None there, and the images any square size).
+    views: (K, H, W, 3) / (B, K, H, W, 3) uint8 true views ("oracle"); hfov_deg: the cameras' field of view, fitted
+    on training pairs (`data.fov.fitted_camera`), which the warp scorers need (params may be None there, and the
+    images any square size); the world model's own warp reads its config's.
     Posterior selection (past the paper): `log_prior` (K,) / (B, K), the log-probability of each candidate under
     Stage I (`geometry.lattice_log_prior`, or the lattice head's), makes the choice the least
     `likelihood_weight · score − log_prior` (`posterior_objective`); without it, the least score.
@@ -358,8 +367,12 @@ def refine(params: WorldParams | None, src, tgt, coarse=None, *, key=None, offse
         if tuple(log_prior.shape) not in allowed:
             raise UserError(f"refine: log_prior has shape {tuple(log_prior.shape)}, not one of {sorted(allowed)} "
                             "(one log-probability per candidate)")
-    if score == "warp" and not isinstance(hfov_deg, jax.core.Tracer):
-        warp.check_hfov(hfov_deg)
+    if score in WARP_SCORES:
+        if hfov_deg is None:
+            raise UserError(f"refine: score={score!r} needs hfov_deg, the cameras' field of view (fit it on the "
+                            "training split: dreamnav fit-fov)")
+        if not isinstance(hfov_deg, jax.core.Tracer):
+            warp.check_hfov(hfov_deg)
     run = lambda s, t, c, k, v, p: _refine_pair(  # noqa: E731
         params, s, t, c, k, v, p, likelihood_weight, score=score, steps=steps, eta=eta, draws=draws, t_range=t_range,
         return_images=return_images, hfov_deg=hfov_deg, space=space, bidirectional=bidirectional,
@@ -378,15 +391,17 @@ def refine(params: WorldParams | None, src, tgt, coarse=None, *, key=None, offse
     return result._replace(action=action)
 
 
-def refine_over_lattice(src, tgt, *, hfov_deg: float = geometry.HFOV_DEG) -> RefineResult:
-    """The warp scorer over all 211 legal labels (`pairuav.warp.lattice_warp_scores`, from the 2,916 frame pairs):
+def refine_over_lattice(src, tgt, *, hfov_deg: float, score: str = "warp") -> RefineResult:
+    """A warp scorer (`WARP_SCORES`) over all 211 legal labels (`pairuav.warp.lattice_warp_scores`, from the 2,916
+    frame pairs):
     src, tgt (H, H, 3) or (B, H, H, 3) uint8 → RefineResult with candidates (…, 211, 2). No learning, no prior: the
     direct alignment every learned row must beat. Pure (jit it with hfov_deg static or traced)."""
     src, tgt = jnp.asarray(src), jnp.asarray(tgt)
     labels = jnp.asarray(warp.lattice_labels())
 
     def one(s, t):
-        scores = warp.lattice_warp_scores(to_signed_unit(s), to_signed_unit(t), hfov_deg=hfov_deg)
+        scores = warp.lattice_warp_scores(to_signed_unit(s), to_signed_unit(t), hfov_deg=hfov_deg,
+                                          error=WARP_SCORES[score])
         best = jnp.argmin(scores)
         return RefineResult(labels[best], best, labels, scores, None)
 

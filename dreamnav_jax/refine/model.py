@@ -64,7 +64,9 @@ class WorldConfig:
     phase: str = "pretrain"
     hint: str = "source"  # the paper's; "warp": the source warped to the candidate's pose
     concat: str = "none"  # the paper's; "source" or "warp" (+ its validity mask) beside the noisy latent
-    warp_hfov_deg: float = geometry.HFOV_DEG  # the cameras' field of view the warp assumes (dreamnav fit-fov)
+    # the cameras' field of view the warp assumes; None: the one fitted on the data root's training split
+    # (`data.fov.with_fitted_camera`, which training, refine-eval, servo and eval-world apply and the run records)
+    warp_hfov_deg: float | None = None
     # warp-and-inpaint: the imagined view keeps the source's warp where it is valid and shows the decoded view only
     # where the warp has nothing (refine.inference.imagine_views); the latent model then cannot blur what the warp
     # already has sharp, and imagines what the source never saw
@@ -82,7 +84,8 @@ class WorldConfig:
             raise UserError(f"WorldConfig.hint={self.hint!r} is not one of {HINTS}")
         if self.concat not in CONCATS:
             raise UserError(f"WorldConfig.concat={self.concat!r} is not one of {CONCATS}")
-        warp.check_hfov(self.warp_hfov_deg, "WorldConfig.warp_hfov_deg")
+        if self.warp_hfov_deg is not None:
+            warp.check_hfov(self.warp_hfov_deg, "WorldConfig.warp_hfov_deg")
         if not 0.0 <= self.guidance_scale <= 20.0:
             raise UserError(f"WorldConfig.guidance_scale={self.guidance_scale!r} must lie in [0, 20] (1: no guidance)")
 
@@ -120,6 +123,9 @@ class WorldModel(nnx.Module):
 
     def __init__(self, config: WorldConfig, rngs: nnx.Rngs, *, lora: bool | None = None):
         """`lora`: add the adapters (default: when the phase is "finetune")."""
+        if config.uses_warp and config.warp_hfov_deg is None:
+            raise UserError("WorldConfig.warp_hfov_deg is None: a world model that warps the source needs the cameras' "
+                            "field of view (data.fov.with_fitted_camera fills it from the training split's fit)")
         self.config = config
         unet_config = config.unet
         if config.concat_channels:

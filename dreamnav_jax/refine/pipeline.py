@@ -10,11 +10,11 @@ candidates, their scores and the pick are computed here, the same for the same p
 caller or its batch (each pair's draws come from its own key, `pair_keys`).
 
 Methods are "<scorer>/<candidates>[:posterior]":
-  scorers: "imagine", "denoise", "warp", "oracle" (`refine.inference`), and "prior" (the candidate the prior likes
-      best, no world model);
+  scorers: "imagine", "denoise", the warp's "warp", "warp-gain" and "warp-robust", "oracle" (`refine.inference`),
+      and "prior" (the candidate the prior likes best, no world model);
   candidates: "grid" (the paper's 3×3 offsets), "lattice" (the K most likely labels around Stage I's regression),
       "hybrid" (the lattice's best K − 1 and the geometric estimate where it verified a homography), "all" (every
-      one of the 211 labels, "warp" only), "top<K>" (Stage I's distribution's K most probable labels) and
+      one of the 211 labels, the warp scorers only), "top<K>" (Stage I's distribution's K most probable labels) and
       "prior<K>" (those, the geometric estimate snapped to the lattice and the warp's best label over all 211);
   ":posterior": the least `likelihood_weight · score − log prior` (`refine.inference.posterior_objective`), the
       weight chosen on held-out training buildings (`choose_likelihood_weight`). With pruning, the prior and the
@@ -34,8 +34,8 @@ import numpy as np
 
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.pairuav import geometry, metrics, warp
-from dreamnav_jax.refine.inference import (DENOISE_SPACES, SCORES, grid_candidates, grid_offsets, lattice_candidates,
-                                           refine, refine_over_lattice)
+from dreamnav_jax.refine.inference import (DENOISE_SPACES, SCORES, WARP_SCORES, grid_candidates, grid_offsets,
+                                           lattice_candidates, refine, refine_over_lattice)
 
 CANDIDATE_SETS = ("grid", "lattice", "hybrid", "all", "prior<K>", "top<K>")
 PRIORS = ("auto", "gaussian", "lattice")
@@ -69,7 +69,7 @@ class Method(NamedTuple):
     @property
     def learned(self) -> bool:
         """Whether the world model scores (not the warp, not the prior alone)."""
-        return self.score not in ("warp", "prior")
+        return self.score not in (*WARP_SCORES, "prior")
 
 
 def parse_method(method: str) -> Method:
@@ -83,12 +83,13 @@ def parse_method(method: str) -> Method:
     from_prior = kind in ("prior", "top")
     ok = (score in SCORES + ("prior",) and (kind in CANDIDATE_SETS[:4] or (from_prior and 2 <= k <= 209))
           and selection in ("", "posterior") and (score != "prior" or (from_prior and not selection))
-          and (from_prior or not selection) and (kind != "all" or score == "warp")
+          and (from_prior or not selection) and (kind != "all" or score in WARP_SCORES)
           and not (score == "oracle" and selection))  # the held-out buildings have no scenes to render
     if not ok:
         raise UserError(f"method {method!r} is not <scorer>/<candidates>[:posterior] with a scorer "
                         f"in {SCORES + ('prior',)} and candidates in {CANDIDATE_SETS} (K in 2..209). All 211 labels "
-                        "are scored by the warp only (warp/all); the scorer 'prior' and the ':posterior' selection "
+                        "are scored by the warp scorers only (warp/all, warp-gain/all, warp-robust/all); the scorer "
+                        "'prior' and the ':posterior' selection "
                         "take a prior<K> set (Stage I's K most probable labels, the geometric and the warp estimates) "
                         "or a top<K> set (the K most probable labels alone)")
     return Method(score, kind, k, selection == "posterior")
@@ -326,11 +327,11 @@ def compiled_scorer(score: str, scorer: ScorerSettings, hfov_deg: float, every_l
     """`refine` of one pair vmapped over a batch and jitted, for (params, src (B, S, S, 3), tgt, candidates
     (B, K, 2), keys (B,), views (B, K, S, S, 3) or None, log_prior (B, K) or None, likelihood_weight), one compiled
     function per setting and shape, shared by every caller (the demo compiles each scorer once). `every_label`
-    (score "warp"): `refine_over_lattice`, the candidates ignored (they are the 211 labels)."""
+    (a warp scorer): `refine_over_lattice`, the candidates ignored (they are the 211 labels)."""
 
     def one(params, src, tgt, candidates, key, views, log_prior, likelihood_weight):
         if every_label:
-            return refine_over_lattice(src, tgt, hfov_deg=hfov_deg)
+            return refine_over_lattice(src, tgt, hfov_deg=hfov_deg, score=score)
         return refine(params, src, tgt, candidates=candidates, key=key, score=score, steps=scorer.ddim_steps,
                       eta=scorer.eta, draws=scorer.denoise_draws, t_range=scorer.denoise_t_range, views=views,
                       return_images=return_images, hfov_deg=hfov_deg, log_prior=log_prior,

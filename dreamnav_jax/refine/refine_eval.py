@@ -153,9 +153,10 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     from dreamnav_jax.training import last_validation
 
     workdir = Path(workdir)
-    world_config = dataclasses.replace(config.world, data_root=config.data_root,
-                                       vae=dataclasses.replace(config.world.vae, data_root=config.data_root))
-    from dreamnav_jax.data.fov import check_camera
+    from dreamnav_jax.data.fov import check_camera, with_fitted_camera
+
+    world_config = with_fitted_camera(dataclasses.replace(
+        config.world, data_root=config.data_root, vae=dataclasses.replace(config.world.vae, data_root=config.data_root)))
 
     check_camera(config.data_root, world_config.world.warp_hfov_deg, f"the world model of {config.world_workdir}")
     parsed = {m: parse_method(m) for m in config.methods}

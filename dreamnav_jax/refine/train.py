@@ -282,7 +282,10 @@ def _loss_with_seed(fns):
 def train(config: WorldTrainConfig, workdir: str | Path, *, progress: bool = True, rebuild: bool = False) -> dict:
     """Trains (or resumes) one phase of the world model; returns the last validation record. `rebuild`: see
     `load_data`."""
+    from dreamnav_jax.data.fov import with_fitted_camera
+
     dp = sharding.DataParallel(config.parallel, config.batch_size)  # a batch that cannot split: refused first
+    config = with_fitted_camera(config, progress=progress)  # recorded with the run: the camera it was trained with
     run = training.open_run(config, workdir, RESUMABLE_FIELDS)
     vae = load_vae(config)
     check_vae(run.workdir, vae, write=True)
