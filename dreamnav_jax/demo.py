@@ -54,6 +54,10 @@ REFINE_ROWS = (("imagine/grid", STAGE_II_ROW, "paper"),
                ("warp/top54", "(c') + warp x the head's top 54 (no learning in the scorer)", "posterior"),
                ("denoise/top54", "(c') + geometry-aware denoise x the head's top 54", "posterior"),
                ("denoise/top54:posterior", "(c') + geometry-aware denoise x top 54, posterior", "posterior"))
+# the denoising scorer's settings refine_posterior chooses on held-out buildings (RefineEvalConfig.choose_settings):
+# where the error is measured (ε, the paper's; x0, where the high-noise draws weigh as much as the low), and the band
+# of the schedule the draws cover
+CHOOSE_SETTINGS = (("denoise_space", ("eps", "x0")), ("denoise_t_range", ((0.0, 1.0), (0.1, 0.7))))
 WORLD_MODELS = ("pretrain", "finetune", "geometry")  # the world models the demo trains (DemoConfig.fidelity_models)
 PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE", "world model",
           "geometry-aware world model", "fidelity", "refine", "servo", "submission and report")
@@ -74,7 +78,7 @@ class DemoConfig:
     scene_extent_m: int = SceneConfig.extent_m
     # the synthetic world (`synth.capture.WORLD_PRESETS`: "protocol" or "harder") and FIELD=VALUE options over it;
     # train and test share its camera, as real renders do, and no run is told it (the camera is fitted)
-    world: str = "protocol"
+    world: str = "harder"
     world_options: tuple = ()
     seed: int = 0
     test_seed: int = 1
@@ -194,15 +198,15 @@ def experiments(config: DemoConfig, data_root: Path, hfov_deg: float | None = No
     refine_posterior = dataclasses.replace(refine, name=f"{refine.name}_posterior", world=geometry,
                                            world_workdir=str(data_root.parent / geometry.name), coarse=lattice,
                                            coarse_workdir=str(data_root.parent / lattice.name), pictures=0,
-                                           # x0 space: measured best on these pairs (README), at one direction's cost
-                                           denoise_space="x0",
+                                           # the denoising error's space and noise band, chosen on held-out buildings
+                                           choose_settings=CHOOSE_SETTINGS,
                                            methods=tuple(m for m, _, w in REFINE_ROWS if w == "posterior"))
     servo = load_experiment(EXPERIMENTS / "synth_servo.py", data_root=root)
     servo = dataclasses.replace(servo, world=finetune, coarse=stage_i,
                                 policies=("geometric", "stage1", "stage1+imagine/grid", "stage1+denoise/grid"))
     servo = apply_overrides(servo, config.servo_overrides, source="DemoConfig.servo_overrides")
-    # the best refine policy in the loop: the lattice Stage I, the geometry-aware world model, the posterior (its
-    # weight is refine-eval's choice, filled in by the demo once refine_posterior has run)
+    # the refine policy chosen on held-out buildings in the loop, with the lattice Stage I and the geometry-aware
+    # world model (its method, settings and weight filled in by the demo once refine_posterior has run: `servo_choice`)
     servo_posterior = dataclasses.replace(servo, name=f"{servo.name}_posterior", coarse=lattice,
                                           coarse_workdir=str(data_root.parent / lattice.name), world=geometry,
                                           world_workdir=str(data_root.parent / geometry.name), policies=("stage1",),
@@ -354,11 +358,7 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     phases.start("servo", f"{servo_config.episodes} episodes, at most {servo_config.max_steps} steps, "
                  f"{len(servo_config.policies)} policies")
     servoed = servo(servo_config, out / servo_config.name, progress=progress)
-    servo_posterior = exps["servo_posterior"]
-    weight = refined_posterior["table"].get("Stage I + denoise/top54:posterior", {}).get("likelihood_weight")
-    if weight is not None:  # the posterior in the loop, at refine-eval's weight, on scores computed as its own
-        servo_posterior = dataclasses.replace(servo_posterior, likelihood_weight=weight,
-                                              policies=servo_posterior.policies + ("stage1+denoise/top54:posterior",))
+    servo_posterior, servo_choice = servo_choice_config(exps["servo_posterior"], refined_posterior["choices"])
     exps["servo_posterior"] = servo_posterior
     servoed_posterior = servo(servo_posterior, out / servo_posterior.name, progress=progress)
 
@@ -381,6 +381,11 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
               "scene_options": {"world": config.world, "options": list(config.world_options),
                                 **scene_config.options(), "capture": capture.as_record()},
               "camera_fit": camera_fit,
+              "choices": {**{f"{key} {name}": choice for key, run in (("refine", refined),
+                                                                      ("refine_geometry", refined_geometry),
+                                                                      ("refine_posterior", refined_posterior))
+                             for name, choice in run.get("choices", {}).items()},
+                          **({"servo_policy": servo_choice} if servo_choice else {})},
               "phase_seconds": phases.seconds, "seconds": time.perf_counter() - started,
               "data": [{"split": r.split, "buildings": r.buildings, "images": r.images, "pairs": r.pairs,
                         "image_sizes": sorted({f"{w}x{h}" for w, h in r.image_sizes})} for r in reports]}
@@ -389,6 +394,38 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     print(f"\nwrote {report_path} (with its figures), {out / 'metrics.json'} and {zip_path}; runs in "
           f"{out}/<experiment>/ ({_duration(result['seconds'])})")
     return result
+
+
+def servo_choice_config(servo_config, choices: dict):
+    """The servo config with the refine policy chosen on held-out buildings (refine-eval's `choices`): the method of
+    the most held-out successes among those servo runs (`servo.parse_policy`), with refine-eval's chosen scorer
+    settings and, for a posterior, its weight. Returns (config, the choice's record or None when none can run)."""
+    from dreamnav_jax.refine.evaluate import HELDOUT
+    from dreamnav_jax.refine.pipeline import ScorerSettings
+    from dreamnav_jax.errors import UserError
+    from dreamnav_jax.servo import REFINED_PREFIX, parse_policy
+
+    figures = choices.get("predict_method", {}).get("figures", {})
+    runnable = {}
+    for method, figure in figures.items():
+        try:
+            parse_policy(REFINED_PREFIX + method)
+        except UserError:
+            continue
+        weight = choices.get(f"likelihood_weight {method}", {}).get("value")
+        if not method.endswith(":posterior") or weight is not None:
+            runnable[method] = figure
+    if not runnable:
+        return servo_config, None
+    best = max(runnable, key=lambda m: (runnable[m]["sr_polar"], -runnable[m]["mean_polar_error_m"]))
+    weight = choices.get(f"likelihood_weight {best}", {}).get("value") if best.endswith(":posterior") else None
+    settings = ScorerSettings.of(servo_config).chosen(choices)
+    config = dataclasses.replace(servo_config, **dataclasses.asdict(settings), likelihood_weight=weight,
+                                 policies=tuple(p for p in servo_config.policies if p != REFINED_PREFIX + best)
+                                 + (REFINED_PREFIX + best,))
+    return config, {"value": REFINED_PREFIX + best, "chosen_on": HELDOUT, "figures": runnable,
+                    "note": "one-step figures of refine-eval on the held-out buildings' pairs (the closed loop's "
+                            "episodes need scene files, which only the test split has)"}
 
 
 def _subset_table(config: DemoConfig, exps: dict, out: Path, refined: dict, refined_geometry: dict,

@@ -108,7 +108,8 @@ class Predictor:
             sigmas = None if self.validation is None else (float(self.validation["mae_heading_deg"]),
                                                             float(self.validation["mae_range_m"]))
             self.prior = resolve_prior(config.prior, self.fns.lattice_logprobs is not None, "RefineEvalConfig")
-            plan = Plan.build(self.method, ScorerSettings.of(config), hfov_deg=self.world_config.world.warp_hfov_deg,
+            settings = ScorerSettings.of(config).chosen(_choices(config, Path(self.refine_run)))  # as refine-eval scored
+            plan = Plan.build(self.method, settings, hfov_deg=self.world_config.world.warp_hfov_deg,
                               lattice_k=config.lattice_k, sigmas=sigmas, likelihood_weight=self.likelihood_weight)
             self.pipeline = Pipeline(plan, self.world_params, batch_pairs=1)
 

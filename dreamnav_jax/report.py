@@ -204,6 +204,28 @@ def _extra_block(out: Path, exps: dict, key: str, filename: str, caption: str) -
     return [caption, "", "```", (out / exps[key].name / filename).read_text().rstrip(), "```", ""]
 
 
+def _choices_block(choices: dict) -> list[str]:
+    """Every setting chosen on held-out training buildings, with the figures it was chosen by: the test pairs above
+    only score."""
+    if not choices:
+        return []
+    lines = ["## Choices made on held-out training buildings", "",
+             "Each setting below was chosen on pairs of the training campuses' held-out buildings, never on the test "
+             "pairs (`choices` in metrics.json). Figures: SR polar and the mean polar error of each option there.", "",
+             "| choice | value | chosen on | options (SR polar, mean polar error) |", "|---|---|---|---|"]
+    for name, choice in choices.items():
+        figures = choice.get("figures", {})
+        if name.split(" ")[-1].startswith("likelihood_weight") or "likelihood_weight" in name:
+            shown = ", ".join(f"{k} {v:.3g}" for k, v in figures.items() if isinstance(v, (int, float)))
+        else:
+            shown = "; ".join(f"{k}: {100 * v['sr_polar']:.1f} %, {v['mean_polar_error_m']:.1f} m"
+                              for k, v in figures.items() if isinstance(v, dict) and "sr_polar" in v)
+        value = choice.get("value")
+        value = f"{value:.4g}" if isinstance(value, float) else f"`{value}`"
+        lines.append(f"| {name} | {value} | {choice.get('chosen_on', '')} | {shown} |")
+    return lines + [""]
+
+
 def write_report(out: Path, config, exps: dict, result: dict, predictions: dict[str, np.ndarray]) -> Path:
     """Writes `<out>/report.md` and its figures from a finished demo (`demo.run_demo`'s results); returns its path.
 
@@ -281,10 +303,12 @@ def write_report(out: Path, config, exps: dict, result: dict, predictions: dict[
               "## Closed-loop servoing", "", "```", (out / servo.name / f"servo-{servo.split}.txt").read_text().rstrip(),
               "```", "",
               *_extra_block(out, exps, "servo_posterior", f"servo-{servo.split}.txt",
-                            "The same episodes with the lattice Stage I (c') and the best refine policy (the posterior "
-                            "over its top 54 labels, the geometry-aware world model's denoising error in x0 space):"),
+                            "The same episodes with the lattice Stage I (c') and the refine policy chosen on held-out "
+                            f"buildings (`{result.get('choices', {}).get('servo_policy', {}).get('value', 'none')}`, "
+                            "the geometry-aware world model; see the choices below):"),
               "One-step numbers are the first action of each episode alone (what the benchmark scores); the closed loop "
-              "executes actions until one is below the stop thresholds or the step limit.", "", "## Figures", ""]
+              "executes actions until one is below the stop thresholds or the step limit.", "",
+              *_choices_block(result.get("choices", {})), "## Figures", ""]
     captions = {
         "curves": "Training curves of every model: the training loss (faint: each logged step; bold: running mean) "
                   "and the validation metric (Stage I rows: MAE_H on the held-out buildings; VAE: PSNR; world model: "

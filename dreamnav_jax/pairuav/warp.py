@@ -198,7 +198,7 @@ def _affine_corrected(source, target, heading_deg, range_m, source_distance_m, h
     """The source warped (uncovered pixels: its mean colour) and mapped per channel by the affine a·x + b that best
     fits the target over the covered pixels (least squares): a flight's auto exposure and white balance undone, in
     any intensity range. `robust`: fitted again twice over the covered pixels whose residual is within
-    `ROBUST_REFIT` times the median one, so that what the plane cannot explain does not bend the fit. Returns
+    `ROBUST_REFIT` times the mean one, so that what the plane cannot explain does not bend the fit. Returns
     (corrected (H, H, C), valid (H, H))."""
     warped, valid = warp_image(source, heading_deg, range_m, source_distance_m, hfov_deg=hfov_deg,
                                fill=jnp.mean(source, axis=(0, 1)))
@@ -206,7 +206,7 @@ def _affine_corrected(source, target, heading_deg, range_m, source_distance_m, h
     gain, offset = _fit_affine(warped, target, weight)
     for _ in range(2 if robust else 0):
         residual = jnp.mean(jnp.abs(gain * warped + offset - target), axis=-1)
-        typical = jnp.nanmedian(jnp.where(valid > 0, residual, jnp.nan))
+        typical = jnp.sum(valid * residual) / jnp.maximum(jnp.sum(valid), 1.0)  # a median costs 20x the warp
         inlier = (residual <= ROBUST_REFIT * typical + 1e-6)[..., None]
         gain, offset = _fit_affine(warped, target, weight * inlier)
     return gain * warped + offset, valid
@@ -218,7 +218,7 @@ def _gain_mse(source, target, heading_deg, range_m, source_distance_m, hfov_deg)
 
 
 ROBUST_TRUNCATION = 0.1  # of the intensity range's half (13 grey levels in [-1, 1]): beyond it, a pixel is an outlier
-ROBUST_REFIT = 2.5  # the robust affine's inliers: residuals within this many times the median one
+ROBUST_REFIT = 2.0  # the robust affine's inliers: residuals within this many times the mean one
 
 
 def _robust_error(source, target, heading_deg, range_m, source_distance_m, hfov_deg):

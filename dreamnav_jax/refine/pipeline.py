@@ -129,6 +129,13 @@ class ScorerSettings:
             raise UserError(f"{owner}: denoise_draws={self.denoise_draws} and ddim_steps={self.ddim_steps} must be "
                             f">= 1, and denoise_t_range={self.denoise_t_range} a band 0 <= lo < hi <= 1")
 
+    def chosen(self, choices: dict) -> ScorerSettings:
+        """These settings with the ones a refine run chose on held-out pairs (its `choices`, {field: {"value": ...}})
+        in place: what servo and predict score with after that run."""
+        names = {f.name for f in dataclasses.fields(self)}
+        picked = {k: v["value"] for k, v in choices.items() if k in names and isinstance(v, dict) and "value" in v}
+        return dataclasses.replace(self, **picked)
+
     def unpruned(self) -> ScorerSettings:
         """Every candidate scored with all the draws pruning gives the candidates it keeps (the same scores, no +inf):
         what the posterior's weight is chosen on."""

@@ -73,9 +73,14 @@ class RefineEvalConfig:
     # MAEs), "auto" (the head where the run has one)
     prior: str = "auto"
     val_pairs: int = 48  # held-out training buildings' pairs: where the posterior's weight is chosen
-    # score every method `predict` can run on those pairs too, and record the best as predict's default method (the
-    # test pairs only score: `choices` in refine-<split>.json)
+    # score every method `predict` can run on those pairs too, and record the best as predict's default method, and
+    # the best K of each scorer's top<K> rows (the test pairs only score: `choices` in refine-<split>.json)
     choose_on_heldout: bool = True
+    # scorer settings chosen on those pairs before any row runs, one field after another: ((field, (option, ...)),
+    # ...), e.g. (("denoise_space", ("eps", "x0")), ("denoise_t_range", ((0.0, 1.0), (0.2, 0.8)))). Each option is
+    # tried on the first denoising method's candidates, picked by the score alone; the best (most successes, then the
+    # least mean polar error) is every row's setting, and `choices` records each option's figures
+    choose_settings: tuple = ()
     batch_pairs: int = 8
     bootstrap: int = 2000
     pictures: int = 3  # pairs drawn in refine-<split>.png (from the first "imagine/grid" method, if any)
@@ -90,6 +95,15 @@ class RefineEvalConfig:
         if self.prior not in PRIORS:
             raise UserError(f"RefineEvalConfig.prior={self.prior!r} is not one of {PRIORS}")
         ScorerSettings.of(self).check("RefineEvalConfig")
+        names = {f.name for f in dataclasses.fields(ScorerSettings)}
+        for item in self.choose_settings:
+            field, options = item if isinstance(item, (tuple, list)) and len(item) == 2 else (None, ())
+            if field not in names or not isinstance(options, (tuple, list)) or not options:
+                raise UserError(f"RefineEvalConfig.choose_settings: {item!r} is not (field, (option, ...)) with a "
+                                f"field in {sorted(names)} and at least one option")
+            for option in options:
+                dataclasses.replace(ScorerSettings.of(self), **{field: option}).check(
+                    f"RefineEvalConfig.choose_settings {field}")
         if self.pairs < 0 or self.batch_pairs < 1 or self.lattice_k < 2 or self.val_pairs < 1:
             raise UserError(f"RefineEvalConfig: pairs={self.pairs} must be >= 0, batch_pairs={self.batch_pairs} >= 1, "
                             f"lattice_k={self.lattice_k} >= 2, val_pairs={self.val_pairs} >= 1")
@@ -205,7 +219,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
         return PairSet(name, data_index, pair_rows, labels, frames, pairs)
 
     test = pair_set(config.split, data, data.index, rows, gt, source_frame)
-    needs_val = config.choose_on_heldout or any(m.posterior for m in parsed.values())
+    needs_val = config.choose_on_heldout or bool(config.choose_settings) or any(m.posterior for m in parsed.values())
     val = None
     if needs_val:  # the posterior's weight is chosen on the held-out training buildings
         val_data = load_data(coarse_config, progress=progress, features=True)
@@ -240,6 +254,27 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
         kept[key_] = result
         return result
 
+    def heldout_figures(result: Refined) -> dict:
+        picked = metrics.polar_error_m(result.action, val.gt)
+        return {"sr_polar": float(np.mean(picked < metrics.SUCCESS_RADIUS_M)),
+                "mean_polar_error_m": float(np.nanmean(picked)), "pairs": len(val)}
+
+    def best_of(figures: dict):  # the most successes, then the least mean polar error
+        return max(figures, key=lambda k_: (figures[k_]["sr_polar"], -figures[k_]["mean_polar_error_m"]))
+
+    choices: dict[str, dict] = {}
+    chooser = next((m for m in methods if parsed[m].score == "denoise"), None)  # the settings are denoising's
+    for field, options in config.choose_settings if chooser else ():
+        tried = {}
+        for option in options:
+            trial = dataclasses.replace(scorer, **{field: option})
+            plan = Plan.build(chooser, trial, hfov_deg=world_config.world.warp_hfov_deg, lattice_k=config.lattice_k,
+                              sigmas=sigmas).likelihood_only()
+            tried[json.dumps(getattr(trial, field))] = (trial, heldout_figures(run(val, plan)))
+        best = best_of({k_: v[1] for k_, v in tried.items()})
+        scorer = tried[best][0]
+        choices[field] = {"value": getattr(scorer, field), "chosen_on": HELDOUT, "by_method": chooser,
+                          "figures": {k_: v[1] for k_, v in tried.items()}}
     heldout: dict[str, dict] = {}  # each method's figures on the held-out buildings' pairs
     for method in methods:
         plan = Plan.build(method, scorer, hfov_deg=world_config.world.warp_hfov_deg, lattice_k=config.lattice_k,
@@ -253,10 +288,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
             extra[name].update(likelihood_weight=weight, val_pairs=len(val), **{f"val_{k_}": v for k_, v in
                                                                                  val_stats.items()})
         if config.choose_on_heldout and plan.method.score != "oracle":  # no scenes of held-out buildings to render
-            on_val = run(val, plan)
-            picked = metrics.polar_error_m(on_val.action, val.gt)
-            heldout[method] = {"sr_polar": float(np.mean(picked < metrics.SUCCESS_RADIUS_M)),
-                               "mean_polar_error_m": float(np.nanmean(picked)), "pairs": len(val)}
+            heldout[method] = heldout_figures(run(val, plan))
         result = run(test, plan, images=config.pictures if method == drawn else 0)
         refined[name] = result
         extra[name]["seconds_per_pair"] = result.seconds_per_pair
@@ -271,13 +303,21 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
             extra[name].update(selector_accuracy=float(np.mean(np.isclose(picked, errors.min(axis=1), atol=1e-3))),
                                truth_in_candidates=float(np.mean(errors.min(axis=1) < 1e-3)),
                                candidates=int(candidates.shape[1]))
-    choices = {f"likelihood_weight {m}": {"value": extra[f"Stage I + {m}"]["likelihood_weight"], "chosen_on": HELDOUT,
-                                          "figures": {k_.removeprefix("val_"): v for k_, v in
-                                                      extra[f"Stage I + {m}"].items() if k_.startswith("val_")}}
-               for m in methods if parsed[m].posterior}
-    if heldout:  # the most successes on held-out pairs, then the least mean polar error
-        best = max(heldout, key=lambda m: (heldout[m]["sr_polar"], -heldout[m]["mean_polar_error_m"]))
-        choices["predict_method"] = {"value": best, "chosen_on": HELDOUT, "figures": heldout}
+    choices.update({f"likelihood_weight {m}": {"value": extra[f"Stage I + {m}"]["likelihood_weight"],
+                                               "chosen_on": HELDOUT,
+                                               "figures": {k_.removeprefix("val_"): v for k_, v in
+                                                           extra[f"Stage I + {m}"].items() if k_.startswith("val_")}}
+                    for m in methods if parsed[m].posterior})
+    if heldout:
+        choices["predict_method"] = {"value": best_of(heldout), "chosen_on": HELDOUT, "figures": heldout}
+        groups: dict[str, dict] = {}  # the top<K> rows of one scorer and selection, by K
+        for m in heldout:
+            if parsed[m].candidates == "top":
+                group = f"{parsed[m].score}/top<K>" + (":posterior" if parsed[m].posterior else "")
+                groups.setdefault(group, {})[m] = heldout[m]
+        for group, figures in groups.items():
+            if len(figures) > 1:
+                choices[f"K {group}"] = {"value": parsed[best_of(figures)].k, "chosen_on": HELDOUT, "figures": figures}
     workdir.mkdir(parents=True, exist_ok=True)
     config_lib.write_record(workdir, config)  # so that `refine-eval --workdir` alone can run it again
     if gt is None:
