@@ -46,12 +46,19 @@ REFINE_ROWS = (("imagine/grid", STAGE_II_ROW, "paper"),
                ("warp/grid", "(c) + warp x 3x3 grid (no learning)", "geometry"),
                ("warp/hybrid", "(c) + warp x lattice & geometric (no learning)", "geometry"),
                ("warp/all", "warp over all 211 labels (no learning, no Stage I)", "geometry"),
+               # the warp past the plain MSE: a per-channel affine (exposure), then a truncated error (parallax)
+               ("warp-gain/all", "warp-gain over all 211 labels (no learning, no Stage I)", "geometry"),
+               ("warp-robust/all", "warp-robust over all 211 labels (no learning, no Stage I)", "geometry"),
                ("oracle/grid", "(c) + oracle x 3x3 grid (a perfect world model)", "geometry"),
                ("oracle/hybrid", "(c) + oracle x lattice & geometric (a perfect world model)", "geometry"),
                # Stage I's lattice head as the prior (its 27 most probable labels, ± the geometric and warp estimates)
                ("warp/top27", "(c') + warp x the head's top 27 (no learning in the scorer)", "posterior"),
                ("denoise/top27", "(c') + geometry-aware denoise x the head's top 27", "posterior"),
                ("warp/top54", "(c') + warp x the head's top 54 (no learning in the scorer)", "posterior"),
+               ("warp/top54:posterior", "(c') + warp x top 54, posterior", "posterior"),
+               ("warp-robust/top27", "(c') + warp-robust x the head's top 27", "posterior"),
+               ("warp-robust/top54", "(c') + warp-robust x the head's top 54", "posterior"),
+               ("warp-robust/top54:posterior", "(c') + warp-robust x top 54, posterior", "posterior"),
                ("denoise/top54", "(c') + geometry-aware denoise x the head's top 54", "posterior"),
                ("denoise/top54:posterior", "(c') + geometry-aware denoise x top 54, posterior", "posterior"))
 # the denoising scorer's settings refine_posterior chooses on held-out buildings (RefineEvalConfig.choose_settings):
@@ -400,9 +407,9 @@ def servo_choice_config(servo_config, choices: dict):
     """The servo config with the refine policy chosen on held-out buildings (refine-eval's `choices`): the method of
     the most held-out successes among those servo runs (`servo.parse_policy`), with refine-eval's chosen scorer
     settings and, for a posterior, its weight. Returns (config, the choice's record or None when none can run)."""
+    from dreamnav_jax.errors import UserError
     from dreamnav_jax.refine.evaluate import HELDOUT
     from dreamnav_jax.refine.pipeline import ScorerSettings
-    from dreamnav_jax.errors import UserError
     from dreamnav_jax.servo import REFINED_PREFIX, parse_policy
 
     figures = choices.get("predict_method", {}).get("figures", {})

@@ -175,7 +175,6 @@ class Policies:
 
         from dreamnav_jax.coarse import homography
         from dreamnav_jax.coarse.train import load_trained
-
         from dreamnav_jax.data.fov import fitted_camera, with_fitted_camera
 
         if config.world is not None:  # the camera the world model was trained with, else the fitted one

@@ -59,6 +59,33 @@ def test_the_table_holds_every_row_in_the_papers_order(finished):
     assert list(saved["subset"]) == names
 
 
+def test_every_choice_is_recorded_with_the_held_out_figures_it_was_chosen_by(finished):
+    from dreamnav_jax.refine.evaluate import HELDOUT
+    from dreamnav_jax.servo import parse_policy
+
+    out, _, result = finished
+    choices = json.loads((out / "metrics.json").read_text())["choices"]
+    expected = {"refine_posterior denoise_space", "refine_posterior denoise_t_range", "refine_posterior predict_method",
+                "refine_posterior K denoise/top<K>", "refine_posterior K warp/top<K>",
+                "refine_posterior likelihood_weight denoise/top54:posterior", "refine predict_method", "servo_policy"}
+    assert expected <= set(choices)
+    for name, choice in choices.items():
+        assert choice["chosen_on"] == HELDOUT and choice["figures"], name
+    assert choices["refine_posterior denoise_space"]["value"] in ("eps", "x0")
+    assert set(choices["refine_posterior denoise_space"]["figures"]) == {'"eps"', '"x0"'}
+    assert choices["refine_posterior K warp/top<K>"]["value"] in (27, 54)
+    # each choice is the best of its figures: the most held-out successes
+    for name in ("refine_posterior predict_method", "servo_policy"):
+        figures = choices[name]["figures"]
+        best = max(v["sr_polar"] for v in figures.values())
+        value = choices[name]["value"].removeprefix("stage1+")
+        assert figures[value]["sr_polar"] == best
+    parse_policy(choices["servo_policy"]["value"])  # one the loop runs
+    # and servo ran with it, at the settings refine-eval chose
+    servo = result["servo_posterior"]
+    assert choices["servo_policy"]["value"] in servo["table"]
+
+
 def test_the_fidelity_test_is_recorded(finished):
     out, _, result = finished
     saved = json.loads((out / "metrics.json").read_text())
@@ -75,7 +102,7 @@ def test_servo_and_the_submission(finished):
     table = result["servo"]["table"]
     assert list(table) == ["geometric", "stage1", "stage1+imagine/grid", "stage1+denoise/grid"]
     posterior = result["servo_posterior"]["table"]
-    assert list(posterior) == ["stage1", "stage1+denoise/top54:posterior"]
+    assert list(posterior) == ["stage1", result["choices"]["servo_policy"]["value"]]
     for row in [*table.values(), *posterior.values()]:
         assert 0 <= row["closed_loop_success"] <= 1 and 1 <= row["mean_steps"] <= 2 and row["final_error_m"] >= 0
     n = result["test"]["no motion (0, 0)"]["n"]
@@ -87,7 +114,8 @@ def test_the_report_links_every_figure_and_says_it_is_a_toy(finished):
     out, _, _ = finished
     report = (out / "report.md").read_text()
     assert "QUICK run" in report and "## Closed-loop servoing" in report and demo.STAGE_II_ROW in report
-    assert "The posterior rows' own refine-eval" in report and "the best refine policy" in report
+    assert "The posterior rows' own refine-eval" in report and "the refine policy chosen on held-out" in report
+    assert "## Choices made on held-out training buildings" in report
     for figure in ("curves", "errors", "imagination", "overhead", "servo", "world", "reliability"):
         assert f"(fig-{figure}.png)" in report
         assert (out / f"fig-{figure}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
