@@ -340,7 +340,15 @@ def _cmd_predict(args) -> int:
 def _cmd_demo(args) -> int:
     from dreamnav_jax.demo import DemoConfig, make_demo_data, run_demo
 
+    import dataclasses
+
     config = DemoConfig.quick_config() if args.quick else DemoConfig()
+    if args.world_preset is not None or args.world:
+        from dreamnav_jax.synth.capture import parse_world_options
+
+        world = args.world_preset or config.world
+        parse_world_options(tuple(args.world or ()), world)  # a bad option: one line naming it, before any work
+        config = dataclasses.replace(config, world=world, world_options=tuple(args.world or ()))
     out = args.out or Path("runs/demo-quick" if args.quick else "runs/demo")
     if args.data_only:
         make_demo_data(out / "data", config, progress=not args.quiet)
@@ -555,6 +563,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="the same pipeline at toy scale, in minutes (its numbers "
                    "mean nothing)")
     p.add_argument("--data-only", action="store_true", help="only render the demo data set (for make train-coarse)")
+    p.add_argument("--world-preset", help="the synthetic world: harder (the default: towers and tall trees, another "
+                   "camera, auto exposure, pose noise, WebP 75 test images) or protocol (the world the plane's warp "
+                   "solves); give it another --out (e.g. runs/demo-protocol): a data set keeps the world it was rendered with")
+    p.add_argument("--world", action="append", metavar="FIELD=VALUE", help="a world option over the preset (as "
+                   "dreamnav synth --world; repeatable)")
     return parser
 
 

@@ -47,3 +47,11 @@ def test_demo_command_is_wired(monkeypatch):
     assert str(seen["out"]) == "somewhere" and not seen["quick"]
     assert main(["demo", "--quick", "--quiet"]) == 0
     assert str(seen["out"]) == "runs/demo-quick" and seen["quick"]  # its own folder: its toy runs stay apart
+    monkeypatch.setattr(dreamnav_jax.demo, "run_demo",
+                        lambda out, config, progress=True: seen.update(world=config.world, options=config.world_options))
+    assert main(["demo", "--out", "somewhere", "--quiet"]) == 0 and seen["world"] == "harder"  # the default
+    assert main(["demo", "--out", "elsewhere", "--world-preset", "protocol", "--world", "height_scale=2",
+                 "--quiet"]) == 0
+    assert seen["world"] == "protocol" and seen["options"] == ("height_scale=2",)
+    seen.clear()
+    assert main(["demo", "--out", "elsewhere", "--world", "height_scale=-1", "--quiet"]) == 2 and not seen
