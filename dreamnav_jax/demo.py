@@ -56,9 +56,11 @@ REFINE_ROWS = (("imagine/grid", STAGE_II_ROW, "paper"),
                ("denoise/top27", "(c') + geometry-aware denoise x the head's top 27", "posterior"),
                ("warp/top54", "(c') + warp x the head's top 54 (no learning in the scorer)", "posterior"),
                ("warp/top54:posterior", "(c') + warp x top 54, posterior", "posterior"),
-               ("warp-robust/top27", "(c') + warp-robust x the head's top 27", "posterior"),
-               ("warp-robust/top54", "(c') + warp-robust x the head's top 54", "posterior"),
-               ("warp-robust/top54:posterior", "(c') + warp-robust x top 54, posterior", "posterior"),
+               # the gain scorer, not the robust one, over the head's labels: the better of the two on held-out
+               # training buildings of the harder world (95.3 % against 85.3 % SR polar over all 211, README)
+               ("warp-gain/top27", "(c') + warp-gain x the head's top 27", "posterior"),
+               ("warp-gain/top54", "(c') + warp-gain x the head's top 54", "posterior"),
+               ("warp-gain/top54:posterior", "(c') + warp-gain x top 54, posterior", "posterior"),
                ("denoise/top54", "(c') + geometry-aware denoise x the head's top 54", "posterior"),
                ("denoise/top54:posterior", "(c') + geometry-aware denoise x top 54, posterior", "posterior"))
 # the denoising scorer's settings refine_posterior chooses on held-out buildings (RefineEvalConfig.choose_settings):

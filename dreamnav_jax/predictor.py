@@ -109,7 +109,7 @@ class Predictor:
                                                             float(self.validation["mae_range_m"]))
             self.prior = resolve_prior(config.prior, self.fns.lattice_logprobs is not None, "RefineEvalConfig")
             settings = ScorerSettings.of(config).chosen(_choices(config, Path(self.refine_run)))  # as refine-eval scored
-            plan = Plan.build(self.method, settings, hfov_deg=self.world_config.world.warp_hfov_deg,
+            plan = Plan.build(self.method, settings, hfov_deg=self.hfov_deg,
                               lattice_k=config.lattice_k, sigmas=sigmas, likelihood_weight=self.likelihood_weight)
             self.pipeline = Pipeline(plan, self.world_params, batch_pairs=1)
 
@@ -143,10 +143,11 @@ class Predictor:
         RefineEvalConfig(**{**{f.name: getattr(config, f.name) for f in dataclasses.fields(config)},
                             "methods": (self.method,)})  # checked as refine-eval checks its methods
         self.refine_config = config
-        from dreamnav_jax.data.fov import with_fitted_camera
+        from dreamnav_jax.data.fov import camera_hfov, with_fitted_camera
 
         # the camera the world model recorded (trained with); a run recorded without one: its data root's fit
         self.world_config = with_fitted_camera(dataclasses.replace(config.world, data_root=config.data_root))
+        self.hfov_deg = camera_hfov(self.world_config)
         self.world_params = (load_world_params(self.world_config, config.world_workdir)
                              if parse_method(self.method).learned else None)
 
@@ -190,7 +191,7 @@ class Predictor:
         if method.needs_geometric:  # the geometric baseline's estimate, where it verifies a homography
             (kp_a, desc_a, valid_a), (kp_b, desc_b, valid_b) = features["src"], features["tgt"]
             geometric, fitted = homography.predict_features(
-                homography.GeometricBaseline(*features["size_px"], self.world_config.world.warp_hfov_deg),
+                homography.GeometricBaseline(*features["size_px"], self.hfov_deg),
                 self.coarse_config.coarse.cues, kp_a[None],
                 desc_a[None], valid_a[None], kp_b[None], desc_b[None], valid_b[None])
             geometric, fitted = np.asarray(geometric, np.float32), np.asarray(fitted, bool)

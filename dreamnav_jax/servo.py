@@ -175,12 +175,12 @@ class Policies:
 
         from dreamnav_jax.coarse import homography
         from dreamnav_jax.coarse.train import load_trained
-        from dreamnav_jax.data.fov import fitted_camera, with_fitted_camera
+        from dreamnav_jax.data.fov import camera_hfov, fitted_camera, with_fitted_camera
 
         if config.world is not None:  # the camera the world model was trained with, else the fitted one
             config = dataclasses.replace(config, world=with_fitted_camera(config.world))
-        hfov_deg = (config.world.world.warp_hfov_deg if config.world is not None
-                    else float(fitted_camera(config.data_root, progress=False)["hfov_deg"]))
+        self.hfov_deg = (camera_hfov(config.world) if config.world is not None
+                         else float(fitted_camera(config.data_root, progress=False)["hfov_deg"]))
         self.config = config
         self.coarse_config = dataclasses.replace(config.coarse, data_root=config.data_root)
         self.feature_size = jnp.asarray([render_px, render_px], jnp.float32)
@@ -188,7 +188,7 @@ class Policies:
         self.targets = targets
         self.target_features = extract(targets, self.coarse_config.features)
         self.targets_coarse = resize(targets, self.coarse_config.coarse.image_px)
-        self.baseline = homography.GeometricBaseline(render_px, render_px, hfov_deg)
+        self.baseline = homography.GeometricBaseline(render_px, render_px, self.hfov_deg)
         self.world_params = None
         if any(p.startswith(REFINED_PREFIX) for p in config.policies):
             from dreamnav_jax.refine.inference import load_world_params
@@ -250,7 +250,7 @@ class Policies:
         features = extract(views, self.coarse_config.features) if features is None else features
         coarse = self._stage1(views, features, episodes) if coarse is None else coarse
         plan = Plan.build(policy.removeprefix(REFINED_PREFIX), ScorerSettings.of(self.config),
-                          hfov_deg=self.config.world.world.warp_hfov_deg,
+                          hfov_deg=self.hfov_deg,
                           likelihood_weight=self.config.likelihood_weight if method.posterior else None)
         log_prior = self._log_prior(views, features, episodes, coarse) if method.needs_prior else None
         current = resize(views, self.world_params.image_px)
@@ -361,7 +361,8 @@ def servo(config: ServoConfig, workdir: str | Path, *, progress: bool = True) ->
 
     if config.world is not None:
         config = dataclasses.replace(config, world=with_fitted_camera(config.world))
-        check_camera(config.data_root, config.world.world.warp_hfov_deg, f"the world model of {config.world_workdir}")
+        if config.world.world.warp_hfov_deg is not None:
+            check_camera(config.data_root, config.world.world.warp_hfov_deg, f"the world model of {config.world_workdir}")
     policies = Policies(config, targets, render_px)
     table, runs = {}, {}
     for policy in config.policies:

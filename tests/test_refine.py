@@ -30,7 +30,8 @@ TINY = WorldConfig(
                              cross_attention_dim=8, norm_num_groups=4),
     controlnet=ControlNetConfig(hint_block_channels=(4, 8), zero_init=False),  # live: the hint matters at init
     pose=PoseEncoderConfig(hidden=16, num_tokens=2),
-    diffusion=DiffusionConfig(prediction_type="v_prediction", zero_terminal_snr=True, timestep_spacing="trailing"))
+    diffusion=DiffusionConfig(prediction_type="v_prediction", zero_terminal_snr=True, timestep_spacing="trailing"),
+    warp_hfov_deg=60.0)  # the composite warps the source: a field of view given, as a fitted one would be
 
 
 @pytest.fixture(scope="module")

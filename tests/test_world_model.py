@@ -279,6 +279,8 @@ def test_the_warp_condition_reaches_the_prediction():
     assert np.abs(outputs["hint", 60.0] - outputs["hint", 45.0]).max() > 1e-5
     with pytest.raises(Exception, match="concat='tiled'"):
         dataclasses.replace(TINY, concat="tiled")
+    with pytest.raises(Exception, match="warp_hfov_deg is None"):  # a warping model must be told its camera
+        WorldModel(dataclasses.replace(TINY, hint="warp"), nnx.Rngs(0))
     with pytest.raises(Exception, match="warp_hfov_deg=150"):
         dataclasses.replace(TINY, warp_hfov_deg=150.0)
 
@@ -291,7 +293,7 @@ def test_dropped_conditions_and_guidance():
     from dreamnav_jax.refine.inference import guided_output
 
     config = dataclasses.replace(TINY, controlnet=dataclasses.replace(TINY.controlnet, zero_init=False),
-                                 concat="warp", hint="warp")
+                                 concat="warp", hint="warp", warp_hfov_deg=60.0)
     model = WorldModel(config, nnx.Rngs(0))
     x = inputs()
     x["hint"] = (x["hint"] + 1) / 2

@@ -330,7 +330,15 @@ def test_the_moving_average_is_what_a_run_samples_with(root, trained_vae, tmp_pa
 
     config = world_config(root, trained_vae[0], name="tiny_ema", ema_decay=0.9, timestep_sampling="high_noise",
                           world=dataclasses.replace(world_config(root, trained_vae[0]).world, concat="warp"))
+    assert config.world.warp_hfov_deg is None  # a warping model not told its camera: training fits it, and records it
     world_train.train(config, tmp_path / "ema", progress=False)
+    from dreamnav_jax.config import load_recorded
+    from dreamnav_jax.data.fov import fitted_camera, with_fitted_camera
+
+    fitted = fitted_camera(root, progress=False)["hfov_deg"]
+    assert load_recorded(tmp_path / "ema", world_train.WorldTrainConfig).world.warp_hfov_deg == pytest.approx(fitted)
+    assert with_fitted_camera(config).world.warp_hfov_deg == pytest.approx(fitted)
+    assert with_fitted_camera(world_config(root, trained_vae[0])) == world_config(root, trained_vae[0])  # no warp
     _, averaged = world_train.load_trained(config, tmp_path / "ema")
     manager = checkpoint_manager(tmp_path / "ema")
     raw = restore_latest(manager, {"params": averaged})[0]["params"]

@@ -95,18 +95,30 @@ def check_camera(root, hfov_deg: float, what: str, split: str = "train") -> None
                         "the world model with it), or fit again with dreamnav fit-fov")
 
 
-def with_fitted_camera(world_train_config, split: str = "train", progress: bool = False):
-    """A `WorldTrainConfig` whose `world.warp_hfov_deg` is a number: its own where set, else the camera fitted on its
-    data root's `split` (`fitted_camera`, cached). A world model's field of view is never the renderer's constant."""
-    import dataclasses
+def camera_hfov(world_train_config, split: str = "train", progress: bool = False) -> float:
+    """The cameras' field of view for a world model's run: its config's `world.warp_hfov_deg` where set (what a
+    geometry-aware model was trained with), else the camera fitted on its data root's `split` (`fitted_camera`,
+    cached). Never the renderer's constant."""
     from pathlib import Path
 
-    world = world_train_config.world
-    if world.warp_hfov_deg is not None:
-        return world_train_config
+    hfov = world_train_config.world.warp_hfov_deg
+    if hfov is not None:
+        return float(hfov)
     root = Path(world_train_config.data_root)
     if not (root / split).is_dir():
         raise DataError(f"world.warp_hfov_deg is not set and {root} has no {split} split to fit the cameras' field of "
                         "view on: set it (dreamnav fit-fov on the training data prints it)")
-    hfov = float(fitted_camera(root, split, progress=progress)["hfov_deg"])
+    return float(fitted_camera(root, split, progress=progress)["hfov_deg"])
+
+
+def with_fitted_camera(world_train_config, split: str = "train", progress: bool = False):
+    """A `WorldTrainConfig` whose world model, if it warps the source (`WorldConfig.uses_warp`, or its imagined views
+    composite the warp), has its field of view: its own where set, else `camera_hfov`'s fit. A model that does not
+    warp is returned as it is."""
+    import dataclasses
+
+    world = world_train_config.world
+    if world.warp_hfov_deg is not None or not (world.uses_warp or world.composite):
+        return world_train_config
+    hfov = camera_hfov(world_train_config, split, progress)
     return dataclasses.replace(world_train_config, world=dataclasses.replace(world, warp_hfov_deg=hfov))

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dreamnav_jax.data import loader
+from dreamnav_jax.data.fov import camera_hfov, with_fitted_camera
 from dreamnav_jax.data.images import from_signed_unit, image_cache, to_signed_unit
 from dreamnav_jax.errors import DataError
 from dreamnav_jax.fileio import atomic_path, write_text_atomic
@@ -176,7 +177,7 @@ def evaluate_split(config: WorldTrainConfig, world_params, vae, index, rows: np.
     from dreamnav_jax.pairuav import warp
 
     imagine = make_imagine(steps=ddim_steps, composite=False)  # the decoded views; the composite is made below
-    hfov = config.world.warp_hfov_deg
+    hfov = camera_hfov(config)
     warp_views = jax.jit(jax.vmap(lambda s, h, r: warp.warp_to_action(s, h, r, hfov_deg=hfov), (None, 0, 0)))
     side = config.image_px // config.vae.vae.downsample_factor
     channels = config.vae.vae.latent_channels
@@ -248,8 +249,6 @@ def evaluate_world(config: WorldTrainConfig, workdir: str | Path, splits=("test_
     split: a labelled split with scene files, or `HELDOUT`, the held-out buildings of the run's training split
     (its campus styles, buildings it never saw). Writes `<workdir>/world-eval.json` ({"splits": {name: figures}})
     and `world-<split>.png`; returns the JSON's content."""
-    from dreamnav_jax.data.fov import with_fitted_camera
-
     workdir = Path(workdir)
     config = with_fitted_camera(config)
     vae = load_vae(config)
@@ -260,7 +259,7 @@ def evaluate_world(config: WorldTrainConfig, workdir: str | Path, splits=("test_
     schedule = diffusion.make_schedule(config.world.diffusion)
     report = {"splits": {}, "wrong_actions": {k: [list(o) for o in v] for k, v in WRONG_ACTIONS.items()},
               "build": {"hint": config.world.hint, "concat": config.world.concat,
-                        "warp_hfov_deg": config.world.warp_hfov_deg, "composite": config.world.composite,
+                        "warp_hfov_deg": camera_hfov(config), "composite": config.world.composite,
                         "guidance_scale": config.world.guidance_scale}}
     for split in splits:
         tour_split = config.train_split if split == HELDOUT else split

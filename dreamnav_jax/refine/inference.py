@@ -145,6 +145,9 @@ def imagine_views(params: WorldParams, hint, heading_deg, range_m, x_T, key, *, 
                                prediction_type=params.diffusion.prediction_type)
     decoded = jnp.clip(nnx.merge(params.vae_graphdef, params.vae).decode(z0 / params.scaling_factor), -1.0, 1.0)
     if composite:
+        if model.config.warp_hfov_deg is None:
+            raise UserError("imagine_views: the composite warps the source, and the world model's config has no "
+                            "field of view (WorldConfig.warp_hfov_deg; data.fov.with_fitted_camera fills it)")
         warped, valid = warped_condition(unit_hint, heading_deg, range_m, model.config.warp_hfov_deg)
         decoded = valid * (2.0 * warped - 1.0) + (1.0 - valid) * decoded
     return decoded

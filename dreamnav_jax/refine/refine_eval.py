@@ -39,9 +39,19 @@ from dreamnav_jax.fileio import write_text_atomic
 from dreamnav_jax.pairuav import dataset, metrics
 from dreamnav_jax.pairuav.predictions import save_predictions
 from dreamnav_jax.pairuav.warp import lattice_labels
-from dreamnav_jax.refine.pipeline import (PRIORS, Pairs, Pipeline, Plan, Refined, ScorerSettings,
-                                          choose_likelihood_weight, gaussian_log_prior, pair_keys, parse_method,
-                                          resolve_prior)
+from dreamnav_jax.refine.pipeline import (
+    PRIORS,
+    Pairs,
+    Pipeline,
+    Plan,
+    Refined,
+    ScorerSettings,
+    choose_likelihood_weight,
+    gaussian_log_prior,
+    pair_keys,
+    parse_method,
+    resolve_prior,
+)
 from dreamnav_jax.refine.train import WorldTrainConfig
 
 
@@ -167,12 +177,14 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     from dreamnav_jax.training import last_validation
 
     workdir = Path(workdir)
-    from dreamnav_jax.data.fov import check_camera, with_fitted_camera
+    from dreamnav_jax.data.fov import camera_hfov, check_camera, with_fitted_camera
 
     world_config = with_fitted_camera(dataclasses.replace(
         config.world, data_root=config.data_root, vae=dataclasses.replace(config.world.vae, data_root=config.data_root)))
+    hfov_deg = camera_hfov(world_config)  # the warp scorers' and the geometric baseline's: the world model's, or fitted
 
-    check_camera(config.data_root, world_config.world.warp_hfov_deg, f"the world model of {config.world_workdir}")
+    if world_config.world.warp_hfov_deg is not None:
+        check_camera(config.data_root, hfov_deg, f"the world model of {config.world_workdir}")
     parsed = {m: parse_method(m) for m in config.methods}
     learned = any(m.learned for m in parsed.values())
     world_params = load_world_params(world_config, config.world_workdir) if learned else None
@@ -206,7 +218,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
         log_prior = stage_one_log_prior(prior_kind, fns, coarse_params, source, pair_rows, coarse_config.batch_size,
                                         coarse, sigmas)
         geometric, fitted = homography.predict_pairs(data_index, features, coarse_config.coarse.cues, pair_rows,
-                                                     hfov_deg=world_config.world.warp_hfov_deg, progress=progress)
+                                                     hfov_deg=hfov_deg, progress=progress)
 
         def views(i, candidates):  # the oracle's: the synthetic world's true views at the candidates
             building = data_index.buildings[data_index.building[pair_rows[i]]]
@@ -268,7 +280,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
         tried = {}
         for option in options:
             trial = dataclasses.replace(scorer, **{field: option})
-            plan = Plan.build(chooser, trial, hfov_deg=world_config.world.warp_hfov_deg, lattice_k=config.lattice_k,
+            plan = Plan.build(chooser, trial, hfov_deg=hfov_deg, lattice_k=config.lattice_k,
                               sigmas=sigmas).likelihood_only()
             tried[json.dumps(getattr(trial, field))] = (trial, heldout_figures(run(val, plan)))
         best = best_of({k_: v[1] for k_, v in tried.items()})
@@ -277,7 +289,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
                           "figures": {k_: v[1] for k_, v in tried.items()}}
     heldout: dict[str, dict] = {}  # each method's figures on the held-out buildings' pairs
     for method in methods:
-        plan = Plan.build(method, scorer, hfov_deg=world_config.world.warp_hfov_deg, lattice_k=config.lattice_k,
+        plan = Plan.build(method, scorer, hfov_deg=hfov_deg, lattice_k=config.lattice_k,
                           sigmas=sigmas)
         name = f"Stage I + {method}"
         extra[name] = {}

@@ -343,6 +343,9 @@ def ema_update(ema, params, decay: float, step):
 def load_trained(config: WorldTrainConfig, workdir: str | Path):
     """(graphdef, params) of the newest checkpoint of a world-model run (its moving average when the run keeps one:
     what sampling uses); refuses another config's run."""
+    from dreamnav_jax.data.fov import with_fitted_camera
+
+    config = with_fitted_camera(config)  # as training filled it in
     workdir = Path(workdir)
     manager = training.checkpoint_manager(workdir)
     training.check_same_run(config, workdir, manager.latest_step(), EVALUABLE_FIELDS, purpose="evaluate")
