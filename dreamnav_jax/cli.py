@@ -338,9 +338,9 @@ def _cmd_predict(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    from dreamnav_jax.demo import DemoConfig, make_demo_data, run_demo
-
     import dataclasses
+
+    from dreamnav_jax.demo import DemoConfig, make_demo_data, run_demo
 
     config = DemoConfig.quick_config() if args.quick else DemoConfig()
     if args.world_preset is not None or args.world:

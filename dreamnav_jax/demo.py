@@ -412,22 +412,23 @@ def servo_choice_config(servo_config, choices: dict):
     from dreamnav_jax.errors import UserError
     from dreamnav_jax.refine.evaluate import HELDOUT
     from dreamnav_jax.refine.pipeline import ScorerSettings
+    from dreamnav_jax.refine.refine_eval import best_on_heldout
     from dreamnav_jax.servo import REFINED_PREFIX, parse_policy
 
     figures = choices.get("predict_method", {}).get("figures", {})
-    runnable = {}
+    runnable, weights = {}, {}
     for method, figure in figures.items():
         try:
-            parse_policy(REFINED_PREFIX + method)
+            posterior = parse_policy(REFINED_PREFIX + method).posterior
         except UserError:
             continue
-        weight = choices.get(f"likelihood_weight {method}", {}).get("value")
-        if not method.endswith(":posterior") or weight is not None:
+        weights[method] = choices.get(f"likelihood_weight {method}", {}).get("value") if posterior else None
+        if not posterior or weights[method] is not None:
             runnable[method] = figure
     if not runnable:
         return servo_config, None
-    best = max(runnable, key=lambda m: (runnable[m]["sr_polar"], -runnable[m]["mean_polar_error_m"]))
-    weight = choices.get(f"likelihood_weight {best}", {}).get("value") if best.endswith(":posterior") else None
+    best = best_on_heldout(runnable)
+    weight = weights[best]
     settings = ScorerSettings.of(servo_config).chosen(choices)
     config = dataclasses.replace(servo_config, **dataclasses.asdict(settings), likelihood_weight=weight,
                                  policies=tuple(p for p in servo_config.policies if p != REFINED_PREFIX + best)

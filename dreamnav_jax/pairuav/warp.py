@@ -183,6 +183,10 @@ def _fill_mse(source, target, heading_deg, range_m, source_distance_m, hfov_deg)
     return jnp.mean((warped - target) ** 2)
 
 
+ROBUST_TRUNCATION = 0.1  # of the intensity range's half (13 grey levels in [-1, 1]): beyond it, a pixel is an outlier
+ROBUST_REFIT = 2.0  # the robust affine's inliers: residuals within this many times the mean one
+
+
 def _fit_affine(warped, target, weight):
     """Per channel (a, b) of the least-squares a·warped + b ≈ target over pixels weighted by `weight` (H, H, 1)."""
     count = jnp.maximum(jnp.sum(weight), 1.0)
@@ -217,15 +221,11 @@ def _gain_mse(source, target, heading_deg, range_m, source_distance_m, hfov_deg)
     return jnp.mean((corrected - target) ** 2)
 
 
-ROBUST_TRUNCATION = 0.1  # of the intensity range's half (13 grey levels in [-1, 1]): beyond it, a pixel is an outlier
-ROBUST_REFIT = 2.0  # the robust affine's inliers: residuals within this many times the mean one
-
-
 def _robust_error(source, target, heading_deg, range_m, source_distance_m, hfov_deg):
     """The mean over every pixel of the affine-corrected absolute error (mean over channels), truncated at
-    `ROBUST_TRUNCATION` · the target's range: a pixel the plane's warp gets wrong (a tower's parallax, what the source
-    never saw) costs the same under every candidate, so the others decide; uncovered pixels still count (a median
-    would let a candidate with little coverage win)."""
+    `ROBUST_TRUNCATION` · the target's half-range: a pixel the plane's warp gets wrong (a tower's parallax, what the
+    source never saw) costs the same under every candidate, so the others decide; uncovered pixels still count. (A
+    median over every pixel failed the test's flat scene once the uncovered and the overwritten pixels passed half.)"""
     corrected, _ = _affine_corrected(source, target, heading_deg, range_m, source_distance_m, hfov_deg, robust=True)
     scale = 0.5 * (jnp.max(target) - jnp.min(target))
     error = jnp.mean(jnp.abs(corrected - target), axis=-1)

@@ -170,15 +170,16 @@ def _sensitivity(errors: np.ndarray) -> np.ndarray:
 
 
 def evaluate_split(config: WorldTrainConfig, world_params, vae, index, rows: np.ndarray, images, split_name: str, *,
-                   tour_split: str, ddim_steps: int, seed: int, pictures: int, progress: bool) -> tuple[dict, list]:
-    """The fidelity figures of one sample of pairs (see `evaluate_world`) and the pairs to draw."""
+                   tour_split: str, ddim_steps: int, seed: int, pictures: int, progress: bool,
+                   hfov_deg: float) -> tuple[dict, list]:
+    """The fidelity figures of one sample of pairs (see `evaluate_world`) and the pairs to draw; `hfov_deg`: the
+    cameras' field of view the reference warp assumes (`data.fov.camera_hfov`)."""
     from tqdm.auto import tqdm
 
     from dreamnav_jax.pairuav import warp
 
     imagine = make_imagine(steps=ddim_steps, composite=False)  # the decoded views; the composite is made below
-    hfov = camera_hfov(config)
-    warp_views = jax.jit(jax.vmap(lambda s, h, r: warp.warp_to_action(s, h, r, hfov_deg=hfov), (None, 0, 0)))
+    warp_views = jax.jit(jax.vmap(lambda s, h, r: warp.warp_to_action(s, h, r, hfov_deg=hfov_deg), (None, 0, 0)))
     side = config.image_px // config.vae.vae.downsample_factor
     channels = config.vae.vae.latent_channels
     render_px = int(np.asarray(dataset.load_image(index.image_path(int(index.image_a[rows[0]])))).shape[0])
@@ -251,6 +252,7 @@ def evaluate_world(config: WorldTrainConfig, workdir: str | Path, splits=("test_
     and `world-<split>.png`; returns the JSON's content."""
     workdir = Path(workdir)
     config = with_fitted_camera(config)
+    hfov_deg = camera_hfov(config)  # the model's own, or the training split's fit: read once
     vae = load_vae(config)
     world_params = load_world_params(config, workdir)
     fns = make_functions(world_params.world_graphdef, None, vae.scaling_factor, config.world.diffusion)
@@ -259,7 +261,7 @@ def evaluate_world(config: WorldTrainConfig, workdir: str | Path, splits=("test_
     schedule = diffusion.make_schedule(config.world.diffusion)
     report = {"splits": {}, "wrong_actions": {k: [list(o) for o in v] for k, v in WRONG_ACTIONS.items()},
               "build": {"hint": config.world.hint, "concat": config.world.concat,
-                        "warp_hfov_deg": camera_hfov(config), "composite": config.world.composite,
+                        "warp_hfov_deg": hfov_deg, "composite": config.world.composite,
                         "guidance_scale": config.world.guidance_scale}}
     for split in splits:
         tour_split = config.train_split if split == HELDOUT else split
@@ -276,7 +278,8 @@ def evaluate_world(config: WorldTrainConfig, workdir: str | Path, splits=("test_
         rows = candidates[dataset.sample_moving_pairs(sub, pairs, seed)]
         images = image_cache(index, config.image_px, progress=progress)
         result, shown = evaluate_split(config, world_params, vae, index, rows, images, split, tour_split=tour_split,
-                                       ddim_steps=ddim_steps, seed=seed, pictures=pictures, progress=progress)
+                                       ddim_steps=ddim_steps, seed=seed, pictures=pictures, progress=progress,
+                                       hfov_deg=hfov_deg)
         latents = autoencoder.latent_cache(vae, index, progress=progress)
         # in random order: the pair a condition is borrowed from (the next in the batch) is then another source
         # frame and another action, not the index's neighbour (the same source, the next target)

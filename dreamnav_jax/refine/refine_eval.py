@@ -119,6 +119,12 @@ class RefineEvalConfig:
                             f"lattice_k={self.lattice_k} >= 2, val_pairs={self.val_pairs} >= 1")
 
 
+def best_on_heldout(figures: dict) -> str:
+    """The key of `figures` ({option: {"sr_polar", "mean_polar_error_m", ...}}, held-out figures) with the most
+    successes, then the least mean polar error: how every choice on held-out buildings is made."""
+    return max(figures, key=lambda k: (figures[k]["sr_polar"], -figures[k]["mean_polar_error_m"]))
+
+
 def _paired_interval(a: np.ndarray, b: np.ndarray, rng: np.random.Generator, resamples: int) -> list[float]:
     """95 % bootstrap interval over pairs of mean(a − b)."""
     diff = a - b
@@ -271,9 +277,6 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
         return {"sr_polar": float(np.mean(picked < metrics.SUCCESS_RADIUS_M)),
                 "mean_polar_error_m": float(np.nanmean(picked)), "pairs": len(val)}
 
-    def best_of(figures: dict):  # the most successes, then the least mean polar error
-        return max(figures, key=lambda k_: (figures[k_]["sr_polar"], -figures[k_]["mean_polar_error_m"]))
-
     choices: dict[str, dict] = {}
     chooser = next((m for m in methods if parsed[m].score == "denoise"), None)  # the settings are denoising's
     for field, options in config.choose_settings if chooser else ():
@@ -283,7 +286,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
             plan = Plan.build(chooser, trial, hfov_deg=hfov_deg, lattice_k=config.lattice_k,
                               sigmas=sigmas).likelihood_only()
             tried[json.dumps(getattr(trial, field))] = (trial, heldout_figures(run(val, plan)))
-        best = best_of({k_: v[1] for k_, v in tried.items()})
+        best = best_on_heldout({k_: v[1] for k_, v in tried.items()})
         scorer = tried[best][0]
         choices[field] = {"value": getattr(scorer, field), "chosen_on": HELDOUT, "by_method": chooser,
                           "figures": {k_: v[1] for k_, v in tried.items()}}
@@ -321,7 +324,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
                                                            extra[f"Stage I + {m}"].items() if k_.startswith("val_")}}
                     for m in methods if parsed[m].posterior})
     if heldout:
-        choices["predict_method"] = {"value": best_of(heldout), "chosen_on": HELDOUT, "figures": heldout}
+        choices["predict_method"] = {"value": best_on_heldout(heldout), "chosen_on": HELDOUT, "figures": heldout}
         groups: dict[str, dict] = {}  # the top<K> rows of one scorer and selection, by K
         for m in heldout:
             if parsed[m].candidates == "top":
@@ -329,7 +332,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
                 groups.setdefault(group, {})[m] = heldout[m]
         for group, figures in groups.items():
             if len(figures) > 1:
-                choices[f"K {group}"] = {"value": parsed[best_of(figures)].k, "chosen_on": HELDOUT, "figures": figures}
+                choices[f"K {group}"] = {"value": parsed[best_on_heldout(figures)].k, "chosen_on": HELDOUT, "figures": figures}
     workdir.mkdir(parents=True, exist_ok=True)
     config_lib.write_record(workdir, config)  # so that `refine-eval --workdir` alone can run it again
     if gt is None:
