@@ -7,7 +7,7 @@ QUICK ?=
 DEMO_OUT ?= $(if $(QUICK),runs/demo-quick,runs/demo)
 DEMO_FLAGS := $(if $(QUICK),--quick,)
 
-.PHONY: demo test test-numerics install check-data clean-demo demo-data train-coarse eval-coarse train-vae train-world eval-world \
+.PHONY: demo test test-numerics install check-data clean-demo demo-data train-coarse eval-coarse train-vae train-verifier train-world eval-world \
         refine-eval servo
 
 # The stamp is remade whenever pyproject.toml changes, so a new dependency installs itself.
@@ -85,6 +85,12 @@ train-vae: demo-data
 train-world: train-vae
 	$(VENV)/bin/dreamnav train-world --config $(WORLD_PRETRAIN_CONFIG) --workdir $(DEMO_OUT)/$(notdir $(basename $(WORLD_PRETRAIN_CONFIG)))
 	$(VENV)/bin/dreamnav train-world --config $(WORLD_CONFIG) --workdir $(DEMO_OUT)/$(notdir $(basename $(WORLD_CONFIG)))
+
+# The learned verifier (a scorer past the paper) on the demo data; refine-eval's verify/... methods read it.
+VERIFIER_CONFIG ?= experiments/synth_verifier.py
+
+train-verifier: demo-data
+	$(VENV)/bin/dreamnav train-verifier --config $(VERIFIER_CONFIG) --workdir $(DEMO_OUT)/$(notdir $(basename $(VERIFIER_CONFIG)))
 
 eval-world: install
 	$(VENV)/bin/dreamnav eval-world --config $(WORLD_CONFIG) --workdir $(DEMO_OUT)/$(notdir $(basename $(WORLD_CONFIG))) $(EVAL_ARGS)

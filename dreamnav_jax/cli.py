@@ -91,7 +91,6 @@ def _cmd_score(args) -> int:
 
 def _cmd_synth(args) -> int:
     from dreamnav_jax.synth import world
-
     from dreamnav_jax.synth.capture import parse_world_options
 
     scene_config, capture = parse_world_options(args.world, args.world_preset)
@@ -112,8 +111,8 @@ def _cmd_synth(args) -> int:
 
 # the config class each command trains or evaluates (module, class name): imported only when checked
 CONFIG_CLASSES = {"features": "coarse", "train-coarse": "coarse", "eval-coarse": "coarse", "eval-geometric": "coarse",
-                  "train-vae": "vae", "train-world": "world", "eval-world": "world", "refine-eval": "refine",
-                  "servo": "servo"}
+                  "train-vae": "vae", "train-verifier": "verifier", "train-world": "world", "eval-world": "world",
+                  "refine-eval": "refine", "servo": "servo"}
 
 
 # the commands that evaluate a finished run: with --workdir alone they read the config the run recorded
@@ -132,6 +131,8 @@ def _config_class(command: str):
         from dreamnav_jax.servo import ServoConfig as wanted
     elif kind == "world":
         from dreamnav_jax.refine.train import WorldTrainConfig as wanted
+    elif kind == "verifier":
+        from dreamnav_jax.refine.verifier import VerifierConfig as wanted
     else:
         return None
     return wanted
@@ -216,6 +217,17 @@ def _cmd_train_vae(args) -> int:
     print(f"{config.name}: validation PSNR {result['psnr_db']:.2f} dB, SSIM {result['ssim']:.3f} (blurred copy "
           f"{result['blur_psnr_db']:.2f} dB, {result['blur_ssim']:.3f}); latent scale {result['scaling_factor']:.4f}")
     print(f"wrote {workdir}/log.jsonl, {workdir}/curves.png, {workdir}/latent_scale.json and checkpoints")
+    return 0
+
+
+def _cmd_train_verifier(args) -> int:
+    from dreamnav_jax.refine.verifier import train
+
+    config, workdir = _experiment(args)
+    result = train(config, workdir, progress=not args.quiet)
+    print(f"{config.name}: validation cross-entropy {result['val_loss']:.3f}; the truth first among its "
+          f"{config.negatives + 1} candidates on {100 * result['val_top1']:.1f} % of the held-out pairs")
+    print(f"wrote {workdir}/log.jsonl, {workdir}/curves.png and checkpoints")
     return 0
 
 
@@ -468,6 +480,11 @@ def build_parser() -> argparse.ArgumentParser:
          "Trains the KL autoencoder of an experiment config (e.g. experiments/synth_vae.py) on the images of the "
          "training buildings (L1 + L2 + a small KL term), validates PSNR/SSIM on held-out buildings against a "
          "blurred copy, and writes the latent scaling factor; resumes from the newest checkpoint."),
+        ("train-verifier", _cmd_train_verifier, "train the learned verifier (a scorer past the paper: verify/...)",
+         "Trains the small CNN of an experiment config (e.g. experiments/synth_verifier.py) that scores how well the "
+         "source, warped to a candidate label by the ground plane with the gain correction, explains the target: a "
+         "softmax over the truth and sampled labels of the training buildings' pairs, validated on held-out buildings. "
+         "The field of view is fitted on the training split unless the config sets it; resumes from its checkpoint."),
         ("train-world", _cmd_train_world, "train Stage II's world model (one phase: pretrain or finetune)",
          "Trains the pose-conditioned diffusion world model (UNet + ControlNet + pose encoder, LoRA in the "
          "finetune phase) of an experiment config on the split's labelled pairs: the target's VAE latent is "

@@ -62,19 +62,23 @@ REFINE_ROWS = (("imagine/grid", STAGE_II_ROW, "paper"),
                ("warp-gain/top54", "(c') + warp-gain x the head's top 54", "posterior"),
                ("warp-gain/top54:posterior", "(c') + warp-gain x top 54, posterior", "posterior"),
                ("denoise/top54", "(c') + geometry-aware denoise x the head's top 54", "posterior"),
-               ("denoise/top54:posterior", "(c') + geometry-aware denoise x top 54, posterior", "posterior"))
+               ("denoise/top54:posterior", "(c') + geometry-aware denoise x top 54, posterior", "posterior"),
+               # the learned verifier (`synth_verifier.py`): a CNN over the gain scorer's warp and the target
+               ("verify/all", "verifier over all 211 labels (learned, no Stage I)", "posterior"),
+               ("verify/top54", "(c') + verifier x the head's top 54", "posterior"),
+               ("verify/top54:posterior", "(c') + verifier x top 54, posterior", "posterior"))
 # the denoising scorer's settings refine_posterior chooses on held-out buildings (RefineEvalConfig.choose_settings):
 # where the error is measured (ε, the paper's; x0, where the high-noise draws weigh as much as the low), and the band
 # of the schedule the draws cover
 CHOOSE_SETTINGS = (("denoise_space", ("eps", "x0")), ("denoise_t_range", ((0.0, 1.0), (0.1, 0.7))))
 WORLD_MODELS = ("pretrain", "finetune", "geometry")  # the world models the demo trains (DemoConfig.fidelity_models)
 PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE", "world model",
-          "geometry-aware world model", "fidelity", "refine", "servo", "submission and report")
+          "geometry-aware world model", "verifier", "fidelity", "refine", "servo", "submission and report")
 # seconds each phase is expected to take on 2 CPU cores, printed at its start: a fresh-clone `make demo` measured
 # the unchanged phases before the geometry-aware model (Stage I then at 1,100 steps, scaled here to 800); the new
 # phases' figures are estimates from runs that shared the cores (README)
 EXPECTED_S = {"data": 90, "check-data": 2, "Stage I training": 1100, "Stage I evaluation": 170, "VAE": 240,
-              "world model": 390, "geometry-aware world model": 330, "fidelity": 240, "refine": 600, "servo": 300,
+              "world model": 390, "geometry-aware world model": 330, "verifier": 600, "fidelity": 240, "refine": 600, "servo": 300,
               "submission and report": 5}
 
 
@@ -100,6 +104,7 @@ class DemoConfig:
     pretrain_overrides: tuple = ("steps=800",)
     finetune_overrides: tuple = ("steps=250", "warmup_steps=25")
     geometry_overrides: tuple = ("steps=800",)  # the geometry-aware build: the paper's pretraining budget
+    verifier_overrides: tuple = ("train_pairs=400", "steps=1500")  # the learned verifier (synth_verifier.py)
     # the world models given eval-world's fidelity test: the paper's build as it is used (after its finetune) and the
     # geometry-aware one (the pretraining phase too, "pretrain", outside the demo's 45 minutes)
     fidelity_models: tuple = ("finetune", "geometry")
@@ -126,12 +131,14 @@ class DemoConfig:
                              "world.controlnet.hint_block_channels=(4, 8, 8)", "world.pose.hidden=16",
                              "world.pose.num_tokens=2", "world.lora.rank=2", "world.lora.alpha=2.0"),
             pretrain_overrides=steps(30), finetune_overrides=steps(10), geometry_overrides=steps(30),
+            verifier_overrides=(*steps(20), "train_pairs=16", "val_pairs=8", "batch_size=4", "channels=(8, 8, 8)"),
             fidelity_pairs=4, fidelity_ddim_steps=4, fidelity_loss_pairs=16,
             refine_overrides=("pairs=8", "ddim_steps=4", "denoise_draws=2", "bootstrap=200", "pictures=2"),
             servo_overrides=("episodes=4", "max_steps=2", "ddim_steps=4", "denoise_draws=2", "batch=8",
                              "trajectories=2"),
             expected_s=(("data", 25), ("check-data", 3), ("Stage I training", 90), ("Stage I evaluation", 40),
-                        ("VAE", 30), ("world model", 90), ("geometry-aware world model", 45), ("fidelity", 60),
+                        ("VAE", 30), ("world model", 90), ("geometry-aware world model", 45), ("verifier", 40),
+                        ("fidelity", 60),
                         ("refine", 120), ("servo", 40), ("submission and report", 10)))
         return dataclasses.replace(config, **changes)
 
@@ -194,6 +201,10 @@ def experiments(config: DemoConfig, data_root: Path, hfov_deg: float | None = No
     finetune = dataclasses.replace(world_phase("synth_world_finetune.py", config.finetune_overrides),
                                    init_from=str(data_root.parent / pretrain.name))
     geometry = world_phase("synth_world_warp.py", config.geometry_overrides)
+    verifier = load_experiment(EXPERIMENTS / "synth_verifier.py", data_root=root, val_buildings=config.val_buildings,
+                               overrides=((f"hfov_deg={float(hfov_deg)!r}",) if hfov_deg is not None else ())
+                               + config.verifier_overrides)
+    verifier = dataclasses.replace(verifier, image_px=geometry.image_px)  # it scores the world models' pairs
     stage_i = rows[STAGE_I]
     lattice = load_experiment(EXPERIMENTS / LATTICE_STAGE_I, data_root=root, val_buildings=config.val_buildings,
                               overrides=config.coarse_overrides)
@@ -208,7 +219,8 @@ def experiments(config: DemoConfig, data_root: Path, hfov_deg: float | None = No
                                            world_workdir=str(data_root.parent / geometry.name), coarse=lattice,
                                            coarse_workdir=str(data_root.parent / lattice.name), pictures=0,
                                            # the denoising error's space and noise band, chosen on held-out buildings
-                                           choose_settings=CHOOSE_SETTINGS,
+                                           choose_settings=CHOOSE_SETTINGS, verifier=verifier,
+                                           verifier_workdir=str(data_root.parent / verifier.name),
                                            methods=tuple(m for m, _, w in REFINE_ROWS if w == "posterior"))
     servo = load_experiment(EXPERIMENTS / "synth_servo.py", data_root=root)
     servo = dataclasses.replace(servo, world=finetune, coarse=stage_i,
@@ -222,7 +234,7 @@ def experiments(config: DemoConfig, data_root: Path, hfov_deg: float | None = No
                                           # refine-eval's scorer, whose scores the weight was chosen on
                                           **dataclasses.asdict(ScorerSettings.of(refine_posterior)))
     return {"rows": rows, "lattice": lattice, "vae": vae, "pretrain": pretrain, "finetune": finetune,
-            "geometry": geometry, "refine": refine, "refine_geometry": refine_geometry,
+            "geometry": geometry, "verifier": verifier, "refine": refine, "refine_geometry": refine_geometry,
             "refine_posterior": refine_posterior, "servo": servo, "servo_posterior": servo_posterior}
 
 
@@ -338,6 +350,15 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
                  f"beside the noisy latent and as the hint, {exps['geometry'].steps} steps")
     result = world_train.train(exps["geometry"], out / exps["geometry"].name, progress=progress)
     print(f"  {exps['geometry'].name}: validation L_diff {result['val_loss']:.4f}")
+    verifier_config = exps["verifier"]
+    phases.start("verifier", f"{verifier_config.name}: a CNN over the source warped to each label and the target, "
+                 f"{verifier_config.train_pairs} training pairs against {verifier_config.negatives} other labels each, "
+                 f"{verifier_config.steps} steps")
+    from dreamnav_jax.refine import verifier
+
+    result = verifier.train(verifier_config, out / verifier_config.name, progress=progress)
+    print(f"  {verifier_config.name}: validation cross-entropy {result['val_loss']:.3f}, the truth first among its "
+          f"{verifier_config.negatives + 1} candidates on {100 * result['val_top1']:.1f} % of the held-out pairs")
 
     phases.start("fidelity", f"eval-world on each world model: {config.fidelity_pairs} pairs (no self-pair) of the "
                  "unseen test campuses and of the training campuses' held-out buildings")

@@ -148,8 +148,14 @@ class Predictor:
         # the camera the world model recorded (trained with); a run recorded without one: its data root's fit
         self.world_config = with_fitted_camera(dataclasses.replace(config.world, data_root=config.data_root))
         self.hfov_deg = camera_hfov(self.world_config)
-        self.world_params = (load_world_params(self.world_config, config.world_workdir)
-                             if parse_method(self.method).learned else None)
+        parsed = parse_method(self.method)
+        self.world_params = (load_world_params(self.world_config, config.world_workdir) if parsed.needs_world
+                             else None)
+        if parsed.score == "verify":  # the learned verifier's own weights, at the world model's image size
+            from dreamnav_jax.refine.verifier import load_verifier
+
+            self.world_params, _ = load_verifier(dataclasses.replace(config.verifier, data_root=config.data_root),
+                                                 config.verifier_workdir)
 
     def __call__(self, src, tgt, *, key=None) -> Prediction:
         """The pair's `Prediction`; `key` (a PRNG key) gives Stage II's draws, by default `pipeline.pair_keys(seed,

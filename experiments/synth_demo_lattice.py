@@ -5,8 +5,8 @@ Its softmax is Stage II's prior and candidates (`synth_refine_posterior.py`)."""
 import dataclasses
 from pathlib import Path
 
-from dreamnav_jax.config import load_experiment
 from dreamnav_jax.coarse.train import TrainConfig
+from dreamnav_jax.config import load_experiment
 
 
 def get_config(data_root: str = "runs/demo/data") -> TrainConfig:

@@ -3,7 +3,6 @@ and its candidates (the K most probable, the geometric and the warp estimates), 
 geometry-aware world model's denoising error, the two combined with one weight chosen on held-out training
 buildings. The runs are the demo's (`make demo`): its lattice Stage I, its geometry-aware world model."""
 
-import dataclasses
 from pathlib import Path
 
 from dreamnav_jax.config import load_experiment

@@ -20,6 +20,7 @@ def tiny_config() -> demo.DemoConfig:
         coarse_overrides=(*steps(3), "batch_size=32", "val_pairs=32", "coarse.image_px=64"),  # the test split in 92 batches
         vae_overrides=(*quick.vae_overrides, *steps(3), "batch_size=4"),  # later assignments win
         pretrain_overrides=steps(3), finetune_overrides=steps(2), geometry_overrides=steps(2),
+        verifier_overrides=(*quick.verifier_overrides, *steps(2), "train_pairs=8", "val_pairs=4"),
         # eval-world compiles DDIM once per world model: the test gives it the geometry-aware one, on one split
         fidelity_models=("geometry",), fidelity_splits=("test_labelled",), fidelity_pairs=2, fidelity_loss_pairs=4,
         refine_overrides=("pairs=4", "ddim_steps=2", "denoise_draws=2", "bootstrap=50", "pictures=1", "batch_pairs=4",

@@ -4,7 +4,9 @@ it. Nothing here reads the renderer's camera: `geometry.HFOV_DEG` is the fit's s
 
 What the labelled pairs can and cannot say about the camera:
   - the field of view: identified (`warp.fit_hfov`, the median of the warp's error over covered pixels after a
-    per-channel gain, robust to exposure and to most parallax; towers bias it low, by 1.5 to 2 degrees measured);
+    per-channel gain, robust to exposure and to most parallax; towers bias it low, by 1.5 to 2 degrees measured,
+    whatever the objective: a plane raised above the ground trades against a wider camera, about 1.5 deg per metre,
+    so the pairs cannot separate the two, README "The protocol's warp");
   - the pitch: the protocol publishes it (45° below the horizon, `geometry.PITCH_DEG`), so it is taken as given;
   - the distance model (the orbit's distance read as the slant distance or the altitude): not identifiable from the
     ground plane's warp, and not needed by it. Reading the distance as the altitude scales every camera position

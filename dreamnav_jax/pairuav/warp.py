@@ -306,11 +306,9 @@ def lattice_labels() -> np.ndarray:
     return np.stack([heading, range_m], axis=1).astype(np.float32)
 
 
-def lattice_warp_scores(source, target, *, hfov_deg, error: str = "mse", chunk: int = 243):
-    """`warp_scores` of all 211 legal labels at once (211,), from the 2,916 ordered frame pairs (a source at frame
-    a warped to frame b; each label's score is the best over its pairs): a quarter of the warps that 211 × 54
-    masked candidates would take. source, target (H, H, 3) float in one range. `chunk` pairs are warped at a time
-    (memory)."""
+def _frame_pair_errors(source, target, hfov_deg, error: str, chunk: int):
+    """The warp's error (2,916,) of every ordered frame pair (a source at frame a warped to frame b), and the label
+    index (2,916,) of each pair."""
     source, target = _pair(source, target)
     error_fn = _error_fn(error)
     _check_concrete(hfov_deg, 0.0, 0.0)
@@ -318,7 +316,38 @@ def lattice_warp_scores(source, target, *, hfov_deg, error: str = "mse", chunk: 
     one = lambda h, r, d: error_fn(source, target, h, r, d, hfov_deg)  # noqa: E731
     errors = jax.lax.map(lambda hrd: jax.vmap(one)(*hrd), (heading.reshape(-1, chunk), range_m.reshape(-1, chunk),
                                                             distance.reshape(-1, chunk))).reshape(-1)
+    return errors, label
+
+
+def lattice_warp_scores(source, target, *, hfov_deg, error: str = "mse", chunk: int = 243):
+    """`warp_scores` of all 211 legal labels at once (211,), from the 2,916 ordered frame pairs (a source at frame
+    a warped to frame b; each label's score is the best over its pairs): a quarter of the warps that 211 × 54
+    masked candidates would take. source, target (H, H, 3) float in one range. `chunk` pairs are warped at a time
+    (memory)."""
+    errors, label = _frame_pair_errors(source, target, hfov_deg, error, chunk)
     return jax.ops.segment_min(errors, label, num_segments=len(geometry.legal_step_differences()))
+
+
+def lattice_best_sources(source, target, *, hfov_deg, error: str = "mse", chunk: int = 243):
+    """`lattice_warp_scores` (211,) with each label's best source distance (211,) metres (that of the frame pair
+    whose warp scored it): what `warp_scores` gives for the 211 labels as candidates (its best frame's distance), at a
+    quarter of the warps."""
+    errors, label = _frame_pair_errors(source, target, hfov_deg, error, chunk)
+    labels = len(geometry.legal_step_differences())
+    per_label = jnp.where(label[None, :] == jnp.arange(labels)[:, None], errors[None, :], jnp.inf)  # (211, 2916)
+    best = jnp.argmin(per_label, axis=1)
+    return per_label[jnp.arange(labels), best], jnp.asarray(_frame_pairs()[2])[best]
+
+
+def frame_distance(frame):
+    """The orbit distance (metres, …) of 1-based frame numbers (…): `warp_scores`'s best frames as distances."""
+    return jnp.asarray(geometry.START_DISTANCE_M - geometry.DISTANCE_M_PER_STEP * _STEPS)[jnp.asarray(frame) - 1]
+
+
+def gain_corrected_warp(source, target, heading_deg, range_m, source_distance_m, *, hfov_deg):
+    """The source (H, H, C) warped by an action from a source distance, with the per-channel affine that best fits
+    the target over the covered pixels applied (what the "gain" error measures): (corrected (H, H, C), valid (H, H))."""
+    return _affine_corrected(source, target, heading_deg, range_m, source_distance_m, hfov_deg)
 
 
 def fit_hfov(sources, targets, heading_deg, range_m, source_distance_m, *, grid_deg=None) -> dict:

@@ -18,6 +18,9 @@ Scorers (lower is better):
       all 211 legal labels this way. "warp-gain" fits a per-channel affine (exposure, white balance) over the
       covered pixels first; "warp-robust" then truncates each pixel's absolute error, so that the pixels of
       high parallax (towers, trees) cost the same under every candidate (`WARP_SCORES`);
+  "verify" — not in the paper: a small CNN trained on training buildings to tell the truth from other labels in
+      the source warped to each candidate (the gain scorer's best frame and correction) beside the target
+      (`refine.verifier`); `params` is its `VerifierParams`, not a world model's;
   "oracle" — a perfect world model: pixel MSE of the candidates' true views (`views=`), which only the
       synthetic world can render (`refine.evaluate.true_views`); the upper bound at a candidate set.
 
@@ -41,13 +44,14 @@ from dreamnav_jax.errors import UserError
 from dreamnav_jax.pairuav import geometry, warp
 from dreamnav_jax.refine import diffusion
 from dreamnav_jax.refine.model import warped_condition
+from dreamnav_jax.refine.verifier import VerifierParams, verifier_scores
 
 GRID_HEADING_DEG = (-10.0, 0.0, 10.0)  # the paper's offsets
 GRID_RANGE_M = (-1.5, 0.0, 1.5)
 # the warp scorers and the error each takes (`pairuav.warp.WARP_ERRORS`): the protocol's plain MSE, the MSE after a
 # per-channel affine (a flight's auto exposure), the truncated absolute error after it (parallax too)
 WARP_SCORES = {"warp": "mse", "warp-gain": "gain", "warp-robust": "robust"}
-SCORES = ("imagine", "denoise", *WARP_SCORES, "oracle")
+SCORES = ("imagine", "denoise", *WARP_SCORES, "verify", "oracle")
 
 
 def grid_offsets(heading_deg=GRID_HEADING_DEG, range_m=GRID_RANGE_M) -> np.ndarray:
@@ -173,6 +177,9 @@ def _check_inputs(params: WorldParams | None, src, tgt, candidates, views, score
     if params is None and score not in WARP_SCORES:
         raise UserError(f"refine: score={score!r} needs the world model's params (load_world_params); only the "
                         f"warp scorers {tuple(WARP_SCORES)} work without them")
+    if (score == "verify") != isinstance(params, VerifierParams) and params is not None:
+        raise UserError(f"refine: score={score!r} takes {'a verifier' if score == 'verify' else 'a world model'}'s "
+                        f"params, not {type(params).__name__} (refine.verifier.load_verifier, load_world_params)")
     side = src.shape[-2] if params is None else params.image_px
     want = (side, side, 3)
     for name, image in (("src", src), ("tgt", tgt)):
@@ -215,6 +222,8 @@ def _refine_pair(params: WorldParams | None, src, tgt, candidates, key, views, l
         scores = _denoise_scores(params, src, tgt, candidates, key, log_prior, likelihood_weight, draws=draws,
                                  t_range=t_range, space=space, bidirectional=bidirectional, prune_keep=prune_keep,
                                  prune_draws=prune_draws)
+    elif score == "verify":
+        scores = verifier_scores(params, to_signed_unit(src), target, candidates, hfov_deg=hfov_deg)
     elif score in WARP_SCORES:
         scores = warp.warp_scores(to_signed_unit(src), target, candidates, hfov_deg=hfov_deg,
                                   error=WARP_SCORES[score])[0]
@@ -370,7 +379,7 @@ def refine(params: WorldParams | None, src, tgt, coarse=None, *, key=None, offse
         if tuple(log_prior.shape) not in allowed:
             raise UserError(f"refine: log_prior has shape {tuple(log_prior.shape)}, not one of {sorted(allowed)} "
                             "(one log-probability per candidate)")
-    if score in WARP_SCORES:
+    if score in WARP_SCORES or score == "verify":
         if hfov_deg is None:
             raise UserError(f"refine: score={score!r} needs hfov_deg, the cameras' field of view (fit it on the "
                             "training split: dreamnav fit-fov)")
@@ -394,17 +403,24 @@ def refine(params: WorldParams | None, src, tgt, coarse=None, *, key=None, offse
     return result._replace(action=action)
 
 
-def refine_over_lattice(src, tgt, *, hfov_deg: float, score: str = "warp") -> RefineResult:
+def refine_over_lattice(src, tgt, *, hfov_deg: float, score: str = "warp", params=None) -> RefineResult:
     """A warp scorer (`WARP_SCORES`) over all 211 legal labels (`pairuav.warp.lattice_warp_scores`, from the 2,916
-    frame pairs):
-    src, tgt (H, H, 3) or (B, H, H, 3) uint8 → RefineResult with candidates (…, 211, 2). No learning, no prior: the
-    direct alignment every learned row must beat. Pure (jit it with hfov_deg static or traced)."""
+    frame pairs), or the verifier ("verify", `params` its `VerifierParams`) on them:
+    src, tgt (H, H, 3) or (B, H, H, 3) uint8 → RefineResult with candidates (…, 211, 2). No prior: the warp's rows
+    are the direct alignment every learned row must beat. Pure (jit it with hfov_deg static or traced)."""
+    if score not in (*WARP_SCORES, "verify"):
+        raise UserError(f"refine_over_lattice: score={score!r} is not one of {(*WARP_SCORES, 'verify')}")
+    if (score == "verify") != isinstance(params, VerifierParams):
+        raise UserError("refine_over_lattice: score='verify' takes the verifier's params (and only it takes params)")
     src, tgt = jnp.asarray(src), jnp.asarray(tgt)
     labels = jnp.asarray(warp.lattice_labels())
 
     def one(s, t):
-        scores = warp.lattice_warp_scores(to_signed_unit(s), to_signed_unit(t), hfov_deg=hfov_deg,
-                                          error=WARP_SCORES[score])
+        if score == "verify":
+            scores = verifier_scores(params, to_signed_unit(s), to_signed_unit(t), hfov_deg=hfov_deg)
+        else:
+            scores = warp.lattice_warp_scores(to_signed_unit(s), to_signed_unit(t), hfov_deg=hfov_deg,
+                                              error=WARP_SCORES[score])
         best = jnp.argmin(scores)
         return RefineResult(labels[best], best, labels, scores, None)
 

@@ -10,11 +10,11 @@ candidates, their scores and the pick are computed here, the same for the same p
 caller or its batch (each pair's draws come from its own key, `pair_keys`).
 
 Methods are "<scorer>/<candidates>[:posterior]":
-  scorers: "imagine", "denoise", the warp's "warp", "warp-gain" and "warp-robust", "oracle" (`refine.inference`),
-      and "prior" (the candidate the prior likes best, no world model);
+  scorers: "imagine", "denoise", the warp's "warp", "warp-gain" and "warp-robust", the learned verifier "verify",
+      "oracle" (`refine.inference`), and "prior" (the candidate the prior likes best, no world model);
   candidates: "grid" (the paper's 3×3 offsets), "lattice" (the K most likely labels around Stage I's regression),
       "hybrid" (the lattice's best K − 1 and the geometric estimate where it verified a homography), "all" (every
-      one of the 211 labels, the warp scorers only), "top<K>" (Stage I's distribution's K most probable labels) and
+      one of the 211 labels: the warp scorers and the verifier), "top<K>" (Stage I's distribution's K most probable labels) and
       "prior<K>" (those, the geometric estimate snapped to the lattice and the warp's best label over all 211);
   ":posterior": the least `likelihood_weight · score − log prior` (`refine.inference.posterior_objective`), the
       weight chosen on held-out training buildings (`choose_likelihood_weight`). With pruning, the prior and the
@@ -34,10 +34,19 @@ import numpy as np
 
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.pairuav import geometry, metrics, warp
-from dreamnav_jax.refine.inference import (DENOISE_SPACES, SCORES, WARP_SCORES, grid_candidates, grid_offsets,
-                                           lattice_candidates, refine, refine_over_lattice)
+from dreamnav_jax.refine.inference import (
+    DENOISE_SPACES,
+    SCORES,
+    WARP_SCORES,
+    grid_candidates,
+    grid_offsets,
+    lattice_candidates,
+    refine,
+    refine_over_lattice,
+)
 
 CANDIDATE_SETS = ("grid", "lattice", "hybrid", "all", "prior<K>", "top<K>")
+EVERY_LABEL_SCORES = (*WARP_SCORES, "verify")  # the scorers that take the "all" set (211 labels at once)
 PRIORS = ("auto", "gaussian", "lattice")
 # the likelihood weights the posterior rows choose among on held-out pairs (the prior alone is the scorer "prior")
 LIKELIHOOD_WEIGHTS = tuple(float(w) for w in np.logspace(-2, 5, 36))
@@ -68,8 +77,13 @@ class Method(NamedTuple):
 
     @property
     def learned(self) -> bool:
-        """Whether the world model scores (not the warp, not the prior alone)."""
+        """Whether trained weights score (a world model or the verifier; not the warp, not the prior alone)."""
         return self.score not in (*WARP_SCORES, "prior")
+
+    @property
+    def needs_world(self) -> bool:
+        """Whether the world model's params score (the verifier has its own, `refine.verifier.load_verifier`)."""
+        return self.learned and self.score != "verify"
 
 
 def parse_method(method: str) -> Method:
@@ -83,12 +97,13 @@ def parse_method(method: str) -> Method:
     from_prior = kind in ("prior", "top")
     ok = (score in SCORES + ("prior",) and (kind in CANDIDATE_SETS[:4] or (from_prior and 2 <= k <= 209))
           and selection in ("", "posterior") and (score != "prior" or (from_prior and not selection))
-          and (from_prior or not selection) and (kind != "all" or score in WARP_SCORES)
+          and (from_prior or not selection) and (kind != "all" or score in EVERY_LABEL_SCORES)
           and not (score == "oracle" and selection))  # the held-out buildings have no scenes to render
     if not ok:
         raise UserError(f"method {method!r} is not <scorer>/<candidates>[:posterior] with a scorer "
                         f"in {SCORES + ('prior',)} and candidates in {CANDIDATE_SETS} (K in 2..209). All 211 labels "
-                        "are scored by the warp scorers only (warp/all, warp-gain/all, warp-robust/all); the scorer "
+                        "are scored by the warp scorers and the verifier only (warp/all, warp-gain/all, warp-robust/all, "
+                        "verify/all); the scorer "
                         "'prior' and the ':posterior' selection "
                         "take a prior<K> set (Stage I's K most probable labels, the geometric and the warp estimates) "
                         "or a top<K> set (the K most probable labels alone)")
@@ -334,11 +349,12 @@ def compiled_scorer(score: str, scorer: ScorerSettings, hfov_deg: float, every_l
     """`refine` of one pair vmapped over a batch and jitted, for (params, src (B, S, S, 3), tgt, candidates
     (B, K, 2), keys (B,), views (B, K, S, S, 3) or None, log_prior (B, K) or None, likelihood_weight), one compiled
     function per setting and shape, shared by every caller (the demo compiles each scorer once). `every_label`
-    (a warp scorer): `refine_over_lattice`, the candidates ignored (they are the 211 labels)."""
+    (a warp scorer or the verifier): `refine_over_lattice`, the candidates ignored (they are the 211 labels)."""
 
     def one(params, src, tgt, candidates, key, views, log_prior, likelihood_weight):
         if every_label:
-            return refine_over_lattice(src, tgt, hfov_deg=hfov_deg, score=score)
+            return refine_over_lattice(src, tgt, hfov_deg=hfov_deg, score=score,
+                                       params=params if score == "verify" else None)
         return refine(params, src, tgt, candidates=candidates, key=key, score=score, steps=scorer.ddim_steps,
                       eta=scorer.eta, draws=scorer.denoise_draws, t_range=scorer.denoise_t_range, views=views,
                       return_images=return_images, hfov_deg=hfov_deg, log_prior=log_prior,
@@ -353,8 +369,11 @@ class Pipeline:
     so one compiled shape serves every batch; a pair's result does not depend on its batch)."""
 
     def __init__(self, plan: Plan, world_params=None, *, batch_pairs: int = 8, progress: str | None = None):
+        """`world_params`: what the plan's scorer reads, a `WorldParams` (the world model's), a `VerifierParams`
+        ("verify") or None (the warp, the prior)."""
         if plan.method.learned and world_params is None:
-            raise UserError(f"method {plan_text(plan)!r} needs the world model's params")
+            raise UserError(f"method {plan_text(plan)!r} needs the "
+                            f"{'world model' if plan.method.needs_world else 'verifier'}'s params")
         if plan.method.posterior and plan.likelihood_weight is None:
             raise UserError(f"method {plan_text(plan)!r} needs the posterior's likelihood_weight (refine-eval's choice "
                             "on held-out buildings)")

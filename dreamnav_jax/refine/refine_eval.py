@@ -53,6 +53,7 @@ from dreamnav_jax.refine.pipeline import (
     resolve_prior,
 )
 from dreamnav_jax.refine.train import WorldTrainConfig
+from dreamnav_jax.refine.verifier import VerifierConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,6 +95,9 @@ class RefineEvalConfig:
     batch_pairs: int = 8
     bootstrap: int = 2000
     pictures: int = 3  # pairs drawn in refine-<split>.png (from the first "imagine/grid" method, if any)
+    # the learned verifier's run, for the "verify/..." methods (`refine.verifier`); its image size is the world model's
+    verifier: VerifierConfig | None = None
+    verifier_workdir: str = ""
 
     def __post_init__(self):
         check_fields(self, type(self).__name__)
@@ -114,6 +118,10 @@ class RefineEvalConfig:
             for option in options:
                 dataclasses.replace(ScorerSettings.of(self), **{field: option}).check(
                     f"RefineEvalConfig.choose_settings {field}")
+        if any(parse_method(m).score == "verify" for m in self.methods) and (self.verifier is None
+                                                                              or not self.verifier_workdir):
+            raise UserError("RefineEvalConfig: a 'verify/...' method needs the verifier's run (verifier and "
+                            "verifier_workdir)")
         if self.pairs < 0 or self.batch_pairs < 1 or self.lattice_k < 2 or self.val_pairs < 1:
             raise UserError(f"RefineEvalConfig: pairs={self.pairs} must be >= 0, batch_pairs={self.batch_pairs} >= 1, "
                             f"lattice_k={self.lattice_k} >= 2, val_pairs={self.val_pairs} >= 1")
@@ -192,8 +200,18 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     if world_config.world.warp_hfov_deg is not None:
         check_camera(config.data_root, hfov_deg, f"the world model of {config.world_workdir}")
     parsed = {m: parse_method(m) for m in config.methods}
-    learned = any(m.learned for m in parsed.values())
-    world_params = load_world_params(world_config, config.world_workdir) if learned else None
+    needs_world = any(m.needs_world for m in parsed.values())
+    world_params = load_world_params(world_config, config.world_workdir) if needs_world else None
+    verifier_params = None
+    if any(m.score == "verify" for m in parsed.values()):
+        from dreamnav_jax.refine.verifier import load_verifier
+
+        verifier_config = dataclasses.replace(config.verifier, data_root=config.data_root)
+        verifier_params, verifier_hfov = load_verifier(verifier_config, config.verifier_workdir)
+        check_camera(config.data_root, verifier_hfov, f"the verifier of {config.verifier_workdir}")
+        if verifier_params.image_px != world_config.image_px:
+            raise UserError(f"the verifier of {config.verifier_workdir} reads {verifier_params.image_px} px images, "
+                            f"the world model's pairs are {world_config.image_px} px: train it at that size")
     index = dataset.load_index(config.data_root, config.split, progress=progress)
     # a sample leaves out the self-pairs (an image with itself, action (0°, 0 m) for free); the whole split keeps them
     rows = (np.arange(len(index)) if config.pairs == 0 else dataset.sample_moving_pairs(index, config.pairs, config.seed))
@@ -264,7 +282,8 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
 
     def run(pair_set: PairSet, plan: Plan, images: int = 0) -> Refined:
         key_ = (pair_set.name, plan.scores_key)
-        pipeline = Pipeline(plan, world_params, batch_pairs=config.batch_pairs,
+        params = verifier_params if plan.method.score == "verify" else world_params
+        pipeline = Pipeline(plan, params, batch_pairs=config.batch_pairs,
                             progress=f"on {pair_set.name}" if progress else None)
         if key_ in kept and not images:
             return pipeline(pair_set.pairs, scored=kept[key_])

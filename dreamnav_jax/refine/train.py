@@ -32,8 +32,14 @@ from dreamnav_jax.models.controlnet import ControlNet
 from dreamnav_jax.models.lora import add_lora
 from dreamnav_jax.pairuav import dataset
 from dreamnav_jax.refine import autoencoder
-from dreamnav_jax.refine.model import (TIMESTEP_SAMPLING, TRAINABLE, RankingConfig, WorldConfig, WorldModel,
-                                       make_functions)
+from dreamnav_jax.refine.model import (
+    TIMESTEP_SAMPLING,
+    TRAINABLE,
+    RankingConfig,
+    WorldConfig,
+    WorldModel,
+    make_functions,
+)
 from dreamnav_jax.refine.rgb_loss import RGBLossConfig, load_frozen
 
 
