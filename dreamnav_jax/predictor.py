@@ -156,6 +156,9 @@ class Predictor:
 
             self.world_params, _ = load_verifier(dataclasses.replace(config.verifier, data_root=config.data_root),
                                                  config.verifier_workdir)
+            if self.world_params.image_px != self.world_config.image_px:
+                raise UserError(f"the verifier of {config.verifier_workdir} reads {self.world_params.image_px} px "
+                                f"images, the refine run's pairs are {self.world_config.image_px} px")
 
     def __call__(self, src, tgt, *, key=None) -> Prediction:
         """The pair's `Prediction`; `key` (a PRNG key) gives Stage II's draws, by default `pipeline.pair_keys(seed,

@@ -171,6 +171,10 @@ def _settings(config, exps: dict, result: dict) -> list[str]:
         lines.append(f"| {label} | `{e.name}.py` | {e.steps} | {e.batch_size} | UNet "
                      f"{tuple(e.world.unet.block_out_channels)}, {e.world.diffusion.prediction_type}, LoRA rank "
                      f"{e.world.lora.rank}, hint {e.world.hint}, concat {e.world.concat} |")
+    if "verifier" in exps:
+        e = exps["verifier"]
+        lines.append(f"| learned verifier (past the paper) | `{e.name}.py` | {e.steps} | {e.batch_size} pairs × "
+                     f"{e.negatives + 1} labels | CNN {tuple(e.channels)}, {e.image_px} px, {e.train_pairs} pairs |")
     lines += ["", f"Refine: {refine.pairs} seeded pairs of `{refine.split}`, DDIM {refine.ddim_steps} steps, "
               f"{refine.denoise_draws} denoising draws, lattice K = {refine.lattice_k}. Servo: {servo.episodes} "
               f"episodes, at most {servo.max_steps} steps, stop below {servo.stop_heading_deg:g}° and "
@@ -242,6 +246,8 @@ def write_report(out: Path, config, exps: dict, result: dict, predictions: dict[
              ("world model, pretrain", out / exps["pretrain"].name, "loss", "val_loss"),
              ("world model, finetune", out / exps["finetune"].name, "loss", "val_loss"),
              ("geometry-aware world model", out / exps["geometry"].name, "loss", "val_loss")]
+    if "verifier" in exps:
+        runs.append(("learned verifier", out / exps["verifier"].name, "loss", "val_loss"))
     plot_training_curves(runs, out / "fig-curves.png")
     figures["curves"] = "fig-curves.png"
 

@@ -6,7 +6,7 @@ import pytest
 from dreamnav_jax.cli import build_parser, main
 
 COMMANDS = ["check-data", "index", "submit", "score", "synth", "train-coarse", "eval-coarse", "eval-geometric", "demo",
-            "train-vae", "train-world", "eval-world", "refine-eval", "fit-fov", "predict"]
+            "train-vae", "train-verifier", "train-world", "eval-world", "refine-eval", "fit-fov", "predict"]
 
 
 def test_top_level_help_lists_every_command(capsys):
