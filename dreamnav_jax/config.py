@@ -18,11 +18,12 @@ import inspect
 import json
 import os
 import re
+import sys
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 from dreamnav_jax.errors import UserError, check_fields
-from dreamnav_jax.fileio import check_plain_name, write_text_atomic
+from dreamnav_jax.fileio import check_plain_name, read_json, write_text_atomic
 
 RECORD_NAME = "config.json"
 
@@ -207,10 +208,8 @@ def write_record(workdir: str | os.PathLike, config) -> Path:
     folder of another command's run) is refused, not overwritten: its run checks and resumes by it."""
     path = Path(workdir) / RECORD_NAME
     if path.is_file():
-        try:
-            existing = json.loads(path.read_text()).get("__class__")
-        except (ValueError, AttributeError, OSError):
-            existing = None
+        existing = read_json(path, what=f"the config record of the run in {path.parent}")
+        existing = existing.get("__class__") if isinstance(existing, dict) else None
         if existing is not None and existing != type(config).__name__:
             raise UserError(f"{path} records a {existing} (another command's run); give this {type(config).__name__} "
                             "its own --workdir")
@@ -223,10 +222,7 @@ def read_record(workdir: str | os.PathLike) -> dict | None:
     path = Path(workdir) / RECORD_NAME
     if not path.is_file():
         return None
-    try:
-        record = json.loads(path.read_text())
-    except (json.JSONDecodeError, RecursionError) as e:
-        raise UserError(f"{path} is not JSON ({e}); it is the config record of the run in {path.parent}") from None
+    record = read_json(path, what=f"the config record of the run in {path.parent}")
     if not isinstance(record, dict):
         raise UserError(f"{path} holds a {type(record).__name__}, not the object of a config record (the run in "
                         f"{path.parent}); remove it only if that folder holds no run you want")
@@ -251,10 +247,13 @@ def from_record(record: dict, cls: type, *, where: str = "the record"):
         if unknown:
             raise UserError(f"{where}: {kind.__name__} has no field(s) {unknown} (a record of another version?)")
         try:
-            return kind(**{name: convert(v, hints[name], f"{dotted}.{name}" if dotted else name)
-                           for name, v in value.items() if name != "__class__"})
+            built = kind(**{name: convert(v, hints[name], f"{dotted}.{name}" if dotted else name)
+                            for name, v in value.items() if name != "__class__"})
         except TypeError as e:  # a required field missing from the record
             raise UserError(f"{where}: {dotted or 'the record'} ({kind.__name__}) cannot be built: {e}") from None
+        defaulted.extend(f"{dotted + '.' if dotted else ''}{f.name}={getattr(built, f.name)!r}"
+                         for f in dataclasses.fields(kind) if f.init and f.name not in value)
+        return built
 
     def convert(value, annotation, dotted):
         classes = [a for a in (typing.get_args(annotation) or (annotation,)) if dataclasses.is_dataclass(a)]
@@ -268,7 +267,18 @@ def from_record(record: dict, cls: type, *, where: str = "the record"):
     def tuples(value):
         return tuple(tuples(v) for v in value) if isinstance(value, list) else value
 
-    return build(record, cls, "")
+    defaulted: list[str] = []
+    config = build(record, cls, "")
+    said = (where, tuple(defaulted))
+    if defaulted and said not in _SAID_DEFAULTS:  # a result may change with them: said, once per record and process
+        _SAID_DEFAULTS.add(said)
+        shown = ", ".join(defaulted[:6]) + (f" and {len(defaulted) - 6} more" if len(defaulted) > 6 else "")
+        print(f"note: {where} lacks {len(defaulted)} field(s) (written before they existed, or edited): the "
+              f"defaults {shown} are used", file=sys.stderr)
+    return config
+
+
+_SAID_DEFAULTS: set = set()
 
 
 # the modules whose dataclasses are configs: what a section of a field typed Any (e.g. RGBLossConfig.predictor) can be;

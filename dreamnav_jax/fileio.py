@@ -128,6 +128,34 @@ def _umask() -> int:
     return mask
 
 
+def parse_json(data: bytes | str, *, where: str, what: str):
+    """The JSON value of text a user may have written, edited or damaged, or one UserError naming `where` (a file) and
+    `what` it should be: not UTF-8 (a file saved in Latin-1), not JSON (with its line and column), or nested deeper
+    than the parser goes."""
+    import json
+
+    try:
+        text = data.decode("utf-8-sig") if isinstance(data, bytes) else data
+    except UnicodeDecodeError as e:
+        raise UserError(f"{where}: {what} is not UTF-8 text (byte {e.start} is {data[e.start:e.start + 1]!r}); save it "
+                        "as UTF-8") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise UserError(f"{where}: {what} is not JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+    except RecursionError:
+        raise UserError(f"{where}: {what} nests its JSON deeper than a reader follows; it is not such a file") from None
+
+
+def read_json(path: str | os.PathLike, *, what: str):
+    """`parse_json` of a file's bytes (an OSError as a UserError naming the file)."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as e:
+        raise UserError(f"{path}: {what} cannot be read ({e.strerror or e})") from None
+    return parse_json(data, where=str(path), what=what)
+
+
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(text)

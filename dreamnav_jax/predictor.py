@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
+import sys
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -27,6 +27,7 @@ import numpy as np
 from dreamnav_jax.config import load_recorded
 from dreamnav_jax.data.images import resize_image
 from dreamnav_jax.errors import UserError
+from dreamnav_jax.fileio import read_json
 
 
 def as_rgb(image, what: str) -> np.ndarray:
@@ -51,11 +52,12 @@ def feature_size_of_run(config, workdir: Path) -> tuple[int, int]:
 
     record = workdir / INPUTS_NAME
     if record.is_file():
-        try:
-            width, height = json.loads(record.read_text())["feature_size_px"]
-            return int(width), int(height)
-        except (ValueError, KeyError, TypeError) as e:
-            raise UserError(f"{record} is not a record of the run's input sizes ({e})") from None
+        size = read_json(record, what="the record of the run's input sizes")
+        size = size.get("feature_size_px") if isinstance(size, dict) else None
+        if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+            raise UserError(f"{record}: feature_size_px is {size!r}, not [width, height] in whole pixels above 0 (the "
+                            "size Stage I's features were taken at; `train-coarse` writes it)")
+        return int(size[0]), int(size[1])
     try:
         index = dataset.load_index(config.data_root, config.train_split, progress=False)
         image = dataset.load_image(index.image_path(0))
@@ -227,21 +229,37 @@ def predictable(method: str) -> bool:
     return parse_method(method).score != "oracle"
 
 
+def _refine_result(config, refine_run: Path) -> dict:
+    """A refine run's `refine-<split>.json` (its table and its choices). A run without one (refine-eval stopped before
+    it wrote it) is {} and said once on stderr, since predict then runs the settings as configured; a damaged one is a
+    UserError naming it."""
+    path = refine_run / f"refine-{config.split}.json"
+    if not path.is_file():
+        if path not in _SAID_MISSING:
+            _SAID_MISSING.add(path)
+            print(f"note: {path} does not exist (refine-eval did not finish): predict uses the run's settings as "
+                  "configured, not those it would have chosen on held-out buildings", file=sys.stderr)
+        return {}
+    result = read_json(path, what="a refine run's result")
+    if not isinstance(result, dict):
+        raise UserError(f"{path} holds a {type(result).__name__}, not the object refine-eval writes")
+    return result
+
+
+_SAID_MISSING: set = set()
+
+
 def _table_row(config, refine_run: Path, method: str) -> dict:
     """A method's row of a refine run's labelled table ({} when there is none)."""
-    try:
-        return json.loads((refine_run / f"refine-{config.split}.json").read_text())["table"][f"Stage I + {method}"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return {}
+    row = _refine_result(config, refine_run).get("table", {})
+    row = row.get(f"Stage I + {method}", {}) if isinstance(row, dict) else {}
+    return row if isinstance(row, dict) else {}
 
 
 def _choices(config, refine_run: Path) -> dict:
     """A refine run's choices made on held-out buildings ({} when it recorded none)."""
-    try:
-        choices = json.loads((refine_run / f"refine-{config.split}.json").read_text()).get("choices", {})
-        return choices if isinstance(choices, dict) else {}
-    except (OSError, ValueError, AttributeError):
-        return {}
+    choices = _refine_result(config, refine_run).get("choices", {})
+    return choices if isinstance(choices, dict) else {}
 
 
 def best_method(config, refine_run: Path) -> str:
@@ -288,7 +306,7 @@ def read_pairs_file(path: Path) -> list[tuple[Path, Path]]:
     import shlex
 
     try:
-        text = Path(path).read_text()
+        text = Path(path).read_text(encoding="utf-8-sig")  # a byte-order mark is not part of line 1's path
     except (OSError, UnicodeDecodeError) as e:
         raise UserError(f"pairs file {path} cannot be read ({e})") from None
     pairs = []

@@ -312,7 +312,12 @@ def run_episodes(config: ServoConfig, policy: str, policies: Policies, scenes: d
                                                capture=None if captures is None else captures[b]))
                 views[members[chunk]] = images[: len(chunk)]
         action = policies(policy, as_captured(views), live, jax.random.fold_in(key, step)).astype(np.float64)
-        action = np.where(np.isfinite(action), action, 0.0)  # a policy that gives up does not move
+        broken = ~np.all(np.isfinite(action), axis=1)
+        if broken.any():  # not read as "stop": a NaN model would score as a policy that stops at once
+            e = int(live[np.flatnonzero(broken)[0]])
+            raise UserError(f"servo: policy {policy!r} gave a non-finite action {action[np.flatnonzero(broken)[0]].tolist()}"
+                            f" at step {step + 1} of episode {e} (and {int(broken.sum()) - 1} other episode(s)); its "
+                            "model's outputs are not finite (a damaged or diverged checkpoint?)")
         small = (np.abs(action[:, 0]) < config.stop_heading_deg) & (np.abs(action[:, 1]) < config.stop_range_m)
         executed = action + rng.normal(size=action.shape) * [config.noise_heading_deg, config.noise_range_m]
         state[live, 0] += executed[:, 0]

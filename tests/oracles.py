@@ -70,3 +70,17 @@ def plane_warp_source_px(heading_deg, range_m, source_distance_m, size_px, hfov_
     ground = target_position + along[..., None] * rays
     source_px, source_depth = geometry.project(ground, source_position, source_rotation, intrinsics)
     return source_px, (along > 0) & (source_depth > 0)
+
+
+def assert_drawn_figure(path, *, min_coloured_px: int = 50) -> np.ndarray:
+    """A PNG that matplotlib drew with data on it: it decodes, and it holds coloured pixels (a curve, a bar, an
+    image), not only the white canvas and the grey and black of empty axes. Returns its pixels (H, W, 3) uint8."""
+    import cv2
+
+    pixels = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    assert pixels is not None, f"{path} is not an image"
+    assert min(pixels.shape[:2]) >= 100, f"{path} is {pixels.shape[1]}x{pixels.shape[0]} px"
+    chroma = pixels.max(axis=2).astype(int) - pixels.min(axis=2)
+    coloured = int(np.sum(chroma > 40))
+    assert coloured >= min_coloured_px, f"{path} holds {coloured} coloured pixels: nothing was drawn on its axes"
+    return pixels

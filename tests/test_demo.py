@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from dreamnav_jax import demo
-from dreamnav_jax.pairuav import submit
+from dreamnav_jax.pairuav import dataset, geometry, metrics, predictions, submit
+from dreamnav_jax.refine.pipeline import LIKELIHOOD_WEIGHTS
 
 
 def tiny_config() -> demo.DemoConfig:
@@ -53,9 +54,21 @@ def test_the_table_holds_every_row_in_the_papers_order(finished):
     assert all(0 <= row["sr_polar"] <= 1 for row in result["subset"].values())
     assert {"(a) RGB ResNet, plain angle + snap", "(d) geometric, no training", demo.LATTICE_ROW,
             demo.LATTICE_ARGMAX_ROW} <= set(result["test"])
-    assert 0 <= result["test"][demo.LATTICE_ARGMAX_ROW]["lattice_top9"] <= 1
+    # the argmax row is what its stored predictions score against the answer key
+    argmax = result["test"][demo.LATTICE_ARGMAX_ROW]
+    test = dataset.load_index(out / "data", "test", progress=False)
+    gt, source_frame = dataset.load_labels(test)
+    (stored,) = out.glob("*/predictions-test-lattice.npz")
+    heading_deg, range_m = predictions.align(predictions.load_predictions(stored), test)
+    rescored = metrics.summarize(np.stack([heading_deg, range_m], 1), gt, source_frame)
+    assert argmax["sr_polar"] == pytest.approx(rescored["sr_polar"]) and argmax["n"] == len(test)
+    hits = geometry.label_index(heading_deg, range_m) == geometry.label_index(gt[:, 0], gt[:, 1])
+    assert argmax["lattice_top1"] == pytest.approx(float(np.mean(hits)))
+    # the posterior row ran at the weight chosen on held-out pairs, and says the figures it was chosen by
     posterior = result["refine_posterior"]["table"]["Stage I + denoise/top54:posterior"]
-    assert posterior["likelihood_weight"] > 0 and posterior["candidates"] == 54
+    choice = result["refine_posterior"]["choices"]["likelihood_weight denoise/top54:posterior"]
+    assert posterior["candidates"] == 54 and posterior["likelihood_weight"] == choice["value"] in LIKELIHOOD_WEIGHTS
+    assert choice["figures"]["sr_polar"] == posterior["val_sr_polar"]
     saved = json.loads((out / "metrics.json").read_text())
     assert list(saved["subset"]) == names
 
@@ -104,8 +117,19 @@ def test_servo_and_the_submission(finished):
     assert list(table) == ["geometric", "stage1", "stage1+imagine/grid", "stage1+denoise/grid"]
     posterior = result["servo_posterior"]["table"]
     assert list(posterior) == ["stage1", result["choices"]["servo_policy"]["value"]]
-    for row in [*table.values(), *posterior.values()]:
-        assert 0 <= row["closed_loop_success"] <= 1 and 1 <= row["mean_steps"] <= 2 and row["final_error_m"] >= 0
+    # each row is its episodes' record: success is the last step's error within the radius, the steps are counted
+    servo_files = sorted(out.glob("*/servo-test_labelled.json"))
+    assert len(servo_files) == 2  # the paper's policies and the posterior's
+    for result_file in servo_files:
+        servoed = json.loads(result_file.read_text())
+        for policy, row in servoed["table"].items():
+            error_m, steps = np.asarray(servoed["runs"][policy]["error_m"]), servoed["runs"][policy]["steps"]
+            assert error_m.shape == (servoed["max_steps"] + 1, servoed["episodes"])
+            assert row["closed_loop_success"] == pytest.approx(np.mean(error_m[-1] < servoed["success_radius_m"]))
+            assert row["final_error_m"] == pytest.approx(np.mean(error_m[-1]))
+            assert row["one_step_error_m"] == pytest.approx(np.mean(error_m[1]))
+            assert row["mean_steps"] == pytest.approx(np.mean(steps))
+            assert np.mean(error_m[0]) == pytest.approx(servoed["start_error_m"])  # every policy starts where the rest do
     n = result["test"]["no motion (0, 0)"]["n"]
     heading, range_m, _ = submit.read_submission(out / "submission.zip", expected_lines=n)
     assert np.all(np.isfinite(heading)) and np.all(np.abs(range_m) <= 132)

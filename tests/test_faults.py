@@ -593,3 +593,69 @@ def test_a_split_smaller_than_one_batch_is_one_line():
     with pytest.raises(UserError, match=r"holds 3 example\(s\), which cannot fill one batch of 8: set batch_size to at "
                                         r"most 3"):
         loader.train_batches([{"x": np.zeros(1)}] * 3, 8, seed=0)
+
+
+def test_json_a_user_wrote_in_latin_1_nested_deep_or_broken_is_one_line_naming_the_file(tmp_path):
+    """The class: every JSON file a user may edit or hand over is read by `fileio.read_json` / `parse_json`."""
+    from dreamnav_jax.models import convert
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / config_lib.RECORD_NAME).write_bytes('{"name": "caf\u00e9"}'.encode("latin-1"))
+    with pytest.raises(UserError, match=r"config.json: the config record of the run in .* is not UTF-8 text \(byte 13 is b.\\xe9"):
+        config_lib.read_record(run)
+    (run / config_lib.RECORD_NAME).write_text('{"name": "x",\n "steps": }')
+    with pytest.raises(UserError, match=r"is not JSON \(line 2, column 11"):
+        config_lib.read_record(run)
+    header = b"[" * 200_000  # deeper than Python's parser recurses
+    (tmp_path / "deep.safetensors").write_bytes(len(header).to_bytes(8, "little") + header)
+    with pytest.raises(UserError, match=r"deep.safetensors: a safetensors file's header nests its JSON deeper"):
+        convert.read_safetensors(tmp_path / "deep.safetensors")
+    (run / config_lib.RECORD_NAME).write_bytes(b'\xef\xbb\xbf{"__class__": "X"}')  # a byte-order mark: still UTF-8
+    assert config_lib.read_record(run) == {"__class__": "X"}
+
+
+def test_a_config_record_that_lacks_a_field_says_the_default_it_ran_with(tmp_path, capsys):
+    from dreamnav_jax.coarse.train import TrainConfig
+
+    record = config_lib.to_record(TrainConfig(name="r", data_root="d"))
+    del record["coarse"]["angle_loss"]
+    config = config_lib.from_record(record, TrainConfig, where="run/config.json")
+    err = capsys.readouterr().err
+    assert f"coarse.angle_loss={config.coarse.angle_loss!r}" in err and "run/config.json lacks 1 field(s)" in err
+    config_lib.from_record(record, TrainConfig, where="run/config.json")
+    assert capsys.readouterr().err == ""  # said once
+    config_lib.from_record(config_lib.to_record(TrainConfig(name="r", data_root="d")), TrainConfig, where="whole")
+    assert capsys.readouterr().err == ""
+
+
+def test_a_runs_inputs_record_of_a_zero_size_and_a_pairs_file_with_a_byte_order_mark(tmp_path):
+    from dreamnav_jax.coarse.train import INPUTS_NAME, TrainConfig
+    from dreamnav_jax.predictor import feature_size_of_run, read_pairs_file
+
+    (tmp_path / INPUTS_NAME).write_text('{"feature_size_px": [0, 64]}')
+    with pytest.raises(UserError, match=r"inputs.json: feature_size_px is \[0, 64\], not \[width, height\]"):
+        feature_size_of_run(TrainConfig(name="r", data_root=str(tmp_path)), tmp_path)
+    (tmp_path / "pairs.txt").write_bytes("\ufeffa.png b.png\n".encode("utf-8"))
+    assert read_pairs_file(tmp_path / "pairs.txt") == [(tmp_path / "a.png", tmp_path / "b.png")]
+
+
+def test_a_command_stopped_by_ctrl_c_exits_130(tmp_path):
+    """`train && submit` in a script must stop at a Ctrl-C: the status is 130, never 0. (`cli.entry` also ends the
+    process at once then: a Stage I run interrupted while XLA compiled ended in SIGSEGV at the interpreter's teardown,
+    measured outside the suite, where a compile that long is too slow to plant; this one interrupts a render.)"""
+    import signal
+    import time
+
+    command = [sys.executable, "-c", "from dreamnav_jax.cli import entry; entry()", "synth", "--out",
+               str(tmp_path / "data"), "--buildings", "20", "--size", "64"]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    line = ""
+    while "building" not in line:  # the progress bar: the first building's render (and its compile) has begun
+        line = process.stderr.read(64)
+        assert line or process.poll() is None, "synth ended before it started rendering"
+    time.sleep(1.0)
+    process.send_signal(signal.SIGINT)
+    err = process.stderr.read()
+    assert process.wait(timeout=120) == 130, err[-2000:]
+    assert "interrupted" in err and "Traceback" not in err

@@ -20,6 +20,19 @@ def test_label_index_inverts_the_lattice_and_refuses_what_the_protocol_cannot_gi
     np.testing.assert_array_equal(bad, -1)
 
 
+def test_a_classifiers_off_lattice_labels_are_counted_once_and_none_on_it_is_an_error(capsys):
+    labels = warp.lattice_labels()
+    heading = np.array([labels[3, 0], labels[3, 0] + 4.0, labels[100, 0], np.nan])
+    range_m = np.array([labels[3, 1], labels[3, 1], labels[100, 1], 0.0])
+    np.testing.assert_array_equal(geometry.lattice_classes(heading, range_m, what="the toy pairs"), [3, -1, 100, -1])
+    assert capsys.readouterr().out.splitlines() == ["the toy pairs: 2 of 4 labels are off the protocol's lattice and "
+                                                    "have no class (weight 0)"]
+    geometry.lattice_classes(labels[:, 0], labels[:, 1], what="all of them on it")
+    assert capsys.readouterr().out == ""  # nothing to say
+    with pytest.raises(UserError, match="the toy pairs: none of its 2 labels"):
+        geometry.lattice_classes(heading[[1, 3]], range_m[[1, 3]], what="the toy pairs")
+
+
 def test_gaussian_prior_is_a_distribution_ranked_as_the_snap():
     prior = geometry.lattice_log_prior(np.array([37.0, -150.0]), np.array([-20.0, 60.0]), heading_sigma_deg=20.0,
                                        range_sigma_m=15.0)
@@ -141,3 +154,15 @@ def test_the_likelihood_weight_is_chosen_where_it_helps():
     weight, stats = choose_likelihood_weight(scores[:, ::-1].copy(), np.log(np.array([[0.1, 0.1, 0.8]] * 4)),
                                              candidates, gt)
     assert weight < np.log(8.0) and stats["sr_polar"] == 0.5  # inside the range where the prior decides
+
+
+def test_the_selection_picks_the_least_posterior_objective_and_refuses_a_pair_with_every_candidate_pruned():
+    from dreamnav_jax.refine.pipeline import select
+
+    scores = np.array([[3.0, 1.0, 2.0], [1.0, np.inf, 2.0]])
+    np.testing.assert_array_equal(select(scores), [1, 0])
+    log_prior = np.log(np.array([[0.98, 0.01, 0.01], [0.01, 0.98, 0.01]]))
+    np.testing.assert_array_equal(select(scores, log_prior, 1.0), [0, 0])  # a pruned candidate stays out
+    np.testing.assert_array_equal(select(scores, log_prior, 100.0), [1, 0])
+    with pytest.raises(ValueError, match=r"every candidate scores \+inf for pairs \[1\]"):
+        select(np.array([[1.0, 2.0], [np.inf, np.inf]]))

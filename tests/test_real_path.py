@@ -150,7 +150,15 @@ def test_the_readme_real_data_commands_run_end_to_end(real_layout, tmp_path, cap
     cv2.imwrite(str(tmp_path / "tgt.png"), np.concatenate([big[..., ::-1], np.full((128, 128, 1), 255, np.uint8)], -1))
     other = _predict_json(capsys, tmp_path / "src.jpeg", tmp_path / "tgt.png", "--run", runs / "pairuav_vit_s")
     assert other["images"]["target"]["size_px"] == [128, 128]
-    assert abs(other["stage_i"]["range_m"] - float(want_r[0])) < 20.0
+    # the same answer as the pixels those files decode to, resized as the caches resize, given as 64-px PNGs
+    from dreamnav_jax.data.images import resize_image
+
+    cv2.imwrite(str(tmp_path / "src-decoded.png"), dataset.load_image(tmp_path / "src.jpeg")[..., ::-1])
+    resized = resize_image(dataset.load_image(tmp_path / "tgt.png"), 64, 64)
+    cv2.imwrite(str(tmp_path / "tgt-resized.png"), resized[..., ::-1])
+    decoded = _predict_json(capsys, tmp_path / "src-decoded.png", tmp_path / "tgt-resized.png", "--run",
+                            runs / "pairuav_vit_s")
+    assert other["stage_i"] == pytest.approx(decoded["stage_i"], abs=1e-3)
     # --pairs: one row per line, and the .npz keyed by line number
     (tmp_path / "pairs.txt").write_text(f"# two pairs\n{src} {tgt}\nsrc.jpeg tgt.png\n")
     _cli("predict", "--pairs", tmp_path / "pairs.txt", "--run", runs / "pairuav_vit_s", "--out", tmp_path / "p.npz")

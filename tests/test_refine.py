@@ -246,9 +246,11 @@ def test_the_bidirectional_score_is_symmetric_under_swapping_the_pair(params, pa
     forward = np.asarray(run(src[0], tgt[0], candidates))
     backward = np.asarray(run(tgt[0], src[0], -candidates))
     np.testing.assert_allclose(forward, backward, rtol=1e-5)
-    one_way = np.asarray(refine(params, src[0], tgt[0], candidates=candidates, key=jax.random.key(2), score="denoise",
-                                draws=3, space=space).scores)
-    assert np.all(forward > one_way)  # the second direction adds its own error
+    one_way = lambda s, t, c: np.asarray(refine(params, s, t, candidates=c, key=jax.random.key(2),  # noqa: E731
+                                                score="denoise", draws=3, space=space).scores)
+    # the two directions' errors under the same draws: the target's given the source, the source's given the target
+    np.testing.assert_allclose(forward, one_way(src[0], tgt[0], candidates) + one_way(tgt[0], src[0], -candidates),
+                               rtol=1e-5)
     assert len(np.unique(forward)) == 4
 
 
@@ -263,15 +265,17 @@ def test_pruning_in_rounds_keeps_the_choice_of_scoring_everything(params, pairs)
     kept = np.isfinite(pruned_scores)
     assert kept.sum() == 4
     np.testing.assert_allclose(pruned_scores[kept], every_scores[kept], rtol=1e-5)  # all six draws, as unpruned
-    # a prior that separates the candidates well: the best four by it are kept, and the choice is the same
-    prior = jnp.asarray(-10.0 * np.arange(11), jnp.float32)
+    # a prior flat over the likelihood's four worst candidates and far below it elsewhere: pruning by the posterior
+    # keeps those four (pruning by the likelihood would keep none of them), and among them the likelihood chooses
+    worst = np.argsort(every_scores)[-4:]
+    prior = jnp.full(11, -1e3, jnp.float32).at[worst].set(0.0)
     with_prior = dict(log_prior=prior, likelihood_weight=1.0)
     every = refine(params, src[1], tgt[1], candidates=candidates, key=key, score="denoise", draws=6, space="x0",
                    **with_prior)
     pruned = refine(params, src[1], tgt[1], candidates=candidates, key=key, score="denoise", draws=3, space="x0",
                     prune_keep=4, prune_draws=3, **with_prior)
-    np.testing.assert_array_equal(np.isfinite(np.asarray(pruned.scores)), np.arange(11) < 4)
-    assert int(pruned.index) == int(every.index)
+    np.testing.assert_array_equal(np.flatnonzero(np.isfinite(np.asarray(pruned.scores))), np.sort(worst))
+    assert int(pruned.index) == int(every.index) == int(worst[np.argmin(every_scores[worst])])
     with pytest.raises(UserError, match="prune_draws"):
         refine(params, src[1], tgt[1], candidates=candidates, score="denoise", prune_keep=2)
     with pytest.raises(UserError, match="space='z'"):

@@ -109,6 +109,19 @@ def test_distances_are_clipped_to_where_the_camera_stays_above_the_scene(split):
     assert np.all(run["states"][1:, :, 1] == config(split["root"]).max_distance_m)
 
 
+def test_a_non_finite_action_is_an_error_naming_the_episode_not_a_stop(split):
+    class Broken(Scripted):  # a diverged model: exact, but NaN for the second episode on the second step
+        def __call__(self, policy, views, episodes, key):
+            action = super().__call__(policy, views, episodes, key)
+            if len(self.views) == 2:
+                action[list(episodes).index(1), 1] = np.nan
+            return action
+
+    with pytest.raises(UserError, match=r"policy 'stage1' gave a non-finite action .* at step 2 of episode 1 "):
+        _run(split, Broken(split["start"], split["target"], 0.5), max_steps=3, stop_heading_deg=1e-6,
+             stop_range_m=1e-6)
+
+
 def test_bad_configs_and_splits_without_scenes_are_refused(split, tmp_path):
     with pytest.raises(UserError, match="not 'geometric'"):
         config(split["root"], policies=("stage2",))

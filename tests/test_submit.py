@@ -108,6 +108,13 @@ def test_cli_submit_and_score_end_to_end(full_root, tmp_path, capsys):
     assert main(["score", "--data", str(full_root), "--pred", str(pred_path), "--quiet"]) == 0
 
 
+def test_text_keys_beyond_ascii_read_as_the_indexs_utf8_keys(tmp_path):
+    keys = np.array(["caf\u00e9-tower/01_02", "\u5854/03_04"])  # a building named in French, one in Chinese
+    np.savez(tmp_path / "p.npz", heading_deg=np.zeros(2), range_m=np.ones(2), keys=keys, split=np.str_("test"))
+    pred = load_predictions(tmp_path / "p.npz")
+    assert pred.keys.tolist() == [k.encode("utf-8") for k in keys]
+
+
 def test_bad_predictions_file(tmp_path, capsys):
     assert main(["submit", "--data", str(tmp_path), "--pred", str(tmp_path / "none.npz"), "--out", str(tmp_path / "s.zip")]) == 2
     (tmp_path / "p.npz").write_bytes(b"junk")

@@ -11,17 +11,17 @@ import pytest
 from dreamnav_jax.coarse.cues import CueConfig
 from dreamnav_jax.coarse.evaluate import evaluate, evaluate_snapped, snap_predictions
 from dreamnav_jax.coarse.model import CoarseConfig
-from dreamnav_jax.coarse.train import TrainConfig, init_state, train
+from dreamnav_jax.coarse.train import TrainConfig, init_state, load_data, train
 from dreamnav_jax.data.features import FeatureConfig
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.models.resnet import ResNetConfig
 from dreamnav_jax.models.vit import ViTConfig
-from dreamnav_jax.pairuav import geometry
+from dreamnav_jax.pairuav import dataset, geometry, predictions
 from dreamnav_jax.synth import world
 from dreamnav_jax.synth.scene import SceneConfig
 from dreamnav_jax.training import checkpoint_manager, last_validation, restore_latest
 
-from oracles import export_big_vision_npz
+from oracles import assert_drawn_figure, export_big_vision_npz
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +63,7 @@ def test_resumed_run_equals_uninterrupted_run(tiny_root, tmp_path):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
     log = [json.loads(line) for line in (tmp_path / "interrupted" / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log if r["kind"] == "train"] == [1, 2, 3, 4, 5, 6]
-    assert (tmp_path / "straight" / "curves.png").stat().st_size > 1000
+    assert_drawn_figure(tmp_path / "straight" / "curves.png")
     train_records = [r for r in log if r["kind"] == "train"]
     assert all(0 <= r["data_wait_fraction"] <= 1 for r in train_records)
 
@@ -235,12 +235,18 @@ def test_a_lattice_head_run_validates_and_reports_its_head(tiny_root, tmp_path):
     train(config, tmp_path, progress=False)
     record = last_validation(tmp_path)
     assert {"lattice_top1", "lattice_top9", "lattice_top27", "lattice_top54", "lattice_nll", "lattice_ece"} <= set(record)
-    assert 0 <= record["lattice_top1"] <= record["lattice_top9"] <= record["lattice_top54"] <= 1
     logged = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert any("loss_lattice" in r for r in logged if r["kind"] == "train")
     evaluate(config, tmp_path, "val", progress=False)
     metrics_lattice = json.loads((tmp_path / "metrics-val-lattice.json").read_text())
     assert metrics_lattice["lattice_n"] == metrics_lattice["n"] > 0
-    assert (tmp_path / "reliability-val.png").stat().st_size > 1000
+    assert_drawn_figure(tmp_path / "reliability-val.png")
     stored = np.load(tmp_path / "predictions-val-lattice.npz")
-    assert np.all(geometry.label_index(stored["heading_deg"], stored["range_m"]) >= 0)  # every argmax is a legal label
+    argmax = geometry.label_index(stored["heading_deg"], stored["range_m"])
+    assert np.all(argmax >= 0)  # every argmax is a legal label
+    # its top-1 rate is the argmax row's hits, counted here from the stored predictions and the labels
+    val = load_data(config, progress=False, images=False, features=False).val
+    gt, _ = dataset.load_labels(val)
+    heading_deg, range_m = predictions.align(predictions.load_predictions(tmp_path / "predictions-val-lattice.npz"), val)
+    hits = geometry.label_index(heading_deg, range_m) == geometry.label_index(gt[:, 0], gt[:, 1])
+    assert metrics_lattice["lattice_top1"] == pytest.approx(float(np.mean(hits)))

@@ -170,6 +170,11 @@ def test_the_lattice_scores_equal_the_candidates_scores():
     some = rng.choice(211, 12, replace=False)
     scores, _ = warp.warp_scores(source, target, jnp.asarray(labels[some]), hfov_deg=HFOV)
     np.testing.assert_allclose(np.asarray(scores), every[some], rtol=1e-5)
+    # a chunk that does not divide the 2,916 frame pairs: the same scores (the last chunk is padded, then cut)
+    np.testing.assert_allclose(np.asarray(warp.lattice_warp_scores(source, target, hfov_deg=HFOV, chunk=1000)), every,
+                               rtol=1e-6)
+    with pytest.raises(UserError, match="chunk=0"):
+        warp.lattice_warp_scores(source, target, hfov_deg=HFOV, chunk=0)
 
 
 def test_the_field_of_view_fit_recovers_the_renderers():

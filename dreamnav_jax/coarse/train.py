@@ -25,7 +25,7 @@ from dreamnav_jax.data.features import FeatureConfig, load_features
 from dreamnav_jax.data.images import image_cache
 from dreamnav_jax.errors import UserError, check_fields
 from dreamnav_jax.fileio import write_text_atomic
-from dreamnav_jax.pairuav import dataset, metrics
+from dreamnav_jax.pairuav import dataset, geometry, metrics
 
 
 @dataclasses.dataclass(frozen=True)
@@ -176,6 +176,9 @@ def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) ->
     dp = sharding.DataParallel(config.parallel, config.batch_size)  # a batch that cannot split: refused first
     run = training.open_run(config, workdir, RESUMABLE_FIELDS)
     data = load_data(config, progress=progress)
+    if config.coarse.lattice_weight > 0 and sharding.is_main_process():  # the lattice loss weighs off-lattice labels 0
+        geometry.lattice_classes(data.train.heading_deg, data.train.range_m,
+                                 what=f"Stage I's lattice head, on the {len(data.train)} training pairs of {config.data_root}")
     if data.feature_size_px is not None and sharding.is_main_process():
         write_text_atomic(Path(workdir) / INPUTS_NAME, json.dumps(
             {"feature_size_px": [int(v) for v in np.asarray(data.feature_size_px)]}) + "\n")

@@ -81,16 +81,19 @@ def check_camera(root, hfov_deg: float, what: str, split: str = "train") -> None
     """A UserError naming `what` and both values when a data root's recorded camera fit (`fitted_camera`'s file,
     written by `dreamnav fit-fov` and `make demo`) differs from `hfov_deg` by more than `CAMERA_TOLERANCE_DEG`; nothing
     when the data root has no fit recorded."""
-    import json
     from pathlib import Path
 
     from dreamnav_jax.errors import UserError
+    from dreamnav_jax.fileio import read_json
 
     path = Path(root) / f"{split}{CAMERA_FIT_SUFFIX}"
-    try:
-        fitted = float(json.loads(path.read_text())["fit"]["hfov_deg"])
-    except (OSError, ValueError, KeyError, TypeError):
+    if not path.is_file():
         return
+    record = read_json(path, what="the data root's camera fit (dreamnav fit-fov writes it)")
+    try:
+        fitted = float(record["fit"]["hfov_deg"])
+    except (KeyError, TypeError, ValueError):
+        raise UserError(f"{path} holds no fit.hfov_deg; fit the camera again: dreamnav fit-fov --data {root}") from None
     if abs(fitted - float(hfov_deg)) > CAMERA_TOLERANCE_DEG:
         raise UserError(f"{what} assumes a {float(hfov_deg):.2f} deg field of view, but the camera fitted on {root}'s "
                         f"{split} split ({path}) has {fitted:.2f} deg: set world.warp_hfov_deg={fitted:.2f} (and train "

@@ -20,7 +20,6 @@ context tokens are not SD's 768 wide), which keep their initial values and are r
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import re
@@ -33,6 +32,7 @@ import numpy as np
 from flax import nnx
 
 from dreamnav_jax.errors import UserError
+from dreamnav_jax.fileio import parse_json
 from dreamnav_jax.models.ldm_names import LDM_PREFIXES, unet_key_to_ldm, vae_key_to_ldm
 
 KINDS = ("unet", "controlnet", "vae")
@@ -72,10 +72,7 @@ def read_safetensors(path: str | os.PathLike) -> dict[str, np.ndarray]:
         header_len = int.from_bytes(head, "little") if len(head) == 8 else -1
         if not 2 <= header_len <= min(size - 8, 100_000_000):
             raise UserError(f"{path}: not a safetensors file ({size} bytes; its header length reads {header_len})")
-        try:
-            header = json.loads(f.read(header_len))
-        except (UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise UserError(f"{path}: not a safetensors file (its header is not JSON: {e})") from None
+        header = parse_json(f.read(header_len), where=str(path), what="a safetensors file's header")
     if not isinstance(header, dict):
         raise UserError(f"{path}: not a safetensors file (its header is not a JSON object)")
     start = 8 + header_len

@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dreamnav_jax.errors import UserError
+
 NUM_FRAMES = 54
 AZIMUTH_DEG_PER_STEP = 4.0
 START_DISTANCE_M = 256.0
@@ -134,6 +136,20 @@ def label_index(heading_deg, range_m):
     ok = (finite & (legal[index] == d_step) & (xp.abs(-DISTANCE_M_PER_STEP * d_step - range_m) < 1e-3)
           & (xp.abs(wrap180(AZIMUTH_DEG_PER_STEP * d_step - xp.where(finite, heading_deg, 0.0))) < 1e-2))
     return xp.where(ok, index, -1).astype(xp.int32)
+
+
+def lattice_classes(heading_deg, range_m, *, what: str) -> np.ndarray:
+    """`label_index` (N,) of labels (N,) that a classifier over the 211 legal labels trains on. A label off the lattice
+    has no class (−1; its weight is 0): their count is said once, naming `what` (the pairs and who trains on them),
+    and none on the lattice is a UserError, since nothing would be learned."""
+    index = np.asarray(label_index(np.asarray(heading_deg), np.asarray(range_m)))
+    off = int(np.sum(index < 0))
+    if off == len(index):
+        raise UserError(f"{what}: none of its {len(index)} labels is one the protocol's lattice holds (range −0.5 m × "
+                        "a legal step difference, heading 4° × it), so a head over the 211 legal labels learns nothing")
+    if off:
+        print(f"{what}: {off} of {len(index)} labels are off the protocol's lattice and have no class (weight 0)")
+    return index
 
 
 def _lattice_cost(heading_deg, range_m, heading_sigma_deg, range_sigma_m):

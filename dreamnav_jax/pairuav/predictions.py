@@ -46,7 +46,9 @@ def load_predictions(path: str | os.PathLike) -> Predictions:
     if z["keys"].dtype.kind not in "SU" or z["split"].dtype.kind not in "SU":
         raise UserError(f"predictions file {path}: keys and split must be text (bytes or str), not "
                         f"{z['keys'].dtype} and {z['split'].dtype}")
-    pred = Predictions(z["heading_deg"].astype(np.float32), z["range_m"].astype(np.float32), z["keys"].astype(bytes),
+    # text keys are the index's UTF-8 bytes (`PairIndex.keys`), not numpy's ASCII default
+    keys = np.char.encode(z["keys"], "utf-8") if z["keys"].dtype.kind == "U" else z["keys"].astype(bytes)
+    pred = Predictions(z["heading_deg"].astype(np.float32), z["range_m"].astype(np.float32), keys,
                        str(z["split"]))
     if not (pred.heading_deg.shape == pred.range_m.shape == pred.keys.shape) or pred.keys.ndim != 1:
         raise UserError(f"predictions file {path}: heading_deg, range_m and keys must be 1-D of one length")

@@ -312,11 +312,15 @@ def _frame_pair_errors(source, target, hfov_deg, error: str, chunk: int):
     source, target = _pair(source, target)
     error_fn = _error_fn(error)
     _check_concrete(hfov_deg, 0.0, 0.0)
-    heading, range_m, distance, label = (jnp.asarray(x) for x in _frame_pairs())
+    if not (isinstance(chunk, (int, np.integer)) and chunk >= 1):
+        raise UserError(f"warp: chunk={chunk!r} must be a positive whole number of frame pairs")
+    heading, range_m, distance, label = _frame_pairs()
+    pairs = len(label)
+    padded = np.minimum(np.arange(-(-pairs // chunk) * chunk), pairs - 1)  # the last chunk filled with the last pair
     one = lambda h, r, d: error_fn(source, target, h, r, d, hfov_deg)  # noqa: E731
-    errors = jax.lax.map(lambda hrd: jax.vmap(one)(*hrd), (heading.reshape(-1, chunk), range_m.reshape(-1, chunk),
-                                                            distance.reshape(-1, chunk))).reshape(-1)
-    return errors, label
+    errors = jax.lax.map(lambda hrd: jax.vmap(one)(*hrd), tuple(jnp.asarray(x[padded]).reshape(-1, chunk)
+                                                                for x in (heading, range_m, distance)))
+    return errors.reshape(-1)[:pairs], jnp.asarray(label)
 
 
 def lattice_warp_scores(source, target, *, hfov_deg, error: str = "mse", chunk: int = 243):

@@ -26,7 +26,7 @@ from dreamnav_jax import sharding, training
 from dreamnav_jax.data import loader
 from dreamnav_jax.data.images import image_cache, to_signed_unit
 from dreamnav_jax.errors import UserError, check_fields
-from dreamnav_jax.fileio import cached_rows, write_text_atomic
+from dreamnav_jax.fileio import cached_rows, read_json, write_text_atomic
 from dreamnav_jax.models import convert
 from dreamnav_jax.models.vae import VAE, VAEConfig, kl_divergence, sample_posterior
 from dreamnav_jax.pairuav import dataset
@@ -238,10 +238,10 @@ def load_trained(config: VAETrainConfig, workdir: str | Path) -> TrainedVAE:
     if restored is None or not scale_path.is_file():
         raise UserError(f"no finished VAE in {workdir} (checkpoints and {SCALE_RECORD}); train it first "
                         "(dreamnav train-vae)")
+    record = read_json(scale_path, what="the VAE's latent scale record")
     try:
-        record = json.loads(scale_path.read_text())
         scale, scale_step = float(record["scaling_factor"]), int(record["step"])
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+    except (KeyError, TypeError, ValueError) as e:
         raise UserError(f"{scale_path} is damaged ({type(e).__name__}: {e}); delete it and rerun train-vae") from None
     if scale_step != restored[1]:
         raise UserError(f"{scale_path} was measured at step {scale_step}, the newest checkpoint is step {restored[1]} "

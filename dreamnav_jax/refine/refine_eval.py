@@ -232,8 +232,14 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     sigmas = (float(validation["mae_heading_deg"]), float(validation["mae_range_m"]))
     prior_kind = resolve_prior(config.prior, fns.lattice_logprobs is not None, "RefineEvalConfig")
     render_px = int(np.asarray(dataset.load_image(index.image_path(int(index.image_a[0])))).shape[0])
-    scenes = (Path(config.data_root) / f"{config.split}{dataset.TOUR_SUFFIX}" / index.buildings[index.building[rows[0]]]
-              / "scene.json").is_file()
+    tour = Path(config.data_root) / f"{config.split}{dataset.TOUR_SUFFIX}"
+    scene_files = [tour / index.buildings[b] / "scene.json" for b in np.unique(index.building[rows])]
+    missing = [str(path) for path in scene_files if not path.is_file()]
+    scenes = not missing  # every building's (the oracle renders each pair's own), or none: a real split
+    if missing and len(missing) < len(scene_files):
+        raise UserError(f"{config.split}: {len(missing)} of the {len(scene_files)} buildings of the subset have no scene "
+                        f"file ({', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''}), the others have one: "
+                        "a synthetic split with some scenes lost; render it again (dreamnav synth)")
 
     def pair_set(name, loaded, data_index, pair_rows, labels, frames):
         features = loaded.features  # the split's whole feature table, shared by its sub-indices

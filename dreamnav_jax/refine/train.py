@@ -26,7 +26,7 @@ from dreamnav_jax import sharding, training
 from dreamnav_jax.data import loader
 from dreamnav_jax.data.images import image_cache
 from dreamnav_jax.errors import UserError, check_fields
-from dreamnav_jax.fileio import write_text_atomic
+from dreamnav_jax.fileio import read_json, write_text_atomic
 from dreamnav_jax.models import convert
 from dreamnav_jax.models.controlnet import ControlNet
 from dreamnav_jax.models.lora import add_lora
@@ -253,7 +253,8 @@ def check_vae(workdir: Path, vae: autoencoder.TrainedVAE, *, write: bool = False
     `write` records this VAE in a run that has none yet."""
     path = Path(workdir) / VAE_RECORD
     if path.is_file():
-        old = json.loads(path.read_text())
+        old = read_json(path, what="the record of the VAE this world model was trained on")
+        old = old if isinstance(old, dict) else {}
         identity = ("step", "scaling_factor")  # not the path: a moved run folder is the same VAE
         if any(old.get(k) != vae.record()[k] for k in identity):
             raise UserError(f"{workdir} was trained on the VAE {old}, not on {vae.record()}: its latents would not "

@@ -197,14 +197,9 @@ def run_camera(config: VerifierConfig) -> VerifierConfig:
 
 def _pairs(config: VerifierConfig, index, count: int, seed: int):
     rows = dataset.sample_moving_pairs(index, count, seed)
-    truth = np.asarray(geometry.label_index(index.heading_deg[rows], index.range_m[rows]))
-    keep = truth >= 0  # a label off the protocol's lattice has no class among the 211
-    if not keep.all():
-        print(f"verifier: {int((~keep).sum())} of {len(rows)} sampled pairs of {index.split} have a label off the "
-              "protocol's lattice and are left out")
-    if not keep.any():
-        raise UserError(f"verifier: no sampled pair of {index.split} in {index.root} has a label on the protocol's "
-                        "lattice; the verifier's classes are the 211 legal labels")
+    truth = geometry.lattice_classes(index.heading_deg[rows], index.range_m[rows],
+                                     what=f"the verifier's {len(rows)} sampled pairs of {index.split} in {index.root}")
+    keep = truth >= 0  # left out: no class among the 211
     rows, truth = rows[keep], truth[keep]
     return rows, training_candidates(truth, config.negatives, config.near_negatives, np.random.default_rng(seed))
 

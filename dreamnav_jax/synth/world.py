@@ -21,6 +21,7 @@ from dreamnav_jax.errors import UserError
 from dreamnav_jax.fileio import (
     check_plain_name,
     lock_folder,
+    read_json,
     remove_orphaned_partials,
     writable_folder,
     write_text_atomic,
@@ -92,10 +93,7 @@ def load_scene(path: str | Path) -> tuple[Scene, dict]:
     """The scene of a written building again, from its `scene.json`: `(scene, record)` (its capture:
     `load_capture(path, record)`, checked here too)."""
     path = Path(path)
-    try:
-        record = json.loads(path.read_text())
-    except (OSError, ValueError, RecursionError) as e:
-        raise UserError(f"{path} is not a readable scene file ({type(e).__name__}: {str(e)[:200]})") from None
+    record = read_json(path, what="a scene file")
     if not isinstance(record, dict):
         raise UserError(f"{path} is not a scene file: it holds a {type(record).__name__}, not an object")
     options = record.get("scene_options", {})  # absent: a data set written before the options existed
@@ -161,7 +159,8 @@ def synth_split(out: str | Path, *, buildings: int, split: str = "train", style:
     finished = [bid for _, bid, _, _ in plan if dataset.building_complete(out, labelled_split, bid)]
     if finished:  # resuming: a split must not mix image sizes
         scene_file = out / (labelled_split + dataset.TOUR_SUFFIX) / finished[0] / SCENE_FILE
-        written = json.loads(scene_file.read_text()) if scene_file.is_file() else {}
+        written = read_json(scene_file, what="a scene file") if scene_file.is_file() else {}
+        written = written if isinstance(written, dict) else {}
         written_px = written.get("size_px", size_px)
         if written_px != size_px:
             raise UserError(f"{out / labelled_split} was rendered at {written_px} px, not {size_px}; "
