@@ -56,9 +56,11 @@ def _cmd_submit(args) -> int:
         return 0
     if args.pred is None or args.data is None or args.out is None:
         raise UserError("dreamnav submit: give --pred, --data and --out to write a submission, or --check ZIP to validate one")
+    from dreamnav_jax.fileio import output_file
     from dreamnav_jax.pairuav.dataset import load_index
     from dreamnav_jax.pairuav.predictions import align, load_predictions
 
+    output_file(args.out, "submit --out", inputs=[args.pred])
     index = load_index(args.data, args.split, progress=not args.quiet)
     heading, range_m = align(load_predictions(args.pred), index, source=str(args.pred), extra_rows=args.extra_rows)
     out = submit.write_submission(args.out, heading, range_m)
@@ -168,6 +170,7 @@ def _cmd_features(args) -> int:
     import time
 
     from dreamnav_jax.coarse.train import load_data
+    from dreamnav_jax.pairuav.dataset import index_cache_path
 
     config, _ = _experiment(args)
     started = time.perf_counter()
@@ -176,7 +179,7 @@ def _cmd_features(args) -> int:
     print(f"{data.index.pair_dir}: {len(data.index.images)} images cached at {config.coarse.image_px} px, "
           f"{int(f.valid.sum())} keypoints ({f.valid.sum(axis=1).mean():.0f} per image, at most "
           f"{config.features.max_keypoints}; extractor {config.features.extractor}) in {time.perf_counter() - started:.0f} s; "
-          "train-coarse and eval-coarse read them from the cache beside the data")
+          f"train-coarse and eval-coarse read them from the caches in {index_cache_path(data.index.root, data.index.split).parent}")
     return 0
 
 
@@ -313,17 +316,29 @@ def _cmd_predict(args) -> int:
         raise UserError("dreamnav predict: give two image files, SRC TGT (or --pairs FILE of SRC TGT lines)")
     if args.out is not None and args.pairs is None:
         raise UserError("dreamnav predict: --out writes the rows of --pairs; for one pair use --json")
-    pairs = read_pairs_file(args.pairs) if args.pairs else [(args.src, args.tgt)]
-    for src, tgt in pairs:  # every file checked before any model loads
+    listed = read_pairs_file(args.pairs) if args.pairs else [(None, args.src, args.tgt)]
+    pairs = [(src, tgt) for _, src, tgt in listed]
+
+    def where(number: int) -> str:  # what an error about the number-th pair names: its line of the pairs file
+        return f"pairs file {args.pairs}, line {listed[number - 1][0]}: " if args.pairs else ""
+
+    for number, (src, tgt) in enumerate(pairs, 1):  # every file checked before any model loads
         for path in (src, tgt):
             if not Path(path).is_file():
-                raise UserError(f"image {path} " + ("is a folder, not an image file" if Path(path).is_dir()
-                                                    else "does not exist"))
+                raise UserError(f"{where(number)}image {path} " + ("is a folder, not an image file"
+                                                                   if Path(path).is_dir() else "does not exist"))
+    if args.out is not None:  # before the work, not after it: never one of the images or the pairs file
+        from dreamnav_jax.fileio import output_file
+
+        output_file(args.out, "predict --out", inputs=[args.pairs, *(p for pair in pairs for p in pair)])
     predictor = load_predictor(args.run, args.refine, method=args.method, snap=args.snap)
     rows = []
     for number, (src, tgt) in enumerate(pairs, 1):
-        src_image, tgt_image = load_image(src), load_image(tgt)
-        result = predictor(src_image, tgt_image)
+        try:
+            src_image, tgt_image = load_image(src), load_image(tgt)
+            result = predictor(src_image, tgt_image)
+        except UserError as e:
+            raise UserError(f"{where(number)}{e}") from None
         rows.append(result.action)
         if args.json:
             sizes = ((src_image.shape[1], src_image.shape[0]), (tgt_image.shape[1], tgt_image.shape[0]))
@@ -475,7 +490,8 @@ def build_parser() -> argparse.ArgumentParser:
          "SIFT matches) and predicts the label of the orbit frame pair whose model homography is nearest. "
          "Writes into runs/geometric unless --workdir is given."),
         ("features", _cmd_features, "extract and cache a split's SIFT features and model-size images (Stage I's inputs)",
-         "Builds the caches train-coarse and eval-coarse read, beside the data: the split's images at the config's "
+         "Builds the caches train-coarse and eval-coarse read, in <data root>/.dreamnav (or, for a data root this user cannot "
+         "write, in $XDG_CACHE_HOME/dreamnav/<hash of the root>, ~/.cache by default): the split's images at the config's "
          "model size, and its keypoints and descriptors. Optional (training builds them when missing); run it once per "
          "split to see the extraction's time and keypoint counts before training."),
         ("train-vae", _cmd_train_vae, "train Stage II's autoencoder (the world model's VAE) on a split's images",

@@ -68,6 +68,22 @@ def writable_folder(path: str | os.PathLike, what: str) -> Path:
     return path
 
 
+def output_file(path: str | os.PathLike, what: str, *, inputs: Iterable = ()) -> Path:
+    """`path` checked as a file a command is about to write, before any work starts: not an existing folder, not one
+    of the command's `inputs` (the files it reads: an output never replaces them), and in a folder a file can be
+    written to (created if missing)."""
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{what} {path} is a folder; name the file to write")
+    for source in inputs:
+        source = Path(source)
+        same = path.exists() and source.exists() and os.path.samefile(path, source)
+        if same or path.resolve() == source.resolve():
+            raise UserError(f"{what} {path} is {source}, a file this command reads; name another file to write")
+    writable_folder(path.parent, f"the folder of {what}")
+    return path
+
+
 def open_no_follow(path: str | os.PathLike, flags: int, what: str) -> int:
     """`os.open(path, flags | O_NOFOLLOW | O_CREAT)`: a descriptor of a file the tools create or reuse, never of what a
     symbolic link at `path` points to (a copied run folder or data set can carry a link to a user's file, which a

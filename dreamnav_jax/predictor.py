@@ -300,9 +300,9 @@ def predict(src_image, tgt_image, *, coarse_run=None, refine_run=None, method: s
     return load_predictor(coarse_run, refine_run, method=method, snap=snap)(src_image, tgt_image)
 
 
-def read_pairs_file(path: Path) -> list[tuple[Path, Path]]:
-    """The `SRC TGT` lines of a text file (blank lines and `#` comments skipped; paths relative to the file's folder,
-    no spaces in them, or quoted with double quotes)."""
+def read_pairs_file(path: Path) -> list[tuple[int, Path, Path]]:
+    """The `SRC TGT` lines of a text file as (line number, src, tgt) (blank lines and `#` comments skipped; paths
+    relative to the file's folder, no spaces in them, or quoted with double quotes)."""
     import shlex
 
     try:
@@ -319,7 +319,7 @@ def read_pairs_file(path: Path) -> list[tuple[Path, Path]]:
             raise UserError(f"pairs file {path}, line {number}: {e}") from None
         if len(fields) != 2:
             raise UserError(f"pairs file {path}, line {number}: {len(fields)} field(s), not SRC TGT")
-        pairs.append(tuple(p if Path(p).is_absolute() else Path(path).parent / p for p in map(Path, fields)))
+        pairs.append((number, *(p if Path(p).is_absolute() else Path(path).parent / p for p in map(Path, fields))))
     if not pairs:
         raise UserError(f"pairs file {path} names no pair (lines of SRC TGT)")
     return pairs

@@ -116,3 +116,21 @@ def test_format_report_lists_kinds(small_root):
     (small_root / "train/0001/01_02.json").write_text("nope")
     text = format_report(check_data(small_root, progress=False))
     assert "json_parse" in text and "train/0001/01_02.json" in text
+
+
+def test_a_hidden_folder_of_data_and_a_pair_across_two_buildings_are_named(small_root, capsys):
+    import shutil
+
+    from conftest import colour_frames
+
+    dataset.write_building(small_root, "train", "0002", colour_frames([1, 2, 3]))
+    shutil.copytree(small_root / "train" / "0002", small_root / "train" / ".0003")  # a building hidden by its name
+    rewrite(small_root, "01_02.json", image_b="0002/image-02.jpeg")
+    report = check_data(small_root, progress=False)[0]
+    found = {(p.kind, p.path) for p in report.problems}
+    assert ("hidden_folder", "train/.0003") in found and ("cross_building_pair", "train/0001/01_02.json") in found
+    # (0001 now counts 0002's image among its own, so its pairs look incomplete too)
+    assert {p.kind for p in report.problems} == {"hidden_folder", "cross_building_pair", "incomplete_building"}
+    assert main(["check-data", str(small_root), "--quiet"]) == 0  # warnings: the index still loads
+    out = capsys.readouterr().out
+    assert "cross_building_pair" in out and "hidden_folder" in out

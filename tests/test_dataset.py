@@ -89,6 +89,10 @@ def test_read_only_root_caches_in_user_cache(small_root, tmp_path_factory, monke
     assert cache_home in path.parents
     dataset.load_index(small_root, "train", progress=False)
     assert path.is_file()
+    monkeypatch.setenv("HOME", str(cache_home / "home"))
+    for ignored in ("", "relative/cache"):  # the XDG spec: empty or relative values are ignored
+        monkeypatch.setenv("XDG_CACHE_HOME", ignored)
+        assert dataset.index_cache_path(small_root, "train").parents[2] == cache_home / "home" / ".cache"
 
 
 def test_split_by_building(full_root):

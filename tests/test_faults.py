@@ -637,7 +637,7 @@ def test_a_runs_inputs_record_of_a_zero_size_and_a_pairs_file_with_a_byte_order_
     with pytest.raises(UserError, match=r"inputs.json: feature_size_px is \[0, 64\], not \[width, height\]"):
         feature_size_of_run(TrainConfig(name="r", data_root=str(tmp_path)), tmp_path)
     (tmp_path / "pairs.txt").write_bytes("\ufeffa.png b.png\n".encode("utf-8"))
-    assert read_pairs_file(tmp_path / "pairs.txt") == [(tmp_path / "a.png", tmp_path / "b.png")]
+    assert read_pairs_file(tmp_path / "pairs.txt") == [(1, tmp_path / "a.png", tmp_path / "b.png")]
 
 
 def test_a_command_stopped_by_ctrl_c_exits_130(tmp_path):
@@ -659,3 +659,26 @@ def test_a_command_stopped_by_ctrl_c_exits_130(tmp_path):
     err = process.stderr.read()
     assert process.wait(timeout=120) == 130, err[-2000:]
     assert "interrupted" in err and "Traceback" not in err
+
+
+def test_an_output_that_is_an_input_or_a_folder_is_refused_before_any_work_and_the_input_kept(small_root, tmp_path,
+                                                                                              capsys):
+    index = dataset.load_index(small_root, "train", progress=False)
+    src, tgt = index.image_path(int(index.image_a[0])), index.image_path(int(index.image_b[0]))
+    pixels = src.read_bytes()
+    (tmp_path / "pairs.txt").write_text(f"{src} {tgt}\n")
+    (tmp_path / "a_folder").mkdir()
+    for out, message in ((src, "is " + str(src) + ", a file this command reads"),
+                         (tmp_path / "pairs.txt", "a file this command reads"),
+                         (tmp_path / "a_folder", "is a folder; name the file to write")):
+        # the run does not exist: the output is checked before the models load
+        assert main(["predict", "--pairs", str(tmp_path / "pairs.txt"), "--run", str(tmp_path / "no_run"),
+                     "--out", str(out), "--quiet"]) == 2
+        assert message in capsys.readouterr().err
+    assert src.read_bytes() == pixels
+    pred = tmp_path / "pred.npz"
+    predictions.save_predictions(pred, index, np.zeros(len(index)), np.zeros(len(index)))
+    before = pred.read_bytes()
+    assert main(["submit", "--data", str(small_root), "--split", "train", "--pred", str(pred), "--out", str(pred),
+                 "--quiet"]) == 2
+    assert "a file this command reads" in capsys.readouterr().err and pred.read_bytes() == before

@@ -167,7 +167,10 @@ def test_the_readme_real_data_commands_run_end_to_end(real_layout, tmp_path, cap
     # bad input: one line, exit 2
     shutil.copytree(runs / "pairuav_vit_s", tmp_path / "vit_copy")
     (tmp_path / "cut.jpeg").write_bytes((tmp_path / "src.jpeg").read_bytes()[:300])
+    (tmp_path / "cut-pairs.txt").write_text(f"{src} {tgt}\n\ncut.jpeg tgt.png\n")  # the cut image's pair on line 3
     for argv, message in (([tmp_path / "cut.jpeg", tgt, "--run", runs / "pairuav_vit_s"], "cut.jpeg is cut short"),
+                          (["--pairs", tmp_path / "cut-pairs.txt", "--run", runs / "pairuav_vit_s"],
+                           "cut-pairs.txt, line 3: "),
                           ([src, tgt, "--run", tmp_path / "refine_warp"], "records a RefineEvalConfig"),
                           ([src, tgt, "--run", tmp_path / "other_copy"], "holds no config.json"),
                           ([src, tgt, "--run", tmp_path / "vit_copy", "--refine", warp_run], "refines Stage I of")):

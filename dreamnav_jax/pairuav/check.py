@@ -125,6 +125,22 @@ def _check_folders(index: PairIndex) -> list[Problem]:
                 for name in sorted(tours - pairs)]
     problems += [Problem("orphan_tour", f"{pair_dir.name}/{name}", f"has pair files but no image folder "
                          f"{tour_dir.name}/{name}") for name in sorted(pairs - tours)]
+    for folder in (pair_dir, tour_dir):  # skipped by the index, so data put there would be lost without a word
+        for hidden in sorted(p for p in folder.iterdir() if p.is_dir() and p.name.startswith(".")):
+            if any(f.is_file() for f in hidden.rglob("*")):
+                problems.append(Problem("hidden_folder", f"{folder.name}/{hidden.name}", "starts with a dot, so the "
+                                        "index skips it and what it holds; rename it if it holds data"))
+    # the labelled layout names each image by its building folder: a pair's two views are of one building
+    folders = np.array([name.split("/", 1)[0] if "/" in name else "" for name in index.images.tolist()], dtype=str)
+    if len(folders):
+        crossing = np.flatnonzero((folders[index.image_a] != folders[index.image_b])
+                                  & (folders[index.image_a] != "") & (folders[index.image_b] != ""))
+        for i in crossing[:20].tolist():
+            problems.append(Problem("cross_building_pair", index.json_path(i).relative_to(index.root).as_posix(),
+                                    f"pairs {index.images[index.image_a[i]]} with {index.images[index.image_b[i]]}, "
+                                    "an image of another building folder"))
+        if len(crossing) > 20:
+            problems.append(Problem("cross_building_pair", f"{index.split}/", f"... and {len(crossing) - 20} more"))
     root = index.root.resolve()
     for i in range(len(index.images)):
         path = index.image_path(i)

@@ -69,6 +69,8 @@ WARNING_KINDS = {
     "link_outside_root": "image reached through a symlink that leads outside the data root",
     "orphan_tour": "image folder (in S_tour/) without a pair folder (in S/), or the reverse",
     "mixed_labels": "split with labelled and unlabelled pairs",
+    "hidden_folder": "folder whose name starts with a dot (the index skips it) holding pair files or images",
+    "cross_building_pair": "pair whose two images lie in two building folders",
 }
 
 
@@ -451,7 +453,9 @@ def index_cache_path(root: str | os.PathLike, split: str) -> Path:
     local = root / ".dreamnav"
     if os.access(root, os.W_OK) and (not local.exists() or os.access(local, os.W_OK)):
         return local / f"index-{split}.npz"
-    cache_home = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
+    cache_home = os.environ.get("XDG_CACHE_HOME", "")
+    # the XDG spec: a value that is empty or not an absolute path is ignored
+    cache_home = Path(cache_home) if os.path.isabs(cache_home) else Path.home() / ".cache"
     tag = hashlib.sha1(str(root).encode()).hexdigest()[:16]
     return cache_home / "dreamnav" / tag / f"index-{split}.npz"
 
