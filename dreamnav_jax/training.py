@@ -12,6 +12,7 @@ import json
 import math
 import os
 import re
+import sys
 import time
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, NamedTuple, Sequence
@@ -145,10 +146,13 @@ def restore_latest(manager, target: dict, *, step: int | None = None):
             failures.append((candidate, e))
             continue
         for damaged, error in failures:
-            if sharding.is_main_process():
-                moved = _move_aside(manager, damaged)
-                print(f"the checkpoint of step {damaged} cannot be read ({error.__cause__ or error}); moved it to "
-                      f"{moved} and restored step {candidate} instead")
+            if sharding.is_main_process():  # one line, on stderr: `predict --json` keeps its output JSON
+                try:
+                    where = f"moved it to {_move_aside(manager, damaged)}"
+                except OSError as e:  # a read-only run folder: restore the older one anyway
+                    where = f"left it in place ({e.strerror or e})"
+                print(f"note: the checkpoint of step {damaged} cannot be read ({_one_line(error.__cause__ or error)}); "
+                      f"{where} and restored step {candidate} instead", file=sys.stderr)
         if failures:
             sharding.sync("restore_latest: moved aside")
             manager.reload()
@@ -166,10 +170,61 @@ def _restore(manager, target: dict, step: int) -> dict:
     try:
         restored = manager.restore(step, args=ocp.args.Composite(**args))
     except Exception as e:  # orbax and tensorstore raise many kinds: say where, not only what they say
+        _drop_unraisable_reads()
+        differences = _shape_differences(Path(manager.directory) / str(step), target)
+        if differences:
+            raise UserError(f"the checkpoint of step {step} in {manager.directory} holds another model than this config "
+                            f"builds: {'; '.join(differences[:3])}{' ...' if len(differences) > 3 else ''}. The config "
+                            "differs from the one the run was trained with (its config.json edited, or a --set of the "
+                            "model's size): use the run's own config, or train the new size into a new workdir") from e
         raise UserError(f"the checkpoint of step {step} in {manager.directory} cannot be read, or does not fit this "
                         "model, or was written by a version of dreamnav-jax before checkpoints held params and "
                         f"opt_state apart ({type(e).__name__}: {str(e)[:300]}); train into a new workdir") from e
     return {name: restored[name] for name in target}
+
+
+def _drop_unraisable_reads() -> None:
+    """Collects the reads a failed restore left pending, with Python's "Exception ignored in <coroutine>" reports
+    dropped: tensorstore's traceback per array would otherwise follow the one-line message at some later moment."""
+    import gc
+
+    previous = sys.unraisablehook
+    sys.unraisablehook = lambda unraisable: None
+    try:
+        gc.collect()
+    finally:
+        sys.unraisablehook = previous
+
+
+def _one_line(error: BaseException) -> str:
+    """An exception as one short line: its type and its message's first line."""
+    text = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {text[0][:200] if text else ''}"
+
+
+def _shape_differences(folder: Path, target: dict) -> list[str]:
+    """What differs between the arrays a checkpoint holds and `target`'s ("params/x/kernel: (3, 4) there, (3, 5)
+    here", "... only there"), read from the array shapes orbax records (`<item>/_METADATA`); [] when they agree or
+    the record cannot be read (another orbax version: the generic message then)."""
+    out = []
+    for item, tree in target.items():
+        try:
+            record = json.loads((folder / item / "_METADATA").read_text())["tree_metadata"]
+            saved = {tuple(str(k["key"]) for k in entry["key_metadata"]): tuple(entry["value_metadata"]["write_shape"])
+                     for entry in record.values()}
+        except (OSError, ValueError, KeyError, TypeError):
+            return []
+        wanted = {tuple(str(getattr(k, "key", getattr(k, "idx", getattr(k, "name", k)))) for k in path):
+                  tuple(getattr(leaf, "shape", ())) for path, leaf in jax.tree_util.tree_leaves_with_path(tree)}
+        for key in sorted(saved.keys() | wanted.keys()):
+            name = "/".join((item, *key))
+            if key not in wanted:
+                out.append(f"{name} only there")
+            elif key not in saved:
+                out.append(f"{name} only here")
+            elif saved[key] != wanted[key]:
+                out.append(f"{name}: {saved[key]} there, {wanted[key]} here")
+    return out
 
 
 def _move_aside(manager, step: int) -> Path:
@@ -424,7 +479,8 @@ class _QuietSaveThreads:
 
     def filter(self, record) -> bool:
         message = record.getMessage()
-        return not ("background save thread" in message or "Save Finalize thread" in message)
+        return not any(text in message for text in ("background save thread", "Save Finalize thread",
+                                                    "_SignalingThread.run() raised an exception"))
 
 
 def fit(state, train_step: Callable, batches: Iterator[dict], *, start: int, steps: int, batch_size: int,

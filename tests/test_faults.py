@@ -179,8 +179,9 @@ def test_a_damaged_newest_checkpoint_falls_back_to_the_newest_intact_one(tmp_pat
     manager = training.checkpoint_manager(tmp_path)
     restored, step = training.restore_latest(manager, {"params": {"w": jnp.zeros(())}})
     assert step == 2 and float(restored["params"]["w"]) == 2.0
-    out = capsys.readouterr().out
-    assert "the checkpoint of step 4 cannot be read" in out and "restored step 2 instead" in out
+    out, err = capsys.readouterr()
+    assert "the checkpoint of step 4 cannot be read" in err and "restored step 2 instead" in err
+    assert len(err.strip().splitlines()) == 1 and out == ""  # one line, and none on stdout (predict --json's)
     assert (tmp_path / "checkpoints-damaged" / "4").is_dir() and manager.all_steps() == [2]  # kept, out of the way
     training.save_checkpoint(manager, 4, {"params": {"w": jnp.full((), 9.0)}})  # the resumed run saves step 4 again
     manager.wait_until_finished()
@@ -682,3 +683,53 @@ def test_an_output_that_is_an_input_or_a_folder_is_refused_before_any_work_and_t
     assert main(["submit", "--data", str(small_root), "--split", "train", "--pred", str(pred), "--out", str(pred),
                  "--quiet"]) == 2
     assert "a file this command reads" in capsys.readouterr().err and pred.read_bytes() == before
+
+
+def test_a_damaged_checkpoint_in_a_read_only_run_falls_back_in_place(tmp_path, monkeypatch, capsys):
+    _fit(tmp_path, [0.5, 0.4, 0.3, 0.2])  # checkpoints at steps 2 and 4
+    (tmp_path / "checkpoints" / "4" / "params" / "_METADATA").write_bytes(b"")
+
+    def read_only(*args, **kwargs):
+        raise OSError(30, "Read-only file system")
+
+    monkeypatch.setattr(training.os, "replace", read_only)  # we run as root: fake a read-only mount
+    restored, step = training.restore_latest(training.checkpoint_manager(tmp_path), {"params": {"w": jnp.zeros(())}})
+    assert step == 2 and float(restored["params"]["w"]) == 2.0
+    assert "left it in place (Read-only file system) and restored step 2 instead" in capsys.readouterr().err
+
+
+def test_a_config_of_another_model_size_names_the_array_that_differs(tmp_path, capfd):
+    _fit(tmp_path, [0.5, 0.4])
+    manager = training.checkpoint_manager(tmp_path)
+    with pytest.raises(UserError, match=r"holds another model than this config builds: params/w: \(\) there, \(3,\) "
+                                        r"here\. The config differs from the one the run was trained with"):
+        training.restore_latest(manager, {"params": {"w": jnp.zeros((3,))}})
+    assert "Traceback" not in capfd.readouterr().err  # nor tensorstore's reports of the reads it left
+
+
+def test_a_real_full_disk_is_one_line_without_orbaxs_thread_tracebacks(tmp_path, capfd, caplog):
+    """A 600 kB tmpfs (where this machine lets root mount one) that a 1.6 MB checkpoint cannot fit: orbax's save
+    threads log their tracebacks (absl), which `fit` drops beside its one-line error."""
+    import jax
+
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=600k", "tmpfs", str(disk)], capture_output=True).returncode:
+        pytest.skip("this machine does not let the suite mount a small tmpfs")
+    try:
+        manager = training.checkpoint_manager(disk / "run")
+
+        def step(state, batch, i):
+            return {"params": {"w": state["params"]["w"] + 1.0}}, {"loss": jnp.float32(0.5)}
+
+        with pytest.raises(UserError, match=r"could not save step 2 in .*: No space left on device; no checkpoint"):
+            training.fit({"params": {"w": jax.random.normal(jax.random.key(0), (400_000,))}}, step, iter([{}] * 4),
+                         start=0, steps=4, batch_size=1, log_every=1, eval_every=1, checkpoint_every=2,
+                         validate=lambda s: {}, manager=manager, log_path=disk / "run" / "log.jsonl", desc="t",
+                         progress=False)
+        err = capfd.readouterr().err
+        assert "Traceback" not in err and "raised an exception" not in err, err[-3000:]
+        logged = [r.getMessage()[:200] for r in caplog.records if r.levelname == "ERROR"]
+        assert not logged, logged  # what a user's terminal would show (pytest holds the log records)
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], capture_output=True)
