@@ -34,7 +34,7 @@ def main():
     from dreamnav_jax.config import load_experiment
     from dreamnav_jax.models.vae import VAE
     from dreamnav_jax.refine import train as world_train
-    from dreamnav_jax.refine.evaluate import make_imagine
+    from dreamnav_jax.refine.fidelity import make_imagine
     from dreamnav_jax.refine.inference import WorldParams
     from dreamnav_jax.refine.model import make_functions
 

@@ -265,10 +265,10 @@ def _cmd_fit_fov(args) -> int:
 
 
 def _cmd_eval_world(args) -> int:
-    from dreamnav_jax.refine.evaluate import evaluate_world
+    from dreamnav_jax.refine.fidelity import evaluate_world
 
     config, workdir = _experiment(args)
-    from dreamnav_jax.refine.evaluate import HELDOUT
+    from dreamnav_jax.refine.fidelity import HELDOUT
 
     splits = tuple(args.split or ("test_labelled", HELDOUT))
     evaluate_world(config, workdir, splits, pairs=args.pairs, ddim_steps=args.ddim_steps, seed=args.seed,

@@ -108,7 +108,7 @@ class DemoConfig:
     # the world models given eval-world's fidelity test: the paper's build as it is used (after its finetune) and the
     # geometry-aware one (the pretraining phase too, "pretrain", outside the demo's 45 minutes)
     fidelity_models: tuple = ("finetune", "geometry")
-    fidelity_splits: tuple = ("test_labelled", "train_heldout")  # its splits (refine.evaluate.HELDOUT: the latter)
+    fidelity_splits: tuple = ("test_labelled", "train_heldout")  # its splits (refine.fidelity.HELDOUT: the latter)
     fidelity_pairs: int = 16  # eval-world's pairs per split (no self-pair), for each world model
     fidelity_ddim_steps: int = 20
     fidelity_loss_pairs: int = 96  # pairs of the conditioning gains
@@ -278,7 +278,7 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     from dreamnav_jax.coarse.train import train as train_coarse
     from dreamnav_jax.refine import autoencoder
     from dreamnav_jax.refine import train as world_train
-    from dreamnav_jax.refine.evaluate import evaluate_world
+    from dreamnav_jax.refine.fidelity import evaluate_world
     from dreamnav_jax.refine.refine_eval import refine_eval
     from dreamnav_jax.report import write_report
     from dreamnav_jax.servo import servo
@@ -431,9 +431,9 @@ def servo_choice_config(servo_config, choices: dict):
     the most held-out successes among those servo runs (`servo.parse_policy`), with refine-eval's chosen scorer
     settings and, for a posterior, its weight. Returns (config, the choice's record or None when none can run)."""
     from dreamnav_jax.errors import UserError
-    from dreamnav_jax.refine.evaluate import HELDOUT
+    from dreamnav_jax.refine.fidelity import HELDOUT
     from dreamnav_jax.refine.pipeline import ScorerSettings
-    from dreamnav_jax.refine.refine_eval import best_on_heldout
+    from dreamnav_jax.refine.posterior import best_on_heldout
     from dreamnav_jax.servo import REFINED_PREFIX, parse_policy
 
     figures = choices.get("predict_method", {}).get("figures", {})

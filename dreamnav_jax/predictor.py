@@ -104,7 +104,8 @@ class Predictor:
         self.validation = last_validation(self.coarse_run) if needs_sigmas else None
         self.pipeline = None
         if self.method is not None:
-            from dreamnav_jax.refine.pipeline import Pipeline, Plan, ScorerSettings, resolve_prior
+            from dreamnav_jax.refine.pipeline import Pipeline, Plan, ScorerSettings
+            from dreamnav_jax.refine.posterior import resolve_prior
 
             config = self.refine_config
             sigmas = None if self.validation is None else (float(self.validation["mae_heading_deg"]),
@@ -195,7 +196,8 @@ class Predictor:
 
     def _refine(self, src, tgt, stage_i, features, batch, key):
         from dreamnav_jax.coarse import homography
-        from dreamnav_jax.refine.pipeline import Pairs, gaussian_log_prior, pair_keys
+        from dreamnav_jax.refine.pipeline import Pairs, pair_keys
+        from dreamnav_jax.refine.posterior import gaussian_log_prior
 
         method = self.pipeline.plan.method
         geometric, fitted = None, None

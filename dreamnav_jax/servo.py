@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from dreamnav_jax import config as config_lib
+from dreamnav_jax.batches import padded_chunks
 from dreamnav_jax.coarse.train import TrainConfig
 from dreamnav_jax.errors import UserError, check_fields
 from dreamnav_jax.fileio import atomic_path, map_threads, write_text_atomic
@@ -97,7 +98,8 @@ class ServoConfig:
                                 f"{self.likelihood_weight}")
             if self.world is None or self.world_workdir is None:
                 raise UserError(f"ServoConfig.policies: {policy!r} needs world and world_workdir")
-        from dreamnav_jax.refine.pipeline import PRIORS, ScorerSettings
+        from dreamnav_jax.refine.pipeline import ScorerSettings
+        from dreamnav_jax.refine.posterior import PRIORS
 
         ScorerSettings.of(self).check("ServoConfig")
         if self.prior not in PRIORS:
@@ -157,15 +159,6 @@ def extract(images: np.ndarray, feature_config) -> dict:
             "valid": np.stack([r[3] for r in results])}
 
 
-def _padded(n: int, batch: int):
-    """Index chunks of at most `batch`, each padded to `batch` by repeating its last entry: [(chunk, padded)]."""
-    out = []
-    for start in range(0, n, batch):
-        chunk = np.arange(start, min(start + batch, n))
-        out.append((chunk, np.concatenate([chunk, np.full(batch - len(chunk), chunk[-1])])))
-    return out
-
-
 class Policies:
     """The policies of a config, as functions (current views (E, S, S, 3) uint8 at the data's size, episode
     indices (E,)) → actions (E, 2) (heading_deg, range_m); targets and their features are prepared once."""
@@ -215,12 +208,12 @@ class Policies:
 
     def _coarse_batches(self, views, features, episodes):
         """Stage I's batches of the current views (E, S, S, 3) against their episodes' targets: [(chunk, batch)],
-        each batch padded to `config.batch` (`_padded`) and its arrays JAX's."""
+        each batch padded to `config.batch` (`batches.padded_chunks`) and its arrays JAX's."""
         import jax.numpy as jnp
 
         t, current = self.target_features, resize(views, self.coarse_config.coarse.image_px)
         out = []
-        for chunk, padded in _padded(len(views), self.config.batch):
+        for chunk, padded in padded_chunks(len(views), self.config.batch):
             e = episodes[padded]
             batch = {"src_rgb": current[padded], "tgt_rgb": self.targets_coarse[e],
                      "kp_src": features["kp"][padded], "desc_src": features["desc"][padded],
@@ -268,8 +261,8 @@ class Policies:
 
     def _log_prior(self, views, features, episodes, coarse) -> np.ndarray:
         """Stage I's distribution over the 211 labels (E, 211) for the current views: its lattice head, or the
-        Gaussian around its regression (`refine.pipeline.gaussian_log_prior`, as refine-eval's prior)."""
-        from dreamnav_jax.refine.pipeline import gaussian_log_prior, resolve_prior
+        Gaussian around its regression (`refine.posterior.gaussian_log_prior`, as refine-eval's prior)."""
+        from dreamnav_jax.refine.posterior import gaussian_log_prior, resolve_prior
 
         kind = resolve_prior(self.config.prior, self.coarse_fns.lattice_logprobs is not None, "ServoConfig")
         if kind == "gaussian":
@@ -305,7 +298,7 @@ def run_episodes(config: ServoConfig, policy: str, policies: Policies, scenes: d
         views = np.zeros((len(live), render_px, render_px, 3), np.uint8)
         for b in np.unique(building[live]):  # one scene per call, its episodes vmapped in fixed-size chunks
             members = np.flatnonzero(building[live] == b)
-            for chunk, padded in _padded(len(members), config.batch):
+            for chunk, padded in padded_chunks(len(members), config.batch):
                 s = state[live[members[padded]]]
                 images = to_uint8(render_orbit(scenes[b], s[:, 0], s[:, 1], size_px=render_px,
                                                supersample=supersample[b],

@@ -9,7 +9,7 @@ import pytest
 
 from dreamnav_jax import demo
 from dreamnav_jax.pairuav import dataset, geometry, metrics, predictions, submit
-from dreamnav_jax.refine.pipeline import LIKELIHOOD_WEIGHTS
+from dreamnav_jax.refine.posterior import LIKELIHOOD_WEIGHTS
 
 
 def tiny_config() -> demo.DemoConfig:
@@ -74,7 +74,7 @@ def test_the_table_holds_every_row_in_the_papers_order(finished):
 
 
 def test_every_choice_is_recorded_with_the_held_out_figures_it_was_chosen_by(finished):
-    from dreamnav_jax.refine.evaluate import HELDOUT
+    from dreamnav_jax.refine.fidelity import HELDOUT
     from dreamnav_jax.servo import parse_policy
 
     out, _, result = finished
@@ -159,3 +159,24 @@ def test_a_second_run_reuses_the_data_and_the_finished_runs(finished):
     before = log.read_text().count('"kind": "train"')
     train(stage_i, out / stage_i.name, progress=False)  # finished: restored, nothing trained again
     assert log.read_text().count('"kind": "train"') == before
+
+
+def test_the_topk_rows_tool_runs_on_the_demos_posterior_run(finished, tmp_path):
+    """`tools/topk_rows.py` on the demo's refine run with the lattice Stage I: its top-K rows' truth-in-set is what the
+    head's own rank summary says (two computations), and its posterior weights are ones the rows choose among."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
+    import topk_rows
+
+    out, config, _ = finished
+    run = out / demo.experiments(config, out / "data")["refine_posterior"].name
+    topk_rows.main(["--run", str(run), "--out", str(tmp_path), "--pairs", "6", "--batch", "4"])
+    result = json.loads((tmp_path / "topk-rows-test_labelled.json").read_text())
+    assert result["pairs"] + result["self_pairs"] == 6 and result["self_pairs"] == 0
+    for k in topk_rows.KS:
+        row = result["table"][f"warp x top {k}"]
+        assert row["truth_in_candidates"] == pytest.approx(result["prior_summary"][f"lattice_top{k}"])
+        assert result["table"][f"warp x top {k}: posterior"]["likelihood_weight"] in LIKELIHOOD_WEIGHTS
+    assert {"Stage I", "Stage I + snap", "lattice head (argmax)", "warp over all 211 labels"} <= set(result["table"])

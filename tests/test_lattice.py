@@ -118,7 +118,7 @@ def test_refine_eval_methods_parse_and_bad_ones_are_refused():
 
 
 def test_prior_candidates_are_the_priors_best_then_the_geometric_and_warp_estimates():
-    from dreamnav_jax.refine.pipeline import prior_candidates
+    from dreamnav_jax.refine.candidates import prior_candidates
 
     labels = warp.lattice_labels()
     rng = np.random.default_rng(0)
@@ -140,7 +140,7 @@ def test_prior_candidates_are_the_priors_best_then_the_geometric_and_warp_estima
 
 
 def test_the_likelihood_weight_is_chosen_where_it_helps():
-    from dreamnav_jax.refine.pipeline import choose_likelihood_weight
+    from dreamnav_jax.refine.posterior import choose_likelihood_weight
 
     labels = warp.lattice_labels()
     candidates = np.broadcast_to(labels[[0, 50, 150]], (4, 3, 2)).copy()
@@ -157,7 +157,7 @@ def test_the_likelihood_weight_is_chosen_where_it_helps():
 
 
 def test_the_selection_picks_the_least_posterior_objective_and_refuses_a_pair_with_every_candidate_pruned():
-    from dreamnav_jax.refine.pipeline import select
+    from dreamnav_jax.refine.posterior import select
 
     scores = np.array([[3.0, 1.0, 2.0], [1.0, np.inf, 2.0]])
     np.testing.assert_array_equal(select(scores), [1, 0])

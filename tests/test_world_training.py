@@ -21,7 +21,7 @@ from dreamnav_jax.pairuav import dataset, geometry
 from dreamnav_jax.refine import autoencoder
 from dreamnav_jax.refine import train as world_train
 from dreamnav_jax.refine.diffusion import DiffusionConfig
-from dreamnav_jax.refine.evaluate import WRONG_ACTIONS, evaluate_world
+from dreamnav_jax.refine.fidelity import WRONG_ACTIONS, evaluate_world
 from dreamnav_jax.refine.model import TRAINABLE, WorldConfig
 from dreamnav_jax.synth import world
 from dreamnav_jax.synth.scene import SceneConfig
@@ -402,7 +402,7 @@ def test_refine_eval_servo_and_predict_give_one_pair_the_same_candidates_scores_
     world_params = load_world_params(dataclasses.replace(world_cfg, data_root=str(root)), world_dir)
     # every choice is made on the held-out buildings' pairs and recorded with the figures it was made by
     from dreamnav_jax.predictor import best_method
-    from dreamnav_jax.refine.evaluate import HELDOUT
+    from dreamnav_jax.refine.fidelity import HELDOUT
 
     choices = json.loads((tmp_path / "refine" / "refine-test_labelled.json").read_text())["choices"]
     chosen = choices["predict_method"]

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from dreamnav_jax import sharding
-from dreamnav_jax.coarse.train import TrainConfig, lattice_rows, load_data, load_trained, predict_rows
+from dreamnav_jax.coarse.train import TrainConfig, lattice_log_probs, load_data, load_trained, predict_rows
 from dreamnav_jax.data import loader
 from dreamnav_jax.errors import DataError, UserError
 from dreamnav_jax.fileio import write_text_atomic
@@ -89,7 +89,7 @@ def evaluate(config: TrainConfig, workdir: str | Path, split: str = "val", *, pr
     pred = predict_rows(fns, params, source, np.arange(len(index)), config.batch_size, dp)
     result = report(config.name, workdir, split, index, pred) if sharding.is_main_process() else None
     if fns.lattice_logprobs is not None:
-        log_probs = lattice_rows(fns, params, source, np.arange(len(index)), config.batch_size, dp)
+        log_probs = lattice_log_probs(fns, params, source, np.arange(len(index)), config.batch_size, dp)
         if sharding.is_main_process():
             report_lattice(config.name, workdir, split, index, log_probs)
     sharding.sync("eval-coarse: written")

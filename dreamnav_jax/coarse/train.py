@@ -138,7 +138,7 @@ def predict_rows(fns, params, source: loader.PairSource, rows, batch_size: int, 
     return np.zeros((0, 2)) if out is None else out
 
 
-def lattice_rows(fns, params, source: loader.PairSource, rows, batch_size: int,
+def lattice_log_probs(fns, params, source: loader.PairSource, rows, batch_size: int,
                  dp: sharding.DataParallel | None = None) -> np.ndarray:
     """The lattice head's log-probabilities (N, 211) over `geometry.legal_step_differences` for `rows` of a
     source (a run with `CoarseConfig.lattice_weight > 0`)."""
@@ -154,7 +154,7 @@ def validate(fns, params, data: Data, rows, batch_size: int, dp: sharding.DataPa
     gt = np.stack([data.val.heading_deg[rows], data.val.range_m[rows]], 1)
     result = metrics.summarize(pred, gt, data.val.frame_a[rows])
     if fns.lattice_logprobs is not None:
-        result.update(metrics.lattice_summary(lattice_rows(fns, params, source, rows, batch_size, dp), gt))
+        result.update(metrics.lattice_summary(lattice_log_probs(fns, params, source, rows, batch_size, dp), gt))
     return result
 
 

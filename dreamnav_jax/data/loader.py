@@ -11,6 +11,7 @@ from __future__ import annotations
 import grain
 import numpy as np
 
+from dreamnav_jax.batches import padded_chunks
 from dreamnav_jax.data.features import Features
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.pairuav.dataset import PairIndex
@@ -84,10 +85,8 @@ def eval_batches(source, batch_size: int, rows: np.ndarray | None = None):
     """Batches over `rows` (default all pairs) in order; the last batch is padded by repeating its last
     pair, with `weight` 0 on the padding so metrics can drop it."""
     rows = np.arange(len(source)) if rows is None else np.asarray(rows)
-    for start in range(0, len(rows), batch_size):
-        chunk = rows[start:start + batch_size]
-        padded = np.concatenate([chunk, np.repeat(chunk[-1:], batch_size - len(chunk))])
-        items = [source[int(i)] for i in padded]
+    for chunk, padded in padded_chunks(len(rows), batch_size):
+        items = [source[int(i)] for i in rows[padded]]
         batch = {k: np.stack([it[k] for it in items]) for k in items[0]}
         batch["weight"] = (np.arange(batch_size) < len(chunk)).astype(np.float32)
         yield batch

@@ -30,7 +30,7 @@ from dreamnav_jax.fileio import cached_rows, read_json, write_text_atomic
 from dreamnav_jax.models import convert
 from dreamnav_jax.models.vae import VAE, VAEConfig, kl_divergence, sample_posterior
 from dreamnav_jax.pairuav import dataset
-from dreamnav_jax.refine import fidelity
+from dreamnav_jax.refine import image_similarity
 
 SCALE_RECORD = "latent_scale.json"
 
@@ -125,11 +125,11 @@ def validate(graphdef, params, images_uint8, factor: int, batch_size: int) -> di
     for start in range(0, len(images_uint8), batch_size):
         images = to_signed_unit(images_uint8[start:start + batch_size])
         recon = reconstruct(graphdef, params, images)
-        blurred = fidelity.blurred_copy(images, factor)
-        scores["psnr_db"].append(fidelity.psnr_db(recon, images))
-        scores["ssim"].append(fidelity.ssim(recon, images))
-        scores["blur_psnr_db"].append(fidelity.psnr_db(blurred, images))
-        scores["blur_ssim"].append(fidelity.ssim(blurred, images))
+        blurred = image_similarity.blurred_copy(images, factor)
+        scores["psnr_db"].append(image_similarity.psnr_db(recon, images))
+        scores["ssim"].append(image_similarity.ssim(recon, images))
+        scores["blur_psnr_db"].append(image_similarity.psnr_db(blurred, images))
+        scores["blur_ssim"].append(image_similarity.ssim(blurred, images))
     return {k: float(np.mean(np.concatenate([np.asarray(v) for v in vs]))) for k, vs in scores.items()}
 
 

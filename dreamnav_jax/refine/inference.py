@@ -22,7 +22,7 @@ Scorers (lower is better):
       the source warped to each candidate (the gain scorer's best frame and correction) beside the target
       (`refine.verifier`); `params` is its `VerifierParams`, not a world model's;
   "oracle" — a perfect world model: pixel MSE of the candidates' true views (`views=`), which only the
-      synthetic world can render (`refine.evaluate.true_views`); the upper bound at a candidate set.
+      synthetic world can render (`refine.fidelity.true_views`); the upper bound at a candidate set.
 
 `params` is a `WorldParams`: one pytree of the world model's and the VAE's weights, whose static fields
 (graph definitions, scaling factor, diffusion config) travel in its tree structure, so `refine` composes
@@ -194,7 +194,7 @@ def _check_inputs(params: WorldParams | None, src, tgt, candidates, views, score
     if score == "oracle":
         if views is None:
             raise UserError("score='oracle' needs the candidates' true views (views=), which only the synthetic "
-                            "world can render (refine.evaluate.true_views); a real PairUAV split has no scene")
+                            "world can render (refine.fidelity.true_views); a real PairUAV split has no scene")
         if tuple(views.shape[-4:]) != (candidates.shape[-2],) + want:
             raise UserError(f"refine: views have shape {tuple(views.shape)}, not (K, {want}) for K = "
                             f"{candidates.shape[-2]} candidates")

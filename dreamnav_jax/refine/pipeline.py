@@ -32,24 +32,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dreamnav_jax.batches import padded_chunks
 from dreamnav_jax.errors import UserError
-from dreamnav_jax.pairuav import geometry, metrics, warp
-from dreamnav_jax.refine.inference import (
-    DENOISE_SPACES,
-    SCORES,
-    WARP_SCORES,
-    grid_candidates,
-    grid_offsets,
-    lattice_candidates,
-    refine,
-    refine_over_lattice,
-)
+from dreamnav_jax.pairuav import warp
+from dreamnav_jax.refine.candidates import CANDIDATE_SETS, candidate_set, prior_candidates, top_candidates
+from dreamnav_jax.refine.inference import DENOISE_SPACES, SCORES, WARP_SCORES, refine, refine_over_lattice
+from dreamnav_jax.refine.posterior import select
 
-CANDIDATE_SETS = ("grid", "lattice", "hybrid", "all", "prior<K>", "top<K>")
 EVERY_LABEL_SCORES = (*WARP_SCORES, "verify")  # the scorers that take the "all" set (211 labels at once)
-PRIORS = ("auto", "gaussian", "lattice")
-# the likelihood weights the posterior rows choose among on held-out pairs (the prior alone is the scorer "prior")
-LIKELIHOOD_WEIGHTS = tuple(float(w) for w in np.logspace(-2, 5, 36))
 
 
 class Method(NamedTuple):
@@ -252,98 +242,6 @@ class Refined(NamedTuple):
     images: list
 
 
-def select(scores: np.ndarray, log_prior: np.ndarray | None = None, likelihood_weight: float = 1.0) -> np.ndarray:
-    """The chosen candidate's index (N,) of scores (N, K): the least score, or with a log prior (N, K) the least
-    `posterior_objective` (numpy's, as `refine` computes it in JAX). A pair whose every candidate scores +inf (all
-    pruned: a broken scorer) is an error, not a silent index 0; NaN scores (a NaN Stage I action's candidates) pick
-    as numpy's argmin does, and the pair's action stays NaN (`Pipeline`)."""
-    objective = scores if log_prior is None else np.where(np.isinf(scores), np.inf,
-                                                          likelihood_weight * scores - log_prior)
-    hopeless = np.all(objective == np.inf, axis=1)
-    if hopeless.any():
-        raise ValueError(f"refine: every candidate scores +inf for pairs {np.flatnonzero(hopeless)[:8].tolist()}")
-    return np.argmin(objective, axis=1)
-
-
-def choose_likelihood_weight(scores: np.ndarray, log_prior: np.ndarray, candidates: np.ndarray, gt: np.ndarray,
-                             weights=LIKELIHOOD_WEIGHTS) -> tuple[float, dict]:
-    """The weight w of the posterior `w · score − log prior` (`refine.inference.posterior_objective`) that does best on
-    labelled pairs (held-out training buildings, never the test pairs): the most successes (SR polar), then the least
-    mean polar error. scores, log_prior (N, K), candidates (N, K, 2), gt (N, 2). Returns (w, {"sr_polar",
-    "mean_polar_error_m", "selector_accuracy"} of the pairs at w)."""
-    errors = metrics.polar_error_m(candidates.reshape(-1, 2), np.repeat(gt, candidates.shape[1], axis=0))
-    errors = errors.reshape(candidates.shape[:2])
-    results = []
-    for w in weights:
-        picked = errors[np.arange(len(gt)), select(scores, log_prior, w)]
-        stats = {"sr_polar": float(np.mean(picked < metrics.SUCCESS_RADIUS_M)),
-                 "mean_polar_error_m": float(np.mean(picked)),
-                 "selector_accuracy": float(np.mean(np.isclose(picked, errors.min(axis=1), atol=1e-3)))}
-        results.append(((stats["sr_polar"], -round(stats["mean_polar_error_m"], 6)), float(w), stats))
-    best_key = max(key for key, _, _ in results)
-    tied = [(w, stats) for key, w, stats in results if key == best_key]
-    # a few held-out pairs leave a range of weights equally good: its middle (in log terms), not an end of it
-    return tied[len(tied) // 2]
-
-
-def resolve_prior(kind: str, has_head: bool, owner: str) -> str:
-    """"lattice" or "gaussian" for a config's `prior` ("auto": the lattice head where the Stage I run has one)."""
-    if kind not in PRIORS:
-        raise UserError(f"{owner}.prior={kind!r} is not one of {PRIORS}")
-    resolved = kind if kind != "auto" else ("lattice" if has_head else "gaussian")
-    if resolved == "lattice" and not has_head:
-        raise UserError(f"{owner}.prior='lattice', but the Stage I run has no lattice head (CoarseConfig.lattice_weight "
-                        "= 0): use prior='gaussian' or 'auto'")
-    return resolved
-
-
-def gaussian_log_prior(coarse: np.ndarray, sigmas: tuple[float, float]) -> np.ndarray:
-    """A Gaussian around Stage I's regression (N, 2) with its validation MAEs as sigmas: (N, 211) log-probabilities."""
-    return np.asarray(geometry.lattice_log_prior(coarse[:, 0], coarse[:, 1], heading_sigma_deg=sigmas[0],
-                                                 range_sigma_m=sigmas[1]), np.float32)
-
-
-def top_candidates(log_prior: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """The top<K> set: per pair, the K labels of highest prior, best first (ties in label order): (candidates
-    (N, K, 2), their log prior (N, K)) of log-probabilities (N, 211) over `geometry.legal_step_differences`."""
-    order = np.argsort(-log_prior, axis=1, kind="stable")[:, :k]
-    return warp.lattice_labels()[order], np.take_along_axis(log_prior, order, axis=1)
-
-
-def prior_candidates(log_prior: np.ndarray, k: int, *, geometric: np.ndarray, fitted: np.ndarray,
-                     warp_best: np.ndarray, sigmas: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
-    """The prior<K> set: per pair, the K labels of highest prior, then the geometric baseline's estimate snapped to the
-    lattice where it verified a homography (else the prior's (K+1)-th), then the warp's best label over all 211:
-    (candidates (N, K + 2, 2), their log prior (N, K + 2)). Every candidate is a legal label."""
-    labels = warp.lattice_labels()
-    order = np.argsort(-log_prior, axis=1, kind="stable")
-    snapped = np.stack(geometry.snap_to_lattice(geometric[:, 0], geometric[:, 1], heading_sigma_deg=sigmas[0],
-                                                range_sigma_m=sigmas[1]), axis=1)
-    geometric_label = np.where(fitted, geometry.label_index(snapped[:, 0], snapped[:, 1]), -1)
-    geometric_label = np.where(geometric_label >= 0, geometric_label, order[:, k])
-    warp_label = np.asarray(geometry.label_index(warp_best[:, 0], warp_best[:, 1]))
-    warp_label = np.where(warp_label >= 0, warp_label, order[:, min(k + 1, 210)])
-    chosen = np.concatenate([order[:, :k], geometric_label[:, None], warp_label[:, None]], axis=1)
-    return labels[chosen], np.take_along_axis(log_prior, chosen, axis=1)
-
-
-def candidate_set(kind: str, coarse: np.ndarray, *, lattice_k: int, sigmas: tuple[float, float] | None,
-                  geometric: np.ndarray | None = None, fitted: np.ndarray | None = None) -> np.ndarray:
-    """Candidates (N, K, 2) of a set that needs no prior ("grid", "all", "lattice", "hybrid") for Stage I's
-    predictions (N, 2). "hybrid": the lattice's best K − 1 and, where the geometric baseline verified a homography
-    (`fitted`), its estimate (else the lattice's K-th)."""
-    if kind == "grid":
-        return np.asarray(grid_candidates(coarse, grid_offsets()))
-    if kind == "all":
-        return np.broadcast_to(warp.lattice_labels(), (len(coarse),) + warp.lattice_labels().shape)
-    lattice = np.asarray(lattice_candidates(coarse, lattice_k, heading_sigma_deg=sigmas[0], range_sigma_m=sigmas[1]))
-    if kind == "lattice":
-        return lattice
-    out = lattice.copy()
-    out[fitted, -1] = np.asarray(grid_candidates(geometric[fitted], np.zeros((1, 2))))[:, 0]  # wrapped, clipped
-    return out
-
-
 @functools.lru_cache(maxsize=32)
 def compiled_scorer(score: str, scorer: ScorerSettings, hfov_deg: float, every_label: bool, return_images: bool):
     """`refine` of one pair vmapped over a batch and jitted, for (params, src (B, S, S, 3), tgt, candidates
@@ -436,13 +334,11 @@ class Pipeline:
         scores = np.zeros((n, 211) if every_label else candidates.shape[:2], np.float32)
         weight = jnp.float32(plan.likelihood_weight if log_prior is not None else 1.0)
         seconds, shown = 0.0, []
-        batches = range(0, n, size)
+        batches = padded_chunks(n, size)
         if self.progress is not None:  # a label of the pairs ("on test_labelled"), or no progress bar
-            batches = tqdm(batches, desc=f"refine {plan_text(plan)} {self.progress}", leave=False)
-        for number, start in enumerate(batches):
+            batches = tqdm(batches, total=-(-n // size), desc=f"refine {plan_text(plan)} {self.progress}", leave=False)
+        for number, (batch, pad) in enumerate(batches):
             started = time.perf_counter()
-            batch = np.arange(start, min(start + size, n))
-            pad = np.concatenate([batch, np.full(size - len(batch), batch[-1])])  # one compiled shape
             views = None
             if method.score == "oracle":
                 views = jnp.asarray(np.stack([pairs.views(int(i), candidates[i]) for i in pad]))

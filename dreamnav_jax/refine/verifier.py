@@ -29,6 +29,7 @@ import optax
 from flax import nnx, struct
 
 from dreamnav_jax import training
+from dreamnav_jax.batches import padded_chunks
 from dreamnav_jax.data.images import image_cache, to_signed_unit
 from dreamnav_jax.errors import UserError, check_fields
 from dreamnav_jax.pairuav import dataset, geometry, warp
@@ -169,9 +170,8 @@ def pair_set_inputs(index, images, rows, candidates, hfov_deg: float, *, chunk: 
 
     labels = warp.lattice_labels()
     out = None
-    for start in tqdm(range(0, len(rows), chunk), desc=progress, disable=progress is None, leave=False):
-        part = np.arange(start, min(start + chunk, len(rows)))
-        pad = np.concatenate([part, np.full(chunk - len(part), part[-1])])  # one compiled shape
+    for part, pad in tqdm(padded_chunks(len(rows), chunk), total=-(-len(rows) // chunk), desc=progress,
+                          disable=progress is None, leave=False):
         batch = np.asarray(_pair_inputs(jnp.asarray(images[index.image_a[rows[pad]]]),
                                         jnp.asarray(images[index.image_b[rows[pad]]]),
                                         jnp.asarray(labels[candidates[pad]]), jnp.float32(hfov_deg)))

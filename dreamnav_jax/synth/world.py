@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dreamnav_jax.batches import padded_chunks
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.fileio import (
     check_plain_name,
@@ -65,9 +66,8 @@ def render_frames(scene: Scene, frames, size_px: int, supersample: int = 1, capt
     frames = [int(f) for f in frames]
     scene = to_device(scene)
     out = {}
-    for i in range(0, len(frames), FRAMES_PER_CALL):
-        chunk = frames[i:i + FRAMES_PER_CALL]
-        chunk_padded = chunk + [chunk[-1]] * (FRAMES_PER_CALL - len(chunk))  # one compiled batch shape
+    for part, padded in padded_chunks(len(frames), FRAMES_PER_CALL):
+        chunk, chunk_padded = [frames[i] for i in part], [frames[i] for i in padded]
         azimuth, distance = frame_states(capture, scene_seed, chunk_padded)
         images = render_orbit(scene, azimuth, distance, size_px=size_px, supersample=supersample, capture=capture)
         gains = frame_gains(capture, scene_seed, chunk_padded)

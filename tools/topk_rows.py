@@ -4,10 +4,10 @@ weight chosen on held-out training buildings, as refine-eval chooses it), beside
 all 211 labels. The warp of a label does not depend on the other candidates, so each pair's 211 labels are warped
 once and every K is read off them (refine-eval warps each row's candidates again, which is what its s/pair counts).
 
-    .venv/bin/python tools/lattice_rows.py --config experiments/synth_refine_posterior.py --out runs/demo/lattice_rows
+    .venv/bin/python tools/topk_rows.py --config experiments/synth_refine_posterior.py --out runs/demo/topk_rows
 
 Self-pairs (an image with itself: action (0°, 0 m)) are left out of the table and reported apart. Writes
-`<out>/lattice-rows-<split>.json` and `.txt`.
+`<out>/topk-rows-<split>.json` and `.txt`.
 """
 
 from __future__ import annotations
@@ -16,44 +16,41 @@ import argparse
 import dataclasses
 import json
 import sys
-import time
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from dreamnav_jax.coarse.evaluate import snap_predictions
 from dreamnav_jax.coarse.train import load_data, load_trained, predict_rows
-from dreamnav_jax.config import load_experiment
+from dreamnav_jax.config import load_experiment, load_recorded
 from dreamnav_jax.data import loader
+from dreamnav_jax.data.fov import camera_hfov
 from dreamnav_jax.data.images import image_cache
 from dreamnav_jax.fileio import write_text_atomic
 from dreamnav_jax.pairuav import dataset, metrics, warp
-from dreamnav_jax.refine.inference import refine_over_lattice
-from dreamnav_jax.refine.pipeline import choose_likelihood_weight, select
-from dreamnav_jax.refine.refine_eval import _paired_interval, per_pair_errors, stage_one_log_prior
+from dreamnav_jax.refine.pipeline import Pairs, Pipeline, Plan, ScorerSettings, pair_keys
+from dreamnav_jax.refine.posterior import (
+    candidate_errors,
+    choose_likelihood_weight,
+    select,
+    selection_figures,
+    stage_one_log_prior,
+)
+from dreamnav_jax.refine.refine_report import comparison_table
 from dreamnav_jax.training import last_validation
 
 KS = (9, 27, 54)
 
 
-def warp_scores(index, rows: np.ndarray, images: np.ndarray, hfov_deg: float, batch: int) -> tuple[np.ndarray, float]:
-    """The warp's scores (N, 211) of every legal label for the pairs `rows`, and the seconds per pair (no compile)."""
-    from tqdm.auto import tqdm
-
-    run = jax.jit(lambda s, t: refine_over_lattice(s, t, hfov_deg=hfov_deg).scores)
-    out = np.zeros((len(rows), 211), np.float32)
-    seconds = 0.0
-    for number, start in enumerate(tqdm(range(0, len(rows), batch), desc="warp over 211 labels", leave=False)):
-        part = np.arange(start, min(start + batch, len(rows)))
-        pad = np.concatenate([part, np.full(batch - len(part), part[-1])])
-        a, b = images[index.image_a[rows[pad]]], images[index.image_b[rows[pad]]]
-        if number == 0:
-            jax.block_until_ready(run(a, b))
-        started = time.perf_counter()
-        out[part] = np.asarray(run(a, b))[: len(part)]
-        seconds += time.perf_counter() - started
-    return out, seconds / max(len(rows), 1)
+def lattice_warp_scores_of(index, rows: np.ndarray, images: np.ndarray, hfov_deg: float,
+                           batch: int) -> tuple[np.ndarray, float]:
+    """The warp's scores (N, 211) of every legal label for the pairs `rows` (refine's pipeline, method "warp/all"), and
+    the seconds per pair (no compile)."""
+    pairs = Pairs(images, index.image_a[rows], index.image_b[rows], np.zeros((len(rows), 2), np.float32),
+                  pair_keys(0, rows))
+    result = Pipeline(Plan.build("warp/all", ScorerSettings(), hfov_deg=hfov_deg), batch_pairs=batch,
+                      progress="over 211 labels")(pairs)
+    return result.scores, result.seconds_per_pair
 
 
 def stage_one(config, coarse_config, split: str | None, rows_of, progress: bool):
@@ -75,29 +72,36 @@ def stage_one(config, coarse_config, split: str | None, rows_of, progress: bool)
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--config", required=True, help="a refine-eval experiment with a lattice Stage I")
+    given = parser.add_mutually_exclusive_group(required=True)
+    given.add_argument("--config", help="a refine-eval experiment with a lattice Stage I")
+    given.add_argument("--run", help="a refine-eval run folder (its recorded config.json), e.g. the demo's")
     parser.add_argument("--data", default=None, help="data root (default: the config's)")
     parser.add_argument("--split", default=None, help="a labelled split (default: the config's)")
-    parser.add_argument("--out", required=True, help="folder for lattice-rows-<split>.json and .txt")
+    parser.add_argument("--out", required=True, help="folder for topk-rows-<split>.json and .txt")
     parser.add_argument("--pairs", type=int, default=0, help="a seeded sample of this many pairs (0: the whole split)")
     parser.add_argument("--batch", type=int, default=8)
     args = parser.parse_args(argv)
-    config = load_experiment(args.config, data_root=args.data)
+    if args.run is not None:
+        from dreamnav_jax.refine.refine_eval import RefineEvalConfig
+
+        config = load_recorded(Path(args.run), RefineEvalConfig, data_root=args.data)
+    else:
+        config = load_experiment(args.config, data_root=args.data)
     split = args.split or config.split
     coarse_config = dataclasses.replace(config.coarse, data_root=config.data_root)
-    hfov_deg = config.world.world.warp_hfov_deg
+    hfov_deg = camera_hfov(config.world)  # the world model's camera, else the data's fit (never the renderer's)
 
     index, rows, coarse, log_prior, gt, frames = stage_one(
         config, coarse_config, split,
         lambda ix: dataset.sample_moving_pairs(ix, args.pairs, config.seed) if args.pairs else np.arange(len(ix)),
         progress=True)
     images = image_cache(index, config.world.image_px, progress=True)
-    scores, seconds_per_pair = warp_scores(index, rows, images, hfov_deg, args.batch)
+    scores, seconds_per_pair = lattice_warp_scores_of(index, rows, images, hfov_deg, args.batch)
     val_index, val_rows, _, val_prior, val_gt, _ = stage_one(
         config, coarse_config, None, lambda ix: dataset.sample_moving_pairs(ix, config.val_pairs, config.seed + 2),
         progress=True)
     val_images = image_cache(val_index, config.world.image_px, progress=True)
-    val_scores, _ = warp_scores(val_index, val_rows, val_images, hfov_deg, args.batch)
+    val_scores, _ = lattice_warp_scores_of(val_index, val_rows, val_images, hfov_deg, args.batch)
 
     labels = warp.lattice_labels()
     order, val_order = np.argsort(-log_prior, axis=1, kind="stable"), np.argsort(-val_prior, axis=1, kind="stable")
@@ -111,27 +115,19 @@ def main(argv=None) -> None:
         weight, val_stats = choose_likelihood_weight(take(val_scores, val_order), take(val_prior, val_order),
                                                      labels[val_order[:, :k]], val_gt)
         posterior = select(take(scores, order), take(log_prior, order), weight)
-        errors = metrics.polar_error_m(candidates.reshape(-1, 2), np.repeat(gt, k, axis=0)).reshape(-1, k)
+        errors = candidate_errors(candidates, gt)
         for name, picked in ((f"warp x top {k}", chosen), (f"warp x top {k}: posterior", posterior)):
             predictions[name] = candidates[np.arange(len(rows)), picked]
-            extra[name] = {"truth_in_candidates": float(np.mean(errors.min(axis=1) < 1e-3)),
-                           "selector_accuracy": float(np.mean(np.isclose(errors[np.arange(len(rows)), picked],
-                                                                         errors.min(axis=1), atol=1e-3)))}
+            extra[name] = selection_figures(errors, errors[np.arange(len(rows)), picked])
         extra[f"warp x top {k}: posterior"].update(likelihood_weight=weight, **{f"val_{s}": v for s, v in
                                                                              val_stats.items()})
     predictions["warp over all 211 labels"] = labels[np.argmin(scores, axis=1)]
 
     moving = index.image_a[rows] != index.image_b[rows]
-    rng = np.random.default_rng(config.seed + 1)
-    base = per_pair_errors(coarse[moving], gt[moving])
-    table, self_pairs = {}, {}
+    table = comparison_table({name: pred[moving] for name, pred in predictions.items()}, gt[moving], frames[moving],
+                             extra, rng=np.random.default_rng(config.seed + 1), resamples=2000)
+    self_pairs = {}
     for name, pred in predictions.items():
-        row = metrics.summarize(pred[moving], gt[moving], frames[moving])
-        row.update(extra.get(name, {}))
-        if name != "Stage I":
-            ours = per_pair_errors(pred[moving], gt[moving])
-            row["vs_stage1_95"] = {m: _paired_interval(ours[m], base[m], rng, 2000) for m in base}
-        table[name] = row
         if (~moving).any():
             self_pairs[name] = float(np.mean(metrics.polar_error_m(pred[~moving], gt[~moving])
                                              < metrics.SUCCESS_RADIUS_M))
@@ -157,8 +153,8 @@ def main(argv=None) -> None:
     text = "\n".join(lines)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out / f"lattice-rows-{split}.json", json.dumps(result, indent=2) + "\n")
-    write_text_atomic(out / f"lattice-rows-{split}.txt", text + "\n")
+    write_text_atomic(out / f"topk-rows-{split}.json", json.dumps(result, indent=2) + "\n")
+    write_text_atomic(out / f"topk-rows-{split}.txt", text + "\n")
     print(text)
 
 
