@@ -36,7 +36,7 @@ def main():
         dataset.load_index(root, "train", progress=False)
         warm_s = time.perf_counter() - t
         t = time.perf_counter()
-        dataset._fingerprint(root / "train")
+        dataset.split_fingerprint(root / "train")
         walk_s = time.perf_counter() - t
         size_mb = dataset.index_cache_path(root, "train").stat().st_size / 1e6
         assert len(index) == n

@@ -69,3 +69,31 @@ def test_no_run_time_path_reads_the_renderers_field_of_view(tmp_path):
     (tmp_path / "synth").mkdir()
     (tmp_path / "synth" / "c.py").write_text("from dreamnav_jax.pairuav.geometry import HFOV_DEG\n")
     assert renderer_camera_reads(tmp_path) == ["b.py:1", "refine/a.py:2"]
+
+
+def private_cross_imports(folders) -> list[str]:
+    """'<file>:<line> <name>' where a module of the project uses another module's private name: `from m import _x`,
+    or `m._x` with `m` a project module it imported (tests may; the package, tools and benchmarks may not)."""
+    found = []
+    for folder in folders:
+        for path in sorted(folder.rglob("*.py")):
+            tree = ast.parse(path.read_text())
+            modules = set()  # local names bound to project modules
+            for node in ast.walk(tree):
+                if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("dreamnav_jax"):
+                    for alias in node.names:
+                        if alias.name.startswith("_") and not alias.name.startswith("__"):
+                            found.append(f"{path.name}:{node.lineno} {node.module}.{alias.name}")
+                        modules.add(alias.asname or alias.name)  # maybe a module (from pkg import module)
+                elif isinstance(node, ast.Import):
+                    modules.update(a.asname or a.name.split(".")[0] for a in node.names if a.name.startswith("dreamnav_jax"))
+            for node in ast.walk(tree):
+                if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in modules
+                        and node.attr.startswith("_") and not node.attr.startswith("__")):
+                    found.append(f"{path.name}:{node.lineno} {node.value.id}.{node.attr}")
+    return found
+
+
+def test_no_module_uses_another_modules_private_names():
+    root = PACKAGE.parent
+    assert not private_cross_imports([PACKAGE, root / "tools", root / "benchmarks"])

@@ -238,7 +238,7 @@ def _check_split_dirs(root: Path, split: str) -> None:
             raise DataError(f"{root}: no folder {folder.name}/ for split {split!r}; {hint}")
 
 
-def _fingerprint(pair_dir: Path) -> str:
+def split_fingerprint(pair_dir: Path) -> str:
     """A hash of the folders under a pair folder and their mtimes: it changes when a pair file is
     added, removed or renamed (editors and our writer replace files by rename), without a stat per file.
 
@@ -391,7 +391,7 @@ def scan_split(root: str | os.PathLike, split: str, *, progress: bool = True) ->
     """Parses every pair file of a split. Returns the index of the well-formed pairs and all problems found."""
     root = Path(root)
     _check_split_dirs(root, split)
-    fingerprint = _fingerprint(root / split)  # before listing: a change made during the scan shows next time
+    fingerprint = split_fingerprint(root / split)  # before listing: a change made during the scan shows next time
     groups = _list_groups(root / split)
     jobs = [(str(root), split, group, stems) for group, stems in groups]
     n_files = sum(len(s) for _, _, _, s in jobs)
@@ -469,7 +469,7 @@ def load_index(root: str | os.PathLike, split: str, *, rebuild: bool = False, pr
     _check_split_dirs(root, split)
     cache = index_cache_path(root, split)
     if not rebuild and cache.exists():
-        fingerprint = _fingerprint(root / split)
+        fingerprint = split_fingerprint(root / split)
         try:
             index = PairIndex.load(cache, root)
             if index.fingerprint == fingerprint and index.split == split:

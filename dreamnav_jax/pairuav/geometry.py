@@ -36,7 +36,7 @@ MAX_ABS_HEADING_DEG = 180.0
 MAX_ABS_RANGE_M = DISTANCE_M_PER_STEP * (5 * (NUM_FRAMES - 2) + 4)  # 132 m: frame 1 to frame 54
 
 
-def _xp(*xs):
+def array_module(*xs):
     """jax.numpy if any input is a JAX array (tracers included), else numpy."""
     return jnp if any(isinstance(x, jax.Array) for x in xs) else np
 
@@ -59,7 +59,7 @@ def frame_step(frame):
     Args: frame: int array (...), values in 1..54.
     Returns: int array (...).
     """
-    xp = _xp(frame)
+    xp = array_module(frame)
     if xp is np:
         frame = _check_frames(frame, "frame").astype(np.int64)
     else:
@@ -70,7 +70,7 @@ def frame_step(frame):
 
 def step_state(step):
     """Orbit state at a (possibly fractional) step: `(azimuth_deg, distance_m)`, azimuth unwrapped."""
-    xp = _xp(step)
+    xp = array_module(step)
     step = xp.asarray(step)
     return AZIMUTH_DEG_PER_STEP * step, START_DISTANCE_M - DISTANCE_M_PER_STEP * step
 
@@ -86,7 +86,7 @@ def wrap180(angle_deg):
     wrap180(190) = −170, wrap180(180) = 180, wrap180(−180) = −180, wrap180(540) = 180. Being odd,
     it keeps `label(b, a) = −label(a, b)` exact, and both −180 and +180 occur, as in the published labels.
     """
-    xp = _xp(angle_deg)
+    xp = array_module(angle_deg)
     a = xp.asarray(angle_deg)
     r = a - 360.0 * xp.floor((a + 180.0) / 360.0)
     # XLA may divide by multiplying with 1/360, which is off by an ulp on the boundaries: clean up with
@@ -102,7 +102,7 @@ def pair_label(frame_a, frame_b):
     With `D = frame_step(b) − frame_step(a)`: heading = wrap180(4·D) in [−180, 180] degrees, and
     range = −0.5·D in [−132, 132] metres, negative when the target is later (lower, closer) in the flight.
     """
-    xp = _xp(frame_a, frame_b)
+    xp = array_module(frame_a, frame_b)
     d_step = frame_step(frame_b) - frame_step(frame_a)
     return wrap180(AZIMUTH_DEG_PER_STEP * d_step), -DISTANCE_M_PER_STEP * xp.asarray(d_step)
 
@@ -127,7 +127,7 @@ def label_index(heading_deg, range_m):
     """The index (...) int32 into `legal_step_differences` of labels (heading_deg, range_m) (...), numpy or JAX; −1
     where a label is not one the protocol can give (its range is not −0.5·D of a legal D, or its heading is not
     wrap180(4·D) to within 0.01°, or it is not finite). The class a lattice head is trained on."""
-    xp = _xp(heading_deg, range_m)
+    xp = array_module(heading_deg, range_m)
     heading_deg, range_m = xp.asarray(heading_deg, dtype=xp.float32), xp.asarray(range_m, dtype=xp.float32)
     legal = xp.asarray(legal_step_differences(), dtype=xp.float32)
     finite = xp.isfinite(heading_deg) & xp.isfinite(range_m)
@@ -154,7 +154,7 @@ def lattice_classes(heading_deg, range_m, *, what: str) -> np.ndarray:
 
 def _lattice_cost(heading_deg, range_m, heading_sigma_deg, range_sigma_m):
     """(the legal D (211,) as floats, the cost of each for each prediction (..., 211))."""
-    xp = _xp(heading_deg, range_m)
+    xp = array_module(heading_deg, range_m)
     d_step = xp.asarray(legal_step_differences(), dtype=xp.float32)
     heading_deg, range_m = xp.asarray(heading_deg)[..., None], xp.asarray(range_m)[..., None]
     cost = ((wrap180(AZIMUTH_DEG_PER_STEP * d_step - heading_deg) / heading_sigma_deg) ** 2
@@ -167,7 +167,7 @@ def lattice_hypotheses(heading_deg, range_m, k: int, *, heading_sigma_deg, range
     and (..., k) range_m. k in 1..211; numpy or JAX (jit-safe). Not part of the paper: Stage II's lattice
     candidates, which can fix a wrong turn where a grid of ±10° around the prediction cannot. NaN where the
     prediction is not finite."""
-    xp = _xp(heading_deg, range_m)
+    xp = array_module(heading_deg, range_m)
     if not 1 <= k <= len(legal_step_differences()):
         raise ValueError(f"k={k} must lie in 1..{len(legal_step_differences())}")
     d_step, cost = _lattice_cost(heading_deg, range_m, heading_sigma_deg, range_sigma_m)
@@ -181,7 +181,7 @@ def lattice_log_prior(heading_deg, range_m, *, heading_sigma_deg, range_sigma_m)
     """The snap's metric as a distribution: log-probabilities (..., 211) over `legal_step_differences` of
     independent Gaussian errors around a prediction, log softmax(−cost / 2). numpy or JAX. A regression head's
     prior over the labels (the lattice head gives its own)."""
-    xp = _xp(heading_deg, range_m)
+    xp = array_module(heading_deg, range_m)
     _, cost = _lattice_cost(heading_deg, range_m, heading_sigma_deg, range_sigma_m)
     logits = -0.5 * cost
     top = xp.max(logits, axis=-1, keepdims=True)
@@ -201,7 +201,7 @@ def snap_to_lattice(heading_deg, range_m, *, heading_sigma_deg, range_sigma_m):
     Args: heading_deg, range_m: arrays (...), numpy or JAX (jit-safe). Returns: the snapped pair, (...) each;
     NaN where the prediction is not finite.
     """
-    xp = _xp(heading_deg, range_m)
+    xp = array_module(heading_deg, range_m)
     d_step, cost = _lattice_cost(heading_deg, range_m, heading_sigma_deg, range_sigma_m)
     best = d_step[xp.argmin(cost, axis=-1)]
     # argmin would turn a NaN prediction into the first lattice point; a NaN stays NaN
@@ -225,7 +225,7 @@ def apply_action(state, heading_deg, range_m):
 def camera_position(azimuth_deg, distance_m, *, pitch_deg: float = PITCH_DEG, distance_model: str = DISTANCE_MODEL):
     """3-D camera position (..., 3) in metres for an orbit state, aim point at the origin. The protocol's camera by
     default; the synthetic world can render with another (`synth.capture.Capture`), which the pipeline is not told."""
-    xp = _xp(azimuth_deg, distance_m)
+    xp = array_module(azimuth_deg, distance_m)
     az = xp.deg2rad(xp.asarray(azimuth_deg, dtype=float) if xp is np else azimuth_deg)
     distance_m = xp.asarray(distance_m)
     pitch = np.deg2rad(pitch_deg)
@@ -245,7 +245,7 @@ def look_at(position, target=(0.0, 0.0, 0.0)):
     Columns are the camera's x (right), y (down) and z (forward) axes in world coordinates; the camera
     has no roll (its x axis is horizontal). Undefined when looking straight down.
     """
-    xp = _xp(position, target)
+    xp = array_module(position, target)
     position, target = xp.asarray(position, dtype=float), xp.asarray(target, dtype=float)
     forward = target - position
     forward = forward / xp.linalg.norm(forward, axis=-1, keepdims=True)
@@ -273,7 +273,7 @@ def project(points_world, position, world_from_camera, intrinsics):
 
     Pixel (0, 0) is the top-left corner of the top-left pixel, so the image centre is (W/2, H/2).
     """
-    xp = _xp(points_world, position, world_from_camera)
+    xp = array_module(points_world, position, world_from_camera)
     camera = xp.einsum("...ji,...j->...i", world_from_camera, points_world - position)
     depth = camera[..., 2]
     pixel = xp.einsum("ij,...j->...i", xp.asarray(intrinsics), camera)
@@ -286,7 +286,7 @@ def apply_homography(H, points):
     A point sent to infinity (w ≈ 0) lands very far away rather than at NaN, so distances to it stay
     comparable (a RANSAC inlier test simply fails).
     """
-    xp = _xp(H, points)
+    xp = array_module(H, points)
     H, points = xp.asarray(H), xp.asarray(points)
     mapped = xp.einsum("...ij,kj->...ki", H[..., :, :2], points) + H[..., None, :, 2]
     w = mapped[..., 2:]

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from dreamnav_jax.pairuav import geometry
-from dreamnav_jax.pairuav.geometry import _xp
+from dreamnav_jax.pairuav.geometry import array_module
 
 SUCCESS_RADIUS_M = 10.0
 # The challenge's scoring code is not public, and self-pairs (label 0) would divide by zero. These
@@ -21,20 +21,20 @@ DISTANCE_FLOOR_M = 1.0
 
 def heading_error_deg(pred_heading_deg, gt_heading_deg):
     """|wrap180(pred − gt)|, in [0, 180] degrees."""
-    xp = _xp(pred_heading_deg, gt_heading_deg)
+    xp = array_module(pred_heading_deg, gt_heading_deg)
     return xp.abs(geometry.wrap180(xp.asarray(pred_heading_deg) - gt_heading_deg))
 
 
 def polar_endpoint(heading_deg, range_m):
     """The end point (..., 2) `(r·cos h, r·sin h)` that the benchmark's baseline code scores."""
-    xp = _xp(heading_deg, range_m)
+    xp = array_module(heading_deg, range_m)
     h = xp.deg2rad(xp.asarray(heading_deg))
     return xp.stack([range_m * xp.cos(h), range_m * xp.sin(h)], axis=-1)
 
 
 def polar_error_m(pred, gt):
     """Distance (N,) between predicted and true polar end points, metres."""
-    xp = _xp(pred, gt)
+    xp = array_module(pred, gt)
     pred, gt = xp.asarray(pred), xp.asarray(gt)
     delta = polar_endpoint(pred[..., 0], pred[..., 1]) - polar_endpoint(gt[..., 0], gt[..., 1])
     return xp.linalg.norm(delta, axis=-1)
@@ -46,7 +46,7 @@ def terminal_error_3d_m(pred, gt, source_frame):
     Both actions start from the source frame's orbit state (`geometry.orbit_state`), so this is the
     paper's terminal position error under the orbit model. Source frames must lie in 1..54.
     """
-    xp = _xp(pred, gt, source_frame)
+    xp = array_module(pred, gt, source_frame)
     pred, gt = xp.asarray(pred), xp.asarray(gt)
     state = geometry.orbit_state(source_frame)
     end_pred = geometry.camera_position(*geometry.apply_action(state, pred[..., 0], pred[..., 1]))
@@ -61,7 +61,7 @@ def relative_errors(pred, gt, *, angle_floor_deg=ANGLE_FLOOR_DEG, distance_floor
     distance_rel = |Δr| / max(|gt_r|, distance_floor_m).
     Returns: (angle_rel (N,), distance_rel (N,)).
     """
-    xp = _xp(pred, gt)
+    xp = array_module(pred, gt)
     pred, gt = xp.asarray(pred), xp.asarray(gt)
     angle_den = xp.maximum(xp.mod(gt[..., 0], 360.0), angle_floor_deg)
     distance_den = xp.maximum(xp.abs(gt[..., 1]), distance_floor_m)
@@ -80,7 +80,7 @@ def summarize(pred, gt, source_frame=None, *, success_radius_m=SUCCESS_RADIUS_M,
     (fractions in [0, 1]; sr_3d NaN without known source frames), terminal_error_3d_m (mean),
     angle_rel, distance_rel and challenge_score (= mean of (angle_rel + distance_rel) / 2, lower is better).
     """
-    xp = _xp(pred, gt, source_frame)
+    xp = array_module(pred, gt, source_frame)
     pred, gt = xp.asarray(pred), xp.asarray(gt)
     if pred.shape != gt.shape or pred.ndim != 2 or pred.shape[-1] != 2:
         raise ValueError(f"pred and gt must both be (N, 2) (heading_deg, range_m); got {pred.shape} and {gt.shape}")
