@@ -42,6 +42,7 @@ import numpy as np
 from dreamnav_jax import config as config_lib
 from dreamnav_jax.batches import padded_chunks
 from dreamnav_jax.coarse.train import TrainConfig
+from dreamnav_jax.data.images import resize_images
 from dreamnav_jax.errors import UserError, check_fields
 from dreamnav_jax.fileio import atomic_path, map_threads, write_text_atomic
 from dreamnav_jax.pairuav import dataset, geometry
@@ -139,16 +140,6 @@ def as_captured(images: np.ndarray, quality: int = CAPTURE_QUALITY) -> np.ndarra
     return np.stack([one(image) for image in images])
 
 
-def resize(images: np.ndarray, size_px: int) -> np.ndarray:
-    """(N, S, S, 3) uint8 → (N, size_px, size_px, 3), as the image cache resizes (`data.images.image_cache`)."""
-    import cv2
-
-    if images.shape[1] == size_px:
-        return images
-    interpolation = cv2.INTER_AREA if images.shape[1] > size_px else cv2.INTER_LINEAR
-    return np.stack([cv2.resize(image, (size_px, size_px), interpolation=interpolation) for image in images])
-
-
 def extract(images: np.ndarray, feature_config) -> dict:
     """Padded features of images (N, S, S, 3) as loader-batch arrays: keypoints (N, K, 2), descriptors, valid."""
     from dreamnav_jax.data.features import extract_padded
@@ -180,7 +171,7 @@ class Policies:
         self.coarse_fns, self.coarse_params = load_trained(self.coarse_config, config.coarse_workdir, self.feature_size)
         self.targets = targets
         self.target_features = extract(targets, self.coarse_config.features)
-        self.targets_coarse = resize(targets, self.coarse_config.coarse.image_px)
+        self.targets_coarse = resize_images(targets, self.coarse_config.coarse.image_px)
         self.baseline = homography.GeometricBaseline(render_px, render_px, self.hfov_deg)
         self.world_params = None
         if any(p.startswith(REFINED_PREFIX) for p in config.policies):
@@ -189,7 +180,7 @@ class Policies:
             world = dataclasses.replace(config.world, data_root=config.data_root,
                                         vae=dataclasses.replace(config.world.vae, data_root=config.data_root))
             self.world_params = load_world_params(world, config.world_workdir)
-            self.targets_world = resize(targets, self.world_params.image_px)
+            self.targets_world = resize_images(targets, self.world_params.image_px)
 
     def __call__(self, policy: str, views: np.ndarray, episodes: np.ndarray, key) -> np.ndarray:
         features = extract(views, self.coarse_config.features)
@@ -211,7 +202,7 @@ class Policies:
         each batch padded to `config.batch` (`batches.padded_chunks`) and its arrays JAX's."""
         import jax.numpy as jnp
 
-        t, current = self.target_features, resize(views, self.coarse_config.coarse.image_px)
+        t, current = self.target_features, resize_images(views, self.coarse_config.coarse.image_px)
         out = []
         for chunk, padded in padded_chunks(len(views), self.config.batch):
             e = episodes[padded]
@@ -246,7 +237,7 @@ class Policies:
                           hfov_deg=self.hfov_deg,
                           likelihood_weight=self.config.likelihood_weight if method.posterior else None)
         log_prior = self._log_prior(views, features, episodes, coarse) if method.needs_prior else None
-        current = resize(views, self.world_params.image_px)
+        current = resize_images(views, self.world_params.image_px)
         images = np.concatenate([current, self.targets_world])
         pairs = Pairs(images, np.arange(len(views)), len(views) + np.asarray(episodes), coarse, keys, log_prior)
         return Pipeline(plan, self.world_params, batch_pairs=self.config.batch)(pairs)
@@ -330,9 +321,7 @@ def servo(config: ServoConfig, workdir: str | Path, *, progress: bool = True) ->
     index = dataset.load_index(config.data_root, config.split, progress=progress)
     if not index.labelled:
         raise UserError(f"{index.pair_dir}: servo needs a labelled split (the episodes' start and target frames)")
-    moving = np.flatnonzero(index.frame_a != index.frame_b)
-    rng = np.random.default_rng(config.seed)
-    rows = np.sort(rng.choice(moving, size=min(config.episodes, len(moving)), replace=False))
+    rows = dataset.sample_moving_pairs(index, config.episodes, config.seed)
     tour = Path(config.data_root) / f"{config.split}{dataset.TOUR_SUFFIX}"
     building = index.building[rows]
     scenes, supersample, captures = {}, {}, {}

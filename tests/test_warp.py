@@ -10,7 +10,7 @@ import pytest
 
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.pairuav import geometry, warp
-from dreamnav_jax.refine import fidelity
+from dreamnav_jax.refine import image_similarity
 
 from numerics import EPS32, WARP_COORD_EPS, warp_atol
 from oracles import plane_warp_source_px
@@ -78,8 +78,8 @@ def test_the_warp_beats_copying_on_rendered_views(rendered):
     source = views[0]
     for target, (h, r) in zip(views[1:], actions[1:]):
         warped, _ = warp.warp_image(source, h, r, distance, hfov_deg=HFOV, fill=source.mean(axis=(0, 1)))
-        ours = float(fidelity.psnr_db(warped[None], target[None])[0])
-        copy = float(fidelity.psnr_db(source[None], target[None])[0])
+        ours = float(image_similarity.psnr_db(warped[None], target[None])[0])
+        copy = float(image_similarity.psnr_db(source[None], target[None])[0])
         assert ours > copy + 1.0, (h, r, ours, copy)
     # and as a scorer it ranks the true action first among look-alikes, not knowing the source's frame
     candidates = jnp.asarray([[-60.0, -7.5], [-40.0, -7.5], [-80.0, -7.5], [-60.0, 37.5], [0.0, 0.0]])

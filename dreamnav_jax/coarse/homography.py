@@ -32,15 +32,8 @@ def orbit_homographies(width_px: int, height_px: int, hfov_deg: float):
     heading, _ = geometry.pair_label(frame_a, frame_b)
     K = geometry.camera_intrinsics(width_px, height_px, hfov_deg)
 
-    def plane_to_image(azimuth_deg, distance_m):
-        position, rotation = geometry.camera_pose(azimuth_deg, distance_m)  # (N, 3), (N, 3, 3)
-        basis = np.zeros(position.shape[:-1] + (3, 3))
-        basis[..., 0, 0] = basis[..., 1, 1] = 1.0  # columns: e_x, e_y, −C (plane point (x, y, 1))
-        basis[..., :, 2] = -position
-        return K @ np.swapaxes(rotation, -1, -2) @ basis
-
-    m_a = plane_to_image(np.zeros_like(heading), geometry.orbit_state(frame_a)[1])
-    m_b = plane_to_image(heading, geometry.orbit_state(frame_b)[1])
+    m_a = geometry.plane_to_image(np.zeros_like(heading), geometry.orbit_state(frame_a)[1], K)
+    m_b = geometry.plane_to_image(heading, geometry.orbit_state(frame_b)[1], K)
     return frame_a, frame_b, m_b @ np.linalg.inv(m_a)
 
 

@@ -32,10 +32,12 @@ def fit_hfov_split(root, split: str = "train", *, pairs: int = 256, size_px: int
     index = dataset.load_index(root, split, progress=progress)
     if not index.labelled:
         raise DataError(f"split {split!r} of {root} is unlabelled: the field-of-view fit needs labelled pairs (train)")
-    moving = np.flatnonzero(np.asarray(index.frame_a) != np.asarray(index.frame_b))
-    if not len(moving):
+    rows = dataset.sample_moving_pairs(index, pairs, seed)
+    if not len(rows):
         raise DataError(f"split {split!r} of {root} has no pair of two different frames to fit the field of view on")
-    rows = np.sort(np.random.default_rng(seed).choice(moving, size=min(pairs, len(moving)), replace=False))
+    if np.any(index.frame_a[rows] == 0) or np.any(index.frame_b[rows] == 0):  # the source distance comes from the frame
+        raise DataError(f"split {split!r} of {root} has images not named image-NN (1..54): their orbit frames, and so "
+                        "the cameras' distances the fit needs, are unknown")
     images = image_cache(index, size_px, progress=progress)
     sources = images[index.image_a[rows]].astype(np.float32) / 255  # [0, 1]: an exposure is a gain there
     targets = images[index.image_b[rows]].astype(np.float32) / 255

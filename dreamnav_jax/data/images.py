@@ -47,6 +47,13 @@ def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
     return cv2.resize(image, (width, height), interpolation=interpolation)
 
 
+def resize_images(images: np.ndarray, size_px: int) -> np.ndarray:
+    """`resize_image` of a batch: (N, S, S, C) uint8 → (N, size_px, size_px, C); the batch itself at that size."""
+    if images.shape[1:3] == (size_px, size_px):
+        return images
+    return np.stack([resize_image(image, size_px, size_px) for image in images])
+
+
 def image_cache(index: PairIndex, size_px: int, *, progress: bool = True, rebuild: bool = False) -> np.ndarray:
     """Every image of `index.images`, resized to (size_px, size_px): a read-only memmap (I, S, S, 3) uint8.
 

@@ -268,6 +268,17 @@ def camera_intrinsics(width_px: int, height_px: int, hfov_deg: float) -> np.ndar
     return np.array([[focal_px, 0.0, width_px / 2], [0.0, focal_px, height_px / 2], [0.0, 0.0, 1.0]])
 
 
+def plane_to_image(azimuth_deg, distance_m, intrinsics):
+    """(..., 3, 3): a point (x, y, 1) of the ground plane z = 0 → the homogeneous pixel of the orbit camera at that
+    state (numpy or JAX, as its inputs). The homography between two views of the plane is one such matrix times the
+    other's inverse (`warp.action_homography`, `coarse.homography.orbit_homographies`)."""
+    xp = array_module(azimuth_deg, distance_m, intrinsics)
+    position, rotation = camera_pose(azimuth_deg, distance_m)
+    zero, one = xp.zeros_like(position[..., 0]), xp.ones_like(position[..., 0])
+    basis = xp.stack([xp.stack([one, zero, zero], -1), xp.stack([zero, one, zero], -1), -position], -1)  # e_x, e_y, −C
+    return intrinsics @ xp.swapaxes(rotation, -1, -2) @ basis
+
+
 def project(points_world, position, world_from_camera, intrinsics):
     """Pixel coordinates (..., 2) and depth (...,) of world points (..., 3) seen by a camera.
 

@@ -72,24 +72,13 @@ def _intrinsics(size_px: int, hfov_deg):
     return jnp.stack([jnp.stack([focal, zero, half]), jnp.stack([zero, focal, half]), jnp.stack([zero, zero, one])])
 
 
-def _plane_to_image(azimuth_deg, distance_m, K):
-    """(…, 3, 3): plane point (x, y, 1) of z = 0 → homogeneous pixel of the camera at that orbit state."""
-    position, rotation = geometry.camera_pose(jnp.asarray(azimuth_deg, jnp.float32),
-                                              jnp.asarray(distance_m, jnp.float32))
-    zero, one = jnp.zeros_like(position[..., 0]), jnp.ones_like(position[..., 0])
-    e_x = jnp.stack([one, zero, zero], -1)
-    e_y = jnp.stack([zero, one, zero], -1)
-    basis = jnp.stack([e_x, e_y, -position], -1)  # columns e_x, e_y, −C
-    return K @ jnp.swapaxes(rotation, -1, -2) @ basis
-
-
 def _plane_maps(heading_deg, range_m, source_distance_m, size_px: int, hfov_deg):
     """(source's plane → image, target's plane → image), (…, 3, 3) each."""
     K = _intrinsics(size_px, hfov_deg)
     heading = jnp.asarray(heading_deg, jnp.float32)
     source = jnp.asarray(source_distance_m, jnp.float32)
     heading, source, target = jnp.broadcast_arrays(heading, source, source + jnp.asarray(range_m, jnp.float32))
-    return _plane_to_image(jnp.zeros_like(heading), source, K), _plane_to_image(heading, target, K)
+    return geometry.plane_to_image(jnp.zeros_like(heading), source, K), geometry.plane_to_image(heading, target, K)
 
 
 def action_homography(heading_deg, range_m, source_distance_m, size_px: int, hfov_deg):
