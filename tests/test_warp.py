@@ -148,7 +148,7 @@ def test_the_warps_float32_coordinates_stay_within_the_error_the_tolerances_assu
 
 
 def test_the_consistent_source_frames():
-    valid, distances = warp.source_frames(jnp.asarray([16.0, 20.0, 0.0, 20.0]), jnp.asarray([-2.0, -2.5, 0.0, -4.0]))
+    valid, distances = warp.source_frames(jnp.asarray([-2.0, -2.5, 0.0, -4.0]))
     valid = np.asarray(valid)
     assert np.flatnonzero(valid[0]).tolist() == [0]  # D = 4: only frame 1 → 2
     assert np.flatnonzero(valid[1]).tolist() == list(range(1, 53))  # D = 5: frames 2..53

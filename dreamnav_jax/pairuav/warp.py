@@ -134,12 +134,12 @@ def warp_image(image, heading_deg, range_m, source_distance_m, *, hfov_deg, fill
     return jnp.where(valid[..., None], sampled, fill), valid.astype(jnp.float32)
 
 
-def source_frames(heading_deg, range_m):
-    """The source frames consistent with a candidate action: (valid (…, 54) bool over frames 1..54, their orbit
-    distances (54,) metres). For a legal label (D = −2·range a step difference some frame pair has), the frames a
+def source_frames(range_m):
+    """The source frames consistent with a candidate action's range (…): (valid (…, 54) bool over frames 1..54, their
+    orbit distances (54,) metres). For a legal label (D = −2·range a step difference some frame pair has), the frames a
     with a frame b at exactly step(a) + D; for any other action, every frame whose step moved by D stays on the
-    orbit (0 … 264). Pure JAX; heading does not constrain the source (it fixes D only modulo a turn)."""
-    del heading_deg
+    orbit (0 … 264). Pure JAX. The heading is not an argument: it does not constrain the source (it fixes D only
+    modulo a turn)."""
     d_step = -jnp.asarray(range_m, jnp.float32)[..., None] / geometry.DISTANCE_M_PER_STEP  # (…, 1)
     moved = jnp.asarray(_STEPS) + d_step  # (…, 54) the target's step for each source frame
     exact = jnp.any(jnp.abs(moved[..., None] - jnp.asarray(_STEPS)) < 0.25, axis=-1)
@@ -267,7 +267,7 @@ def warp_scores(source, target, candidates, *, hfov_deg, error: str = "mse"):
         raise UserError(f"warp_scores: candidates have shape {tuple(candidates.shape)}, not (K, 2) (heading_deg, "
                         "range_m)")
     _check_concrete(hfov_deg, candidates[:, 0], candidates[:, 1])
-    valid, distances = source_frames(candidates[:, 0], candidates[:, 1])  # (K, 54), (54,)
+    valid, distances = source_frames(candidates[:, 1])  # (K, 54), (54,)
 
     def per_candidate(action, ok):
         errors = jax.vmap(lambda d: error_fn(source, target, action[0], action[1], d, hfov_deg))(distances)
