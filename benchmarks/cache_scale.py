@@ -54,8 +54,7 @@ def main():
     if args.child:
         print(json.dumps(child(args.child, args.image_px, args.keypoints)))
         return
-    from dreamnav_jax.pairuav import dataset
-    from dreamnav_jax.synth import world
+    from dreamnav_jax.synth import layout, world
     from dreamnav_jax.synth.scene import SceneConfig, generate_scene
 
     frames = world.render_frames(generate_scene(0, "redbrick", SceneConfig()), list(range(1, 55)), 512)
@@ -69,7 +68,7 @@ def main():
         for n in args.buildings:
             root = work / f"n{n}"
             for b in range(n):
-                dataset.write_building(root, "train", f"{b + 1:04d}", frames)
+                layout.write_building(root, "train", f"{b + 1:04d}", frames)
             done = subprocess.run([sys.executable, __file__, "--child", str(root), "--image-px", str(args.image_px),
                                    "--keypoints", str(args.keypoints)], capture_output=True, text=True)
             if done.returncode:

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from dreamnav_jax.pairuav import dataset
+from dreamnav_jax.synth import layout
 
 
 def main():
@@ -26,7 +27,7 @@ def main():
         frames = {f: np.zeros((8, 8, 3), np.uint8) for f in range(1, 55)}
         t = time.perf_counter()
         for b in range(args.buildings):
-            dataset.write_building(root, "train", f"{b:04d}", frames)
+            layout.write_building(root, "train", f"{b:04d}", frames)
         write_s = time.perf_counter() - t
         n = args.buildings * 2916
         t = time.perf_counter()

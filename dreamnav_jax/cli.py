@@ -307,7 +307,7 @@ def _cmd_predict(args) -> int:
     import numpy as np
 
     from dreamnav_jax.fileio import save_npz_atomic
-    from dreamnav_jax.pairuav.dataset import load_image
+    from dreamnav_jax.pairuav.image_files import load_image
     from dreamnav_jax.predictor import load_predictor, read_pairs_file, to_json
 
     if args.pairs is not None and args.src is not None:

@@ -28,6 +28,7 @@ from dreamnav_jax.config import load_recorded
 from dreamnav_jax.data.images import resize_image
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.fileio import read_json
+from dreamnav_jax.pairuav import image_files
 
 
 def as_rgb(image, what: str) -> np.ndarray:
@@ -60,7 +61,7 @@ def feature_size_of_run(config, workdir: Path) -> tuple[int, int]:
         return int(size[0]), int(size[1])
     try:
         index = dataset.load_index(config.data_root, config.train_split, progress=False)
-        image = dataset.load_image(index.image_path(0))
+        image = image_files.load_image(index.image_path(0))
     except UserError as e:
         raise UserError(f"{workdir} has no {INPUTS_NAME} (a run made before it was recorded), and its training data "
                         f"cannot say the size its features were taken at: {e}") from None

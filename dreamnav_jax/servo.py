@@ -45,12 +45,12 @@ from dreamnav_jax.coarse.train import TrainConfig
 from dreamnav_jax.data.images import resize_images
 from dreamnav_jax.errors import UserError, check_fields
 from dreamnav_jax.fileio import atomic_path, map_threads, write_text_atomic
-from dreamnav_jax.pairuav import dataset, geometry
+from dreamnav_jax.pairuav import dataset, geometry, image_files, splits
 from dreamnav_jax.refine.train import WorldTrainConfig
 
 REFINED_PREFIX = "stage1+"
 REFINE_SCORERS = ("imagine", "denoise")
-CAPTURE_QUALITY = 95  # the labelled layout's JPEG quality (`dataset.write_building`)
+CAPTURE_QUALITY = 95  # the labelled layout's JPEG quality (`layout.write_building`)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -321,7 +321,7 @@ def servo(config: ServoConfig, workdir: str | Path, *, progress: bool = True) ->
     index = dataset.load_index(config.data_root, config.split, progress=progress)
     if not index.labelled:
         raise UserError(f"{index.pair_dir}: servo needs a labelled split (the episodes' start and target frames)")
-    rows = dataset.sample_moving_pairs(index, config.episodes, config.seed)
+    rows = splits.sample_moving_pairs(index, config.episodes, config.seed)
     tour = Path(config.data_root) / f"{config.split}{dataset.TOUR_SUFFIX}"
     building = index.building[rows]
     scenes, supersample, captures = {}, {}, {}
@@ -337,7 +337,7 @@ def servo(config: ServoConfig, workdir: str | Path, *, progress: bool = True) ->
         raise UserError(f"{tour}: the buildings' cameras differ (pitch or distance model); servo measures its errors "
                         "in one camera's 3-D positions")
     camera = next(iter(captures.values())).camera()  # the world's true camera: where the drone really is
-    targets = np.stack([dataset.load_image(index.image_path(int(i))) for i in index.image_b[rows]])
+    targets = np.stack([image_files.load_image(index.image_path(int(i))) for i in index.image_b[rows]])
     render_px = int(targets.shape[1])
     frame_a, frame_b = index.frame_a[rows], index.frame_b[rows]
     start = np.stack(geometry.orbit_state(frame_a), axis=1).astype(np.float64)

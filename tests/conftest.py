@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dreamnav_jax.pairuav import dataset
+from dreamnav_jax.synth import layout
 
 
 def noise_frames(seed: int, size_px: int = 16) -> dict[int, np.ndarray]:
@@ -28,13 +28,13 @@ def full_root(tmp_path_factory):
     """Read-only for tests: 3 full train buildings (54 frames, 2,916 pairs each) and a masked test split of 2."""
     root = tmp_path_factory.mktemp("pairuav_full")
     for b in range(3):
-        dataset.write_building(root, "train", f"{b + 1:04d}", noise_frames(b))
-    dataset.write_masked_test(root, [(f"t{b}", colour_frames(range(1, 55))) for b in range(2)], seed=0)
+        layout.write_building(root, "train", f"{b + 1:04d}", noise_frames(b))
+    layout.write_masked_test(root, [(f"t{b}", colour_frames(range(1, 55))) for b in range(2)], seed=0)
     return root
 
 
 @pytest.fixture
 def small_root(tmp_path):
     """A fresh, writable root per test: one train building of frames 1..3 (9 pairs)."""
-    dataset.write_building(tmp_path, "train", "0001", colour_frames([1, 2, 3]))
+    layout.write_building(tmp_path, "train", "0001", colour_frames([1, 2, 3]))
     return tmp_path

@@ -9,6 +9,7 @@ from dreamnav_jax.cli import main
 from dreamnav_jax.errors import DataError
 from dreamnav_jax.pairuav import dataset
 from dreamnav_jax.pairuav.check import check_data, format_report
+from dreamnav_jax.synth import layout
 
 
 def kinds(root):
@@ -99,7 +100,7 @@ def test_label_disagreeing_with_closed_form(small_root, capsys):
 
 
 def test_plus_and_minus_180_both_agree(tmp_path):
-    dataset.write_building(tmp_path, "train", "0001", {f: np.zeros((8, 8, 3), np.uint8) for f in (2, 11)})
+    layout.write_building(tmp_path, "train", "0001", {f: np.zeros((8, 8, 3), np.uint8) for f in (2, 11)})
     rewrite(tmp_path, "02_11.json", heading_num=-180)  # published labels use both signs
     assert "label_mismatch" not in kinds(tmp_path)
 
@@ -123,7 +124,7 @@ def test_a_hidden_folder_of_data_and_a_pair_across_two_buildings_are_named(small
 
     from conftest import colour_frames
 
-    dataset.write_building(small_root, "train", "0002", colour_frames([1, 2, 3]))
+    layout.write_building(small_root, "train", "0002", colour_frames([1, 2, 3]))
     shutil.copytree(small_root / "train" / "0002", small_root / "train" / ".0003")  # a building hidden by its name
     rewrite(small_root, "01_02.json", image_b="0002/image-02.jpeg")
     report = check_data(small_root, progress=False)[0]

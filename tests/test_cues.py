@@ -10,6 +10,7 @@ from dreamnav_jax.data import features
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.pairuav import dataset
 from dreamnav_jax.pairuav.geometry import apply_homography
+from dreamnav_jax.synth import layout
 
 from numerics import EPS32
 from oracles import splat_displacements_reference
@@ -210,7 +211,7 @@ def rendered_image():
 
 
 def test_feature_cache(tmp_path, rendered_image, monkeypatch):
-    dataset.write_building(tmp_path, "train", "0001", {1: rendered_image, 2: rendered_image[:, ::-1].copy()})
+    layout.write_building(tmp_path, "train", "0001", {1: rendered_image, 2: rendered_image[:, ::-1].copy()})
     index = dataset.load_index(tmp_path, "train", progress=False)
     config = features.FeatureConfig(max_keypoints=64)
     feats = features.load_features(index, config, progress=False)

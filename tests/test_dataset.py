@@ -6,7 +6,8 @@ import pytest
 from conftest import colour_frames, frame_from_colour
 
 from dreamnav_jax.errors import DataError
-from dreamnav_jax.pairuav import dataset, geometry
+from dreamnav_jax.pairuav import dataset, geometry, image_files, scan, splits
+from dreamnav_jax.synth import layout
 
 
 def test_round_trip_labelled(full_root):
@@ -25,7 +26,7 @@ def test_round_trip_labelled(full_root):
     assert record == {"image_a": "0001/image-01.jpeg", "image_b": "0001/image-02.jpeg", "heading_num": 16, "range_num": -2}
     assert index.image_path(index.image_b[1]) == full_root / "train_tour/0001/image-02.jpeg"
     assert len(set(index.keys.tolist())) == len(index)
-    image = dataset.load_image(index.image_path(0))
+    image = image_files.load_image(index.image_path(0))
     assert image.shape == (16, 16, 3) and image.dtype == np.uint8
 
 
@@ -41,20 +42,20 @@ def test_masked_test_layout_order_and_key(full_root):
     gt, source_frame = dataset.load_labels(index)
     # the key belongs to the same rows: decode a few source and target images and compare frames
     for i in np.random.default_rng(0).choice(len(index), 20, replace=False):
-        fa = frame_from_colour(dataset.load_image(index.image_path(index.image_a[i])))
-        fb = frame_from_colour(dataset.load_image(index.image_path(index.image_b[i])))
+        fa = frame_from_colour(image_files.load_image(index.image_path(index.image_a[i])))
+        fb = frame_from_colour(image_files.load_image(index.image_path(index.image_b[i])))
         assert fa == source_frame[i]
         assert tuple(gt[i]) == tuple(map(float, geometry.pair_label(fa, fb)))
 
 
 def test_natural_order_of_groups(tmp_path):
     buildings = [(f"b{k}", colour_frames([1, 2])) for k in range(11)]
-    dataset.write_masked_test(tmp_path, buildings, seed=1)
+    layout.write_masked_test(tmp_path, buildings, seed=1)
     index = dataset.load_index(tmp_path, "test", progress=False)
     assert index.buildings.tolist() == [str(k) for k in range(1, 12)]  # 2 before 10
     assert np.all(np.diff(index.building) >= 0)
     with pytest.raises(FileExistsError, match="exists already"):
-        dataset.write_masked_test(tmp_path, buildings, seed=1)
+        layout.write_masked_test(tmp_path, buildings, seed=1)
 
 
 def test_index_cache_is_reused_and_invalidated(small_root, monkeypatch):
@@ -97,16 +98,16 @@ def test_read_only_root_caches_in_user_cache(small_root, tmp_path_factory, monke
 
 def test_split_by_building(full_root):
     index = dataset.load_index(full_root, "train", progress=False)
-    train, val = dataset.split_by_building(index, val_buildings=1)
+    train, val = splits.split_by_building(index, val_buildings=1)
     assert val.building_names() == ["0003"]  # the last buildings, as common practice holds out
     assert train.building_names() == ["0001", "0002"]
     assert len(train) + len(val) == len(index)
-    _, val_a = dataset.split_by_building(index, val_buildings=1, seed=3)
-    _, val_b = dataset.split_by_building(index, val_buildings=1, seed=3)
+    _, val_a = splits.split_by_building(index, val_buildings=1, seed=3)
+    _, val_b = splits.split_by_building(index, val_buildings=1, seed=3)
     assert val_a.building_names() == val_b.building_names()
     for bad in (0, 3):
         with pytest.raises(DataError, match="val_buildings"):
-            dataset.split_by_building(index, val_buildings=bad)
+            splits.split_by_building(index, val_buildings=bad)
     assert len(index.select_buildings(["0002"])) == 2916
     with pytest.raises(DataError, match="nope"):
         index.select_buildings(["nope"])
@@ -121,17 +122,17 @@ def test_interrupted_write_leaves_nothing(tmp_path, monkeypatch):
             raise OSError("disk full")
         path.write_bytes(b"x")
 
-    monkeypatch.setattr(dataset, "write_image", failing_write)
+    monkeypatch.setattr(layout, "write_image", failing_write)
     with pytest.raises(OSError, match="disk full"):
-        dataset.write_building(tmp_path, "train", "0001", colour_frames([1, 2, 3]))
+        layout.write_building(tmp_path, "train", "0001", colour_frames([1, 2, 3]))
     assert list((tmp_path / "train_tour").iterdir()) == []
-    assert not dataset.building_complete(tmp_path, "train", "0001")
+    assert not layout.building_complete(tmp_path, "train", "0001")
 
 
 def test_write_building_refuses_to_overwrite(small_root):
-    assert dataset.building_complete(small_root, "train", "0001")
+    assert layout.building_complete(small_root, "train", "0001")
     with pytest.raises(FileExistsError):
-        dataset.write_building(small_root, "train", "0001", colour_frames([1]))
+        layout.write_building(small_root, "train", "0001", colour_frames([1]))
 
 
 @pytest.mark.parametrize("path,clean", [
@@ -145,22 +146,22 @@ def test_write_building_refuses_to_overwrite(small_root):
     ("C:/data/x.jpeg", None),
 ])
 def test_clean_relative_path(path, clean):
-    assert dataset.clean_relative_path(path) == clean
+    assert scan.clean_relative_path(path) == clean
 
 
 def test_frame_of():
-    assert dataset.frame_of("0001/image-07.jpeg") == 7
-    assert dataset.frame_of("image-54.webp") == 54
-    assert dataset.frame_of("image-55.jpeg") == 0
-    assert dataset.frame_of("Xk3j9aLq2mZp.webp") == 0
+    assert scan.frame_of("0001/image-07.jpeg") == 7
+    assert scan.frame_of("image-54.webp") == 54
+    assert scan.frame_of("image-55.jpeg") == 0
+    assert scan.frame_of("Xk3j9aLq2mZp.webp") == 0
 
 
 def test_load_image_errors(tmp_path):
     with pytest.raises(DataError, match="does not exist"):
-        dataset.load_image(tmp_path / "missing.jpeg")
+        image_files.load_image(tmp_path / "missing.jpeg")
     (tmp_path / "bad.jpeg").write_bytes(b"garbage")
     with pytest.raises(DataError, match="bad.jpeg.*cannot be decoded"):
-        dataset.load_image(tmp_path / "bad.jpeg")
+        image_files.load_image(tmp_path / "bad.jpeg")
 
 
 def test_missing_root_and_split(tmp_path):
@@ -172,7 +173,7 @@ def test_missing_root_and_split(tmp_path):
 
 def test_parallel_scan_matches_serial(full_root, monkeypatch):
     serial, _ = dataset.scan_split(full_root, "train", progress=False)
-    monkeypatch.setattr(dataset, "_PARALLEL_MIN_FILES", 1)
+    monkeypatch.setattr(scan, "_PARALLEL_MIN_FILES", 1)
     monkeypatch.setattr(os, "cpu_count", lambda: 2)
     parallel, _ = dataset.scan_split(full_root, "train", progress=False)
     for field in dataset.PairIndex._PAIR_FIELDS:

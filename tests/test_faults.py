@@ -16,7 +16,8 @@ from dreamnav_jax import config as config_lib
 from dreamnav_jax import fileio, training
 from dreamnav_jax.cli import main
 from dreamnav_jax.errors import UserError
-from dreamnav_jax.pairuav import dataset, predictions
+from dreamnav_jax.pairuav import dataset, image_files, predictions
+from dreamnav_jax.synth import layout
 
 
 def strict_json(line: str):
@@ -100,7 +101,7 @@ def test_names_that_could_reach_outside_their_folder_are_refused(small_root, tmp
     with pytest.raises(UserError, match="is not a plain name"):
         dataset.load_index(small_root, name, progress=False)
     with pytest.raises(UserError, match="is not a plain name"):
-        dataset.write_building(tmp_path, name, "0001", colour_frames([1, 2]))
+        layout.write_building(tmp_path, name, "0001", colour_frames([1, 2]))
     experiment = tmp_path / "exp.py"
     experiment.write_text("from dreamnav_jax.refine.autoencoder import VAETrainConfig\n"
                           f"def get_config():\n    return VAETrainConfig(name={name!r}, data_root='/d')\n")
@@ -195,23 +196,23 @@ def test_a_damaged_newest_checkpoint_falls_back_to_the_newest_intact_one(tmp_pat
 
 @pytest.mark.parametrize("suffix", [".jpeg", ".png", ".webp"])
 def test_a_truncated_image_is_caught_by_the_loader_and_check_data(tmp_path, suffix, capsys):
-    dataset.write_building(tmp_path, "train", "0001", colour_frames([1, 2, 3], size_px=32), ext=suffix)
+    layout.write_building(tmp_path, "train", "0001", colour_frames([1, 2, 3], size_px=32), ext=suffix)
     image = next((tmp_path / "train_tour").rglob(f"*{suffix}"))
-    assert dataset.image_truncation(image) is None
+    assert image_files.image_truncation(image) is None
     data = image.read_bytes()
     image.write_bytes(data[: len(data) * 6 // 10])
-    assert dataset.image_truncation(image)
+    assert image_files.image_truncation(image)
     with pytest.raises(UserError, match=rf"image {image} is cut short"):
-        dataset.load_image(image)
+        image_files.load_image(image)
     assert main(["check-data", str(tmp_path), "--quiet"]) != 0
     assert "is cut short" in capsys.readouterr().out
 
 
 def test_jpeg_bytes_after_the_end_marker_are_not_a_truncation(tmp_path):
-    dataset.write_building(tmp_path, "train", "0001", colour_frames([1, 2], size_px=32))
+    layout.write_building(tmp_path, "train", "0001", colour_frames([1, 2], size_px=32))
     image = next((tmp_path / "train_tour").rglob("*.jpeg"))
     image.write_bytes(image.read_bytes() + b"\x00" * 10 + b"trailing metadata of some camera" * 4)
-    assert dataset.image_truncation(image) is None and dataset.load_image(image).shape == (32, 32, 3)
+    assert image_files.image_truncation(image) is None and image_files.load_image(image).shape == (32, 32, 3)
 
 
 def plant(path, damage: bytes) -> None:
@@ -230,7 +231,7 @@ def test_caches_are_rebuilt_when_damaged_or_when_an_image_is_edited_in_place(sma
     path = images_lib.image_cache_path(index, 16)
     # an image edited in place: same name, new content (and size or time)
     image = index.image_path(0)
-    dataset.write_image(image, np.full((16, 16, 3), 7, np.uint8))
+    image_files.write_image(image, np.full((16, 16, 3), 7, np.uint8))
     later = os.stat(image).st_mtime_ns + 10**9
     os.utime(image, ns=(later, later))
     fresh = np.array(images_lib.image_cache(index, 16, progress=False))
@@ -310,9 +311,9 @@ def test_range_checks_reach_nested_configs_and_overrides():
 
 def test_symlinked_pair_and_tour_folders_are_followed_and_links_out_of_the_root_reported(tmp_path, capsys):
     elsewhere = tmp_path / "elsewhere"
-    dataset.write_building(elsewhere, "train", "0002", colour_frames([1, 2]))
+    layout.write_building(elsewhere, "train", "0002", colour_frames([1, 2]))
     root = tmp_path / "root"
-    dataset.write_building(root, "train", "0001", colour_frames([1, 2, 3]))
+    layout.write_building(root, "train", "0001", colour_frames([1, 2, 3]))
     (root / "train" / "0002").symlink_to(elsewhere / "train" / "0002")
     (root / "train_tour" / "0002").symlink_to(elsewhere / "train_tour" / "0002")
     index = dataset.load_index(root, "train", progress=False)
@@ -323,9 +324,9 @@ def test_symlinked_pair_and_tour_folders_are_followed_and_links_out_of_the_root_
 
 
 def test_check_data_reports_a_tour_folder_without_pairs_and_the_reverse(tmp_path, capsys):
-    dataset.write_building(tmp_path, "train", "0001", colour_frames([1, 2]))
+    layout.write_building(tmp_path, "train", "0001", colour_frames([1, 2]))
     (tmp_path / "train_tour" / "0009").mkdir()
-    dataset.write_image(tmp_path / "train_tour" / "0009" / "image-01.jpeg", np.zeros((16, 16, 3), np.uint8))
+    image_files.write_image(tmp_path / "train_tour" / "0009" / "image-01.jpeg", np.zeros((16, 16, 3), np.uint8))
     (tmp_path / "train" / "0005").mkdir()
     (tmp_path / "train" / "0005" / "1.json").write_text(json.dumps({"image_a": "0001/image-01.jpeg",
                                                                       "image_b": "0001/image-02.jpeg"}))
@@ -583,7 +584,7 @@ def test_an_image_whose_header_claims_60000_squared_pixels_is_refused_unread(sma
     (small_root / "train_tour" / bomb).write_bytes(_png_claiming(60000, 60000, cut=cut))
     (group / "01_07.json").write_text(json.dumps({**good, "image_b": bomb}))
     with pytest.raises(UserError, match=r"image-07.png cannot be used: its header claims"):
-        dataset.load_image(small_root / "train_tour" / bomb)
+        image_files.load_image(small_root / "train_tour" / bomb)
     assert main(["check-data", str(small_root), "--quiet"]) == 1
     assert "image_oversized" in capsys.readouterr().out
 

@@ -4,6 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from dreamnav_jax.pairuav import splits
 from dreamnav_jax.refine import image_similarity
 
 
@@ -33,10 +34,10 @@ def test_the_fidelity_sample_has_no_self_pair_and_visible_wrong_actions(full_roo
     from dreamnav_jax.refine.fidelity import WRONG_ACTIONS, wrong_actions
 
     index = dataset.load_index(full_root, "train", progress=False)
-    rows = dataset.sample_moving_pairs(index, 400, seed=0)
+    rows = splits.sample_moving_pairs(index, 400, seed=0)
     assert len(rows) == 400 and len(np.unique(rows)) == 400
     assert np.all(index.frame_a[rows] != index.frame_b[rows]) and np.all(index.image_a[rows] != index.image_b[rows])
-    assert np.array_equal(rows, dataset.sample_moving_pairs(index, 400, seed=0))  # seeded
+    assert np.array_equal(rows, splits.sample_moving_pairs(index, 400, seed=0))  # seeded
     for frame_a, frame_b in ((1, 54), (54, 1), (20, 30), (2, 2)):
         label = np.array(geometry.pair_label(frame_a, frame_b), np.float32)
         distance = float(geometry.orbit_state(frame_a)[1])

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from dreamnav_jax import cli
-from dreamnav_jax.pairuav import dataset, predictions, submit
+from dreamnav_jax.pairuav import dataset, image_files, predictions, submit
 from dreamnav_jax.synth import world
 from dreamnav_jax.synth.scene import SceneConfig
 
@@ -144,17 +144,17 @@ def test_the_readme_real_data_commands_run_end_to_end(real_layout, tmp_path, cap
     # a JPEG, and a PNG of another size with an alpha channel: read, resized as the caches resize, near the same answer
     import cv2
 
-    pixels = dataset.load_image(src)
+    pixels = image_files.load_image(src)
     cv2.imwrite(str(tmp_path / "src.jpeg"), pixels[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
-    big = cv2.resize(dataset.load_image(tgt), (128, 128), interpolation=cv2.INTER_CUBIC)
+    big = cv2.resize(image_files.load_image(tgt), (128, 128), interpolation=cv2.INTER_CUBIC)
     cv2.imwrite(str(tmp_path / "tgt.png"), np.concatenate([big[..., ::-1], np.full((128, 128, 1), 255, np.uint8)], -1))
     other = _predict_json(capsys, tmp_path / "src.jpeg", tmp_path / "tgt.png", "--run", runs / "pairuav_vit_s")
     assert other["images"]["target"]["size_px"] == [128, 128]
     # the same answer as the pixels those files decode to, resized as the caches resize, given as 64-px PNGs
     from dreamnav_jax.data.images import resize_image
 
-    cv2.imwrite(str(tmp_path / "src-decoded.png"), dataset.load_image(tmp_path / "src.jpeg")[..., ::-1])
-    resized = resize_image(dataset.load_image(tmp_path / "tgt.png"), 64, 64)
+    cv2.imwrite(str(tmp_path / "src-decoded.png"), image_files.load_image(tmp_path / "src.jpeg")[..., ::-1])
+    resized = resize_image(image_files.load_image(tmp_path / "tgt.png"), 64, 64)
     cv2.imwrite(str(tmp_path / "tgt-resized.png"), resized[..., ::-1])
     decoded = _predict_json(capsys, tmp_path / "src-decoded.png", tmp_path / "tgt-resized.png", "--run",
                             runs / "pairuav_vit_s")

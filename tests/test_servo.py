@@ -9,7 +9,7 @@ import pytest
 
 from dreamnav_jax.coarse.train import TrainConfig
 from dreamnav_jax.errors import UserError
-from dreamnav_jax.pairuav import dataset, geometry
+from dreamnav_jax.pairuav import dataset, geometry, image_files
 from dreamnav_jax.servo import ServoConfig, as_captured, run_episodes, servo
 from dreamnav_jax.synth import world
 from dreamnav_jax.synth.scene import SceneConfig
@@ -64,7 +64,7 @@ def test_the_policy_sees_the_datas_own_images_at_the_start(split):
     policy = Scripted(split["start"], split["target"], 1.0)
     _run(split, policy, max_steps=1)
     index = split["index"]
-    stored = np.stack([dataset.load_image(index.image_path(int(i))) for i in index.image_a[split["rows"]]])
+    stored = np.stack([image_files.load_image(index.image_path(int(i))) for i in index.image_a[split["rows"]]])
     diff = np.abs(policy.views[0].astype(int) - stored.astype(int))
     assert diff.mean() < 0.5 and diff.max() <= 16  # the same render and JPEG encoding, up to the batch's float noise
     # and the JPEG round trip is what closes the gap: the raw render differs more

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dreamnav_jax.pairuav import dataset, geometry
+from dreamnav_jax.pairuav import dataset, geometry, image_files
 from dreamnav_jax.pairuav.check import check_data
 from dreamnav_jax.synth import world
 from dreamnav_jax.synth.render import render_orbit, to_uint8
@@ -134,7 +134,7 @@ def test_synth_split_writes_checkable_resumable_data(tmp_path):
     # any view can be rendered again from scene.json
     scene, record = world.load_scene(tmp_path / "train_tour" / bid / "scene.json")
     again = world.render_frames(scene, [7], 32)[7]
-    written = dataset.load_image(tmp_path / "train_tour" / bid / "image-07.jpeg")
+    written = image_files.load_image(tmp_path / "train_tour" / bid / "image-07.jpeg")
     assert np.abs(again.astype(int) - written.astype(int)).mean() < 4  # JPEG loss only
 
 
@@ -212,7 +212,7 @@ def test_the_harder_worlds_options_reach_scene_json_round_trip_and_check_data_sa
     assert world.load_capture(path, record) == capture
     # the scene read back is the one rendered: the frames render again from it (JPEG loss only)
     again = world.render_frames(scene, [7], 32, capture=capture, scene_seed=record["seed"])[7]
-    written = dataset.load_image(path.parent / "image-07.jpeg")
+    written = image_files.load_image(path.parent / "image-07.jpeg")
     assert np.abs(again.astype(int) - written.astype(int)).mean() < 4
     text = "\n".join(line for r in check_data(tmp_path, progress=False) for line in [str(r.worlds)])
     assert '"hfov_deg": 50.0' in text and '"height_scale": 2.5' in text and '"distance_model": "altitude"' in text
@@ -320,7 +320,7 @@ def test_the_fit_recovers_a_cameras_field_of_view_from_a_harder_worlds_training_
     assert fit["pairs"] == 96 and "not identifiable" in fit["distance_model"]
     index = dataset.load_index(tmp_path, "train", progress=False)
     row = int(np.flatnonzero((index.frame_a == 20) & (index.frame_b == 23))[0])
-    source = dataset.load_image(index.image_path(int(index.image_a[row]))).astype(np.float32) / 255
+    source = image_files.load_image(index.image_path(int(index.image_a[row]))).astype(np.float32) / 255
     distance = geometry.orbit_state(20)[1]
     fitted, valid_fit = warp.warp_image(source, index.heading_deg[row], index.range_m[row], distance,
                                         hfov_deg=fit["hfov_deg"])

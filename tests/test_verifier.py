@@ -10,7 +10,7 @@ import pytest
 
 from dreamnav_jax.data.images import image_cache, to_signed_unit
 from dreamnav_jax.errors import UserError
-from dreamnav_jax.pairuav import dataset, warp
+from dreamnav_jax.pairuav import dataset, splits, warp
 from dreamnav_jax.refine import verifier
 from dreamnav_jax.refine.inference import refine, refine_over_lattice
 from dreamnav_jax.refine.pipeline import Pairs, Pipeline, Plan, ScorerSettings, pair_keys
@@ -67,7 +67,7 @@ def test_refine_and_the_pipeline_score_with_the_verifier_as_it_scores_itself(roo
     assert hfov == 60.0
     index = dataset.load_index(root, "train", progress=False)
     images = image_cache(index, PX, progress=False)
-    rows = dataset.sample_moving_pairs(index, 2, 0)
+    rows = splits.sample_moving_pairs(index, 2, 0)
     src, tgt = jnp.asarray(images[index.image_a[rows]]), jnp.asarray(images[index.image_b[rows]])
     every = refine_over_lattice(src, tgt, hfov_deg=hfov, score="verify", params=params)
     direct = verifier.verifier_scores(params, to_signed_unit(src[0]), to_signed_unit(tgt[0]), hfov_deg=hfov)

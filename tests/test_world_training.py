@@ -17,7 +17,7 @@ from dreamnav_jax.models.lora import LoRAConfig
 from dreamnav_jax.models.pose_encoder import PoseEncoderConfig
 from dreamnav_jax.models.unet import UNetConfig
 from dreamnav_jax.models.vae import VAEConfig
-from dreamnav_jax.pairuav import dataset, geometry
+from dreamnav_jax.pairuav import dataset, geometry, image_files, splits
 from dreamnav_jax.refine import autoencoder
 from dreamnav_jax.refine import train as world_train
 from dreamnav_jax.refine.diffusion import DiffusionConfig
@@ -74,7 +74,7 @@ def test_the_vae_learns_to_reconstruct(root, trained_vae):
     config = vae_config(root)
     graphdef, params, _, _ = autoencoder.init_state(config)
     index = dataset.load_index(root, "train", progress=False)
-    _, val_index = dataset.split_by_building(index, val_buildings=1)
+    _, val_index = splits.split_by_building(index, val_buildings=1)
     images = np.asarray(image_cache(index, 32, progress=False))[autoencoder.image_rows(val_index)[:16]]
     untrained = autoencoder.validate(graphdef, params, images, 4, 8)
     assert result["psnr_db"] > untrained["psnr_db"] + 1.0 and result["ssim"] > untrained["ssim"] + 0.1
@@ -194,7 +194,7 @@ def test_the_latent_cache_is_rebuilt_when_damaged_on_request_and_after_an_image_
     np.testing.assert_allclose(autoencoder.latent_cache(vae, index, progress=False, rebuild=True), latents, atol=1e-5)
     assert path.stat().st_mtime_ns > before  # built again, not served
     image = index.image_path(0)
-    dataset.write_image(image, np.full((32, 32, 3), 7, np.uint8))
+    image_files.write_image(image, np.full((32, 32, 3), 7, np.uint8))
     later = os.stat(image).st_mtime_ns + 10**9
     os.utime(image, ns=(later, later))
     edited = np.asarray(autoencoder.latent_cache(vae, index, progress=False))
@@ -436,8 +436,8 @@ def test_refine_eval_servo_and_predict_give_one_pair_the_same_candidates_scores_
     i = max(range(len(result["rows"])), key=lambda j: (lead(j) > 2, j))
     row = result["rows"][i]
     key = pair_keys(config.seed, [row])[0]
-    src = dataset.load_image(index.image_path(int(index.image_a[row])))
-    tgt = dataset.load_image(index.image_path(int(index.image_b[row])))
+    src = image_files.load_image(index.image_path(int(index.image_a[row])))
+    tgt = image_files.load_image(index.image_path(int(index.image_b[row])))
     for method in methods:
         name = f"Stage I + {method}"
         mine, weight = result["refined"][name], result["table"][name].get("likelihood_weight")

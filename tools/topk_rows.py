@@ -27,7 +27,7 @@ from dreamnav_jax.data import loader
 from dreamnav_jax.data.fov import camera_hfov
 from dreamnav_jax.data.images import image_cache
 from dreamnav_jax.fileio import write_text_atomic
-from dreamnav_jax.pairuav import dataset, metrics, warp
+from dreamnav_jax.pairuav import metrics, splits, warp
 from dreamnav_jax.refine.pipeline import Pairs, Pipeline, Plan, ScorerSettings, pair_keys
 from dreamnav_jax.refine.posterior import (
     candidate_errors,
@@ -93,12 +93,12 @@ def main(argv=None) -> None:
 
     index, rows, coarse, log_prior, gt, frames = stage_one(
         config, coarse_config, split,
-        lambda ix: dataset.sample_moving_pairs(ix, args.pairs, config.seed) if args.pairs else np.arange(len(ix)),
+        lambda ix: splits.sample_moving_pairs(ix, args.pairs, config.seed) if args.pairs else np.arange(len(ix)),
         progress=True)
     images = image_cache(index, config.world.image_px, progress=True)
     scores, seconds_per_pair = lattice_warp_scores_of(index, rows, images, hfov_deg, args.batch)
     val_index, val_rows, _, val_prior, val_gt, _ = stage_one(
-        config, coarse_config, None, lambda ix: dataset.sample_moving_pairs(ix, config.val_pairs, config.seed + 2),
+        config, coarse_config, None, lambda ix: splits.sample_moving_pairs(ix, config.val_pairs, config.seed + 2),
         progress=True)
     val_images = image_cache(val_index, config.world.image_px, progress=True)
     val_scores, _ = lattice_warp_scores_of(val_index, val_rows, val_images, hfov_deg, args.batch)

@@ -25,7 +25,7 @@ from dreamnav_jax.data.features import FeatureConfig, load_features
 from dreamnav_jax.data.images import image_cache
 from dreamnav_jax.errors import UserError, check_fields
 from dreamnav_jax.fileio import write_text_atomic
-from dreamnav_jax.pairuav import dataset, geometry, metrics
+from dreamnav_jax.pairuav import dataset, geometry, metrics, splits
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,7 +79,7 @@ def load_data(config: TrainConfig, *, progress: bool = True, split: str | None =
     """
     index = dataset.load_index(config.data_root, split or config.train_split, progress=progress, rebuild=rebuild)
     if split is None:
-        train, val = dataset.split_by_building(index, val_buildings=config.val_buildings)
+        train, val = splits.split_by_building(index, val_buildings=config.val_buildings)
     else:
         train, val = index, index
     images = image_cache(index, config.coarse.image_px, progress=progress, rebuild=rebuild) if images else None

@@ -22,7 +22,8 @@ import numpy as np
 
 from dreamnav_jax.errors import DataError
 from dreamnav_jax.fileio import cached_rows, map_threads
-from dreamnav_jax.pairuav.dataset import PairIndex, index_cache_path, load_image
+from dreamnav_jax.pairuav.dataset import PairIndex, index_cache_path
+from dreamnav_jax.pairuav.image_files import load_image
 
 FEATURES_VERSION = 2  # 2: one memory-mapped structured .npy (was an .npz read whole)
 

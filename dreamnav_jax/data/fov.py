@@ -20,7 +20,7 @@ import numpy as np
 
 from dreamnav_jax.data.images import image_cache
 from dreamnav_jax.errors import DataError
-from dreamnav_jax.pairuav import dataset, geometry, warp
+from dreamnav_jax.pairuav import dataset, geometry, splits, warp
 
 
 def fit_hfov_split(root, split: str = "train", *, pairs: int = 256, size_px: int = 64, seed: int = 0,
@@ -32,7 +32,7 @@ def fit_hfov_split(root, split: str = "train", *, pairs: int = 256, size_px: int
     index = dataset.load_index(root, split, progress=progress)
     if not index.labelled:
         raise DataError(f"split {split!r} of {root} is unlabelled: the field-of-view fit needs labelled pairs (train)")
-    rows = dataset.sample_moving_pairs(index, pairs, seed)
+    rows = splits.sample_moving_pairs(index, pairs, seed)
     if not len(rows):
         raise DataError(f"split {split!r} of {root} has no pair of two different frames to fit the field of view on")
     if np.any(index.frame_a[rows] == 0) or np.any(index.frame_b[rows] == 0):  # the source distance comes from the frame

@@ -13,7 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from dreamnav_jax.fileio import cached_rows, map_threads
-from dreamnav_jax.pairuav.dataset import PairIndex, index_cache_path, load_image
+from dreamnav_jax.pairuav.dataset import PairIndex, index_cache_path
+from dreamnav_jax.pairuav.image_files import load_image
 
 
 def to_signed_unit(pixels):

@@ -12,18 +12,9 @@ import numpy as np
 from dreamnav_jax.errors import DataError
 from dreamnav_jax.fileio import map_threads
 from dreamnav_jax.pairuav import geometry
-from dreamnav_jax.pairuav.dataset import (
-    ERROR_KINDS,
-    TOUR_SUFFIX,
-    WARNING_KINDS,
-    PairIndex,
-    Problem,
-    find_splits,
-    image_oversized,
-    image_truncation,
-    index_cache_path,
-    scan_split,
-)
+from dreamnav_jax.pairuav.dataset import TOUR_SUFFIX, PairIndex, find_splits, index_cache_path, scan_split
+from dreamnav_jax.pairuav.image_files import image_oversized, image_truncation
+from dreamnav_jax.pairuav.scan import ERROR_KINDS, WARNING_KINDS, Problem
 
 
 @dataclasses.dataclass

@@ -29,7 +29,7 @@ from dreamnav_jax.errors import UserError, check_fields
 from dreamnav_jax.fileio import cached_rows, read_json, write_text_atomic
 from dreamnav_jax.models import convert
 from dreamnav_jax.models.vae import VAE, VAEConfig, kl_divergence, sample_posterior
-from dreamnav_jax.pairuav import dataset
+from dreamnav_jax.pairuav import dataset, splits
 from dreamnav_jax.refine import image_similarity
 
 SCALE_RECORD = "latent_scale.json"
@@ -161,7 +161,7 @@ def train(config: VAETrainConfig, workdir: str | Path, *, progress: bool = True)
     dp = sharding.DataParallel(config.parallel, config.batch_size)  # a batch that cannot split: refused first
     run = training.open_run(config, workdir, RESUMABLE_FIELDS)
     index = dataset.load_index(config.data_root, config.train_split, progress=progress)
-    train_index, val_index = dataset.split_by_building(index, val_buildings=config.val_buildings)
+    train_index, val_index = splits.split_by_building(index, val_buildings=config.val_buildings)
     images = image_cache(index, config.image_px, progress=progress)
     train_rows, val_rows = image_rows(train_index), image_rows(val_index)
     rng = np.random.default_rng(config.seed)

@@ -35,7 +35,7 @@ from dreamnav_jax.data.fov import camera_hfov, with_fitted_camera
 from dreamnav_jax.data.images import from_signed_unit, image_cache, to_signed_unit
 from dreamnav_jax.errors import DataError
 from dreamnav_jax.fileio import atomic_path, write_text_atomic
-from dreamnav_jax.pairuav import dataset, geometry
+from dreamnav_jax.pairuav import dataset, geometry, image_files
 from dreamnav_jax.refine import autoencoder, image_similarity
 from dreamnav_jax.refine.inference import imagine_views, load_world_params
 from dreamnav_jax.refine.model import make_functions
@@ -182,7 +182,7 @@ def evaluate_split(config: WorldTrainConfig, world_params, vae, index, rows: np.
     warp_views = jax.jit(jax.vmap(lambda s, h, r: warp.warp_to_action(s, h, r, hfov_deg=hfov_deg), (None, 0, 0)))
     side = config.image_px // config.vae.vae.downsample_factor
     channels = config.vae.vae.latent_channels
-    render_px = int(np.asarray(dataset.load_image(index.image_path(int(index.image_a[rows[0]])))).shape[0])
+    render_px = int(np.asarray(image_files.load_image(index.image_path(int(index.image_a[rows[0]])))).shape[0])
     per_pair = {name: [] for name in ("psnr_model", "ssim_model", "psnr_copy", "ssim_copy", "psnr_warp", "ssim_warp",
                                       "psnr_vae", "ssim_vae", "psnr_warp_vae", "ssim_warp_vae", "psnr_decoded", "ssim_decoded",
                                       "psnr_wrong_model",
@@ -270,12 +270,12 @@ def evaluate_world(config: WorldTrainConfig, workdir: str | Path, splits=("test_
             raise DataError(f"split {split!r} of {config.data_root} is unlabelled; eval-world needs labels "
                             "(the synthetic masked test split has a labelled copy, test_labelled)")
         if split == HELDOUT:
-            held_out = dataset.split_by_building(index, val_buildings=config.val_buildings)[1]
+            held_out = splits.split_by_building(index, val_buildings=config.val_buildings)[1]
             candidates = np.flatnonzero(np.isin(index.building, np.unique(held_out.building)))
         else:
             candidates = np.arange(len(index))
         sub = index.select(candidates)
-        rows = candidates[dataset.sample_moving_pairs(sub, pairs, seed)]
+        rows = candidates[splits.sample_moving_pairs(sub, pairs, seed)]
         images = image_cache(index, config.image_px, progress=progress)
         result, shown = evaluate_split(config, world_params, vae, index, rows, images, split, tour_split=tour_split,
                                        ddim_steps=ddim_steps, seed=seed, pictures=pictures, progress=progress,

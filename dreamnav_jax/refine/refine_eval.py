@@ -36,7 +36,7 @@ from dreamnav_jax.coarse.train import TrainConfig
 from dreamnav_jax.data.images import from_signed_unit
 from dreamnav_jax.errors import DataError, UserError, check_fields
 from dreamnav_jax.fileio import write_text_atomic
-from dreamnav_jax.pairuav import dataset, metrics
+from dreamnav_jax.pairuav import dataset, image_files, metrics, splits
 from dreamnav_jax.pairuav.predictions import save_predictions
 from dreamnav_jax.pairuav.warp import lattice_labels
 from dreamnav_jax.refine.pipeline import Pairs, Pipeline, Plan, Refined, ScorerSettings, pair_keys, parse_method
@@ -179,7 +179,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
                             f"the world model's pairs are {world_config.image_px} px: train it at that size")
     index = dataset.load_index(config.data_root, config.split, progress=progress)
     # a sample leaves out the self-pairs (an image with itself, action (0°, 0 m) for free); the whole split keeps them
-    rows = (np.arange(len(index)) if config.pairs == 0 else dataset.sample_moving_pairs(index, config.pairs, config.seed))
+    rows = (np.arange(len(index)) if config.pairs == 0 else splits.sample_moving_pairs(index, config.pairs, config.seed))
     n = len(rows)
     self_pairs = int(np.sum(index.image_a[rows] == index.image_b[rows]))
     try:
@@ -196,7 +196,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     validation = last_validation(config.coarse_workdir)
     sigmas = (float(validation["mae_heading_deg"]), float(validation["mae_range_m"]))
     prior_kind = resolve_prior(config.prior, fns.lattice_logprobs is not None, "RefineEvalConfig")
-    render_px = int(np.asarray(dataset.load_image(index.image_path(int(index.image_a[0])))).shape[0])
+    render_px = int(np.asarray(image_files.load_image(index.image_path(int(index.image_a[0])))).shape[0])
     tour = Path(config.data_root) / f"{config.split}{dataset.TOUR_SUFFIX}"
     scene_files = [tour / index.buildings[b] / "scene.json" for b in np.unique(index.building[rows])]
     missing = [str(path) for path in scene_files if not path.is_file()]
@@ -230,7 +230,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     val = None
     if needs_val:  # the posterior's weight is chosen on the held-out training buildings
         val_data = load_data(coarse_config, progress=progress, features=True)
-        val_rows = dataset.sample_moving_pairs(val_data.val, config.val_pairs, config.seed + 2)
+        val_rows = splits.sample_moving_pairs(val_data.val, config.val_pairs, config.seed + 2)
         val_gt = np.stack([val_data.val.heading_deg[val_rows], val_data.val.range_m[val_rows]], 1)
         val = pair_set(HELDOUT, val_data, val_data.val, val_rows, val_gt, val_data.val.frame_a[val_rows])
 

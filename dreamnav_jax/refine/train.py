@@ -30,7 +30,7 @@ from dreamnav_jax.fileio import read_json, write_text_atomic
 from dreamnav_jax.models import convert
 from dreamnav_jax.models.controlnet import ControlNet
 from dreamnav_jax.models.lora import add_lora
-from dreamnav_jax.pairuav import dataset
+from dreamnav_jax.pairuav import dataset, splits
 from dreamnav_jax.refine import autoencoder
 from dreamnav_jax.refine.model import (
     TIMESTEP_SAMPLING,
@@ -219,7 +219,7 @@ def load_data(config: WorldTrainConfig, vae: autoencoder.TrainedVAE, *, progress
     image and latent caches again even when they look current."""
     index = dataset.load_index(config.data_root, split or config.train_split, progress=progress, rebuild=rebuild)
     if split is None:
-        train_index, val_index = dataset.split_by_building(index, val_buildings=config.val_buildings)
+        train_index, val_index = splits.split_by_building(index, val_buildings=config.val_buildings)
     else:
         train_index = val_index = index
     images = image_cache(index, config.image_px, progress=progress, rebuild=rebuild)

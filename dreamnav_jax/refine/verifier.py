@@ -32,7 +32,7 @@ from dreamnav_jax import training
 from dreamnav_jax.batches import padded_chunks
 from dreamnav_jax.data.images import image_cache, to_signed_unit
 from dreamnav_jax.errors import UserError, check_fields
-from dreamnav_jax.pairuav import dataset, geometry, warp
+from dreamnav_jax.pairuav import dataset, geometry, splits, warp
 
 INPUT_CHANNELS = 10  # the corrected warp (3), the target (3), their difference (3), the warp's coverage (1)
 
@@ -196,7 +196,7 @@ def run_camera(config: VerifierConfig) -> VerifierConfig:
 
 
 def _pairs(config: VerifierConfig, index, count: int, seed: int):
-    rows = dataset.sample_moving_pairs(index, count, seed)
+    rows = splits.sample_moving_pairs(index, count, seed)
     truth = geometry.lattice_classes(index.heading_deg[rows], index.range_m[rows],
                                      what=f"the verifier's {len(rows)} sampled pairs of {index.split} in {index.root}")
     keep = truth >= 0  # left out: no class among the 211
@@ -209,7 +209,7 @@ def train(config: VerifierConfig, workdir: str | Path, *, progress: bool = True)
     config = run_camera(config)  # recorded with the run: the camera its inputs were warped with
     run = training.open_run(config, workdir, RESUMABLE_FIELDS)
     index = dataset.load_index(config.data_root, config.train_split, progress=progress)
-    train_index, val_index = dataset.split_by_building(index, val_buildings=config.val_buildings)
+    train_index, val_index = splits.split_by_building(index, val_buildings=config.val_buildings)
     images = image_cache(index, config.image_px, progress=progress)
     graphdef, params = nnx.split(Verifier(config.channels, rngs=nnx.Rngs(config.seed)))
     optimizer = training.make_optimizer(params, learning_rate=config.learning_rate, warmup_steps=config.warmup_steps,

@@ -27,7 +27,8 @@ from dreamnav_jax.fileio import (
     writable_folder,
     write_text_atomic,
 )
-from dreamnav_jax.pairuav import dataset, geometry
+from dreamnav_jax.pairuav import dataset, geometry, image_files
+from dreamnav_jax.synth import layout
 from dreamnav_jax.synth.capture import Capture, frame_gains, frame_states
 from dreamnav_jax.synth.render import render_orbit, to_uint8
 from dreamnav_jax.synth.scene import SPLIT_STYLES, STYLES, Scene, SceneConfig, generate_scene
@@ -155,8 +156,8 @@ def synth_split(out: str | Path, *, buildings: int, split: str = "train", style:
     rng = np.random.default_rng(seed)
     plan = [(b, building_id(seed, b), scene_seed(seed, b), str(palette[rng.integers(len(palette))]))
             for b in range(buildings)]
-    todo = [p for p in plan if not dataset.building_complete(out, labelled_split, p[1])]
-    finished = [bid for _, bid, _, _ in plan if dataset.building_complete(out, labelled_split, bid)]
+    todo = [p for p in plan if not layout.building_complete(out, labelled_split, p[1])]
+    finished = [bid for _, bid, _, _ in plan if layout.building_complete(out, labelled_split, bid)]
     if finished:  # resuming: a split must not mix image sizes
         scene_file = out / (labelled_split + dataset.TOUR_SUFFIX) / finished[0] / SCENE_FILE
         written = read_json(scene_file, what="a scene file") if scene_file.is_file() else {}
@@ -172,7 +173,7 @@ def synth_split(out: str | Path, *, buildings: int, split: str = "train", style:
                                 "options, or remove the split to render it again")
 
     def write(bid, frames, record):
-        dataset.write_building(out, labelled_split, bid, frames)
+        layout.write_building(out, labelled_split, bid, frames)
         write_text_atomic(out / (labelled_split + dataset.TOUR_SUFFIX) / bid / SCENE_FILE, json.dumps(record, indent=1))
 
     # Rendering keeps JAX busy on the main thread while a writer thread encodes and writes the last building.
@@ -190,9 +191,9 @@ def synth_split(out: str | Path, *, buildings: int, split: str = "train", style:
 
     if masked:
         tour = out / (labelled_split + dataset.TOUR_SUFFIX)
-        stream = ((bid, {f: dataset.load_image(tour / bid / f"image-{f:02d}.jpeg") for f in range(1, geometry.NUM_FRAMES + 1)})
+        stream = ((bid, {f: image_files.load_image(tour / bid / f"image-{f:02d}.jpeg") for f in range(1, geometry.NUM_FRAMES + 1)})
                   for _, bid, _, _ in plan)
-        dataset.write_masked_test(out, stream, seed=seed, split=split, quality=capture.test_quality)
+        layout.write_masked_test(out, stream, seed=seed, split=split, quality=capture.test_quality)
     return {"written": len(todo), "skipped": len(plan) - len(todo)}
 
 
