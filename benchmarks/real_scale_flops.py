@@ -40,11 +40,11 @@ def main():
     from dreamnav_jax.coarse.model import make_functions as coarse_functions
     from dreamnav_jax.config import load_experiment
     from dreamnav_jax.models.vae import VAE
+    from dreamnav_jax.optim import make_optimizer
     from dreamnav_jax.refine import autoencoder
     from dreamnav_jax.refine import train as world_train
     from dreamnav_jax.refine.inference import WorldParams, refine
     from dreamnav_jax.refine.model import TRAINABLE, WorldModel, make_functions
-    from dreamnav_jax.training import make_optimizer
 
     def report(what, step_flops, steps=None, unit="step"):
         line = f"{what:48s} {step_flops / 1e12:10.3f} TFLOP per {unit}"

@@ -87,7 +87,7 @@ class Predictor:
 
     def __init__(self, coarse_run: Path, refine_run: Path | None, method: str | None, snap: bool):
         from dreamnav_jax.coarse.train import TrainConfig, load_trained
-        from dreamnav_jax.training import last_validation
+        from dreamnav_jax.run_log import last_validation
 
         self.coarse_run, self.refine_run, self.snap = Path(coarse_run), refine_run, snap
         self.coarse_config = load_recorded(self.coarse_run, TrainConfig)

@@ -52,7 +52,7 @@ def plot_training_curves(runs: list[tuple[str, Path, str, str]], path: Path) -> 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from dreamnav_jax.training import read_log
+    from dreamnav_jax.run_log import read_log
 
     fig, axes = plt.subplots(2, len(runs), figsize=(3.3 * len(runs), 5.6), squeeze=False)
     for col, (title, workdir, train_key, val_key) in enumerate(runs):

@@ -245,7 +245,7 @@ class Policies:
     @functools.cached_property
     def _sigmas(self) -> tuple[float, float]:
         """Stage I's validation MAEs (heading_deg, range_m), read once: the Gaussian prior's sigmas."""
-        from dreamnav_jax.training import last_validation
+        from dreamnav_jax.run_log import last_validation
 
         validation = last_validation(self.config.coarse_workdir)
         return float(validation["mae_heading_deg"]), float(validation["mae_range_m"])

@@ -83,7 +83,7 @@ def final_state(config, workdir, init_state):
     """(params, opt_state) of a run's newest checkpoint, as numpy."""
     import jax
 
-    from dreamnav_jax.training import checkpoint_manager, restore_latest
+    from dreamnav_jax.checkpoints import checkpoint_manager, restore_latest
 
     restored, _ = restore_latest(checkpoint_manager(workdir), init_state)
     return jax.tree.map(np.asarray, restored)

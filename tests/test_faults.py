@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from conftest import colour_frames
 
+from dreamnav_jax import checkpoints, fileio, run_log, training
 from dreamnav_jax import config as config_lib
-from dreamnav_jax import fileio, training
 from dreamnav_jax.cli import main
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.pairuav import dataset, image_files, predictions
@@ -28,7 +28,7 @@ def strict_json(line: str):
 
 def _fit(tmp_path, losses, *, checkpoint_every=2):
     """`training.fit` on a one-number state whose step `i` (1-based) reports `losses[i - 1]`."""
-    manager = training.checkpoint_manager(tmp_path)
+    manager = checkpoints.checkpoint_manager(tmp_path)
 
     def step(state, batch, i):
         return {"params": {"w": state["params"]["w"] + 1.0}}, {"loss": jnp.float32(losses[i]),
@@ -45,9 +45,9 @@ def test_a_non_finite_loss_stops_training_and_keeps_the_last_finite_checkpoint(t
     with pytest.raises(training.NonFiniteError, match=r"step 3: loss = nan; training stopped before saving it "
                                                       r"\(the newest checkpoint, step 2, is kept"):
         _fit(tmp_path, [0.5, 0.4, float("nan"), 0.3])
-    manager = training.checkpoint_manager(tmp_path)
+    manager = checkpoints.checkpoint_manager(tmp_path)
     assert manager.all_steps() == [2]
-    restored, step = training.restore_latest(manager, {"params": {"w": jnp.zeros(())}})
+    restored, step = checkpoints.restore_latest(manager, {"params": {"w": jnp.zeros(())}})
     assert step == 2 and float(restored["params"]["w"]) == 2.0
     lines = (tmp_path / "log.jsonl").read_text().splitlines()
     assert [strict_json(line)["step"] for line in lines] == [1, 1, 2, 2]  # train and val records, none of step 3
@@ -57,14 +57,14 @@ def test_a_non_finite_loss_stops_training_and_keeps_the_last_finite_checkpoint(t
 
 def test_the_log_holds_strict_json_and_a_torn_last_line_does_not_stop_a_resume(tmp_path):
     log = tmp_path / "log.jsonl"
-    training.append_log(log, {"kind": "val", "step": 2, "psnr_db": float("nan"), "ssim": 0.5})
+    run_log.append_log(log, {"kind": "val", "step": 2, "psnr_db": float("nan"), "ssim": 0.5})
     record = strict_json(log.read_text().splitlines()[0])
     assert record["psnr_db"] is None and record["non_finite"] == ["psnr_db"] and record["ssim"] == 0.5
     with open(log, "a") as f:
         f.write('{"kind": "train", "step": 3, "lo')  # killed while writing
-    assert [r["step"] for r in training.read_log(log)] == [2]
-    training.truncate_log(log, 2)  # what a resume does first
-    assert log.read_text().endswith("\n") and [r["step"] for r in training.read_log(log)] == [2]
+    assert [r["step"] for r in run_log.read_log(log)] == [2]
+    run_log.truncate_log(log, 2)  # what a resume does first
+    assert log.read_text().endswith("\n") and [r["step"] for r in run_log.read_log(log)] == [2]
 
 
 def test_a_run_folder_held_by_a_live_process_is_refused_with_its_pid(tmp_path):
@@ -177,21 +177,21 @@ def test_a_damaged_newest_checkpoint_falls_back_to_the_newest_intact_one(tmp_pat
             f.write_bytes(f.read_bytes()[: f.stat().st_size * 6 // 10])
     else:
         shutil.rmtree(item)
-    manager = training.checkpoint_manager(tmp_path)
-    restored, step = training.restore_latest(manager, {"params": {"w": jnp.zeros(())}})
+    manager = checkpoints.checkpoint_manager(tmp_path)
+    restored, step = checkpoints.restore_latest(manager, {"params": {"w": jnp.zeros(())}})
     assert step == 2 and float(restored["params"]["w"]) == 2.0
     out, err = capsys.readouterr()
     assert "the checkpoint of step 4 cannot be read" in err and "restored step 2 instead" in err
     assert len(err.strip().splitlines()) == 1 and out == ""  # one line, and none on stdout (predict --json's)
     assert (tmp_path / "checkpoints-damaged" / "4").is_dir() and manager.all_steps() == [2]  # kept, out of the way
-    training.save_checkpoint(manager, 4, {"params": {"w": jnp.full((), 9.0)}})  # the resumed run saves step 4 again
+    checkpoints.save_checkpoint(manager, 4, {"params": {"w": jnp.full((), 9.0)}})  # the resumed run saves step 4 again
     manager.wait_until_finished()
-    assert float(training.restore_latest(manager, {"params": {"w": jnp.zeros(())}})[0]["params"]["w"]) == 9.0
+    assert float(checkpoints.restore_latest(manager, {"params": {"w": jnp.zeros(())}})[0]["params"]["w"]) == 9.0
 
     (tmp_path / "checkpoints" / "4" / "params" / "_METADATA").write_bytes(b"")
     (tmp_path / "checkpoints" / "2" / "params" / "_METADATA").write_bytes(b"")
     with pytest.raises(UserError, match="the checkpoint of step 4 in .* cannot be read"):
-        training.restore_latest(training.checkpoint_manager(tmp_path), {"params": {"w": jnp.zeros(())}})
+        checkpoints.restore_latest(checkpoints.checkpoint_manager(tmp_path), {"params": {"w": jnp.zeros(())}})
 
 
 @pytest.mark.parametrize("suffix", [".jpeg", ".png", ".webp"])
@@ -394,7 +394,7 @@ def test_a_lock_or_log_that_is_a_link_is_refused_and_its_target_left_alone(tmp_p
         fileio.lock_folder(folder, "the workdir")
     (folder / "log.jsonl").symlink_to(victim)
     with pytest.raises(UserError, match=r"log\.jsonl is a symbolic link"):
-        training.append_log(folder / "log.jsonl", {"step": 1})
+        run_log.append_log(folder / "log.jsonl", {"step": 1})
     cache = tmp_path / "cache.npy"
     cache.with_suffix(".lock").symlink_to(victim)
     with pytest.raises(UserError, match=r"cache\.lock is a symbolic link"):
@@ -433,7 +433,7 @@ def test_pair_files_that_parse_badly_are_reported_not_raised(small_root, capsys)
 
 
 def test_a_checkpoint_that_cannot_be_saved_is_one_line_naming_the_step_and_the_intact_one(tmp_path, monkeypatch):
-    real = training.save_checkpoint
+    real = checkpoints.save_checkpoint
 
     def full_disk(manager, step, state):
         if step >= 4:
@@ -441,11 +441,11 @@ def test_a_checkpoint_that_cannot_be_saved_is_one_line_naming_the_step_and_the_i
         real(manager, step, state)
 
     monkeypatch.setattr(training, "save_checkpoint", full_disk)
-    with pytest.raises(training.CheckpointSaveError, match=r"could not save step 4 in .*checkpoints: No space left on "
+    with pytest.raises(checkpoints.CheckpointSaveError, match=r"could not save step 4 in .*checkpoints: No space left on "
                                                            r"device \(.*checkpoints/4\); the newest intact checkpoint "
                                                            r"is step 2\."):
         _fit(tmp_path, [0.5, 0.4, 0.3, 0.2])
-    assert training.checkpoint_manager(tmp_path).all_steps() == [2]
+    assert checkpoints.checkpoint_manager(tmp_path).all_steps() == [2]
 
 
 def test_an_os_error_no_check_foresaw_is_one_line_naming_the_path(monkeypatch, capsys):
@@ -542,7 +542,7 @@ def test_a_log_line_of_the_wrong_types_is_named(tmp_path, line, message):
     log = tmp_path / "log.jsonl"
     log.write_text('{"kind": "train", "step": 1, "loss": 0.9}\n' + line + "\n")
     with pytest.raises(UserError, match=rf"log.jsonl, line 2: {message}"):
-        training.read_log(log)
+        run_log.read_log(log)
 
 
 def test_a_config_record_or_an_index_cache_of_the_wrong_types_is_refused_or_rebuilt(small_root, tmp_path, capsys):
@@ -693,18 +693,18 @@ def test_a_damaged_checkpoint_in_a_read_only_run_falls_back_in_place(tmp_path, m
     def read_only(*args, **kwargs):
         raise OSError(30, "Read-only file system")
 
-    monkeypatch.setattr(training.os, "replace", read_only)  # we run as root: fake a read-only mount
-    restored, step = training.restore_latest(training.checkpoint_manager(tmp_path), {"params": {"w": jnp.zeros(())}})
+    monkeypatch.setattr(checkpoints.os, "replace", read_only)  # we run as root: fake a read-only mount
+    restored, step = checkpoints.restore_latest(checkpoints.checkpoint_manager(tmp_path), {"params": {"w": jnp.zeros(())}})
     assert step == 2 and float(restored["params"]["w"]) == 2.0
     assert "left it in place (Read-only file system) and restored step 2 instead" in capsys.readouterr().err
 
 
 def test_a_config_of_another_model_size_names_the_array_that_differs(tmp_path, capfd):
     _fit(tmp_path, [0.5, 0.4])
-    manager = training.checkpoint_manager(tmp_path)
+    manager = checkpoints.checkpoint_manager(tmp_path)
     with pytest.raises(UserError, match=r"holds another model than this config builds: params/w: \(\) there, \(3,\) "
                                         r"here\. The config differs from the one the run was trained with"):
-        training.restore_latest(manager, {"params": {"w": jnp.zeros((3,))}})
+        checkpoints.restore_latest(manager, {"params": {"w": jnp.zeros((3,))}})
     assert "Traceback" not in capfd.readouterr().err  # nor tensorstore's reports of the reads it left
 
 
@@ -718,7 +718,7 @@ def test_a_real_full_disk_is_one_line_without_orbaxs_thread_tracebacks(tmp_path,
     if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=600k", "tmpfs", str(disk)], capture_output=True).returncode:
         pytest.skip("this machine does not let the suite mount a small tmpfs")
     try:
-        manager = training.checkpoint_manager(disk / "run")
+        manager = checkpoints.checkpoint_manager(disk / "run")
 
         def step(state, batch, i):
             return {"params": {"w": state["params"]["w"] + 1.0}}, {"loss": jnp.float32(0.5)}

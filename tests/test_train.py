@@ -8,6 +8,7 @@ import jax
 import numpy as np
 import pytest
 
+from dreamnav_jax.checkpoints import checkpoint_manager, restore_latest
 from dreamnav_jax.coarse.cues import CueConfig
 from dreamnav_jax.coarse.evaluate import evaluate, evaluate_snapped, snap_predictions
 from dreamnav_jax.coarse.model import CoarseConfig
@@ -17,9 +18,9 @@ from dreamnav_jax.errors import UserError
 from dreamnav_jax.models.resnet import ResNetConfig
 from dreamnav_jax.models.vit import ViTConfig
 from dreamnav_jax.pairuav import dataset, geometry, predictions
+from dreamnav_jax.run_log import last_validation
 from dreamnav_jax.synth import world
 from dreamnav_jax.synth.scene import SceneConfig
-from dreamnav_jax.training import checkpoint_manager, last_validation, restore_latest
 
 from oracles import assert_drawn_figure, export_big_vision_npz
 

@@ -8,7 +8,7 @@ import optax
 import pytest
 from flax import nnx
 
-from dreamnav_jax import training
+from dreamnav_jax import optim
 from dreamnav_jax.models import unet as unet_lib
 from dreamnav_jax.models.controlnet import ControlNetConfig
 from dreamnav_jax.models.lora import LoRAConfig
@@ -112,8 +112,8 @@ def test_lora_at_zero_is_the_base_model_and_adds_only_adapters(world):
     model = nnx.merge(lora_graphdef, lora_params)
     assert model.lora_layers and all(p.startswith(("controlnet/", "unet/up_blocks_")) for p in model.lora_layers)
     assert "unet/up_blocks_0/attentions_0/transformer_blocks_0/attn2/to_k" in model.lora_layers
-    base_paths = {training.param_path(p) for p, _ in jax.tree_util.tree_flatten_with_path(params)[0]}
-    lora_paths = {training.param_path(p) for p, _ in jax.tree_util.tree_flatten_with_path(lora_params)[0]}
+    base_paths = {optim.param_path(p) for p, _ in jax.tree_util.tree_flatten_with_path(params)[0]}
+    lora_paths = {optim.param_path(p) for p, _ in jax.tree_util.tree_flatten_with_path(lora_params)[0]}
     assert base_paths < lora_paths  # every base parameter keeps its path (pretrained names still apply)
     assert all("/lora_" in p for p in lora_paths - base_paths)
     # the adapters add exactly 0 (B = 0); the two programs differ in what XLA fuses and in what order it sums
@@ -129,13 +129,13 @@ def test_lora_at_zero_is_the_base_model_and_adds_only_adapters(world):
 
 def test_finetune_updates_only_its_trainable_parameters():
     graphdef, params = nnx.split(WorldModel(TINY, nnx.Rngs(0), lora=True))
-    mask = training.trainable_mask(params, TRAINABLE["finetune"])
-    trains = {training.param_path(p) for p, label in jax.tree_util.tree_flatten_with_path(mask)[0] if label == "train"}
+    mask = optim.trainable_mask(params, TRAINABLE["finetune"])
+    trains = {optim.param_path(p) for p, label in jax.tree_util.tree_flatten_with_path(mask)[0] if label == "train"}
     assert any(p.startswith("pose_encoder/") for p in trains) and any("lora_up" in p for p in trains)
     assert "controlnet/controlnet_cond_embedding/conv_out/kernel" in trains
     assert "controlnet/controlnet_down_blocks_0/kernel" in trains
     assert not any(p.startswith("unet/") and "lora_" not in p for p in trains)  # the UNet itself is frozen
-    optimizer = training.make_optimizer(params, learning_rate=1e-2, warmup_steps=1, steps=5, weight_decay=0.1,
+    optimizer = optim.make_optimizer(params, learning_rate=1e-2, warmup_steps=1, steps=5, weight_decay=0.1,
                                         grad_clip=1.0, trainable=TRAINABLE["finetune"])
     state = optimizer.init(params)
     x = inputs()
@@ -151,8 +151,8 @@ def test_finetune_updates_only_its_trainable_parameters():
         new, state = step(new, state)
     flat_old = jax.tree_util.tree_flatten_with_path(params)[0]
     flat_new = jax.tree.leaves(new)
-    changed = {training.param_path(p) for (p, a), b in zip(flat_old, flat_new) if not np.array_equal(a, b)}
-    frozen = {training.param_path(p) for p, _ in flat_old} - trains
+    changed = {optim.param_path(p) for (p, a), b in zip(flat_old, flat_new) if not np.array_equal(a, b)}
+    frozen = {optim.param_path(p) for p, _ in flat_old} - trains
     assert not changed & frozen  # frozen: bit-identical
     assert "pose_encoder/linear_2/kernel" in changed and "controlnet/controlnet_mid_block/kernel" in changed
 

@@ -10,6 +10,7 @@ import jax
 import numpy as np
 import pytest
 
+from dreamnav_jax.checkpoints import checkpoint_manager, restore_latest
 from dreamnav_jax.data.images import image_cache
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.models.controlnet import ControlNetConfig
@@ -17,6 +18,7 @@ from dreamnav_jax.models.lora import LoRAConfig
 from dreamnav_jax.models.pose_encoder import PoseEncoderConfig
 from dreamnav_jax.models.unet import UNetConfig
 from dreamnav_jax.models.vae import VAEConfig
+from dreamnav_jax.optim import param_path, trainable_mask
 from dreamnav_jax.pairuav import dataset, geometry, image_files, splits
 from dreamnav_jax.refine import autoencoder
 from dreamnav_jax.refine import train as world_train
@@ -25,7 +27,6 @@ from dreamnav_jax.refine.fidelity import WRONG_ACTIONS, evaluate_world
 from dreamnav_jax.refine.model import TRAINABLE, WorldConfig
 from dreamnav_jax.synth import world
 from dreamnav_jax.synth.scene import SceneConfig
-from dreamnav_jax.training import checkpoint_manager, param_path, restore_latest, trainable_mask
 
 from numerics import EPS32
 

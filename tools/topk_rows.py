@@ -37,7 +37,7 @@ from dreamnav_jax.refine.posterior import (
     stage_one_log_prior,
 )
 from dreamnav_jax.refine.refine_report import comparison_table
-from dreamnav_jax.training import last_validation
+from dreamnav_jax.run_log import last_validation
 
 KS = (9, 27, 54)
 

@@ -25,7 +25,7 @@ from dreamnav_jax.errors import DataError, UserError
 from dreamnav_jax.fileio import write_text_atomic
 from dreamnav_jax.pairuav import dataset, geometry, metrics, submit
 from dreamnav_jax.pairuav.predictions import align, load_predictions, save_predictions
-from dreamnav_jax.training import last_validation
+from dreamnav_jax.run_log import last_validation
 
 
 def _split_data(config: TrainConfig, split: str, progress: bool, **what):

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
-from dreamnav_jax import training
+from dreamnav_jax import optim
 from dreamnav_jax.coarse import cues, losses
 from dreamnav_jax.config import derive
 from dreamnav_jax.data.images import to_signed_unit
@@ -154,7 +154,7 @@ def make_functions(config: CoarseConfig, graphdef, optimizer: optax.GradientTran
         inputs = model_inputs(config, batch, feature_size_px)
         chex.assert_shape(inputs, (None, config.image_px, config.image_px, config.in_channels))
         if compute_dtype != "float32":
-            params, inputs = training.cast_floating(params, compute_dtype), inputs.astype(compute_dtype)
+            params, inputs = optim.cast_floating(params, compute_dtype), inputs.astype(compute_dtype)
         return nnx.merge(graphdef, params)(inputs).astype(jnp.float32)
 
     @jax.jit

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from dreamnav_jax import sharding, training
+from dreamnav_jax import checkpoints, optim, sharding, training
 from dreamnav_jax.coarse.model import CoarseConfig, build_model, make_functions
 from dreamnav_jax.data import loader
 from dreamnav_jax.data.features import FeatureConfig, load_features
@@ -55,7 +55,7 @@ class TrainConfig:
 
     def __post_init__(self):
         check_fields(self, type(self).__name__)
-        training.check_compute_dtype(self.compute_dtype, type(self).__name__)
+        optim.check_compute_dtype(self.compute_dtype, type(self).__name__)
 
 
 @dataclasses.dataclass
@@ -107,7 +107,7 @@ def init_state(config: TrainConfig, *, pretrained: bool = False):
               + (f", widened {report['widened']}" if report["widened"] else "")
               + (f", resized {report['resized']}" if report["resized"] else ""))
     graphdef, params = nnx.split(model)
-    optimizer = training.make_optimizer(params, learning_rate=config.learning_rate, warmup_steps=config.warmup_steps,
+    optimizer = optim.make_optimizer(params, learning_rate=config.learning_rate, warmup_steps=config.warmup_steps,
                                         steps=config.steps, weight_decay=config.weight_decay,
                                         grad_clip=config.grad_clip)
     return graphdef, params, optimizer, optimizer.init(params)
@@ -213,10 +213,10 @@ def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) ->
 def load_trained(config: TrainConfig, workdir: str | Path, feature_size_px=None):
     """(functions, params) of the newest checkpoint in a workdir, for evaluation."""
     workdir = Path(workdir)
-    manager = training.checkpoint_manager(workdir)
+    manager = checkpoints.checkpoint_manager(workdir)
     training.check_same_run(config, workdir, manager.latest_step(), EVALUABLE_FIELDS, purpose="evaluate")
     graphdef, params, optimizer, opt_state = init_state(config)
-    restored = training.restore_latest(manager, {"params": params})
+    restored = checkpoints.restore_latest(manager, {"params": params})
     if restored is None:
         raise UserError(f"no checkpoint in {workdir / 'checkpoints'}; train first (dreamnav train-coarse)")
     return make_functions(config.coarse, graphdef, optimizer, feature_size_px), restored[0]["params"]

@@ -4,7 +4,7 @@
 `config.targets` by a `LoRALinear` that keeps the layer's own `kernel` and `bias` (their paths, and so
 pretrained-weight names, are unchanged) and adds `lora_down` (A: in → r) and `lora_up` (B: r → out, zero).
 At initialisation the model computes exactly what it did. Which parameters then train is a path rule
-(`training.label_params`): for the paper's fine-tune, the `lora_down`/`lora_up` leaves, not the kernels.
+(`optim.label_params`): for the paper's fine-tune, the `lora_down`/`lora_up` leaves, not the kernels.
 """
 
 from __future__ import annotations

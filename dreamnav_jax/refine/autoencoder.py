@@ -22,7 +22,7 @@ import numpy as np
 import optax
 from flax import nnx
 
-from dreamnav_jax import sharding, training
+from dreamnav_jax import checkpoints, optim, run_log, sharding, training
 from dreamnav_jax.data import loader
 from dreamnav_jax.data.images import image_cache, to_signed_unit
 from dreamnav_jax.errors import UserError, check_fields
@@ -140,7 +140,7 @@ def init_state(config: VAETrainConfig, *, pretrained: bool = False):
         report = convert.load_weights(model, config.init_from, kind="vae")
         print(f"the VAE starts from {config.init_from}: {convert.describe(report)}")
     graphdef, params = nnx.split(model)
-    optimizer = training.make_optimizer(params, learning_rate=config.learning_rate, warmup_steps=config.warmup_steps,
+    optimizer = optim.make_optimizer(params, learning_rate=config.learning_rate, warmup_steps=config.warmup_steps,
                                         steps=config.steps, weight_decay=config.weight_decay,
                                         grad_clip=config.grad_clip)
     return graphdef, params, optimizer, optimizer.init(params)
@@ -195,8 +195,8 @@ def train(config: VAETrainConfig, workdir: str | Path, *, progress: bool = True)
         last_val = validate_fn(state)
         if run.latest_step is None:
             if sharding.is_main_process():
-                training.append_log(run.log_path, {"kind": "val", "step": 0, **last_val})
-            training.save_checkpoint(run.manager, 0, state)
+                run_log.append_log(run.log_path, {"kind": "val", "step": 0, **last_val})
+            checkpoints.save_checkpoint(run.manager, 0, state)
             run.manager.wait_until_finished()
     else:
         state, last_val = training.train_run(run, config, state, start, step_fn, batches, validate_fn, CURVES,
@@ -229,11 +229,11 @@ class TrainedVAE:
 def load_trained(config: VAETrainConfig, workdir: str | Path) -> TrainedVAE:
     """The newest checkpoint of a VAE run and its latent scale; refuses another config's run."""
     workdir = Path(workdir)
-    manager = training.checkpoint_manager(workdir)
+    manager = checkpoints.checkpoint_manager(workdir)
     training.check_same_run(config, workdir, manager.latest_step(), RESUMABLE_FIELDS + ("batch_size",),
                             purpose="evaluate")
     graphdef, params, _, _ = init_state(config)
-    restored = training.restore_latest(manager, {"params": params})
+    restored = checkpoints.restore_latest(manager, {"params": params})
     scale_path = workdir / SCALE_RECORD
     if restored is None or not scale_path.is_file():
         raise UserError(f"no finished VAE in {workdir} (checkpoints and {SCALE_RECORD}); train it first "

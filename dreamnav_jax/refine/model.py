@@ -16,7 +16,7 @@ and the candidate's pose, so `refine`, DDIM and training need no change.
 Training has two phases (`PHASES`): "pretrain" trains everything (standing in for the pretrained
 generative prior that cannot be downloaded here); "finetune" is the paper's: LoRA adapters are added to
 the ControlNet and the UNet's up blocks, and only the pose encoder, the LoRA adapters, the hint block
-and the zero convs train (`TRAINABLE`, path rules for `training.make_optimizer`).
+and the zero convs train (`TRAINABLE`, path rules for `optim.make_optimizer`).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
-from dreamnav_jax import training
+from dreamnav_jax import optim
 from dreamnav_jax.config import derive
 from dreamnav_jax.data.images import to_unit_interval
 from dreamnav_jax.errors import UserError, check_fields
@@ -283,7 +283,7 @@ def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_fa
 
     def predict(params, z_t, t, heading_deg, range_m, hint, keep=None):
         if compute_dtype != "float32":
-            params = training.cast_floating(params, compute_dtype)
+            params = optim.cast_floating(params, compute_dtype)
             z_t, hint = z_t.astype(compute_dtype), hint.astype(compute_dtype)
         return nnx.merge(graphdef, params)(z_t, t, heading_deg, range_m, hint, keep).astype(jnp.float32)
 
@@ -328,7 +328,7 @@ def make_functions(graphdef, optimizer: optax.GradientTransformation, scaling_fa
         if (frozen is None) != (rgb_loss is None):
             raise ValueError("train_step: pass the frozen networks (rgb_loss.load_frozen) exactly when rgb_loss is set")
         (loss, parts), grads = jax.value_and_grad(
-            lambda p, *rest: objective(training.stop_frozen_gradients(p, trainable), *rest), has_aux=True)(
+            lambda p, *rest: objective(optim.stop_frozen_gradients(p, trainable), *rest), has_aux=True)(
             params, batch, key, min_snr_gamma, frozen, timestep_sampling, True)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), **parts}

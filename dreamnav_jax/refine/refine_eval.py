@@ -153,7 +153,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     from dreamnav_jax.data.images import image_cache
     from dreamnav_jax.refine.fidelity import HELDOUT, true_views
     from dreamnav_jax.refine.inference import load_world_params
-    from dreamnav_jax.training import last_validation
+    from dreamnav_jax.run_log import last_validation
 
     workdir = Path(workdir)
     from dreamnav_jax.data.fov import camera_hfov, check_camera, with_fitted_camera

@@ -54,8 +54,9 @@ class Frozen(NamedTuple):
 
 def load_frozen(config: RGBLossConfig, vae_graphdef, vae_params) -> Frozen:
     """The predictor's newest checkpoint (its run checked against `config.predictor`), with the VAE's weights."""
+    from dreamnav_jax.checkpoints import checkpoint_manager, restore_latest
     from dreamnav_jax.coarse.train import EVALUABLE_FIELDS, init_state
-    from dreamnav_jax.training import check_same_run, checkpoint_manager, restore_latest
+    from dreamnav_jax.training import check_same_run
 
     workdir = Path(config.predictor_workdir)
     manager = checkpoint_manager(workdir)

@@ -21,8 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from dreamnav_jax import checkpoints, optim, sharding, training
 from dreamnav_jax import config as config_lib
-from dreamnav_jax import sharding, training
 from dreamnav_jax.data import loader
 from dreamnav_jax.data.images import image_cache
 from dreamnav_jax.errors import UserError, check_fields
@@ -99,7 +99,7 @@ class WorldTrainConfig:
 
     def __post_init__(self):
         check_fields(self, type(self).__name__)
-        training.check_compute_dtype(self.compute_dtype, type(self).__name__)
+        optim.check_compute_dtype(self.compute_dtype, type(self).__name__)
         if self.timestep_sampling not in TIMESTEP_SAMPLING:
             raise UserError(f"{type(self).__name__}.timestep_sampling={self.timestep_sampling!r} is not one of "
                             f"{TIMESTEP_SAMPLING}")
@@ -146,7 +146,7 @@ def build(config: WorldTrainConfig, *, lora: bool | None = None):
 
 
 def make_optimizer(config: WorldTrainConfig, params):
-    return training.make_optimizer(params, learning_rate=config.learning_rate, warmup_steps=config.warmup_steps,
+    return optim.make_optimizer(params, learning_rate=config.learning_rate, warmup_steps=config.warmup_steps,
                                    steps=config.steps, weight_decay=config.weight_decay, grad_clip=config.grad_clip,
                                    trainable=TRAINABLE[config.world.phase])
 
@@ -199,14 +199,14 @@ def pretrained_params(config: WorldTrainConfig):
     source = Path(config.init_from)
     check_vae(source, load_vae(config))
     check_same_model(source, config)
-    manager = training.checkpoint_manager(source)
+    manager = checkpoints.checkpoint_manager(source)
     if manager.latest_step() is None:
         raise UserError(f"init_from={config.init_from!r}: no checkpoint there; run the pretraining phase first")
     model = WorldModel(dataclasses.replace(config.world, phase="pretrain"), nnx.Rngs(config.seed))
     base_graphdef, base = nnx.split(model)
     record = config_lib.read_record(source) or {}
     key = "ema" if record.get("ema_decay") is not None else "params"  # a pretraining run's average, if it kept one
-    restored, step = training.restore_latest(manager, {key: base})
+    restored, step = checkpoints.restore_latest(manager, {key: base})
     nnx.update(model, restored[key])
     model.lora_layers = tuple(add_lora(model, config.world.lora, nnx.Rngs(config.seed + 1)))
     print(f"finetune starts from {source} (step {step}), LoRA on {len(model.lora_layers)} layers")
@@ -354,12 +354,12 @@ def load_trained(config: WorldTrainConfig, workdir: str | Path):
 
     config = with_fitted_camera(config)  # as training filled it in
     workdir = Path(workdir)
-    manager = training.checkpoint_manager(workdir)
+    manager = checkpoints.checkpoint_manager(workdir)
     training.check_same_run(config, workdir, manager.latest_step(), EVALUABLE_FIELDS, purpose="evaluate")
     check_vae(workdir, load_vae(config))
     graphdef, params = build(config)
     key = "params" if config.ema_decay is None else "ema"
-    restored = training.restore_latest(manager, {key: params})
+    restored = checkpoints.restore_latest(manager, {key: params})
     if restored is None:
         raise UserError(f"no checkpoint in {workdir / 'checkpoints'}; train first (dreamnav train-world)")
     return graphdef, restored[0][key]

@@ -28,7 +28,7 @@ import numpy as np
 import optax
 from flax import nnx, struct
 
-from dreamnav_jax import training
+from dreamnav_jax import checkpoints, optim, training
 from dreamnav_jax.batches import padded_chunks
 from dreamnav_jax.data.images import image_cache, to_signed_unit
 from dreamnav_jax.errors import UserError, check_fields
@@ -212,7 +212,7 @@ def train(config: VerifierConfig, workdir: str | Path, *, progress: bool = True)
     train_index, val_index = splits.split_by_building(index, val_buildings=config.val_buildings)
     images = image_cache(index, config.image_px, progress=progress)
     graphdef, params = nnx.split(Verifier(config.channels, rngs=nnx.Rngs(config.seed)))
-    optimizer = training.make_optimizer(params, learning_rate=config.learning_rate, warmup_steps=config.warmup_steps,
+    optimizer = optim.make_optimizer(params, learning_rate=config.learning_rate, warmup_steps=config.warmup_steps,
                                         steps=config.steps, weight_decay=config.weight_decay,
                                         grad_clip=config.grad_clip)
     state, start = training.resume(run, {"params": params, "opt_state": optimizer.init(params)})
@@ -265,11 +265,11 @@ def load_verifier(config: VerifierConfig, workdir: str | Path) -> tuple[Verifier
     config's run and a run with no checkpoint."""
     workdir = Path(workdir)
     config = run_camera(config)
-    manager = training.checkpoint_manager(workdir)
+    manager = checkpoints.checkpoint_manager(workdir)
     training.check_same_run(config, workdir, manager.latest_step(), RESUMABLE_FIELDS + ("batch_size",),
                             purpose="evaluate")
     graphdef, params = nnx.split(Verifier(config.channels, rngs=nnx.Rngs(config.seed)))
-    restored = training.restore_latest(manager, {"params": params})
+    restored = checkpoints.restore_latest(manager, {"params": params})
     if restored is None:
         raise UserError(f"no trained verifier in {workdir}: train it first (dreamnav train-verifier)")
     return VerifierParams(restored[0]["params"], graphdef, int(config.image_px)), float(config.hfov_deg)
