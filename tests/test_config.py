@@ -75,12 +75,12 @@ def test_records_hold_paths_and_refuse_what_json_cannot():
 
 
 def test_every_config_command_takes_set():
-    from dreamnav_jax.cli import _experiment
+    from dreamnav_jax.commands import experiment_of
 
     for command in ("train-coarse", "eval-coarse", "eval-geometric"):
         args = build_parser().parse_args([command, "--config", "experiments/synth_demo.py", "--set",
                                           "coarse.cues.tau=0.35", "--set", "batch_size=4", "--steps", "7"])
-        config, _ = _experiment(args)
+        config, _ = experiment_of(args)
         assert (config.coarse.cues.tau, config.batch_size, config.steps) == (0.35, 4, 7)
 
 
@@ -117,13 +117,13 @@ def test_a_field_added_later_with_its_default_keeps_old_records():
 
 
 def test_a_command_refuses_another_stage_s_config():
-    from dreamnav_jax.cli import _experiment
+    from dreamnav_jax.commands import experiment_of
 
     args = build_parser().parse_args(["train-vae", "--config", "experiments/synth_demo.py"])
     with pytest.raises(UserError, match="holds a TrainConfig; dreamnav train-vae needs a VAETrainConfig"):
-        _experiment(args)
+        experiment_of(args)
     with pytest.raises(UserError, match="holds a WorldTrainConfig; dreamnav refine-eval needs a RefineEvalConfig"):
-        _experiment(build_parser().parse_args(["refine-eval", "--config", "experiments/synth_world_finetune.py"]))
+        experiment_of(build_parser().parse_args(["refine-eval", "--config", "experiments/synth_world_finetune.py"]))
     for command, path in (("train-vae", "experiments/synth_vae.py"), ("train-world", "experiments/synth_world_finetune.py"),
                           ("eval-world", "experiments/pairuav_world_sd15.py"), ("train-vae", "experiments/pairuav_vae_sd15.py"),
                           ("train-world", "experiments/pairuav_world_scratch.py"),
@@ -133,7 +133,7 @@ def test_a_command_refuses_another_stage_s_config():
                           ("refine-eval", "experiments/pairuav_refine_scratch.py"),
                           ("train-world", "experiments/synth_world_finetune_rgb.py"),
                           ("refine-eval", "experiments/synth_refine.py"), ("refine-eval", "experiments/synth_refine_rgb.py")):
-        config, _ = _experiment(build_parser().parse_args([command, "--config", path]))
+        config, _ = experiment_of(build_parser().parse_args([command, "--config", path]))
         assert config.name == path.split("/")[-1][:-3]
 
 
