@@ -36,7 +36,8 @@ def main():
     from dreamnav_jax.config import load_experiment
     from dreamnav_jax.models.vae import VAE
     from dreamnav_jax.refine import train as world_train
-    from dreamnav_jax.refine.inference import WorldParams, grid_candidates, grid_offsets, imagine_views, refine
+    from dreamnav_jax.refine.candidates import grid_candidates, grid_offsets
+    from dreamnav_jax.refine.inference import WorldParams, imagine_views, refine
 
     config = load_experiment(args.config)
     px, B, steps = config.image_px, args.pairs, args.ddim_steps

@@ -15,8 +15,9 @@ from dreamnav_jax.models.pose_encoder import PoseEncoderConfig
 from dreamnav_jax.models.vae import VAE, VAEConfig
 from dreamnav_jax.pairuav import geometry
 from dreamnav_jax.refine import inference as refine_lib
+from dreamnav_jax.refine.candidates import grid_offsets, lattice_candidates
 from dreamnav_jax.refine.diffusion import DiffusionConfig
-from dreamnav_jax.refine.inference import WorldParams, grid_offsets, lattice_candidates, refine
+from dreamnav_jax.refine.inference import WorldParams, refine
 from dreamnav_jax.refine.model import WorldConfig, WorldModel
 from dreamnav_jax.synth import render, world
 from dreamnav_jax.synth.scene import SceneConfig, generate_scene

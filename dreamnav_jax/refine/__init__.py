@@ -1,6 +1,6 @@
 """Stage II, diffusion refinement: the noise schedule and DDIM (`diffusion`), the pose-conditioned world
 model that imagines the view after a candidate action (`model`, trained by `train`, judged by
-`evaluate`), and `inference.refine`, the function that picks the best candidate action.
+`fidelity`), and `inference.refine`, the function that picks the best candidate action.
 
 Other JAX code calls `from dreamnav_jax.refine import refine, load_world_params` (loaded on first use).
 """
@@ -8,8 +8,8 @@ Other JAX code calls `from dreamnav_jax.refine import refine, load_world_params`
 import importlib
 
 _PUBLIC = {name: "dreamnav_jax.refine.inference" for name in (
-    "refine", "WorldParams", "RefineResult", "load_world_params", "grid_offsets", "grid_candidates",
-    "lattice_candidates", "refine_over_lattice")}
+    "refine", "WorldParams", "RefineResult", "load_world_params", "refine_over_lattice")}
+_PUBLIC.update({name: "dreamnav_jax.refine.candidates" for name in ("grid_offsets", "grid_candidates", "lattice_candidates")})
 
 
 def __getattr__(name: str):

@@ -4,12 +4,35 @@ distribution over the labels ("top<K>", "prior<K>")."""
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 
 from dreamnav_jax.pairuav import geometry, warp
-from dreamnav_jax.refine.inference import grid_candidates, grid_offsets, lattice_candidates
 
 CANDIDATE_SETS = ("grid", "lattice", "hybrid", "all", "prior<K>", "top<K>")
+GRID_HEADING_DEG = (-10.0, 0.0, 10.0)  # the paper's offsets
+GRID_RANGE_M = (-1.5, 0.0, 1.5)
+
+
+def grid_offsets(heading_deg=GRID_HEADING_DEG, range_m=GRID_RANGE_M) -> np.ndarray:
+    """(K, 2) (heading_deg, range_m) offsets, heading-major; for the paper's 3×3 grid row 4 is (0, 0)."""
+    return np.array([(h, r) for h in heading_deg for r in range_m], np.float32)
+
+
+def lattice_candidates(coarse, k: int, *, heading_sigma_deg: float, range_sigma_m: float):
+    """The k most likely legal labels under a prediction: (..., 2) → (..., k, 2), most likely first.
+    The snap's metric (`geometry.lattice_hypotheses`); every candidate is a label the protocol can give."""
+    heading, range_m = geometry.lattice_hypotheses(coarse[..., 0], coarse[..., 1], k,
+                                                   heading_sigma_deg=heading_sigma_deg, range_sigma_m=range_sigma_m)
+    return jnp.stack([heading, range_m], axis=-1)
+
+
+def grid_candidates(coarse, offsets):
+    """coarse (..., 2) + offsets (K, 2) → (..., K, 2), the heading wrapped into [−180, 180] and the range
+    clipped to the protocol's ±132 m."""
+    raw = jnp.asarray(coarse, jnp.float32)[..., None, :] + jnp.asarray(offsets, jnp.float32)
+    return jnp.stack([geometry.wrap180(raw[..., 0]),
+                      jnp.clip(raw[..., 1], -geometry.MAX_ABS_RANGE_M, geometry.MAX_ABS_RANGE_M)], axis=-1)
 
 
 def top_candidates(log_prior: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:

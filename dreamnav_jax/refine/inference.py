@@ -43,20 +43,14 @@ from dreamnav_jax.data.images import to_signed_unit, to_unit_interval
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.pairuav import geometry, warp
 from dreamnav_jax.refine import diffusion
+from dreamnav_jax.refine.candidates import grid_candidates, grid_offsets
 from dreamnav_jax.refine.model import warped_condition
 from dreamnav_jax.refine.verifier import VerifierParams, verifier_scores
 
-GRID_HEADING_DEG = (-10.0, 0.0, 10.0)  # the paper's offsets
-GRID_RANGE_M = (-1.5, 0.0, 1.5)
 # the warp scorers and the error each takes (`pairuav.warp.WARP_ERRORS`): the protocol's plain MSE, the MSE after a
 # per-channel affine (a flight's auto exposure), the truncated absolute error after it (parallax too)
 WARP_SCORES = {"warp": "mse", "warp-gain": "gain", "warp-robust": "robust"}
 SCORES = ("imagine", "denoise", *WARP_SCORES, "verify", "oracle")
-
-
-def grid_offsets(heading_deg=GRID_HEADING_DEG, range_m=GRID_RANGE_M) -> np.ndarray:
-    """(K, 2) (heading_deg, range_m) offsets, heading-major; for the paper's 3×3 grid row 4 is (0, 0)."""
-    return np.array([(h, r) for h in heading_deg for r in range_m], np.float32)
 
 
 @struct.dataclass
@@ -95,22 +89,6 @@ class RefineResult(NamedTuple):
     candidates: jax.Array
     scores: jax.Array
     images: jax.Array | None
-
-
-def lattice_candidates(coarse, k: int, *, heading_sigma_deg: float, range_sigma_m: float):
-    """The k most likely legal labels under a prediction: (..., 2) → (..., k, 2), most likely first.
-    The snap's metric (`geometry.lattice_hypotheses`); every candidate is a label the protocol can give."""
-    heading, range_m = geometry.lattice_hypotheses(coarse[..., 0], coarse[..., 1], k,
-                                                   heading_sigma_deg=heading_sigma_deg, range_sigma_m=range_sigma_m)
-    return jnp.stack([heading, range_m], axis=-1)
-
-
-def grid_candidates(coarse, offsets):
-    """coarse (..., 2) + offsets (K, 2) → (..., K, 2), the heading wrapped into [−180, 180] and the range
-    clipped to the protocol's ±132 m."""
-    raw = jnp.asarray(coarse, jnp.float32)[..., None, :] + jnp.asarray(offsets, jnp.float32)
-    return jnp.stack([geometry.wrap180(raw[..., 0]),
-                      jnp.clip(raw[..., 1], -geometry.MAX_ABS_RANGE_M, geometry.MAX_ABS_RANGE_M)], axis=-1)
 
 
 def guided_output(model, x, timesteps, heading_deg, range_m, hint, guidance_scale: float):
