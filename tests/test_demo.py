@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from dreamnav_jax import demo
+from dreamnav_jax import demo, demo_rows
 from dreamnav_jax.pairuav import dataset, geometry, metrics, predictions, submit
 from dreamnav_jax.refine.posterior import LIKELIHOOD_WEIGHTS
 
@@ -16,7 +16,7 @@ def tiny_config() -> demo.DemoConfig:
     quick = demo.DemoConfig.quick_config()
     steps = lambda n: (f"steps={n}", f"eval_every={n}", f"checkpoint_every={n}", "warmup_steps=1", "log_every=1")  # noqa: E731
     return dataclasses.replace(
-        quick, rows=(demo.ROWS[0], demo.ROWS[2]),  # one RGB row and Stage I: each row is one more compilation
+        quick, rows=(demo_rows.ROWS[0], demo_rows.ROWS[2]),  # one RGB row and Stage I: each row is one more compilation
         train_buildings=2, val_buildings=1, test_buildings=1, size_px=64, scene_extent_m=128,
         coarse_overrides=(*steps(3), "batch_size=32", "val_pairs=32", "coarse.image_px=64"),  # the test split in 92 batches
         vae_overrides=(*quick.vae_overrides, *steps(3), "batch_size=4"),  # later assignments win
@@ -46,16 +46,16 @@ def test_every_phase_runs_and_is_timed(finished):
 def test_the_table_holds_every_row_in_the_papers_order(finished):
     out, config, result = finished
     names = list(result["subset"])
-    assert names[:len(config.rows) + 1] == [name for name, _ in config.rows] + [demo.STAGE_II_ROW]
-    expected = {"no motion (0, 0)", "(d) geometric, no training", "(c) + snap", demo.LATTICE_ROW,
-                demo.LATTICE_ARGMAX_ROW, *(n for _, n, _ in demo.REFINE_ROWS)}
+    assert names[:len(config.rows) + 1] == [name for name, _ in config.rows] + [demo_rows.STAGE_II_ROW]
+    expected = {"no motion (0, 0)", "(d) geometric, no training", "(c) + snap", demo_rows.LATTICE_ROW,
+                demo_rows.LATTICE_ARGMAX_ROW, *(n for _, n, _ in demo_rows.REFINE_ROWS)}
     assert expected <= set(names)
     assert all(row["n"] == 4 for row in result["subset"].values())
     assert all(0 <= row["sr_polar"] <= 1 for row in result["subset"].values())
-    assert {"(a) RGB ResNet, plain angle + snap", "(d) geometric, no training", demo.LATTICE_ROW,
-            demo.LATTICE_ARGMAX_ROW} <= set(result["test"])
+    assert {"(a) RGB ResNet, plain angle + snap", "(d) geometric, no training", demo_rows.LATTICE_ROW,
+            demo_rows.LATTICE_ARGMAX_ROW} <= set(result["test"])
     # the argmax row is what its stored predictions score against the answer key
-    argmax = result["test"][demo.LATTICE_ARGMAX_ROW]
+    argmax = result["test"][demo_rows.LATTICE_ARGMAX_ROW]
     test = dataset.load_index(out / "data", "test", progress=False)
     gt, source_frame = dataset.load_labels(test)
     (stored,) = out.glob("*/predictions-test-lattice.npz")
@@ -138,7 +138,7 @@ def test_servo_and_the_submission(finished):
 def test_the_report_links_every_figure_and_says_it_is_a_toy(finished):
     out, _, _ = finished
     report = (out / "report.md").read_text()
-    assert "QUICK run" in report and "## Closed-loop servoing" in report and demo.STAGE_II_ROW in report
+    assert "QUICK run" in report and "## Closed-loop servoing" in report and demo_rows.STAGE_II_ROW in report
     assert "The posterior rows' own refine-eval" in report and "the refine policy chosen on held-out" in report
     assert "## Choices made on held-out training buildings" in report
     for figure in ("curves", "errors", "imagination", "overhead", "servo", "world", "reliability"):
@@ -154,7 +154,7 @@ def test_a_second_run_reuses_the_data_and_the_finished_runs(finished):
     stamps = {p: p.stat().st_mtime_ns for p in data.glob("*/*") if p.is_dir()}
     demo.make_demo_data(data, config, progress=False)
     assert {p: p.stat().st_mtime_ns for p in data.glob("*/*") if p.is_dir()} == stamps
-    stage_i = demo.experiments(config, data)["rows"][demo.STAGE_I]
+    stage_i = demo.experiments(config, data)["rows"][demo_rows.STAGE_I]
     log = out / stage_i.name / "log.jsonl"
     before = log.read_text().count('"kind": "train"')
     train(stage_i, out / stage_i.name, progress=False)  # finished: restored, nothing trained again

@@ -9,7 +9,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "dreamnav_jax"
 # earlier layers first; a module may import its own layer and the ones before it
 LAYERS = (("errors", "fileio", "batches"), ("pairuav",), ("synth",), ("data",), ("models",),
           ("config", "sharding", "optim", "checkpoints", "run_log", "training"),
-          ("coarse",), ("refine",), ("servo", "servo_report", "report", "predictor"), ("demo", "commands", "cli", "__main__", "__init__"))
+          ("coarse",), ("refine",), ("servo", "servo_report", "report", "predictor"), ("demo_rows", "demo", "commands", "cli", "__main__", "__init__"))
 
 
 def layer_of(module: str) -> int:
