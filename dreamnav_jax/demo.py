@@ -218,12 +218,86 @@ def _duration(seconds: float) -> str:
     return f"{seconds:.0f} s" if seconds < 90 else f"{seconds / 60:.0f} min"
 
 
-def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True) -> dict:
+def _stage_one(config: DemoConfig, exps: dict, out: Path, camera_fit: dict, phases: Phases, progress: bool):
+    """Stage I's rows and the lattice head trained, then every row and the baselines on the masked test split:
+    (its index, labels (N, 2), source frames (N,), the table {row: metrics})."""
     from dreamnav_jax.coarse.evaluate import evaluate, evaluate_geometric, evaluate_snapped
     from dreamnav_jax.coarse.train import train as train_coarse
-    from dreamnav_jax.refine import autoencoder
+
+    data_root = out / "data"
+    phases.start("Stage I training", f"features, then {len(config.rows)} rows and (c'), the lattice head; checkpoints "
+                 f"in {out}/<experiment>")
+    for name, filename in config.rows:
+        experiment = exps["rows"][filename]
+        t = time.perf_counter()
+        train_coarse(experiment, out / experiment.name, progress=progress)
+        print(f"  {name}: {experiment.name}, {experiment.steps} steps ({time.perf_counter() - t:.0f} s)")
+    t = time.perf_counter()
+    train_coarse(exps["lattice"], out / exps["lattice"].name, progress=progress)
+    print(f"  {LATTICE_ROW}: {exps['lattice'].name}, {exps['lattice'].steps} steps ({time.perf_counter() - t:.0f} s)")
+
+    phases.start("Stage I evaluation", "every row and the baselines on the masked test split (unseen campuses), "
+                 "scored with its answer key")
+    test = dataset.load_index(data_root, "test", progress=progress)
+    gt, source_frame = dataset.load_labels(test)
+    full = {name: metrics.summarize(pred, gt, source_frame) for name, pred in baselines(len(test), config.seed).items()}
+    for name, filename in config.rows:
+        experiment = exps["rows"][filename]
+        full[name] = evaluate(experiment, out / experiment.name, "test", progress=progress)
+    full["(d) geometric, no training"] = evaluate_geometric(exps["rows"][STAGE_I], out / "geometric", "test",
+                                                            hfov_deg=camera_fit["hfov_deg"], progress=progress)
+    for name, filename in config.rows:  # (d) is on the lattice already
+        experiment = exps["rows"][filename]
+        full[f"{name} + snap"] = evaluate_snapped(experiment, out / experiment.name, "test", progress=progress)
+    full[LATTICE_ROW] = evaluate(exps["lattice"], out / exps["lattice"].name, "test", progress=progress)
+    full[LATTICE_ARGMAX_ROW] = json.loads((out / exps["lattice"].name / "metrics-test-lattice.json").read_text())
+    print(f"\nStage I's table (the whole test split, {len(test)} pairs):")
+    print(metrics.metrics_table(full))
+
+    return test, gt, source_frame, full
+
+
+def _stage_two_models(config: DemoConfig, exps: dict, out: Path, phases: Phases, progress: bool) -> dict:
+    """Stage II's models trained (the VAE, the paper's world model in its two phases, the geometry-aware one, the
+    verifier) and each world model's fidelity measured: {world model run: eval-world's figures}."""
+    from dreamnav_jax.refine import autoencoder, verifier
     from dreamnav_jax.refine import train as world_train
     from dreamnav_jax.refine.fidelity import evaluate_world
+
+    phases.start("VAE", f"{exps['vae'].steps} steps, {exps['vae'].image_px} px")
+    autoencoder.train(exps["vae"], out / exps["vae"].name, progress=progress)
+    phases.start("world model", f"pretrain {exps['pretrain'].steps} steps, then the paper's finetune "
+                 f"{exps['finetune'].steps} steps")
+    for phase in ("pretrain", "finetune"):
+        result = world_train.train(exps[phase], out / exps[phase].name, progress=progress)
+        print(f"  {exps[phase].name}: validation L_diff {result['val_loss']:.4f}")
+    phases.start("geometry-aware world model", f"{exps['geometry'].name}: the source warped to the candidate's pose "
+                 f"beside the noisy latent and as the hint, {exps['geometry'].steps} steps")
+    result = world_train.train(exps["geometry"], out / exps["geometry"].name, progress=progress)
+    print(f"  {exps['geometry'].name}: validation L_diff {result['val_loss']:.4f}")
+    verifier_config = exps["verifier"]
+    phases.start("verifier", f"{verifier_config.name}: a CNN over the source warped to each label and the target, "
+                 f"{verifier_config.train_pairs} training pairs against {verifier_config.negatives} other labels each, "
+                 f"{verifier_config.steps} steps")
+    result = verifier.train(verifier_config, out / verifier_config.name, progress=progress)
+    print(f"  {verifier_config.name}: validation cross-entropy {result['val_loss']:.3f}, the truth first among its "
+          f"{verifier_config.negatives + 1} candidates on {100 * result['val_top1']:.1f} % of the held-out pairs")
+
+    phases.start("fidelity", f"eval-world on each world model: {config.fidelity_pairs} pairs (no self-pair) of the "
+                 "unseen test campuses and of the training campuses' held-out buildings")
+    fidelity = {}
+    for phase in config.fidelity_models:
+        experiment = exps[phase]
+        print(f"  {experiment.name}:")
+        fidelity[experiment.name] = evaluate_world(
+            experiment, out / experiment.name, config.fidelity_splits, pairs=config.fidelity_pairs,
+            ddim_steps=config.fidelity_ddim_steps, loss_pairs=config.fidelity_loss_pairs, pictures=2,
+            progress=progress)
+
+    return fidelity
+
+
+def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True) -> dict:
     from dreamnav_jax.refine.refine_eval import refine_eval
     from dreamnav_jax.report import write_report
     from dreamnav_jax.servo import servo
@@ -255,66 +329,8 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
           f"(the renderer's, never used: {capture.hfov_deg:.1f}); distance model: {camera_fit['distance_model']}")
     exps = experiments(config, data_root, camera_fit["hfov_deg"])
 
-    phases.start("Stage I training", f"features, then {len(config.rows)} rows and (c'), the lattice head; checkpoints "
-                 f"in {out}/<experiment>")
-    for name, filename in config.rows:
-        experiment = exps["rows"][filename]
-        t = time.perf_counter()
-        train_coarse(experiment, out / experiment.name, progress=progress)
-        print(f"  {name}: {experiment.name}, {experiment.steps} steps ({time.perf_counter() - t:.0f} s)")
-    t = time.perf_counter()
-    train_coarse(exps["lattice"], out / exps["lattice"].name, progress=progress)
-    print(f"  {LATTICE_ROW}: {exps['lattice'].name}, {exps['lattice'].steps} steps ({time.perf_counter() - t:.0f} s)")
-
-    phases.start("Stage I evaluation", "every row and the baselines on the masked test split (unseen campuses), "
-                 "scored with its answer key")
-    test = dataset.load_index(data_root, "test", progress=progress)
-    gt, source_frame = dataset.load_labels(test)
-    full = {name: metrics.summarize(pred, gt, source_frame) for name, pred in baselines(len(test), config.seed).items()}
-    for name, filename in config.rows:
-        experiment = exps["rows"][filename]
-        full[name] = evaluate(experiment, out / experiment.name, "test", progress=progress)
-    full["(d) geometric, no training"] = evaluate_geometric(exps["rows"][STAGE_I], out / "geometric", "test",
-                                                            hfov_deg=camera_fit["hfov_deg"], progress=progress)
-    for name, filename in config.rows:  # (d) is on the lattice already
-        experiment = exps["rows"][filename]
-        full[f"{name} + snap"] = evaluate_snapped(experiment, out / experiment.name, "test", progress=progress)
-    full[LATTICE_ROW] = evaluate(exps["lattice"], out / exps["lattice"].name, "test", progress=progress)
-    full[LATTICE_ARGMAX_ROW] = json.loads((out / exps["lattice"].name / "metrics-test-lattice.json").read_text())
-    print(f"\nStage I's table (the whole test split, {len(test)} pairs):")
-    print(metrics.metrics_table(full))
-
-    phases.start("VAE", f"{exps['vae'].steps} steps, {exps['vae'].image_px} px")
-    autoencoder.train(exps["vae"], out / exps["vae"].name, progress=progress)
-    phases.start("world model", f"pretrain {exps['pretrain'].steps} steps, then the paper's finetune "
-                 f"{exps['finetune'].steps} steps")
-    for phase in ("pretrain", "finetune"):
-        result = world_train.train(exps[phase], out / exps[phase].name, progress=progress)
-        print(f"  {exps[phase].name}: validation L_diff {result['val_loss']:.4f}")
-    phases.start("geometry-aware world model", f"{exps['geometry'].name}: the source warped to the candidate's pose "
-                 f"beside the noisy latent and as the hint, {exps['geometry'].steps} steps")
-    result = world_train.train(exps["geometry"], out / exps["geometry"].name, progress=progress)
-    print(f"  {exps['geometry'].name}: validation L_diff {result['val_loss']:.4f}")
-    verifier_config = exps["verifier"]
-    phases.start("verifier", f"{verifier_config.name}: a CNN over the source warped to each label and the target, "
-                 f"{verifier_config.train_pairs} training pairs against {verifier_config.negatives} other labels each, "
-                 f"{verifier_config.steps} steps")
-    from dreamnav_jax.refine import verifier
-
-    result = verifier.train(verifier_config, out / verifier_config.name, progress=progress)
-    print(f"  {verifier_config.name}: validation cross-entropy {result['val_loss']:.3f}, the truth first among its "
-          f"{verifier_config.negatives + 1} candidates on {100 * result['val_top1']:.1f} % of the held-out pairs")
-
-    phases.start("fidelity", f"eval-world on each world model: {config.fidelity_pairs} pairs (no self-pair) of the "
-                 "unseen test campuses and of the training campuses' held-out buildings")
-    fidelity = {}
-    for phase in config.fidelity_models:
-        experiment = exps[phase]
-        print(f"  {experiment.name}:")
-        fidelity[experiment.name] = evaluate_world(
-            experiment, out / experiment.name, config.fidelity_splits, pairs=config.fidelity_pairs,
-            ddim_steps=config.fidelity_ddim_steps, loss_pairs=config.fidelity_loss_pairs, pictures=2,
-            progress=progress)
+    test, gt, source_frame, full = _stage_one(config, exps, out, camera_fit, phases, progress)
+    fidelity = _stage_two_models(config, exps, out, phases, progress)
 
     refine_config, refine_geometry = exps["refine"], exps["refine_geometry"]
     phases.start("refine", f"Stage I refined on {refine_config.pairs} seeded pairs of {refine_config.split}: "

@@ -152,7 +152,6 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     from dreamnav_jax.data import loader
     from dreamnav_jax.data.images import image_cache
     from dreamnav_jax.refine.fidelity import HELDOUT, true_views
-    from dreamnav_jax.refine.inference import load_world_params
     from dreamnav_jax.run_log import last_validation
 
     workdir = Path(workdir)
@@ -165,18 +164,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     if world_config.world.warp_hfov_deg is not None:
         check_camera(config.data_root, hfov_deg, f"the world model of {config.world_workdir}")
     parsed = {m: parse_method(m) for m in config.methods}
-    needs_world = any(m.needs_world for m in parsed.values())
-    world_params = load_world_params(world_config, config.world_workdir) if needs_world else None
-    verifier_params = None
-    if any(m.score == "verify" for m in parsed.values()):
-        from dreamnav_jax.refine.verifier import load_verifier
-
-        verifier_config = dataclasses.replace(config.verifier, data_root=config.data_root)
-        verifier_params, verifier_hfov = load_verifier(verifier_config, config.verifier_workdir)
-        check_camera(config.data_root, verifier_hfov, f"the verifier of {config.verifier_workdir}")
-        if verifier_params.image_px != world_config.image_px:
-            raise UserError(f"the verifier of {config.verifier_workdir} reads {verifier_params.image_px} px images, "
-                            f"the world model's pairs are {world_config.image_px} px: train it at that size")
+    world_params, verifier_params = _scorer_params(config, world_config, parsed)
     index = dataset.load_index(config.data_root, config.split, progress=progress)
     # a sample leaves out the self-pairs (an image with itself, action (0°, 0 m) for free); the whole split keeps them
     rows = (np.arange(len(index)) if config.pairs == 0 else splits.sample_moving_pairs(index, config.pairs, config.seed))
@@ -197,14 +185,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     sigmas = (float(validation["mae_heading_deg"]), float(validation["mae_range_m"]))
     prior_kind = resolve_prior(config.prior, fns.lattice_logprobs is not None, "RefineEvalConfig")
     render_px = int(np.asarray(image_files.load_image(index.image_path(int(index.image_a[0])))).shape[0])
-    tour = Path(config.data_root) / f"{config.split}{dataset.TOUR_SUFFIX}"
-    scene_files = [tour / index.buildings[b] / "scene.json" for b in np.unique(index.building[rows])]
-    missing = [str(path) for path in scene_files if not path.is_file()]
-    scenes = not missing  # every building's (the oracle renders each pair's own), or none: a real split
-    if missing and len(missing) < len(scene_files):
-        raise UserError(f"{config.split}: {len(missing)} of the {len(scene_files)} buildings of the subset have no scene "
-                        f"file ({', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''}), the others have one: "
-                        "a synthetic split with some scenes lost; render it again (dreamnav synth)")
+    scenes = _has_scenes(config, index, rows)
 
     def pair_set(name, loaded, data_index, pair_rows, labels, frames):
         features = loaded.features  # the split's whole feature table, shared by its sub-indices
@@ -304,11 +285,66 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
             extra[name].update(selection_figures(candidate_errors(result.candidates, gt),
                                                  metrics.polar_error_m(result.action, gt)),
                                candidates=int(result.candidates.shape[1]))
-    choices.update({f"likelihood_weight {m}": {"value": extra[f"Stage I + {m}"]["likelihood_weight"],
-                                               "chosen_on": HELDOUT,
-                                               "figures": {k_.removeprefix("val_"): v for k_, v in
-                                                           extra[f"Stage I + {m}"].items() if k_.startswith("val_")}}
-                    for m in methods if parsed[m].posterior})
+    choices.update(_heldout_choices(methods, parsed, extra, heldout))
+    workdir.mkdir(parents=True, exist_ok=True)
+    config_lib.write_record(workdir, config)  # so that `refine-eval --workdir` alone can run it again
+    if gt is None:
+        return _write_unlabelled(config, workdir, index, subset, predictions, extra, choices)
+
+    prior_summary = {config.split: metrics.lattice_summary(test.pairs.log_prior, gt)}
+    if val is not None:
+        prior_summary[HELDOUT] = metrics.lattice_summary(val.pairs.log_prior, val.gt)
+    result = {"split": config.split, "pairs": int(n), "self_pairs": self_pairs, "rows": [int(r) for r in rows],
+              "lattice_sigmas": list(sigmas), "geometric_fitted": float(np.mean(test.pairs.fitted)),
+              "ddim_steps": config.ddim_steps, "denoise_draws": config.denoise_draws, "prior": prior_kind,
+              "prior_summary": prior_summary, "choices": choices}
+    result = _write_labelled(config, workdir, subset, test, predictions, extra, result, shown)
+    return {**result, "predictions": predictions, "refined": refined}
+
+
+def _scorer_params(config: RefineEvalConfig, world_config, parsed: dict):
+    """(the world model's `WorldParams`, the verifier's `VerifierParams`), each None when no method scores with it;
+    the verifier's camera and image size checked against the data's and the world model's."""
+    from dreamnav_jax.data.fov import check_camera
+    from dreamnav_jax.refine.inference import load_world_params
+
+    needs_world = any(m.needs_world for m in parsed.values())
+    world_params = load_world_params(world_config, config.world_workdir) if needs_world else None
+    verifier_params = None
+    if any(m.score == "verify" for m in parsed.values()):
+        from dreamnav_jax.refine.verifier import load_verifier
+
+        verifier_config = dataclasses.replace(config.verifier, data_root=config.data_root)
+        verifier_params, verifier_hfov = load_verifier(verifier_config, config.verifier_workdir)
+        check_camera(config.data_root, verifier_hfov, f"the verifier of {config.verifier_workdir}")
+        if verifier_params.image_px != world_config.image_px:
+            raise UserError(f"the verifier of {config.verifier_workdir} reads {verifier_params.image_px} px images, "
+                            f"the world model's pairs are {world_config.image_px} px: train it at that size")
+    return world_params, verifier_params
+
+
+def _has_scenes(config: RefineEvalConfig, index, rows: np.ndarray) -> bool:
+    """Whether every building of the subset has its scene file (the oracle renders each pair's own true views): all
+    (a synthetic split) or none (a real one); some but not all is a UserError naming them."""
+    tour = Path(config.data_root) / f"{config.split}{dataset.TOUR_SUFFIX}"
+    scene_files = [tour / index.buildings[b] / "scene.json" for b in np.unique(index.building[rows])]
+    missing = [str(path) for path in scene_files if not path.is_file()]
+    if missing and len(missing) < len(scene_files):
+        raise UserError(f"{config.split}: {len(missing)} of the {len(scene_files)} buildings of the subset have no scene "
+                        f"file ({', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''}), the others have one: "
+                        "a synthetic split with some scenes lost; render it again (dreamnav synth)")
+    return not missing
+
+
+def _heldout_choices(methods: list, parsed: dict, extra: dict, heldout: dict) -> dict:
+    """The choices made on the held-out buildings' pairs, each with the figures it was chosen by: every posterior
+    row's weight, predict's default method (`heldout`: each method's figures there) and K of each top<K> group."""
+    from dreamnav_jax.refine.fidelity import HELDOUT
+
+    choices = {f"likelihood_weight {m}": {"value": extra[f"Stage I + {m}"]["likelihood_weight"], "chosen_on": HELDOUT,
+                                          "figures": {k.removeprefix("val_"): v for k, v in
+                                                      extra[f"Stage I + {m}"].items() if k.startswith("val_")}}
+               for m in methods if parsed[m].posterior}
     if heldout:
         choices["predict_method"] = {"value": best_on_heldout(heldout), "chosen_on": HELDOUT, "figures": heldout}
         groups: dict[str, dict] = {}  # the top<K> rows of one scorer and selection, by K
@@ -318,23 +354,20 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
                 groups.setdefault(group, {})[m] = heldout[m]
         for group, figures in groups.items():
             if len(figures) > 1:
-                choices[f"K {group}"] = {"value": parsed[best_on_heldout(figures)].k, "chosen_on": HELDOUT, "figures": figures}
-    workdir.mkdir(parents=True, exist_ok=True)
-    config_lib.write_record(workdir, config)  # so that `refine-eval --workdir` alone can run it again
-    if gt is None:
-        return _write_unlabelled(config, workdir, index, subset, predictions, extra, choices)
+                choices[f"K {group}"] = {"value": parsed[best_on_heldout(figures)].k, "chosen_on": HELDOUT,
+                                         "figures": figures}
+    return choices
 
-    table = comparison_table(predictions, gt, source_frame, extra, rng=np.random.default_rng(config.seed + 1),
-                             resamples=config.bootstrap)
+
+def _write_labelled(config: RefineEvalConfig, workdir: Path, subset, test: PairSet, predictions: dict, extra: dict,
+                    result: dict, shown: list) -> dict:
+    """A labelled split: the table (`refine_report.comparison_table`) into `result`, each row's predictions, the
+    report's text and json, and the 3×3 figure."""
+    result = {**result, "table": comparison_table(predictions, test.gt, test.source_frame, extra,
+                                                  rng=np.random.default_rng(config.seed + 1),
+                                                  resamples=config.bootstrap)}
     for name, pred in predictions.items():
         save_predictions(workdir / f"predictions-{config.split}-{row_slug(name)}.npz", subset, pred[:, 0], pred[:, 1])
-    prior_summary = {config.split: metrics.lattice_summary(test.pairs.log_prior, gt)}
-    if val is not None:
-        prior_summary[HELDOUT] = metrics.lattice_summary(val.pairs.log_prior, val.gt)
-    result = {"split": config.split, "pairs": int(n), "self_pairs": self_pairs, "rows": [int(r) for r in rows], "lattice_sigmas": list(sigmas),
-              "geometric_fitted": float(np.mean(test.pairs.fitted)), "ddim_steps": config.ddim_steps,
-              "denoise_draws": config.denoise_draws, "prior": prior_kind, "prior_summary": prior_summary,
-              "table": table, "choices": choices}
     text = format_report(result)
     write_text_atomic(workdir / f"refine-{config.split}.json", json.dumps(result, indent=2) + "\n")
     write_text_atomic(workdir / f"refine-{config.split}.txt", text + "\n")
@@ -342,7 +375,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     if shown:
         plot_refine(shown, workdir / f"refine-{config.split}.png")
         print(f"wrote {workdir}/refine-{config.split}.json, .txt, .png and the rows' predictions")
-    return {**result, "predictions": predictions, "refined": refined}
+    return result
 
 
 def _pictures(test: PairSet, result: Refined, scenes: bool) -> list[dict]:
