@@ -29,6 +29,7 @@ from dreamnav_jax.synth import world
 from dreamnav_jax.synth.scene import SceneConfig
 
 from numerics import EPS32
+from oracles import assert_drawn_figure
 
 
 @pytest.fixture(scope="module")
@@ -84,7 +85,8 @@ def test_the_vae_learns_to_reconstruct(root, trained_vae):
     grey_psnr = 10 * np.log10(4.0 / np.mean((signed - signed.mean()) ** 2))
     assert result["psnr_db"] > grey_psnr + 0.3
     scale = json.loads((workdir / "latent_scale.json").read_text())["scaling_factor"]
-    assert np.isfinite(scale) and scale > 0 and (workdir / "curves.png").is_file()
+    assert np.isfinite(scale) and scale > 0
+    assert_drawn_figure(workdir / "curves.png")
 
 
 @pytest.fixture(scope="module")
@@ -145,7 +147,7 @@ def test_world_model_phases_resume_and_freeze(root, trained_vae, trained_world, 
         assert all(np.isfinite(figures["psnr_db"][r]["mean"]) for r in ("model", "copy", "warp", "vae"))
         assert figures["psnr_db"]["vae"]["mean"] > figures["psnr_db"]["copy"]["mean"] - 20  # sane numbers, in dB
         assert len(figures["gains"]["x0_by_band"]) == 4
-        assert (tmp_path / "finetune" / f"world-{split}.png").stat().st_size > 1000
+        assert_drawn_figure(tmp_path / "finetune" / f"world-{split}.png")
     record = tmp_path / "finetune" / "vae.json"  # a world run trained on another VAE (step) is refused
     record.write_text(record.read_text().replace('"step": 400', '"step": 200'))
     with pytest.raises(UserError, match="was trained on the VAE"):
