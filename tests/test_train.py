@@ -230,7 +230,7 @@ def test_init_from_big_vision_weights(tiny_root, tmp_path):
         init_state(dataclasses.replace(config, coarse=dataclasses.replace(config.coarse, backbone="resnet")), pretrained=True)
 
 
-def test_a_lattice_head_run_validates_and_reports_its_head(tiny_root, tmp_path):
+def test_a_lattice_head_run_validates_and_reports_its_head(tiny_root, tmp_path, monkeypatch):
     config = tiny_config(tiny_root, steps=3, eval_every=3, checkpoint_every=3)
     config = dataclasses.replace(config, coarse=dataclasses.replace(config.coarse, lattice_weight=1.0))
     train(config, tmp_path, progress=False)
@@ -241,6 +241,12 @@ def test_a_lattice_head_run_validates_and_reports_its_head(tiny_root, tmp_path):
     evaluate(config, tmp_path, "val", progress=False)
     metrics_lattice = json.loads((tmp_path / "metrics-val-lattice.json").read_text())
     assert metrics_lattice["lattice_n"] == metrics_lattice["n"] > 0
+    from dreamnav_jax.coarse import evaluate as evaluate_module  # the real split's size: the head in chunks
+
+    monkeypatch.setattr(evaluate_module, "LATTICE_CHUNK_ROWS", 7)
+    evaluate(config, tmp_path, "val", progress=False)
+    chunked = json.loads((tmp_path / "metrics-val-lattice.json").read_text())
+    assert chunked == pytest.approx(metrics_lattice, rel=1e-6) and metrics_lattice["n"] > 7
     assert_drawn_figure(tmp_path / "reliability-val.png")
     stored = np.load(tmp_path / "predictions-val-lattice.npz")
     argmax = geometry.label_index(stored["heading_deg"], stored["range_m"])

@@ -89,34 +89,53 @@ def evaluate(config: TrainConfig, workdir: str | Path, split: str = "val", *, pr
     pred = predict_rows(fns, params, source, np.arange(len(index)), config.batch_size, dp)
     result = report(config.name, workdir, split, index, pred) if sharding.is_main_process() else None
     if fns.lattice_logprobs is not None:
-        log_probs = lattice_log_probs(fns, params, source, np.arange(len(index)), config.batch_size, dp)
+        argmax, stats = lattice_head_rows(fns, params, source, index, config.batch_size, dp)
         if sharding.is_main_process():
-            report_lattice(config.name, workdir, split, index, log_probs)
+            report_lattice(config.name, workdir, split, index, argmax, stats)
     sharding.sync("eval-coarse: written")
     return result
 
 
-def report_lattice(name: str, workdir: Path, split: str, index, log_probs: np.ndarray) -> dict | None:
-    """The lattice head's row: its argmax label as the prediction (`predictions-<split>-lattice.npz`, and the
+LATTICE_CHUNK_ROWS = 65_536  # the head's (rows, 211) log-probabilities held at a time: 55 MB, not 2.3 GB for 2.77 M pairs
+
+
+def lattice_head_rows(fns, params, source, index, batch_size: int, dp=None) -> tuple[np.ndarray, dict | None]:
+    """The lattice head over every pair of a split, `LATTICE_CHUNK_ROWS` at a time: (its argmax label index (N,),
+    `metrics.lattice_pair_stats` of the pairs on the lattice, or None for an unlabelled split)."""
+    try:
+        gt, _ = dataset.load_labels(index)
+        truth = np.asarray(geometry.label_index(gt[:, 0], gt[:, 1]))
+    except DataError:
+        truth = None
+    argmax = np.zeros(len(index), np.int32)
+    parts = []
+    for start in range(0, len(index), LATTICE_CHUNK_ROWS):
+        rows = np.arange(start, min(start + LATTICE_CHUNK_ROWS, len(index)))
+        log_probs = lattice_log_probs(fns, params, source, rows, batch_size, dp)
+        argmax[rows] = np.argmax(log_probs, axis=1)
+        if truth is not None:
+            parts.append(metrics.lattice_pair_stats(log_probs, truth[rows]))
+    stats = None if truth is None else {k: np.concatenate([p[k] for p in parts]) if parts else np.zeros(0)
+                                        for k in ("rank", "truth_log_prob", "confidence", "correct")}
+    return argmax, stats
+
+
+def report_lattice(name: str, workdir: Path, split: str, index, argmax: np.ndarray, stats: dict | None) -> dict | None:
+    """The lattice head's row: its argmax label (N,) as the prediction (`predictions-<split>-lattice.npz`, and the
     metrics or the submission as `report` writes them), and on a labelled split its calibration beside the metrics
-    (truth in the top 1 / 9 / 27 / 54, NLL, ECE: `metrics.lattice_summary`) and the reliability figure
-    `reliability-<split>.png`."""
+    (`stats`, `lattice_head_rows`': truth in the top 1 / 9 / 27 / 54, NLL, ECE: `metrics.summarize_lattice_stats`) and
+    the reliability figure `reliability-<split>.png`."""
     from dreamnav_jax.pairuav.warp import lattice_labels
 
-    pred = lattice_labels()[np.argmax(log_probs, axis=1)]
+    pred = lattice_labels()[argmax]
     result = report(f"{name} lattice head", workdir, split, index, pred, suffix="-lattice")
     if result is None:
         return None
-    gt, _ = dataset.load_labels(index)
-    result.update(metrics.lattice_summary(log_probs, gt))
-    if not result["lattice_n"]:  # no truth on the lattice (not the protocol's labels): the argmax row only
-        write_text_atomic(workdir / f"metrics-{split}-lattice.json", json.dumps(result, indent=2))
-        return result
+    result.update(metrics.summarize_lattice_stats(stats))
     write_text_atomic(workdir / f"metrics-{split}-lattice.json", json.dumps(result, indent=2))
-    truth = np.asarray(geometry.label_index(gt[:, 0], gt[:, 1]))
-    keep = truth >= 0
-    confidence, correct = metrics.reliability(log_probs[keep], truth[keep])
-    plot_reliability(confidence, correct, workdir / f"reliability-{split}.png",
+    if not result["lattice_n"]:  # no truth on the lattice (not the protocol's labels): the argmax row only
+        return result
+    plot_reliability(stats["confidence"], stats["correct"], workdir / f"reliability-{split}.png",
                      title=f"{name} lattice head on {split}: ECE {result['lattice_ece']:.3f}")
     print(f"lattice head on {split}: truth in the top 1 / 9 / 27 / 54: "
           + " / ".join(f"{result[f'lattice_top{k}']:.1%}" for k in metrics.LATTICE_TOP_K)

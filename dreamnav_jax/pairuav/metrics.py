@@ -120,19 +120,33 @@ def lattice_summary(log_probs, gt, *, top_k=LATTICE_TOP_K, bins: int = 15) -> di
     """How well a distribution over the 211 legal labels (log-probabilities (N, 211), in the order of
     `geometry.legal_step_differences`) predicts truths (N, 2): `lattice_top<k>` (the truth among the k most
     probable labels), `lattice_nll` (mean −log p(truth)) and `lattice_ece` (expected calibration error of the top-1
-    probability over `bins` equal-width bins). Pairs whose truth is not a legal label are left out."""
-    log_probs, gt = np.asarray(log_probs, np.float64), np.asarray(gt, np.float64)
-    truth = np.asarray(geometry.label_index(gt[:, 0], gt[:, 1]))
+    probability over `bins` equal-width bins). Pairs whose truth is not a legal label are left out. A split too
+    large to hold (N, 211) at once is summarised chunk by chunk: `lattice_pair_stats` per chunk, concatenated, then
+    `summarize_lattice_stats`."""
+    gt = np.asarray(gt, np.float64)
+    return summarize_lattice_stats(lattice_pair_stats(log_probs, geometry.label_index(gt[:, 0], gt[:, 1])),
+                                   top_k=top_k, bins=bins)
+
+
+def lattice_pair_stats(log_probs, truth_index) -> dict[str, np.ndarray]:
+    """Per pair whose truth is a legal label (`truth_index` (N,) ≥ 0; −1 left out): the truth's rank (0 = the most
+    probable label), its log-probability, the top-1 probability and whether the top-1 is the truth."""
+    log_probs, truth = np.asarray(log_probs, np.float64), np.asarray(truth_index)
     keep = truth >= 0
     log_probs, truth = log_probs[keep], truth[keep]
-    if not len(truth):
-        return {"lattice_n": 0}
     truth_lp = log_probs[np.arange(len(truth)), truth]
-    rank = np.sum(log_probs > truth_lp[:, None], axis=1)  # 0 = the most probable label
-    out = {"lattice_n": int(len(truth)), "lattice_nll": float(-truth_lp.mean())}
-    out.update({f"lattice_top{k}": float(np.mean(rank < k)) for k in top_k})
     confidence, correct = reliability(log_probs, truth)
-    out["lattice_ece"] = expected_calibration_error(confidence, correct, bins)
+    return {"rank": np.sum(log_probs > truth_lp[:, None], axis=1), "truth_log_prob": truth_lp,
+            "confidence": confidence, "correct": correct}
+
+
+def summarize_lattice_stats(stats: dict[str, np.ndarray], *, top_k=LATTICE_TOP_K, bins: int = 15) -> dict:
+    """`lattice_summary`'s figures from `lattice_pair_stats` (of one chunk, or of several concatenated)."""
+    if not len(stats["rank"]):
+        return {"lattice_n": 0}
+    out = {"lattice_n": int(len(stats["rank"])), "lattice_nll": float(-np.mean(stats["truth_log_prob"]))}
+    out.update({f"lattice_top{k}": float(np.mean(stats["rank"] < k)) for k in top_k})
+    out["lattice_ece"] = expected_calibration_error(stats["confidence"], stats["correct"], bins)
     return out
 
 
