@@ -652,10 +652,11 @@ def test_a_command_stopped_by_ctrl_c_exits_130(tmp_path):
     command = [sys.executable, "-c", "from dreamnav_jax.cli import entry; entry()", "synth", "--out",
                str(tmp_path / "data"), "--buildings", "20", "--size", "64"]
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    line = ""
-    while "building" not in line:  # the progress bar: the first building's render (and its compile) has begun
-        line = process.stderr.read(64)
-        assert line or process.poll() is None, "synth ended before it started rendering"
+    seen = ""
+    while "building" not in seen:  # the progress bar: the first building's render (and its compile) has begun
+        chunk = process.stderr.read(64)
+        assert chunk or process.poll() is None, "synth ended before it started rendering"
+        seen += chunk
     time.sleep(1.0)
     process.send_signal(signal.SIGINT)
     err = process.stderr.read()
