@@ -82,10 +82,10 @@ def baselines(n: int, seed: int) -> dict[str, np.ndarray]:
 
 def subset_predictions(experiment, workdir: Path, split: str, rows: np.ndarray) -> np.ndarray:
     """A trained Stage I row's predictions (N, 2) for `rows` of a labelled split (the refine subset)."""
-    from dreamnav_jax.coarse.train import load_data, load_trained, predict_rows
+    from dreamnav_jax.coarse.train import feature_size_of_run, load_data, load_trained, predict_rows
     from dreamnav_jax.data import loader
 
-    data = load_data(experiment, progress=False, split=split)
+    data = load_data(experiment, progress=False, split=split, feature_size_px=feature_size_of_run(experiment, workdir))
     fns, params = load_trained(experiment, workdir, data.feature_size_px)
     source = loader.PairSource(data.index, data.images, data.features)
     return predict_rows(fns, params, source, rows, experiment.batch_size)

@@ -28,7 +28,6 @@ from dreamnav_jax.config import load_recorded
 from dreamnav_jax.data.images import resize_image
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.fileio import read_json
-from dreamnav_jax.pairuav import image_files
 
 
 def as_rgb(image, what: str) -> np.ndarray:
@@ -43,29 +42,6 @@ def as_rgb(image, what: str) -> np.ndarray:
     if image.shape[2] == 1:
         return np.repeat(image, 3, axis=2)
     return np.ascontiguousarray(image[..., :3])
-
-
-def feature_size_of_run(config, workdir: Path) -> tuple[int, int]:
-    """(width, height) of the images a Stage I run's features were extracted from: its `inputs.json`, or (runs
-    made before it existed) the first image of its training split."""
-    from dreamnav_jax.coarse.train import INPUTS_NAME
-    from dreamnav_jax.pairuav import dataset
-
-    record = workdir / INPUTS_NAME
-    if record.is_file():
-        size = read_json(record, what="the record of the run's input sizes")
-        size = size.get("feature_size_px") if isinstance(size, dict) else None
-        if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
-            raise UserError(f"{record}: feature_size_px is {size!r}, not [width, height] in whole pixels above 0 (the "
-                            "size Stage I's features were taken at; `train-coarse` writes it)")
-        return int(size[0]), int(size[1])
-    try:
-        index = dataset.load_index(config.data_root, config.train_split, progress=False)
-        image = image_files.load_image(index.image_path(0))
-    except UserError as e:
-        raise UserError(f"{workdir} has no {INPUTS_NAME} (a run made before it was recorded), and its training data "
-                        f"cannot say the size its features were taken at: {e}") from None
-    return int(image.shape[1]), int(image.shape[0])
 
 
 @dataclasses.dataclass
@@ -86,7 +62,7 @@ class Predictor:
     """Loaded runs, ready for pairs: `predictor(src, tgt)` → `Prediction`. Build it with `load_predictor`."""
 
     def __init__(self, coarse_run: Path, refine_run: Path | None, method: str | None, snap: bool):
-        from dreamnav_jax.coarse.train import TrainConfig, load_trained
+        from dreamnav_jax.coarse.train import TrainConfig, feature_size_of_run, load_trained
         from dreamnav_jax.run_log import last_validation
 
         self.coarse_run, self.refine_run, self.snap = Path(coarse_run), refine_run, snap
@@ -94,7 +70,7 @@ class Predictor:
         self.uses_features = self.coarse_config.coarse.inputs == "dual_cue"
         # SIFT at the size the run's features were taken at (an RGB run has none: the image's own size, for the
         # geometric estimate of the hybrid candidates)
-        self.feature_size_px = feature_size_of_run(self.coarse_config, self.coarse_run) if self.uses_features else None
+        self.feature_size_px = feature_size_of_run(self.coarse_config, self.coarse_run)
         self.fns, self.coarse_params = load_trained(
             self.coarse_config, self.coarse_run,
             None if self.feature_size_px is None else jnp.asarray(self.feature_size_px, jnp.float32))

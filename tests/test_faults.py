@@ -632,8 +632,8 @@ def test_a_config_record_that_lacks_a_field_says_the_default_it_ran_with(tmp_pat
 
 
 def test_a_runs_inputs_record_of_a_zero_size_and_a_pairs_file_with_a_byte_order_mark(tmp_path):
-    from dreamnav_jax.coarse.train import INPUTS_NAME, TrainConfig
-    from dreamnav_jax.predictor import feature_size_of_run, read_pairs_file
+    from dreamnav_jax.coarse.train import INPUTS_NAME, TrainConfig, feature_size_of_run
+    from dreamnav_jax.predictor import read_pairs_file
 
     (tmp_path / INPUTS_NAME).write_text('{"feature_size_px": [0, 64]}')
     with pytest.raises(UserError, match=r"inputs.json: feature_size_px is \[0, 64\], not \[width, height\]"):

@@ -33,11 +33,13 @@ WORLD = [*SCHEDULE, "batch_size=2", "val_pairs=4", "world.unet.norm_num_groups=4
 
 @pytest.fixture(scope="module")
 def real_layout(tmp_path_factory):
-    """Two training buildings and a name-masked test split of .webp images, as the PairUAV download holds them."""
+    """Two training buildings (64 px) and a name-masked test split of 96-px .webp images, as the download holds them."""
     root = tmp_path_factory.mktemp("pairuav") / "pairUAV"
     config = SceneConfig(extent_m=128)
     world.synth_split(root, buildings=2, split="train", size_px=64, config=config, progress=False)
-    world.synth_split(root, buildings=1, split="test", size_px=64, masked=True, seed=1, config=config, progress=False)
+    # the test split at another size than the training split, as the real download's 512-px test renders beside
+    # 256-px training ones: every command must run SIFT at the training size (`feature_size_of_run`)
+    world.synth_split(root, buildings=1, split="test", size_px=96, masked=True, seed=1, config=config, progress=False)
     shutil.rmtree(root / "test_labelled")
     shutil.rmtree(root / "test_labelled_tour")
     (root / "test_key.npz").unlink()
@@ -123,7 +125,19 @@ def test_the_readme_real_data_commands_run_end_to_end(real_layout, tmp_path, cap
     got = _predict_json(capsys, src, tgt, "--run", runs / "pairuav_vit_s")
     assert got["stage_i"] == pytest.approx({"heading_deg": float(want_h[0]), "range_m": float(want_r[0])}, abs=1e-3)
     assert set(got) == {"action", "stage_i", "snapped", "refined", "method", "candidates", "scores", "images", "runs"}
-    assert got["images"]["source"]["size_px"] == [64, 64] and got["runs"]["feature_size_px"] == [64, 64]
+    assert got["images"]["source"]["size_px"] == [96, 96] and got["runs"]["feature_size_px"] == [64, 64]
+    # eval-coarse's features of the 96-px test images are those predict takes: SIFT on them resized to 64 px
+    from dreamnav_jax.coarse.train import TrainConfig, feature_size_of_run
+    from dreamnav_jax.config import load_recorded
+    from dreamnav_jax.data.features import extract_padded, load_features
+    from dreamnav_jax.data.images import resize_image
+
+    run_config = load_recorded(runs / "pairuav_vit_s", TrainConfig)
+    assert feature_size_of_run(run_config, runs / "pairuav_vit_s") == (64, 64)
+    cached = load_features(test_index, run_config.features, size_px=(64, 64), progress=False)
+    assert cached.image_size_px.tolist() == [[64, 64]] * len(test_index.images)
+    want_kp = extract_padded(resize_image(image_files.load_image(src), 64, 64), run_config.features)[0]
+    np.testing.assert_array_equal(cached.keypoints_px[int(test_index.image_a[0])], want_kp)
     warp_run = tmp_path / "refine_warp"  # the refine run again, with a deterministic scorer only
     warp_run.mkdir()
     shutil.copy(refined / "config.json", warp_run / "config.json")

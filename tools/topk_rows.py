@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from dreamnav_jax.coarse.evaluate import snap_predictions
-from dreamnav_jax.coarse.train import load_data, load_trained, predict_rows
+from dreamnav_jax.coarse.train import feature_size_of_run, load_data, load_trained, predict_rows
 from dreamnav_jax.config import load_experiment, load_recorded
 from dreamnav_jax.data import loader
 from dreamnav_jax.data.fov import camera_hfov
@@ -55,7 +55,8 @@ def lattice_warp_scores_of(index, rows: np.ndarray, images: np.ndarray, hfov_deg
 
 def stage_one(config, coarse_config, split: str | None, rows_of, progress: bool):
     """(index, rows, Stage I's predictions (N, 2), its log prior (N, 211), labels (N, 2), source frames (N,))."""
-    data = load_data(coarse_config, progress=progress, features=True, **({"split": split} if split else {}))
+    data = load_data(coarse_config, progress=progress, features=True, **({"split": split} if split else {}),
+                     feature_size_px=feature_size_of_run(coarse_config, config.coarse_workdir))
     fns, params = load_trained(coarse_config, config.coarse_workdir, data.feature_size_px)
     if fns.lattice_logprobs is None:
         sys.exit(f"{config.coarse_workdir}: this Stage I run has no lattice head (CoarseConfig.lattice_weight = 0)")

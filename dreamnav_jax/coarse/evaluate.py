@@ -19,7 +19,14 @@ from pathlib import Path
 import numpy as np
 
 from dreamnav_jax import sharding
-from dreamnav_jax.coarse.train import TrainConfig, lattice_log_probs, load_data, load_trained, predict_rows
+from dreamnav_jax.coarse.train import (
+    TrainConfig,
+    feature_size_of_run,
+    lattice_log_probs,
+    load_data,
+    load_trained,
+    predict_rows,
+)
 from dreamnav_jax.data import loader
 from dreamnav_jax.errors import DataError, UserError
 from dreamnav_jax.fileio import write_text_atomic
@@ -31,7 +38,7 @@ from dreamnav_jax.run_log import last_validation
 def _split_data(config: TrainConfig, split: str, progress: bool, **what):
     """(data, index) of a split name: 'val' is the held-out buildings of the training split.
 
-    `what`: load_data's `images` / `features` switches."""
+    `what`: load_data's `images` / `features` switches and `feature_size_px`."""
     data = load_data(config, progress=progress, split=None if split == "val" else split, **what)
     return data, data.val if split == "val" else data.index
 
@@ -81,7 +88,7 @@ def evaluate(config: TrainConfig, workdir: str | Path, split: str = "val", *, pr
     The batches are split over the devices (of every process, with --distributed) and the predictions gathered
     in the split's order on every process; process 0 writes the files."""
     workdir = Path(workdir)
-    data, index = _split_data(config, split, progress)
+    data, index = _split_data(config, split, progress, feature_size_px=feature_size_of_run(config, workdir))
     fns, params = load_trained(config, workdir, data.feature_size_px)
     dp = sharding.DataParallel(config.parallel, config.batch_size)  # every device of this host splits the batches
     params = dp.place_state({"params": params})["params"]

@@ -24,8 +24,8 @@ from dreamnav_jax.data import loader
 from dreamnav_jax.data.features import FeatureConfig, load_features
 from dreamnav_jax.data.images import image_cache
 from dreamnav_jax.errors import UserError, check_fields
-from dreamnav_jax.fileio import write_text_atomic
-from dreamnav_jax.pairuav import dataset, geometry, metrics, splits
+from dreamnav_jax.fileio import read_json, write_text_atomic
+from dreamnav_jax.pairuav import dataset, geometry, image_files, metrics, splits
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,11 +71,13 @@ class Data:
 
 
 def load_data(config: TrainConfig, *, progress: bool = True, split: str | None = None, images: bool = True,
-              features: bool | None = None, rebuild: bool = False) -> Data:
+              features: bool | None = None, feature_size_px: tuple[int, int] | None = None,
+              rebuild: bool = False) -> Data:
     """The data of a run; `split` picks another split than the training one (all of it, no held-out part).
 
-    `features` defaults to what the config's inputs need; `images=False` skips the image cache; `rebuild`
-    builds the index, image and feature caches again.
+    `features` defaults to what the config's inputs need; `feature_size_px` (width, height) is the size SIFT sees
+    the images at (a trained run's: `feature_size_of_run`; None, their own); `images=False` skips the image cache;
+    `rebuild` builds the index, image and feature caches again.
     """
     index = dataset.load_index(config.data_root, split or config.train_split, progress=progress, rebuild=rebuild)
     if split is None:
@@ -86,7 +88,8 @@ def load_data(config: TrainConfig, *, progress: bool = True, split: str | None =
     need_features = config.coarse.inputs == "dual_cue" if features is None else features
     features, feature_size = None, None
     if need_features:
-        features = load_features(index, config.features, progress=progress, rebuild=rebuild)
+        features = load_features(index, config.features, size_px=feature_size_px, progress=progress,
+                                 rebuild=rebuild)
         sizes = np.unique(features.image_size_px, axis=0)
         if len(sizes) != 1:
             raise UserError(f"{index.pair_dir}: images of several sizes {sizes.tolist()[:3]}; features need one size")
@@ -208,6 +211,32 @@ def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) ->
         return validate(fns, state["params"], data, val_rows, config.batch_size, dp)
 
     return training.train_run(run, config, state, start, step_fn, batches, validate_fn, CURVES, progress=progress)[1]
+
+
+def feature_size_of_run(config: TrainConfig, workdir: Path) -> tuple[int, int] | None:
+    """(width, height) a Stage I run's features were taken at, which every command that runs SIFT for it resizes an
+    image to first (eval-coarse, refine-eval and predict alike): its `inputs.json`, or (a dual-cue run made before
+    that record) the first image of its training split. None for a run whose model takes no features (RGB): SIFT,
+    for the geometric estimate alone, then sees each image at its own size.
+
+    A test split stored at 512 px beside 256-px training images is thereby matched at 256 px, as the model learnt."""
+    if config.coarse.inputs != "dual_cue":
+        return None
+    record = Path(workdir) / INPUTS_NAME
+    if record.is_file():
+        size = read_json(record, what="the record of the run's input sizes")
+        size = size.get("feature_size_px") if isinstance(size, dict) else None
+        if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+            raise UserError(f"{record}: feature_size_px is {size!r}, not [width, height] in whole pixels above 0 (the "
+                            "size Stage I's features were taken at; `train-coarse` writes it)")
+        return int(size[0]), int(size[1])
+    try:
+        index = dataset.load_index(config.data_root, config.train_split, progress=False)
+        image = image_files.load_image(index.image_path(0))
+    except UserError as e:
+        raise UserError(f"{workdir} has no {INPUTS_NAME} (a run made before it was recorded), and its training data "
+                        f"cannot say the size its features were taken at: {e}") from None
+    return int(image.shape[1]), int(image.shape[0])
 
 
 def load_trained(config: TrainConfig, workdir: str | Path, feature_size_px=None):

@@ -20,6 +20,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
+from dreamnav_jax.data.images import resize_image
 from dreamnav_jax.errors import DataError
 from dreamnav_jax.fileio import cached_rows, map_threads
 from dreamnav_jax.pairuav.dataset import PairIndex, index_cache_path
@@ -83,8 +84,10 @@ def extract_padded(image_rgb: np.ndarray, config: FeatureConfig):
     return out_points, out_desc, out_scores, np.arange(k) < n
 
 
-def features_cache_path(index: PairIndex, config: FeatureConfig) -> Path:
-    return index_cache_path(index.root, index.split).with_name(f"features-{index.split}-{config.tag}.npy")
+def features_cache_path(index: PairIndex, config: FeatureConfig, size_px: tuple[int, int] | None = None) -> Path:
+    """The cache of `index`'s features; `size_px` (width, height): of its images resized to that size first."""
+    at = "" if size_px is None else f"-{size_px[0]}x{size_px[1]}"
+    return index_cache_path(index.root, index.split).with_name(f"features-{index.split}-{config.tag}{at}.npy")
 
 
 def _record_dtype(probe: tuple) -> np.dtype:
@@ -107,9 +110,13 @@ def _stored_dtype(path: Path, config: FeatureConfig) -> np.dtype | None:
     return dtype
 
 
-def load_features(index: PairIndex, config: FeatureConfig = FeatureConfig(), *, progress: bool = True,
-                  rebuild: bool = False) -> Features:
+def load_features(index: PairIndex, config: FeatureConfig = FeatureConfig(), *, size_px: tuple[int, int] | None = None,
+                  progress: bool = True, rebuild: bool = False) -> Features:
     """Features of every image of `index.images` (row i = image i), from the cache when it is current.
+
+    `size_px` (width, height): each image is first resized to it (`images.resize_image`, as `dreamnav predict`
+    resizes a user's image), so that a split stored at another size than a Stage I run's training images is matched
+    at the size the run learnt from. None, or the images' own size: as they are.
 
     The cache is one memory-mapped array of records (`fileio.cached_rows`: built in threads, resumable after a kill),
     so the real data's ~6 GB of descriptors are never read whole. It records the image list, with each file's size
@@ -120,11 +127,19 @@ def load_features(index: PairIndex, config: FeatureConfig = FeatureConfig(), *, 
     if len(index.images) == 0:
         raise DataError("no images to extract features from")
 
+    if size_px is not None:
+        size_px = (int(size_px[0]), int(size_px[1]))
+        first = load_image(index.image_path(0))
+        if (first.shape[1], first.shape[0]) == size_px:
+            size_px = None  # the images' own size: the plain cache
+
     def one(i):
         image = load_image(index.image_path(int(i)))
+        if size_px is not None:
+            image = resize_image(image, *size_px)
         return (*extract_padded(image, config), (image.shape[1], image.shape[0]))
 
-    path = features_cache_path(index, config)
+    path = features_cache_path(index, config, size_px)
     dtype = _stored_dtype(path, config) or _record_dtype(one(0))  # a cache hit extracts nothing
 
     def fill(rows):

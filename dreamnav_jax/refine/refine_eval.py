@@ -148,7 +148,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     `pipeline.Refined`} (each refined row's candidates, scores and picks)."""
     from dreamnav_jax.coarse import homography
     from dreamnav_jax.coarse.evaluate import snap_predictions
-    from dreamnav_jax.coarse.train import load_data, load_trained, predict_rows
+    from dreamnav_jax.coarse.train import feature_size_of_run, load_data, load_trained, predict_rows
     from dreamnav_jax.data import loader
     from dreamnav_jax.data.images import image_cache
     from dreamnav_jax.refine.fidelity import HELDOUT, true_views
@@ -179,7 +179,8 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
 
     # Stage I on the subset, with its own image size and features
     coarse_config = dataclasses.replace(config.coarse, data_root=config.data_root)
-    data = load_data(coarse_config, progress=progress, split=config.split, features=True)
+    feature_size_px = feature_size_of_run(coarse_config, config.coarse_workdir)  # predict's size, for one answer
+    data = load_data(coarse_config, progress=progress, split=config.split, features=True, feature_size_px=feature_size_px)
     fns, coarse_params = load_trained(coarse_config, config.coarse_workdir, data.feature_size_px)
     validation = last_validation(config.coarse_workdir)
     sigmas = (float(validation["mae_heading_deg"]), float(validation["mae_range_m"]))
@@ -210,7 +211,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     needs_val = config.choose_on_heldout or bool(config.choose_settings) or any(m.posterior for m in parsed.values())
     val = None
     if needs_val:  # the posterior's weight is chosen on the held-out training buildings
-        val_data = load_data(coarse_config, progress=progress, features=True)
+        val_data = load_data(coarse_config, progress=progress, features=True, feature_size_px=feature_size_px)
         val_rows = splits.sample_moving_pairs(val_data.val, config.val_pairs, config.seed + 2)
         val_gt = np.stack([val_data.val.heading_deg[val_rows], val_data.val.range_m[val_rows]], 1)
         val = pair_set(HELDOUT, val_data, val_data.val, val_rows, val_gt, val_data.val.frame_a[val_rows])
