@@ -226,7 +226,7 @@ def test_the_posterior_follows_the_prior_or_the_likelihood_when_the_other_is_fla
     # a prior that is sure enough wins against the likelihood; a weak one does not
     sure = jnp.full(5, -1e4).at[(likelihood_choice + 1) % 5].set(0.0)
     assert int(posterior_jit(params, src[0], tgt[0], candidates, key, sure, 1.0).index) == (likelihood_choice + 1) % 5
-    from dreamnav_jax.refine.inference import posterior_objective
+    from dreamnav_jax.refine.posterior import posterior_objective
 
     objective = np.asarray(posterior_objective(jnp.asarray([1.0, jnp.inf, 3.0]), jnp.asarray([0.0, 50.0, 0.0]), 1.0))
     assert objective[1] == np.inf and objective[0] == 1.0  # a pruned candidate stays out, whatever its prior

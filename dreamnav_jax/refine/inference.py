@@ -45,6 +45,7 @@ from dreamnav_jax.pairuav import geometry, warp
 from dreamnav_jax.refine import diffusion
 from dreamnav_jax.refine.candidates import grid_candidates, grid_offsets
 from dreamnav_jax.refine.model import warped_condition
+from dreamnav_jax.refine.posterior import posterior_objective
 from dreamnav_jax.refine.verifier import VerifierParams, verifier_scores
 
 # the warp scorers and the error each takes (`pairuav.warp.WARP_ERRORS`): the protocol's plain MSE, the MSE after a
@@ -214,17 +215,6 @@ def _refine_pair(params: WorldParams | None, src, tgt, candidates, key, views, l
     best = jnp.argmin(posterior_objective(scores, log_prior, likelihood_weight))
     action = candidates[best]
     return RefineResult(action, best, candidates, scores, images if return_images else None)
-
-
-def posterior_objective(scores, log_prior=None, likelihood_weight=1.0):
-    """What the choice minimises: likelihood_weight · score − log prior, i.e. minus the log posterior with the
-    score read as a negative log-likelihood at temperature 1 / likelihood_weight. scores (..., K); log_prior (..., K)
-    or None (the likelihood alone); likelihood_weight a scalar (0: the prior alone). A score of +inf (a candidate
-    pruned) is never chosen, whatever its prior."""
-    if log_prior is None:
-        return scores
-    objective = likelihood_weight * scores - log_prior
-    return jnp.where(jnp.isinf(scores), jnp.inf, objective)
 
 
 def inverse_action(action):

@@ -16,7 +16,7 @@ Methods are "<scorer>/<candidates>[:posterior]":
       "hybrid" (the lattice's best K − 1 and the geometric estimate where it verified a homography), "all" (every
       one of the 211 labels: the warp scorers and the verifier), "top<K>" (Stage I's distribution's K most probable labels) and
       "prior<K>" (those, the geometric estimate snapped to the lattice and the warp's best label over all 211);
-  ":posterior": the least `likelihood_weight · score − log prior` (`refine.inference.posterior_objective`), the
+  ":posterior": the least `likelihood_weight · score − log prior` (`refine.posterior.posterior_objective`), the
       weight chosen on held-out training buildings (`choose_likelihood_weight`). With pruning, the prior and the
       weight go into the first round too, so the prior can keep a candidate the likelihood alone would prune.
 """

@@ -1,5 +1,5 @@
 """The posterior over candidate labels: Stage I's prior (its lattice head, or a Gaussian around its regression),
-the selection (the least `likelihood_weight · score − log prior`, `refine.inference.posterior_objective`), the weight
+the selection (the least `likelihood_weight · score − log prior`, `posterior_objective`), the weight
 and every other choice made on held-out training buildings, and the figures a selection is judged by."""
 
 from __future__ import annotations
@@ -30,13 +30,23 @@ PRIORS = ("auto", "gaussian", "lattice")
 LIKELIHOOD_WEIGHTS = tuple(float(w) for w in np.logspace(-2, 5, 36))
 
 
+def posterior_objective(scores, log_prior=None, likelihood_weight=1.0):
+    """What the choice minimises: likelihood_weight · score − log prior, i.e. minus the log posterior with the
+    score read as a negative log-likelihood at temperature 1 / likelihood_weight. scores (..., K); log_prior (..., K)
+    or None (the likelihood alone); likelihood_weight a scalar (0: the prior alone). A score of +inf (a candidate
+    pruned) is never chosen, whatever its prior. numpy in, numpy out; JAX in (`refine`, traced), JAX out."""
+    if log_prior is None:
+        return scores
+    xp = geometry.array_module(scores, log_prior)
+    return xp.where(xp.isinf(scores), xp.inf, likelihood_weight * scores - log_prior)
+
+
 def select(scores: np.ndarray, log_prior: np.ndarray | None = None, likelihood_weight: float = 1.0) -> np.ndarray:
     """The chosen candidate's index (N,) of scores (N, K): the least score, or with a log prior (N, K) the least
-    `posterior_objective` (numpy's, as `refine` computes it in JAX). A pair whose every candidate scores +inf (all
+    `posterior_objective` (as `refine` computes it in JAX). A pair whose every candidate scores +inf (all
     pruned: a broken scorer) is an error, not a silent index 0; NaN scores (a NaN Stage I action's candidates) pick
     as numpy's argmin does, and the pair's action stays NaN (`Pipeline`)."""
-    objective = scores if log_prior is None else np.where(np.isinf(scores), np.inf,
-                                                          likelihood_weight * scores - log_prior)
+    objective = posterior_objective(np.asarray(scores), log_prior, likelihood_weight)
     hopeless = np.all(objective == np.inf, axis=1)
     if hopeless.any():
         raise ValueError(f"refine: every candidate scores +inf for pairs {np.flatnonzero(hopeless)[:8].tolist()}")
@@ -45,7 +55,7 @@ def select(scores: np.ndarray, log_prior: np.ndarray | None = None, likelihood_w
 
 def choose_likelihood_weight(scores: np.ndarray, log_prior: np.ndarray, candidates: np.ndarray, gt: np.ndarray,
                              weights=LIKELIHOOD_WEIGHTS) -> tuple[float, dict]:
-    """The weight w of the posterior `w · score − log prior` (`refine.inference.posterior_objective`) that does best on
+    """The weight w of the posterior `w · score − log prior` (`posterior_objective`) that does best on
     labelled pairs (held-out training buildings, never the test pairs): the most successes (SR polar), then the least
     mean polar error. scores, log_prior (N, K), candidates (N, K, 2), gt (N, 2). Returns (w, {"sr_polar",
     "mean_polar_error_m", "selector_accuracy"} of the pairs at w)."""
@@ -96,3 +106,27 @@ def stage_one_log_prior(kind: str, fns, params, source, rows, batch_size: int, c
     if kind == "lattice":
         return lattice_log_probs(fns, params, source, rows, batch_size).astype(np.float32)
     return gaussian_log_prior(coarse, sigmas)
+
+
+def heldout_choices(methods: list, parsed: dict, extra: dict, heldout: dict) -> dict:
+    """The choices made on the held-out buildings' pairs, each with the figures it was chosen by: every posterior
+    row's weight (`extra`: each row's record), predict's default method (`heldout`: each method's figures there) and
+    K of each top<K> group. `parsed`: each method's `pipeline.Method`."""
+    from dreamnav_jax.refine.fidelity import HELDOUT
+
+    choices = {f"likelihood_weight {m}": {"value": extra[f"Stage I + {m}"]["likelihood_weight"], "chosen_on": HELDOUT,
+                                          "figures": {k.removeprefix("val_"): v for k, v in
+                                                      extra[f"Stage I + {m}"].items() if k.startswith("val_")}}
+               for m in methods if parsed[m].posterior}
+    if heldout:
+        choices["predict_method"] = {"value": best_on_heldout(heldout), "chosen_on": HELDOUT, "figures": heldout}
+        groups: dict[str, dict] = {}  # the top<K> rows of one scorer and selection, by K
+        for m in heldout:
+            if parsed[m].candidates == "top":
+                group = f"{parsed[m].score}/top<K>" + (":posterior" if parsed[m].posterior else "")
+                groups.setdefault(group, {})[m] = heldout[m]
+        for group, figures in groups.items():
+            if len(figures) > 1:
+                choices[f"K {group}"] = {"value": parsed[best_on_heldout(figures)].k, "chosen_on": HELDOUT,
+                                         "figures": figures}
+    return choices

@@ -45,6 +45,7 @@ from dreamnav_jax.refine.posterior import (
     best_on_heldout,
     candidate_errors,
     choose_likelihood_weight,
+    heldout_choices,
     resolve_prior,
     selection_figures,
     stage_one_log_prior,
@@ -286,7 +287,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
             extra[name].update(selection_figures(candidate_errors(result.candidates, gt),
                                                  metrics.polar_error_m(result.action, gt)),
                                candidates=int(result.candidates.shape[1]))
-    choices.update(_heldout_choices(methods, parsed, extra, heldout))
+    choices.update(heldout_choices(methods, parsed, extra, heldout))
     workdir.mkdir(parents=True, exist_ok=True)
     config_lib.write_record(workdir, config)  # so that `refine-eval --workdir` alone can run it again
     if gt is None:
@@ -335,29 +336,6 @@ def _has_scenes(config: RefineEvalConfig, index, rows: np.ndarray) -> bool:
                         f"file ({', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''}), the others have one: "
                         "a synthetic split with some scenes lost; render it again (dreamnav synth)")
     return not missing
-
-
-def _heldout_choices(methods: list, parsed: dict, extra: dict, heldout: dict) -> dict:
-    """The choices made on the held-out buildings' pairs, each with the figures it was chosen by: every posterior
-    row's weight, predict's default method (`heldout`: each method's figures there) and K of each top<K> group."""
-    from dreamnav_jax.refine.fidelity import HELDOUT
-
-    choices = {f"likelihood_weight {m}": {"value": extra[f"Stage I + {m}"]["likelihood_weight"], "chosen_on": HELDOUT,
-                                          "figures": {k.removeprefix("val_"): v for k, v in
-                                                      extra[f"Stage I + {m}"].items() if k.startswith("val_")}}
-               for m in methods if parsed[m].posterior}
-    if heldout:
-        choices["predict_method"] = {"value": best_on_heldout(heldout), "chosen_on": HELDOUT, "figures": heldout}
-        groups: dict[str, dict] = {}  # the top<K> rows of one scorer and selection, by K
-        for m in heldout:
-            if parsed[m].candidates == "top":
-                group = f"{parsed[m].score}/top<K>" + (":posterior" if parsed[m].posterior else "")
-                groups.setdefault(group, {})[m] = heldout[m]
-        for group, figures in groups.items():
-            if len(figures) > 1:
-                choices[f"K {group}"] = {"value": parsed[best_on_heldout(figures)].k, "chosen_on": HELDOUT,
-                                         "figures": figures}
-    return choices
 
 
 def _write_labelled(config: RefineEvalConfig, workdir: Path, subset, test: PairSet, predictions: dict, extra: dict,
