@@ -72,7 +72,10 @@ def read_safetensors(path: str | os.PathLike) -> dict[str, np.ndarray]:
         header_len = int.from_bytes(head, "little") if len(head) == 8 else -1
         if not 2 <= header_len <= min(size - 8, 100_000_000):
             raise UserError(f"{path}: not a safetensors file ({size} bytes; its header length reads {header_len})")
-        header = parse_json(f.read(header_len), where=str(path), what="a safetensors file's header")
+        try:
+            header = parse_json(f.read(header_len), where=str(path), what="its header")
+        except UserError as e:
+            raise UserError(f"{path}: not a safetensors file ({str(e).removeprefix(f'{path}: ')})") from None
     if not isinstance(header, dict):
         raise UserError(f"{path}: not a safetensors file (its header is not a JSON object)")
     start = 8 + header_len

@@ -36,6 +36,7 @@ from dreamnav_jax.data.images import from_signed_unit, image_cache, to_signed_un
 from dreamnav_jax.errors import DataError
 from dreamnav_jax.fileio import atomic_path, write_text_atomic
 from dreamnav_jax.pairuav import dataset, geometry, image_files
+from dreamnav_jax.pairuav.splits import sample_moving_pairs, split_by_building
 from dreamnav_jax.refine import autoencoder, image_similarity
 from dreamnav_jax.refine.inference import imagine_views, load_world_params
 from dreamnav_jax.refine.model import make_functions
@@ -270,12 +271,12 @@ def evaluate_world(config: WorldTrainConfig, workdir: str | Path, splits=("test_
             raise DataError(f"split {split!r} of {config.data_root} is unlabelled; eval-world needs labels "
                             "(the synthetic masked test split has a labelled copy, test_labelled)")
         if split == HELDOUT:
-            held_out = splits.split_by_building(index, val_buildings=config.val_buildings)[1]
+            held_out = split_by_building(index, val_buildings=config.val_buildings)[1]
             candidates = np.flatnonzero(np.isin(index.building, np.unique(held_out.building)))
         else:
             candidates = np.arange(len(index))
         sub = index.select(candidates)
-        rows = candidates[splits.sample_moving_pairs(sub, pairs, seed)]
+        rows = candidates[sample_moving_pairs(sub, pairs, seed)]
         images = image_cache(index, config.image_px, progress=progress)
         result, shown = evaluate_split(config, world_params, vae, index, rows, images, split, tour_split=tour_split,
                                        ddim_steps=ddim_steps, seed=seed, pictures=pictures, progress=progress,
