@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-from dreamnav_jax import commands
+from dreamnav_jax import commands, compiles
 from dreamnav_jax.errors import UserError
 
 
@@ -248,6 +248,7 @@ def _use_commands(add) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    compiles.enable_cache()
     try:
         return args.func(args)
     except UserError as e:

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dreamnav_jax import compiles
 from dreamnav_jax.demo_rows import (
     LATTICE_ARGMAX_ROW,
     LATTICE_ROW,
@@ -195,22 +196,29 @@ def experiments(config: DemoConfig, data_root: Path, hfov_deg: float | None = No
 
 
 class Phases:
-    """Prints each phase's number, name and expected time at its start, and records the time it took."""
+    """Prints each phase's number, name and expected time at its start, and records the time it took and the part
+    of it JAX spent compiling (tracing, lowering, XLA or the persistent cache: `compiles.totals`)."""
 
     def __init__(self, expected_s: dict):
-        self.expected_s, self.seconds, self._current, self._started = expected_s, {}, None, 0.0
+        self.expected_s, self.seconds, self.compiling, self._current, self._started = expected_s, {}, {}, None, 0.0
+        self._compiled = compiles.totals()
 
     def start(self, name: str, detail: str = "") -> None:
         self.stop()
         expected = self.expected_s.get(name)
         eta = f" (expected ~{_duration(expected)} on 2 CPU cores)" if expected else ""
         print(f"\n[{PHASES.index(name) + 1}/{len(PHASES)}] {name}{eta}{': ' + detail if detail else ''}", flush=True)
-        self._current, self._started = name, time.perf_counter()
+        self._current, self._started, self._compiled = name, time.perf_counter(), compiles.totals()
 
     def stop(self) -> None:
         if self._current is not None:
             self.seconds[self._current] = time.perf_counter() - self._started
-            print(f"  ({self._current}: {_duration(self.seconds[self._current])})", flush=True)
+            now = compiles.totals()
+            spent = {key: now[key] - self._compiled[key] for key in now}
+            self.compiling[self._current] = spent
+            print(f"  ({self._current}: {_duration(self.seconds[self._current])}, of it compiling "
+                  f"{_duration(spent['seconds'])}: {spent['compiles']} programs, {spent['cache_hits']} from the "
+                  "cache)", flush=True)
             self._current = None
 
 
@@ -377,7 +385,7 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
                                                                       ("refine_posterior", refined_posterior))
                              for name, choice in run.get("choices", {}).items()},
                           **({"servo_policy": servo_choice} if servo_choice else {})},
-              "phase_seconds": phases.seconds, "seconds": time.perf_counter() - started,
+              "phase_seconds": phases.seconds, "phase_compiling": phases.compiling, "seconds": time.perf_counter() - started,
               "data": [{"split": r.split, "buildings": r.buildings, "images": r.images, "pairs": r.pairs,
                         "image_sizes": sorted({f"{w}x{h}" for w, h in r.image_sizes})} for r in reports]}
     write_text_atomic(out / "metrics.json", json.dumps(result, indent=2, default=str))

@@ -138,6 +138,13 @@ def remove_orphaned_partials(folder: str | os.PathLike) -> list[Path]:
     return orphans
 
 
+def user_cache_dir() -> Path:
+    """`$XDG_CACHE_HOME/dreamnav`, `~/.cache/dreamnav` where it is unset. The XDG spec: a value that is empty or not
+    an absolute path is ignored."""
+    cache_home = os.environ.get("XDG_CACHE_HOME", "")
+    return (Path(cache_home) if os.path.isabs(cache_home) else Path.home() / ".cache") / "dreamnav"
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

@@ -286,11 +286,17 @@ def write_report(out: Path, config, exps: dict, result: dict, predictions: dict[
     lines += ["Written by `make demo`; every number below was measured in this run. Synthetic data in the PairUAV "
               "layout (the real images cannot be downloaded here), CPU-sized models, one seed: not the paper's scale.",
               "", "## Settings and data", "", *_settings(config, exps, result), "",
-              "## Time per phase", "", "| phase | seconds | expected |", "|---|---|---|"]
-    expected = dict(config.expected_s)
-    lines += [f"| {name} | {s:.0f} | {expected.get(name, float('nan')):.0f} |" for name, s in seconds.items()]
+              "## Time per phase", "", "Compiling: JAX's tracing, lowering and XLA compiles (or their loads from the "
+              "persistent cache, `dreamnav_jax/compiles.py`) within the phase.", "",
+              "| phase | seconds | of it compiling | programs compiled (from the cache) | expected |",
+              "|---|---|---|---|---|"]
+    expected, compiling = dict(config.expected_s), result.get("phase_compiling", {})
+    for name, s in seconds.items():
+        spent = compiling.get(name, {"seconds": float("nan"), "compiles": 0, "cache_hits": 0})
+        lines.append(f"| {name} | {s:.0f} | {spent['seconds']:.0f} | {spent['compiles']} ({spent['cache_hits']}) | "
+                     f"{expected.get(name, float('nan')):.0f} |")
     lines += [f"| **total** (without the install) | **{result['seconds']:.0f}** ({result['seconds'] / 60:.1f} min) | "
-              f"{sum(expected.values()):.0f} |", "",
+              f"{sum(c['seconds'] for c in compiling.values()):.0f} | | {sum(expected.values()):.0f} |", "",
               f"## The demo's table: {result['subset_pairs']} seeded pairs of `{result['subset_split']}`", "",
               "The paper's ablation order (RGB ResNet, + trig, Stage I, Stage I + II), then the baselines, then the rows "
               "past the paper (the snap to the label lattice; the `denoise` scorer; the lattice-and-geometric candidate "

@@ -5,7 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from dreamnav_jax import compiles
 from dreamnav_jax.synth import layout
+
+# the suite's fixtures of one shape, its two workers and a rerun share compiled programs, as the commands do
+compiles.enable_cache()
 
 
 def noise_frames(seed: int, size_px: int = 16) -> dict[int, np.ndarray]:

@@ -41,6 +41,12 @@ def test_every_phase_runs_and_is_timed(finished):
     _, _, result = finished
     assert set(result["phase_seconds"]) == set(demo.PHASES)
     assert all(s >= 0 for s in result["phase_seconds"].values()) and result["quick"]
+    # each phase's compiling is part of its time, and training compiles its step (from the cache or not)
+    compiling = result["phase_compiling"]
+    assert set(compiling) == set(demo.PHASES)
+    assert all(0 <= c["seconds"] <= result["phase_seconds"][name] and 0 <= c["cache_hits"] <= c["compiles"]
+               for name, c in compiling.items())
+    assert compiling["Stage I training"]["compiles"] > 0 and compiling["Stage I training"]["seconds"] > 0
 
 
 def test_the_table_holds_every_row_in_the_papers_order(finished):

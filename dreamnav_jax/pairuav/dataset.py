@@ -24,7 +24,7 @@ from typing import Iterable
 import numpy as np
 
 from dreamnav_jax.errors import DataError
-from dreamnav_jax.fileio import check_plain_name, load_npz, save_npz_atomic
+from dreamnav_jax.fileio import check_plain_name, load_npz, save_npz_atomic, user_cache_dir
 from dreamnav_jax.pairuav.scan import (
     ERROR_KINDS,
     Problem,
@@ -264,11 +264,8 @@ def index_cache_path(root: str | os.PathLike, split: str) -> Path:
     local = root / ".dreamnav"
     if os.access(root, os.W_OK) and (not local.exists() or os.access(local, os.W_OK)):
         return local / f"index-{split}.npz"
-    cache_home = os.environ.get("XDG_CACHE_HOME", "")
-    # the XDG spec: a value that is empty or not an absolute path is ignored
-    cache_home = Path(cache_home) if os.path.isabs(cache_home) else Path.home() / ".cache"
     tag = hashlib.sha1(str(root).encode()).hexdigest()[:16]
-    return cache_home / "dreamnav" / tag / f"index-{split}.npz"
+    return user_cache_dir() / tag / f"index-{split}.npz"
 
 
 def load_index(root: str | os.PathLike, split: str, *, rebuild: bool = False, progress: bool = True) -> PairIndex:

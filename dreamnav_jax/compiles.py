@@ -1,0 +1,96 @@
+"""JAX's compiles: the persistent compilation cache (on for every `dreamnav` command and for the test suite), and
+the seconds spent compiling (the demo's phases report them).
+
+On CPU a short run spends much of its time compiling. The cache keeps each compiled program on disk, so a rerun, a
+second model of one shape (the demo's rows) and the suite's fixtures of one shape load it instead of compiling it
+again. JAX keys an entry by the program itself (its HLO, not its source lines), the compile options, the device and
+the jax and jaxlib versions, so an entry left by another version or another program is never used: a stale cache
+costs disk, never a wrong result. Delete the folder at any time to reclaim the space.
+
+Where it lives: `$DREAMNAV_COMPILE_CACHE` where set (`off`, `0` or empty turns it off); otherwise JAX's own
+`$JAX_COMPILATION_CACHE_DIR` where a user set it; otherwise inside the virtual environment the command runs from
+(`.venv/jax-compile-cache`, gone with the venv), or `~/.cache/dreamnav/jax-compile-cache` outside one. The processes
+a command starts inherit the choice.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+ENV = "DREAMNAV_COMPILE_CACHE"
+# JAX's defaults (cache what took 1 s to compile, at least a file system's block) are made for accelerators; on
+# CPU most of the suite's and the demo's programs compile in 0.1-1 s and load in milliseconds
+SETTINGS = {"jax_persistent_cache_min_compile_time_secs": 0.1, "jax_persistent_cache_min_entry_size_bytes": -1}
+
+
+def cache_dir() -> Path | None:
+    """The folder the cache uses, or None where `$DREAMNAV_COMPILE_CACHE` turns it off."""
+    value = os.environ.get(ENV)
+    if value is not None:
+        return None if value.strip().lower() in ("", "0", "off", "no", "false") else Path(value).expanduser()
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return Path(os.environ["JAX_COMPILATION_CACHE_DIR"])
+    if sys.prefix != sys.base_prefix:  # a virtual environment: the cache goes where the compiled code came from
+        return Path(sys.prefix) / "jax-compile-cache"
+    from dreamnav_jax.fileio import user_cache_dir
+
+    return user_cache_dir() / "jax-compile-cache"
+
+
+def enable_cache() -> Path | None:
+    """Turns the cache on (or off, as `cache_dir` says) for this process and the processes it starts; returns its
+    folder. A folder that cannot be made or written turns it off, where JAX would warn at every entry: a run without
+    the cache only compiles more."""
+    directory = cache_dir()
+    if directory is not None:
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+        except OSError:
+            directory = None
+    if directory is not None and not os.access(directory, os.W_OK):
+        directory = None
+    settings = {"jax_enable_compilation_cache": directory is not None}
+    if directory is not None:
+        settings["jax_compilation_cache_dir"] = str(directory)
+        settings.update({name: value for name, value in SETTINGS.items() if name.upper() not in os.environ})
+    os.environ[ENV] = str(directory) if directory is not None else "off"
+    for name, value in settings.items():
+        os.environ[name.upper()] = str(value).lower() if isinstance(value, bool) else str(value)  # jax reads these
+        if "jax" in sys.modules:  # at import; where it is imported already, they are set in place
+            import jax
+
+            jax.config.update(name, value)
+    return directory
+
+
+# what JAX spends before a program runs: tracing to a jaxpr, lowering to MLIR, and XLA's compile (or the cache's load)
+_COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                   "/jax/core/compile/backend_compile_duration")
+_totals = {"seconds": 0.0, "compiles": 0, "cache_hits": 0}
+_listening = False
+
+
+def totals() -> dict:
+    """Since the first call, in this process: {"seconds": tracing, lowering and compiling, "compiles": XLA compiles
+    asked for, "cache_hits": those the persistent cache answered}. Subtract two readings for a span."""
+    global _listening
+    if not _listening:
+        from jax import monitoring
+
+        monitoring.register_event_duration_secs_listener(_on_duration)
+        monitoring.register_event_listener(_on_event)
+        _listening = True
+    return dict(_totals)
+
+
+def _on_duration(event: str, seconds: float, **_) -> None:
+    if event in _COMPILE_EVENTS:
+        _totals["seconds"] += seconds
+        _totals["compiles"] += event == _COMPILE_EVENTS[-1]
+
+
+def _on_event(event: str, **_) -> None:
+    if event == "/jax/compilation_cache/cache_hits":
+        _totals["cache_hits"] += 1

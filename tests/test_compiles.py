@@ -1,0 +1,73 @@
+"""JAX's persistent compilation cache as the commands and the suite turn it on, and the compile accounting the
+demo's phases report."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from dreamnav_jax import compiles
+
+# a program, its compile accounting and the cache's folder, in a process of its own (JAX reads the cache's settings
+# once per process)
+PROGRAM = """
+import json, sys
+from dreamnav_jax import compiles
+folder = compiles.enable_cache()
+import jax, jax.numpy as jnp
+compiles.totals()
+x = jnp.arange(64.0).reshape(8, 8)
+y = jax.jit(lambda a: jnp.tanh(a @ a.T).sum(axis=0))(x)
+print(json.dumps({"folder": str(folder), "totals": compiles.totals(), "y": [float(v) for v in y]}))
+"""
+
+
+def run_program(env: dict) -> dict:
+    done = subprocess.run([sys.executable, "-c", PROGRAM], env={**os.environ, **env}, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return json.loads(done.stdout.splitlines()[-1])
+
+
+def test_a_second_process_loads_what_the_first_compiled_and_computes_the_same(tmp_path):
+    # every program cached, however fast it compiled: this one takes milliseconds
+    env = {compiles.ENV: str(tmp_path / "cache"), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+    first = run_program(env)
+    assert first["folder"] == str(tmp_path / "cache")
+    assert first["totals"]["compiles"] >= 1 and first["totals"]["cache_hits"] == 0 and first["totals"]["seconds"] > 0
+    assert any((tmp_path / "cache").iterdir())
+    second = run_program(env)
+    assert second["totals"]["cache_hits"] == second["totals"]["compiles"] == first["totals"]["compiles"]
+    assert second["y"] == first["y"]
+
+
+def test_the_cache_is_off_where_asked_and_a_users_jax_setting_counts_where_ours_is_unset(tmp_path, monkeypatch):
+    for off in ("off", "", "0"):
+        monkeypatch.setenv(compiles.ENV, off)
+        assert compiles.cache_dir() is None
+    every = {"JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+    run_program({compiles.ENV: str(tmp_path / "warm"), **every})
+    # "off" wins over a JAX setting inherited from a parent (the suite's own cache folder, say)
+    off = run_program({compiles.ENV: "off", "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "warm"), **every})
+    assert off["folder"] == "None" and off["totals"]["compiles"] >= 1 and off["totals"]["cache_hits"] == 0
+    monkeypatch.delenv(compiles.ENV)
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "theirs"))
+    assert compiles.cache_dir() == tmp_path / "theirs"
+    monkeypatch.setenv(compiles.ENV, str(tmp_path / "ours"))
+    assert compiles.cache_dir() == tmp_path / "ours"
+
+
+def test_a_folder_that_cannot_be_made_turns_the_cache_off(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    # (in a process of its own: turning the cache off here would turn it off for the rest of the suite's worker)
+    assert run_program({compiles.ENV: str(blocker / "cache")})["folder"] == "None"
+
+
+def test_a_virtual_environment_keeps_the_cache_inside_it(monkeypatch):
+    monkeypatch.delenv(compiles.ENV, raising=False)
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    monkeypatch.setattr(sys, "prefix", "/somewhere/.venv")
+    monkeypatch.setattr(sys, "base_prefix", "/usr")
+    assert compiles.cache_dir() == Path("/somewhere/.venv/jax-compile-cache")
