@@ -611,7 +611,7 @@ def test_json_a_user_wrote_in_latin_1_nested_deep_or_broken_is_one_line_naming_t
         config_lib.read_record(run)
     header = b"[" * 200_000  # deeper than Python's parser recurses
     (tmp_path / "deep.safetensors").write_bytes(len(header).to_bytes(8, "little") + header)
-    with pytest.raises(UserError, match=r"deep.safetensors: a safetensors file's header nests its JSON deeper"):
+    with pytest.raises(UserError, match=r"deep.safetensors: not a safetensors file \(its header nests its JSON deeper"):
         convert.read_safetensors(tmp_path / "deep.safetensors")
     (run / config_lib.RECORD_NAME).write_bytes(b'\xef\xbb\xbf{"__class__": "X"}')  # a byte-order mark: still UTF-8
     assert config_lib.read_record(run) == {"__class__": "X"}
