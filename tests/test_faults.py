@@ -649,8 +649,11 @@ def test_a_command_stopped_by_ctrl_c_exits_130(tmp_path):
     import signal
     import time
 
-    command = [sys.executable, "-c", "from dreamnav_jax.cli import entry; entry()", "synth", "--out",
-               str(tmp_path / "data"), "--buildings", "20", "--size", "64"]
+    # Ctrl-C as a terminal's foreground job gets it: a suite started in the background (`nohup make test &`) hands
+    # its processes SIGINT ignored, and Python keeps an ignored SIGINT ignored
+    command = [sys.executable, "-c", "import signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+               "from dreamnav_jax.cli import entry; entry()", "synth", "--out", str(tmp_path / "data"),
+               "--buildings", "20", "--size", "64"]
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     seen = ""
     while "building" not in seen:  # the progress bar: the first building's render (and its compile) has begun
@@ -660,7 +663,7 @@ def test_a_command_stopped_by_ctrl_c_exits_130(tmp_path):
     time.sleep(1.0)
     process.send_signal(signal.SIGINT)
     err = process.stderr.read()
-    assert process.wait(timeout=120) == 130, err[-2000:]
+    assert process.wait(timeout=120) == 130, err[:1500] + " ... " + err[-500:]
     assert "interrupted" in err and "Traceback" not in err
 
 

@@ -7,14 +7,16 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parent.parent / "dreamnav_jax"
 # earlier layers first; a module may import its own layer and the ones before it
-LAYERS = (("errors", "fileio", "batches"), ("pairuav",), ("synth",), ("data",), ("models",),
+LAYERS = (("errors", "fileio", "batches", "compiles"), ("pairuav",), ("synth",), ("data",), ("models",),
           ("config", "sharding", "optim", "checkpoints", "run_log", "training"),
           ("coarse",), ("refine",), ("servo", "servo_report", "report", "predictor"), ("demo_rows", "demo", "commands", "cli", "__main__", "__init__"))
 
 
 def layer_of(module: str) -> int:
     top = module.split(".")[1] if module.startswith("dreamnav_jax.") else "__init__"
-    return next(i for i, names in enumerate(LAYERS) if top in names)
+    layer = next((i for i, names in enumerate(LAYERS) if top in names), None)
+    assert layer is not None, f"{module} is in no layer of LAYERS: add it where it belongs"
+    return layer
 
 
 def test_no_module_imports_from_a_later_layer():
