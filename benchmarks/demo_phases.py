@@ -30,7 +30,10 @@ def run(variant: str, scratch: Path, full: bool) -> dict:
     wall = time.perf_counter() - started
     result = json.loads((out / "metrics.json").read_text())
     return {"wall": wall, "seconds": result["phase_seconds"], "compiling": result["phase_compiling"],
-            "table": json.dumps(result["subset"], sort_keys=True)}
+            # every figure of the demo's tables but their own timings (seconds per pair)
+            "table": json.dumps({table: {row: {k: v for k, v in cells.items() if "second" not in k}
+                                         for row, cells in result[table].items()} for table in ("subset", "test")},
+                                sort_keys=True)}
 
 
 def main():
@@ -63,7 +66,7 @@ def main():
     for v in variants[1:]:
         same = "the same" if runs[v]["table"] == base["table"] else "DIFFERENT"
         print(f"{v}: wall {runs[v]['wall']:.0f} s against {variants[0]}'s {base['wall']:.0f} s "
-              f"({base['wall'] / runs[v]['wall']:.2f}x); the demo's table is {same} to the last digit")
+              f"({base['wall'] / runs[v]['wall']:.2f}x); the demo's tables (less their timings) are {same} to the last digit")
 
 
 if __name__ == "__main__":
