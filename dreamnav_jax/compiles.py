@@ -21,7 +21,8 @@ from pathlib import Path
 
 ENV = "DREAMNAV_COMPILE_CACHE"
 # JAX's defaults (cache what took 1 s to compile, at least a file system's block) are made for accelerators; on
-# CPU most of the suite's and the demo's programs compile in 0.1-1 s and load in milliseconds
+# CPU the demo's programs take 0.4 s on average (537 programs, 214 s of XLA in a tiny demo, measured) and load in
+# milliseconds
 SETTINGS = {"jax_persistent_cache_min_compile_time_secs": 0.1, "jax_persistent_cache_min_entry_size_bytes": -1}
 
 
