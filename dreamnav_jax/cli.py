@@ -73,14 +73,14 @@ def _data_commands(add) -> None:
                    help="predictions for pairs outside the split: an error (default), or a warning that counts them")
 
     p = add("fit-fov", commands.cmd_fit_fov, "estimate the cameras' field of view from labelled pairs (the warp's one parameter)",
-            "The real renders' field of view is not published. Warps seeded training pairs by the protocol's ground-"
-            "plane homography (pairuav/warp.py) at each field of view from 20 to 100 degrees and keeps the one that "
-            "aligns them best (a parabola through the best three). Give the result to a geometry-aware world model "
+            "The real renders' field of view is not published. Matches the SIFT features of seeded training pairs "
+            "(the feature cache Stage I uses) and keeps the field of view whose epipolar lines, drawn from each "
+            "pair's label and source frame, pass nearest the matches (data/fov.py): buildings and trees obey them "
+            "as the ground does. Also checks the protocol's pitch. Give the result to a geometry-aware world model "
             "as world.warp_hfov_deg; --out records it (e.g. in the run folder).")
     p.add_argument("--data", type=Path, required=True, help="data root")
     p.add_argument("--split", default="train", help="a labelled split (default train)")
-    p.add_argument("--pairs", type=int, default=256, help="seeded pairs of two different frames (default 256)")
-    p.add_argument("--size", type=int, default=64, help="image side the pairs are resized to (default 64)")
+    p.add_argument("--pairs", type=int, default=1024, help="seeded pairs of two different frames (default 1024)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, help="JSON file to write the fit into")
 

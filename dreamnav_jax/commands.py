@@ -247,15 +247,15 @@ def cmd_train_world(args) -> int:
 def cmd_fit_fov(args) -> int:
     import json
 
-    from dreamnav_jax.data.fov import CAMERA_FIT_SUFFIX, fitted_camera
+    from dreamnav_jax.data.fov import CAMERA_FIT_SUFFIX, SAMPSON_PX, fitted_camera
     from dreamnav_jax.fileio import write_text_atomic
 
-    fit = fitted_camera(args.data, args.split, pairs=args.pairs, size_px=args.size, seed=args.seed,
-                        progress=not args.quiet)
-    print(f"field of view {fit['hfov_deg']:.2f} deg (the warp's best fit on {fit['pairs']} pairs of {args.split} at "
-          f"{fit['size_px']} px); pitch {fit['pitch_deg']:.0f} deg ({fit['pitch']}); distance model: "
-          f"{fit['distance_model']}. Recorded in {args.data / (args.split + CAMERA_FIT_SUFFIX)}: refine-eval and servo "
-          f"on this data root refuse a world model of another camera; set --set world.warp_hfov_deg={fit['hfov_deg']:.2f}")
+    fit = fitted_camera(args.data, args.split, pairs=args.pairs, seed=args.seed, progress=not args.quiet)
+    print(f"field of view {fit['hfov_deg']:.2f} deg (the epipolar fit of {fit['matches']} SIFT matches of {fit['pairs']} "
+          f"pairs of {args.split}, {fit['inlier_share']:.0%} within {SAMPSON_PX:g} px of their lines); pitch "
+          f"{fit['pitch_deg']:.0f} deg ({fit['pitch']}); distance model: {fit['distance_model']}. Recorded in "
+          f"{args.data / (args.split + CAMERA_FIT_SUFFIX)}: refine-eval and servo on this data root refuse a world "
+          f"model of another camera; set --set world.warp_hfov_deg={fit['hfov_deg']:.2f}")
     if args.out:
         write_text_atomic(args.out, json.dumps(fit, indent=2) + "\n")
         print(f"wrote {args.out}")

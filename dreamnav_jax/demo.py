@@ -333,8 +333,9 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     scene_config, capture = world_options(config)
     camera_fit = {**camera_fit, "true_hfov_deg": capture.hfov_deg, "true_distance_model": capture.distance_model,
                   "true_pitch_deg": capture.pitch_deg}
-    print(f"camera fitted on {camera_fit['pairs']} training pairs: field of view {camera_fit['hfov_deg']:.2f} deg "
-          f"(the renderer's, never used: {capture.hfov_deg:.1f}); distance model: {camera_fit['distance_model']}")
+    print(f"camera fitted on {camera_fit['pairs']} training pairs ({camera_fit['matches']} SIFT matches): field of view "
+          f"{camera_fit['hfov_deg']:.2f} deg (the renderer's, never used: {capture.hfov_deg:.1f}); pitch: "
+          f"{camera_fit['pitch']}; distance model: {camera_fit['distance_model']}")
     exps = experiments(config, data_root, camera_fit["hfov_deg"])
 
     test, gt, source_frame, full = _stage_one(config, exps, out, camera_fit, phases, progress)

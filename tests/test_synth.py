@@ -298,8 +298,8 @@ def test_world_options_out_of_range_are_one_line_naming_them(tmp_path, capsys):
 def test_the_fit_recovers_a_cameras_field_of_view_from_a_harder_worlds_training_pairs(tmp_path):
     """The renderer's camera (50°, the distance read as the altitude), never told to the fit, recovered from labelled
     pairs of the harder world (towers, tall trees, auto exposure, pose noise); the warp with the fitted camera is the
-    warp with the true one. The towers' parallax biases the fit low: 2.1° on this small world, 2.1° on the demo's
-    harder world at 54°, 0.4° on a low world (measured on training splits)."""
+    warp with the true one. The epipolar fit is not pulled low by the towers' parallax (the photometric fit it
+    replaced was 2.1° low here and on the demo's harder world at 54°)."""
     from dreamnav_jax.data.fov import check_camera, fitted_camera
     from dreamnav_jax.errors import UserError
     from dreamnav_jax.pairuav import warp
@@ -309,15 +309,15 @@ def test_the_fit_recovers_a_cameras_field_of_view_from_a_harder_worlds_training_
     capture = dataclasses.replace(capture, hfov_deg=50.0)
     world.synth_split(tmp_path, buildings=2, split="train", size_px=64,
                       config=dataclasses.replace(scene_config, extent_m=256), capture=capture, progress=False)
-    fit = fitted_camera(tmp_path, "train", pairs=96, size_px=64, progress=False)
-    assert abs(fit["hfov_deg"] - 50.0) < 3.0, fit["hfov_deg"]
-    assert fitted_camera(tmp_path, "train", pairs=96, size_px=64, progress=False) == fit  # kept beside the data
+    fit = fitted_camera(tmp_path, "train", pairs=512, progress=False)
+    assert abs(fit["hfov_deg"] - 50.0) < 1.0, fit["hfov_deg"]
+    assert fitted_camera(tmp_path, "train", pairs=512, progress=False) == fit  # kept beside the data
     # a run of another camera is named, with both values
     check_camera(tmp_path, fit["hfov_deg"] + 0.5, "the world model of runs/x")
     with pytest.raises(UserError, match=rf"runs/x assumes a 60.00 deg field of view, but the camera fitted on .* has "
                                         rf"{fit['hfov_deg']:.2f} deg"):
         check_camera(tmp_path, 60.0, "the world model of runs/x")
-    assert fit["pairs"] == 96 and "not identifiable" in fit["distance_model"]
+    assert fit["pairs"] == 512 and "not identifiable" in fit["distance_model"]
     index = dataset.load_index(tmp_path, "train", progress=False)
     row = int(np.flatnonzero((index.frame_a == 20) & (index.frame_b == 23))[0])
     source = image_files.load_image(index.image_path(int(index.image_a[row]))).astype(np.float32) / 255

@@ -86,10 +86,6 @@ def test_the_warp_beats_copying_on_rendered_views(rendered):
     scores, frames = warp.warp_scores(source, views[2], candidates, hfov_deg=HFOV)
     assert int(jnp.argmin(scores)) == 0
     assert 1 <= int(frames[0]) <= 54
-    # the field of view the renderer used (60°), recovered from its own views, buildings and all
-    fit = warp.fit_hfov(np.repeat(source[None], 3, 0), views[1:], actions[1:, 0], actions[1:, 1], [distance] * 3,
-                        grid_deg=np.arange(40.0, 81.0, 2.0))
-    assert abs(fit["hfov_deg"] - 60.0) < 2.0, fit["hfov_deg"]
 
 
 def test_jit_and_vmap_equal_a_loop():
@@ -109,7 +105,7 @@ def test_jit_and_vmap_equal_a_loop():
         # (numerics.warp_atol: 2.4e-4 here, for an observed ~2e-5)
         np.testing.assert_allclose(np.asarray(batched[0][i])[same], np.asarray(one[0])[same], rtol=0,
                                    atol=warp_atol(images[i]))
-    # the field of view may be traced too (what fit_hfov and a learned one need)
+    # the field of view may be traced too (a learned one needs it)
     traced = jax.jit(lambda h: warp.warp_image(images[0], 30.0, 0.0, 200.0, hfov_deg=h)[0])(jnp.float32(55.0))
     np.testing.assert_allclose(np.asarray(traced), np.asarray(warp.warp_image(images[0], 30.0, 0.0, 200.0,
                                                                                hfov_deg=55.0)[0]),
@@ -175,20 +171,6 @@ def test_the_lattice_scores_equal_the_candidates_scores():
                                rtol=1e-6)
     with pytest.raises(UserError, match="chunk=0"):
         warp.lattice_warp_scores(source, target, hfov_deg=HFOV, chunk=0)
-
-
-def test_the_field_of_view_fit_recovers_the_renderers():
-    rng = np.random.default_rng(2)
-    frames = rng.integers(1, 55, (12, 2))
-    frames = frames[frames[:, 0] != frames[:, 1]]
-    heading, range_m = geometry.pair_label(frames[:, 0], frames[:, 1])
-    az_a, dist_a = geometry.orbit_state(frames[:, 0])
-    sources = np.stack([flat_view(0.0, d, 32) for d in dist_a])
-    targets = np.stack([flat_view(h, d + r, 32) for h, d, r in zip(heading, dist_a, range_m)])
-    fit = warp.fit_hfov(sources, targets, heading, range_m, dist_a, grid_deg=np.arange(40.0, 81.0, 2.0))
-    assert abs(fit["hfov_deg"] - 60.0) < 1.0 and fit["pairs"] == len(frames)
-    with pytest.raises(UserError, match="self-pair"):
-        warp.fit_hfov(sources[:1], sources[:1], [0.0], [0.0], [190.0])
 
 
 def test_bad_input_is_named():
@@ -294,11 +276,3 @@ def test_reading_the_distance_as_the_altitude_leaves_the_plane_warp_unchanged():
     np.testing.assert_allclose(positions[1], positions[0] / np.sin(np.deg2rad(geometry.PITCH_DEG)), rtol=1e-12)
     assert not np.allclose(plane_to_image("altitude"), plane_to_image("slant"), atol=1e-3)  # each view differs...
     np.testing.assert_allclose(frame_to_frame("altitude"), frame_to_frame("slant"), rtol=1e-7, atol=1e-9)  # the warp not
-
-
-def test_a_fit_on_pairs_that_cannot_constrain_the_camera_says_what_it_needs():
-    image = np.zeros((3, 8, 8, 3), np.float32)
-    with pytest.raises(UserError, match="needs at least 3"):
-        warp.fit_hfov(image[:2], image[:2], [4.0, 8.0], [-2.0, -4.5], [200.0, 200.0])
-    with pytest.raises(UserError, match="one frame distance; the field of view needs pairs of at least two"):
-        warp.fit_hfov(image, image, [20.0, 20.0, 20.0], [-2.5, -2.5, -2.5], [250.0, 200.0, 150.0])

@@ -1,34 +1,155 @@
 """The camera fitted on a split of labelled pairs (`dreamnav fit-fov`): the real renders' field of view is not
 published, and the warp scorer, the geometric baseline and a geometry-aware world model (`world.warp_hfov_deg`) need
-it. Nothing here reads the renderer's camera: `geometry.HFOV_DEG` is the fit's search range's middle at most.
+it. Nothing here reads the renderer's camera: `geometry.HFOV_DEG` is at most inside the fit's search range.
+
+The fit is epipolar. A training pair's label and its source frame give the two cameras' relative pose in closed
+form (the orbit, `geometry.camera_pose`), so each SIFT match between the two images (matched as Stage I matches
+them) must lie on its epipolar line, x_b^T K^-T [t]x R K^-1 x_a = 0, whatever the depth of the point it sees. The
+field of view (K's focal length) is the one whose epipolar lines pass nearest the matches (the Sampson distance,
+truncated so that wrong matches count as a constant). Unlike aligning the images under the ground plane's warp (the
+fit this replaced), it is not biased by what stands above the plane: towers and trees obey the epipolar constraint
+as the ground does, while under the plane's warp their parallax trades against a wider camera (the photometric fit
+landed 2.1 degrees low of the harder world's 54 degrees; this one within 0.1, README "The protocol's warp").
 
 What the labelled pairs can and cannot say about the camera:
-  - the field of view: identified (`warp.fit_hfov`, the median of the warp's error over covered pixels after a
-    per-channel gain, robust to exposure and to most parallax; towers bias it low, by 1.5 to 2 degrees measured,
-    whatever the objective: a plane raised above the ground trades against a wider camera, about 1.5 deg per metre,
-    so the pairs cannot separate the two, README "The protocol's warp");
-  - the pitch: the protocol publishes it (45° below the horizon, `geometry.PITCH_DEG`), so it is taken as given;
-  - the distance model (the orbit's distance read as the slant distance or the altitude): not identifiable from the
-    ground plane's warp, and not needed by it. Reading the distance as the altitude scales every camera position
-    about the aim point by 1 / sin(pitch); the ground plane through the aim point is unchanged by that scaling, so
-    every plane-to-image homography, and with them the warp, stays the same (`tests/test_warp.py` checks it).
+  - the field of view: identified by every pair that turns (a heading change); a pair that only changes its range
+    moves along its optical axis, whose epipolar lines are radial at any field of view, and says nothing;
+  - the pitch: the protocol publishes it (45 degrees below the horizon, `geometry.PITCH_DEG`), and the warp takes
+    it as given; the fit checks it (`pitch_fit_deg`, the pitch whose best field of view fits the matches best),
+    which is identified only weakly (a degree of pitch costs a few per mille of the fit's error);
+  - the distance model (the orbit's distance read as the slant distance or the altitude): not identifiable, and not
+    needed. Reading the distance as the altitude scales every camera position about the aim point by 1 / sin(pitch):
+    the relative rotations are unchanged and every translation is scaled, so the epipolar geometry is the same, and
+    so is the ground plane's warp (`tests/test_warp.py`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from dreamnav_jax.data.images import image_cache
-from dreamnav_jax.errors import DataError
-from dreamnav_jax.pairuav import dataset, geometry, splits, warp
+from dreamnav_jax.errors import DataError, UserError
+from dreamnav_jax.pairuav import dataset, geometry, splits
+
+FIT_PAIRS = 1024  # seeded training pairs (2,048 images' features, cached for Stage I anyway): ~0.2 deg of scatter
+MIN_TURNING_PAIRS = 3  # pairs with a heading change: fewer rank fields of view by one or two images
+MIN_MATCHES = 32  # SIFT matches over all the pairs
+SAMPSON_PX = 2.0  # a match this far (pixels of a 256 px image) from its epipolar line is counted as wrong
+HFOV_GRID_DEG = np.arange(20.0, 100.25, 0.5)
+PITCH_GRID_DEG = np.arange(35.0, 55.5, 1.0)
 
 
-def fit_hfov_split(root, split: str = "train", *, pairs: int = 256, size_px: int = 64, seed: int = 0,
-                   progress: bool = True) -> dict:
-    """The camera of a labelled split: `fit_hfov` on `pairs` seeded moving pairs (the training split knows every
-    source frame, so its distance; nothing of a test split is read), at the image cache's `size_px`. Returns
-    fit_hfov's dict plus the split, the size, and what the fit says of the pitch and the distance model (the module's
-    note)."""
+def _skew(t):
+    """(..., 3) → the cross-product matrices (..., 3, 3)."""
+    zero = np.zeros(t.shape[:-1])
+    x, y, z = t[..., 0], t[..., 1], t[..., 2]
+    return np.stack([np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1), np.stack([-y, x, zero], -1)], -2)
+
+
+def essential_matrices(heading_deg, range_m, source_distance_m, *, pitch_deg: float = geometry.PITCH_DEG):
+    """E (N, 3, 3) with x_b^T E x_a = 0 for the normalised camera rays x_a, x_b of one world point seen by a pair's
+    source (azimuth 0 at `source_distance_m`) and target (azimuth `heading_deg` at the distance + `range_m`), all (N,);
+    its translation of unit length (the scale of a translation is not in the epipolar constraint)."""
+    heading_deg, source_distance_m = np.broadcast_arrays(np.asarray(heading_deg, np.float64),
+                                                         np.asarray(source_distance_m, np.float64))
+    position_a, rotation_a = geometry.camera_pose(np.zeros_like(heading_deg), source_distance_m, pitch_deg=pitch_deg)
+    position_b, rotation_b = geometry.camera_pose(heading_deg, source_distance_m + np.asarray(range_m, np.float64),
+                                                  pitch_deg=pitch_deg)
+    rotation = np.swapaxes(rotation_b, -1, -2) @ rotation_a  # camera a → camera b
+    translation = np.einsum("nji,nj->ni", rotation_b, position_a - position_b)
+    translation /= np.maximum(np.linalg.norm(translation, axis=-1, keepdims=True), 1e-12)
+    return _skew(translation) @ rotation
+
+
+def sampson_px2(fundamental, points_a_px, points_b_px):
+    """Squared Sampson distances (M,) of matches (M, 2) each under their pair's fundamental matrix (M, 3, 3): the
+    first-order squared pixel distance of a match from satisfying x_b^T F x_a = 0."""
+    a = np.concatenate([points_a_px, np.ones((len(points_a_px), 1))], axis=1)
+    b = np.concatenate([points_b_px, np.ones((len(points_b_px), 1))], axis=1)
+    line_b = np.einsum("mij,mj->mi", fundamental, a)
+    line_a = np.einsum("mji,mj->mi", fundamental, b)
+    norm = line_b[:, 0] ** 2 + line_b[:, 1] ** 2 + line_a[:, 0] ** 2 + line_a[:, 1] ** 2
+    return np.sum(b * line_b, axis=1) ** 2 / np.maximum(norm, 1e-12)
+
+
+def _parabola_vertex(grid, cost, best: int) -> float:
+    """The vertex of the parabola through the grid's best point and its two neighbours (the point itself at an edge)."""
+    if not 0 < best < len(grid) - 1:
+        return float(grid[best])
+    y0, y1, y2 = cost[best - 1:best + 2]
+    denom = y0 - 2 * y1 + y2
+    return float(grid[best] + (0.5 * (grid[best + 1] - grid[best]) * (y0 - y2) / denom if denom > 0 else 0.0))
+
+
+def fit_camera(points_a_px, points_b_px, heading_deg, range_m, source_distance_m, *, width_px: int, height_px: int,
+               hfov_grid_deg=HFOV_GRID_DEG, pitch_grid_deg=PITCH_GRID_DEG) -> dict:
+    """The field of view whose epipolar geometry best explains a set of labelled pairs' matches.
+
+    points_a_px, points_b_px: one (M_i, 2) array of matched pixel positions (pixel-corner coordinates, as
+    `geometry.project` and the feature cache) per pair, in images of `width_px` × `height_px`; heading_deg, range_m,
+    source_distance_m: the pairs' labels and source distances (N,). The cost is the mean over matches of the squared
+    Sampson distance truncated at `SAMPSON_PX` (scaled to the width); the field of view is the parabola's vertex
+    about the grid's best at the protocol's pitch. Returns {"hfov_deg", "pitch_fit_deg", "pairs", "turning_pairs",
+    "matches", "inlier_share", "grid_deg", "error"}. Self-pairs and pairs that only change range carry no
+    information about the field of view; too few of the others, or of matches, is a UserError saying what it needs.
+    """
+    heading_deg, range_m = np.asarray(heading_deg, np.float64), np.asarray(range_m, np.float64)
+    source_distance_m = np.asarray(source_distance_m, np.float64)
+    if not (len(points_a_px) == len(points_b_px) == len(heading_deg) == len(range_m) == len(source_distance_m)):
+        raise UserError("fit_camera: the matches, labels and source distances must list the same pairs")
+    if not np.any((heading_deg != 0) | (range_m != 0)):
+        raise UserError("fit_camera: every pair is a self-pair; the field of view needs pairs that move")
+    turning = np.abs(geometry.wrap180(heading_deg)) > 0
+    if turning.sum() < MIN_TURNING_PAIRS:
+        raise UserError(f"fit_camera: {int(turning.sum())} pair(s) that turn (a heading change); the field of view "
+                        f"needs at least {MIN_TURNING_PAIRS} (a pair that only changes its range moves along its "
+                        "optical axis and says nothing of it)")
+    counts = np.array([len(p) for p in points_a_px])
+    if counts.sum() < MIN_MATCHES:
+        raise UserError(f"fit_camera: {int(counts.sum())} SIFT match(es) over {len(counts)} pairs; the field of view "
+                        f"needs at least {MIN_MATCHES} (images this small or this plain cannot fit it)")
+    points_a = np.concatenate([np.asarray(p, np.float64).reshape(-1, 2) for p in points_a_px])
+    points_b = np.concatenate([np.asarray(p, np.float64).reshape(-1, 2) for p in points_b_px])
+    pair_of = np.repeat(np.arange(len(counts)), counts)
+    threshold_px2 = (SAMPSON_PX * width_px / 256) ** 2
+    hfov_grid = np.asarray(hfov_grid_deg, np.float64)
+
+    def costs(pitch_deg, grid):
+        essential = essential_matrices(heading_deg, range_m, source_distance_m, pitch_deg=pitch_deg)[pair_of]
+        out = np.empty(len(grid))
+        for i, hfov in enumerate(grid):
+            k_inv = np.linalg.inv(geometry.camera_intrinsics(width_px, height_px, hfov))
+            distance = sampson_px2(k_inv.T @ essential @ k_inv, points_a, points_b)
+            out[i] = np.mean(np.minimum(distance, threshold_px2))
+        return out
+
+    error = costs(geometry.PITCH_DEG, hfov_grid)
+    best = int(np.argmin(error))
+    hfov = _parabola_vertex(hfov_grid, error, best)
+    # the pitch's check: each pitch at its own best field of view, searched within 15 degrees of the protocol pitch's
+    # (a degree of pitch moves the best field of view by under one: measured on the harder world's training pairs)
+    pitch_grid = np.asarray(pitch_grid_deg, np.float64)
+    near = hfov_grid[np.abs(hfov_grid - hfov) <= 15.0]
+    pitch_error = np.array([np.min(costs(p, near)) for p in pitch_grid])
+    k_inv = np.linalg.inv(geometry.camera_intrinsics(width_px, height_px, hfov))
+    essential = essential_matrices(heading_deg, range_m, source_distance_m)[pair_of]
+    inliers = sampson_px2(k_inv.T @ essential @ k_inv, points_a, points_b) < threshold_px2
+    return {"hfov_deg": hfov, "pitch_fit_deg": _parabola_vertex(pitch_grid, pitch_error, int(np.argmin(pitch_error))),
+            "pairs": int(len(counts)), "turning_pairs": int(turning.sum()), "matches": int(counts.sum()),
+            "inlier_share": float(inliers.mean()), "grid_deg": [float(hfov_grid[0]), float(hfov_grid[-1])],
+            "error": [float(v) for v in error]}
+
+
+def fit_hfov_split(root, split: str = "train", *, pairs: int = FIT_PAIRS, seed: int = 0, progress: bool = True) -> dict:
+    """The camera of a labelled split: `fit_camera` on `pairs` seeded moving pairs (the training split knows every
+    source frame, so its distance; nothing of a test split is read), their SIFT features from the split's feature
+    cache (Stage I's, at the images' own size) matched as Stage I matches them. Returns fit_camera's dict plus the
+    split, the seed, and what the fit says of the pitch and the distance model (the module's note)."""
+    import jax.numpy as jnp
+
+    from dreamnav_jax.coarse.cues import CueConfig
+    from dreamnav_jax.coarse.homography import _matcher
+    from dreamnav_jax.data.features import FeatureConfig, load_features
+
     index = dataset.load_index(root, split, progress=progress)
     if not index.labelled:
         raise DataError(f"split {split!r} of {root} is unlabelled: the field-of-view fit needs labelled pairs (train)")
@@ -38,22 +159,37 @@ def fit_hfov_split(root, split: str = "train", *, pairs: int = 256, size_px: int
     if np.any(index.frame_a[rows] == 0) or np.any(index.frame_b[rows] == 0):  # the source distance comes from the frame
         raise DataError(f"split {split!r} of {root} has images not named image-NN (1..54): their orbit frames, and so "
                         "the cameras' distances the fit needs, are unknown")
-    images = image_cache(index, size_px, progress=progress)
-    sources = images[index.image_a[rows]].astype(np.float32) / 255  # [0, 1]: an exposure is a gain there
-    targets = images[index.image_b[rows]].astype(np.float32) / 255
+    features = load_features(index, FeatureConfig(), progress=progress)
+    sizes = np.unique(features.image_size_px, axis=0)
+    if len(sizes) != 1:
+        raise DataError(f"split {split!r} of {root} has images of {len(sizes)} sizes: the camera fit needs one")
+    image_a, image_b = np.asarray(index.image_a[rows]), np.asarray(index.image_b[rows])
+    cues = CueConfig()
+    points_a, points_b = [], []
+    for chunk in np.array_split(np.arange(len(rows)), max(1, len(rows) // 256)):
+        a, b = image_a[chunk], image_b[chunk]
+        matched_in_b, confidence, matched = (np.asarray(x) for x in _matcher(cues.ratio)(
+            jnp.asarray(features.descriptors[a]), jnp.asarray(features.valid[a]),
+            jnp.asarray(features.descriptors[b]), jnp.asarray(features.valid[b])))
+        keep = matched & (confidence > cues.tau)
+        for j in range(len(chunk)):
+            points_a.append(features.keypoints_px[a[j]][keep[j]])
+            points_b.append(features.keypoints_px[b[j]][matched_in_b[j][keep[j]]])
     distance = geometry.orbit_state(np.asarray(index.frame_a[rows]).astype(np.int64))[1]
-    fit = warp.fit_hfov(sources, targets, index.heading_deg[rows], index.range_m[rows], distance)
-    return {**fit, "split": split, "size_px": int(size_px), "seed": int(seed),
-            "pitch_deg": float(geometry.PITCH_DEG), "pitch": "the protocol's, published (not fitted)",
-            "distance_model": "not identifiable from the ground plane's warp, and not needed by it (either model "
-                              "gives the same warp)"}
+    width, height = (int(v) for v in sizes[0])
+    fit = fit_camera(points_a, points_b, index.heading_deg[rows], index.range_m[rows], distance,
+                     width_px=width, height_px=height)
+    return {**fit, "method": "epipolar (SIFT matches against the labels' relative poses)", "split": split,
+            "seed": int(seed), "size_px": [width, height], "pitch_deg": float(geometry.PITCH_DEG),
+            "pitch": f"the protocol's, published (not fitted); the pairs' best pitch is {fit['pitch_fit_deg']:.1f} deg",
+            "distance_model": "not identifiable from the pairs, and not needed by the warp (either model gives the same "
+                              "epipolar geometry and the same ground-plane warp)"}
 
 
 CAMERA_FIT_SUFFIX = "_camera_fit.json"
 
 
-def fitted_camera(root, split: str = "train", *, pairs: int = 256, size_px: int = 64, seed: int = 0,
-                  progress: bool = True) -> dict:
+def fitted_camera(root, split: str = "train", *, pairs: int = FIT_PAIRS, seed: int = 0, progress: bool = True) -> dict:
     """`fit_hfov_split`, kept beside the data (`<root>/<split>_camera_fit.json`, like the other caches) and fitted
     again when the split's pairs or the fit's settings change: the camera every run on this data root uses."""
     import json
@@ -63,7 +199,7 @@ def fitted_camera(root, split: str = "train", *, pairs: int = 256, size_px: int 
 
     path = Path(root) / f"{split}{CAMERA_FIT_SUFFIX}"
     fingerprint = dataset.load_index(root, split, progress=progress).fingerprint
-    settings = {"split": split, "pairs": int(pairs), "size_px": int(size_px), "seed": int(seed)}
+    settings = {"split": split, "pairs": int(pairs), "seed": int(seed), "method": "epipolar"}
     try:
         kept = json.loads(path.read_text())
         if kept.get("fingerprint") == fingerprint and all(kept.get("settings", {}).get(k) == v
@@ -71,7 +207,7 @@ def fitted_camera(root, split: str = "train", *, pairs: int = 256, size_px: int 
             return kept["fit"]
     except (OSError, ValueError, AttributeError, KeyError):
         pass  # absent or damaged: fit again
-    fit = fit_hfov_split(root, split, pairs=pairs, size_px=size_px, seed=seed, progress=progress)
+    fit = fit_hfov_split(root, split, pairs=pairs, seed=seed, progress=progress)
     write_text_atomic(path, json.dumps({"fingerprint": fingerprint, "settings": settings, "fit": fit}, indent=1))
     return fit
 

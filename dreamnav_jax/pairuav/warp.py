@@ -14,7 +14,7 @@ from an answer key:
     over them (`warp_scores`), which only needs the two images;
   - `estimated_source_distance` is the middle of the consistent distances, for a world model that must warp
     before it sees the target.
-`fit_hfov` estimates the field of view (not published for the real renders) from labelled training pairs.
+The field of view (not published for the real renders) is fitted from labelled training pairs by `data.fov`.
 
 Everything is pure JAX (jit- and vmap-able) over images (H, W, C) of any size; shapes are in the docstrings.
 """
@@ -31,7 +31,6 @@ from dreamnav_jax.errors import UserError
 from dreamnav_jax.pairuav import geometry
 
 MIN_HFOV_DEG, MAX_HFOV_DEG = 10.0, 120.0
-MIN_FIT_PAIRS = 3  # pairs that move, for `fit_hfov`: fewer rank fields of view by one or two images
 _STEPS = np.asarray(geometry.frame_step(np.arange(1, geometry.NUM_FRAMES + 1)), np.float32)  # (54,)
 _ORBIT_STEPS = (float(_STEPS.min()), float(_STEPS.max()))
 
@@ -243,19 +242,6 @@ def _pair(source, target):
     return source, target
 
 
-def _median_error(source, target, heading_deg, range_m, source_distance_m, hfov_deg):
-    """The median over covered pixels of the warp's absolute error (mean over channels), after a per-channel gain
-    fitted over those pixels (least squares): robust to the buildings, whose parallax the plane's warp gets wrong
-    whatever the field of view, and to a flight's auto exposure and white balance. (A lower quantile was tried on
-    synthetic training splits, never a test split: it swung from 1 degree low to the search range's edge.)"""
-    warped, valid = warp_image(source, heading_deg, range_m, source_distance_m, hfov_deg=hfov_deg)
-    covered = valid[..., None]
-    gain = jnp.sum(covered * warped * target, axis=(0, 1)) / jnp.maximum(jnp.sum(covered * warped ** 2, axis=(0, 1)),
-                                                                           1e-6)
-    error = jnp.mean(jnp.abs(gain * warped - target), axis=-1)
-    return jnp.nanmedian(jnp.where(valid > 0, error, jnp.nan))
-
-
 def warp_scores(source, target, candidates, *, hfov_deg, error: str = "mse"):
     """The warp as a scorer (lower is better): for each candidate (K, 2) (heading_deg, range_m), the least error
     (`WARP_ERRORS[error]`, default the pixel MSE) between the target and the source warped under it, over the source
@@ -341,43 +327,3 @@ def gain_corrected_warp(source, target, heading_deg, range_m, source_distance_m,
     """The source (H, H, C) warped by an action from a source distance, with the per-channel affine that best fits
     the target over the covered pixels applied (what the "gain" error measures): (corrected (H, H, C), valid (H, H))."""
     return _affine_corrected(source, target, heading_deg, range_m, source_distance_m, hfov_deg)
-
-
-def fit_hfov(sources, targets, heading_deg, range_m, source_distance_m, *, grid_deg=None) -> dict:
-    """The field of view that best aligns labelled pairs under the warp: a one-parameter fit.
-
-    sources, targets (N, H, H, 3) uint8 or float intensities (one range, zero for black: a gain models an exposure),
-    the pairs' labels (N,) and source distances (N,) (a training split knows its frames). Searches `grid_deg`
-    (default 20°…100° by 1°), then a parabola through the best three, of the mean over pairs of `_median_error`.
-    Self-pairs carry no information and are left out. Returns {"hfov_deg", "pairs", "grid_deg", "error"}."""
-    heading_deg, range_m = np.asarray(heading_deg, np.float32), np.asarray(range_m, np.float32)
-    check_action(heading_deg, range_m)
-    moving = (np.abs(heading_deg) > 0) | (np.abs(range_m) > 0)
-    if not moving.any():
-        raise UserError("fit_hfov: every pair is a self-pair; the field of view needs pairs that move")
-    if moving.sum() < MIN_FIT_PAIRS:
-        raise UserError(f"fit_hfov: {int(moving.sum())} pair(s) that move; the field of view needs at least "
-                        f"{MIN_FIT_PAIRS}")
-    if len(np.unique(np.round(range_m[moving] / geometry.DISTANCE_M_PER_STEP))) < 2:
-        raise UserError("fit_hfov: every pair moves by one frame distance; the field of view needs pairs of at least "
-                        "two (a scale change the warp must explain at more than one range)")
-    sources = jnp.asarray(np.asarray(sources)[moving], jnp.float32)
-    targets = jnp.asarray(np.asarray(targets)[moving], jnp.float32)
-    grid = np.arange(20.0, 100.5, 1.0) if grid_deg is None else np.asarray(grid_deg, np.float64)
-    # over the covered pixels only (a filled border's error would change with the coverage, hence with the fov), and
-    # their median: the mean is pulled towards a smaller fov by the buildings' parallax (58° on the demo's renders)
-    batched = jax.jit(jax.vmap(_median_error, in_axes=(0, 0, 0, 0, 0, None)))
-    args = (sources, targets, jnp.asarray(heading_deg[moving]), jnp.asarray(range_m[moving]),
-            jnp.asarray(np.asarray(source_distance_m, np.float32)[moving]))
-    mse = np.array([float(jnp.nanmean(batched(*args, jnp.float32(h)))) for h in grid])
-    best = int(np.argmin(mse))
-    hfov = float(grid[best])
-    if 0 < best < len(grid) - 1:  # the vertex of the parabola through the best point and its neighbours
-        y0, y1, y2 = mse[best - 1:best + 2]
-        step = grid[best + 1] - grid[best]
-        denom = y0 - 2 * y1 + y2
-        if denom > 0:
-            hfov += float(0.5 * step * (y0 - y2) / denom)
-    return {"hfov_deg": hfov, "pairs": int(moving.sum()), "grid_deg": [float(grid[0]), float(grid[-1])],
-            "error": [float(v) for v in mse]}
-
