@@ -47,7 +47,7 @@ PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE",
 # seconds each phase is expected to take on 2 CPU cores, printed at its start: a fresh-clone `make demo` measured
 # the unchanged phases before the geometry-aware model (Stage I then at 1,100 steps, scaled here to 800); the new
 # phases' figures are estimates from runs that shared the cores (README)
-EXPECTED_S = {"data": 90, "check-data": 2, "Stage I training": 1100, "Stage I evaluation": 170, "VAE": 240,
+EXPECTED_S = {"data": 90, "check-data": 40, "Stage I training": 1100, "Stage I evaluation": 170, "VAE": 240,
               "world model": 390, "geometry-aware world model": 330, "verifier": 600, "fidelity": 240, "refine": 600, "servo": 300,
               "submission and report": 5}
 
@@ -106,7 +106,7 @@ class DemoConfig:
             refine_overrides=("pairs=8", "ddim_steps=4", "denoise_draws=2", "bootstrap=200", "pictures=2"),
             servo_overrides=("episodes=4", "max_steps=2", "ddim_steps=4", "denoise_draws=2", "batch=8",
                              "trajectories=2"),
-            expected_s=(("data", 25), ("check-data", 3), ("Stage I training", 90), ("Stage I evaluation", 40),
+            expected_s=(("data", 25), ("check-data", 15), ("Stage I training", 90), ("Stage I evaluation", 40),
                         ("VAE", 30), ("world model", 90), ("geometry-aware world model", 45), ("verifier", 40),
                         ("fidelity", 60),
                         ("refine", 120), ("servo", 40), ("submission and report", 10)))

@@ -49,6 +49,16 @@ def test_every_phase_runs_and_is_timed(finished):
     assert compiling["Stage I training"]["compiles"] > 0 and compiling["Stage I training"]["seconds"] > 0
 
 
+def test_the_camera_is_fitted_and_recorded_beside_the_renderers(finished):
+    out, config, _ = finished
+    recorded = json.loads((out / "metrics.json").read_text())
+    fit, world = recorded["camera_fit"], recorded["scene_options"]
+    assert {"hfov_deg", "distance_model", "true_hfov_deg", "true_distance_model", "pitch_fit_deg"} <= set(fit)
+    # the harder world's 54 deg camera, never told to the fit, from 64 px training views of two buildings
+    assert fit["true_hfov_deg"] == 54.0 and abs(fit["hfov_deg"] - 54.0) < 3.0, fit["hfov_deg"]
+    assert fit["matches"] >= 32 and "not identifiable" in fit["distance_model"] and world["world"] == config.world
+
+
 def test_the_table_holds_every_row_in_the_papers_order(finished):
     out, config, result = finished
     names = list(result["subset"])

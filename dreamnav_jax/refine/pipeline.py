@@ -346,9 +346,11 @@ class Pipeline:
                     jnp.asarray(pairs.images[pairs.image_b[pad]]),
                     None if every_label else jnp.asarray(candidates[pad], jnp.float32), pairs.keys[pad], views,
                     None if log_prior is None else jnp.asarray(log_prior[pad], jnp.float32), weight)
-            if number == 0:  # compile on the first batch, outside the timing
+            # compiled ahead of time on the first batch, outside the timing: the batches are padded to one shape, so
+            # one program serves them all, and no batch is computed twice to time it
+            if number == 0:
                 prepared = time.perf_counter() - started
-                jax.block_until_ready(run(*args))
+                run = run.lower(*args).compile()
                 started = time.perf_counter() - prepared
             result = run(*args)
             scores[batch] = np.asarray(result.scores)[: len(batch)]
