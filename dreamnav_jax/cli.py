@@ -75,7 +75,7 @@ def _data_commands(add) -> None:
     p = add("fit-fov", commands.cmd_fit_fov, "estimate the cameras' field of view from labelled pairs (the warp's one parameter)",
             "The real renders' field of view is not published. Matches the SIFT features of seeded training pairs "
             "(the feature cache Stage I uses) and keeps the field of view whose epipolar lines, drawn from each "
-            "pair's label and source frame, pass nearest the matches (data/fov.py): buildings and trees obey them "
+            "pair's label and source frame, pass nearest the matches (coarse/fov.py): buildings and trees obey them "
             "as the ground does. Also checks the protocol's pitch. Give the result to a geometry-aware world model "
             "as world.warp_hfov_deg; --out records it (e.g. in the run folder).")
     p.add_argument("--data", type=Path, required=True, help="data root")

@@ -247,7 +247,7 @@ def cmd_train_world(args) -> int:
 def cmd_fit_fov(args) -> int:
     import json
 
-    from dreamnav_jax.data.fov import CAMERA_FIT_SUFFIX, SAMPSON_PX, fitted_camera
+    from dreamnav_jax.coarse.fov import CAMERA_FIT_SUFFIX, SAMPSON_PX, fitted_camera
     from dreamnav_jax.fileio import write_text_atomic
 
     fit = fitted_camera(args.data, args.split, pairs=args.pairs, seed=args.seed, progress=not args.quiet)

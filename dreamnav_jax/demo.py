@@ -327,7 +327,7 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     print(check.format_report(reports))
     if any(r.errors for r in reports):
         raise RuntimeError("the demo data set failed its own check")
-    from dreamnav_jax.data.fov import fitted_camera
+    from dreamnav_jax.coarse.fov import fitted_camera
 
     camera_fit = fitted_camera(data_root, progress=progress)
     scene_config, capture = world_options(config)

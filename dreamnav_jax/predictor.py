@@ -123,7 +123,7 @@ class Predictor:
         RefineEvalConfig(**{**{f.name: getattr(config, f.name) for f in dataclasses.fields(config)},
                             "methods": (self.method,)})  # checked as refine-eval checks its methods
         self.refine_config = config
-        from dreamnav_jax.data.fov import camera_hfov, with_fitted_camera
+        from dreamnav_jax.coarse.fov import camera_hfov, with_fitted_camera
 
         # the camera the world model recorded (trained with); a run recorded without one: its data root's fit
         self.world_config = with_fitted_camera(dataclasses.replace(config.world, data_root=config.data_root))

@@ -159,8 +159,8 @@ class Policies:
         import jax.numpy as jnp
 
         from dreamnav_jax.coarse import homography
+        from dreamnav_jax.coarse.fov import camera_hfov, fitted_camera, with_fitted_camera
         from dreamnav_jax.coarse.train import load_trained
-        from dreamnav_jax.data.fov import camera_hfov, fitted_camera, with_fitted_camera
 
         if config.world is not None:  # the camera the world model was trained with, else the fitted one
             config = dataclasses.replace(config, world=with_fitted_camera(config.world))
@@ -345,7 +345,7 @@ def servo(config: ServoConfig, workdir: str | Path, *, progress: bool = True) ->
     target_state = np.stack(geometry.orbit_state(frame_b), axis=1).astype(np.float64)
     target_position = geometry.camera_position(target_state[:, 0], target_state[:, 1], **camera)
 
-    from dreamnav_jax.data.fov import check_camera, with_fitted_camera
+    from dreamnav_jax.coarse.fov import check_camera, with_fitted_camera
 
     if config.world is not None:
         config = dataclasses.replace(config, world=with_fitted_camera(config.world))

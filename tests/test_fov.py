@@ -1,10 +1,10 @@
-"""The camera fit (`data.fov`): the epipolar fit recovers a known camera from matches at any height above the
+"""The camera fit (`coarse.fov`): the epipolar fit recovers a known camera from matches at any height above the
 ground, checks the pitch, and says what it needs when the pairs cannot constrain it."""
 
 import numpy as np
 import pytest
 
-from dreamnav_jax.data import fov
+from dreamnav_jax.coarse import fov
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.pairuav import geometry
 

@@ -43,7 +43,7 @@ def test_public_modules_import_from_the_package_and_the_cli_stays_light():
 
 
 # where the renderer's field of view may be read: its definition, and the synthetic world that renders with it. Every
-# other module takes the cameras' field of view as an argument, fitted on training pairs (`data.fov`)
+# other module takes the cameras' field of view as an argument, fitted on training pairs (`coarse.fov`)
 RENDERER_CAMERA_READERS = ("pairuav/geometry.py", "synth/")
 
 

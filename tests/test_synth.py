@@ -300,7 +300,7 @@ def test_the_fit_recovers_a_cameras_field_of_view_from_a_harder_worlds_training_
     pairs of the harder world (towers, tall trees, auto exposure, pose noise); the warp with the fitted camera is the
     warp with the true one. The epipolar fit is not pulled low by the towers' parallax (the photometric fit it
     replaced was 2.1° low here and on the demo's harder world at 54°)."""
-    from dreamnav_jax.data.fov import check_camera, fitted_camera
+    from dreamnav_jax.coarse.fov import check_camera, fitted_camera
     from dreamnav_jax.errors import UserError
     from dreamnav_jax.pairuav import warp
     from dreamnav_jax.synth.capture import WORLD_PRESETS

@@ -335,8 +335,8 @@ def test_the_moving_average_is_what_a_run_samples_with(root, trained_vae, tmp_pa
                           world=dataclasses.replace(world_config(root, trained_vae[0]).world, concat="warp"))
     assert config.world.warp_hfov_deg is None  # a warping model not told its camera: training fits it, and records it
     world_train.train(config, tmp_path / "ema", progress=False)
+    from dreamnav_jax.coarse.fov import fitted_camera, with_fitted_camera
     from dreamnav_jax.config import load_recorded
-    from dreamnav_jax.data.fov import fitted_camera, with_fitted_camera
 
     fitted = fitted_camera(root, progress=False)["hfov_deg"]
     assert load_recorded(tmp_path / "ema", world_train.WorldTrainConfig).world.warp_hfov_deg == pytest.approx(fitted)

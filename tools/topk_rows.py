@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 
 from dreamnav_jax.coarse.evaluate import snap_predictions
+from dreamnav_jax.coarse.fov import camera_hfov
 from dreamnav_jax.coarse.train import feature_size_of_run, load_data, load_trained, predict_rows
 from dreamnav_jax.config import load_experiment, load_recorded
 from dreamnav_jax.data import loader
-from dreamnav_jax.data.fov import camera_hfov
 from dreamnav_jax.data.images import image_cache
 from dreamnav_jax.fileio import write_text_atomic
 from dreamnav_jax.pairuav import metrics, splits, warp

@@ -66,7 +66,7 @@ class GeometricBaseline:
 
 
 @functools.lru_cache(maxsize=4)
-def _matcher(ratio: float):
+def pair_matcher(ratio: float):
     import jax
 
     from dreamnav_jax.coarse.cues import match_mutual_nn
@@ -79,7 +79,7 @@ def predict_features(baseline: GeometricBaseline, cue_config, kp_a, desc_a, vali
     pairs (keypoints (B, K, 2), descriptors (B, K, D), valid (B, K); numpy), matched as Stage I matches them."""
     import jax.numpy as jnp
 
-    idx, confidence, matched = (np.asarray(x) for x in _matcher(cue_config.ratio)(
+    idx, confidence, matched = (np.asarray(x) for x in pair_matcher(cue_config.ratio)(
         jnp.asarray(desc_a), jnp.asarray(valid_a), jnp.asarray(desc_b), jnp.asarray(valid_b)))
     keep = matched & (confidence > cue_config.tau)
     out, fitted = np.zeros((len(kp_a), 2)), np.zeros(len(kp_a), bool)

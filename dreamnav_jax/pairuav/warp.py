@@ -14,7 +14,7 @@ from an answer key:
     over them (`warp_scores`), which only needs the two images;
   - `estimated_source_distance` is the middle of the consistent distances, for a world model that must warp
     before it sees the target.
-The field of view (not published for the real renders) is fitted from labelled training pairs by `data.fov`.
+The field of view (not published for the real renders) is fitted from labelled training pairs by `coarse.fov`.
 
 Everything is pure JAX (jit- and vmap-able) over images (H, W, C) of any size; shapes are in the docstrings.
 """

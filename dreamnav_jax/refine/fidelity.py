@@ -30,8 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dreamnav_jax.coarse.fov import camera_hfov, with_fitted_camera
 from dreamnav_jax.data import loader
-from dreamnav_jax.data.fov import camera_hfov, with_fitted_camera
 from dreamnav_jax.data.images import from_signed_unit, image_cache, to_signed_unit
 from dreamnav_jax.errors import DataError
 from dreamnav_jax.fileio import atomic_path, write_text_atomic
@@ -174,7 +174,7 @@ def evaluate_split(config: WorldTrainConfig, world_params, vae, index, rows: np.
                    tour_split: str, ddim_steps: int, seed: int, pictures: int, progress: bool,
                    hfov_deg: float) -> tuple[dict, list]:
     """The fidelity figures of one sample of pairs (see `evaluate_world`) and the pairs to draw; `hfov_deg`: the
-    cameras' field of view the reference warp assumes (`data.fov.camera_hfov`)."""
+    cameras' field of view the reference warp assumes (`coarse.fov.camera_hfov`)."""
     from tqdm.auto import tqdm
 
     from dreamnav_jax.pairuav import warp

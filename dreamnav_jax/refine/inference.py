@@ -70,7 +70,7 @@ class WorldParams:
 
 def load_world_params(config, workdir: str | Path) -> WorldParams:
     """The `WorldParams` of a trained world-model run (`refine.train.WorldTrainConfig` and its workdir)."""
-    from dreamnav_jax.data.fov import with_fitted_camera
+    from dreamnav_jax.coarse.fov import with_fitted_camera
     from dreamnav_jax.refine import train as world_train
 
     config = with_fitted_camera(config)  # the warp inside a geometry-aware model needs the cameras' field of view
@@ -130,7 +130,7 @@ def imagine_views(params: WorldParams, hint, heading_deg, range_m, x_T, key, *, 
     if composite:
         if model.config.warp_hfov_deg is None:
             raise UserError("imagine_views: the composite warps the source, and the world model's config has no "
-                            "field of view (WorldConfig.warp_hfov_deg; data.fov.with_fitted_camera fills it)")
+                            "field of view (WorldConfig.warp_hfov_deg; coarse.fov.with_fitted_camera fills it)")
         warped, valid = warped_condition(unit_hint, heading_deg, range_m, model.config.warp_hfov_deg)
         decoded = valid * (2.0 * warped - 1.0) + (1.0 - valid) * decoded
     return decoded
@@ -295,7 +295,7 @@ def refine(params: WorldParams | None, src, tgt, coarse=None, *, key=None, offse
     design card's four-argument call `refine(params, src, tgt, coarse)` is deterministic. steps, eta: DDIM's
     ("imagine"); draws, t_range: the (t, ε) draws of "denoise" and the fraction of the schedule they cover;
     views: (K, H, W, 3) / (B, K, H, W, 3) uint8 true views ("oracle"); hfov_deg: the cameras' field of view, fitted
-    on training pairs (`data.fov.fitted_camera`), which the warp scorers need (params may be None there, and the
+    on training pairs (`coarse.fov.fitted_camera`), which the warp scorers need (params may be None there, and the
     images any square size); the world model's own warp reads its config's.
     Posterior selection (past the paper): `log_prior` (K,) / (B, K), the log-probability of each candidate under
     Stage I (`geometry.lattice_log_prior`, or the lattice head's), makes the choice the least

@@ -65,7 +65,7 @@ class WorldConfig:
     hint: str = "source"  # the paper's; "warp": the source warped to the candidate's pose
     concat: str = "none"  # the paper's; "source" or "warp" (+ its validity mask) beside the noisy latent
     # the cameras' field of view the warp assumes; None: the one fitted on the data root's training split
-    # (`data.fov.with_fitted_camera`, which training, refine-eval, servo and eval-world apply and the run records)
+    # (`coarse.fov.with_fitted_camera`, which training, refine-eval, servo and eval-world apply and the run records)
     warp_hfov_deg: float | None = None
     # warp-and-inpaint: the imagined view keeps the source's warp where it is valid and shows the decoded view only
     # where the warp has nothing (refine.inference.imagine_views); the latent model then cannot blur what the warp
@@ -125,7 +125,7 @@ class WorldModel(nnx.Module):
         """`lora`: add the adapters (default: when the phase is "finetune")."""
         if config.uses_warp and config.warp_hfov_deg is None:
             raise UserError("WorldConfig.warp_hfov_deg is None: a world model that warps the source needs the cameras' "
-                            "field of view (data.fov.with_fitted_camera fills it from the training split's fit)")
+                            "field of view (coarse.fov.with_fitted_camera fills it from the training split's fit)")
         self.config = config
         unet_config = config.unet
         if config.concat_channels:

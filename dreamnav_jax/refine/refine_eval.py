@@ -156,7 +156,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     from dreamnav_jax.run_log import last_validation
 
     workdir = Path(workdir)
-    from dreamnav_jax.data.fov import camera_hfov, check_camera, with_fitted_camera
+    from dreamnav_jax.coarse.fov import camera_hfov, check_camera, with_fitted_camera
 
     world_config = with_fitted_camera(dataclasses.replace(
         config.world, data_root=config.data_root, vae=dataclasses.replace(config.world.vae, data_root=config.data_root)))
@@ -307,7 +307,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
 def _scorer_params(config: RefineEvalConfig, world_config, parsed: dict):
     """(the world model's `WorldParams`, the verifier's `VerifierParams`), each None when no method scores with it;
     the verifier's camera and image size checked against the data's and the world model's."""
-    from dreamnav_jax.data.fov import check_camera
+    from dreamnav_jax.coarse.fov import check_camera
     from dreamnav_jax.refine.inference import load_world_params
 
     needs_world = any(m.needs_world for m in parsed.values())

@@ -289,7 +289,7 @@ def _loss_with_seed(fns):
 def train(config: WorldTrainConfig, workdir: str | Path, *, progress: bool = True, rebuild: bool = False) -> dict:
     """Trains (or resumes) one phase of the world model; returns the last validation record. `rebuild`: see
     `load_data`."""
-    from dreamnav_jax.data.fov import with_fitted_camera
+    from dreamnav_jax.coarse.fov import with_fitted_camera
 
     dp = sharding.DataParallel(config.parallel, config.batch_size)  # a batch that cannot split: refused first
     config = with_fitted_camera(config, progress=progress)  # recorded with the run: the camera it was trained with
@@ -350,7 +350,7 @@ def ema_update(ema, params, decay: float, step):
 def load_trained(config: WorldTrainConfig, workdir: str | Path):
     """(graphdef, params) of the newest checkpoint of a world-model run (its moving average when the run keeps one:
     what sampling uses); refuses another config's run."""
-    from dreamnav_jax.data.fov import with_fitted_camera
+    from dreamnav_jax.coarse.fov import with_fitted_camera
 
     config = with_fitted_camera(config)  # as training filled it in
     workdir = Path(workdir)

@@ -43,7 +43,7 @@ class VerifierConfig:
     data_root: str
     image_px: int = 64
     channels: tuple = (32, 64, 64, 64)  # one 3×3 stride-2 convolution each, then a mean over the grid and a linear
-    hfov_deg: float | None = None  # None: fitted on the data root's training split (`data.fov`), recorded with the run
+    hfov_deg: float | None = None  # None: fitted on the data root's training split (`coarse.fov`), recorded with the run
     train_split: str = "train"
     val_buildings: int = 2
     train_pairs: int = 600
@@ -188,7 +188,7 @@ def _cross_entropy(logits):
 
 def run_camera(config: VerifierConfig) -> VerifierConfig:
     """The config with its field of view: its own, or the one fitted on its data root's training split."""
-    from dreamnav_jax.data.fov import fitted_camera
+    from dreamnav_jax.coarse.fov import fitted_camera
 
     if config.hfov_deg is not None:
         return config

@@ -147,7 +147,7 @@ def fit_hfov_split(root, split: str = "train", *, pairs: int = FIT_PAIRS, seed: 
     import jax.numpy as jnp
 
     from dreamnav_jax.coarse.cues import CueConfig
-    from dreamnav_jax.coarse.homography import _matcher
+    from dreamnav_jax.coarse.homography import pair_matcher
     from dreamnav_jax.data.features import FeatureConfig, load_features
 
     index = dataset.load_index(root, split, progress=progress)
@@ -168,7 +168,7 @@ def fit_hfov_split(root, split: str = "train", *, pairs: int = FIT_PAIRS, seed: 
     points_a, points_b = [], []
     for chunk in np.array_split(np.arange(len(rows)), max(1, len(rows) // 256)):
         a, b = image_a[chunk], image_b[chunk]
-        matched_in_b, confidence, matched = (np.asarray(x) for x in _matcher(cues.ratio)(
+        matched_in_b, confidence, matched = (np.asarray(x) for x in pair_matcher(cues.ratio)(
             jnp.asarray(features.descriptors[a]), jnp.asarray(features.valid[a]),
             jnp.asarray(features.descriptors[b]), jnp.asarray(features.valid[b])))
         keep = matched & (confidence > cues.tau)
