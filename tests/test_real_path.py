@@ -3,6 +3,7 @@ miniature copy of the real layout (made by the synthetic generator, then strippe
 lacks: scene files, the labelled copy of the test split, its answer key), with the `pairuav_*` configs shrunk by
 `--set` overrides only. It ends with the submissions the benchmark takes, validated."""
 
+import json
 import shutil
 import zipfile
 from pathlib import Path
@@ -67,6 +68,9 @@ def test_the_readme_real_data_commands_run_end_to_end(real_layout, tmp_path, cap
     coarse = ["--config", EXPERIMENTS / "pairuav_vit_s.py", "--data", root, *_sets(COARSE)]
     _cli("features", *coarse)
     _cli("features", *coarse, "--split", "test")
+    _cli("fit-fov", "--data", root)  # the cameras' field of view, from the training pairs alone
+    fit = json.loads((root / "train_camera_fit.json").read_text())["fit"]
+    assert abs(fit["hfov_deg"] - 60.0) < 3.0 and fit["pairs"] == 1024  # the renderer's 60 deg, never told
     _cli("train-coarse", *coarse, "--workdir", runs / "pairuav_vit_s")
     _cli("eval-coarse", *coarse, "--workdir", runs / "pairuav_vit_s", "--split", "test")
     stage_i_zip = runs / "pairuav_vit_s" / "submission-test.zip"

@@ -30,7 +30,7 @@ import numpy as np
 from dreamnav_jax.errors import DataError, UserError
 from dreamnav_jax.pairuav import dataset, geometry, splits
 
-FIT_PAIRS = 1024  # seeded training pairs (2,048 images' features, cached for Stage I anyway): ~0.2 deg of scatter
+FIT_PAIRS = 1024  # seeded training pairs (at most 2,048 images to run SIFT on)
 MIN_TURNING_PAIRS = 3  # pairs with a heading change: fewer rank fields of view by one or two images
 MIN_MATCHES = 32  # SIFT matches over all the pairs
 SAMPSON_PX = 2.0  # a match this far (pixels of a 256 px image) from its epipolar line is counted as wrong
@@ -141,14 +141,17 @@ def fit_camera(points_a_px, points_b_px, heading_deg, range_m, source_distance_m
 
 def fit_hfov_split(root, split: str = "train", *, pairs: int = FIT_PAIRS, seed: int = 0, progress: bool = True) -> dict:
     """The camera of a labelled split: `fit_camera` on `pairs` seeded moving pairs (the training split knows every
-    source frame, so its distance; nothing of a test split is read), their SIFT features from the split's feature
-    cache (Stage I's, at the images' own size) matched as Stage I matches them. Returns fit_camera's dict plus the
-    split, the seed, and what the fit says of the pitch and the distance model (the module's note)."""
+    source frame, so its distance; nothing of a test split is read). SIFT runs on just the images those pairs read,
+    at their own size (at most 2 × `pairs` of them: a few seconds where the whole real training split would take
+    minutes), and they are matched as Stage I matches them. Returns fit_camera's dict plus the split, the seed, the
+    images' size and what the fit says of the pitch and the distance model (the module's note)."""
     import jax.numpy as jnp
 
     from dreamnav_jax.coarse.cues import CueConfig
     from dreamnav_jax.coarse.homography import pair_matcher
-    from dreamnav_jax.data.features import FeatureConfig, load_features
+    from dreamnav_jax.data.features import FeatureConfig, extract_padded
+    from dreamnav_jax.fileio import map_threads
+    from dreamnav_jax.pairuav.image_files import load_image
 
     index = dataset.load_index(root, split, progress=progress)
     if not index.labelled:
@@ -159,22 +162,29 @@ def fit_hfov_split(root, split: str = "train", *, pairs: int = FIT_PAIRS, seed: 
     if np.any(index.frame_a[rows] == 0) or np.any(index.frame_b[rows] == 0):  # the source distance comes from the frame
         raise DataError(f"split {split!r} of {root} has images not named image-NN (1..54): their orbit frames, and so "
                         "the cameras' distances the fit needs, are unknown")
-    features = load_features(index, FeatureConfig(), progress=progress)
-    sizes = np.unique(features.image_size_px, axis=0)
+    images, slot = np.unique(np.concatenate([index.image_a[rows], index.image_b[rows]]), return_inverse=True)
+    slot_a, slot_b = slot[:len(rows)], slot[len(rows):]
+    features = FeatureConfig()
+
+    def extract(image_id):
+        image = load_image(index.image_path(int(image_id)))
+        return (*extract_padded(image, features), (image.shape[1], image.shape[0]))
+
+    extracted = list(map_threads(extract, images, desc="SIFT for the camera fit", progress=progress))
+    keypoints, descriptors, _, valid, sizes = (np.stack(field) for field in zip(*extracted))
+    sizes = np.unique(sizes, axis=0)
     if len(sizes) != 1:
         raise DataError(f"split {split!r} of {root} has images of {len(sizes)} sizes: the camera fit needs one")
-    image_a, image_b = np.asarray(index.image_a[rows]), np.asarray(index.image_b[rows])
     cues = CueConfig()
     points_a, points_b = [], []
     for chunk in np.array_split(np.arange(len(rows)), max(1, len(rows) // 256)):
-        a, b = image_a[chunk], image_b[chunk]
+        a, b = slot_a[chunk], slot_b[chunk]
         matched_in_b, confidence, matched = (np.asarray(x) for x in pair_matcher(cues.ratio)(
-            jnp.asarray(features.descriptors[a]), jnp.asarray(features.valid[a]),
-            jnp.asarray(features.descriptors[b]), jnp.asarray(features.valid[b])))
+            jnp.asarray(descriptors[a]), jnp.asarray(valid[a]), jnp.asarray(descriptors[b]), jnp.asarray(valid[b])))
         keep = matched & (confidence > cues.tau)
         for j in range(len(chunk)):
-            points_a.append(features.keypoints_px[a[j]][keep[j]])
-            points_b.append(features.keypoints_px[b[j]][matched_in_b[j][keep[j]]])
+            points_a.append(keypoints[a[j]][keep[j]])
+            points_b.append(keypoints[b[j]][matched_in_b[j][keep[j]]])
     distance = geometry.orbit_state(np.asarray(index.frame_a[rows]).astype(np.int64))[1]
     width, height = (int(v) for v in sizes[0])
     fit = fit_camera(points_a, points_b, index.heading_deg[rows], index.range_m[rows], distance,
