@@ -187,8 +187,11 @@ def fit_hfov_split(root, split: str = "train", *, pairs: int = FIT_PAIRS, seed: 
             points_b.append(keypoints[b[j]][matched_in_b[j][keep[j]]])
     distance = geometry.orbit_state(np.asarray(index.frame_a[rows]).astype(np.int64))[1]
     width, height = (int(v) for v in sizes[0])
-    fit = fit_camera(points_a, points_b, index.heading_deg[rows], index.range_m[rows], distance,
-                     width_px=width, height_px=height)
+    try:
+        fit = fit_camera(points_a, points_b, index.heading_deg[rows], index.range_m[rows], distance,
+                         width_px=width, height_px=height)
+    except UserError as e:  # say which data the pairs came from
+        raise DataError(f"split {split!r} of {root}: {e}") from None
     return {**fit, "method": "epipolar (SIFT matches against the labels' relative poses)", "split": split,
             "seed": int(seed), "size_px": [width, height], "pitch_deg": float(geometry.PITCH_DEG),
             "pitch": f"the protocol's, published (not fitted); the pairs' best pitch is {fit['pitch_fit_deg']:.1f} deg",
@@ -231,7 +234,6 @@ def check_camera(root, hfov_deg: float, what: str, split: str = "train") -> None
     when the data root has no fit recorded."""
     from pathlib import Path
 
-    from dreamnav_jax.errors import UserError
     from dreamnav_jax.fileio import read_json
 
     path = Path(root) / f"{split}{CAMERA_FIT_SUFFIX}"
