@@ -319,3 +319,34 @@ def test_the_pipelines_posterior_prunes_by_the_posterior_and_a_pairs_draws_are_i
         # pruned on the likelihood alone, the prior's favourite is gone
         assert not np.isfinite(likelihood.scores[i][posterior.candidates[i].tolist().index(
             geometry_lattice[favourite[i]].tolist())])
+
+
+@pytest.mark.parametrize("score", ["warp", "warp-gain"])
+def test_a_rows_labels_are_scored_once_off_the_211_and_as_refine_scores_them(pairs, score):
+    """`refine.pipeline`: the top<K> and prior<K> rows of a warp scorer read their candidates' scores off the
+    scorer's 211 (`Pairs.label_scores`, computed once for every such row and the "all" row), the same as `refine`
+    scoring those candidates one by one, and the same pick."""
+    from dreamnav_jax.pairuav import warp
+    from dreamnav_jax.refine.pipeline import Pairs, Pipeline, Plan, ScorerSettings, pair_keys
+
+    src, tgt, coarse = pairs
+    images = np.concatenate([np.asarray(src), np.asarray(tgt)])
+    log_prior = np.asarray(jax.nn.log_softmax(jax.random.normal(jax.random.key(3), (3, 211)) * 3.0), np.float32)
+    shared = Pairs(images, np.arange(3), np.arange(3, 6), np.asarray(coarse), pair_keys(0, range(3)), log_prior,
+                   geometric=np.zeros((3, 2), np.float32), fitted=np.zeros(3, bool))
+    settings = ScorerSettings()
+    every = Pipeline(Plan.build(f"{score}/all", settings, hfov_deg=60.0), batch_pairs=2)(shared)
+    assert [key[0] for key in shared.label_scores] == [score]
+    for method in (f"{score}/top7", f"{score}/prior5"):
+        out = Pipeline(Plan.build(method, settings, hfov_deg=60.0, sigmas=(20.0, 10.0)), batch_pairs=2)(shared)
+        assert {key[0] for key in shared.label_scores} <= {score, "warp"}  # the prior<K> sets' warp estimate
+        labels = geometry.label_index(out.candidates[..., 0], out.candidates[..., 1])
+        np.testing.assert_array_equal(out.scores, np.take_along_axis(every.scores, labels, axis=1))
+        for i in range(3):
+            direct = refine(None, src[i], tgt[i], candidates=jnp.asarray(out.candidates[i]), score=score,
+                            hfov_deg=60.0)
+            np.testing.assert_allclose(out.scores[i], np.asarray(direct.scores), rtol=1e-5, atol=1e-7)
+            assert_same_pick(direct.scores, out.scores[i], direct.index, out.index[i], rtol=1e-5, atol=1e-7)
+    # the prior<K> set's warp estimate is the warp/all row's pick
+    if score == "warp":
+        np.testing.assert_array_equal(out.candidates[:, -1], warp.lattice_labels()[every.index])

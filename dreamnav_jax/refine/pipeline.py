@@ -34,7 +34,7 @@ import numpy as np
 
 from dreamnav_jax.batches import padded_chunks
 from dreamnav_jax.errors import UserError
-from dreamnav_jax.pairuav import warp
+from dreamnav_jax.pairuav import geometry, warp
 from dreamnav_jax.refine.candidates import CANDIDATE_SETS, candidate_set, prior_candidates, top_candidates
 from dreamnav_jax.refine.inference import DENOISE_SPACES, SCORES, WARP_SCORES, refine, refine_over_lattice
 from dreamnav_jax.refine.posterior import select
@@ -208,8 +208,9 @@ class Pairs:
     (heading_deg, range_m); keys (N,) (`pair_keys`); Stage I's log-probabilities (N, 211) over
     `geometry.legal_step_differences` (the top/prior sets, the posterior); the geometric baseline's estimates (N, 2)
     and where it verified a homography (N,) (the hybrid/prior sets); for the oracle, `views(i, candidates (K, 2))`
-    → pair i's true views (K, S, S, 3) uint8. `warp_best` (N, 2), the warp's best label over all 211, is filled on
-    first use (the prior<K> sets)."""
+    → pair i's true views (K, S, S, 3) uint8. `label_scores` holds an every-label scorer's scores of all 211 labels,
+    filled on first use and read by every row whose candidates are labels (the top<K> and prior<K> sets, and the
+    prior<K> sets' warp estimate): {(scorer, hfov_deg, params id): (scores (N, 211), seconds per pair)}."""
 
     images: np.ndarray
     image_a: np.ndarray
@@ -220,8 +221,7 @@ class Pairs:
     geometric: np.ndarray | None = None
     fitted: np.ndarray | None = None
     views: Callable | None = None
-    warp_best: np.ndarray | None = None
-    warp_seconds_per_pair: float = 0.0  # what finding `warp_best` cost, part of every prior<K> row's cost
+    label_scores: dict = dataclasses.field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.image_a)
@@ -287,12 +287,10 @@ class Pipeline:
         if method.candidates == "top":
             return top_candidates(pairs.log_prior, method.k)
         if method.candidates == "prior":
-            if pairs.warp_best is None:
-                every = Pipeline(Plan.build("warp/all", plan.scorer, hfov_deg=plan.hfov_deg),
-                                 batch_pairs=self.batch_pairs)(pairs)
-                pairs.warp_best, pairs.warp_seconds_per_pair = every.action, every.seconds_per_pair
+            warp_scores, _ = self.label_scores(pairs, "warp")
+            warp_best = warp.lattice_labels()[select(warp_scores)]
             return prior_candidates(pairs.log_prior, method.k, geometric=pairs.geometric, fitted=pairs.fitted,
-                                    warp_best=pairs.warp_best, sigmas=plan.sigmas)
+                                    warp_best=warp_best, sigmas=plan.sigmas)
         return candidate_set(method.candidates, pairs.coarse, lattice_k=plan.lattice_k, sigmas=plan.sigmas,
                              geometric=pairs.geometric, fitted=pairs.fitted), None
 
@@ -305,17 +303,42 @@ class Pipeline:
                            plan.likelihood_weight or 1.0)
             return scored._replace(index=index, action=self._action(pairs, scored.candidates, index))
         candidates, log_prior = self.candidates(pairs)
-        extra_seconds = pairs.warp_seconds_per_pair if method.candidates == "prior" else 0.0
+        # the prior<K> sets' warp estimate is part of their cost, once
+        extra_seconds = self.label_scores(pairs, "warp")[1] if method.candidates == "prior" else 0.0
         if method.score == "prior":
             index = np.argmax(log_prior, axis=1)
             return Refined(candidates, log_prior, -log_prior, index, self._action(pairs, candidates, index),
                            extra_seconds, [])
-        scores, seconds, shown = self._score(pairs, candidates, log_prior if plan.prior_in_scores else None, images)
         if method.candidates == "all":
-            candidates = np.broadcast_to(warp.lattice_labels(), (n, 211, 2))
+            scores, seconds = self.label_scores(pairs, method.score)
+            candidates, shown = np.broadcast_to(warp.lattice_labels(), (n, 211, 2)), []
+        elif method.score in EVERY_LABEL_SCORES and method.candidates in ("top", "prior") and not images:
+            # the candidates are labels: their scores are read off the scorer's 211 (computed once for every such
+            # row, at a quarter of the warps per label: `warp.lattice_warp_scores`), equal to scoring them one by one
+            # to float32 rounding
+            every, seconds = self.label_scores(pairs, method.score)
+            labels = np.asarray(geometry.label_index(candidates[..., 0], candidates[..., 1]))
+            scores = np.take_along_axis(every, labels, axis=1)
+            extra_seconds = 0.0 if method.score == "warp" else extra_seconds
+            shown = []
+        else:
+            scores, seconds, shown = self._score(pairs, candidates, log_prior if plan.prior_in_scores else None,
+                                                 images)
         index = select(scores, log_prior if method.posterior else None, plan.likelihood_weight or 1.0)
         return Refined(candidates, log_prior, scores, index, self._action(pairs, candidates, index),
                        seconds + extra_seconds, shown)
+
+    def label_scores(self, pairs: Pairs, score: str) -> tuple[np.ndarray, float]:
+        """An every-label scorer's scores (N, 211) of the 211 labels under this plan's field of view (and params, for
+        the verifier), and what they cost per pair: computed on first use, then kept in `pairs.label_scores`."""
+        key = (score, self.plan.hfov_deg, id(self.world_params) if score == "verify" else None)
+        if key not in pairs.label_scores:
+            plan = Plan.build(f"{score}/all", ScorerSettings(), hfov_deg=self.plan.hfov_deg)
+            every = Pipeline(plan, self.world_params if score == "verify" else None, batch_pairs=self.batch_pairs,
+                             progress=self.progress)
+            scores, seconds, _ = every._score(pairs, None, None, 0)
+            pairs.label_scores[key] = (scores, seconds)
+        return pairs.label_scores[key]
 
     def _action(self, pairs: Pairs, candidates: np.ndarray, index: np.ndarray) -> np.ndarray:
         chosen = candidates[np.arange(len(index)), index].astype(np.float32)
