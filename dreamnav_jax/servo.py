@@ -115,18 +115,18 @@ class ServoConfig:
 
 
 def parse_policy(policy: str) -> tuple[str, str, int, bool]:
-    """The `refine.pipeline.Method` of a "stage1+<scorer>/<grid | top<K>>[:posterior]" policy."""
+    """The `refine.pipeline.Method` of a "stage1+<scorer>/<grid | top<K> | mix<K>>[:posterior]" policy."""
     from dreamnav_jax.refine.pipeline import parse_method
 
     try:
         if not policy.startswith(REFINED_PREFIX):
             raise UserError(policy)
         method = parse_method(policy.removeprefix(REFINED_PREFIX))
-        if method.score not in REFINE_SCORERS or method.candidates not in ("grid", "top"):
+        if method.score not in REFINE_SCORERS or method.candidates not in ("grid", "top", "mix"):
             raise UserError(policy)
     except UserError:
         raise UserError(f"ServoConfig.policies: {policy!r} is not 'geometric', 'stage1', 'stage1+<scorer>/grid' or "
-                        f"'stage1+<scorer>/top<K>[:posterior]' with a scorer in {REFINE_SCORERS}") from None
+                        f"'stage1+<scorer>/<top<K> | mix<K>>[:posterior]' with a scorer in {REFINE_SCORERS}") from None
     return method
 
 

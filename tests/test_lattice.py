@@ -166,3 +166,25 @@ def test_the_selection_picks_the_least_posterior_objective_and_refuses_a_pair_wi
     np.testing.assert_array_equal(select(scores, log_prior, 100.0), [1, 0])
     with pytest.raises(ValueError, match=r"every candidate scores \+inf for pairs \[1\]"):
         select(np.array([[1.0, 2.0], [np.inf, np.inf]]))
+
+
+def test_mixed_candidates_are_the_priors_best_half_then_the_warps_best_of_the_rest():
+    from dreamnav_jax.refine.candidates import mixed_candidates
+
+    labels = warp.lattice_labels()
+    rng = np.random.default_rng(1)
+    logits = rng.normal(size=(2, 211))
+    log_prior = logits - np.log(np.exp(logits).sum(1, keepdims=True))
+    warp_scores = rng.uniform(size=(2, 211))
+    order = np.argsort(-log_prior, axis=1)
+    warp_scores[0, order[0, 1]] = -1.0  # the warp's best label is among the prior's best: not counted twice
+    candidates, lp = mixed_candidates(log_prior, warp_scores, 7)
+    assert candidates.shape == (2, 7, 2) and lp.shape == (2, 7)
+    index = geometry.label_index(candidates[..., 0], candidates[..., 1])
+    np.testing.assert_array_equal(index[:, :4], order[:, :4])
+    for i in range(2):
+        rest = [j for j in np.argsort(warp_scores[i]) if j not in order[i, :4]][:3]
+        np.testing.assert_array_equal(index[i, 4:], rest)
+        assert len(set(index[i].tolist())) == 7
+    np.testing.assert_allclose(lp, np.take_along_axis(log_prior, index, axis=1), rtol=1e-6)
+    np.testing.assert_allclose(candidates, labels[index])

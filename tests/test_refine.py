@@ -337,9 +337,9 @@ def test_a_rows_labels_are_scored_once_off_the_211_and_as_refine_scores_them(pai
     settings = ScorerSettings()
     every = Pipeline(Plan.build(f"{score}/all", settings, hfov_deg=60.0), batch_pairs=2)(shared)
     assert [key[0] for key in shared.label_scores] == [score]
-    for method in (f"{score}/top7", f"{score}/prior5"):
+    for method in (f"{score}/top7", f"{score}/prior5", f"{score}/mix6"):
         out = Pipeline(Plan.build(method, settings, hfov_deg=60.0, sigmas=(20.0, 10.0)), batch_pairs=2)(shared)
-        assert {key[0] for key in shared.label_scores} <= {score, "warp"}  # the prior<K> sets' warp estimate
+        assert {key[0] for key in shared.label_scores} <= {score, "warp", "warp-gain"}  # the sets drawn with a warp
         labels = geometry.label_index(out.candidates[..., 0], out.candidates[..., 1])
         np.testing.assert_array_equal(out.scores, np.take_along_axis(every.scores, labels, axis=1))
         for i in range(3):
@@ -347,6 +347,5 @@ def test_a_rows_labels_are_scored_once_off_the_211_and_as_refine_scores_them(pai
                             hfov_deg=60.0)
             np.testing.assert_allclose(out.scores[i], np.asarray(direct.scores), rtol=1e-5, atol=1e-7)
             assert_same_pick(direct.scores, out.scores[i], direct.index, out.index[i], rtol=1e-5, atol=1e-7)
-    # the prior<K> set's warp estimate is the warp/all row's pick
-    if score == "warp":
-        np.testing.assert_array_equal(out.candidates[:, -1], warp.lattice_labels()[every.index])
+        if method == "warp/prior5":  # the prior<K> set's warp estimate is the warp/all row's pick
+            np.testing.assert_array_equal(out.candidates[:, -1], warp.lattice_labels()[every.index])

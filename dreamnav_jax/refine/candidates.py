@@ -1,6 +1,7 @@
 """The candidate sets a refine method scores (`refine.pipeline`): the paper's 3×3 grid, the lattice around Stage I's
 regression, the hybrid with the geometric estimate, every one of the 211 labels, and the sets drawn from Stage I's
-distribution over the labels ("top<K>", "prior<K>")."""
+distribution over the labels ("top<K>", "prior<K>"), and that distribution's best labels mixed with the gain
+warp's ("mix<K>")."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import numpy as np
 
 from dreamnav_jax.pairuav import geometry, warp
 
-CANDIDATE_SETS = ("grid", "lattice", "hybrid", "all", "prior<K>", "top<K>")
+CANDIDATE_SETS = ("grid", "lattice", "hybrid", "all", "prior<K>", "top<K>", "mix<K>")
 GRID_HEADING_DEG = (-10.0, 0.0, 10.0)  # the paper's offsets
 GRID_RANGE_M = (-1.5, 0.0, 1.5)
 
@@ -40,6 +41,22 @@ def top_candidates(log_prior: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarra
     (N, K, 2), their log prior (N, K)) of log-probabilities (N, 211) over `geometry.legal_step_differences`."""
     order = np.argsort(-log_prior, axis=1, kind="stable")[:, :k]
     return warp.lattice_labels()[order], np.take_along_axis(log_prior, order, axis=1)
+
+
+def mixed_candidates(log_prior: np.ndarray, warp_scores: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The mix<K> set: per pair, the ceil(K/2) labels of highest prior, then the labels the warp scores best (lowest)
+    among the rest, K in all: (candidates (N, K, 2), their log prior (N, K)) of log-probabilities and warp scores
+    (N, 211) over `geometry.legal_step_differences`. Where Stage I's distribution misses the truth, a warp that sees
+    it can still put it in the set (and the reverse), and the scorer chooses among both."""
+    by_prior = np.argsort(-log_prior, axis=1, kind="stable")
+    by_warp = np.argsort(warp_scores, axis=1, kind="stable")
+    half = -(-k // 2)
+    chosen = np.empty((len(log_prior), k), np.int64)
+    for i in range(len(log_prior)):
+        first = by_prior[i, :half]
+        rest = by_warp[i][~np.isin(by_warp[i], first)][: k - half]
+        chosen[i] = np.concatenate([first, rest])
+    return warp.lattice_labels()[chosen], np.take_along_axis(log_prior, chosen, axis=1)
 
 
 def prior_candidates(log_prior: np.ndarray, k: int, *, geometric: np.ndarray, fitted: np.ndarray,

@@ -14,8 +14,9 @@ Methods are "<scorer>/<candidates>[:posterior]":
       "oracle" (`refine.inference`), and "prior" (the candidate the prior likes best, no world model);
   candidates: "grid" (the paper's 3×3 offsets), "lattice" (the K most likely labels around Stage I's regression),
       "hybrid" (the lattice's best K − 1 and the geometric estimate where it verified a homography), "all" (every
-      one of the 211 labels: the warp scorers and the verifier), "top<K>" (Stage I's distribution's K most probable labels) and
-      "prior<K>" (those, the geometric estimate snapped to the lattice and the warp's best label over all 211);
+      one of the 211 labels: the warp scorers and the verifier), "top<K>" (Stage I's distribution's K most probable labels),
+      "prior<K>" (those, the geometric estimate snapped to the lattice and the warp's best label over all 211) and
+      "mix<K>" (the distribution's ceil(K/2) most probable labels, then the gain warp's best of the rest);
   ":posterior": the least `likelihood_weight · score − log prior` (`refine.posterior.posterior_objective`), the
       weight chosen on held-out training buildings (`choose_likelihood_weight`). With pruning, the prior and the
       weight go into the first round too, so the prior can keep a candidate the likelihood alone would prune.
@@ -35,11 +36,20 @@ import numpy as np
 from dreamnav_jax.batches import padded_chunks
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.pairuav import geometry, warp
-from dreamnav_jax.refine.candidates import CANDIDATE_SETS, candidate_set, prior_candidates, top_candidates
+from dreamnav_jax.refine.candidates import (
+    CANDIDATE_SETS,
+    candidate_set,
+    mixed_candidates,
+    prior_candidates,
+    top_candidates,
+)
 from dreamnav_jax.refine.inference import DENOISE_SPACES, SCORES, WARP_SCORES, refine, refine_over_lattice
 from dreamnav_jax.refine.posterior import select
 
 EVERY_LABEL_SCORES = (*WARP_SCORES, "verify")  # the scorers that take the "all" set (211 labels at once)
+# the warp scorer whose best labels fill the mix<K> sets: the best warp scorer over all 211 labels on the harder
+# world's held-out training buildings (warp-gain/all 85.4 % SR polar there; warp/all, warp-robust/all below it)
+MIX_SCORE = "warp-gain"
 
 
 class Method(NamedTuple):
@@ -54,7 +64,7 @@ class Method(NamedTuple):
     @property
     def needs_prior(self) -> bool:
         """Whether Stage I's distribution over the labels is needed (the top/prior sets, the posterior)."""
-        return self.candidates in ("prior", "top")
+        return self.candidates in ("prior", "top", "mix")
 
     @property
     def needs_sigmas(self) -> bool:
@@ -81,10 +91,10 @@ def parse_method(method: str) -> Method:
     body, _, selection = method.partition(":")
     score, _, kind = body.partition("/")
     k = 0
-    for prefix in ("prior", "top"):
+    for prefix in ("prior", "top", "mix"):
         if kind.startswith(prefix) and kind[len(prefix):].isdigit():
             kind, k = prefix, int(kind[len(prefix):])
-    from_prior = kind in ("prior", "top")
+    from_prior = kind in ("prior", "top", "mix")
     ok = (score in SCORES + ("prior",) and (kind in CANDIDATE_SETS[:4] or (from_prior and 2 <= k <= 209))
           and selection in ("", "posterior") and (score != "prior" or (from_prior and not selection))
           and (from_prior or not selection) and (kind != "all" or score in EVERY_LABEL_SCORES)
@@ -96,7 +106,8 @@ def parse_method(method: str) -> Method:
                         "verify/all); the scorer "
                         "'prior' and the ':posterior' selection "
                         "take a prior<K> set (Stage I's K most probable labels, the geometric and the warp estimates) "
-                        "or a top<K> set (the K most probable labels alone)")
+                        ", a top<K> set (the K most probable labels alone) or a mix<K> set (the ceil(K/2) most "
+                        "probable, then the gain warp's best of the rest)")
     return Method(score, kind, k, selection == "posterior")
 
 
@@ -286,6 +297,8 @@ class Pipeline:
             raise UserError(f"method {plan_text(plan)!r} needs the geometric baseline's estimates (Pairs.geometric)")
         if method.candidates == "top":
             return top_candidates(pairs.log_prior, method.k)
+        if method.candidates == "mix":
+            return mixed_candidates(pairs.log_prior, self.label_scores(pairs, MIX_SCORE)[0], method.k)
         if method.candidates == "prior":
             warp_scores, _ = self.label_scores(pairs, "warp")
             warp_best = warp.lattice_labels()[select(warp_scores)]
@@ -303,8 +316,9 @@ class Pipeline:
                            plan.likelihood_weight or 1.0)
             return scored._replace(index=index, action=self._action(pairs, scored.candidates, index))
         candidates, log_prior = self.candidates(pairs)
-        # the prior<K> sets' warp estimate is part of their cost, once
-        extra_seconds = self.label_scores(pairs, "warp")[1] if method.candidates == "prior" else 0.0
+        # the warp scores the prior<K> and mix<K> sets are drawn with are part of their cost, once
+        drawn_with = {"prior": "warp", "mix": MIX_SCORE}.get(method.candidates)
+        extra_seconds = self.label_scores(pairs, drawn_with)[1] if drawn_with else 0.0
         if method.score == "prior":
             index = np.argmax(log_prior, axis=1)
             return Refined(candidates, log_prior, -log_prior, index, self._action(pairs, candidates, index),
@@ -312,14 +326,14 @@ class Pipeline:
         if method.candidates == "all":
             scores, seconds = self.label_scores(pairs, method.score)
             candidates, shown = np.broadcast_to(warp.lattice_labels(), (n, 211, 2)), []
-        elif method.score in EVERY_LABEL_SCORES and method.candidates in ("top", "prior") and not images:
+        elif method.score in EVERY_LABEL_SCORES and method.candidates in ("top", "prior", "mix") and not images:
             # the candidates are labels: their scores are read off the scorer's 211 (computed once for every such
             # row, at a quarter of the warps per label: `warp.lattice_warp_scores`), equal to scoring them one by one
             # to float32 rounding
             every, seconds = self.label_scores(pairs, method.score)
             labels = np.asarray(geometry.label_index(candidates[..., 0], candidates[..., 1]))
             scores = np.take_along_axis(every, labels, axis=1)
-            extra_seconds = 0.0 if method.score == "warp" else extra_seconds
+            extra_seconds = 0.0 if method.score == drawn_with else extra_seconds
             shown = []
         else:
             scores, seconds, shown = self._score(pairs, candidates, log_prior if plan.prior_in_scores else None,
