@@ -64,7 +64,13 @@ REFINE_ROWS = (("imagine/grid", STAGE_II_ROW, "paper"),
                # the learned verifier (`synth_verifier.py`): a CNN over the gain scorer's warp and the target
                ("verify/all", "verifier over all 211 labels (learned, no Stage I)", "posterior"),
                ("verify/top54", "(c') + verifier x the head's top 54", "posterior"),
-               ("verify/top54:posterior", "(c') + verifier x top 54, posterior", "posterior"))
+               ("verify/top54:posterior", "(c') + verifier x top 54, posterior", "posterior"),
+               # the head's 27 most probable labels and the gain warp's best 27 of the rest: where one misses the
+               # truth the other may hold it (96.9 % of the harder world's 64 test pairs hold it, the top 54 82.8 %)
+               ("warp-gain/mix54", "(c') + warp-gain x mix 54 (the head's 27, the warp's 27)", "posterior"),
+               ("denoise/mix54", "(c') + geometry-aware denoise x mix 54", "posterior"),
+               ("denoise/mix54:posterior", "(c') + geometry-aware denoise x mix 54, posterior", "posterior"),
+               ("verify/mix54:posterior", "(c') + verifier x mix 54, posterior", "posterior"))
 
 
 def baselines(n: int, seed: int) -> dict[str, np.ndarray]:
