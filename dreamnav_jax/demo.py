@@ -44,12 +44,14 @@ CHOOSE_SETTINGS = (("denoise_space", ("eps", "x0")), ("denoise_t_range", ((0.0, 
 WORLD_MODELS = ("pretrain", "finetune", "geometry")  # the world models the demo trains (DemoConfig.fidelity_models)
 PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE", "world model",
           "geometry-aware world model", "verifier", "fidelity", "refine", "servo", "submission and report")
-# seconds each phase is expected to take on 2 CPU cores, printed at its start: a fresh-clone `make demo` measured
-# the unchanged phases before the geometry-aware model (Stage I then at 1,100 steps, scaled here to 800); the new
-# phases' figures are estimates from runs that shared the cores (README)
-EXPECTED_S = {"data": 90, "check-data": 40, "Stage I training": 1100, "Stage I evaluation": 170, "VAE": 240,
-              "world model": 390, "geometry-aware world model": 330, "verifier": 600, "fidelity": 240, "refine": 600, "servo": 300,
-              "submission and report": 5}
+# seconds each phase is expected to take on 2 CPU cores, printed at its start: the quiet fresh-clone demo of f8505f7
+# for the phases it had (Stage I training, evaluation, the VAE, the world model, fidelity); the harder world's
+# demo of ce79b2f, which shared the cores, for the rest, scaled by those phases' ratio to the quiet run (about 1.7):
+# refine its three refine-evals (10 + 16 + 35 min beside other work, the mix54 rows added and the shared label
+# scores taken off), servo its two runs (8 + 10 min)
+EXPECTED_S = {"data": 180, "check-data": 40, "Stage I training": 1150, "Stage I evaluation": 200, "VAE": 340,
+              "world model": 460, "geometry-aware world model": 330, "verifier": 420, "fidelity": 220,
+              "refine": 2100, "servo": 640, "submission and report": 5}
 
 
 @dataclasses.dataclass(frozen=True)

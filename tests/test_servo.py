@@ -131,8 +131,11 @@ def test_bad_configs_and_splits_without_scenes_are_refused(split, tmp_path):
         config(split["root"], policies=("stage1+denoise/lattice",))
     with pytest.raises(UserError, match="not 'geometric'"):
         config(split["root"], policies=("stage1+warp/top9",))  # the warp needs a protocol frame as the source
-    with pytest.raises(UserError, match="needs likelihood_weight > 0"):
-        config(split["root"], policies=("stage1+denoise/top9:posterior",))
+    with pytest.raises(UserError, match="not 'geometric'"):
+        config(split["root"], policies=("stage1+warp-gain/mix9",))
+    for policy in ("stage1+denoise/top9:posterior", "stage1+denoise/mix9:posterior"):  # mix<K>: parsed as top<K> is
+        with pytest.raises(UserError, match="needs likelihood_weight > 0"):
+            config(split["root"], policies=(policy,))
     with pytest.raises(UserError, match="needs world"):
         config(split["root"], policies=("stage1+denoise/top9:posterior",), likelihood_weight=10.0)
     root = tmp_path / "data"
