@@ -15,11 +15,14 @@ Policies (`ServoConfig.policies`):
   "stage1"             — the Stage I run;
   "stage1+<scorer>/grid" — Stage I refined by the world model over the paper's 3×3 grid, scorer "imagine"
                          (the paper's) or "denoise" (`refine.inference`);
-  "stage1+<scorer>/top<K>[:posterior]" — past the paper: the K labels Stage I's distribution over the lattice likes
+  "stage1+<scorer>/<top<K> | mix<K>>[:posterior]" — past the paper: the K labels Stage I's distribution over the lattice likes
                          best (its lattice head, or a Gaussian around its regression), chosen by the scorer alone or
                          by the posterior with `likelihood_weight` (refine-eval's choice on held-out buildings).
                          Its candidates are legal labels; after an off-lattice step the truth is not, so the loop's
-                         later steps get the label nearest to it at best.
+                         later steps get the label nearest to it at best. mix<K> fills half its set from the gain
+                         warp of the current view (`refine.candidates.mixed_candidates`), which takes the view to
+                         be at a protocol frame: so it is while every step is a legal label and the actuator exact,
+                         and only approximately after an off-lattice or noisy step.
 The "warp" scorer and refine-eval's other lattice sets assume a pair of protocol frames (the source's frame is one of
 54), which a closed loop leaves after its first step, so they are not offered here.
 
@@ -85,7 +88,7 @@ class ServoConfig:
     prune_draws: int = 0
     batch: int = 8  # episodes per compiled policy call (padded)
     likelihood_weight: float | None = None  # the ":posterior" policies' weight (refine-eval's `likelihood_weight`)
-    prior: str = "auto"  # the top<K> policies' distribution over the labels, as refine-eval's `prior`
+    prior: str = "auto"  # the top<K> / mix<K> policies' distribution over the labels, as refine-eval's `prior`
     seed: int = 0
     trajectories: int = 4  # episodes drawn on the map
 

@@ -1,7 +1,8 @@
 """Refine as a posterior on the demo's data (past the paper): Stage I's lattice head as the prior over the 211 labels
 and its candidates (the K most probable, the geometric and the warp estimates; or its 27 most probable and the gain
 warp's best 27, "mix54"), scored by the warp and by the geometry-aware world model's denoising error, the two
-combined with one weight chosen on held-out training buildings. The runs are the demo's (`make demo`): its lattice Stage I, its geometry-aware world model."""
+combined with one weight chosen on held-out training buildings. The runs are the demo's (`make demo`): its lattice
+Stage I, its geometry-aware world model."""
 
 from pathlib import Path
 

@@ -322,13 +322,22 @@ def test_the_pipelines_posterior_prunes_by_the_posterior_and_a_pairs_draws_are_i
 
 
 @pytest.mark.parametrize("score", ["warp", "warp-gain"])
-def test_a_rows_labels_are_scored_once_off_the_211_and_as_refine_scores_them(pairs, score):
-    """`refine.pipeline`: the top<K> and prior<K> rows of a warp scorer read their candidates' scores off the
-    scorer's 211 (`Pairs.label_scores`, computed once for every such row and the "all" row), the same as `refine`
-    scoring those candidates one by one, and the same pick."""
+def test_a_rows_labels_are_scored_once_off_the_211_and_as_refine_scores_them(pairs, score, monkeypatch):
+    """`refine.pipeline`: the top<K>, prior<K> and mix<K> rows of a warp scorer read their candidates' scores off the
+    scorer's 211 (`Pairs.label_scores`), computed once for every such row and the "all" row (and the tables the sets
+    are drawn with, once each), the same as `refine` scoring those candidates one by one, and the same pick; each
+    row's seconds are the tables it read."""
     from dreamnav_jax.pairuav import warp
-    from dreamnav_jax.refine.pipeline import Pairs, Pipeline, Plan, ScorerSettings, pair_keys
+    from dreamnav_jax.refine.pipeline import MIX_SCORE, Pairs, Pipeline, Plan, ScorerSettings, pair_keys
 
+    computed = []  # the scorer of every table computed; None for candidates scored one by one
+    original = Pipeline._score
+
+    def counting(self, pairs_, candidates, log_prior, images):
+        computed.append(self.plan.method.score if candidates is None else None)
+        return original(self, pairs_, candidates, log_prior, images)
+
+    monkeypatch.setattr(Pipeline, "_score", counting)
     src, tgt, coarse = pairs
     images = np.concatenate([np.asarray(src), np.asarray(tgt)])
     log_prior = np.asarray(jax.nn.log_softmax(jax.random.normal(jax.random.key(3), (3, 211)) * 3.0), np.float32)
@@ -336,12 +345,13 @@ def test_a_rows_labels_are_scored_once_off_the_211_and_as_refine_scores_them(pai
                    geometric=np.zeros((3, 2), np.float32), fitted=np.zeros(3, bool))
     settings = ScorerSettings()
     every = Pipeline(Plan.build(f"{score}/all", settings, hfov_deg=60.0), batch_pairs=2)(shared)
-    assert [key[0] for key in shared.label_scores] == [score]
+    seconds = {key[0]: value[1] for key, value in shared.label_scores.items()}
     for method in (f"{score}/top7", f"{score}/prior5", f"{score}/mix6"):
         out = Pipeline(Plan.build(method, settings, hfov_deg=60.0, sigmas=(20.0, 10.0)), batch_pairs=2)(shared)
-        assert {key[0] for key in shared.label_scores} <= {score, "warp", "warp-gain"}  # the sets drawn with a warp
-        labels = geometry.label_index(out.candidates[..., 0], out.candidates[..., 1])
-        np.testing.assert_array_equal(out.scores, np.take_along_axis(every.scores, labels, axis=1))
+        seconds = {key[0]: value[1] for key, value in shared.label_scores.items()}
+        drawn_with = {"prior5": "warp", "mix6": MIX_SCORE}.get(method.split("/")[1])
+        assert out.seconds_per_pair == pytest.approx(seconds[score] + (seconds[drawn_with] if drawn_with not in
+                                                                       (None, score) else 0.0))
         for i in range(3):
             direct = refine(None, src[i], tgt[i], candidates=jnp.asarray(out.candidates[i]), score=score,
                             hfov_deg=60.0)
@@ -349,3 +359,5 @@ def test_a_rows_labels_are_scored_once_off_the_211_and_as_refine_scores_them(pai
             assert_same_pick(direct.scores, out.scores[i], direct.index, out.index[i], rtol=1e-5, atol=1e-7)
         if method == "warp/prior5":  # the prior<K> set's warp estimate is the warp/all row's pick
             np.testing.assert_array_equal(out.candidates[:, -1], warp.lattice_labels()[every.index])
+    # one table per scorer: the row's own, and those of the warp (prior5) and the gain warp (mix6) once each
+    assert sorted(computed) == sorted({score, "warp", MIX_SCORE})

@@ -53,8 +53,8 @@ MIX_SCORE = "warp-gain"
 
 
 class Method(NamedTuple):
-    """A parsed method: the scorer, the candidate set ("grid", "lattice", "hybrid", "all", "prior", "top"), the K of
-    a prior<K> / top<K> set (else 0) and whether the posterior selects."""
+    """A parsed method: the scorer, the candidate set ("grid", "lattice", "hybrid", "all", "prior", "top", "mix"), the K
+    of a prior<K> / top<K> / mix<K> set (else 0) and whether the posterior selects."""
 
     score: str
     candidates: str
@@ -105,8 +105,8 @@ def parse_method(method: str) -> Method:
                         "are scored by the warp scorers and the verifier only (warp/all, warp-gain/all, warp-robust/all, "
                         "verify/all); the scorer "
                         "'prior' and the ':posterior' selection "
-                        "take a prior<K> set (Stage I's K most probable labels, the geometric and the warp estimates) "
-                        ", a top<K> set (the K most probable labels alone) or a mix<K> set (the ceil(K/2) most "
+                        "take a prior<K> set (Stage I's K most probable labels, the geometric and the warp estimates), "
+                        "a top<K> set (the K most probable labels alone) or a mix<K> set (the ceil(K/2) most "
                         "probable, then the gain warp's best of the rest)")
     return Method(score, kind, k, selection == "posterior")
 
@@ -221,7 +221,8 @@ class Pairs:
     and where it verified a homography (N,) (the hybrid/prior sets); for the oracle, `views(i, candidates (K, 2))`
     → pair i's true views (K, S, S, 3) uint8. `label_scores` holds an every-label scorer's scores of all 211 labels,
     filled on first use and read by every row whose candidates are labels (the top<K> and prior<K> sets, and the
-    prior<K> sets' warp estimate): {(scorer, hfov_deg, params id): (scores (N, 211), seconds per pair)}."""
+    prior<K> sets' warp estimate, the mix<K> sets' gain warp): {(scorer, hfov_deg, params id): (scores (N, 211),
+    seconds per pair)}. One `Pairs` is scored with one set of params (its verifier's id is part of the key)."""
 
     images: np.ndarray
     image_a: np.ndarray
@@ -328,8 +329,9 @@ class Pipeline:
             candidates, shown = np.broadcast_to(warp.lattice_labels(), (n, 211, 2)), []
         elif method.score in EVERY_LABEL_SCORES and method.candidates in ("top", "prior", "mix") and not images:
             # the candidates are labels: their scores are read off the scorer's 211 (computed once for every such
-            # row, at a quarter of the warps per label: `warp.lattice_warp_scores`), equal to scoring them one by one
-            # to float32 rounding
+            # row, at a quarter of the warps per label: `warp.lattice_warp_scores`). A warp scorer's equal scoring
+            # them one by one to float32 rounding; the verifier's take each label's source frame from the 2,916
+            # frame pairs (`verifier.lattice_inputs`), as its /all row does, which may differ where two frames tie
             every, seconds = self.label_scores(pairs, method.score)
             labels = np.asarray(geometry.label_index(candidates[..., 0], candidates[..., 1]))
             scores = np.take_along_axis(every, labels, axis=1)

@@ -111,7 +111,7 @@ def stage_one_log_prior(kind: str, fns, params, source, rows, batch_size: int, c
 def heldout_choices(methods: list, parsed: dict, extra: dict, heldout: dict) -> dict:
     """The choices made on the held-out buildings' pairs, each with the figures it was chosen by: every posterior
     row's weight (`extra`: each row's record), predict's default method (`heldout`: each method's figures there) and
-    K of each top<K> group. `parsed`: each method's `pipeline.Method`."""
+    K of each top<K> and mix<K> group. `parsed`: each method's `pipeline.Method`."""
     from dreamnav_jax.refine.fidelity import HELDOUT
 
     choices = {f"likelihood_weight {m}": {"value": extra[f"Stage I + {m}"]["likelihood_weight"], "chosen_on": HELDOUT,
@@ -120,10 +120,10 @@ def heldout_choices(methods: list, parsed: dict, extra: dict, heldout: dict) -> 
                for m in methods if parsed[m].posterior}
     if heldout:
         choices["predict_method"] = {"value": best_on_heldout(heldout), "chosen_on": HELDOUT, "figures": heldout}
-        groups: dict[str, dict] = {}  # the top<K> rows of one scorer and selection, by K
+        groups: dict[str, dict] = {}  # the top<K> (or mix<K>) rows of one scorer and selection, by K
         for m in heldout:
-            if parsed[m].candidates == "top":
-                group = f"{parsed[m].score}/top<K>" + (":posterior" if parsed[m].posterior else "")
+            if parsed[m].candidates in ("top", "mix"):
+                group = f"{parsed[m].score}/{parsed[m].candidates}<K>" + (":posterior" if parsed[m].posterior else "")
                 groups.setdefault(group, {})[m] = heldout[m]
         for group, figures in groups.items():
             if len(figures) > 1:

@@ -10,7 +10,8 @@ run, then refines those predictions with each method: a scorer ("imagine", the p
 "hybrid", the lattice plus the geometric baseline's estimate where it verified a homography; "all", every one of the
 211 legal labels, for the "warp" scorer only: no learning, no prior; past the paper, from Stage I's distribution over
 the labels (`prior`: its lattice head, or a Gaussian around its regression): "top<K>", its K most probable labels,
-and "prior<K>", those plus the geometric estimate snapped to the lattice and the warp's best label). The scorer
+"prior<K>", those plus the geometric estimate snapped to the lattice and the warp's best label, and "mix<K>", its
+ceil(K/2) most probable and the gain warp's best of the rest). The scorer
 "prior" picks the candidate the prior likes best; a method ending in ":posterior" picks the least
 w · score − log prior, w chosen on `val_pairs` pairs of the training split's held-out buildings. For each row:
 the benchmark's metrics (beside Stage I, its prediction snapped to the label lattice, and the geometric
@@ -78,7 +79,7 @@ class RefineEvalConfig:
     prune_keep: int = 0
     prune_draws: int = 0
     lattice_k: int = 9
-    # Stage I's distribution over the 211 labels, for the prior<K> candidates and the posterior: "lattice" (the
+    # Stage I's distribution over the 211 labels, for the top<K> / prior<K> / mix<K> candidates and the posterior: "lattice" (the
     # Stage I run's lattice head), "gaussian" (its regression, `geometry.lattice_log_prior` with its validation
     # MAEs), "auto" (the head where the run has one)
     prior: str = "auto"
