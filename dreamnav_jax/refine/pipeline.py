@@ -353,6 +353,7 @@ class Pipeline:
             every = Pipeline(plan, self.world_params if score == "verify" else None, batch_pairs=self.batch_pairs,
                              progress=self.progress)
             scores, seconds, _ = every._score(pairs, None, None, 0)
+            scores.setflags(write=False)  # shared by every row that reads it (an /all row returns it as is)
             pairs.label_scores[key] = (scores, seconds)
         return pairs.label_scores[key]
 
