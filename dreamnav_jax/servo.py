@@ -15,8 +15,9 @@ Policies (`ServoConfig.policies`):
   "stage1"             — the Stage I run;
   "stage1+<scorer>/grid" — Stage I refined by the world model over the paper's 3×3 grid, scorer "imagine"
                          (the paper's) or "denoise" (`refine.inference`);
-  "stage1+<scorer>/<top<K> | mix<K>>[:posterior]" — past the paper: the K labels Stage I's distribution over the lattice likes
-                         best (its lattice head, or a Gaussian around its regression), chosen by the scorer alone or
+  "stage1+<scorer>/<top<K> | mix<K>>[:posterior]" — past the paper: the K labels Stage I's distribution over the
+                         lattice likes best (its lattice head, or a Gaussian around its regression; mix<K>: half of
+                         them, then the gain warp's best of the rest), chosen by the scorer alone or
                          by the posterior with `likelihood_weight` (refine-eval's choice on held-out buildings).
                          Its candidates are legal labels; after an off-lattice step the truth is not, so the loop's
                          later steps get the label nearest to it at best. mix<K> fills half its set from the gain

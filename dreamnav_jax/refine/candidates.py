@@ -48,14 +48,11 @@ def mixed_candidates(log_prior: np.ndarray, warp_scores: np.ndarray, k: int) -> 
     among the rest, K in all: (candidates (N, K, 2), their log prior (N, K)) of log-probabilities and warp scores
     (N, 211) over `geometry.legal_step_differences`. Where Stage I's distribution misses the truth, a warp that sees
     it can still put it in the set (and the reverse), and the scorer chooses among both."""
-    by_prior = np.argsort(-log_prior, axis=1, kind="stable")
-    by_warp = np.argsort(warp_scores, axis=1, kind="stable")
     half = -(-k // 2)
-    chosen = np.empty((len(log_prior), k), np.int64)
-    for i in range(len(log_prior)):
-        first = by_prior[i, :half]
-        rest = by_warp[i][~np.isin(by_warp[i], first)][: k - half]
-        chosen[i] = np.concatenate([first, rest])
+    first = np.argsort(-log_prior, axis=1, kind="stable")[:, :half]
+    rest = np.array(warp_scores, np.float64)  # the prior's picks last, so the warp's order fills the rest
+    np.put_along_axis(rest, first, np.inf, axis=1)
+    chosen = np.concatenate([first, np.argsort(rest, axis=1, kind="stable")[:, : k - half]], axis=1)
     return warp.lattice_labels()[chosen], np.take_along_axis(log_prior, chosen, axis=1)
 
 

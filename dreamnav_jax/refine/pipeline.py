@@ -14,9 +14,9 @@ Methods are "<scorer>/<candidates>[:posterior]":
       "oracle" (`refine.inference`), and "prior" (the candidate the prior likes best, no world model);
   candidates: "grid" (the paper's 3×3 offsets), "lattice" (the K most likely labels around Stage I's regression),
       "hybrid" (the lattice's best K − 1 and the geometric estimate where it verified a homography), "all" (every
-      one of the 211 labels: the warp scorers and the verifier), "top<K>" (Stage I's distribution's K most probable labels),
-      "prior<K>" (those, the geometric estimate snapped to the lattice and the warp's best label over all 211) and
-      "mix<K>" (the distribution's ceil(K/2) most probable labels, then the gain warp's best of the rest);
+      one of the 211 labels: the warp scorers and the verifier), "top<K>" (Stage I's distribution's K most probable
+      labels), "prior<K>" (those, the geometric estimate snapped to the lattice and the warp's best label over all
+      211) and "mix<K>" (the distribution's ceil(K/2) most probable labels, then the gain warp's best of the rest);
   ":posterior": the least `likelihood_weight · score − log prior` (`refine.posterior.posterior_objective`), the
       weight chosen on held-out training buildings (`choose_likelihood_weight`). With pruning, the prior and the
       weight go into the first round too, so the prior can keep a candidate the likelihood alone would prune.
@@ -63,7 +63,7 @@ class Method(NamedTuple):
 
     @property
     def needs_prior(self) -> bool:
-        """Whether Stage I's distribution over the labels is needed (the top/prior sets, the posterior)."""
+        """Whether Stage I's distribution over the labels is needed (the top/prior/mix sets, the posterior)."""
         return self.candidates in ("prior", "top", "mix")
 
     @property
@@ -217,7 +217,7 @@ class Pairs:
     """What refine is given per pair: images (I, S, S, 3) uint8 at the world model's size and each pair's source and
     target among them, image_a, image_b (N,) (so a split's pairs share its images); Stage I's predictions coarse (N, 2)
     (heading_deg, range_m); keys (N,) (`pair_keys`); Stage I's log-probabilities (N, 211) over
-    `geometry.legal_step_differences` (the top/prior sets, the posterior); the geometric baseline's estimates (N, 2)
+    `geometry.legal_step_differences` (the top/prior/mix sets, the posterior); the geometric baseline's estimates (N, 2)
     and where it verified a homography (N,) (the hybrid/prior sets); for the oracle, `views(i, candidates (K, 2))`
     → pair i's true views (K, S, S, 3) uint8. `label_scores` holds an every-label scorer's scores of all 211 labels,
     filled on first use and read by every row whose candidates are labels (the top<K> and prior<K> sets, and the

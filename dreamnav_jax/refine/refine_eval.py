@@ -79,9 +79,9 @@ class RefineEvalConfig:
     prune_keep: int = 0
     prune_draws: int = 0
     lattice_k: int = 9
-    # Stage I's distribution over the 211 labels, for the top<K> / prior<K> / mix<K> candidates and the posterior: "lattice" (the
-    # Stage I run's lattice head), "gaussian" (its regression, `geometry.lattice_log_prior` with its validation
-    # MAEs), "auto" (the head where the run has one)
+    # Stage I's distribution over the 211 labels, for the top<K> / prior<K> / mix<K> candidates and the posterior:
+    # "lattice" (the Stage I run's lattice head), "gaussian" (its regression, `geometry.lattice_log_prior` with its
+    # validation MAEs), "auto" (the head where the run has one)
     prior: str = "auto"
     val_pairs: int = 48  # held-out training buildings' pairs: where the posterior's weight is chosen
     # score every method `predict` can run on those pairs too, and record the best as predict's default method, and
