@@ -361,3 +361,65 @@ def test_a_rows_labels_are_scored_once_off_the_211_and_as_refine_scores_them(pai
             np.testing.assert_array_equal(out.candidates[:, -1], warp.lattice_labels()[every.index])
     # one table per scorer: the row's own, and those of the warp (prior5) and the gain warp (mix6) once each
     assert sorted(computed) == sorted({score, "warp", MIX_SCORE})
+
+
+def test_denoise_rows_over_labels_share_one_table_and_score_as_refine_does(params, pairs, monkeypatch):
+    """`refine.pipeline`: the unpruned denoise rows over labels (top<K>, mix<K>, prior<K>) read their scores off one
+    table per setting (`Pairs.denoise_scores`), scoring only the labels no earlier row scored, in chunks of one pair's
+    labels; each score is `refine`'s of the row's candidates together with the pair's key, and so the pick; each row's
+    seconds are its K labels' share of what the table cost."""
+    from dreamnav_jax.refine import pipeline
+    from dreamnav_jax.refine.pipeline import Pairs, Pipeline, Plan, ScorerSettings, pair_keys
+
+    monkeypatch.setattr(pipeline, "DENOISE_CHUNK", 3)  # several chunks per pair, the last one padded
+    scored = []  # (pair, candidates) of every item the scorer ran on
+    original = Pipeline._score
+
+    def counting(self, pairs_, candidates, log_prior, images, rows=None):
+        if candidates is not None:  # not the warp tables the mix and prior sets are drawn with
+            scored.extend(zip(np.arange(len(pairs_)) if rows is None else rows, np.asarray(candidates).tolist()))
+        return original(self, pairs_, candidates, log_prior, images, rows=rows)
+
+    monkeypatch.setattr(Pipeline, "_score", counting)
+    src, tgt, coarse = pairs
+    images = np.concatenate([np.asarray(src), np.asarray(tgt)])
+    log_prior = np.asarray(jax.nn.log_softmax(jax.random.normal(jax.random.key(5), (3, 211)) * 3.0), np.float32)
+    shared = Pairs(images, np.arange(3), np.arange(3, 6), np.asarray(coarse), pair_keys(2, range(3)), log_prior,
+                   geometric=np.zeros((3, 2), np.float32), fitted=np.zeros(3, bool))
+    settings = ScorerSettings(denoise_draws=2, denoise_space="x0")
+    needed = [set() for _ in range(3)]
+    for method in ("denoise/top5", "denoise/top7", "denoise/mix6", "denoise/prior4", "denoise/top7:posterior"):
+        plan = Plan.build(method, settings, hfov_deg=60.0, sigmas=(20.0, 10.0), likelihood_weight=1.0)
+        before = len(scored)
+        out = Pipeline(plan, params, batch_pairs=2)(shared)
+        for i in range(3):
+            labels = geometry_lattice_index(out.candidates[i])
+            new = set(labels) - needed[i]
+            needed[i] |= set(labels)
+            # this row scored this pair's new labels only, in ceil(new / 3) chunks of 3
+            items = [c for p, c in scored[before:] if p == i]
+            assert len(items) == -(-len(new) // 3) and all(len(c) == 3 for c in items)
+            assert {tuple(x) for c in items for x in c} == {tuple(x) for x in lattice_labels_of(sorted(new))}
+            direct = refine(params, src[i], tgt[i], candidates=jnp.asarray(out.candidates[i]), key=shared.keys[i],
+                            score="denoise", draws=2, space="x0",
+                            **(dict(log_prior=jnp.asarray(out.log_prior[i]), likelihood_weight=1.0)
+                               if plan.method.posterior else {}))
+            np.testing.assert_allclose(out.scores[i], np.asarray(direct.scores), rtol=1e-5)
+        table, (seconds, computed) = next(iter(shared.denoise_scores.values()))
+        drawn_with = {"mix": pipeline.MIX_SCORE, "prior": "warp"}.get(plan.method.candidates)  # the set's table
+        extra = shared.label_scores[(drawn_with, 60.0, None)][1] if drawn_with else 0.0
+        assert out.seconds_per_pair == pytest.approx(out.candidates.shape[1] * seconds / computed + extra)
+    assert len(shared.denoise_scores) == 1  # one setting, one table
+    assert np.isfinite(table).sum() == sum(len(s) for s in needed)
+
+
+def geometry_lattice_index(candidates):
+    from dreamnav_jax.pairuav import geometry
+
+    return [int(i) for i in geometry.label_index(candidates[:, 0], candidates[:, 1])]
+
+
+def lattice_labels_of(indices):
+    from dreamnav_jax.pairuav import warp
+
+    return warp.lattice_labels()[np.asarray(indices, int)].tolist()

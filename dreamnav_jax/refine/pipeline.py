@@ -50,6 +50,10 @@ EVERY_LABEL_SCORES = (*WARP_SCORES, "verify")  # the scorers that take the "all"
 # the warp scorer whose best labels fill the mix<K> sets: the best warp scorer over all 211 labels on the harder
 # world's held-out training buildings (warp-gain/all 85.4 % SR polar there; warp/all, warp-robust/all below it)
 MIX_SCORE = "warp-gain"
+LABEL_SETS = ("top", "prior", "mix")  # the candidate sets whose candidates are labels of the lattice
+# the denoising scorer scores a label set's labels in chunks of this many labels of one pair (`Pairs.denoise_scores`):
+# one compiled shape for the top27, top54 and mix54 rows, which share a pair's draws and so its labels' scores
+DENOISE_CHUNK = 27
 
 
 class Method(NamedTuple):
@@ -222,7 +226,11 @@ class Pairs:
     → pair i's true views (K, S, S, 3) uint8. `label_scores` holds an every-label scorer's scores of all 211 labels,
     filled on first use and read by every row whose candidates are labels (the top<K> and prior<K> sets, and the
     prior<K> sets' warp estimate, the mix<K> sets' gain warp): {(scorer, hfov_deg, params id): (scores (N, 211),
-    seconds per pair)}. One `Pairs` is scored with one set of params (its verifier's id is part of the key)."""
+    seconds per pair)}. One `Pairs` is scored with one set of params (its verifier's id is part of the key).
+    `denoise_scores` is the denoising scorer's: a label's score depends on the pair's draws and not on the other
+    candidates, so every unpruned denoise row over labels reads its labels' scores off one table (N, 211) per setting
+    and scores only the labels no earlier row did: {(ScorerSettings, hfov_deg, params id): (scores (N, 211), NaN where
+    not yet scored, [seconds, label scores computed])}."""
 
     images: np.ndarray
     image_a: np.ndarray
@@ -234,6 +242,7 @@ class Pairs:
     fitted: np.ndarray | None = None
     views: Callable | None = None
     label_scores: dict = dataclasses.field(default_factory=dict)
+    denoise_scores: dict = dataclasses.field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.image_a)
@@ -327,7 +336,7 @@ class Pipeline:
         if method.candidates == "all":
             scores, seconds = self.label_scores(pairs, method.score)
             candidates, shown = np.broadcast_to(warp.lattice_labels(), (n, 211, 2)), []
-        elif method.score in EVERY_LABEL_SCORES and method.candidates in ("top", "prior", "mix") and not images:
+        elif method.score in EVERY_LABEL_SCORES and method.candidates in LABEL_SETS and not images:
             # the candidates are labels: their scores are read off the scorer's 211 (computed once for every such
             # row, at a quarter of the warps per label: `warp.lattice_warp_scores`). A warp scorer's equal scoring
             # them one by one to float32 rounding; the verifier's take each label's source frame from the 2,916
@@ -336,6 +345,10 @@ class Pipeline:
             labels = np.asarray(geometry.label_index(candidates[..., 0], candidates[..., 1]))
             scores = np.take_along_axis(every, labels, axis=1)
             extra_seconds = 0.0 if method.score == drawn_with else extra_seconds
+            shown = []
+        elif (method.score == "denoise" and method.candidates in LABEL_SETS and not images
+              and not plan.prior_in_scores):  # pruning's scores depend on the set, its +inf on the prior
+            scores, seconds = self._denoise_label_scores(pairs, candidates)
             shown = []
         else:
             scores, seconds, shown = self._score(pairs, candidates, log_prior if plan.prior_in_scores else None,
@@ -357,16 +370,47 @@ class Pipeline:
             pairs.label_scores[key] = (scores, seconds)
         return pairs.label_scores[key]
 
+    def _denoise_label_scores(self, pairs: Pairs, candidates: np.ndarray) -> tuple[np.ndarray, float]:
+        """The denoising scores (N, K) of candidates (N, K, 2) that are labels, and the seconds per pair that scoring
+        K labels costs: read off `pairs.denoise_scores`, the labels no earlier row scored scored now, each pair's in
+        chunks of `DENOISE_CHUNK` (the last one padded with its last label) with the pair's own key, so a score is
+        the one the candidates scored together would get (to float32 rounding)."""
+        labels = np.asarray(geometry.label_index(candidates[..., 0], candidates[..., 1]))
+        if labels.min() < 0:
+            raise ValueError(f"{plan_text(self.plan)}: a candidate is not a label of the lattice")
+        n, k = labels.shape
+        key = (self.plan.scorer, self.plan.hfov_deg, id(self.world_params))
+        table, cost = pairs.denoise_scores.setdefault(key, (np.full((n, 211), np.nan, np.float32), [0.0, 0]))
+        chunk = min(DENOISE_CHUNK, k)
+        item_pairs, item_labels = [], []
+        for i in range(n):
+            todo = np.unique(labels[i][np.isnan(table[i, labels[i]])])
+            for start in range(0, len(todo), chunk):
+                part = todo[start:start + chunk]
+                item_pairs.append(i)
+                item_labels.append(np.concatenate([part, np.full(chunk - len(part), part[-1])]))
+        if item_pairs:
+            rows, chunks = np.asarray(item_pairs), np.stack(item_labels)
+            scores, seconds, _ = self._score(pairs, warp.lattice_labels()[chunks], None, 0, rows=rows)
+            table[rows[:, None], chunks] = scores
+            cost[0] += seconds * len(rows)
+            cost[1] += chunks.size
+        return table[np.arange(n)[:, None], labels], k * cost[0] / max(cost[1], 1)
+
     def _action(self, pairs: Pairs, candidates: np.ndarray, index: np.ndarray) -> np.ndarray:
         chosen = candidates[np.arange(len(index)), index].astype(np.float32)
         if self.plan.method.candidates == "all":  # the warp alone: no Stage I in the choice
             return chosen
         return np.where(np.isfinite(pairs.coarse).all(axis=1, keepdims=True), chosen, np.nan).astype(np.float32)
 
-    def _score(self, pairs: Pairs, candidates, log_prior, images: int):
+    def _score(self, pairs: Pairs, candidates, log_prior, images: int, rows: np.ndarray | None = None):
+        """(scores (M, K) or (M, 211) of `candidates` (M, K, 2) (None: the 211 labels), seconds per item, the first
+        `images` items' views) of M items, each a pair (`rows` (M,) of them; default every pair, in order)."""
         from tqdm.auto import tqdm
 
-        method, plan, n, size = self.plan.method, self.plan, len(pairs), self.batch_pairs
+        method, plan, size = self.plan.method, self.plan, self.batch_pairs
+        rows = np.arange(len(pairs)) if rows is None else np.asarray(rows)
+        n = len(rows)
         every_label = method.candidates == "all"
         # the warp and the oracle take none of the scorer's settings: one compiled function for any of them
         scorer = plan.scorer if method.score in ("imagine", "denoise") else ScorerSettings()
@@ -381,10 +425,10 @@ class Pipeline:
             started = time.perf_counter()
             views = None
             if method.score == "oracle":
-                views = jnp.asarray(np.stack([pairs.views(int(i), candidates[i]) for i in pad]))
-            args = (self.world_params, jnp.asarray(pairs.images[pairs.image_a[pad]]),
-                    jnp.asarray(pairs.images[pairs.image_b[pad]]),
-                    None if every_label else jnp.asarray(candidates[pad], jnp.float32), pairs.keys[pad], views,
+                views = jnp.asarray(np.stack([pairs.views(int(rows[j]), candidates[j]) for j in pad]))
+            args = (self.world_params, jnp.asarray(pairs.images[pairs.image_a[rows[pad]]]),
+                    jnp.asarray(pairs.images[pairs.image_b[rows[pad]]]),
+                    None if every_label else jnp.asarray(candidates[pad], jnp.float32), pairs.keys[rows[pad]], views,
                     None if log_prior is None else jnp.asarray(log_prior[pad], jnp.float32), weight)
             # compiled ahead of time on the first batch, outside the timing: the batches are padded to one shape, so
             # one program serves them all, and no batch is computed twice to time it
