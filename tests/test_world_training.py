@@ -212,7 +212,7 @@ def test_checkpoints_restore_params_alone(root, trained_vae):
     assert step == 400 and set(restored) == {"params"}
 
 
-def test_refine_eval_on_the_same_pairs_as_stage_one(root, trained_world, tmp_path):
+def test_refine_eval_on_the_same_pairs_as_stage_one(root, trained_world, tmp_path, monkeypatch):
     from dreamnav_jax.coarse.cues import CueConfig
     from dreamnav_jax.coarse.evaluate import evaluate
     from dreamnav_jax.coarse.model import CoarseConfig
@@ -220,6 +220,7 @@ def test_refine_eval_on_the_same_pairs_as_stage_one(root, trained_world, tmp_pat
     from dreamnav_jax.data.features import FeatureConfig
     from dreamnav_jax.models.vit import ViTConfig
     from dreamnav_jax.pairuav.predictions import load_predictions
+    from dreamnav_jax.refine.pipeline import Pipeline
     from dreamnav_jax.refine.refine_eval import RefineEvalConfig, refine_eval
 
     coarse = TrainConfig(name="tiny_coarse", data_root=str(root),
@@ -231,7 +232,8 @@ def test_refine_eval_on_the_same_pairs_as_stage_one(root, trained_world, tmp_pat
     world_cfg, world_dir, _ = trained_world
     config = RefineEvalConfig(name="tiny_refine", data_root=str(root), world=world_cfg, world_workdir=str(world_dir),
                               coarse=coarse, coarse_workdir=str(tmp_path / "coarse"), pairs=5,
-                              methods=("imagine/grid", "denoise/lattice", "oracle/lattice", "oracle/hybrid"),
+                              methods=("imagine/grid", "denoise/lattice", "oracle/lattice", "oracle/hybrid",
+                                       "warp/all"),
                               ddim_steps=2, denoise_draws=2, lattice_k=60, batch_pairs=2, bootstrap=50)
     # the runs' recorded configs are checked before anything is evaluated
     with pytest.raises(UserError, match=r"another config; evaluating them under this one would score another model.*"
@@ -246,7 +248,7 @@ def test_refine_eval_on_the_same_pairs_as_stage_one(root, trained_world, tmp_pat
     result = refine_eval(config, tmp_path / "refine", progress=False)
     table = result["table"]
     assert list(table) == ["Stage I", "Stage I + snap", "geometric", "Stage I + imagine/grid", "Stage I + denoise/lattice",
-                           "Stage I + oracle/lattice", "Stage I + oracle/hybrid"]
+                           "Stage I + oracle/lattice", "Stage I + oracle/hybrid", "Stage I + warp/all"]
     assert all(row["n"] == 5 for row in table.values())
     index = dataset.load_index(root, "test_labelled", progress=False)
     assert result["self_pairs"] == 0 and np.all(index.image_a[result["rows"]] != index.image_b[result["rows"]])
@@ -267,6 +269,21 @@ def test_refine_eval_on_the_same_pairs_as_stage_one(root, trained_world, tmp_pat
     legal = {(float(h), float(r)) for h, r in zip(*geometry.pair_label(*geometry.ordered_frame_pairs()))}
     refined = load_predictions(tmp_path / "refine" / "predictions-test_labelled-denoise-lattice.npz")
     assert all((float(h), float(r)) in legal for h, r in zip(refined.heading_deg, refined.range_m))
+    # a second refine-eval on the same pairs reads the warp's 211 scores the first one computed (the demo runs three)
+    warped = []
+    original = Pipeline._score
+
+    def counting(self, pairs, candidates, log_prior, images, rows=None):
+        warped.append(candidates is None)
+        return original(self, pairs, candidates, log_prior, images, rows=rows)
+
+    monkeypatch.setattr(Pipeline, "_score", counting)
+    again = refine_eval(dataclasses.replace(config, methods=("warp/top5",)), tmp_path / "again", progress=False)
+    assert not any(warped)
+    every = result["refined"]["Stage I + warp/all"].scores
+    top = again["refined"]["Stage I + warp/top5"]
+    labels = geometry.label_index(top.candidates[..., 0], top.candidates[..., 1])
+    np.testing.assert_array_equal(top.scores, np.take_along_axis(every, labels, axis=1))
 
 
 PARITY = Path(__file__).parent / "fixtures" / "parity"
