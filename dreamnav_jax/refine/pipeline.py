@@ -251,8 +251,9 @@ class Pairs:
 class Refined(NamedTuple):
     """Per pair: the candidates (N, K, 2), their log prior (N, K) (None without one), their scores (N, K) (lower is
     better; +inf pruned), the chosen index (N,) and action (N, 2) (NaN where Stage I's is), the seconds per pair
-    (refine calls and renders, not the compilation) and the first pairs' images [(K, S, S, 3) in [−1, 1]] when
-    asked for."""
+    (refine calls and renders, not the compilation; a row read off shared label scores reports what its scores
+    cost: the every-label tables it read, or K times the denoise table's cost per label) and the first pairs'
+    images [(K, S, S, 3) in [−1, 1]] when asked for."""
 
     candidates: np.ndarray
     log_prior: np.ndarray | None
