@@ -405,12 +405,23 @@ def test_denoise_rows_over_labels_share_one_table_and_score_as_refine_does(param
                             **(dict(log_prior=jnp.asarray(out.log_prior[i]), likelihood_weight=1.0)
                                if plan.method.posterior else {}))
             np.testing.assert_allclose(out.scores[i], np.asarray(direct.scores), rtol=1e-5)
-        table, (seconds, computed) = next(iter(shared.denoise_scores.values()))
+        table = next(iter(shared.denoise_scores.values()))
         drawn_with = {"mix": pipeline.MIX_SCORE, "prior": "warp"}.get(plan.method.candidates)  # the set's table
         extra = shared.label_scores[(drawn_with, 60.0, None)][1] if drawn_with else 0.0
-        assert out.seconds_per_pair == pytest.approx(out.candidates.shape[1] * seconds / computed + extra)
+        assert out.seconds_per_pair == pytest.approx(out.candidates.shape[1] * table.seconds / table.labels_scored
+                                                     + extra)
     assert len(shared.denoise_scores) == 1  # one setting, one table
-    assert np.isfinite(table).sum() == sum(len(s) for s in needed)
+    assert table.scored.sum() == table.labels_scored == sum(len(s) for s in needed)
+    # a pruned row scores its own candidates together (pruning ranks them against each other), off the table
+    pruned = ScorerSettings(denoise_draws=1, denoise_space="x0", prune_keep=2, prune_draws=1)
+    before = len(scored)
+    out = Pipeline(Plan.build("denoise/top7", pruned, hfov_deg=60.0), params, batch_pairs=2)(shared)
+    assert len(shared.denoise_scores) == 1 and [c for _, c in scored[before:]] == out.candidates.tolist()
+    for i in range(3):
+        direct = refine(params, src[i], tgt[i], candidates=jnp.asarray(out.candidates[i]), key=shared.keys[i],
+                        score="denoise", draws=1, space="x0", prune_keep=2, prune_draws=1)
+        np.testing.assert_allclose(out.scores[i], np.asarray(direct.scores), rtol=1e-5)
+        assert np.isfinite(out.scores[i]).sum() == 2
 
 
 def geometry_lattice_index(candidates):

@@ -221,8 +221,10 @@ def test_refine_eval_on_the_same_pairs_as_stage_one(root, trained_world, tmp_pat
     from dreamnav_jax.models.vit import ViTConfig
     from dreamnav_jax.pairuav.predictions import load_predictions
     from dreamnav_jax.refine.pipeline import Pipeline
+    from dreamnav_jax.refine import refine_eval as refine_eval_module
     from dreamnav_jax.refine.refine_eval import RefineEvalConfig, refine_eval
 
+    monkeypatch.setattr(refine_eval_module, "_WARP_TABLES", {})  # none from another test of this process
     coarse = TrainConfig(name="tiny_coarse", data_root=str(root),
                          coarse=CoarseConfig(image_px=32, vit=ViTConfig(variant="nano", patch_px=8),
                                              cues=CueConfig(sigma_px=3.0)),
@@ -278,6 +280,7 @@ def test_refine_eval_on_the_same_pairs_as_stage_one(root, trained_world, tmp_pat
         return original(self, pairs, candidates, log_prior, images, rows=rows)
 
     monkeypatch.setattr(Pipeline, "_score", counting)
+    assert len(refine_eval_module._WARP_TABLES) == 2  # the test pairs' and the held-out pairs' tables
     again = refine_eval(dataclasses.replace(config, methods=("warp/top5",)), tmp_path / "again", progress=False)
     assert not any(warped)
     every = result["refined"]["Stage I + warp/all"].scores

@@ -228,9 +228,8 @@ class Pairs:
     prior<K> sets' warp estimate, the mix<K> sets' gain warp): {(scorer, hfov_deg, params id): (scores (N, 211),
     seconds per pair)}. One `Pairs` is scored with one set of params (its verifier's id is part of the key).
     `denoise_scores` is the denoising scorer's: a label's score depends on the pair's draws and not on the other
-    candidates, so every unpruned denoise row over labels reads its labels' scores off one table (N, 211) per setting
-    and scores only the labels no earlier row did: {(ScorerSettings, hfov_deg, params id): (scores (N, 211), NaN where
-    not yet scored, [seconds, label scores computed])}."""
+    candidates, so every unpruned denoise row over labels reads its labels' scores off one table per setting and
+    scores only the labels no earlier row did: {(ScorerSettings, hfov_deg, params id): `DenoiseTable`}."""
 
     images: np.ndarray
     image_a: np.ndarray
@@ -246,6 +245,17 @@ class Pairs:
 
     def __len__(self) -> int:
         return len(self.image_a)
+
+
+@dataclasses.dataclass
+class DenoiseTable:
+    """The denoising scores (N, 211) of a set of pairs' labels under one setting, where `scored` (N, 211) is set;
+    the seconds scoring them took and how many (pair, label) scores that was (each row reports K times the mean)."""
+
+    scores: np.ndarray
+    scored: np.ndarray
+    seconds: float = 0.0
+    labels_scored: int = 0
 
 
 class Refined(NamedTuple):
@@ -347,8 +357,8 @@ class Pipeline:
             scores = np.take_along_axis(every, labels, axis=1)
             extra_seconds = 0.0 if method.score == drawn_with else extra_seconds
             shown = []
-        elif (method.score == "denoise" and method.candidates in LABEL_SETS and not images
-              and not plan.prior_in_scores):  # pruning's scores depend on the set, its +inf on the prior
+        elif method.score == "denoise" and method.candidates in LABEL_SETS and not images and not plan.scorer.prune_keep:
+            # pruned, a candidate's score depends on the others in its set (and +inf marks those pruned)
             scores, seconds = self._denoise_label_scores(pairs, candidates)
             shown = []
         else:
@@ -377,15 +387,18 @@ class Pipeline:
         chunks of `DENOISE_CHUNK` (the last one padded with its last label) with the pair's own key, so a score is
         the one the candidates scored together would get (to float32 rounding)."""
         labels = np.asarray(geometry.label_index(candidates[..., 0], candidates[..., 1]))
-        if labels.min() < 0:
+        if (labels < 0).any():
             raise ValueError(f"{plan_text(self.plan)}: a candidate is not a label of the lattice")
         n, k = labels.shape
         key = (self.plan.scorer, self.plan.hfov_deg, id(self.world_params))
-        table, cost = pairs.denoise_scores.setdefault(key, (np.full((n, 211), np.nan, np.float32), [0.0, 0]))
+        if key not in pairs.denoise_scores:
+            pairs.denoise_scores[key] = DenoiseTable(np.zeros((n, 211), np.float32), np.zeros((n, 211), bool))
+        table = pairs.denoise_scores[key]
         chunk = min(DENOISE_CHUNK, k)
-        item_pairs, item_labels = [], []
+        item_pairs, item_labels, new_labels = [], [], 0
         for i in range(n):
-            todo = np.unique(labels[i][np.isnan(table[i, labels[i]])])
+            todo = np.unique(labels[i][~table.scored[i, labels[i]]])
+            new_labels += len(todo)
             for start in range(0, len(todo), chunk):
                 part = todo[start:start + chunk]
                 item_pairs.append(i)
@@ -393,10 +406,11 @@ class Pipeline:
         if item_pairs:
             rows, chunks = np.asarray(item_pairs), np.stack(item_labels)
             scores, seconds, _ = self._score(pairs, warp.lattice_labels()[chunks], None, 0, rows=rows)
-            table[rows[:, None], chunks] = scores
-            cost[0] += seconds * len(rows)
-            cost[1] += chunks.size
-        return table[np.arange(n)[:, None], labels], k * cost[0] / max(cost[1], 1)
+            table.scores[rows[:, None], chunks] = scores
+            table.scored[rows[:, None], chunks] = True
+            table.seconds += seconds * len(rows)
+            table.labels_scored += new_labels
+        return table.scores[np.arange(n)[:, None], labels], k * table.seconds / max(table.labels_scored, 1)
 
     def _action(self, pairs: Pairs, candidates: np.ndarray, index: np.ndarray) -> np.ndarray:
         chosen = candidates[np.arange(len(index)), index].astype(np.float32)
@@ -406,7 +420,8 @@ class Pipeline:
 
     def _score(self, pairs: Pairs, candidates, log_prior, images: int, rows: np.ndarray | None = None):
         """(scores (M, K) or (M, 211) of `candidates` (M, K, 2) (None: the 211 labels), seconds per item, the first
-        `images` items' views) of M items, each a pair (`rows` (M,) of them; default every pair, in order)."""
+        `images` items' views) of M items: item j is pair `rows[j]` (its images, key and the oracle's views; default
+        every pair, in order) with candidates[j] and log_prior[j] (M, K)."""
         from tqdm.auto import tqdm
 
         method, plan, size = self.plan.method, self.plan, self.batch_pairs

@@ -57,7 +57,8 @@ from dreamnav_jax.refine.verifier import VerifierConfig
 
 # the warp scorers' tables of the 211 labels (`Pairs.label_scores`) of each set of pairs this process scored: they
 # depend on the images and the field of view alone, so the next refine-eval on the same pairs (the demo runs three)
-# reads them instead of warping again. {(data root, pair set, rows, image px): {table key: (scores, seconds)}}
+# reads them instead of warping again. {(data root, split, index fingerprint, the pairs' source and target image
+# files, image px): {table key: (scores, seconds)}}
 _WARP_TABLES: dict = {}
 
 
@@ -144,12 +145,12 @@ class PairSet:
     gt: np.ndarray | None
     source_frame: np.ndarray | None
     pairs: Pairs
-    tables: tuple = ()  # its key in `_WARP_TABLES`
+    tables_key: tuple = ()  # its key in `_WARP_TABLES`
 
     def keep_warp_tables(self) -> None:
         """Its warp scorers' label tables kept for the next refine-eval on these pairs (not the verifier's: its key
         holds its params' id, which a later run's params may reuse)."""
-        _WARP_TABLES[self.tables] = {key: value for key, value in self.pairs.label_scores.items() if key[2] is None}
+        _WARP_TABLES[self.tables_key] = {key: value for key, value in self.pairs.label_scores.items() if key[2] is None}
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -215,12 +216,15 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
             return true_views(Path(config.data_root), config.split, building, int(frames[i]), candidates, render_px,
                               world_config.image_px)
 
-        tables = (str(Path(config.data_root).resolve()), name, np.asarray(pair_rows).tobytes(), world_config.image_px)
+        # what the warp reads: the pairs' images (by the index's files) at the world model's size
+        tables_key = (str(Path(data_index.root).resolve()), data_index.split, data_index.fingerprint,
+                      tuple(data_index.images[data_index.image_a[pair_rows]]),
+                      tuple(data_index.images[data_index.image_b[pair_rows]]), world_config.image_px)
         pairs = Pairs(image_cache(data_index, world_config.image_px, progress=progress), data_index.image_a[pair_rows],
                       data_index.image_b[pair_rows], coarse, pair_keys(config.seed, pair_rows), log_prior,
                       geometric.astype(np.float32), fitted, views if scenes and frames is not None else None,
-                      label_scores=dict(_WARP_TABLES.get(tables, {})))
-        return PairSet(name, data_index, pair_rows, labels, frames, pairs, tables)
+                      label_scores=dict(_WARP_TABLES.get(tables_key, {})))
+        return PairSet(name, data_index, pair_rows, labels, frames, pairs, tables_key)
 
     test = pair_set(config.split, data, data.index, rows, gt, source_frame)
     needs_val = config.choose_on_heldout or bool(config.choose_settings) or any(m.posterior for m in parsed.values())
