@@ -220,8 +220,8 @@ def test_refine_eval_on_the_same_pairs_as_stage_one(root, trained_world, tmp_pat
     from dreamnav_jax.data.features import FeatureConfig
     from dreamnav_jax.models.vit import ViTConfig
     from dreamnav_jax.pairuav.predictions import load_predictions
-    from dreamnav_jax.refine.pipeline import Pipeline
     from dreamnav_jax.refine import refine_eval as refine_eval_module
+    from dreamnav_jax.refine.pipeline import Pipeline
     from dreamnav_jax.refine.refine_eval import RefineEvalConfig, refine_eval
 
     monkeypatch.setattr(refine_eval_module, "_WARP_TABLES", {})  # none from another test of this process
