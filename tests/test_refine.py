@@ -388,10 +388,11 @@ def test_denoise_rows_over_labels_share_one_table_and_score_as_refine_does(param
                    geometric=np.zeros((3, 2), np.float32), fitted=np.zeros(3, bool))
     settings = ScorerSettings(denoise_draws=2, denoise_space="x0")
     needed = [set() for _ in range(3)]
+    rows = {}
     for method in ("denoise/top5", "denoise/top7", "denoise/mix6", "denoise/prior4", "denoise/top7:posterior"):
         plan = Plan.build(method, settings, hfov_deg=60.0, sigmas=(20.0, 10.0), likelihood_weight=1.0)
         before = len(scored)
-        out = Pipeline(plan, params, batch_pairs=2)(shared)
+        out = rows[method] = Pipeline(plan, params, batch_pairs=2)(shared)
         for i in range(3):
             labels = geometry_lattice_index(out.candidates[i])
             new = set(labels) - needed[i]
@@ -400,16 +401,20 @@ def test_denoise_rows_over_labels_share_one_table_and_score_as_refine_does(param
             items = [c for p, c in scored[before:] if p == i]
             assert len(items) == -(-len(new) // 3) and all(len(c) == 3 for c in items)
             assert {tuple(x) for c in items for x in c} == {tuple(x) for x in lattice_labels_of(sorted(new))}
-            direct = refine(params, src[i], tgt[i], candidates=jnp.asarray(out.candidates[i]), key=shared.keys[i],
-                            score="denoise", draws=2, space="x0",
-                            **(dict(log_prior=jnp.asarray(out.log_prior[i]), likelihood_weight=1.0)
-                               if plan.method.posterior else {}))
-            np.testing.assert_allclose(out.scores[i], np.asarray(direct.scores), rtol=1e-5)
         table = next(iter(shared.denoise_scores.values()))
         drawn_with = {"mix": pipeline.MIX_SCORE, "prior": "warp"}.get(plan.method.candidates)  # the set's table
         extra = shared.label_scores[(drawn_with, 60.0, None)][1] if drawn_with else 0.0
         assert out.seconds_per_pair == pytest.approx(out.candidates.shape[1] * table.seconds / table.labels_scored
                                                      + extra)
+    # every row's scores are `refine`'s of all the pair's labels scored together (one shape: padded to the most)
+    most = max(len(s) for s in needed)
+    for i in range(3):
+        union = sorted(needed[i]) + [sorted(needed[i])[-1]] * (most - len(needed[i]))
+        direct = np.asarray(refine(params, src[i], tgt[i], candidates=jnp.asarray(lattice_labels_of(union)),
+                                   key=shared.keys[i], score="denoise", draws=2, space="x0").scores)
+        for method, out in rows.items():
+            np.testing.assert_allclose(out.scores[i], direct[[union.index(j) for j in
+                                                               geometry_lattice_index(out.candidates[i])]], rtol=1e-5)
     assert len(shared.denoise_scores) == 1  # one setting, one table
     assert table.scored.sum() == table.labels_scored == sum(len(s) for s in needed)
     # a pruned row scores its own candidates together (pruning ranks them against each other), off the table
