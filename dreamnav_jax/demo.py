@@ -47,11 +47,12 @@ PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE",
 # seconds each phase is expected to take on 2 CPU cores, printed at its start: the quiet fresh-clone demo of f8505f7
 # for the phases it had (Stage I training, evaluation, the VAE, the world model, fidelity); the harder world's
 # demo of ce79b2f, which shared the cores, for the rest, scaled by those phases' ratio to the quiet run (about 1.7):
-# refine its three refine-evals (10 + 16 + 35 min beside other work, the mix54 rows added and the shared label
-# scores taken off), servo its two runs (8 + 10 min)
+# servo its two runs (8 + 10 min); refine the fresh-clone demo of 9fcf691 with the cores to itself (51 min, before
+# the denoise rows' shared label table and the warp tables kept across refine-evals, which took 29 % off a
+# refine-eval of three denoise rows)
 EXPECTED_S = {"data": 180, "check-data": 40, "Stage I training": 1150, "Stage I evaluation": 200, "VAE": 340,
               "world model": 460, "geometry-aware world model": 330, "verifier": 420, "fidelity": 220,
-              "refine": 2100, "servo": 640, "submission and report": 5}
+              "refine": 3060, "servo": 640, "submission and report": 5}
 
 
 @dataclasses.dataclass(frozen=True)
