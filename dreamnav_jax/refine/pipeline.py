@@ -358,7 +358,8 @@ class Pipeline:
             extra_seconds = 0.0 if method.score == drawn_with else extra_seconds
             shown = []
         elif method.score == "denoise" and method.candidates in LABEL_SETS and not images and not plan.scorer.prune_keep:
-            # pruned, a candidate's score depends on the others in its set (and +inf marks those pruned)
+            # off the shared table; not when pruned: then a candidate's score depends on the others in its set
+            # (and +inf marks those pruned)
             scores, seconds = self._denoise_label_scores(pairs, candidates)
             shown = []
         else:
