@@ -70,7 +70,11 @@ REFINE_ROWS = (("imagine/grid", STAGE_II_ROW, "paper"),
                ("warp-gain/mix54", "(c') + warp-gain x mix 54 (the head's 27, the warp's 27)", "posterior"),
                ("denoise/mix54", "(c') + geometry-aware denoise x mix 54", "posterior"),
                ("denoise/mix54:posterior", "(c') + geometry-aware denoise x mix 54, posterior", "posterior"),
-               ("verify/mix54:posterior", "(c') + verifier x mix 54, posterior", "posterior"))
+               ("verify/mix54:posterior", "(c') + verifier x mix 54, posterior", "posterior"),
+               # the two scorers that lead the mix 54 rows, summed (`refine.pipeline.standardized` terms, the gain
+               # warp's weight chosen on held-out buildings): parallax fools the warp, blur the world model
+               ("denoise+warp-gain/mix54", "(c') + denoise + warp-gain x mix 54", "posterior"),
+               ("denoise+warp-gain/mix54:posterior", "(c') + denoise + warp-gain x mix 54, posterior", "posterior"))
 
 
 def baselines(n: int, seed: int) -> dict[str, np.ndarray]:
@@ -100,7 +104,7 @@ def subset_predictions(experiment, workdir: Path, split: str, rows: np.ndarray) 
 def servo_choice_config(servo_config, choices: dict):
     """The servo config with the refine policy chosen on held-out buildings (refine-eval's `choices`): the method of
     the most held-out successes among those servo runs (`servo.parse_policy`), with refine-eval's chosen scorer
-    settings and, for a posterior, its weight. Returns (config, the choice's record or None when none can run)."""
+    settings and, for a posterior, its weight (for a sum of two scorers, the second's too). Returns (config, the choice's record or None when none can run)."""
     from dreamnav_jax.errors import UserError
     from dreamnav_jax.refine.fidelity import HELDOUT
     from dreamnav_jax.refine.pipeline import ScorerSettings
@@ -111,18 +115,21 @@ def servo_choice_config(servo_config, choices: dict):
     runnable, weights = {}, {}
     for method, figure in figures.items():
         try:
-            posterior = parse_policy(REFINED_PREFIX + method).posterior
+            parsed = parse_policy(REFINED_PREFIX + method)
         except UserError:
             continue
-        weights[method] = choices.get(f"likelihood_weight {method}", {}).get("value") if posterior else None
-        if not posterior or weights[method] is not None:
+        weights[method] = (choices.get(f"likelihood_weight {method}", {}).get("value") if parsed.posterior else None,
+                           choices.get(f"combine_weight {method}", {}).get("value") if parsed.combined else None)
+        if (weights[method][0] is not None or not parsed.posterior) and (weights[method][1] is not None
+                                                                         or not parsed.combined):
             runnable[method] = figure
     if not runnable:
         return servo_config, None
     best = best_on_heldout(runnable)
-    weight = weights[best]
+    weight, combine_weight = weights[best]
     settings = ScorerSettings.of(servo_config).chosen(choices)
     config = dataclasses.replace(servo_config, **dataclasses.asdict(settings), likelihood_weight=weight,
+                                 combine_weight=combine_weight,
                                  policies=tuple(p for p in servo_config.policies if p != REFINED_PREFIX + best)
                                  + (REFINED_PREFIX + best,))
     return config, {"value": REFINED_PREFIX + best, "chosen_on": HELDOUT, "figures": runnable,

@@ -90,7 +90,8 @@ class Predictor:
             self.prior = resolve_prior(config.prior, self.fns.lattice_logprobs is not None, "RefineEvalConfig")
             settings = ScorerSettings.of(config).chosen(_choices(config, Path(self.refine_run)))  # as refine-eval scored
             plan = Plan.build(self.method, settings, hfov_deg=self.hfov_deg,
-                              lattice_k=config.lattice_k, sigmas=sigmas, likelihood_weight=self.likelihood_weight)
+                              lattice_k=config.lattice_k, sigmas=sigmas, likelihood_weight=self.likelihood_weight,
+                              combine_weight=self.combine_weight)
             self.pipeline = Pipeline(plan, self.world_params, batch_pairs=1)
 
     def _load_refine(self, refine_run: Path, method: str | None) -> None:
@@ -120,6 +121,14 @@ class Predictor:
                                 f"{self.method!r} (the posterior's weight is chosen when refine-eval runs on a "
                                 "labelled split): run refine-eval on one, or name another --method")
             self.likelihood_weight = float(weight)
+        self.combine_weight = None
+        if parse_method(self.method).combined:  # a sum of two scorers: the second's weight, chosen there too
+            weight = _choices(config, refine_run).get(f"combine_weight {self.method}", {}).get("value")
+            if isinstance(weight, bool) or not isinstance(weight, (int, float)):
+                raise UserError(f"{refine_run / f'refine-{config.split}.json'} has no combine_weight for "
+                                f"{self.method!r} (chosen when refine-eval runs it on a labelled split): run "
+                                "refine-eval on one, or name another --method")
+            self.combine_weight = float(weight)
         RefineEvalConfig(**{**{f.name: getattr(config, f.name) for f in dataclasses.fields(config)},
                             "methods": (self.method,)})  # checked as refine-eval checks its methods
         self.refine_config = config
@@ -131,7 +140,7 @@ class Predictor:
         parsed = parse_method(self.method)
         self.world_params = (load_world_params(self.world_config, config.world_workdir) if parsed.needs_world
                              else None)
-        if parsed.score == "verify":  # the learned verifier's own weights, at the world model's image size
+        if parsed.needs_verifier:  # the learned verifier's own weights, at the world model's image size
             from dreamnav_jax.refine.verifier import load_verifier
 
             self.world_params, _ = load_verifier(dataclasses.replace(config.verifier, data_root=config.data_root),

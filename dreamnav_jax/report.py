@@ -219,7 +219,7 @@ def _choices_block(choices: dict) -> list[str]:
              "| choice | value | chosen on | options (SR polar, mean polar error) |", "|---|---|---|---|"]
     for name, choice in choices.items():
         figures = choice.get("figures", {})
-        if "likelihood_weight" in name:  # its figures are the weight's validation statistics
+        if name.startswith(("likelihood_weight", "combine_weight")):  # its figures: the weight's validation statistics
             shown = ", ".join(f"{k} {v:.3g}" for k, v in figures.items() if isinstance(v, (int, float)))
         else:
             shown = "; ".join(f"{k}: {100 * v['sr_polar']:.1f} %, {v['mean_polar_error_m']:.1f} m"

@@ -89,6 +89,7 @@ class ServoConfig:
     prune_draws: int = 0
     batch: int = 8  # episodes per compiled policy call (padded)
     likelihood_weight: float | None = None  # the ":posterior" policies' weight (refine-eval's `likelihood_weight`)
+    combine_weight: float | None = None  # a sum of two scorers' second weight (refine-eval's `combine_weight`)
     prior: str = "auto"  # the top<K> / mix<K> policies' distribution over the labels, as refine-eval's `prior`
     seed: int = 0
     trajectories: int = 4  # episodes drawn on the map
@@ -102,6 +103,9 @@ class ServoConfig:
                 raise UserError(f"ServoConfig.policies: {policy!r} needs likelihood_weight > 0 (the posterior's "
                                 "weight refine-eval chose on held-out buildings), not "
                                 f"{self.likelihood_weight}")
+            if parse_policy(policy).combined and self.combine_weight is None:
+                raise UserError(f"ServoConfig.policies: {policy!r} sums two scorers and needs combine_weight (the "
+                                "second's weight refine-eval chose on held-out buildings)")
             if self.world is None or self.world_workdir is None:
                 raise UserError(f"ServoConfig.policies: {policy!r} needs world and world_workdir")
         from dreamnav_jax.refine.pipeline import ScorerSettings
@@ -126,11 +130,12 @@ def parse_policy(policy: str) -> tuple[str, str, int, bool]:
         if not policy.startswith(REFINED_PREFIX):
             raise UserError(policy)
         method = parse_method(policy.removeprefix(REFINED_PREFIX))
-        if method.score not in REFINE_SCORERS or method.candidates not in ("grid", "top", "mix"):
+        if method.parts[0] not in REFINE_SCORERS or method.candidates not in ("grid", "top", "mix"):
             raise UserError(policy)
     except UserError:
         raise UserError(f"ServoConfig.policies: {policy!r} is not 'geometric', 'stage1', 'stage1+<scorer>/grid' or "
-                        f"'stage1+<scorer>/<top<K> | mix<K>>[:posterior]' with a scorer in {REFINE_SCORERS}") from None
+                        f"'stage1+<scorer>/<top<K> | mix<K>>[:posterior]' with a scorer in {REFINE_SCORERS} (or one "
+                        "of them plus a warp scorer, e.g. denoise+warp-gain)") from None
     return method
 
 
@@ -240,7 +245,8 @@ class Policies:
         coarse = self._stage1(views, features, episodes) if coarse is None else coarse
         plan = Plan.build(policy.removeprefix(REFINED_PREFIX), ScorerSettings.of(self.config),
                           hfov_deg=self.hfov_deg,
-                          likelihood_weight=self.config.likelihood_weight if method.posterior else None)
+                          likelihood_weight=self.config.likelihood_weight if method.posterior else None,
+                          combine_weight=self.config.combine_weight)
         log_prior = self._log_prior(views, features, episodes, coarse) if method.needs_prior else None
         current = resize_images(views, self.world_params.image_px)
         images = np.concatenate([current, self.targets_world])

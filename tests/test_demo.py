@@ -99,7 +99,9 @@ def test_every_choice_is_recorded_with_the_held_out_figures_it_was_chosen_by(fin
     choices = json.loads((out / "metrics.json").read_text())["choices"]
     expected = {"refine_posterior denoise_space", "refine_posterior denoise_t_range", "refine_posterior predict_method",
                 "refine_posterior K denoise/top<K>", "refine_posterior K warp/top<K>",
-                "refine_posterior likelihood_weight denoise/top54:posterior", "refine predict_method", "servo_policy"}
+                "refine_posterior likelihood_weight denoise/top54:posterior", "refine predict_method", "servo_policy",
+                "refine_posterior combine_weight denoise+warp-gain/mix54",
+                "refine_posterior combine_weight denoise+warp-gain/mix54:posterior"}
     assert expected <= set(choices)
     for name, choice in choices.items():
         assert choice["chosen_on"] == HELDOUT and choice["figures"], name

@@ -439,3 +439,58 @@ def lattice_labels_of(indices):
     from dreamnav_jax.pairuav import warp
 
     return warp.lattice_labels()[np.asarray(indices, int)].tolist()
+
+
+def test_a_sum_of_two_scorers_adds_their_standardised_scores_at_the_second_ones_weight(params, pairs):
+    """`refine.pipeline`: "denoise+warp-gain/mix6" scores each candidate with both scorers (off the tables their own
+    rows read), standardises each pair's two score vectors over its candidates and adds the second at its weight; the
+    posterior picks by `w · sum − log prior`; its seconds count the gain warp's table once (the set is drawn with it);
+    without its weight it is refused; `choose_combine_weight` picks, on labelled pairs, the weight under which the
+    better scorer decides."""
+    from dreamnav_jax.pairuav import metrics
+    from dreamnav_jax.refine.pipeline import MIX_SCORE, Pairs, Pipeline, Plan, ScorerSettings, pair_keys, standardized
+    from dreamnav_jax.refine.posterior import choose_combine_weight
+
+    src, tgt, coarse = pairs
+    images = np.concatenate([np.asarray(src), np.asarray(tgt)])
+    log_prior = np.asarray(jax.nn.log_softmax(jax.random.normal(jax.random.key(7), (3, 211)) * 3.0), np.float32)
+    shared = Pairs(images, np.arange(3), np.arange(3, 6), np.asarray(coarse), pair_keys(4, range(3)), log_prior)
+    settings = ScorerSettings(denoise_draws=2, denoise_space="x0")
+
+    def row(method, **weights):
+        return Pipeline(Plan.build(method, settings, hfov_deg=60.0, **weights), params, batch_pairs=2)(shared)
+
+    denoised, warped = row("denoise/mix6"), row("warp-gain/mix6")
+    for weight in (0.0, 0.5, 3.0):
+        out = row("denoise+warp-gain/mix6", combine_weight=weight)
+        np.testing.assert_array_equal(out.candidates, denoised.candidates)
+        expected = standardized(denoised.scores) + weight * standardized(warped.scores)
+        np.testing.assert_allclose(out.scores, expected, rtol=1e-6, atol=1e-6)
+        np.testing.assert_array_equal(out.index, np.argmin(expected, axis=1))
+        if weight == 0.0:  # the first scorer alone decides
+            np.testing.assert_array_equal(out.index, denoised.index)
+        posterior = row("denoise+warp-gain/mix6:posterior", combine_weight=weight, likelihood_weight=2.0)
+        np.testing.assert_array_equal(posterior.index, np.argmin(2.0 * expected - posterior.log_prior, axis=1))
+    gain_table = shared.label_scores[(MIX_SCORE, 60.0, None)][1]
+    assert out.seconds_per_pair == pytest.approx(denoised.seconds_per_pair + warped.seconds_per_pair - gain_table)
+    # each pair's standardised scores: mean 0, deviation 1 over the finite ones; +inf (pruned) stays; a tie is 0
+    z = standardized(np.array([[1.0, 2.0, 4.0, np.inf], [5.0, 5.0, 5.0, 5.0]]))
+    np.testing.assert_allclose([z[0, :3].mean(), z[0, :3].std()], [0.0, 1.0], atol=1e-6)
+    assert z[0, 3] == np.inf and not z[1].any()
+    with pytest.raises(UserError, match="combine_weight"):
+        Pipeline(Plan.build("denoise+warp-gain/mix6", settings, hfov_deg=60.0), params)
+    for bad in ("warp-gain+denoise/top5", "denoise+verify/top5", "denoise+warp/all", "oracle+warp/grid"):
+        with pytest.raises(UserError, match="sum"):
+            Plan.build(bad, settings, hfov_deg=60.0)
+    # the weight on labelled pairs: the truth is candidate 0; the first scorer finds it in half the pairs, the second
+    # in all: a weight where the second decides wins; swapped, the first alone (weight 0) does as well as any
+    rng = np.random.default_rng(0)
+    candidates = np.stack([np.array([[0.0, 0.0], [90.0, 40.0], [-90.0, 40.0], [180.0, 40.0]])] * 8)
+    gt = np.zeros((8, 2))
+    right = np.tile([0.0, 1.0, 1.2, 1.1], (8, 1)) + rng.normal(0, 0.01, (8, 4))
+    half = np.where(np.arange(8)[:, None] < 4, right, right[:, ::-1])
+    weight, figures = choose_combine_weight(half, right, candidates, gt)
+    assert figures["sr_polar"] == 1.0 and weight >= 1.0
+    weight, figures = choose_combine_weight(right, half, candidates, gt, weights=(0.0, 100.0))
+    assert (weight, figures["sr_polar"]) == (0.0, 1.0)
+    assert metrics.SUCCESS_RADIUS_M < 40.0  # the wrong candidates are failures

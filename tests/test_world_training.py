@@ -392,7 +392,8 @@ def test_the_moving_average_is_what_a_run_samples_with(root, trained_vae, tmp_pa
 def test_refine_eval_servo_and_predict_give_one_pair_the_same_candidates_scores_and_pick(root, trained_world, tmp_path):
     """One refine pipeline: the same pair, method and key through refine-eval (a batch of 2), servo (the policy of a
     closed loop's step) and predict (the pair's two image files) give the same candidates, scores and pick, with every
-    scorer option refine-eval takes (a noise band, both directions, pruning in two rounds, the posterior)."""
+    scorer option refine-eval takes (a noise band, both directions, pruning in two rounds, the posterior) and a sum of
+    two scorers at the second's weight refine-eval chose."""
     from dreamnav_jax.coarse.cues import CueConfig
     from dreamnav_jax.coarse.model import CoarseConfig
     from dreamnav_jax.coarse.train import TrainConfig, train
@@ -414,7 +415,7 @@ def test_refine_eval_servo_and_predict_give_one_pair_the_same_candidates_scores_
                          val_pairs=16)  # trained enough that its prior is not flat: picks with a clear winner
     train(coarse, tmp_path / "coarse", progress=False)
     world_cfg, world_dir, _ = trained_world
-    methods = ("denoise/top5:posterior", "imagine/grid")
+    methods = ("denoise/top5:posterior", "imagine/grid", "denoise+warp-gain/top5:posterior")
     config = RefineEvalConfig(name="tiny_refine", data_root=str(root), world=world_cfg, world_workdir=str(world_dir),
                               coarse=coarse, coarse_workdir=str(tmp_path / "coarse"), pairs=6, methods=methods,
                               ddim_steps=2, denoise_draws=2, denoise_t_range=(0.1, 0.9), bidirectional=True,
@@ -437,6 +438,12 @@ def test_refine_eval_servo_and_predict_give_one_pair_the_same_candidates_scores_
     weight_choice = choices["likelihood_weight denoise/top5:posterior"]
     assert weight_choice["chosen_on"] == HELDOUT and weight_choice["value"] == result["table"][
         "Stage I + denoise/top5:posterior"]["likelihood_weight"] and "sr_polar" in weight_choice["figures"]
+    from dreamnav_jax.refine.posterior import COMBINE_WEIGHTS
+
+    combine_choice = choices["combine_weight denoise+warp-gain/top5:posterior"]
+    combined_row = result["table"]["Stage I + denoise+warp-gain/top5:posterior"]
+    assert combine_choice["chosen_on"] == HELDOUT and combine_choice["value"] == combined_row["combine_weight"]
+    assert combined_row["combine_weight"] in COMBINE_WEIGHTS and combine_choice["figures"]["pairs"] == 4
 
     def objective(name, i):  # what the pick minimises, and its float32 tolerance
         mine, row = result["refined"][name], result["table"][name]
@@ -466,7 +473,8 @@ def test_refine_eval_servo_and_predict_give_one_pair_the_same_candidates_scores_
         mine, weight = result["refined"][name], result["table"][name].get("likelihood_weight")
         servo_config = ServoConfig(name="servo", data_root=str(root), coarse=coarse, coarse_workdir=str(tmp_path / "coarse"),
                                    world=world_cfg, world_workdir=str(world_dir), policies=(f"stage1+{method}",),
-                                   likelihood_weight=weight, batch=1, **dataclasses.asdict(ScorerSettings.of(config)))
+                                   likelihood_weight=weight, combine_weight=result["table"][name].get("combine_weight"),
+                                   batch=1, **dataclasses.asdict(ScorerSettings.of(config)))
         policies = Policies(servo_config, tgt[None], src.shape[0])
         servoed = policies.refined(f"stage1+{method}", src[None], np.array([0]), key[None])
         predicted = Predictor(tmp_path / "coarse", tmp_path / "refine", method, False)(src, tgt, key=key)

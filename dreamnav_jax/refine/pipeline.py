@@ -20,6 +20,11 @@ Methods are "<scorer>/<candidates>[:posterior]":
   ":posterior": the least `likelihood_weight · score − log prior` (`refine.posterior.posterior_objective`), the
       weight chosen on held-out training buildings (`choose_likelihood_weight`). With pruning, the prior and the
       weight go into the first round too, so the prior can keep a candidate the likelihood alone would prune.
+A scorer may be a sum of two, "<first>+<warp scorer>" (e.g. "denoise+warp-gain/mix54"): each pair's two score vectors
+standardised over its candidates (`standardized`), the second scaled by `combine_weight` (chosen on held-out
+buildings, `refine.posterior.choose_combine_weight`), added. Where the plane's warp is wrong (parallax, light) and
+where the world model is (its blur), they are wrong on different candidates. With pruning, the first scorer prunes
+alone (its own two rounds, without the prior); a pruned candidate's sum is +inf.
 """
 
 from __future__ import annotations
@@ -51,19 +56,34 @@ EVERY_LABEL_SCORES = (*WARP_SCORES, "verify")  # the scorers that take the "all"
 # world's held-out training buildings (warp-gain/all 85.4 % SR polar there; warp/all, warp-robust/all below it)
 MIX_SCORE = "warp-gain"
 LABEL_SETS = ("top", "prior", "mix")  # the candidate sets whose candidates are labels of the lattice
+COMBINED_FIRST = ("imagine", "denoise", "verify")  # the first scorer of a sum of two; the second is a warp scorer
 # the denoising scorer scores a label set's labels in chunks of this many labels of one pair (`Pairs.denoise_scores`):
 # one compiled shape for the top27, top54 and mix54 rows, which share a pair's draws and so its labels' scores
 DENOISE_CHUNK = 27
 
 
 class Method(NamedTuple):
-    """A parsed method: the scorer, the candidate set ("grid", "lattice", "hybrid", "all", "prior", "top", "mix"), the K
-    of a prior<K> / top<K> / mix<K> set (else 0) and whether the posterior selects."""
+    """A parsed method: the scorer ("denoise", or a sum of two, "denoise+warp-gain"), the candidate set ("grid",
+    "lattice", "hybrid", "all", "prior", "top", "mix"), the K of a prior<K> / top<K> / mix<K> set (else 0) and whether
+    the posterior selects."""
 
     score: str
     candidates: str
     k: int
     posterior: bool
+
+    @property
+    def parts(self) -> tuple[str, ...]:
+        """The scorers summed: ("denoise", "warp-gain") of "denoise+warp-gain", (score,) of one scorer."""
+        return tuple(self.score.split("+"))
+
+    @property
+    def combined(self) -> bool:
+        return len(self.parts) > 1
+
+    def part(self, i: int) -> Method:
+        """The i-th scorer of a sum alone, over the same candidates, picked by its score alone."""
+        return self._replace(score=self.parts[i], posterior=False)
 
     @property
     def needs_prior(self) -> bool:
@@ -81,19 +101,34 @@ class Method(NamedTuple):
 
     @property
     def learned(self) -> bool:
-        """Whether trained weights score (a world model or the verifier; not the warp, not the prior alone)."""
-        return self.score not in (*WARP_SCORES, "prior")
+        """Whether trained weights score (a world model or the verifier; not the warp, not the prior alone): a sum's
+        first scorer's (its second is a warp scorer)."""
+        return self.parts[0] not in (*WARP_SCORES, "prior")
 
     @property
     def needs_world(self) -> bool:
         """Whether the world model's params score (the verifier has its own, `refine.verifier.load_verifier`)."""
-        return self.learned and self.score != "verify"
+        return self.learned and self.parts[0] != "verify"
+
+    @property
+    def needs_verifier(self) -> bool:
+        return self.parts[0] == "verify"
 
 
 def parse_method(method: str) -> Method:
     """The `Method` of "<scorer>/<candidates>[:posterior]" (the module's list), or a UserError naming it."""
     body, _, selection = method.partition(":")
     score, _, kind = body.partition("/")
+    if "+" in score:  # a sum of two scorers: each must take the candidates alone
+        first, _, second = score.partition("+")
+        if first not in COMBINED_FIRST or second not in WARP_SCORES:
+            raise UserError(f"method {method!r}: a sum of scorers is <{' | '.join(COMBINED_FIRST)}>+<"
+                            f"{' | '.join(WARP_SCORES)}> (a learned scorer and a warp scorer), not {score!r}")
+        try:
+            parts = [parse_method(f"{part}/{kind}" + (f":{selection}" if selection else "")) for part in (first, second)]
+        except UserError as e:
+            raise UserError(f"method {method!r}: each scorer of a sum must take its candidates and selection: {e}") from None
+        return Method(score, parts[0].candidates, parts[0].k, parts[0].posterior)
     k = 0
     for prefix in ("prior", "top", "mix"):
         if kind.startswith(prefix) and kind[len(prefix):].isdigit():
@@ -177,19 +212,30 @@ class Plan:
     lattice_k: int = 9
     sigmas: tuple | None = None
     likelihood_weight: float | None = None
+    combine_weight: float | None = None  # a sum of two scorers': the second's weight
 
     @classmethod
     def build(cls, method: str, scorer: ScorerSettings, *, hfov_deg: float, lattice_k: int = 9,
-              sigmas: tuple | None = None, likelihood_weight: float | None = None) -> Plan:
+              sigmas: tuple | None = None, likelihood_weight: float | None = None,
+              combine_weight: float | None = None) -> Plan:
         parsed = parse_method(method)
         if parsed.needs_sigmas and sigmas is None:
             raise UserError(f"method {method!r} needs Stage I's validation MAEs (the run's last validation)")
         return cls(parsed, scorer, float(hfov_deg), int(lattice_k),
                    None if sigmas is None else (float(sigmas[0]), float(sigmas[1])),
-                   None if likelihood_weight is None else float(likelihood_weight))
+                   None if likelihood_weight is None else float(likelihood_weight),
+                   None if combine_weight is None or not parsed.combined else float(combine_weight))
 
     def with_weight(self, likelihood_weight: float) -> Plan:
         return dataclasses.replace(self, likelihood_weight=float(likelihood_weight))
+
+    def with_combine_weight(self, combine_weight: float) -> Plan:
+        return dataclasses.replace(self, combine_weight=float(combine_weight))
+
+    def part(self, i: int) -> Plan:
+        """A sum's i-th scorer alone over the same candidates (no posterior, no weights): its scores are the sum's
+        i-th term before standardising."""
+        return dataclasses.replace(self, method=self.method.part(i), likelihood_weight=None, combine_weight=None)
 
     def likelihood_only(self) -> Plan:
         """The same candidates and scorer, picked by the score alone, with every candidate scored in full: the scores
@@ -201,12 +247,24 @@ class Plan:
     def scores_key(self) -> tuple:
         """Plans of equal keys give equal scores on the same pairs (they differ in the pick alone)."""
         return (self.method._replace(posterior=False), self.scorer, self.hfov_deg, self.lattice_k, self.sigmas,
-                self.likelihood_weight if self.prior_in_scores else None)
+                self.likelihood_weight if self.prior_in_scores else None, self.combine_weight)
 
     @property
     def prior_in_scores(self) -> bool:
         """Whether the scores themselves depend on the prior (the posterior's pruning), not the pick alone."""
         return self.method.posterior and self.method.score == "denoise" and self.scorer.prune_keep > 0
+
+
+def standardized(scores: np.ndarray) -> np.ndarray:
+    """Each pair's scores (N, K) less their mean, over their standard deviation (over its finite scores; +inf, a
+    pruned candidate, stays +inf): the terms of a sum of two scorers, whose scales differ by orders of magnitude and
+    from pair to pair."""
+    scores = np.asarray(scores, np.float32)
+    finite = np.isfinite(scores)
+    count = np.maximum(finite.sum(axis=1, keepdims=True), 1)
+    mean = np.where(finite, scores, 0.0).sum(axis=1, keepdims=True) / count
+    std = np.sqrt(np.where(finite, (scores - mean) ** 2, 0.0).sum(axis=1, keepdims=True) / count)
+    return np.where(finite, (scores - mean) / np.maximum(std, 1e-12), scores).astype(np.float32)
 
 
 def pair_keys(seed: int, ids) -> jax.Array:
@@ -304,6 +362,9 @@ class Pipeline:
         if plan.method.learned and world_params is None:
             raise UserError(f"method {plan_text(plan)!r} needs the "
                             f"{'world model' if plan.method.needs_world else 'verifier'}'s params")
+        if plan.method.combined and plan.combine_weight is None:
+            raise UserError(f"method {plan_text(plan)!r} needs the second scorer's combine_weight (refine-eval's choice "
+                            "on held-out buildings)")
         if plan.method.posterior and plan.likelihood_weight is None:
             raise UserError(f"method {plan_text(plan)!r} needs the posterior's likelihood_weight (refine-eval's choice "
                             "on held-out buildings)")
@@ -340,6 +401,8 @@ class Pipeline:
         # the warp scores the prior<K> and mix<K> sets are drawn with are part of their cost, once
         drawn_with = {"prior": "warp", "mix": MIX_SCORE}.get(method.candidates)
         extra_seconds = self.label_scores(pairs, drawn_with)[1] if drawn_with else 0.0
+        if method.combined:
+            return self._combined(pairs, candidates, log_prior, extra_seconds)
         if method.score == "prior":
             index = np.argmax(log_prior, axis=1)
             return Refined(candidates, log_prior, -log_prior, index, self._action(pairs, candidates, index),
@@ -368,6 +431,21 @@ class Pipeline:
         index = select(scores, log_prior if method.posterior else None, plan.likelihood_weight or 1.0)
         return Refined(candidates, log_prior, scores, index, self._action(pairs, candidates, index),
                        seconds + extra_seconds, shown)
+
+    def _combined(self, pairs: Pairs, candidates: np.ndarray, log_prior, drawn_seconds: float) -> Refined:
+        """A sum of two scorers: each scores the candidates alone (off the shared tables where it can), the sum is
+        `standardized(first) + combine_weight · standardized(second)`. Its seconds are both scorers', the warp scores
+        the set was drawn with counted once (each part's seconds hold them)."""
+        plan = self.plan
+        parts = [Pipeline(plan.part(i), self.world_params if i == 0 else None, batch_pairs=self.batch_pairs,
+                          progress=self.progress)(pairs) for i in (0, 1)]
+        candidates = parts[0].candidates  # the 211 labels of an /all set
+        if not np.array_equal(parts[1].candidates, candidates):
+            raise RuntimeError(f"{plan_text(plan)}: the two scorers were given different candidates")
+        scores = standardized(parts[0].scores) + plan.combine_weight * standardized(parts[1].scores)
+        index = select(scores, log_prior if plan.method.posterior else None, plan.likelihood_weight or 1.0)
+        seconds = parts[0].seconds_per_pair + parts[1].seconds_per_pair - drawn_seconds
+        return Refined(candidates, log_prior, scores, index, self._action(pairs, candidates, index), seconds, [])
 
     def label_scores(self, pairs: Pairs, score: str) -> tuple[np.ndarray, float]:
         """An every-label scorer's scores (N, 211) of the 211 labels under this plan's field of view (and params, for

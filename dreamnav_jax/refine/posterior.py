@@ -59,17 +59,41 @@ def choose_likelihood_weight(scores: np.ndarray, log_prior: np.ndarray, candidat
     labelled pairs (held-out training buildings, never the test pairs): the most successes (SR polar), then the least
     mean polar error. scores, log_prior (N, K), candidates (N, K, 2), gt (N, 2). Returns (w, {"sr_polar",
     "mean_polar_error_m", "selector_accuracy"} of the pairs at w)."""
+    return choose_weight(lambda w: posterior_objective(np.asarray(scores), log_prior, w), candidates, gt, weights)
+
+
+# the second scorer's weights a sum of two scorers chooses among (`refine.pipeline.standardized` terms; 0: the first
+# alone, 100: nearly the second alone)
+COMBINE_WEIGHTS = (0.0, *(float(w) for w in np.logspace(-2, 2, 17)))
+
+
+def choose_combine_weight(first: np.ndarray, second: np.ndarray, candidates: np.ndarray, gt: np.ndarray,
+                          weights=COMBINE_WEIGHTS) -> tuple[float, dict]:
+    """The weight λ of a sum of two scorers, `standardized(first) + λ · standardized(second)` (scores (N, K) each,
+    lower is better), that does best on labelled pairs of held-out training buildings, picked by the sum alone (a
+    posterior's weight is chosen after it, on the sum). Returns (λ, its figures there, as `choose_weight`)."""
+    from dreamnav_jax.refine.pipeline import standardized
+
+    first, second = standardized(first), standardized(second)
+    return choose_weight(lambda w: first + w * second, candidates, gt, weights)
+
+
+def choose_weight(objective, candidates: np.ndarray, gt: np.ndarray, weights) -> tuple[float, dict]:
+    """The w of `weights` whose `objective(w)` (N, K) (the least is picked) does best on labelled pairs: the most
+    successes (SR polar), then the least mean polar error; of a run of equally good weights, its middle (in log
+    terms), not an end. candidates (N, K, 2), gt (N, 2). Returns (w, {"sr_polar", "mean_polar_error_m",
+    "selector_accuracy"} of the pairs at w)."""
     errors = candidate_errors(candidates, gt)
     results = []
     for w in weights:
-        picked = errors[np.arange(len(gt)), select(scores, log_prior, w)]
+        picked = errors[np.arange(len(gt)), select(objective(w))]
         stats = {"sr_polar": float(np.mean(picked < metrics.SUCCESS_RADIUS_M)),
                  "mean_polar_error_m": float(np.mean(picked)),
                  "selector_accuracy": selection_figures(errors, picked)["selector_accuracy"]}
         results.append(((stats["sr_polar"], -round(stats["mean_polar_error_m"], 6)), float(w), stats))
     best_key = max(key for key, _, _ in results)
     tied = [(w, stats) for key, w, stats in results if key == best_key]
-    # a few held-out pairs leave a range of weights equally good: its middle (in log terms), not an end of it
+    # a few held-out pairs leave a range of weights equally good: its middle, not an end of it
     return tied[len(tied) // 2]
 
 
@@ -110,14 +134,21 @@ def stage_one_log_prior(kind: str, fns, params, source, rows, batch_size: int, c
 
 def heldout_choices(methods: list, parsed: dict, extra: dict, heldout: dict) -> dict:
     """The choices made on the held-out buildings' pairs, each with the figures it was chosen by: every posterior
-    row's weight (`extra`: each row's record), predict's default method (`heldout`: each method's figures there) and
-    K of each top<K> and mix<K> group. `parsed`: each method's `pipeline.Method`."""
+    row's weight and every sum of two scorers' second weight (`extra`: each row's record), predict's default method
+    (`heldout`: each method's figures there) and K of each top<K> and mix<K> group. `parsed`: each method's
+    `pipeline.Method`."""
     from dreamnav_jax.refine.fidelity import HELDOUT
 
-    choices = {f"likelihood_weight {m}": {"value": extra[f"Stage I + {m}"]["likelihood_weight"], "chosen_on": HELDOUT,
-                                          "figures": {k.removeprefix("val_"): v for k, v in
-                                                      extra[f"Stage I + {m}"].items() if k.startswith("val_")}}
-               for m in methods if parsed[m].posterior}
+    choices = {}
+    for m in methods:
+        row = extra[f"Stage I + {m}"]
+        if parsed[m].combined:
+            choices[f"combine_weight {m}"] = {"value": row["combine_weight"], "chosen_on": HELDOUT,
+                                              "figures": row["combine_figures"]}
+        if parsed[m].posterior:
+            choices[f"likelihood_weight {m}"] = {"value": row["likelihood_weight"], "chosen_on": HELDOUT,
+                                                 "figures": {k.removeprefix("val_"): v for k, v in row.items()
+                                                             if k.startswith("val_")}}
     if heldout:
         choices["predict_method"] = {"value": best_on_heldout(heldout), "chosen_on": HELDOUT, "figures": heldout}
         groups: dict[str, dict] = {}  # the top<K> (or mix<K>) rows of one scorer and selection, by K

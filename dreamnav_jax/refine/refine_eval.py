@@ -13,7 +13,9 @@ the labels (`prior`: its lattice head, or a Gaussian around its regression): "to
 "prior<K>", those plus the geometric estimate snapped to the lattice and the warp's best label, and "mix<K>", its
 ceil(K/2) most probable and the gain warp's best of the rest). The scorer
 "prior" picks the candidate the prior likes best; a method ending in ":posterior" picks the least
-w · score − log prior, w chosen on `val_pairs` pairs of the training split's held-out buildings. For each row:
+w · score − log prior, w chosen on `val_pairs` pairs of the training split's held-out buildings; a sum of two
+scorers ("denoise+warp-gain/mix54", `refine.pipeline`) has its second scorer's weight chosen on the same pairs. For
+each row:
 the benchmark's metrics (beside Stage I, its prediction snapped to the label lattice, and the geometric
 baseline), the selector's accuracy (how often it picked the candidate nearest the truth),
 how often the truth was among the candidates, and paired bootstrap intervals of the differences to
@@ -45,6 +47,7 @@ from dreamnav_jax.refine.posterior import (
     PRIORS,
     best_on_heldout,
     candidate_errors,
+    choose_combine_weight,
     choose_likelihood_weight,
     heldout_choices,
     resolve_prior,
@@ -124,7 +127,7 @@ class RefineEvalConfig:
             for option in options:
                 dataclasses.replace(ScorerSettings.of(self), **{field: option}).check(
                     f"RefineEvalConfig.choose_settings {field}")
-        if any(parse_method(m).score == "verify" for m in self.methods) and (self.verifier is None
+        if any(parse_method(m).needs_verifier for m in self.methods) and (self.verifier is None
                                                                               or not self.verifier_workdir):
             raise UserError("RefineEvalConfig: a 'verify/...' method needs the verifier's run (verifier and "
                             "verifier_workdir)")
@@ -227,7 +230,8 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
         return PairSet(name, data_index, pair_rows, labels, frames, pairs, tables_key)
 
     test = pair_set(config.split, data, data.index, rows, gt, source_frame)
-    needs_val = config.choose_on_heldout or bool(config.choose_settings) or any(m.posterior for m in parsed.values())
+    needs_val = config.choose_on_heldout or bool(config.choose_settings) or any(m.posterior or m.combined
+                                                                                 for m in parsed.values())
     val = None
     if needs_val:  # the posterior's weight is chosen on the held-out training buildings
         val_data = load_data(coarse_config, progress=progress, features=True, feature_size_px=feature_size_px)
@@ -254,7 +258,7 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
 
     def run(pair_set: PairSet, plan: Plan, images: int = 0) -> Refined:
         key_ = (pair_set.name, plan.scores_key)
-        params = verifier_params if plan.method.score == "verify" else world_params
+        params = verifier_params if plan.method.needs_verifier else world_params
         pipeline = Pipeline(plan, params, batch_pairs=config.batch_pairs,
                             progress=f"on {pair_set.name}" if progress else None)
         if key_ in kept and not images:
@@ -287,6 +291,11 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
                           sigmas=sigmas)
         name = f"Stage I + {method}"
         extra[name] = {}
+        if plan.method.combined:  # the second scorer's weight, on the held-out buildings' pairs, by the sum alone
+            first, second = (run(val, plan.part(i)) for i in (0, 1))
+            weight, figures = choose_combine_weight(first.scores, second.scores, first.candidates, val.gt)
+            plan = plan.with_combine_weight(weight)
+            extra[name].update(combine_weight=weight, combine_figures={**figures, "pairs": len(val)})
         if plan.method.posterior:  # the weight, on the held-out buildings' pairs scored in full
             on_val = run(val, plan.likelihood_only())
             weight, val_stats = choose_likelihood_weight(on_val.scores, on_val.log_prior, on_val.candidates, val.gt)
@@ -334,7 +343,7 @@ def _scorer_params(config: RefineEvalConfig, world_config, parsed: dict):
     needs_world = any(m.needs_world for m in parsed.values())
     world_params = load_world_params(world_config, config.world_workdir) if needs_world else None
     verifier_params = None
-    if any(m.score == "verify" for m in parsed.values()):
+    if any(m.needs_verifier for m in parsed.values()):
         from dreamnav_jax.refine.verifier import load_verifier
 
         verifier_config = dataclasses.replace(config.verifier, data_root=config.data_root)

@@ -113,6 +113,10 @@ def format_report(result: dict) -> str:
                 f"[{ci['mae_heading_deg'][0]:+.1f}, {ci['mae_heading_deg'][1]:+.1f}]"
                 f"  [{ci['mae_range_m'][0]:+.1f}, {ci['mae_range_m'][1]:+.1f}]"
                 f"  [{100 * ci['sr_polar'][0]:+.1f}, {100 * ci['sr_polar'][1]:+.1f}]")
+        if "combine_weight" in row:
+            fig = row["combine_figures"]
+            line += (f"   second scorer x {row['combine_weight']:.3g} (on {fig['pairs']} held-out pairs: SR polar "
+                     f"{fig['sr_polar']:.1%})")
         if "likelihood_weight" in row:
             line += (f"   weight {row['likelihood_weight']:.3g} (on {row['val_pairs']} held-out pairs: SR polar "
                      f"{row['val_sr_polar']:.1%}, selector {row['val_selector_accuracy']:.1%})")
