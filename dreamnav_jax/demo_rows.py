@@ -72,7 +72,7 @@ REFINE_ROWS = (("imagine/grid", STAGE_II_ROW, "paper"),
                ("denoise/mix54:posterior", "(c') + geometry-aware denoise x mix 54, posterior", "posterior"),
                ("verify/mix54:posterior", "(c') + verifier x mix 54, posterior", "posterior"),
                # the two scorers that lead the mix 54 rows, summed (`refine.pipeline.standardized` terms, the gain
-               # warp's weight chosen on held-out buildings): parallax fools the warp, blur the world model
+               # warp's weight chosen on held-out buildings): whether the warp breaks the world model's wrong picks
                ("denoise+warp-gain/mix54", "(c') + denoise + warp-gain x mix 54", "posterior"),
                ("denoise+warp-gain/mix54:posterior", "(c') + denoise + warp-gain x mix 54, posterior", "posterior"))
 
@@ -104,7 +104,8 @@ def subset_predictions(experiment, workdir: Path, split: str, rows: np.ndarray) 
 def servo_choice_config(servo_config, choices: dict):
     """The servo config with the refine policy chosen on held-out buildings (refine-eval's `choices`): the method of
     the most held-out successes among those servo runs (`servo.parse_policy`), with refine-eval's chosen scorer
-    settings and, for a posterior, its weight (for a sum of two scorers, the second's too). Returns (config, the choice's record or None when none can run)."""
+    settings and, for a posterior, its weight (for a sum of two scorers, the second's too). Returns (config, the
+    choice's record or None when none can run)."""
     from dreamnav_jax.errors import UserError
     from dreamnav_jax.refine.fidelity import HELDOUT
     from dreamnav_jax.refine.pipeline import ScorerSettings

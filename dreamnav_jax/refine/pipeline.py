@@ -22,9 +22,9 @@ Methods are "<scorer>/<candidates>[:posterior]":
       weight go into the first round too, so the prior can keep a candidate the likelihood alone would prune.
 A scorer may be a sum of two, "<first>+<warp scorer>" (e.g. "denoise+warp-gain/mix54"): each pair's two score vectors
 standardised over its candidates (`standardized`), the second scaled by `combine_weight` (chosen on held-out
-buildings, `refine.posterior.choose_combine_weight`), added. Where the plane's warp is wrong (parallax, light) and
-where the world model is (its blur), they are wrong on different candidates. With pruning, the first scorer prunes
-alone (its own two rounds, without the prior); a pruned candidate's sum is +inf.
+buildings, `refine.posterior.choose_combine_weight`), added: it helps only where the two are wrong on different
+pairs (on the harder world's mix 54 rows they are not: the README). With pruning, the first scorer prunes alone (its
+own two rounds, without the prior) and rescores its candidates; a pruned candidate's sum is +inf.
 """
 
 from __future__ import annotations
@@ -402,7 +402,7 @@ class Pipeline:
         drawn_with = {"prior": "warp", "mix": MIX_SCORE}.get(method.candidates)
         extra_seconds = self.label_scores(pairs, drawn_with)[1] if drawn_with else 0.0
         if method.combined:
-            return self._combined(pairs, candidates, log_prior, extra_seconds)
+            return self._combined(pairs, log_prior, extra_seconds)
         if method.score == "prior":
             index = np.argmax(log_prior, axis=1)
             return Refined(candidates, log_prior, -log_prior, index, self._action(pairs, candidates, index),
@@ -432,14 +432,14 @@ class Pipeline:
         return Refined(candidates, log_prior, scores, index, self._action(pairs, candidates, index),
                        seconds + extra_seconds, shown)
 
-    def _combined(self, pairs: Pairs, candidates: np.ndarray, log_prior, drawn_seconds: float) -> Refined:
+    def _combined(self, pairs: Pairs, log_prior, drawn_seconds: float) -> Refined:
         """A sum of two scorers: each scores the candidates alone (off the shared tables where it can), the sum is
         `standardized(first) + combine_weight · standardized(second)`. Its seconds are both scorers', the warp scores
         the set was drawn with counted once (each part's seconds hold them)."""
         plan = self.plan
         parts = [Pipeline(plan.part(i), self.world_params if i == 0 else None, batch_pairs=self.batch_pairs,
                           progress=self.progress)(pairs) for i in (0, 1)]
-        candidates = parts[0].candidates  # the 211 labels of an /all set
+        candidates = parts[0].candidates  # the set's, or the 211 labels of an /all set
         if not np.array_equal(parts[1].candidates, candidates):
             raise RuntimeError(f"{plan_text(plan)}: the two scorers were given different candidates")
         scores = standardized(parts[0].scores) + plan.combine_weight * standardized(parts[1].scores)

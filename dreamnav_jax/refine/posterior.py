@@ -80,8 +80,8 @@ def choose_combine_weight(first: np.ndarray, second: np.ndarray, candidates: np.
 
 def choose_weight(objective, candidates: np.ndarray, gt: np.ndarray, weights) -> tuple[float, dict]:
     """The w of `weights` whose `objective(w)` (N, K) (the least is picked) does best on labelled pairs: the most
-    successes (SR polar), then the least mean polar error; of a run of equally good weights, its middle (in log
-    terms), not an end. candidates (N, K, 2), gt (N, 2). Returns (w, {"sr_polar", "mean_polar_error_m",
+    successes (SR polar), then the least mean polar error; of a run of equally good weights, the middle one in
+    `weights`' order, not an end. candidates (N, K, 2), gt (N, 2). Returns (w, {"sr_polar", "mean_polar_error_m",
     "selector_accuracy"} of the pairs at w)."""
     errors = candidate_errors(candidates, gt)
     results = []
