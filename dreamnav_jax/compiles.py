@@ -66,13 +66,11 @@ def enable_cache() -> Path | None:
     return directory
 
 
-# LLVM's optimisation level for XLA's CPU code, where compiling matters more than the code's speed (the QUICK demo).
-# XLA's convolutions and matrix products call prebuilt library kernels, so the level changes only the fused
-# elementwise loops LLVM compiles: at 0 a compile-bound test took 98 s instead of 183 s, a training-bound one 239 s
-# either way (measured from an empty cache). The full demo keeps XLA's default (3), whose numbers the README quotes.
-# The suite keeps it too: at 0 it took 47.5 min instead of 63.5, but its models train to other last digits there and
-# two tests fail (a camera fit 1.2 degrees off on its 2-building world, 0.84 at level 3; a pick within rounding of
-# its runner-up).
+# LLVM's optimisation level for XLA's CPU code, where compiling matters more than the code's speed (the suite, the
+# QUICK demo). XLA's convolutions and matrix products call prebuilt library kernels, so the level changes only the
+# fused elementwise loops LLVM compiles: at 0 a compile-bound test took 98 s instead of 183 s, a training-bound one
+# 239 s either way (measured from an empty cache). The full demo keeps XLA's default (3), whose numbers the README
+# quotes. A model trained at 0 trains to other last digits: the suite's tests hold at either level (tests/conftest.py).
 FAST_COMPILE_FLAG = "--xla_backend_optimization_level=0"
 
 

@@ -10,6 +10,10 @@ from dreamnav_jax.synth import layout
 
 # the suite's fixtures of one shape, its two workers and a rerun share compiled programs, as the commands do
 compiles.enable_cache()
+# the suite compiles more than it computes: LLVM's level 0 for XLA's CPU code (`compiles.FAST_COMPILE_FLAG`; the suite
+# took 47.5 min instead of 63.5 from an empty cache at stop 43), unless XLA_FLAGS name a level. Set before JAX's
+# backend starts; the tests' subprocesses inherit it (`parallel_runs.cpu_env`).
+compiles.fast_compiles()
 
 
 def noise_frames(seed: int, size_px: int = 16) -> dict[int, np.ndarray]:

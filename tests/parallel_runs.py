@@ -15,11 +15,17 @@ import numpy as np
 
 
 def cpu_env(**extra) -> dict:
-    """The environment of a run's subprocess: this one's, without its XLA, JAX and DREAMNAV settings, on the CPU."""
+    """The environment of a run's subprocess: this one's, without its XLA, JAX and DREAMNAV settings, on the CPU, at
+    the compile level of this process (`compiles.fast_compiles`, which conftest sets)."""
     import os
 
+    from dreamnav_jax import compiles
+
     env = {k: v for k, v in os.environ.items() if not k.startswith(("XLA_", "JAX_", "DREAMNAV_"))}
-    return {**env, "JAX_PLATFORMS": "cpu", **extra}
+    env = {**env, "JAX_PLATFORMS": "cpu", **extra}
+    if compiles.FAST_COMPILE_FLAG in os.environ.get("XLA_FLAGS", "").split():
+        compiles.fast_compiles(env)
+    return env
 
 
 def make_root(root: Path) -> Path:

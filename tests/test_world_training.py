@@ -454,22 +454,20 @@ def test_refine_eval_servo_and_predict_give_one_pair_the_same_candidates_scores_
             return scores, atol
         return np.where(kept, weight * scores - mine.log_prior[i], np.inf), weight * atol
 
-    def lead(i):  # how many tolerances the best candidate leads the runner-up by, in the worse of the two rows
-        leads = []
-        for method in methods:
-            values, atol = objective(f"Stage I + {method}", i)
-            best, runner_up = np.sort(values)[:2]
-            leads.append((runner_up - best) / atol)
-        return min(leads)
+    def lead(name, i):  # how many tolerances the best candidate leads the runner-up by
+        values, atol = objective(name, i)
+        best, runner_up = np.sort(values)[:2]
+        return (runner_up - best) / atol
 
-    # the pair whose picks rounding cannot swap (an untrained head's prior is nearly flat), the padded batch's if it can
-    i = max(range(len(result["rows"])), key=lambda j: (lead(j) > 2, j))
-    row = result["rows"][i]
-    key = pair_keys(config.seed, [row])[0]
-    src = image_files.load_image(index.image_path(int(index.image_a[row])))
-    tgt = image_files.load_image(index.image_path(int(index.image_b[row])))
     for method in methods:
         name = f"Stage I + {method}"
+        # per method, the pair whose pick rounding cannot swap, the padded batch's if it can: one pair for all three
+        # methods had too small a lead in one of them when the models trained to other last digits (LLVM's level 0)
+        i = max(range(len(result["rows"])), key=lambda j: (lead(name, j) > 2, j))
+        row = result["rows"][i]
+        key = pair_keys(config.seed, [row])[0]
+        src = image_files.load_image(index.image_path(int(index.image_a[row])))
+        tgt = image_files.load_image(index.image_path(int(index.image_b[row])))
         mine, weight = result["refined"][name], result["table"][name].get("likelihood_weight")
         servo_config = ServoConfig(name="servo", data_root=str(root), coarse=coarse, coarse_workdir=str(tmp_path / "coarse"),
                                    world=world_cfg, world_workdir=str(world_dir), policies=(f"stage1+{method}",),

@@ -22,9 +22,9 @@ from dreamnav_jax import sharding
 from dreamnav_jax.coarse.train import (
     TrainConfig,
     feature_size_of_run,
-    lattice_log_probs,
     load_data,
     load_trained,
+    predict_and_lattice_rows,
     predict_rows,
 )
 from dreamnav_jax.data import loader
@@ -93,12 +93,13 @@ def evaluate(config: TrainConfig, workdir: str | Path, split: str = "val", *, pr
     dp = sharding.DataParallel(config.parallel, config.batch_size)  # every device of this host splits the batches
     params = dp.place_state({"params": params})["params"]
     source = loader.PairSource(index, data.images, data.features)
-    pred = predict_rows(fns, params, source, np.arange(len(index)), config.batch_size, dp)
+    if fns.lattice_logprobs is None:
+        pred = predict_rows(fns, params, source, np.arange(len(index)), config.batch_size, dp)
+    else:
+        pred, argmax, stats = lattice_head_rows(fns, params, source, index, config.batch_size, dp)
     result = report(config.name, workdir, split, index, pred) if sharding.is_main_process() else None
-    if fns.lattice_logprobs is not None:
-        argmax, stats = lattice_head_rows(fns, params, source, index, config.batch_size, dp)
-        if sharding.is_main_process():
-            report_lattice(config.name, workdir, split, index, argmax, stats)
+    if fns.lattice_logprobs is not None and sharding.is_main_process():
+        report_lattice(config.name, workdir, split, index, argmax, stats)
     sharding.sync("eval-coarse: written")
     return result
 
@@ -106,25 +107,27 @@ def evaluate(config: TrainConfig, workdir: str | Path, split: str = "val", *, pr
 LATTICE_CHUNK_ROWS = 65_536  # the head's (rows, 211) log-probabilities held at a time: 55 MB, not 2.3 GB for 2.77 M pairs
 
 
-def lattice_head_rows(fns, params, source, index, batch_size: int, dp=None) -> tuple[np.ndarray, dict | None]:
-    """The lattice head over every pair of a split, `LATTICE_CHUNK_ROWS` at a time: (its argmax label index (N,),
-    `metrics.lattice_pair_stats` of the pairs on the lattice, or None for an unlabelled split)."""
+def lattice_head_rows(fns, params, source, index, batch_size: int,
+                      dp=None) -> tuple[np.ndarray, np.ndarray, dict | None]:
+    """Both heads over every pair of a split in one pass, `LATTICE_CHUNK_ROWS` at a time: (the regression's
+    predictions (N, 2), the lattice head's argmax label index (N,), `metrics.lattice_pair_stats` of the pairs on the
+    lattice, or None for an unlabelled split)."""
     try:
         gt, _ = dataset.load_labels(index)
         truth = np.asarray(geometry.label_index(gt[:, 0], gt[:, 1]))
     except DataError:
         truth = None
-    argmax = np.zeros(len(index), np.int32)
+    pred, argmax = np.zeros((len(index), 2), np.float32), np.zeros(len(index), np.int32)
     parts = []
     for start in range(0, len(index), LATTICE_CHUNK_ROWS):
         rows = np.arange(start, min(start + LATTICE_CHUNK_ROWS, len(index)))
-        log_probs = lattice_log_probs(fns, params, source, rows, batch_size, dp)
+        pred[rows], log_probs = predict_and_lattice_rows(fns, params, source, rows, batch_size, dp)
         argmax[rows] = np.argmax(log_probs, axis=1)
         if truth is not None:
             parts.append(metrics.lattice_pair_stats(log_probs, truth[rows]))
     stats = None if truth is None else {k: np.concatenate([p[k] for p in parts]) if parts else np.zeros(0)
                                         for k in ("rank", "truth_log_prob", "confidence", "correct")}
-    return argmax, stats
+    return pred, argmax, stats
 
 
 def report_lattice(name: str, workdir: Path, split: str, index, argmax: np.ndarray, stats: dict | None) -> dict | None:

@@ -142,6 +142,10 @@ class CoarseFunctions(NamedTuple):
     train_step: Callable  # (params, opt_state, batch, key) -> (params, opt_state, metrics)
     # (params, batch) -> log-probabilities (B, 211) over `geometry.legal_step_differences`; None without the head
     lattice_logprobs: Callable | None = None
+    # (params, batch) -> (predictions (B, 2) of (heading_deg, range_m), log-probabilities (B, 211)): both heads from
+    # one forward, where an evaluation wants both (a dual-cue pass is mostly its matching and splatting); None
+    # without the head
+    predict_and_lattice: Callable | None = None
 
 
 def make_functions(config: CoarseConfig, graphdef, optimizer: optax.GradientTransformation,
@@ -188,4 +192,12 @@ def make_functions(config: CoarseConfig, graphdef, optimizer: optax.GradientTran
     def lattice_logprobs(params, batch):
         return jax.nn.log_softmax(forward(params, batch)[:, OUTPUTS:], axis=-1)
 
-    return CoarseFunctions(predict, train_step, lattice_logprobs if config.lattice_weight > 0 else None)
+    @jax.jit
+    def predict_and_lattice(params, batch):
+        outputs = forward(params, batch)
+        return (jnp.stack(outputs_to_pose(config, outputs), axis=1),
+                jax.nn.log_softmax(outputs[:, OUTPUTS:], axis=-1))
+
+    if config.lattice_weight == 0:
+        return CoarseFunctions(predict, train_step)
+    return CoarseFunctions(predict, train_step, lattice_logprobs, predict_and_lattice)

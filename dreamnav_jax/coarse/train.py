@@ -118,8 +118,9 @@ def init_state(config: TrainConfig, *, pretrained: bool = False):
 
 def _forward_rows(fn, params, source: loader.PairSource, rows, batch_size: int, dp: sharding.DataParallel | None,
                   key):
-    """fn(params, batch) → (B, ...) over `rows` of a source, in batches, padding dropped: (N, ...). `key` names fn
-    in the data-parallel cache of compiled forwards (one that stays the same from call to call)."""
+    """fn(params, batch) → (B, ...), or a tuple of such arrays, over `rows` of a source, in batches, padding dropped:
+    (N, ...) (a tuple of them). `key` names fn in the data-parallel cache of compiled forwards (one that stays the
+    same from call to call)."""
     out = []
     forward = None if dp is None else dp.forward(lambda p, batch, _: fn(p, batch), key=key)
     for batch in loader.eval_batches(source, batch_size, rows):
@@ -129,8 +130,10 @@ def _forward_rows(fn, params, source: loader.PairSource, rows, batch_size: int, 
             value = fn(params, {k: jnp.asarray(v) for k, v in batch.items()})
         else:
             value = forward(params, dp.place_full_batch(batch), None)
-        out.append(np.asarray(value)[keep])
-    return np.concatenate(out) if out else None
+        out.append(tuple(np.asarray(v)[keep] for v in value) if isinstance(value, tuple) else np.asarray(value)[keep])
+    if not out:
+        return None
+    return tuple(map(np.concatenate, zip(*out))) if isinstance(out[0], tuple) else np.concatenate(out)
 
 
 def predict_rows(fns, params, source: loader.PairSource, rows, batch_size: int, dp: sharding.DataParallel | None = None):
@@ -151,14 +154,24 @@ def lattice_log_probs(fns, params, source: loader.PairSource, rows, batch_size: 
     return np.zeros((0, 211), np.float32) if out is None else out
 
 
+def predict_and_lattice_rows(fns, params, source: loader.PairSource, rows, batch_size: int,
+                             dp: sharding.DataParallel | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """`predict_rows` and `lattice_log_probs` of a run with the lattice head in one pass over the cues: (predictions
+    (N, 2), log-probabilities (N, 211))."""
+    if fns.predict_and_lattice is None:
+        raise UserError("this Stage I run has no lattice head (CoarseConfig.lattice_weight = 0)")
+    out = _forward_rows(fns.predict_and_lattice, params, source, rows, batch_size, dp,
+                        ("predict_and_lattice", fns.predict_and_lattice))
+    return (np.zeros((0, 2)), np.zeros((0, 211), np.float32)) if out is None else out
+
+
 def validate(fns, params, data: Data, rows, batch_size: int, dp: sharding.DataParallel | None = None) -> dict:
     source = loader.PairSource(data.val, data.images, data.features)
-    pred = predict_rows(fns, params, source, rows, batch_size, dp)
     gt = np.stack([data.val.heading_deg[rows], data.val.range_m[rows]], 1)
-    result = metrics.summarize(pred, gt, data.val.frame_a[rows])
-    if fns.lattice_logprobs is not None:
-        result.update(metrics.lattice_summary(lattice_log_probs(fns, params, source, rows, batch_size, dp), gt))
-    return result
+    if fns.lattice_logprobs is None:
+        return metrics.summarize(predict_rows(fns, params, source, rows, batch_size, dp), gt, data.val.frame_a[rows])
+    pred, log_probs = predict_and_lattice_rows(fns, params, source, rows, batch_size, dp)
+    return {**metrics.summarize(pred, gt, data.val.frame_a[rows]), **metrics.lattice_summary(log_probs, gt)}
 
 
 # what a resumed run may change: how long it trains, where the data lives, how often it logs and saves
