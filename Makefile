@@ -38,7 +38,8 @@ test: install
 # OpenBLAS's Prescott kernels (jnp.linalg.inv runs scipy's OpenBLAS, which picks its kernels by the CPU whatever
 # XLA's flags say). A tolerance tighter than the float32 error of its paths fails here before it fails on a
 # user's machine; tools/tolerance_margins.py then lists the comparisons nearest their tolerance. x86-64 only (the
-# flags name x86 instruction sets). NUMERICS_VARIANTS=isa runs one.
+# flags name x86 instruction sets; conftest adds LLVM's level 0 to them, as to the suite's). NUMERICS_VARIANTS=isa
+# runs one.
 NUMERICS_VARIANTS ?= isa fastmath
 NUMERICS_OPENBLAS ?= Prescott
 NUMERICS_DIR      ?= runs/test-numerics
