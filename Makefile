@@ -38,8 +38,8 @@ test: install
 # OpenBLAS's Prescott kernels (jnp.linalg.inv runs scipy's OpenBLAS, which picks its kernels by the CPU whatever
 # XLA's flags say). A tolerance tighter than the float32 error of its paths fails here before it fails on a
 # user's machine; tools/tolerance_margins.py then lists the comparisons nearest their tolerance. x86-64 only (the
-# flags name x86 instruction sets; conftest adds LLVM's level 0 to them, as to the suite's). NUMERICS_VARIANTS=isa
-# runs one.
+# flags name x86 instruction sets). "isa" compiles at LLVM's level 3, as users' commands do; "fastmath" at the
+# suite's level 0 (conftest adds it where no level is named). NUMERICS_VARIANTS=isa runs one.
 NUMERICS_VARIANTS ?= isa fastmath
 NUMERICS_OPENBLAS ?= Prescott
 NUMERICS_DIR      ?= runs/test-numerics
@@ -47,7 +47,7 @@ test-numerics: install
 	@rm -rf $(NUMERICS_DIR); failed=""; \
 	for variant in $(NUMERICS_VARIANTS); do \
 	  case $$variant in \
-	    isa) flags="--xla_cpu_max_isa=SSE4_2 --xla_cpu_use_fusion_emitters=false" ;; \
+	    isa) flags="--xla_cpu_max_isa=SSE4_2 --xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=3" ;; \
 	    fastmath) flags="--xla_cpu_max_isa=SSE4_2 --xla_cpu_enable_fast_math=true" ;; \
 	    *) echo "make test-numerics: NUMERICS_VARIANTS holds '$$variant', not isa or fastmath"; exit 2 ;; \
 	  esac; \

@@ -70,7 +70,8 @@ def enable_cache() -> Path | None:
 # QUICK demo). XLA's convolutions and matrix products call prebuilt library kernels, so the level changes only the
 # fused elementwise loops LLVM compiles: at 0 a compile-bound test took 98 s instead of 183 s, a training-bound one
 # 239 s either way (measured from an empty cache). The full demo keeps XLA's default (3), whose numbers the README
-# quotes. A model trained at 0 trains to other last digits: the suite's tests hold at either level (tests/conftest.py).
+# quotes. A model trained at 0 trains to other last digits: the suite runs at 0 (tests/conftest.py), and `make
+# test-numerics`' "isa" variant at 3, the level users' commands run at.
 FAST_COMPILE_FLAG = "--xla_backend_optimization_level=0"
 
 

@@ -10,9 +10,9 @@ from dreamnav_jax.synth import layout
 
 # the suite's fixtures of one shape, its two workers and a rerun share compiled programs, as the commands do
 compiles.enable_cache()
-# the suite compiles more than it computes: LLVM's level 0 for XLA's CPU code (`compiles.FAST_COMPILE_FLAG`; the suite
-# took 47.5 min instead of 63.5 from an empty cache at stop 43), unless XLA_FLAGS name a level. Set before JAX's
-# backend starts; the tests' subprocesses inherit it (`parallel_runs.cpu_env`).
+# the suite compiles more than it computes: LLVM's level 0 for XLA's CPU code (`compiles.FAST_COMPILE_FLAG`; a
+# compile-bound test 148 s instead of 278 s at XLA's default, README "make test"), unless XLA_FLAGS name a level.
+# Set before JAX's backend starts; the tests' subprocesses get it too (`parallel_runs.cpu_env`).
 compiles.fast_compiles()
 
 

@@ -57,7 +57,7 @@ def test_the_camera_is_fitted_and_recorded_beside_the_renderers(finished):
     assert {"hfov_deg", "distance_model", "true_hfov_deg", "true_distance_model", "pitch_fit_deg"} <= set(fit)
     # the harder world's 54 deg camera, never told to the fit, from 64 px views of two small buildings: about 2,000
     # SIFT matches of little precision, so the fit is coarse here (50.8 deg measured; within 0.1 deg at the demo's
-    # 256 px, and within 1 deg at 64 px on a larger campus: test_synth, test_fov)
+    # 256 px, and within 1.1 deg at 96 px on two larger buildings: test_synth; the fit's arithmetic: test_fov)
     assert fit["true_hfov_deg"] == 54.0 and abs(fit["hfov_deg"] - 54.0) < 5.0, fit["hfov_deg"]
     assert fit["matches"] >= 32 and "not identifiable" in fit["distance_model"] and world["world"] == config.world
 

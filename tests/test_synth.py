@@ -299,7 +299,7 @@ def test_the_fit_recovers_a_cameras_field_of_view_from_a_harder_worlds_training_
     """The renderer's camera (50°, the distance read as the altitude), never told to the fit, recovered from labelled
     pairs of the harder world (towers, tall trees, auto exposure, pose noise); the warp with the fitted camera is the
     warp with the true one. The epipolar fit is not pulled low by the towers' parallax (the photometric fit it
-    replaced was 2.1° low here and on the demo's harder world at 54°).
+    replaced was 2.1° low on this world at 64 px and on the demo's harder world at 54°).
 
     At this scale (2 buildings, 96 px, 512 pairs) the fit is coarser than at the demo's (within 0.1° at 256 px on 8):
     measured 51.05° at XLA's default compile level and 50.84° at LLVM's level 0, 49.83° without the pose noise, and

@@ -241,12 +241,24 @@ def test_a_lattice_head_run_validates_and_reports_its_head(tiny_root, tmp_path, 
     evaluate(config, tmp_path, "val", progress=False)
     metrics_lattice = json.loads((tmp_path / "metrics-val-lattice.json").read_text())
     assert metrics_lattice["lattice_n"] == metrics_lattice["n"] > 0
+    # both heads come from one pass: the regression's predictions are what its own forward predicts
+    from dreamnav_jax.coarse.train import load_trained, predict_rows
+    from dreamnav_jax.data.loader import PairSource
+
+    data = load_data(config, progress=False)
+    fns, params = load_trained(config, tmp_path, data.feature_size_px)
+    alone = predict_rows(fns, params, PairSource(data.val, data.images, data.features), np.arange(len(data.val)),
+                         config.batch_size)
+    stored_pass = lambda: np.stack(predictions.align(  # noqa: E731
+        predictions.load_predictions(tmp_path / "predictions-val.npz"), data.val), 1)
+    np.testing.assert_allclose(stored_pass(), alone, atol=1e-3)  # degrees and metres: float32 rounding, no more
     from dreamnav_jax.coarse import evaluate as evaluate_module  # the real split's size: the head in chunks
 
     monkeypatch.setattr(evaluate_module, "LATTICE_CHUNK_ROWS", 7)
     evaluate(config, tmp_path, "val", progress=False)
     chunked = json.loads((tmp_path / "metrics-val-lattice.json").read_text())
     assert chunked == pytest.approx(metrics_lattice, rel=1e-6) and metrics_lattice["n"] > 7
+    np.testing.assert_allclose(stored_pass(), alone, atol=1e-3)
     assert_drawn_figure(tmp_path / "reliability-val.png")
     stored = np.load(tmp_path / "predictions-val-lattice.npz")
     argmax = geometry.label_index(stored["heading_deg"], stored["range_m"])
