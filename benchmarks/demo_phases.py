@@ -5,8 +5,9 @@ XLA; `dreamnav_jax.compiles`), the rest (computing, reading, writing), and the c
 
 Each variant runs the demo from nothing (its own new folder: data rendered, every model trained) in a fresh process:
 "off" without the persistent compilation cache, "cold" with an empty one, "warm" with the one "cold" filled (a
-second demo on this machine, or a rerun after `make clean-demo`), "cold-o3" with an empty one of its own and XLA's
-default LLVM level (QUICK compiles at level 0: `compiles.fast_compiles`; the full demo keeps the default). Ratios
+second demo on this machine, or a rerun after `make clean-demo`), "cold-o0" with an empty one of its own and
+LLVM's level 0 (`compiles.fast_compiles`, the suite's level; the demo keeps XLA's default: at 0, QUICK compiled 3.2
+min less and computed 15.6 min more, 1.62x slower in all, at 82fd50f). Ratios
 are against the first variant of the same run (these machines are shared and noisy), and the demo's tables, less their timings, are compared with its. `--full` runs the full demo instead of QUICK (over an hour per variant on 2 cores).
 """
 
@@ -19,14 +20,16 @@ import tempfile
 import time
 from pathlib import Path
 
-CACHE_OF = {"off": None, "cold": "cache", "warm": "cache", "cold-o3": "cache-o3"}
+CACHE_OF = {"off": None, "cold": "cache", "warm": "cache", "cold-o0": "cache-o0"}
 
 
 def run(variant: str, scratch: Path, full: bool) -> dict:
     out = scratch / f"demo-{variant}"
     env = dict(os.environ, DREAMNAV_COMPILE_CACHE=str(scratch / CACHE_OF[variant]) if CACHE_OF[variant] else "off")
-    if variant == "cold-o3":
-        env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_backend_optimization_level=3".strip()
+    if variant == "cold-o0":
+        from dreamnav_jax import compiles
+
+        compiles.fast_compiles(env)
     command = [sys.executable, "-m", "dreamnav_jax", "demo", "--out", str(out), "--quiet", *([] if full else ["--quick"])]
     started = time.perf_counter()
     subprocess.run(command, env=env, check=True, stdout=subprocess.DEVNULL)

@@ -369,10 +369,6 @@ def cmd_demo(args) -> int:
 
     from dreamnav_jax.demo import DemoConfig, make_demo_data, run_demo
 
-    if args.quick:  # a toy run compiles far more than it computes (`compiles.fast_compiles`); before any JAX work
-        from dreamnav_jax import compiles
-
-        compiles.fast_compiles()
     config = DemoConfig.quick_config() if args.quick else DemoConfig()
     if args.world_preset is not None or args.world:
         from dreamnav_jax.synth.capture import parse_world_options

@@ -66,11 +66,12 @@ def enable_cache() -> Path | None:
     return directory
 
 
-# LLVM's optimisation level for XLA's CPU code, where compiling matters more than the code's speed (the suite, the
-# QUICK demo). XLA's convolutions and matrix products call prebuilt library kernels, so the level changes only the
-# fused elementwise loops LLVM compiles: at 0 a compile-bound test took 98 s instead of 183 s, a training-bound one
-# 239 s either way (measured from an empty cache). The full demo keeps XLA's default (3), whose numbers the README
-# quotes. A model trained at 0 trains to other last digits: the suite runs at 0 (tests/conftest.py), and `make
+# LLVM's optimisation level for XLA's CPU code, where compiling matters more than the code's speed (the suite).
+# XLA's convolutions and matrix products call prebuilt library kernels, so the level changes only the fused
+# elementwise loops LLVM compiles: at 0 a compile-bound test took 98 s instead of 183 s, a training-bound one 239 s
+# either way (measured from an empty cache). Elementwise-heavy work pays: QUICK's rendering took 337 s instead of 75
+# and its Stage I evaluation (matching, RANSAC, splatting) 339 instead of 120, so the demo, QUICK included, keeps
+# XLA's default (3). A model trained at 0 trains to other last digits: the suite runs at 0 (tests/conftest.py), and `make
 # test-numerics`' "isa" variant at 3, the level users' commands run at.
 FAST_COMPILE_FLAG = "--xla_backend_optimization_level=0"
 

@@ -41,18 +41,17 @@ def test_demo_command_is_wired(monkeypatch):
     import os
 
     import dreamnav_jax.demo
-    from dreamnav_jax import compiles
-
-    monkeypatch.delenv("XLA_FLAGS", raising=False)  # restored after the test: QUICK sets it for this process
+    monkeypatch.delenv("XLA_FLAGS", raising=False)  # restored after the test (conftest sets level 0 for the suite)
     seen = {}
     monkeypatch.setattr(dreamnav_jax.demo, "run_demo",
                         lambda out, config, progress=True: seen.update(out=out, quick=config.quick))
     assert main(["demo", "--out", "somewhere", "--quiet"]) == 0
     assert str(seen["out"]) == "somewhere" and not seen["quick"]
-    assert "XLA_FLAGS" not in os.environ  # the full demo compiles at XLA's default level, whose numbers are quoted
+    assert "XLA_FLAGS" not in os.environ  # the demo compiles at XLA's default level, whose numbers are quoted
     assert main(["demo", "--quick", "--quiet"]) == 0
     assert str(seen["out"]) == "runs/demo-quick" and seen["quick"]  # its own folder: its toy runs stay apart
-    assert compiles.FAST_COMPILE_FLAG in os.environ["XLA_FLAGS"]  # a toy run: compiling is most of its time
+    # QUICK too: at LLVM's level 0 it compiled 3.2 min less but computed 15.6 min more (benchmarks/demo_phases.py)
+    assert "XLA_FLAGS" not in os.environ
     monkeypatch.setattr(dreamnav_jax.demo, "run_demo",
                         lambda out, config, progress=True: seen.update(world=config.world, options=config.world_options))
     assert main(["demo", "--out", "somewhere", "--quiet"]) == 0 and seen["world"] == "harder"  # the default
