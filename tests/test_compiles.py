@@ -87,8 +87,8 @@ def test_fast_compiles_adds_llvms_level_0_unless_the_flags_set_a_level_and_compu
     env = {"XLA_FLAGS": "--xla_backend_optimization_level=3"}
     compiles.fast_compiles(env)
     assert env["XLA_FLAGS"] == "--xla_backend_optimization_level=3"  # the user's level stands
-    # the same program at both levels: the same values to float32 rounding, each level its own cache entry (the suite's
-    # and QUICK's programs are never served to the full demo, nor its to them)
+    # the same program at both levels: the same values to float32 rounding, each level its own cache entry (the
+    # suite's programs are never served to the demo, QUICK included, nor the demo's to the suite)
     every = {compiles.ENV: str(tmp_path / "cache"), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
     default = run_program({**every, "XLA_FLAGS": "--xla_backend_optimization_level=3"})
     fast = run_program({**every, "XLA_FLAGS": compiles.FAST_COMPILE_FLAG})

@@ -24,7 +24,7 @@ def tiny_config() -> demo.DemoConfig:
         verifier_overrides=(*quick.verifier_overrides, *steps(2), "train_pairs=8", "val_pairs=4"),
         # eval-world compiles DDIM once per world model: the test gives it the geometry-aware one, on one split
         fidelity_models=("geometry",), fidelity_splits=("test_labelled",), fidelity_pairs=2, fidelity_loss_pairs=4,
-        # 8 held-out pairs to choose on, not 48: the choices' scoring took most of refine's 3.5 min here
+        # 8 held-out pairs to choose on, not 48: each choice scores them with every row (refine took 3.5 min at 48)
         refine_overrides=("pairs=4", "val_pairs=8", "ddim_steps=2", "denoise_draws=2", "bootstrap=50", "pictures=1",
                           "batch_pairs=4", "lattice_k=4"),
         # the servo's batch is refine's, so that its Stage II policies reuse refine's compiled functions

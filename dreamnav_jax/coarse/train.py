@@ -162,7 +162,7 @@ def predict_and_lattice_rows(fns, params, source: loader.PairSource, rows, batch
         raise UserError("this Stage I run has no lattice head (CoarseConfig.lattice_weight = 0)")
     out = _forward_rows(fns.predict_and_lattice, params, source, rows, batch_size, dp,
                         ("predict_and_lattice", fns.predict_and_lattice))
-    return (np.zeros((0, 2)), np.zeros((0, 211), np.float32)) if out is None else out
+    return (np.zeros((0, 2), np.float32), np.zeros((0, 211), np.float32)) if out is None else out
 
 
 def validate(fns, params, data: Data, rows, batch_size: int, dp: sharding.DataParallel | None = None) -> dict:
