@@ -76,6 +76,16 @@ def enable_cache() -> Path | None:
 FAST_COMPILE_FLAG = "--xla_backend_optimization_level=0"
 
 
+# XLA's default level (3) for the programs that compute far more than they compile, whatever level the process asks
+# for: rendering, Stage I's matching, RANSAC and splatting over a split's pairs (`CoarseFunctions.evaluation_options`)
+# and the geometric baseline's matching. Their loops are elementwise, where level 0 costs most, and each compiles once
+# per shape. On the demo test's tiny config at level 0 from an empty cache, it took the run from 1,274 s to 1,138
+# (rendering 49 s to 16, Stage I evaluation 295 to 197). The warp scorers and eval-world's warped views stay at the
+# process's level: there they compiled more than they saved (servo 54 s to 67, fidelity 68 to 77). jax takes the
+# options only on a top-level jit: `jax.jit(fn, compiler_options=compiles.COMPUTE_BOUND)`.
+COMPUTE_BOUND = {"xla_backend_optimization_level": 3}
+
+
 def fast_compiles(env: dict | None = None) -> None:
     """Adds `FAST_COMPILE_FLAG` to `env`'s `XLA_FLAGS` (default: this process's environment, which the processes it
     starts inherit) unless they set the level themselves. XLA reads its flags once, when JAX's backend starts: call

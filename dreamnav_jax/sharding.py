@@ -177,10 +177,10 @@ class DataParallel:
         return jax.jit(fn, in_shardings=(self.state_shardings, self.batch_sharding, self.replicated),
                        out_shardings=(self.state_shardings, self.replicated), donate_argnums=(0,))
 
-    def forward(self, fn: Callable, key: Any = None) -> Callable:
+    def forward(self, fn: Callable, key: Any = None, compiler_options: dict | None = None) -> Callable:
         """`fn(params, batch, extra) -> outputs` (evaluation) compiled with the params' shardings, the batch split
         over "data" and the outputs gathered whole onto every device, so `np.asarray` reads them on any process.
-        Compiled once per `key` (default: `fn` itself) for this placement's life."""
+        Compiled once per `key` (default: `fn` itself) for this placement's life, with XLA's `compiler_options`."""
         if self.state_shardings is None:
             raise RuntimeError("place_state() first")
         key = fn if key is None else key
@@ -188,7 +188,7 @@ class DataParallel:
             params = self.state_shardings.get("params", self.state_shardings) if isinstance(
                 self.state_shardings, dict) else self.state_shardings
             self._forwards[key] = jax.jit(fn, in_shardings=(params, self.batch_sharding, self.replicated),
-                                          out_shardings=self.replicated)
+                                          out_shardings=self.replicated, compiler_options=compiler_options)
         return self._forwards[key]
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -14,6 +16,33 @@ compiles.enable_cache()
 # compile-bound test 148 s instead of 278 s at XLA's default, README "make test"), unless XLA_FLAGS name a level.
 # Set before JAX's backend starts; the tests' subprocesses get it too (`parallel_runs.cpu_env`).
 compiles.fast_compiles()
+
+
+def _log_compiles(path: str) -> None:
+    """Appends one tab-separated line per JAX compile event to `path`: the test (pytest's current one), the function,
+    the event and its seconds. `DREAMNAV_COMPILE_LOG=FILE make test` says which tests compile what (README "make
+    test")."""
+    from jax import monitoring
+
+    def write(fun_name: str, event: str, seconds: float) -> None:
+        test = os.environ.get("PYTEST_CURRENT_TEST", "").rsplit(" ", 1)[0]
+        with open(path, "a") as f:  # the workers' lines are short appends, which do not interleave
+            f.write(f"{test}\t{fun_name}\t{event.rsplit('/', 1)[-1]}\t{seconds:.4f}\n")
+
+    def on_duration(event: str, seconds: float, fun_name: str = "", **_) -> None:
+        if event.startswith("/jax/core/compile/"):
+            write(fun_name, event, seconds)
+
+    def on_event(event: str, **_) -> None:
+        if event == "/jax/compilation_cache/cache_hits":  # the compile just logged was the cache's load
+            write("", event, 0.0)
+
+    monitoring.register_event_duration_secs_listener(on_duration)
+    monitoring.register_event_listener(on_event)
+
+
+if os.environ.get("DREAMNAV_COMPILE_LOG"):
+    _log_compiles(os.environ["DREAMNAV_COMPILE_LOG"])
 
 
 def noise_frames(seed: int, size_px: int = 16) -> dict[int, np.ndarray]:

@@ -69,9 +69,11 @@ class GeometricBaseline:
 def pair_matcher(ratio: float):
     import jax
 
+    from dreamnav_jax import compiles
     from dreamnav_jax.coarse.cues import match_mutual_nn
 
-    return jax.jit(jax.vmap(lambda da, va, db, vb: match_mutual_nn(da, va, db, vb, ratio=ratio)))
+    return jax.jit(jax.vmap(lambda da, va, db, vb: match_mutual_nn(da, va, db, vb, ratio=ratio)),
+                   compiler_options=compiles.COMPUTE_BOUND)
 
 
 def predict_features(baseline: GeometricBaseline, cue_config, kp_a, desc_a, valid_a, kp_b, desc_b, valid_b):

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
-from dreamnav_jax import optim
+from dreamnav_jax import compiles, optim
 from dreamnav_jax.coarse import cues, losses
 from dreamnav_jax.config import derive
 from dreamnav_jax.data.images import to_signed_unit
@@ -146,6 +146,9 @@ class CoarseFunctions(NamedTuple):
     # one forward, where an evaluation wants both (a dual-cue pass is mostly its matching and splatting); None
     # without the head
     predict_and_lattice: Callable | None = None
+    # the compiler options of an evaluation over many pairs (`train.predict_rows`), which jits these functions inside
+    # its own top-level program (jax takes options only there): `compiles.COMPUTE_BOUND` for the dual-cue input
+    evaluation_options: dict | None = None
 
 
 def make_functions(config: CoarseConfig, graphdef, optimizer: optax.GradientTransformation,
@@ -198,6 +201,8 @@ def make_functions(config: CoarseConfig, graphdef, optimizer: optax.GradientTran
         return (jnp.stack(outputs_to_pose(config, outputs), axis=1),
                 jax.nn.log_softmax(outputs[:, OUTPUTS:], axis=-1))
 
+    # a dual-cue forward is mostly matching, RANSAC and splatting, and an evaluation runs it over thousands of pairs
+    options = None if config.inputs == "rgb_pair" else compiles.COMPUTE_BOUND
     if config.lattice_weight == 0:
-        return CoarseFunctions(predict, train_step)
-    return CoarseFunctions(predict, train_step, lattice_logprobs, predict_and_lattice)
+        return CoarseFunctions(predict, train_step, evaluation_options=options)
+    return CoarseFunctions(predict, train_step, lattice_logprobs, predict_and_lattice, options)

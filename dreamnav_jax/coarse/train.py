@@ -116,18 +116,31 @@ def init_state(config: TrainConfig, *, pretrained: bool = False):
     return graphdef, params, optimizer, optimizer.init(params)
 
 
+# the top-level programs of `_forward_rows` without data parallelism, by key, as `DataParallel.forward` keeps its own
+_FORWARDS: dict = {}
+_MAX_FORWARDS = 16
+
+
 def _forward_rows(fn, params, source: loader.PairSource, rows, batch_size: int, dp: sharding.DataParallel | None,
-                  key):
+                  key, compiler_options: dict | None = None):
     """fn(params, batch) → (B, ...), or a tuple of such arrays, over `rows` of a source, in batches, padding dropped:
-    (N, ...) (a tuple of them). `key` names fn in the data-parallel cache of compiled forwards (one that stays the
+    (N, ...) (a tuple of them). fn runs inside one top-level jit, compiled with XLA's `compiler_options`
+    (`CoarseFunctions.evaluation_options`); `key` names it in the cache of compiled forwards (one that stays the
     same from call to call)."""
     out = []
-    forward = None if dp is None else dp.forward(lambda p, batch, _: fn(p, batch), key=key)
+    if dp is None:
+        forward = _FORWARDS.get(key)
+        if forward is None:
+            while len(_FORWARDS) >= _MAX_FORWARDS:  # a long session builds many models: let the oldest go
+                _FORWARDS.pop(next(iter(_FORWARDS)))
+            forward = _FORWARDS[key] = jax.jit(fn, compiler_options=compiler_options)
+    else:
+        forward = dp.forward(lambda p, batch, _: fn(p, batch), key=key, compiler_options=compiler_options)
     for batch in loader.eval_batches(source, batch_size, rows):
         keep = batch.pop("weight") > 0
         batch.pop("row", None)
         if dp is None:
-            value = fn(params, {k: jnp.asarray(v) for k, v in batch.items()})
+            value = forward(params, {k: jnp.asarray(v) for k, v in batch.items()})
         else:
             value = forward(params, dp.place_full_batch(batch), None)
         out.append(tuple(np.asarray(v)[keep] for v in value) if isinstance(value, tuple) else np.asarray(value)[keep])
@@ -140,7 +153,7 @@ def predict_rows(fns, params, source: loader.PairSource, rows, batch_size: int, 
     """Predictions (N, 2) of (heading_deg, range_m) for `rows` of a source, padding dropped. With `dp` (whose state
     holds `params`) each batch is split over its devices and the predictions gathered on every process."""
     out = _forward_rows(lambda p, batch: jnp.stack(fns.predict(p, batch), axis=1), params, source, rows, batch_size,
-                        dp, ("predict", fns.predict))
+                        dp, ("predict", fns.predict), fns.evaluation_options)
     return np.zeros((0, 2)) if out is None else out
 
 
@@ -150,7 +163,8 @@ def lattice_log_probs(fns, params, source: loader.PairSource, rows, batch_size: 
     source (a run with `CoarseConfig.lattice_weight > 0`)."""
     if fns.lattice_logprobs is None:
         raise UserError("this Stage I run has no lattice head (CoarseConfig.lattice_weight = 0)")
-    out = _forward_rows(fns.lattice_logprobs, params, source, rows, batch_size, dp, ("lattice", fns.lattice_logprobs))
+    out = _forward_rows(fns.lattice_logprobs, params, source, rows, batch_size, dp, ("lattice", fns.lattice_logprobs),
+                        fns.evaluation_options)
     return np.zeros((0, 211), np.float32) if out is None else out
 
 
@@ -161,7 +175,7 @@ def predict_and_lattice_rows(fns, params, source: loader.PairSource, rows, batch
     if fns.predict_and_lattice is None:
         raise UserError("this Stage I run has no lattice head (CoarseConfig.lattice_weight = 0)")
     out = _forward_rows(fns.predict_and_lattice, params, source, rows, batch_size, dp,
-                        ("predict_and_lattice", fns.predict_and_lattice))
+                        ("predict_and_lattice", fns.predict_and_lattice), fns.evaluation_options)
     return (np.zeros((0, 2), np.float32), np.zeros((0, 211), np.float32)) if out is None else out
 
 
