@@ -214,25 +214,24 @@ def render(scene: Scene, position, world_from_camera, *, size_px: int = 256, hfo
 def render_orbit(scene: Scene, azimuth_deg, distance_m, *, size_px: int = 256, supersample: int = 1, capture=None):
     """Images (B, size_px, size_px, 3) of orbit states (B,), aimed at the target, seen by the camera of `capture`
     (`synth.capture.Capture`: field of view, pitch, distance model; default the protocol's). One top-level program per
-    camera and size (call `render` inside your own jit)."""
+    camera and size, compiled at `compiles.COMPUTE_BOUND` (jit `render` in your own programs)."""
     from dreamnav_jax.synth.capture import Capture
 
     capture = Capture() if capture is None else capture
-    camera = (float(capture.hfov_deg), float(capture.pitch_deg), capture.distance_model)
-    return _render_orbit(scene, jnp.asarray(azimuth_deg, jnp.float32), jnp.asarray(distance_m, jnp.float32),
-                         size_px=size_px, supersample=supersample, camera=camera)
+    # the poses outside the compiled program, as they always were: inside it, XLA's fusion moves their last digits
+    # and so a few rays' hits (0.4 % of the pixels' bytes)
+    position, rotation = geometry.camera_pose(jnp.asarray(azimuth_deg, jnp.float32),
+                                              jnp.asarray(distance_m, jnp.float32), **capture.camera())
+    return _render_poses(scene, position, rotation, size_px=size_px, supersample=supersample,
+                         hfov_deg=float(capture.hfov_deg))
 
 
 # a ray caster computes far more than it compiles: XLA's default level even in a process that compiles at level 0
-@functools.partial(jax.jit, static_argnames=("size_px", "supersample", "camera"),
+@functools.partial(jax.jit, static_argnames=("size_px", "supersample", "hfov_deg"),
                    compiler_options=compiles.COMPUTE_BOUND)
-def _render_orbit(scene: Scene, azimuth_deg, distance_m, *, size_px: int, supersample: int, camera: tuple):
-    hfov_deg, pitch_deg, distance_model = camera
-    position, rotation = geometry.camera_pose(azimuth_deg, distance_m, pitch_deg=pitch_deg,
-                                              distance_model=distance_model)
-    batched = jax.vmap(functools.partial(render, size_px=size_px, supersample=supersample, hfov_deg=hfov_deg),
-                       in_axes=(None, 0, 0))
-    return batched(scene, position, rotation)
+def _render_poses(scene: Scene, position, rotation, *, size_px: int, supersample: int, hfov_deg: float):
+    return jax.vmap(functools.partial(render, size_px=size_px, supersample=supersample, hfov_deg=hfov_deg),
+                    in_axes=(None, 0, 0))(scene, position, rotation)
 
 
 def to_uint8(image) -> np.ndarray:
