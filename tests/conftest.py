@@ -14,7 +14,8 @@ from dreamnav_jax.synth import layout
 compiles.enable_cache()
 # the suite compiles more than it computes: LLVM's level 0 for XLA's CPU code (`compiles.FAST_COMPILE_FLAG`; a
 # compile-bound test 148 s instead of 278 s at XLA's default, README "make test"), unless XLA_FLAGS name a level.
-# Set before JAX's backend starts; the tests' subprocesses get it too (`parallel_runs.cpu_env`).
+# Set before JAX's backend starts; the tests' subprocesses get it too (`parallel_runs.cpu_env`). The programs that
+# compute more than they compile keep XLA's default level whatever the process's (`compiles.COMPUTE_BOUND`).
 compiles.fast_compiles()
 
 

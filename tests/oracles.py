@@ -84,3 +84,15 @@ def assert_drawn_figure(path, *, min_coloured_px: int = 50) -> np.ndarray:
     coloured = int(np.sum(chroma > 40))
     assert coloured >= min_coloured_px, f"{path} holds {coloured} coloured pixels: nothing was drawn on its axes"
     return pixels
+
+
+def jitted_refine():
+    """`refine.inference.refine` jitted with its settings static (its docstring's recipe), for a test's reference
+    call: one compiled program, where the eager call dispatches, and at the suite's start compiles, each of its
+    hundreds of operations one at a time (875 in one test)."""
+    import jax
+
+    from dreamnav_jax.refine.inference import refine
+
+    return jax.jit(refine, static_argnames=("score", "steps", "eta", "draws", "t_range", "return_images", "hfov_deg",
+                                            "space", "bidirectional", "prune_keep", "prune_draws"))

@@ -94,3 +94,43 @@ def test_fast_compiles_adds_llvms_level_0_unless_the_flags_set_a_level_and_compu
     fast = run_program({**every, "XLA_FLAGS": compiles.FAST_COMPILE_FLAG})
     assert fast["totals"]["cache_hits"] == 0 < fast["totals"]["compiles"]
     np.testing.assert_allclose(fast["y"], default["y"], rtol=8 * EPS32)
+
+
+# the orbit renderer's program (a `compiles.COMPUTE_BOUND` one) and the public `render` vmapped, on the same poses
+# (the first process writes them: made eagerly, they take the process's level's digits), in a process of its own;
+# and `render_orbit` from the orbit states: a digest of each one's bytes
+RENDER = """
+import functools, hashlib, json, os, sys
+import jax, jax.numpy as jnp, numpy as np
+from dreamnav_jax.pairuav import geometry
+from dreamnav_jax.synth import render as renderer, world
+from dreamnav_jax.synth.scene import SceneConfig, generate_scene
+scene = world.to_device(generate_scene(3, config=SceneConfig(extent_m=128)))
+azimuth, distance = np.linspace(0, 300, 6).astype(np.float32), np.linspace(40, 120, 6).astype(np.float32)
+if not os.path.exists(sys.argv[1]):
+    np.savez(sys.argv[1], *map(np.asarray, geometry.camera_pose(jnp.asarray(azimuth), jnp.asarray(distance))))
+poses = np.load(sys.argv[1])
+position, rotation = jnp.asarray(poses["arr_0"]), jnp.asarray(poses["arr_1"])
+digest = lambda images: hashlib.sha256(np.asarray(images).tobytes()).hexdigest()
+program = renderer._render_poses(scene, position, rotation, size_px=32, supersample=1, hfov_deg=60.0)
+plain = jax.vmap(functools.partial(renderer.render, size_px=32), in_axes=(None, 0, 0))(scene, position, rotation)
+orbit = renderer.render_orbit(scene, azimuth, distance, size_px=32)
+print(json.dumps({"program": digest(program), "plain": digest(plain), "orbit": digest(orbit)}))
+"""
+
+
+def test_a_compute_bound_program_compiles_at_xlas_default_level_in_a_level_0_process(tmp_path):
+    """The renderer's program at level 3 in the suite's level-0 process: the bytes of a level-3 process on the same
+    poses. And `render_orbit` computes what the public `render` computes at the same level (its poses made outside
+    the program, as `render`'s caller makes them: inside, fusion moved 0.4 % of the pixels' bytes)."""
+    def run(flags):
+        env = {**os.environ, compiles.ENV: "off", "XLA_FLAGS": flags}
+        done = subprocess.run([sys.executable, "-c", RENDER, str(tmp_path / "poses.npz")], env=env,
+                              capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-2000:]
+        return json.loads(done.stdout.splitlines()[-1])
+
+    default = run("--xla_backend_optimization_level=3")
+    fast = run(compiles.FAST_COMPILE_FLAG)
+    assert default["program"] == default["plain"] == default["orbit"]
+    assert fast["program"] == default["program"]

@@ -23,6 +23,7 @@ from dreamnav_jax.synth import render, world
 from dreamnav_jax.synth.scene import SceneConfig, generate_scene
 
 from numerics import EPS32, assert_same_pick
+from oracles import jitted_refine
 
 PX = 16  # images; the VAE's factor 2 gives 8x8 latents
 
@@ -247,8 +248,8 @@ def test_the_bidirectional_score_is_symmetric_under_swapping_the_pair(params, pa
     forward = np.asarray(run(src[0], tgt[0], candidates))
     backward = np.asarray(run(tgt[0], src[0], -candidates))
     np.testing.assert_allclose(forward, backward, rtol=1e-5)
-    one_way = lambda s, t, c: np.asarray(refine(params, s, t, candidates=c, key=jax.random.key(2),  # noqa: E731
-                                                score="denoise", draws=3, space=space).scores)
+    one_way = lambda s, t, c: np.asarray(jitted_refine()(params, s, t, candidates=c, key=jax.random.key(2),  # noqa: E731
+                                                         score="denoise", draws=3, space=space).scores)
     # the two directions' errors under the same draws: the target's given the source, the source's given the target
     np.testing.assert_allclose(forward, one_way(src[0], tgt[0], candidates) + one_way(tgt[0], src[0], -candidates),
                                rtol=1e-5)
@@ -259,8 +260,9 @@ def test_pruning_in_rounds_keeps_the_choice_of_scoring_everything(params, pairs)
     src, tgt, _ = pairs
     candidates = jnp.asarray(geometry_labels()[np.arange(0, 211, 21)])  # 11 candidates
     key = jax.random.key(9)
-    every = refine(params, src[1], tgt[1], candidates=candidates, key=key, score="denoise", draws=6, space="x0")
-    pruned = refine(params, src[1], tgt[1], candidates=candidates, key=key, score="denoise", draws=3, space="x0",
+    scored = jitted_refine()
+    every = scored(params, src[1], tgt[1], candidates=candidates, key=key, score="denoise", draws=6, space="x0")
+    pruned = scored(params, src[1], tgt[1], candidates=candidates, key=key, score="denoise", draws=3, space="x0",
                     prune_keep=4, prune_draws=3)
     every_scores, pruned_scores = np.asarray(every.scores), np.asarray(pruned.scores)
     kept = np.isfinite(pruned_scores)
@@ -271,9 +273,9 @@ def test_pruning_in_rounds_keeps_the_choice_of_scoring_everything(params, pairs)
     worst = np.argsort(every_scores)[-4:]
     prior = jnp.full(11, -1e3, jnp.float32).at[worst].set(0.0)
     with_prior = dict(log_prior=prior, likelihood_weight=1.0)
-    every = refine(params, src[1], tgt[1], candidates=candidates, key=key, score="denoise", draws=6, space="x0",
+    every = scored(params, src[1], tgt[1], candidates=candidates, key=key, score="denoise", draws=6, space="x0",
                    **with_prior)
-    pruned = refine(params, src[1], tgt[1], candidates=candidates, key=key, score="denoise", draws=3, space="x0",
+    pruned = scored(params, src[1], tgt[1], candidates=candidates, key=key, score="denoise", draws=3, space="x0",
                     prune_keep=4, prune_draws=3, **with_prior)
     np.testing.assert_array_equal(np.flatnonzero(np.isfinite(np.asarray(pruned.scores))), np.sort(worst))
     assert int(pruned.index) == int(every.index) == int(worst[np.argmin(every_scores[worst])])
@@ -408,10 +410,11 @@ def test_denoise_rows_over_labels_share_one_table_and_score_as_refine_does(param
                                                      + extra)
     # every row's scores are `refine`'s of all the pair's labels scored together (one shape: padded to the most)
     most = max(len(s) for s in needed)
+    reference = jitted_refine()
     for i in range(3):
         union = sorted(needed[i]) + [sorted(needed[i])[-1]] * (most - len(needed[i]))
-        direct = np.asarray(refine(params, src[i], tgt[i], candidates=jnp.asarray(lattice_labels_of(union)),
-                                   key=shared.keys[i], score="denoise", draws=2, space="x0").scores)
+        direct = np.asarray(reference(params, src[i], tgt[i], candidates=jnp.asarray(lattice_labels_of(union)),
+                                      key=shared.keys[i], score="denoise", draws=2, space="x0").scores)
         for method, out in rows.items():
             np.testing.assert_allclose(out.scores[i], direct[[union.index(j) for j in
                                                                geometry_lattice_index(out.candidates[i])]], rtol=1e-5)
@@ -423,8 +426,8 @@ def test_denoise_rows_over_labels_share_one_table_and_score_as_refine_does(param
     out = Pipeline(Plan.build("denoise/top7", pruned, hfov_deg=60.0), params, batch_pairs=2)(shared)
     assert len(shared.denoise_scores) == 1 and [c for _, c in scored[before:]] == out.candidates.tolist()
     for i in range(3):
-        direct = refine(params, src[i], tgt[i], candidates=jnp.asarray(out.candidates[i]), key=shared.keys[i],
-                        score="denoise", draws=1, space="x0", prune_keep=2, prune_draws=1)
+        direct = reference(params, src[i], tgt[i], candidates=jnp.asarray(out.candidates[i]), key=shared.keys[i],
+                           score="denoise", draws=1, space="x0", prune_keep=2, prune_draws=1)
         np.testing.assert_allclose(out.scores[i], np.asarray(direct.scores), rtol=1e-5)
         assert np.isfinite(out.scores[i]).sum() == 2
 

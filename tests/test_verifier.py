@@ -4,6 +4,7 @@ are refused by name."""
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -16,6 +17,8 @@ from dreamnav_jax.refine.inference import refine, refine_over_lattice
 from dreamnav_jax.refine.pipeline import Pairs, Pipeline, Plan, ScorerSettings, pair_keys
 from dreamnav_jax.synth import world
 from dreamnav_jax.synth.scene import SceneConfig
+
+from oracles import jitted_refine
 
 PX = 32
 
@@ -69,11 +72,14 @@ def test_refine_and_the_pipeline_score_with_the_verifier_as_it_scores_itself(roo
     images = image_cache(index, PX, progress=False)
     rows = splits.sample_moving_pairs(index, 2, 0)
     src, tgt = jnp.asarray(images[index.image_a[rows]]), jnp.asarray(images[index.image_b[rows]])
-    every = refine_over_lattice(src, tgt, hfov_deg=hfov, score="verify", params=params)
-    direct = verifier.verifier_scores(params, to_signed_unit(src[0]), to_signed_unit(tgt[0]), hfov_deg=hfov)
+    # jitted, as every caller runs them: eagerly, each of their operations compiles on its own
+    every = jax.jit(refine_over_lattice, static_argnames=("hfov_deg", "score"))(src, tgt, hfov_deg=hfov, score="verify",
+                                                                             params=params)
+    direct = jax.jit(verifier.verifier_scores, static_argnames="hfov_deg")(params, to_signed_unit(src[0]),
+                                                                           to_signed_unit(tgt[0]), hfov_deg=hfov)
     np.testing.assert_allclose(np.asarray(every.scores[0]), np.asarray(direct), rtol=1e-5, atol=1e-5)
     some = jnp.asarray(warp.lattice_labels()[::10])
-    picked = refine(params, src, tgt, candidates=some, score="verify", hfov_deg=hfov)
+    picked = jitted_refine()(params, src, tgt, candidates=some, score="verify", hfov_deg=hfov)
     np.testing.assert_allclose(np.asarray(picked.scores), np.asarray(every.scores)[:, ::10], rtol=1e-4, atol=1e-4)
 
     pairs = Pairs(images, index.image_a[rows], index.image_b[rows], np.zeros((2, 2), np.float32), pair_keys(0, rows))
