@@ -3,6 +3,7 @@ files the package only reads. The benchmarks import them too (`sys.path` gains `
 
 from __future__ import annotations
 
+import functools
 import os
 
 import numpy as np
@@ -86,10 +87,11 @@ def assert_drawn_figure(path, *, min_coloured_px: int = 50) -> np.ndarray:
     return pixels
 
 
+@functools.cache
 def jitted_refine():
-    """`refine.inference.refine` jitted with its settings static (its docstring's recipe), for a test's reference
-    call: one compiled program, where the eager call dispatches, and at the suite's start compiles, each of its
-    hundreds of operations one at a time (875 in one test)."""
+    """`refine.inference.refine` jitted with its settings static (its docstring's recipe), one wrapper per process so
+    that every test's reference calls of one shape share a program: called eagerly, it dispatches, and in a fresh
+    process compiles, each of its hundreds of operations one at a time (875 in one test)."""
     import jax
 
     from dreamnav_jax.refine.inference import refine
