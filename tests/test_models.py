@@ -10,6 +10,7 @@ from flax import nnx
 
 from dreamnav_jax.errors import UserError
 from dreamnav_jax.models import resnet, vit
+from dreamnav_jax.models.convert import abstract_module
 
 from oracles import export_big_vision_npz
 
@@ -23,7 +24,7 @@ def test_vit_shapes_and_zero_head():
     np.testing.assert_array_equal(np.asarray(out), 0.0)  # zero-initialised head
     for variant in ("Ti", "S"):
         width = vit.VARIANTS[variant][0]
-        m = nnx.eval_shape(lambda: vit.ViT(vit.ViTConfig(variant=variant, image_px=224, in_channels=5, outputs=3), nnx.Rngs(0)))
+        m = abstract_module(lambda rngs: vit.ViT(vit.ViTConfig(variant=variant, image_px=224, in_channels=5, outputs=3), rngs))
         assert m.pos_embedding.shape == (1, 196, width)
 
 
@@ -105,7 +106,7 @@ def test_published_augreg_layouts_map_onto_our_vit_s_and_b():
     for name, variant in (("S/16", "S"), ("B/16", "B")):
         width = vit.VARIANTS[variant][0]
         config = vit.ViTConfig(variant=variant, image_px=224, patch_px=16, in_channels=5, outputs=3)
-        flat = nnx.to_flat_state(nnx.state(nnx.eval_shape(lambda: vit.ViT(config, nnx.Rngs(0))), nnx.Param))
+        flat = nnx.to_flat_state(nnx.state(abstract_module(lambda rngs: vit.ViT(config, rngs)), nnx.Param))
         ours = {vit.big_vision_name(k): tuple(v.get_value().shape) for k, v in flat}
         theirs = {vit.from_vit_jax_name(k): tuple(shape) for k, shape in manifest[name].items()}
         assert len(theirs) == len(manifest[name]) == len(ours) == 200

@@ -57,8 +57,9 @@ def outputs():
 
 
 def abstract(build):
-    """A module with no values yet (`nnx.eval_shape`): the reference files fill every parameter."""
-    return nnx.eval_shape(build)
+    """A module with no values yet (`convert.abstract_module` of `build(rngs)`): the reference files fill every
+    parameter."""
+    return convert.abstract_module(build)
 
 
 def initialised(shapes, seed: int = 0):
@@ -80,9 +81,9 @@ def compiled(module, method: str = "__call__", **static):
 def models():
     """Our tiny VAE, UNet and ControlNet with the reference weights (diffusers layout), and their reports."""
     uc = unet_config(RECORD["unet"]["config"])
-    vae = abstract(lambda: VAE(vae_config(RECORD["vae"]["config"]), nnx.Rngs(0)))
-    unet = abstract(lambda: UNet(uc, nnx.Rngs(1)))
-    controlnet = abstract(lambda: ControlNet(uc, controlnet_config(RECORD["controlnet"]["config"]), nnx.Rngs(2)))
+    vae = abstract(lambda rngs: VAE(vae_config(RECORD["vae"]["config"]), rngs))
+    unet = abstract(lambda rngs: UNet(uc, rngs))
+    controlnet = abstract(lambda rngs: ControlNet(uc, controlnet_config(RECORD["controlnet"]["config"]), rngs))
     reports = {kind: convert.load_weights(model, FIXTURES / f"tiny_{kind}.safetensors", kind=kind)
                for kind, model in (("vae", vae), ("unet", unet), ("controlnet", controlnet))}
     return {"vae": vae, "unet": unet, "controlnet": controlnet, "reports": reports}
@@ -171,8 +172,8 @@ def test_the_original_single_file_layout_loads_the_same_weights(models, tmp_path
              "alphas_cumprod": np.ones(1000, np.float32)}
     single = ldm_file(tmp_path, ("unet", "vae"), extra)
     uc = unet_config(RECORD["unet"]["config"])
-    for kind, fresh in (("unet", abstract(lambda: UNet(uc, nnx.Rngs(5)))),
-                        ("vae", abstract(lambda: VAE(vae_config(RECORD["vae"]["config"]), nnx.Rngs(6))))):
+    for kind, fresh in (("unet", abstract(lambda rngs: UNet(uc, rngs))),
+                        ("vae", abstract(lambda rngs: VAE(vae_config(RECORD["vae"]["config"]), rngs)))):
         report = convert.load_weights(fresh, single, kind=kind)
         assert report["layout"] == "ldm" and report["prefix"] == convert.LDM_PREFIXES[kind]
         theirs, ours = params_of(models[kind]), params_of(fresh)
@@ -180,7 +181,7 @@ def test_the_original_single_file_layout_loads_the_same_weights(models, tmp_path
         for name in ours:
             np.testing.assert_array_equal(ours[name], theirs[name], err_msg=name)
     controlnet_file = ldm_file(tmp_path, ("controlnet",))
-    fresh = abstract(lambda: ControlNet(uc, controlnet_config(RECORD["controlnet"]["config"]), nnx.Rngs(7)))
+    fresh = abstract(lambda rngs: ControlNet(uc, controlnet_config(RECORD["controlnet"]["config"]), rngs))
     assert convert.load_weights(fresh, controlnet_file, kind="controlnet")["prefix"] == "control_model."
     theirs = params_of(models["controlnet"])
     assert all(np.array_equal(v, theirs[k]) for k, v in params_of(fresh).items())
@@ -197,7 +198,7 @@ def test_old_vae_attention_names_and_bfloat16_load(models, tmp_path, outputs):
     assert any(".query." in k for k in renamed)
     path = tmp_path / "old.safetensors"
     save_file(renamed, str(path))
-    vae = abstract(lambda: VAE(vae_config(RECORD["vae"]["config"]), nnx.Rngs(9)))
+    vae = abstract(lambda rngs: VAE(vae_config(RECORD["vae"]["config"]), rngs))
     convert.load_weights(vae, path, kind="vae")
     theirs = params_of(models["vae"])
     assert all(np.array_equal(v, theirs[k]) for k, v in params_of(vae).items())
@@ -214,7 +215,7 @@ def test_old_vae_attention_names_and_bfloat16_load(models, tmp_path, outputs):
 
 def test_a_model_of_other_sizes_is_refused_unless_the_difference_is_named(tmp_path):
     reference = dict(RECORD["unet"]["config"], cross_attention_dim=16)  # pose tokens narrower than the file's 32
-    shapes = abstract(lambda: UNet(unet_config(reference), nnx.Rngs(3)))
+    shapes = abstract(lambda rngs: UNet(unet_config(reference), rngs))
     unet = initialised(shapes)
     before = params_of(unet)
     with pytest.raises(UserError, match=r"tiny_unet.safetensors: does not fit this unet .* mismatched .*attn2/to_k"):
@@ -233,7 +234,7 @@ def test_a_model_of_other_sizes_is_refused_unless_the_difference_is_named(tmp_pa
     shallow = dict(RECORD["unet"]["config"], block_out_channels=[8, 16, 32],
                    down_block_types=["CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D"])
     with pytest.raises(UserError, match=r"2 missing .* 192 unexpected .* 136 mismatched"):
-        convert.load_weights(abstract(lambda: UNet(unet_config(shallow), nnx.Rngs(4))), FIXTURES / "tiny_unet.safetensors",
+        convert.load_weights(abstract(lambda rngs: UNet(unet_config(shallow), rngs)), FIXTURES / "tiny_unet.safetensors",
                              kind="unet")
     with pytest.raises(UserError, match="32 parameters to keep at their initial values have none, the module being abstract"):
         convert.load_weights(shapes, FIXTURES / "tiny_unet.safetensors", kind="unet", allow=[r".*attn2/to_[kv]/kernel"])
@@ -259,13 +260,13 @@ def test_sd15_manifest_maps_onto_our_models_at_sd15_sizes():
     published configs) is a parameter of ours of the same shape, in both layouts, and nothing of ours is left."""
     with gzip.open(FIXTURES / "sd15_manifest.json.gz", "rt") as f:
         manifest = json.load(f)
-    builders = {"unet": lambda: UNet(UNetConfig(), nnx.Rngs(0)), "vae": lambda: VAE(VAEConfig(), nnx.Rngs(0)),
-                "controlnet": lambda: ControlNet(UNetConfig(), ControlNetConfig(), nnx.Rngs(0))}
+    builders = {"unet": lambda rngs: UNet(UNetConfig(), rngs), "vae": lambda rngs: VAE(VAEConfig(), rngs),
+                "controlnet": lambda rngs: ControlNet(UNetConfig(), ControlNetConfig(), rngs)}
     configs = {"unet": UNetConfig(), "controlnet": UNetConfig(), "vae": VAEConfig()}
     for kind, build in builders.items():
         reference = unet_config(manifest[kind]["config"]) if kind != "vae" else vae_config(manifest[kind]["config"])
         assert reference == configs[kind]  # our defaults are SD-1.5's published configs
-        flat = nnx.to_flat_state(nnx.state(nnx.eval_shape(build), nnx.Param))
+        flat = nnx.to_flat_state(nnx.state(abstract(build), nnx.Param))
         shapes = {"/".join(map(str, k)): tuple(v.get_value().shape) for k, v in flat}
         entries = manifest[kind]["parameters"]
         assert len(entries) == len(shapes) == {"unet": 686, "vae": 248, "controlnet": 340}[kind]
@@ -286,7 +287,7 @@ def test_weights_with_non_finite_values_are_refused_by_name_and_nothing_is_loade
     name = sorted(tensors)[3]
     tensors[name] = np.where(np.arange(tensors[name].size).reshape(tensors[name].shape) == 0, np.nan,
                              tensors[name]).astype(tensors[name].dtype)
-    vae = initialised(abstract(lambda: VAE(vae_config(RECORD["vae"]["config"]), nnx.Rngs(0))))
+    vae = initialised(abstract(lambda rngs: VAE(vae_config(RECORD["vae"]["config"]), rngs)))
     before = params_of(vae)
     with pytest.raises(UserError, match=rf"tensor {name} holds 1 non-finite value\(s\)"):
         convert.load_weights(vae, tensors, kind="vae")

@@ -309,7 +309,7 @@ def test_stable_diffusion_weights_start_the_vae_and_the_world_model(root, tmp_pa
     assert result["scaling_factor"] == 0.18215 and np.isfinite(result["psnr_db"])
     trained = autoencoder.load_trained(vae, workdir)
     assert trained.step == 0
-    reference = nnx.eval_shape(lambda: VAE(tiny_vae, nnx.Rngs(0)))
+    reference = convert.abstract_module(lambda rngs: VAE(tiny_vae, rngs))
     convert.load_weights(reference, PARITY / "tiny_vae.safetensors", kind="vae")
     ours = dict(nnx.to_flat_state(trained.params))
     for key, variable in nnx.to_flat_state(nnx.state(reference, nnx.Param)):
@@ -325,7 +325,7 @@ def test_stable_diffusion_weights_start_the_vae_and_the_world_model(root, tmp_pa
         pose=PoseEncoderConfig(hidden=16, num_tokens=2), lora=LoRAConfig(rank=2, alpha=2.0), phase="finetune"))
     _, params = world_train.pretrained_params(config)
     flat = {param_path(k): np.asarray(v.get_value()) for k, v in nnx.to_flat_state(params)}
-    unet = nnx.eval_shape(lambda: UNet(tiny_unet, nnx.Rngs(0)))
+    unet = convert.abstract_module(lambda rngs: UNet(tiny_unet, rngs))
     convert.load_weights(unet, PARITY / "tiny_unet.safetensors", kind="unet")
     for key, variable in nnx.to_flat_state(nnx.state(unet, nnx.Param)):
         path = "/".join(map(str, key))

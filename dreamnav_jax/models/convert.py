@@ -157,6 +157,26 @@ def plan(flat_state, kind: str, layout: str, prefix: str, config) -> list[tuple[
             for key_path, _ in flat_state]
 
 
+class _OneKey:
+    """The `rngs` an abstract module is built with (`abstract_module`): one fixed key for every draw, since only
+    shapes come out. `nnx.Rngs` counts its draws in an array that is traced there, and each count's update reads the
+    tracer's `sharding` (flax's `Variable.set_value`), whose error message JAX builds by walking every operation
+    traced so far: quadratic in the parameters, 30 s for the tiny reference UNet's 686 instead of 5 (jax 0.10.2,
+    flax 0.12.8)."""
+
+    def __init__(self):
+        self._key = jax.random.key(0)
+
+    def params(self):
+        return self._key
+
+
+def abstract_module(build) -> nnx.Module:
+    """`build(rngs)`'s module with shapes and no values (`nnx.eval_shape`), for `load_weights` to fill; `rngs` gives
+    keys through `rngs.params()`, all our modules draw."""
+    return nnx.eval_shape(lambda: build(_OneKey()))
+
+
 def to_ours(value: np.ndarray, shape: tuple) -> np.ndarray:
     """A PyTorch tensor in our layout: conv OIHW → HWIO; linear (out, in) → (in, out), also from a 1×1 conv."""
     value = np.asarray(value)
@@ -173,7 +193,7 @@ def load_weights(module: nnx.Module, weights: str | os.PathLike | dict, *, kind:
                  prefix: str | None = None, config=None) -> dict:
     """Loads a pretrained `kind` ("unet", "controlnet" or "vae") into `module` in place.
 
-    `module` may be abstract (`nnx.eval_shape`), so that no random initialisation is paid for what the file
+    `module` may be abstract (`abstract_module`), so that no random initialisation is paid for what the file
     fills; it then has no initial values to keep. weights: a `.safetensors` path, or name → array. allow: regexes over our parameter paths ('/'-joined) that
     may be missing from the file or differ in shape; they keep their values. config: the module's UNetConfig
     or VAEConfig (default: `module.config`, or `module.unet_config` for a ControlNet).
