@@ -66,14 +66,24 @@ def enable_cache() -> Path | None:
     return directory
 
 
-# LLVM's optimisation level for XLA's CPU code, where compiling matters more than the code's speed (the suite).
-# XLA's convolutions and matrix products call prebuilt library kernels, so the level changes only the fused
-# elementwise loops LLVM compiles: at 0 a compile-bound test took 98 s instead of 183 s, a training-bound one 239 s
-# either way (measured from an empty cache). Elementwise-heavy work pays: QUICK's rendering took 337 s instead of 75
-# and its Stage I evaluation (matching, RANSAC, splatting) 339 instead of 120, so the demo, QUICK included, keeps
-# XLA's default (3). A model trained at 0 trains to other last digits: the suite runs at 0 (tests/conftest.py), and `make
-# test-numerics`' "isa" variant at 3, the level users' commands run at.
+def _jaxlib_version() -> tuple[int, ...]:
+    from importlib.metadata import version
+
+    return tuple(int(part) for part in version("jaxlib").split(".")[:2] if part.isdigit())
+
+
+# What the suite compiles with (tests/conftest.py), where compiling matters more than the code's speed. LLVM's
+# optimisation level 0 for XLA's CPU code: XLA's convolutions and matrix products call prebuilt library kernels, so
+# the level changes only the fused elementwise loops LLVM compiles: at 0 a compile-bound test took 98 s instead of
+# 183 s, a training-bound one 239 s either way (measured from an empty cache). Elementwise-heavy work pays: QUICK's
+# rendering took 337 s instead of 75 and its Stage I evaluation (matching, RANSAC, splatting) 339 instead of 120, so
+# the demo, QUICK included, keeps XLA's default (3). And XLA's older fusion emitters (`make test-numerics`' "isa"
+# variant runs them too): side by side from empty caches, the compile-bound test took 124 s instead of 147 and the
+# VAE test (convolutions) 368 s either way. A model trained so trains to other last digits: the suite runs so, and
+# `make test-numerics`' "isa" variant at level 3, the level users' commands run at. XLA stops at a flag it does not
+# know, so the emitters' flag is added only from the jaxlib it was measured on (0.10) on.
 FAST_COMPILE_FLAG = "--xla_backend_optimization_level=0"
+OLDER_EMITTERS_FLAG = "--xla_cpu_use_fusion_emitters=false"
 
 
 # XLA's default level (3) for the programs that compute far more than they compile, whatever level the process asks
@@ -82,18 +92,23 @@ FAST_COMPILE_FLAG = "--xla_backend_optimization_level=0"
 # per shape. On the demo test's tiny config at level 0 from an empty cache, it took the run from 1,274 s to 1,138
 # (rendering 49 s to 16, Stage I evaluation 295 to 197). The warp scorers and eval-world's warped views stay at the
 # process's level: there they compiled more than they saved (servo 54 s to 67, fidelity 68 to 77). jax takes the
-# options only on a top-level jit: `jax.jit(fn, compiler_options=compiles.COMPUTE_BOUND)`.
-COMPUTE_BOUND = {"xla_backend_optimization_level": 3}
+# options only on a top-level jit: `jax.jit(fn, compiler_options=compiles.COMPUTE_BOUND)`. They keep XLA's newer
+# fusion emitters too, where the suite (or `make test-numerics`' "isa" variant) takes the older: with the older, the
+# demo test's data phase took 29 s instead of 23, side by side. So these programs compute in the suite as in users'
+# commands.
+COMPUTE_BOUND = {"xla_backend_optimization_level": 3,
+                 **({"xla_cpu_use_fusion_emitters": True} if _jaxlib_version() >= (0, 10) else {})}
 
 
 def fast_compiles(env: dict | None = None) -> None:
-    """Adds `FAST_COMPILE_FLAG` to `env`'s `XLA_FLAGS` (default: this process's environment, which the processes it
-    starts inherit) unless they set the level themselves. XLA reads its flags once, when JAX's backend starts: call
-    this before the first computation."""
+    """Adds `FAST_COMPILE_FLAG` and `OLDER_EMITTERS_FLAG` to `env`'s `XLA_FLAGS` (default: this process's
+    environment, which the processes it starts inherit), each unless the flags name it themselves. XLA reads its
+    flags once, when JAX's backend starts: call this before the first computation."""
     env = os.environ if env is None else env
     flags = env.get("XLA_FLAGS", "")
-    if "--xla_backend_optimization_level" not in flags:
-        env["XLA_FLAGS"] = f"{flags} {FAST_COMPILE_FLAG}".strip()
+    wanted = [FAST_COMPILE_FLAG] + ([OLDER_EMITTERS_FLAG] if _jaxlib_version() >= (0, 10) else [])
+    added = [flag for flag in wanted if flag.split("=")[0] not in flags]
+    env["XLA_FLAGS"] = " ".join([flags, *added]).strip()
 
 
 # what JAX spends before a program runs: tracing to a jaxpr, lowering to MLIR, and XLA's compile (or the cache's load)

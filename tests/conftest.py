@@ -12,10 +12,11 @@ from dreamnav_jax.synth import layout
 
 # the suite's fixtures of one shape, its two workers and a rerun share compiled programs, as the commands do
 compiles.enable_cache()
-# the suite compiles more than it computes: LLVM's level 0 for XLA's CPU code (`compiles.FAST_COMPILE_FLAG`; a
-# compile-bound test 148 s instead of 278 s at XLA's default, README "make test"), unless XLA_FLAGS name a level.
-# Set before JAX's backend starts; the tests' subprocesses get it too (`parallel_runs.cpu_env`). The programs that
-# compute more than they compile keep XLA's default level whatever the process's (`compiles.COMPUTE_BOUND`).
+# the suite compiles more than it computes: LLVM's level 0 for XLA's CPU code and XLA's older fusion emitters
+# (`compiles.fast_compiles`; a compile-bound test 148 s instead of 278 s at XLA's default level, and 124 s instead of
+# 147 with the older emitters, README "make test"), each unless XLA_FLAGS name it. Set before JAX's backend starts;
+# the tests' subprocesses get them too (`parallel_runs.cpu_env`). The programs that compute more than they compile
+# keep XLA's defaults whatever the process's (`compiles.COMPUTE_BOUND`).
 compiles.fast_compiles()
 
 

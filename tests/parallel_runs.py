@@ -15,15 +15,19 @@ import numpy as np
 
 
 def cpu_env(**extra) -> dict:
-    """The environment of a run's subprocess: this one's, without its XLA, JAX and DREAMNAV settings, on the CPU, at
-    the LLVM level of this process (conftest's `compiles.fast_compiles`, or the level its XLA_FLAGS name)."""
+    """The environment of a run's subprocess: this one's, without its XLA, JAX and DREAMNAV settings, on the CPU, with
+    the LLVM level and the fusion emitters of this process (conftest's `compiles.fast_compiles`, or what its
+    XLA_FLAGS name)."""
     import os
+
+    from dreamnav_jax import compiles
 
     env = {k: v for k, v in os.environ.items() if not k.startswith(("XLA_", "JAX_", "DREAMNAV_"))}
     env = {**env, "JAX_PLATFORMS": "cpu", **extra}
-    level = [f for f in os.environ.get("XLA_FLAGS", "").split() if f.startswith("--xla_backend_optimization_level")]
-    if level and "--xla_backend_optimization_level" not in env.get("XLA_FLAGS", ""):
-        env["XLA_FLAGS"] = " ".join([*env.get("XLA_FLAGS", "").split(), *level])
+    for name in (flag.split("=")[0] for flag in (compiles.FAST_COMPILE_FLAG, compiles.OLDER_EMITTERS_FLAG)):
+        mine = [f for f in os.environ.get("XLA_FLAGS", "").split() if f.startswith(name)]
+        if mine and name not in env.get("XLA_FLAGS", ""):
+            env["XLA_FLAGS"] = " ".join([*env.get("XLA_FLAGS", "").split(), *mine])
     return env
 
 

@@ -78,20 +78,24 @@ def test_a_virtual_environment_keeps_the_cache_inside_it(monkeypatch):
 
 
 def test_fast_compiles_adds_llvms_level_0_unless_the_flags_set_a_level_and_computes_the_same(tmp_path):
+    fast = f"{compiles.FAST_COMPILE_FLAG} {compiles.OLDER_EMITTERS_FLAG}"  # jaxlib 0.10 on (pyproject's install)
     env = {}
     compiles.fast_compiles(env)
-    assert env["XLA_FLAGS"] == compiles.FAST_COMPILE_FLAG
+    assert env["XLA_FLAGS"] == fast
     env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
     compiles.fast_compiles(env)
-    assert env["XLA_FLAGS"] == f"--xla_force_host_platform_device_count=4 {compiles.FAST_COMPILE_FLAG}"
+    assert env["XLA_FLAGS"] == f"--xla_force_host_platform_device_count=4 {fast}"
     env = {"XLA_FLAGS": "--xla_backend_optimization_level=3"}
-    compiles.fast_compiles(env)
-    assert env["XLA_FLAGS"] == "--xla_backend_optimization_level=3"  # the user's level stands
+    compiles.fast_compiles(env)  # the user's level stands
+    assert env["XLA_FLAGS"] == f"--xla_backend_optimization_level=3 {compiles.OLDER_EMITTERS_FLAG}"
+    env = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"}
+    compiles.fast_compiles(env)  # and the user's emitters
+    assert env["XLA_FLAGS"] == f"--xla_cpu_use_fusion_emitters=true {compiles.FAST_COMPILE_FLAG}"
     # the same program at both levels: the same values to float32 rounding, each level its own cache entry (the
     # suite's programs are never served to the demo, QUICK included, nor the demo's to the suite)
     every = {compiles.ENV: str(tmp_path / "cache"), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
     default = run_program({**every, "XLA_FLAGS": "--xla_backend_optimization_level=3"})
-    fast = run_program({**every, "XLA_FLAGS": compiles.FAST_COMPILE_FLAG})
+    fast = run_program({**every, "XLA_FLAGS": fast})
     assert fast["totals"]["cache_hits"] == 0 < fast["totals"]["compiles"]
     np.testing.assert_allclose(fast["y"], default["y"], rtol=8 * EPS32)
 
@@ -120,8 +124,8 @@ print(json.dumps({"program": digest(program), "plain": digest(plain), "orbit": d
 
 
 def test_a_compute_bound_program_compiles_at_xlas_default_level_in_a_level_0_process(tmp_path):
-    """The renderer's program at level 3 in the suite's level-0 process: the bytes of a level-3 process on the same
-    poses. And `render_orbit` computes what the public `render` computes at the same level (its poses made outside
+    """The renderer's program at level 3 with the newer emitters in the suite's process (level 0, the older
+    emitters): the bytes of a level-3 process on the same poses. And `render_orbit` computes what the public `render` computes at the same level (its poses made outside
     the program, as `render`'s caller makes them: inside, fusion moved 0.4 % of the pixels' bytes)."""
     def run(flags):
         env = {**os.environ, compiles.ENV: "off", "XLA_FLAGS": flags}
@@ -131,6 +135,6 @@ def test_a_compute_bound_program_compiles_at_xlas_default_level_in_a_level_0_pro
         return json.loads(done.stdout.splitlines()[-1])
 
     default = run("--xla_backend_optimization_level=3")
-    fast = run(compiles.FAST_COMPILE_FLAG)
+    fast = run(f"{compiles.FAST_COMPILE_FLAG} {compiles.OLDER_EMITTERS_FLAG}")  # the suite's process
     assert default["program"] == default["plain"] == default["orbit"]
     assert fast["program"] == default["program"]
