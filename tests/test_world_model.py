@@ -56,13 +56,23 @@ def test_skip_channels_follow_diffusers():
     assert unet_lib.skip_channels(sd) == [320, 320, 320, 320, 640, 640, 640, 1280, 1280, 1280, 1280, 1280]  # 12
 
 
+def controlnet_residuals(graphdef, params, x):
+    model = nnx.merge(graphdef, params)
+    return model.controlnet(x["latents"], x["timesteps"], model.pose_encoder(x["heading_deg"], x["range_m"]), x["hint"])
+
+
 def test_zero_initialised_controlnet_leaves_the_unet_unchanged(world):
     graphdef, params = world
     x = inputs()
+    down, mid = jax.jit(controlnet_residuals, static_argnums=0)(graphdef, params, x)
+    assert all(np.all(np.asarray(r) == 0) for r in (*down, mid))  # every residual exactly zero
     with_controlnet = apply_jit(graphdef, params, x)
     alone = jax.jit(unet_alone, static_argnums=0)(graphdef, params, x)
     assert with_controlnet.shape == x["latents"].shape
-    np.testing.assert_array_equal(np.asarray(with_controlnet), np.asarray(alone))  # exactly
+    # the same network on zero residuals: two programs, whose fusions may round apart (bit-equal at XLA's defaults,
+    # 9e-7 apart with the suite's older emitters at level 0)
+    np.testing.assert_allclose(np.asarray(with_controlnet), np.asarray(alone), rtol=0,
+                               atol=network_atol(alone, params["unet"]))
     # the residuals are wired: once a zero conv moves, the output moves
     moved = jax.tree.map(lambda p: p, params)
     mid = moved["controlnet"]["controlnet_mid_block"]["kernel"]
