@@ -172,8 +172,8 @@ class _OneKey:
 
 
 def abstract_module(build) -> nnx.Module:
-    """`build(rngs)`'s module with shapes and no values (`nnx.eval_shape`), for `load_weights` to fill; `rngs` gives
-    keys through `rngs.params()`, all our modules draw."""
+    """`build(rngs)`'s module with shapes and no values (`nnx.eval_shape`), for `load_weights` to fill. `rngs` has
+    only `params()`, the one stream our modules draw from."""
     return nnx.eval_shape(lambda: build(_OneKey()))
 
 
