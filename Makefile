@@ -34,7 +34,9 @@ test: install
 	exit $$rc
 
 # The suite as another machine computes it (not part of `make test`), once per variant: "isa" limits XLA's code to
-# SSE4.2 with its older fusion emitters, "fastmath" lets XLA reorder sums (SSE4.2, fast math); both run LAPACK on
+# SSE4.2 with its older fusion emitters (which the plain suite and "fastmath" run too: conftest's
+# `compiles.fast_compiles`; the compute-bound programs keep the newer, `compiles.COMPUTE_BOUND`), "fastmath" lets XLA
+# reorder sums (SSE4.2, fast math); both run LAPACK on
 # OpenBLAS's Prescott kernels (jnp.linalg.inv runs scipy's OpenBLAS, which picks its kernels by the CPU whatever
 # XLA's flags say). A tolerance tighter than the float32 error of its paths fails here before it fails on a
 # user's machine; tools/tolerance_margins.py then lists the comparisons nearest their tolerance. x86-64 only (the

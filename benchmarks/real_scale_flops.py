@@ -39,6 +39,7 @@ def main():
     from dreamnav_jax.coarse.model import build_model
     from dreamnav_jax.coarse.model import make_functions as coarse_functions
     from dreamnav_jax.config import load_experiment
+    from dreamnav_jax.models.convert import abstract_module
     from dreamnav_jax.models.vae import VAE
     from dreamnav_jax.optim import make_optimizer
     from dreamnav_jax.refine import autoencoder
@@ -74,7 +75,7 @@ def main():
 
     # the VAE
     vae_config = load_experiment("experiments/pairuav_vae_scratch.py")
-    vae_model = nnx.eval_shape(lambda: VAE(vae_config.vae, nnx.Rngs(0)))
+    vae_model = abstract_module(lambda rngs: VAE(vae_config.vae, rngs))
     vae_graphdef, vae_params = nnx.split(vae_model)
     vae_opt = make_optimizer(vae_params, learning_rate=vae_config.learning_rate, warmup_steps=vae_config.warmup_steps,
                              steps=vae_config.steps, weight_decay=vae_config.weight_decay, grad_clip=vae_config.grad_clip)
@@ -92,7 +93,7 @@ def main():
         side = wpx // config.vae.vae.downsample_factor
         channels = config.world.unet.in_channels
         lora = config.world.phase == "finetune"
-        graphdef, params = nnx.split(nnx.eval_shape(lambda: WorldModel(config.world, nnx.Rngs(0), lora=lora)))
+        graphdef, params = nnx.split(abstract_module(lambda rngs: WorldModel(config.world, rngs, lora=lora)))
         optimizer = world_train.make_optimizer(config, params)
         fns = make_functions(graphdef, optimizer, 0.18215, config.world.diffusion,
                              trainable=TRAINABLE[config.world.phase])

@@ -67,9 +67,14 @@ def enable_cache() -> Path | None:
 
 
 def _jaxlib_version() -> tuple[int, ...]:
-    from importlib.metadata import version
+    """(major, minor) of the installed jaxlib; () where it cannot be read (a build without package metadata), which
+    counts as older than every version named here."""
+    from importlib.metadata import PackageNotFoundError, version
 
-    return tuple(int(part) for part in version("jaxlib").split(".")[:2] if part.isdigit())
+    try:
+        return tuple(int(part) for part in version("jaxlib").split(".")[:2] if part.isdigit())
+    except PackageNotFoundError:
+        return ()
 
 
 # What the suite compiles with (tests/conftest.py), where compiling matters more than the code's speed. LLVM's
@@ -93,9 +98,10 @@ OLDER_EMITTERS_FLAG = "--xla_cpu_use_fusion_emitters=false"
 # (rendering 49 s to 16, Stage I evaluation 295 to 197). The warp scorers and eval-world's warped views stay at the
 # process's level: there they compiled more than they saved (servo 54 s to 67, fidelity 68 to 77). jax takes the
 # options only on a top-level jit: `jax.jit(fn, compiler_options=compiles.COMPUTE_BOUND)`. They keep XLA's newer
-# fusion emitters too, where the suite (or `make test-numerics`' "isa" variant) takes the older: with the older, the
+# fusion emitters too, where the suite (`make test-numerics`' variants included) takes the older: with the older, the
 # demo test's data phase took 29 s instead of 23, side by side. So these programs compute in the suite as in users'
-# commands.
+# commands, and a user's own `--xla_cpu_use_fusion_emitters=false` does not reach them. (The option is part of the
+# persistent cache's key: a cache filled before it compiles these programs once more.)
 COMPUTE_BOUND = {"xla_backend_optimization_level": 3,
                  **({"xla_cpu_use_fusion_emitters": True} if _jaxlib_version() >= (0, 10) else {})}
 

@@ -77,8 +77,9 @@ def test_a_virtual_environment_keeps_the_cache_inside_it(monkeypatch):
     assert compiles.cache_dir() == Path("/somewhere/.venv/jax-compile-cache")
 
 
-def test_fast_compiles_adds_llvms_level_0_unless_the_flags_set_a_level_and_computes_the_same(tmp_path):
-    fast = f"{compiles.FAST_COMPILE_FLAG} {compiles.OLDER_EMITTERS_FLAG}"  # jaxlib 0.10 on (pyproject's install)
+def test_fast_compiles_adds_level_0_and_the_older_emitters_unless_the_flags_name_them_and_computes_the_same(tmp_path):
+    emitters = [compiles.OLDER_EMITTERS_FLAG] if compiles._jaxlib_version() >= (0, 10) else []  # known from 0.10
+    fast = " ".join([compiles.FAST_COMPILE_FLAG, *emitters])
     env = {}
     compiles.fast_compiles(env)
     assert env["XLA_FLAGS"] == fast
@@ -87,7 +88,7 @@ def test_fast_compiles_adds_llvms_level_0_unless_the_flags_set_a_level_and_compu
     assert env["XLA_FLAGS"] == f"--xla_force_host_platform_device_count=4 {fast}"
     env = {"XLA_FLAGS": "--xla_backend_optimization_level=3"}
     compiles.fast_compiles(env)  # the user's level stands
-    assert env["XLA_FLAGS"] == f"--xla_backend_optimization_level=3 {compiles.OLDER_EMITTERS_FLAG}"
+    assert env["XLA_FLAGS"] == " ".join(["--xla_backend_optimization_level=3", *emitters])
     env = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"}
     compiles.fast_compiles(env)  # and the user's emitters
     assert env["XLA_FLAGS"] == f"--xla_cpu_use_fusion_emitters=true {compiles.FAST_COMPILE_FLAG}"
@@ -95,9 +96,9 @@ def test_fast_compiles_adds_llvms_level_0_unless_the_flags_set_a_level_and_compu
     # suite's programs are never served to the demo, QUICK included, nor the demo's to the suite)
     every = {compiles.ENV: str(tmp_path / "cache"), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
     default = run_program({**every, "XLA_FLAGS": "--xla_backend_optimization_level=3"})
-    fast = run_program({**every, "XLA_FLAGS": fast})
-    assert fast["totals"]["cache_hits"] == 0 < fast["totals"]["compiles"]
-    np.testing.assert_allclose(fast["y"], default["y"], rtol=8 * EPS32)
+    quick = run_program({**every, "XLA_FLAGS": fast})
+    assert quick["totals"]["cache_hits"] == 0 < quick["totals"]["compiles"]
+    np.testing.assert_allclose(quick["y"], default["y"], rtol=8 * EPS32)
 
 
 # the orbit renderer's program (a `compiles.COMPUTE_BOUND` one) and the public `render` vmapped, on the same poses

@@ -18,8 +18,8 @@ def tiny_config() -> demo.DemoConfig:
     return dataclasses.replace(
         quick, rows=(demo_rows.ROWS[0], demo_rows.ROWS[2]),  # one RGB row and Stage I: each row is one more compilation
         train_buildings=2, val_buildings=1, test_buildings=1, size_px=64, scene_extent_m=128,
-        # the test split in 92 batches; its 64 px views hold at most 65 SIFT keypoints, and matching 512 padded slots
-        # made Stage I's evaluation 12x the cost of matching 64 (0.42 against 0.035 s a batch of 32)
+        # the test split in 92 batches; its 64 px views hold 8 to 65 SIFT keypoints (64 drops at most a view's
+        # weakest), and matching 512 padded slots cost 12x matching 64 (0.42 against 0.035 s a batch of 32)
         coarse_overrides=(*steps(3), "batch_size=32", "val_pairs=32", "coarse.image_px=64", "features.max_keypoints=64"),
         vae_overrides=(*quick.vae_overrides, *steps(3), "batch_size=4"),  # later assignments win
         pretrain_overrides=steps(3), finetune_overrides=steps(2), geometry_overrides=steps(2),

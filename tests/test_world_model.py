@@ -64,8 +64,8 @@ def controlnet_residuals(graphdef, params, x):
 def test_zero_initialised_controlnet_leaves_the_unet_unchanged(world):
     graphdef, params = world
     x = inputs()
-    down, mid = jax.jit(controlnet_residuals, static_argnums=0)(graphdef, params, x)
-    assert all(np.all(np.asarray(r) == 0) for r in (*down, mid))  # every residual exactly zero
+    down_residuals, mid_residual = jax.jit(controlnet_residuals, static_argnums=0)(graphdef, params, x)
+    assert all(np.all(np.asarray(r) == 0) for r in (*down_residuals, mid_residual))  # every residual exactly zero
     with_controlnet = apply_jit(graphdef, params, x)
     alone = jax.jit(unet_alone, static_argnums=0)(graphdef, params, x)
     assert with_controlnet.shape == x["latents"].shape

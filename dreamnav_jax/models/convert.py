@@ -152,7 +152,7 @@ def source_name(path: tuple, kind: str, layout: str, prefix: str, config) -> str
 
 
 def plan(flat_state, kind: str, layout: str, prefix: str, config) -> list[tuple[str, str]]:
-    """(our path, the file's key) of each entry of `nnx.to_flat_state(...)` (concrete or `nnx.eval_shape`'s)."""
+    """(our path, the file's key) of each entry of `nnx.to_flat_state(...)` (concrete or `abstract_module`'s)."""
     return [("/".join(map(str, key_path)), source_name(key_path, kind, layout, prefix, config))
             for key_path, _ in flat_state]
 
@@ -161,8 +161,8 @@ class _OneKey:
     """The `rngs` an abstract module is built with (`abstract_module`): one fixed key for every draw, since only
     shapes come out. `nnx.Rngs` counts its draws in an array that is traced there, and each count's update reads the
     tracer's `sharding` (flax's `Variable.set_value`), whose error message JAX builds by walking every operation
-    traced so far: quadratic in the parameters, 30 s for the tiny reference UNet's 686 instead of 5 (jax 0.10.2,
-    flax 0.12.8)."""
+    traced so far: quadratic in the parameters. For the tiny reference UNet's 686 tensors: 30 s with `nnx.Rngs`, 5 s
+    with this (jax 0.10.2, flax 0.12.8)."""
 
     def __init__(self):
         self._key = jax.random.key(0)
@@ -241,7 +241,7 @@ def load_weights(module: nnx.Module, weights: str | os.PathLike | dict, *, kind:
                                   and not _ignored(k[len(prefix):], layout))
     if kept_abstract:
         raise UserError(f"{where}: {len(kept_abstract)} parameters to keep at their initial values have none, the "
-                        f"module being abstract (nnx.eval_shape), e.g. {kept_abstract[0]}: build it for real to keep some")
+                        f"module being abstract (abstract_module), e.g. {kept_abstract[0]}: build it for real to keep some")
     problems = [(what, report[what]) for what in ("missing", "unexpected", "mismatched") if report[what]]
     if problems:
         lines = "; ".join(f"{len(items)} {what} (e.g. {', '.join(items[:3])})" for what, items in problems)
