@@ -6,8 +6,9 @@ XLA; `dreamnav_jax.compiles`), the rest (computing, reading, writing), and the c
 Each variant runs the demo from nothing (its own new folder: data rendered, every model trained) in a fresh process:
 "off" without the persistent compilation cache, "cold" with an empty one, "warm" with the one "cold" filled (a
 second demo on this machine, or a rerun after `make clean-demo`), "cold-o0" with an empty one of its own and
-LLVM's level 0 and XLA's older fusion emitters (`compiles.fast_compiles`, the suite's settings; the demo keeps XLA's default: at 0, QUICK compiled 3.2
-min less and computed 15.6 min more, 1.62x slower in all, at 82fd50f). Ratios
+LLVM's level 0 and XLA's older fusion emitters (`compiles.fast_compiles`, the suite's settings; the demo keeps
+XLA's default: at level 0, QUICK compiled 3.2 min less and computed 15.6 min more, 1.62x slower in all, at 82fd50f).
+Ratios
 are against the first variant of the same run (these machines are shared and noisy), and the demo's tables, less their timings, are compared with its. `--full` runs the full demo instead of QUICK (over an hour per variant on 2 cores).
 """
 

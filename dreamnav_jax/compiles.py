@@ -84,11 +84,12 @@ def _jaxlib_version() -> tuple[int, ...]:
 # rendering took 337 s instead of 75 and its Stage I evaluation (matching, RANSAC, splatting) 339 instead of 120, so
 # the demo, QUICK included, keeps XLA's default (3). And XLA's older fusion emitters (`make test-numerics`' "isa"
 # variant runs them too): side by side from empty caches, the compile-bound test took 124 s instead of 147 and the
-# VAE test (convolutions) 368 s either way. A model trained so trains to other last digits: the suite runs so, and
-# `make test-numerics`' "isa" variant at level 3, the level users' commands run at. XLA stops at a flag it does not
-# know, so the emitters' flag is added only from the jaxlib it was measured on (0.10) on.
+# VAE test (convolutions) 368 s either way. A model trained with these settings trains to other last digits than in
+# users' commands; `make test-numerics`' "isa" variant runs the suite at level 3, theirs. XLA stops at a flag it does
+# not know, so the emitters are named only where jaxlib is the version they were measured on (0.10) or later.
 FAST_COMPILE_FLAG = "--xla_backend_optimization_level=0"
 OLDER_EMITTERS_FLAG = "--xla_cpu_use_fusion_emitters=false"
+KNOWS_EMITTERS = _jaxlib_version() >= (0, 10)
 
 
 # XLA's default level (3) for the programs that compute far more than they compile, whatever level the process asks
@@ -103,7 +104,7 @@ OLDER_EMITTERS_FLAG = "--xla_cpu_use_fusion_emitters=false"
 # commands, and a user's own `--xla_cpu_use_fusion_emitters=false` does not reach them. (The option is part of the
 # persistent cache's key: a cache filled before it compiles these programs once more.)
 COMPUTE_BOUND = {"xla_backend_optimization_level": 3,
-                 **({"xla_cpu_use_fusion_emitters": True} if _jaxlib_version() >= (0, 10) else {})}
+                 **({"xla_cpu_use_fusion_emitters": True} if KNOWS_EMITTERS else {})}
 
 
 def fast_compiles(env: dict | None = None) -> None:
@@ -112,7 +113,7 @@ def fast_compiles(env: dict | None = None) -> None:
     flags once, when JAX's backend starts: call this before the first computation."""
     env = os.environ if env is None else env
     flags = env.get("XLA_FLAGS", "")
-    wanted = [FAST_COMPILE_FLAG] + ([OLDER_EMITTERS_FLAG] if _jaxlib_version() >= (0, 10) else [])
+    wanted = [FAST_COMPILE_FLAG] + ([OLDER_EMITTERS_FLAG] if KNOWS_EMITTERS else [])
     added = [flag for flag in wanted if flag.split("=")[0] not in flags]
     env["XLA_FLAGS"] = " ".join([flags, *added]).strip()
 

@@ -78,7 +78,7 @@ def test_a_virtual_environment_keeps_the_cache_inside_it(monkeypatch):
 
 
 def test_fast_compiles_adds_level_0_and_the_older_emitters_unless_the_flags_name_them_and_computes_the_same(tmp_path):
-    emitters = [compiles.OLDER_EMITTERS_FLAG] if compiles._jaxlib_version() >= (0, 10) else []  # known from 0.10
+    emitters = [compiles.OLDER_EMITTERS_FLAG] if compiles.KNOWS_EMITTERS else []
     fast = " ".join([compiles.FAST_COMPILE_FLAG, *emitters])
     env = {}
     compiles.fast_compiles(env)
@@ -125,9 +125,10 @@ print(json.dumps({"program": digest(program), "plain": digest(plain), "orbit": d
 
 
 def test_a_compute_bound_program_compiles_at_xlas_default_level_in_a_level_0_process(tmp_path):
-    """The renderer's program at level 3 with the newer emitters in the suite's process (level 0, the older
-    emitters): the bytes of a level-3 process on the same poses. And `render_orbit` computes what the public `render` computes at the same level (its poses made outside
-    the program, as `render`'s caller makes them: inside, fusion moved 0.4 % of the pixels' bytes)."""
+    """The renderer's program at XLA's defaults in a process of the suite's settings (`compiles.fast_compiles`):
+    the bytes of a level-3 process on the same poses. And `render_orbit` computes what the public `render` computes
+    at the same level (its poses made outside the program, as `render`'s caller makes them: inside, fusion moved
+    0.4 % of the pixels' bytes)."""
     def run(flags):
         env = {**os.environ, compiles.ENV: "off", "XLA_FLAGS": flags}
         done = subprocess.run([sys.executable, "-c", RENDER, str(tmp_path / "poses.npz")], env=env,
@@ -136,6 +137,8 @@ def test_a_compute_bound_program_compiles_at_xlas_default_level_in_a_level_0_pro
         return json.loads(done.stdout.splitlines()[-1])
 
     default = run("--xla_backend_optimization_level=3")
-    fast = run(f"{compiles.FAST_COMPILE_FLAG} {compiles.OLDER_EMITTERS_FLAG}")  # the suite's process
+    suite = {}
+    compiles.fast_compiles(suite)
+    fast = run(suite["XLA_FLAGS"])
     assert default["program"] == default["plain"] == default["orbit"]
     assert fast["program"] == default["program"]
