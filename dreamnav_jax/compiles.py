@@ -106,6 +106,17 @@ KNOWS_EMITTERS = _jaxlib_version() >= (0, 10)
 COMPUTE_BOUND = {"xla_backend_optimization_level": 3,
                  **({"xla_cpu_use_fusion_emitters": True} if KNOWS_EMITTERS else {})}
 
+# A training run of this many steps computes more than its step compiles, so its step compiles as `COMPUTE_BOUND`
+# whatever the process's level: the suite's VAE (400 steps) took 0.81 s a step at level 0 against 0.49 s at 3, its
+# step compiling in 21 s against 52 (measured side by side, one process). The short runs the suite trains (2 to 150
+# steps) keep the process's level. Users' commands compile at XLA's default, which these options are.
+LONG_RUN_STEPS = 200
+
+
+def train_step_options(steps: int) -> dict | None:
+    """The compiler options of a training run's step: `COMPUTE_BOUND` for a run of `LONG_RUN_STEPS` or more."""
+    return COMPUTE_BOUND if steps >= LONG_RUN_STEPS else None
+
 
 def fast_compiles(env: dict | None = None) -> None:
     """Adds `FAST_COMPILE_FLAG` and `OLDER_EMITTERS_FLAG` to `env`'s `XLA_FLAGS` (default: this process's

@@ -169,13 +169,15 @@ class DataParallel:
         rows = slice(p * self.local_batch_size, (p + 1) * self.local_batch_size)
         return self.place_batch({k: np.asarray(v)[rows] for k, v in full.items()})
 
-    def step(self, fn: Callable) -> Callable:
+    def step(self, fn: Callable, compiler_options: dict | None = None) -> Callable:
         """`fn(state, batch, extra) -> (state, metrics)` compiled with the state's shardings in and out, the batch
-        split over "data", `extra` (keys, frozen weights: the same on every process) and metrics replicated."""
+        split over "data", `extra` (keys, frozen weights: the same on every process) and metrics replicated, with
+        XLA's `compiler_options` (`compiles.train_step_options`)."""
         if self.state_shardings is None:
             raise RuntimeError("place_state() first: the step's shardings are the state's")
         return jax.jit(fn, in_shardings=(self.state_shardings, self.batch_sharding, self.replicated),
-                       out_shardings=(self.state_shardings, self.replicated), donate_argnums=(0,))
+                       out_shardings=(self.state_shardings, self.replicated), donate_argnums=(0,),
+                       compiler_options=compiler_options)
 
     def forward(self, fn: Callable, key: Any = None, compiler_options: dict | None = None) -> Callable:
         """`fn(params, batch, extra) -> outputs` (evaluation) compiled with the params' shardings, the batch split

@@ -236,7 +236,8 @@ def test_refine_eval_on_the_same_pairs_as_stage_one(root, trained_world, tmp_pat
                               coarse=coarse, coarse_workdir=str(tmp_path / "coarse"), pairs=5,
                               methods=("imagine/grid", "denoise/lattice", "oracle/lattice", "oracle/hybrid",
                                        "warp/all"),
-                              ddim_steps=2, denoise_draws=2, lattice_k=60, batch_pairs=2, bootstrap=50)
+                              ddim_steps=2, denoise_draws=2, lattice_k=60, batch_pairs=2, bootstrap=50,
+                              val_pairs=4)  # each method runs on the held-out pairs too, to choose predict's default
     # the runs' recorded configs are checked before anything is evaluated
     with pytest.raises(UserError, match=r"another config; evaluating them under this one would score another model.*"
                                         r"learning_rate: 0\.003 → 0\.001"):

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from dreamnav_jax import checkpoints, optim, sharding, training
+from dreamnav_jax import checkpoints, compiles, optim, sharding, training
 from dreamnav_jax.coarse.model import CoarseConfig, build_model, make_functions
 from dreamnav_jax.data import loader
 from dreamnav_jax.data.features import FeatureConfig, load_features
@@ -229,7 +229,7 @@ def train(config: TrainConfig, workdir: str | Path, *, progress: bool = True) ->
                                               jax.random.fold_in(augment_key, step))
         return {"params": params, "opt_state": opt_state}, m
 
-    compiled = dp.step(one_step)
+    compiled = dp.step(one_step, compiles.train_step_options(config.steps))
 
     def step_fn(state, batch, step):
         return compiled(state, batch, np.int32(step))

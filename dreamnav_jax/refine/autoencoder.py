@@ -22,7 +22,7 @@ import numpy as np
 import optax
 from flax import nnx
 
-from dreamnav_jax import checkpoints, optim, run_log, sharding, training
+from dreamnav_jax import checkpoints, compiles, optim, run_log, sharding, training
 from dreamnav_jax.data import loader
 from dreamnav_jax.data.images import image_cache, to_signed_unit
 from dreamnav_jax.errors import UserError, check_fields
@@ -182,7 +182,7 @@ def train(config: VAETrainConfig, workdir: str | Path, *, progress: bool = True)
                                           jax.random.fold_in(key, step))
         return {"params": params, "opt_state": opt_state}, m
 
-    compiled = dp.step(one_step)
+    compiled = dp.step(one_step, compiles.train_step_options(config.steps))
 
     def step_fn(state, batch, step):
         return compiled(state, batch, np.int32(step))

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from dreamnav_jax import checkpoints, optim, sharding, training
+from dreamnav_jax import checkpoints, compiles, optim, sharding, training
 from dreamnav_jax import config as config_lib
 from dreamnav_jax.data import loader
 from dreamnav_jax.data.images import image_cache
@@ -328,7 +328,7 @@ def train(config: WorldTrainConfig, workdir: str | Path, *, progress: bool = Tru
             new["ema"] = ema_update(state["ema"], params, config.ema_decay, step)
         return new, m
 
-    compiled = dp.step(one_step)
+    compiled = dp.step(one_step, compiles.train_step_options(config.steps))
 
     def step_fn(state, batch, step):
         return compiled(state, batch, (np.int32(step), frozen))
