@@ -106,10 +106,12 @@ KNOWS_EMITTERS = _jaxlib_version() >= (0, 10)
 COMPUTE_BOUND = {"xla_backend_optimization_level": 3,
                  **({"xla_cpu_use_fusion_emitters": True} if KNOWS_EMITTERS else {})}
 
-# A training run of this many steps computes more than its step compiles, so its step compiles as `COMPUTE_BOUND`
-# whatever the process's level: the suite's VAE (400 steps) took 0.81 s a step at level 0 against 0.49 s at 3, its
-# step compiling in 21 s against 52 (measured side by side, one process). The short runs the suite trains (2 to 150
-# steps) keep the process's level. Users' commands compile at XLA's default, which these options are.
+# A Stage I, VAE or world-model training run of this many steps computes more than its step compiles, so its step
+# compiles as `COMPUTE_BOUND` whatever the process's level. Measured on the suite's VAE (convolutions, 400 steps),
+# one run after the other with the cores to themselves: at level 0 0.41 s a step and a 14 s compile, at
+# `COMPUTE_BOUND` 0.26 s and 26 s; its test's fixture 196 s against 167. The suite's shorter runs through these
+# trainers (2 to 60 steps) keep the process's level. Users' commands compile at XLA's default, which these options
+# are, unless their own XLA_FLAGS say otherwise: for these steps the options then override a user's level and emitters.
 LONG_RUN_STEPS = 200
 
 

@@ -62,6 +62,32 @@ def frame_from_colour(image: np.ndarray) -> int:
     return int(round(float(image.mean()) / 4))
 
 
+class StepCompiled(Exception):
+    """Raised by `step_options_asked`'s spy: the run stopped where its step would compile."""
+
+
+@pytest.fixture
+def step_options_asked(monkeypatch):
+    """`asked(train_call) -> compiler options`: what a training run asks `DataParallel.step` to compile its step with,
+    the run stopped there (nothing compiles, nothing trains)."""
+    from dreamnav_jax import sharding
+
+    asked = []
+
+    def spy(self, fn, compiler_options=None):
+        asked.append(compiler_options)
+        raise StepCompiled
+
+    monkeypatch.setattr(sharding.DataParallel, "step", spy)
+
+    def run(train_call):
+        with pytest.raises(StepCompiled):
+            train_call()
+        return asked.pop()
+
+    return run
+
+
 @pytest.fixture(scope="session")
 def full_root(tmp_path_factory):
     """Read-only for tests: 3 full train buildings (54 frames, 2,916 pairs each) and a masked test split of 2."""

@@ -61,6 +61,25 @@ def test_distributed_without_its_environment_is_a_clear_error(monkeypatch):
         sharding.initialize()
 
 
+def test_a_step_compiles_with_the_options_it_is_given():
+    import jax
+
+    dp = sharding.DataParallel(sharding.ParallelConfig(), 2)
+    batch = dp.place_batch({"x": np.ones((2, 3), np.float32)})
+
+    def step(state, batch, extra):
+        return {"w": state["w"] + batch["x"].sum()}, {"extra": extra}
+
+    for options in (None, {"xla_backend_optimization_level": 3}, {"xla_no_such_option": 1}):
+        state = dp.place_state({"w": np.zeros(2, np.float32)})  # (donated to the step)
+        compiled = dp.step(step, options)
+        if options and "xla_no_such_option" in options:
+            with pytest.raises(jax.errors.JaxRuntimeError, match="xla_no_such_option"):  # XLA read them
+                compiled(state, batch, np.int32(1))
+        else:
+            np.testing.assert_array_equal(np.asarray(compiled(state, batch, np.int32(1))[0]["w"]), [6.0, 6.0])
+
+
 def test_the_fsdp_rule_splits_large_leaves_along_an_axis_the_model_axis_divides():
     from jax.sharding import PartitionSpec as P
 

@@ -91,7 +91,8 @@ def test_the_readme_real_data_commands_run_end_to_end(real_layout, tmp_path, cap
          "--set", f"world.vae_workdir={vae_workdir}", "--set", f"world.init_from={runs / 'pairuav_world_scratch'}",
          *_sets(COARSE, prefix="coarse."), "--set", f"coarse_workdir={runs / 'pairuav_vit_s'}",
          "--set", f"world_workdir={runs / 'pairuav_world_scratch_finetune'}", "--set", "batch_pairs=4",
-         "--set", "ddim_steps=2", "--set", "denoise_draws=2", "--set", "lattice_k=4", "--set", "val_pairs=4")
+         "--set", "ddim_steps=2", "--set", "denoise_draws=2", "--set", "lattice_k=4",
+         "--set", "val_pairs=4")  # held-out pairs, where predict's default is chosen: 4, not 48
     refined = runs / "pairuav_refine_scratch"
     paper_zip = refined / "submission-test-imagine-grid.zip"
     heading, range_m, _ = submit.read_submission(paper_zip, expected_lines=TEST_PAIRS)

@@ -81,26 +81,15 @@ def test_a_run_resumes_only_its_own_config(tiny_root, tmp_path):
         train(dataclasses.replace(config, steps=5), tmp_path, progress=False)
 
 
-def test_a_long_run_compiles_its_step_at_xlas_default_level(tiny_root, tmp_path, monkeypatch):
+def test_a_long_run_compiles_its_step_at_xlas_default_level(tiny_root, tmp_path, step_options_asked):
     """A run of `compiles.LONG_RUN_STEPS` steps or more computes more than it compiles: its step takes
-    `compiles.COMPUTE_BOUND` whatever the process's level (the suite's level 0), a shorter run the process's."""
-    from dreamnav_jax import compiles, sharding
+    `compiles.COMPUTE_BOUND` whatever the process's level (the suite's level 0), a shorter run the process's (the VAE's
+    and the world model's trainers: test_world_training; the options reaching XLA: test_parallel)."""
+    from dreamnav_jax import compiles
 
-    asked = []
-
-    class Stop(Exception):
-        pass
-
-    def spy(self, fn, compiler_options=None):
-        asked.append(compiler_options)
-        raise Stop  # the options are what is tested: stop before the step compiles
-
-    monkeypatch.setattr(sharding.DataParallel, "step", spy)
-    for steps in (compiles.LONG_RUN_STEPS - 1, compiles.LONG_RUN_STEPS):
-        with pytest.raises(Stop):
-            train(tiny_config(tiny_root, steps=steps, eval_every=steps, checkpoint_every=steps), tmp_path / str(steps),
-                  progress=False)
-    assert asked == [None, compiles.COMPUTE_BOUND] and compiles.COMPUTE_BOUND["xla_backend_optimization_level"] == 3
+    for steps, options in ((compiles.LONG_RUN_STEPS - 1, None), (compiles.LONG_RUN_STEPS, compiles.COMPUTE_BOUND)):
+        config = tiny_config(tiny_root, steps=steps, eval_every=steps, checkpoint_every=steps)
+        assert step_options_asked(lambda: train(config, tmp_path / str(steps), progress=False)) == options
 
 
 def test_train_step_overfits_one_batch(tiny_root):

@@ -205,6 +205,19 @@ def test_the_latent_cache_is_rebuilt_when_damaged_on_request_and_after_an_image_
     np.testing.assert_allclose(edited[1:], latents[1:], atol=1e-5)
 
 
+def test_long_vae_and_world_model_runs_compile_their_steps_at_xlas_default_level(root, trained_vae, tmp_path,
+                                                                                 step_options_asked):
+    """Both trainers ask for `compiles.train_step_options` (a step fewer, the process's: test_train)."""
+    from dreamnav_jax import compiles
+
+    steps = {"steps": compiles.LONG_RUN_STEPS, "eval_every": compiles.LONG_RUN_STEPS,
+             "checkpoint_every": compiles.LONG_RUN_STEPS}
+    vae, world = vae_config(root, **steps), world_config(root, trained_vae[0], **steps)
+    assert step_options_asked(lambda: autoencoder.train(vae, tmp_path / "vae", progress=False)) == compiles.COMPUTE_BOUND
+    assert step_options_asked(lambda: world_train.train(world, tmp_path / "world", progress=False)) == (
+        compiles.COMPUTE_BOUND)
+
+
 def test_checkpoints_restore_params_alone(root, trained_vae):
     manager = checkpoint_manager(trained_vae[0])
     graphdef, params, _, _ = autoencoder.init_state(vae_config(root))
@@ -237,7 +250,7 @@ def test_refine_eval_on_the_same_pairs_as_stage_one(root, trained_world, tmp_pat
                               methods=("imagine/grid", "denoise/lattice", "oracle/lattice", "oracle/hybrid",
                                        "warp/all"),
                               ddim_steps=2, denoise_draws=2, lattice_k=60, batch_pairs=2, bootstrap=50,
-                              val_pairs=4)  # each method runs on the held-out pairs too, to choose predict's default
+                              val_pairs=4)  # 4, not 48: each method runs on them too; nothing here reads their figures
     # the runs' recorded configs are checked before anything is evaluated
     with pytest.raises(UserError, match=r"another config; evaluating them under this one would score another model.*"
                                         r"learning_rate: 0\.003 → 0\.001"):
