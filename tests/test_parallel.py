@@ -70,14 +70,14 @@ def test_a_step_compiles_with_the_options_it_is_given():
     def step(state, batch, extra):
         return {"w": state["w"] + batch["x"].sum()}, {"extra": extra}
 
-    for options in (None, {"xla_backend_optimization_level": 3}, {"xla_no_such_option": 1}):
-        state = dp.place_state({"w": np.zeros(2, np.float32)})  # (donated to the step)
-        compiled = dp.step(step, options)
-        if options and "xla_no_such_option" in options:
-            with pytest.raises(jax.errors.JaxRuntimeError, match="xla_no_such_option"):  # XLA read them
-                compiled(state, batch, np.int32(1))
-        else:
-            np.testing.assert_array_equal(np.asarray(compiled(state, batch, np.int32(1))[0]["w"]), [6.0, 6.0])
+    def run(options):
+        state = dp.place_state({"w": np.zeros(2, np.float32)})  # a fresh state each time: the step donates it
+        return dp.step(step, options)(state, batch, np.int32(1))
+
+    for options in (None, {"xla_backend_optimization_level": 3}):
+        np.testing.assert_array_equal(np.asarray(run(options)[0]["w"]), [6.0, 6.0])
+    with pytest.raises(jax.errors.JaxRuntimeError, match="xla_no_such_option"):  # XLA read them
+        run({"xla_no_such_option": 1})
 
 
 def test_the_fsdp_rule_splits_large_leaves_along_an_axis_the_model_axis_divides():
