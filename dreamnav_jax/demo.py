@@ -38,9 +38,11 @@ from dreamnav_jax.synth.scene import SceneConfig
 
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 # the denoising scorer's settings refine_posterior chooses on held-out buildings (RefineEvalConfig.choose_settings):
-# where the error is measured (ε, the paper's; x0, where the high-noise draws weigh as much as the low), and the band
-# of the schedule the draws cover
-CHOOSE_SETTINGS = (("denoise_space", ("eps", "x0")), ("denoise_t_range", ((0.0, 1.0), (0.1, 0.7))))
+# where the error is measured (ε, the paper's; x0, where the high-noise draws weigh as much as the low), the band
+# of the schedule the draws cover, and whether the source's error under the inverse action is added (a second
+# reading of the world model at twice the cost: where it errs on one direction of a pair it need not on the other)
+CHOOSE_SETTINGS = (("denoise_space", ("eps", "x0")), ("denoise_t_range", ((0.0, 1.0), (0.1, 0.7))),
+                   ("bidirectional", (False, True)))
 WORLD_MODELS = ("pretrain", "finetune", "geometry")  # the world models the demo trains (DemoConfig.fidelity_models)
 PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE", "world model",
           "geometry-aware world model", "verifier", "fidelity", "refine", "servo", "submission and report")

@@ -100,7 +100,8 @@ def test_every_choice_is_recorded_with_the_held_out_figures_it_was_chosen_by(fin
 
     out, _, result = finished
     choices = json.loads((out / "metrics.json").read_text())["choices"]
-    expected = {"refine_posterior denoise_space", "refine_posterior denoise_t_range", "refine_posterior predict_method",
+    expected = {"refine_posterior denoise_space", "refine_posterior denoise_t_range", "refine_posterior bidirectional",
+                "refine_posterior predict_method",
                 "refine_posterior K denoise/top<K>", "refine_posterior K warp/top<K>",
                 "refine_posterior likelihood_weight denoise/top54:posterior", "refine predict_method", "servo_policy",
                 "refine_posterior combine_weight denoise+warp-gain/mix54",
@@ -110,6 +111,7 @@ def test_every_choice_is_recorded_with_the_held_out_figures_it_was_chosen_by(fin
         assert choice["chosen_on"] == HELDOUT and choice["figures"], name
     assert choices["refine_posterior denoise_space"]["value"] in ("eps", "x0")
     assert set(choices["refine_posterior denoise_space"]["figures"]) == {'"eps"', '"x0"'}
+    assert set(choices["refine_posterior bidirectional"]["figures"]) == {"false", "true"}
     assert choices["refine_posterior K warp/top<K>"]["value"] in (27, 54)
     # each choice is the best of its figures: the most held-out successes
     for name in ("refine_posterior predict_method", "servo_policy"):
@@ -121,6 +123,9 @@ def test_every_choice_is_recorded_with_the_held_out_figures_it_was_chosen_by(fin
     # and servo ran with it, at the settings refine-eval chose
     servo = result["servo_posterior"]
     assert choices["servo_policy"]["value"] in servo["table"]
+    recorded = json.loads((out / "synth_servo_posterior" / "config.json").read_text())
+    for field in ("denoise_space", "bidirectional"):
+        assert recorded[field] == choices[f"refine_posterior {field}"]["value"], field
 
 
 def test_the_fidelity_test_is_recorded(finished):
