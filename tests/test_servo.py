@@ -146,3 +146,29 @@ def test_bad_configs_and_splits_without_scenes_are_refused(split, tmp_path):
         servo(config(root), tmp_path / "out", progress=False)
     with pytest.raises(UserError, match="labelled split"):
         servo(config(root, split="test"), tmp_path / "out", progress=False)
+
+
+def test_the_chosen_policy_is_run_at_the_scorer_settings_refine_eval_chose(tmp_path):
+    """`demo_rows.servo_choice_config`: the loop runs the held-out pairs' best method with every scorer setting and
+    weight refine-eval chose (read back from its JSON record), not the config's own."""
+    import json
+
+    from dreamnav_jax.demo_rows import servo_choice_config
+
+    held_out = lambda sr, err: {"sr_polar": sr, "mean_polar_error_m": err, "pairs": 48}  # noqa: E731
+    choices = json.loads(json.dumps({  # as refine-<split>.json holds them
+        "denoise_space": {"value": "x0"}, "denoise_t_range": {"value": (0.1, 0.7)}, "bidirectional": {"value": True},
+        "likelihood_weight denoise/mix54:posterior": {"value": 158.0},
+        "predict_method": {"value": "denoise/mix54:posterior",
+                           "figures": {"denoise/mix54": held_out(0.9, 4.0), "denoise/mix54:posterior": held_out(0.95, 2.0),
+                                       "warp/all": held_out(0.5, 30.0)}}}))
+    from dreamnav_jax.refine.autoencoder import VAETrainConfig
+    from dreamnav_jax.refine.train import WorldTrainConfig
+
+    world = WorldTrainConfig(name="w", data_root="d", vae=VAETrainConfig(name="v", data_root="d"), vae_workdir="v")
+    base = config(tmp_path, world=world, world_workdir="unused", denoise_space="eps", denoise_t_range=(0.0, 1.0),
+                  bidirectional=False)
+    chosen, record = servo_choice_config(base, choices)
+    assert record["value"] == "stage1+denoise/mix54:posterior" and "stage1+denoise/mix54:posterior" in chosen.policies
+    assert (chosen.denoise_space, chosen.denoise_t_range, chosen.bidirectional) == ("x0", (0.1, 0.7), True)
+    assert chosen.likelihood_weight == 158.0
