@@ -180,7 +180,8 @@ def experiments(config: DemoConfig, data_root: Path, hfov_deg: float | None = No
     refine_posterior = dataclasses.replace(refine, name=f"{refine.name}_posterior", world=geometry,
                                            world_workdir=str(data_root.parent / geometry.name), coarse=lattice,
                                            coarse_workdir=str(data_root.parent / lattice.name), pictures=0,
-                                           # the denoising error's space, noise band and directions, chosen on held-out buildings
+                                           # the denoising error's space, band and directions, chosen on held-out
+                                           # buildings
                                            choose_settings=CHOOSE_SETTINGS, verifier=verifier,
                                            verifier_workdir=str(data_root.parent / verifier.name),
                                            methods=tuple(m for m, _, w in REFINE_ROWS if w == "posterior"))

@@ -154,17 +154,16 @@ def test_the_chosen_policy_is_run_at_the_scorer_settings_refine_eval_chose(tmp_p
     import json
 
     from dreamnav_jax.demo_rows import servo_choice_config
+    from dreamnav_jax.refine.autoencoder import VAETrainConfig
+    from dreamnav_jax.refine.train import WorldTrainConfig
 
     held_out = lambda sr, err: {"sr_polar": sr, "mean_polar_error_m": err, "pairs": 48}  # noqa: E731
     choices = json.loads(json.dumps({  # as refine-<split>.json holds them
         "denoise_space": {"value": "x0"}, "denoise_t_range": {"value": (0.1, 0.7)}, "bidirectional": {"value": True},
         "likelihood_weight denoise/mix54:posterior": {"value": 158.0},
         "predict_method": {"value": "denoise/mix54:posterior",
-                           "figures": {"denoise/mix54": held_out(0.9, 4.0), "denoise/mix54:posterior": held_out(0.95, 2.0),
-                                       "warp/all": held_out(0.5, 30.0)}}}))
-    from dreamnav_jax.refine.autoencoder import VAETrainConfig
-    from dreamnav_jax.refine.train import WorldTrainConfig
-
+                           "figures": {"denoise/mix54": held_out(0.9, 4.0), "warp/all": held_out(0.5, 30.0),
+                                       "denoise/mix54:posterior": held_out(0.95, 2.0)}}}))
     world = WorldTrainConfig(name="w", data_root="d", vae=VAETrainConfig(name="v", data_root="d"), vae_workdir="v")
     base = config(tmp_path, world=world, world_workdir="unused", denoise_space="eps", denoise_t_range=(0.0, 1.0),
                   bidirectional=False)
