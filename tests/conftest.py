@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import os
+from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from dreamnav_jax import compiles
 from dreamnav_jax.synth import layout
+
+import schedule
 
 # the suite's fixtures of one shape, its two workers and a rerun share compiled programs, as the commands do
 compiles.enable_cache()
@@ -45,6 +49,23 @@ def _log_compiles(path: str) -> None:
 
 if os.environ.get("DREAMNAV_COMPILE_LOG"):
     _log_compiles(os.environ["DREAMNAV_COMPILE_LOG"])
+
+_file_seconds: defaultdict[str, float] = defaultdict(float)  # this run's, where DREAMNAV_FILE_SECONDS=record
+
+
+def pytest_collection_modifyitems(config, items):
+    schedule.slowest_files_first(items, schedule.read_seconds())
+
+
+def pytest_runtest_logreport(report):
+    if os.environ.get("DREAMNAV_FILE_SECONDS") == "record":  # the controller sees every worker's reports
+        _file_seconds[Path(report.nodeid.split("::")[0]).name] += report.duration
+
+
+def pytest_sessionfinish(session):
+    """`DREAMNAV_FILE_SECONDS=record make test` rewrites tests/file_seconds.json, once, from the controller."""
+    if os.environ.get("DREAMNAV_FILE_SECONDS") == "record" and not hasattr(session.config, "workerinput"):
+        schedule.record(dict(_file_seconds))
 
 
 def noise_frames(seed: int, size_px: int = 16) -> dict[int, np.ndarray]:
