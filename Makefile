@@ -29,7 +29,7 @@ demo: install
 TEST_WORKERS ?= 2
 # pytest exits 5 when it collects no test (e.g. a -k filter that matches nothing): say so and pass.
 test: install
-	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder $(PYTEST_ARGS); rc=$$?; \
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile $(PYTEST_ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests"; exit 0; fi; \
 	exit $$rc
 
@@ -55,7 +55,7 @@ test-numerics: install
 	  esac; \
 	  echo "== test-numerics $$variant: XLA_FLAGS='$$flags' OPENBLAS_CORETYPE=$(NUMERICS_OPENBLAS)"; \
 	  XLA_FLAGS="$$flags" OPENBLAS_CORETYPE=$(NUMERICS_OPENBLAS) TOLERANCE_MARGINS_DIR=$(NUMERICS_DIR)/$$variant \
-	  PYTHONPATH=tools $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder -p tolerance_margins $(PYTEST_ARGS); \
+	  PYTHONPATH=tools $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile -p tolerance_margins $(PYTEST_ARGS); \
 	  rc=$$?; if [ $$rc -ne 0 ] && [ $$rc -ne 5 ]; then failed="$$failed $$variant"; fi; \
 	  $(PY) tools/tolerance_margins.py $(NUMERICS_DIR)/$$variant --top 20; \
 	done; \

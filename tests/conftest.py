@@ -53,6 +53,10 @@ if os.environ.get("DREAMNAV_COMPILE_LOG"):
 _file_seconds: defaultdict[str, float] = defaultdict(float)  # this run's, where DREAMNAV_FILE_SECONDS=record
 
 
+def pytest_configure(config):
+    config.option.loadscopereorder = False  # xdist's own order (by test count) off: files go out as sorted below
+
+
 def pytest_collection_modifyitems(config, items):
     schedule.slowest_files_first(items, schedule.read_seconds())
 
@@ -62,10 +66,23 @@ def pytest_runtest_logreport(report):
         _file_seconds[Path(report.nodeid.split("::")[0]).name] += report.duration
 
 
-def pytest_sessionfinish(session):
-    """`DREAMNAV_FILE_SECONDS=record make test` rewrites tests/file_seconds.json, once, from the controller."""
-    if os.environ.get("DREAMNAV_FILE_SECONDS") == "record" and not hasattr(session.config, "workerinput"):
-        schedule.record(dict(_file_seconds))
+def pytest_sessionfinish(session, exitstatus):
+    """`DREAMNAV_FILE_SECONDS=record make test` rewrites tests/file_seconds.json from the controller, after a run of
+    the whole suite that passed: a narrowed, failed or stopped run's sums would understate its files."""
+    config = session.config
+    if os.environ.get("DREAMNAV_FILE_SECONDS") != "record" or hasattr(config, "workerinput"):
+        return
+    option = config.option
+    narrowed = (config.args_source != pytest.Config.ArgsSource.TESTPATHS or option.keyword or option.markexpr
+                or option.deselect or getattr(option, "lf", False) or getattr(option, "failedfirst", False))
+    reporter = config.pluginmanager.get_plugin("terminalreporter")
+    if narrowed or exitstatus != 0:
+        reporter.write_sep("-", f"DREAMNAV_FILE_SECONDS=record: {schedule.SECONDS_FILE} left as it was (only a "
+                           "whole suite that passes is recorded)")
+        return
+    schedule.record(dict(_file_seconds))
+    reporter.write_sep("-", f"DREAMNAV_FILE_SECONDS=record: {len(_file_seconds)} files' seconds in "
+                       f"{schedule.SECONDS_FILE}")
 
 
 def noise_frames(seed: int, size_px: int = 16) -> dict[int, np.ndarray]:

@@ -1,8 +1,9 @@
 """The order the suite's files run in: the slowest first, by each file's seconds in a recorded run.
 
-The workers take whole files (`--dist loadfile`) from one queue. xdist's own order is by test count
-(`--no-loadscope-reorder` in the Makefile turns it off), which left single-test files of four minutes and more for
-last: one worker ran them while the other had nothing left to take. Longest first, the last files out are short."""
+The workers take whole files (`--dist loadfile`) from one queue, each handed its next file once it has two tests or
+fewer left. xdist's own order is by test count (conftest turns it off), which put the files of few tests and many
+minutes last (test_real_path's 1 test, test_parallel's 4): one worker ran them while the other had nothing left to
+take. Longest first, the files left at the end are short."""
 
 from __future__ import annotations
 
@@ -27,7 +28,6 @@ def slowest_files_first(items: list, seconds: dict[str, float]) -> None:
 
 
 def record(measured: dict[str, float], path: Path = SECONDS_FILE) -> None:
-    """Merges a run's seconds per file into `path`: the files it ran replace their entries, the others stay."""
-    seconds = read_seconds(path) | {name: round(s, 1) for name, s in measured.items()}
-    ordered = dict(sorted(seconds.items(), key=lambda item: -item[1]))
+    """Writes a whole run's seconds per file to `path`, the slowest first, atomically."""
+    ordered = dict(sorted(((name, round(s, 1)) for name, s in measured.items()), key=lambda item: -item[1]))
     write_text_atomic(path, json.dumps(ordered, indent=2) + "\n")

@@ -19,12 +19,20 @@ def test_the_slowest_files_go_first_and_a_files_tests_stay_together_in_their_ord
                                          "test_a.py::two", "test_b.py::one", "test_new.py::one"]
 
 
-def test_a_recorded_run_replaces_its_files_and_keeps_the_others(tmp_path):
+def test_a_record_is_written_slowest_first_and_read_back(tmp_path):
     path = tmp_path / "file_seconds.json"
-    schedule.record({"test_a.py": 10.04, "test_b.py": 3.0}, path)
-    schedule.record({"test_b.py": 30.0, "test_c.py": 1.0}, path)  # a narrowed run: test_a.py is not in it
+    path.write_text('{"test_gone.py": 99.0}')
+    schedule.record({"test_a.py": 10.04, "test_b.py": 30.0, "test_c.py": 1.0}, path)
     assert list(json.loads(path.read_text()).items()) == [("test_b.py", 30.0), ("test_a.py", 10.0), ("test_c.py", 1.0)]
+    assert schedule.read_seconds(path) == {"test_b.py": 30.0, "test_a.py": 10.0, "test_c.py": 1.0}
     assert schedule.read_seconds(tmp_path / "absent.json") == {}
+
+
+def test_this_sessions_files_run_in_the_recorded_order(request):
+    seconds = schedule.read_seconds()
+    files = list(dict.fromkeys(item.path.name for item in request.session.items))
+    order = [seconds.get(name, 0.0) for name in files]
+    assert order == sorted(order, reverse=True), list(zip(files, order))
 
 
 def test_the_record_names_only_test_files_that_exist():
