@@ -1,8 +1,12 @@
-"""The suite's file order (tests/schedule.py): the slowest files first, a file's tests together, the record kept."""
+"""The suite's tooling: its file order (tests/schedule.py: the slowest files first, a file's tests together, the record
+kept) and tools/suite_profile.py's sums."""
 
 import json
+import sys
 from pathlib import Path
 from types import SimpleNamespace
+
+import pytest
 
 import schedule
 
@@ -40,3 +44,30 @@ def test_the_record_names_only_test_files_that_exist():
     recorded = schedule.read_seconds()
     assert recorded, "tests/file_seconds.json is missing or empty"
     assert all((schedule.SECONDS_FILE.parent / name).is_file() for name in recorded), sorted(recorded)
+
+
+def test_the_suite_profile_sums_each_files_compiling_and_names_programs_two_files_compile(tmp_path, capsys):
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
+    import suite_profile
+
+    log = tmp_path / "compiles.tsv"
+    log.write_text("\n".join([
+        "tests/test_a.py::one\tstep\tjaxpr_trace_duration\t1.5",
+        "tests/test_a.py::one\tstep\tjaxpr_to_mlir_module_duration\t0.5",
+        "tests/test_a.py::one\tstep\tbackend_compile_duration\t4.0",
+        "tests/test_a.py::two\tloss\tbackend_compile_duration\t2.0",
+        "tests/test_b.py::one\tstep\tbackend_compile_duration\t3.0",
+        "tests/test_b.py::one\t\tcache_hits\t0.0"]) + "\n")
+    rows = suite_profile.read_log(log)
+    files = suite_profile.per_file(rows)
+    assert files["test_a.py"]["compiling"] == 8.0 and files["test_a.py"]["XLA"] == 6.0
+    assert files["test_a.py"]["compiles"] == 2 and files["test_b.py"]["cache_hits"] == 1
+    assert suite_profile.shared_programs(rows) == [("step", 2, 2, 7.0)]  # "loss" is test_a.py's alone
+    seconds = tmp_path / "file_seconds.json"
+    schedule.record({"test_a.py": 20.0, "test_b.py": 5.0}, seconds)
+    assert suite_profile.main([str(log), "--seconds", str(seconds)]) == 0
+    assert "| test_a.py | 20.0 | 8 | 2 | 0 | 6 | 2 | 0 | 12 |" in capsys.readouterr().out  # 12 s computing
+
+    log.write_text("tests/test_a.py::one\tstep\t4.0\n")
+    with pytest.raises(SystemExit, match=r"compiles.tsv:1: expected 4 tab-separated fields"):
+        suite_profile.read_log(log)
