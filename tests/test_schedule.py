@@ -65,9 +65,23 @@ def test_the_suite_profile_sums_each_files_compiling_and_names_programs_two_file
     assert suite_profile.shared_programs(rows) == [("step", 2, 2, 7.0)]  # "loss" is test_a.py's alone
     seconds = tmp_path / "file_seconds.json"
     schedule.record({"test_a.py": 20.0, "test_b.py": 5.0}, seconds)
-    assert suite_profile.main([str(log), "--seconds", str(seconds)]) == 0
+    assert suite_profile.main([str(log), "--seconds", str(seconds), "--workers", "0"]) == 0
     assert "| test_a.py | 20.0 | 8 | 2 | 0 | 6 | 2 | 0 | 12 |" in capsys.readouterr().out  # 12 s computing
 
     log.write_text("tests/test_a.py::one\tstep\t4.0\n")
     with pytest.raises(SystemExit, match=r"compiles.tsv:1: expected 4 tab-separated fields"):
         suite_profile.read_log(log)
+
+
+def test_the_suite_profile_schedules_the_files_on_the_processes():
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
+    import suite_profile
+
+    seconds = {"test_many.py": 10.0, "test_one.py": 100.0, "test_two.py": 90.0, "test_x.py": 20.0}
+    counts = {"test_many.py": 60, "test_one.py": 1, "test_two.py": 2, "test_x.py": 3}
+    orders = suite_profile.orders(counts, seconds)
+    assert orders["by test count"] == ["test_many.py", "test_x.py", "test_two.py", "test_one.py"]
+    assert orders["slowest first"] == ["test_one.py", "test_two.py", "test_x.py", "test_many.py"]
+    # by count: many (10) and x (20) start, two joins the first at 10 (100), one the second at 20 (120)
+    assert suite_profile.makespan(orders["by test count"], seconds) == 120.0
+    assert suite_profile.makespan(orders["slowest first"], seconds) == 110.0  # one | two, x at 90, many at 100

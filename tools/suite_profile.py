@@ -64,6 +64,25 @@ def shared_programs(rows) -> list[tuple[str, int, int, float]]:
     return sorted(shared, key=lambda item: -item[3])
 
 
+def makespan(order: list[str], file_seconds: dict[str, float], workers: int = 2) -> float:
+    """Seconds until the last of `workers` processes is done when each takes the next file of `order` as it finishes
+    its last (list scheduling; xdist hands a file over a little earlier, when two tests are left). A file with no
+    seconds counts 0."""
+    free_at = [0.0] * workers
+    for name in order:
+        first = free_at.index(min(free_at))
+        free_at[first] += file_seconds.get(name, 0.0)
+    return max(free_at)
+
+
+def orders(test_counts: dict[str, int], file_seconds: dict[str, float]) -> dict[str, list[str]]:
+    """The files in xdist's own order (most tests first, ties in collection order, which is by name) and in the
+    recorded order (slowest first): {"by test count": [...], "slowest first": [...]}."""
+    by_name = sorted(test_counts)
+    return {"by test count": sorted(by_name, key=lambda n: -test_counts[n]),
+            "slowest first": sorted(by_name, key=lambda n: -file_seconds.get(n, 0.0))}
+
+
 def report(rows, file_seconds: dict[str, float], top: int) -> str:
     files = per_file(rows)
     names = sorted(set(files) | set(file_seconds),
@@ -98,11 +117,35 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=Path, default=schedule.SECONDS_FILE,
                         help="seconds per file (default: tests/file_seconds.json, as a recorded run left it)")
     parser.add_argument("--top", type=int, default=20, help="rows per table")
+    parser.add_argument("--workers", type=int, default=2,
+                        help="also print the suite's wall time on this many processes in xdist's order and in the "
+                             "recorded one, from the recorded seconds (0: not)")
     args = parser.parse_args(argv)
     if not args.log.is_file():
         parser.error(f"no compile log at {args.log}")
-    print(report(read_log(args.log), schedule.read_seconds(args.seconds), args.top))
+    file_seconds = schedule.read_seconds(args.seconds)
+    print(report(read_log(args.log), file_seconds, args.top))
+    if args.workers:
+        counts = collected_counts()
+        print(f"\nOn {args.workers} processes, list-scheduled from the recorded seconds:")
+        for name, order in orders(counts, file_seconds).items():
+            print(f"  {name}: {makespan(order, file_seconds, args.workers):.0f} s "
+                  f"(the last files: {', '.join(order[-3:])})")
     return 0
+
+
+def collected_counts() -> dict[str, int]:
+    """{test file: its tests} as pytest collects the suite."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    out = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider"],
+                         cwd=root, capture_output=True, text=True, check=True).stdout
+    counts: dict[str, int] = defaultdict(int)
+    for line in out.splitlines():
+        if "::" in line:
+            counts[Path(line.split("::")[0]).name] += 1
+    return dict(counts)
 
 
 if __name__ == "__main__":
