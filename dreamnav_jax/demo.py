@@ -46,15 +46,12 @@ CHOOSE_SETTINGS = (("denoise_space", ("eps", "x0")), ("denoise_t_range", ((0.0, 
 WORLD_MODELS = ("pretrain", "finetune", "geometry")  # the world models the demo trains (DemoConfig.fidelity_models)
 PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE", "world model",
           "geometry-aware world model", "verifier", "fidelity", "refine", "servo", "submission and report")
-# seconds each phase is expected to take on 2 CPU cores, printed at its start: the quiet fresh-clone demo of f8505f7
-# for the phases it had (Stage I training, evaluation, the VAE, the world model, fidelity); the harder world's
-# demo of ce79b2f, which shared the cores, for the rest, scaled by those phases' ratio to the quiet run (about 1.7):
-# servo its two runs (8 + 10 min); refine the fresh-clone demo of 9fcf691 with the cores to itself (51 min, before
-# the denoise rows' shared label table and the warp tables kept across refine-evals, which took 29 % off a
-# refine-eval of three denoise rows)
-EXPECTED_S = {"data": 180, "check-data": 40, "Stage I training": 1150, "Stage I evaluation": 200, "VAE": 340,
-              "world model": 460, "geometry-aware world model": 330, "verifier": 420, "fidelity": 220,
-              "refine": 3060, "servo": 640, "submission and report": 5}
+# seconds each phase is expected to take on 2 CPU cores, printed at its start: the quiet fresh-clone demo of 416e158
+# (60.6 min with the install, every phase measured, nothing else on the cores; machines of this kind differ by up
+# to 1.7x, and the README's earlier fresh clones took 1.5 to 2.1x as long for the phases they share)
+EXPECTED_S = {"data": 135, "check-data": 15, "Stage I training": 705, "Stage I evaluation": 100, "VAE": 175,
+              "world model": 240, "geometry-aware world model": 160, "verifier": 305, "fidelity": 140,
+              "refine": 1255, "servo": 360, "submission and report": 5}
 
 
 @dataclasses.dataclass(frozen=True)
