@@ -1,9 +1,10 @@
 """The order the suite's files run in: the slowest first, by each file's seconds in a recorded run.
 
 The workers take whole files (`--dist loadfile`) from one queue, each handed its next file once it has two tests or
-fewer left. xdist's own order is by test count (conftest turns it off), which put the files of few tests and many
-minutes last (test_real_path's 1 test, test_parallel's 4): one worker ran them while the other had nothing left to
-take. Longest first, the files left at the end are short."""
+fewer left. xdist's own order is by test count (conftest turns it off), which puts the files of few tests and many
+seconds last (test_real_path's 1 test, test_parallel's 4), where one worker may run them while the other has nothing
+left to take. Longest first, the files left at the end are short. On the suite's files of 2026-12-24 the gain is
+small: 611 s against 621 s list-scheduled from the record (tools/suite_profile.py)."""
 
 from __future__ import annotations
 
