@@ -48,7 +48,7 @@ PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE",
           "geometry-aware world model", "verifier", "fidelity", "refine", "servo", "submission and report")
 # seconds each phase is expected to take on 2 CPU cores, printed at its start: the quiet fresh-clone demo of 416e158
 # (60.6 min with the install, every phase measured, nothing else on the cores; machines of this kind differ by up
-# to 1.7x, and the README's earlier fresh clones took 1.5 to 2.1x as long for the phases they share)
+# to 1.7x, and the README's earlier quiet fresh clones took 1.5 to 2.1x as long to train and evaluate)
 EXPECTED_S = {"data": 135, "check-data": 15, "Stage I training": 705, "Stage I evaluation": 100, "VAE": 175,
               "world model": 240, "geometry-aware world model": 160, "verifier": 305, "fidelity": 140,
               "refine": 1255, "servo": 360, "submission and report": 5}
