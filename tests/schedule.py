@@ -2,9 +2,8 @@
 tools/suite_profile.py beside the compile log.
 
 The suite keeps xdist's own order of files (by test count). Slowest first, by this record, was tried at stop 49 and
-measured no faster: 674 and 717 s against 668 s for xdist's order, back to back here. The list schedule predicted
-611 against 621 s; starting the subprocess tests (test_parallel, test_distributed) beside the heaviest files likely
-oversubscribes the two cores."""
+measured no faster: 674 and 717 s, against 668 and 755 s for xdist's order, on one machine within two hours. The list
+schedule predicted 611 against 621 s, less than the runs' spread."""
 
 from __future__ import annotations
 
