@@ -20,7 +20,7 @@ def test_a_record_is_written_slowest_first_and_read_back(tmp_path):
 
 
 def test_the_record_names_only_test_files_that_exist():
-    # a renamed or removed file would keep its seconds and lose its place in the order without a word
+    # a renamed or removed file would linger in the record that tools/suite_profile.py reports, without a word
     recorded = schedule.read_seconds()
     assert recorded, "tests/file_seconds.json is missing or empty"
     assert all((schedule.SECONDS_FILE.parent / name).is_file() for name in recorded), sorted(recorded)
@@ -50,6 +50,9 @@ def test_the_suite_profile_sums_each_files_compiling_and_names_programs_two_file
 
     log.write_text("tests/test_a.py::one\tstep\t4.0\n")
     with pytest.raises(SystemExit, match=r"compiles.tsv:1: expected 4 tab-separated fields"):
+        suite_profile.read_log(log)
+    log.write_text("tests/test_a.py::one\tstep\tbackend_compile_duration\tfour\n")
+    with pytest.raises(SystemExit, match=r"compiles.tsv:1: the seconds field is 'four', not a number"):
         suite_profile.read_log(log)
 
 

@@ -33,7 +33,11 @@ def read_log(path: Path) -> list[tuple[str, str, str, float]]:
             raise SystemExit(f"{path}:{number}: expected 4 tab-separated fields (test, function, stage, seconds), "
                              f"found {len(parts)}")
         test, function, stage, seconds = parts
-        rows.append((Path(test.split("::")[0]).name or "(outside a test)", function, stage, float(seconds)))
+        try:
+            seconds = float(seconds)
+        except ValueError:
+            raise SystemExit(f"{path}:{number}: the seconds field is {seconds!r}, not a number") from None
+        rows.append((Path(test.split("::")[0]).name or "(outside a test)", function, stage, seconds))
     return rows
 
 
