@@ -7,6 +7,13 @@ QUICK ?=
 DEMO_OUT ?= $(if $(QUICK),runs/demo-quick,runs/demo)
 DEMO_FLAGS := $(if $(QUICK),--quick,)
 
+# glibc's malloc backs the large buffers XLA allocates for each run of a program with transparent huge pages
+# (madvise), so that a buffer freed and allocated again costs one page fault per 2 MiB instead of per 4 KiB. The
+# fresh-clone demo took 634 million page faults and 1,248 s of system time without it; a denoising scorer's batch
+# ran 17 % faster with it, to the same bits (benchmarks/denoise_speed.py). Read by glibc >= 2.35 when a process starts
+# (older ones and other systems ignore it); set GLIBC_TUNABLES= to turn it off.
+export GLIBC_TUNABLES ?= glibc.malloc.hugetlb=1
+
 .PHONY: demo test test-numerics install check-data clean-demo demo-data train-coarse eval-coarse train-vae train-verifier train-world eval-world \
         refine-eval servo
 

@@ -27,6 +27,7 @@ CACHE_OF = {"off": None, "cold": "cache", "warm": "cache", "cold-o0": "cache-o0"
 def run(variant: str, scratch: Path, full: bool) -> dict:
     out = scratch / f"demo-{variant}"
     env = dict(os.environ, DREAMNAV_COMPILE_CACHE=str(scratch / CACHE_OF[variant]) if CACHE_OF[variant] else "off")
+    env.setdefault("GLIBC_TUNABLES", "glibc.malloc.hugetlb=1")  # what `make demo` runs with (the Makefile's)
     if variant == "cold-o0":
         from dreamnav_jax import compiles
 

@@ -323,6 +323,33 @@ def test_dropped_conditions_and_guidance():
         dataclasses.replace(TINY, guidance_scale=-1.0)
 
 
+def test_one_condition_read_at_many_timesteps():
+    """The scorers compute a candidate's condition once (`WorldModel.condition`: the pose tokens, the warp and its
+    mask beside the latent, the hint block's features) and read it at each draw's timestep (`predict`): the output
+    of the call with the condition repeated for every draw. A condition of the wrong pose or hint would differ."""
+    import dataclasses
+
+    config = dataclasses.replace(TINY, controlnet=dataclasses.replace(TINY.controlnet, zero_init=False),
+                                 concat="warp", hint="warp", warp_hfov_deg=60.0)
+    model = WorldModel(config, nnx.Rngs(0))
+    x = inputs(batch=3)
+    one = {k: x[k][:1] for k in ("heading_deg", "range_m")} | {"hint": (x["hint"][:1] + 1) / 2}
+    repeated = {k: jnp.repeat(v, 3, axis=0) for k, v in one.items()}
+
+    @jax.jit
+    def both(m):
+        condition = m.condition(one["heading_deg"], one["range_m"], one["hint"])
+        broadcast = jax.tree.map(lambda v: jnp.broadcast_to(v, (3,) + v.shape[1:]), condition)
+        return m.predict(x["latents"], x["timesteps"], broadcast), m(x["latents"], x["timesteps"], **repeated)
+
+    read, called = (np.asarray(v) for v in both(model))
+    np.testing.assert_allclose(read, called, rtol=0, atol=1e-5)
+    assert np.abs(read[0] - read[1]).max() > 1e-3  # the draws differ in latent and timestep, not in condition
+    other = jax.jit(lambda m: m(x["latents"], x["timesteps"], repeated["heading_deg"] + 40.0, repeated["range_m"],
+                                repeated["hint"]))(model)
+    assert np.abs(np.asarray(other) - called).max() > 1e-3  # so another pose's condition would not pass
+
+
 def test_self_pairs_train_on_the_source_at_the_null_action():
     """With every example made a self-pair, a training step is the step on the batch whose target is the source
     at (0°, 0 m): the same (t, ε) draws, the same loss."""

@@ -91,15 +91,28 @@ class ControlNet(nnx.Module):
 
     def __call__(self, latents, timesteps, context, hint, conditioning_scale: float = 1.0):
         """latents (B, h, w, C), timesteps (B,), context (B, T, D), hint (B, h·f, w·f, hint_channels)."""
-        unet_config = self.unet_config
+        self.check_hint(latents, hint)
+        return self.residuals(latents, timesteps, context, self.embed_hint(hint), conditioning_scale)
+
+    def check_hint(self, latents, hint) -> None:
+        """A ValueError naming both shapes unless hint (B, h·f, w·f, hint_channels) fits latents (B, h, w, C)."""
         chex.assert_rank([latents, hint], 4)
         factor = self.config.hint_downsample_factor
         if hint.shape[1:3] != (latents.shape[1] * factor, latents.shape[2] * factor) or \
                 hint.shape[3] != self.config.hint_channels:
             raise ValueError(f"hint {hint.shape[1:]} does not fit latents {latents.shape[1:3]}: the hint block needs "
                              f"({latents.shape[1] * factor}, {latents.shape[2] * factor}, {self.config.hint_channels})")
-        x, skips, _ = run_encoder(self, unet_config, latents, timesteps, context,
-                                  added=self.controlnet_cond_embedding(hint))
+
+    def embed_hint(self, hint):
+        """The hint block's features (B, h, w, C0) of hint (B, h·f, w·f, hint_channels): they do not depend on the
+        latents or the timestep, so a caller that reads one hint at many timesteps computes them once."""
+        return self.controlnet_cond_embedding(hint)
+
+    def residuals(self, latents, timesteps, context, hint_features, conditioning_scale: float = 1.0):
+        """`__call__`'s output from the hint block's features (B, h, w, C0) (`embed_hint`) instead of the hint."""
+        if hint_features.shape[1:3] != latents.shape[1:3]:
+            raise ValueError(f"hint features {hint_features.shape[1:]} do not fit latents {latents.shape[1:]}")
+        x, skips, _ = run_encoder(self, self.unet_config, latents, timesteps, context, added=hint_features)
         down = [conditioning_scale * getattr(self, f"controlnet_down_blocks_{k}")(s) for k, s in enumerate(skips)]
         return down, conditioning_scale * self.controlnet_mid_block(x)
 

@@ -97,14 +97,27 @@ def guided_output(model, x, timesteps, heading_deg, range_m, hint, guidance_scal
     condition dropped (`WorldModel`'s keep = 0); scale 1 is the conditional output alone (one call, not two).
     x (B, h, w, C), timesteps, heading_deg, range_m (B,), hint (B, H, W, 3) in [0, 1] → (B, h, w, C).
     `guidance_scale` is a Python float (the world config's, static in the compiled function), never traced."""
+    return guided_predictor(model, heading_deg, range_m, hint, guidance_scale)(x, timesteps)
+
+
+def guided_predictor(model, heading_deg, range_m, hint, guidance_scale: float):
+    """`guided_output` as a function of (x (B, h, w, C), timesteps (B,)) alone, the B conditions (heading_deg,
+    range_m (B,), hint (B, H, W, 3) in [0, 1]) computed once (`WorldModel.condition`): DDIM reads them at every
+    step."""
     guidance_scale = float(guidance_scale)
     if guidance_scale == 1.0:
-        return model(x, timesteps, heading_deg, range_m, hint)
-    batch = x.shape[0]
+        conditioning = model.condition(heading_deg, range_m, hint)
+        return lambda x, timesteps: model.predict(x, timesteps, conditioning)
+    batch = heading_deg.shape[0]
     keep = jnp.concatenate([jnp.ones((batch,), jnp.float32), jnp.zeros((batch,), jnp.float32)])
-    both = model(*(jnp.concatenate([v, v]) for v in (x, timesteps, heading_deg, range_m, hint)), keep)
-    cond, uncond = both[:batch], both[batch:]
-    return uncond + guidance_scale * (cond - uncond)
+    conditioning = model.condition(*(jnp.concatenate([v, v]) for v in (heading_deg, range_m, hint)), keep)
+
+    def predict(x, timesteps):
+        both = model.predict(jnp.concatenate([x, x]), jnp.concatenate([timesteps, timesteps]), conditioning)
+        cond, uncond = both[:batch], both[batch:]
+        return uncond + guidance_scale * (cond - uncond)
+
+    return predict
 
 
 def imagine_views(params: WorldParams, hint, heading_deg, range_m, x_T, key, *, steps: int, eta: float = 0.0,
@@ -118,10 +131,10 @@ def imagine_views(params: WorldParams, hint, heading_deg, range_m, x_T, key, *, 
     composite = model.config.composite if composite is None else composite
     guidance_scale = model.config.guidance_scale if guidance_scale is None else guidance_scale
     unit_hint = to_unit_interval(hint)
+    guided = guided_predictor(model, heading_deg, range_m, unit_hint, guidance_scale)  # the conditions, once
 
     def predict(x, t):
-        return guided_output(model, x, jnp.full((x.shape[0],), t, jnp.int32), heading_deg, range_m, unit_hint,
-                             guidance_scale)
+        return guided(x, jnp.full((x.shape[0],), t, jnp.int32))
 
     z0 = diffusion.ddim_sample(predict, diffusion.make_schedule(params.diffusion), x_T, key,
                                num_inference_steps=steps, eta=eta, spacing=params.diffusion.timestep_spacing,
@@ -230,8 +243,9 @@ def _denoise_errors(params: WorldParams, model, schedule, hint, z0, z_t, noise, 
     """The per-draw denoising error (n,) of the latent z0 (h, w, C) under one action (2,) given the hint (H, W, 3)
     uint8: z_t, noise (n, h, w, C) and t (n,) the shared draws; the error in ε, x₀ or v space."""
     n = t.shape[0]
-    unit_hint = jnp.broadcast_to(to_unit_interval(hint), (n,) + hint.shape)
-    output = model(z_t, t, jnp.full((n,), action[0]), jnp.full((n,), action[1]), unit_hint)
+    # the condition is the same at every draw: computed once (the hint block and the warp), read at the n timesteps
+    conditioning = model.condition(action[None, 0], action[None, 1], to_unit_interval(hint)[None])
+    output = model.predict(z_t, t, jax.tree.map(lambda v: jnp.broadcast_to(v, (n,) + v.shape[1:]), conditioning))
     x0_hat, eps_hat = diffusion.clean_and_noise(params.diffusion.prediction_type, schedule, z_t, output, t)
     if space == "eps":
         error = (eps_hat - noise) ** 2

@@ -141,25 +141,48 @@ class WorldModel(nnx.Module):
         """`keep` (B,) 1 or 0 (default all 1): 0 drops every condition of that example (the hint, the warp and its
         mask, the pose tokens: all zeros), the unconditional model of classifier-free guidance."""
         chex.assert_equal_shape([timesteps, heading_deg, range_m])
+        self.controlnet.check_hint(latents, hint)
+        return self.predict(latents, timesteps, self.condition(heading_deg, range_m, hint, keep))
+
+    def condition(self, heading_deg, range_m, hint, keep=None) -> Conditioning:
+        """What the output depends on besides (latents, timesteps), computed once for any number of them: heading_deg,
+        range_m (B,), hint (B, H, W, 3) in [0, 1], keep as `__call__`'s → `Conditioning` of B examples. The
+        scorers read one condition at many timesteps (a candidate's draws, DDIM's steps): `predict` with this
+        broadcast to them gives `__call__`'s output without the hint block and the warp run again for each."""
         config = self.config
         context = self.pose_encoder(heading_deg, range_m)
-        x = latents
         if config.uses_warp:
             warped, valid = warped_condition(hint, heading_deg, range_m, config.warp_hfov_deg)
             warped = warped.astype(hint.dtype)
         if keep is not None:
-            chex.assert_equal_shape([keep, timesteps])
+            chex.assert_equal_shape([keep, heading_deg])
             def dropped(value):
                 return value * keep.astype(value.dtype).reshape((-1,) + (1,) * (value.ndim - 1))
             context, hint = dropped(context), dropped(hint)
             if config.uses_warp:
                 warped, valid = dropped(warped), dropped(valid)
+        concat = None
         if config.concat != "none":
             condition = jnp.concatenate([warped, valid.astype(hint.dtype)], -1) if config.concat == "warp" else hint
-            x = jnp.concatenate([latents, space_to_depth(condition, config.controlnet.hint_downsample_factor)
-                                 .astype(latents.dtype)], -1)
-        down, mid = self.controlnet(x, timesteps, context, warped if config.hint == "warp" else hint)
-        return self.unet(x, timesteps, context, down, mid)
+            concat = space_to_depth(condition, config.controlnet.hint_downsample_factor)
+        return Conditioning(context, concat, self.controlnet.embed_hint(warped if config.hint == "warp" else hint))
+
+    def predict(self, latents, timesteps, conditioning: Conditioning):
+        """The output (B, h, w, C) at latents (B, h, w, C), timesteps (B,) under `condition`'s B examples."""
+        x = latents
+        if conditioning.concat is not None:
+            x = jnp.concatenate([latents, conditioning.concat.astype(latents.dtype)], -1)
+        down, mid = self.controlnet.residuals(x, timesteps, conditioning.context, conditioning.hint_features)
+        return self.unet(x, timesteps, conditioning.context, down, mid)
+
+
+class Conditioning(NamedTuple):
+    """`WorldModel.condition`'s output for B examples: the pose tokens (B, T, D), the condition folded beside the
+    noisy latent (B, h, w, C') or None (concat "none"), the ControlNet hint block's features (B, h, w, C0)."""
+
+    context: jax.Array
+    concat: jax.Array | None
+    hint_features: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
