@@ -46,12 +46,12 @@ CHOOSE_SETTINGS = (("denoise_space", ("eps", "x0")), ("denoise_t_range", ((0.0, 
 WORLD_MODELS = ("pretrain", "finetune", "geometry")  # the world models the demo trains (DemoConfig.fidelity_models)
 PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE", "world model",
           "geometry-aware world model", "verifier", "fidelity", "refine", "servo", "submission and report")
-# seconds each phase is expected to take on 2 CPU cores, printed at its start: the quiet fresh-clone demo of 416e158
-# (60.6 min with the install, every phase measured, nothing else on the cores; machines of this kind differ by up
-# to 1.7x, and the README's earlier quiet fresh clones took 1.5 to 2.1x as long to train and evaluate)
-EXPECTED_S = {"data": 135, "check-data": 15, "Stage I training": 705, "Stage I evaluation": 100, "VAE": 175,
-              "world model": 240, "geometry-aware world model": 160, "verifier": 305, "fidelity": 140,
-              "refine": 1255, "servo": 360, "submission and report": 5}
+# seconds each phase is expected to take on 2 CPU cores, printed at its start: the fresh-clone demo of 55ecd7c (70.0
+# min with the install, every phase measured, nothing else on the cores, on a day this machine ran 1.5x slower than
+# the one 416e158's took 60.6 min on: its compiles took 1.6x as long; machines of this kind differ by up to 1.7x)
+EXPECTED_S = {"data": 220, "check-data": 20, "Stage I training": 1150, "Stage I evaluation": 140, "VAE": 145,
+              "world model": 240, "geometry-aware world model": 185, "verifier": 320, "fidelity": 200,
+              "refine": 1115, "servo": 405, "submission and report": 5}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -11,7 +11,9 @@ their conditions; `WorldConfig.hint` gives the ControlNet the warped source inst
 with the output, which is what a ControlNet assumes); `WorldConfig.composite` keeps the warp where it is valid in
 the imagined view (warp and inpaint). The paper's build is hint="source", concat="none", no composite. Every
 build keeps the pose tokens, and the call takes the same arguments: the warp is computed inside, from the source
-and the candidate's pose, so `refine`, DDIM and training need no change.
+and the candidate's pose, so `refine`, DDIM and training need no change. The call is `condition` (the pose tokens,
+the warp, the hint block's features: what does not depend on the noisy latent) then `predict`; the scorers, which
+read one condition at many timesteps, call the two themselves and compute the condition once.
 
 Training has two phases (`PHASES`): "pretrain" trains everything (standing in for the pretrained
 generative prior that cannot be downloaded here); "finetune" is the paper's: LoRA adapters are added to
