@@ -47,8 +47,8 @@ WORLD_MODELS = ("pretrain", "finetune", "geometry")  # the world models the demo
 PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE", "world model",
           "geometry-aware world model", "verifier", "fidelity", "refine", "servo", "submission and report")
 # seconds each phase is expected to take on 2 CPU cores, printed at its start: the fresh-clone demo of 55ecd7c (70.0
-# min with the install, every phase measured, nothing else on the cores, on a day this machine ran 1.5x slower than
-# the one 416e158's took 60.6 min on: its compiles took 1.6x as long; machines of this kind differ by up to 1.7x)
+# min with the install, every phase measured, nothing else on the cores, three hours after 416e158's took 60.6 min,
+# when this machine ran 1.5x slower: its compiles took 1.6x as long; its speed moves by up to 1.7x within a day)
 EXPECTED_S = {"data": 220, "check-data": 20, "Stage I training": 1150, "Stage I evaluation": 140, "VAE": 145,
               "world model": 240, "geometry-aware world model": 185, "verifier": 320, "fidelity": 200,
               "refine": 1115, "servo": 405, "submission and report": 5}
