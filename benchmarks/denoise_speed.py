@@ -49,8 +49,7 @@ def functions(config_path: str, pairs: int, labels: int):
     timesteps = jnp.asarray(np.tile(np.linspace(0, 999, DRAWS).astype(np.int32), (k, 1)))
 
     def once(m, z, t, action, hint):  # one candidate: (DRAWS, h, w, C)
-        condition = m.condition(action[None, 0], action[None, 1], hint[None])
-        return m.predict(z, t, jax.tree.map(lambda v: jnp.broadcast_to(v, (DRAWS,) + v.shape[1:]), condition))
+        return m.predict(z, t, m.condition(action[None, 0], action[None, 1], hint[None]).repeated(DRAWS))
 
     def per_draw(m, z, t, action, hint):
         return m(z, t, jnp.full((DRAWS,), action[0]), jnp.full((DRAWS,), action[1]),

@@ -338,16 +338,17 @@ def test_one_condition_read_at_many_timesteps():
 
     @jax.jit
     def both(m):
-        condition = m.condition(one["heading_deg"], one["range_m"], one["hint"])
-        broadcast = jax.tree.map(lambda v: jnp.broadcast_to(v, (3,) + v.shape[1:]), condition)
-        return m.predict(x["latents"], x["timesteps"], broadcast), m(x["latents"], x["timesteps"], **repeated)
+        condition = m.condition(one["heading_deg"], one["range_m"], one["hint"]).repeated(3)
+        return m.predict(x["latents"], x["timesteps"], condition), m(x["latents"], x["timesteps"], **repeated)
 
     read, called = (np.asarray(v) for v in both(model))
-    np.testing.assert_allclose(read, called, rtol=0, atol=1e-5)
+    # the hint block on one example against on three: two programs of one network, rounding apart
+    atol = network_atol(called, nnx.state(model, nnx.Param))
+    np.testing.assert_allclose(read, called, rtol=0, atol=atol)
     assert np.abs(read[0] - read[1]).max() > 1e-3  # the draws differ in latent and timestep, not in condition
     other = jax.jit(lambda m: m(x["latents"], x["timesteps"], repeated["heading_deg"] + 40.0, repeated["range_m"],
                                 repeated["hint"]))(model)
-    assert np.abs(np.asarray(other) - called).max() > 1e-3  # so another pose's condition would not pass
+    assert np.abs(np.asarray(other) - called).max() > 10 * atol  # so another pose's condition would not pass
 
 
 def test_self_pairs_train_on_the_source_at_the_null_action():

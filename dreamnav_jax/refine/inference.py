@@ -245,7 +245,7 @@ def _denoise_errors(params: WorldParams, model, schedule, hint, z0, z_t, noise, 
     n = t.shape[0]
     # the condition is the same at every draw: computed once (the hint block and the warp), read at the n timesteps
     conditioning = model.condition(action[None, 0], action[None, 1], to_unit_interval(hint)[None])
-    output = model.predict(z_t, t, jax.tree.map(lambda v: jnp.broadcast_to(v, (n,) + v.shape[1:]), conditioning))
+    output = model.predict(z_t, t, conditioning.repeated(n))
     x0_hat, eps_hat = diffusion.clean_and_noise(params.diffusion.prediction_type, schedule, z_t, output, t)
     if space == "eps":
         error = (eps_hat - noise) ** 2

@@ -186,6 +186,10 @@ class Conditioning(NamedTuple):
     concat: jax.Array | None
     hint_features: jax.Array
 
+    def repeated(self, n: int) -> Conditioning:
+        """One example's condition (B = 1) as n examples': what `predict` reads at n timesteps of one candidate."""
+        return jax.tree.map(lambda v: jnp.broadcast_to(v, (n,) + v.shape[1:]), self)
+
 
 @dataclasses.dataclass(frozen=True)
 class RankingConfig:
