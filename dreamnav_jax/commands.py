@@ -376,6 +376,8 @@ def cmd_demo(args) -> int:
         world = args.world_preset or config.world
         parse_world_options(tuple(args.world or ()), world)  # a bad option: one line naming it, before any work
         config = dataclasses.replace(config, world=world, world_options=tuple(args.world or ()))
+    if args.one_process:
+        config = dataclasses.replace(config, side_by_side=False)
     out = args.out or Path("runs/demo-quick" if args.quick else "runs/demo")
     if args.data_only:
         make_demo_data(out / "data", config, progress=not args.quiet)

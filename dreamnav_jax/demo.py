@@ -13,8 +13,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing
+import os
 import shutil
+import sys
 import time
+import traceback
 from pathlib import Path
 
 import numpy as np
@@ -88,6 +92,10 @@ class DemoConfig:
     servo_overrides: tuple = ("episodes=24",)
     expected_s: tuple = tuple(EXPECTED_S.items())  # (phase, seconds) printed at each phase's start
     quick: bool = False  # a toy run: the report says its numbers mean nothing
+    # independent jobs in a second process beside the first (`Beside`): Stage II's models beside Stage I, the
+    # posterior's refine-eval and servo beside the others'. Each job computes what it computes alone; False: one
+    # process, one job after another (`dreamnav demo --one-process`)
+    side_by_side: bool = True
 
     @classmethod
     def quick_config(cls, **changes) -> DemoConfig:
@@ -225,6 +233,109 @@ class Phases:
             self._current = None
 
 
+    def add(self, name: str, seconds: float | None = None, compiling: dict | None = None) -> None:
+        """Records what a second process (`Beside`) spent on phase `name`: its seconds, where the phase ran there
+        alone, and its compiling, added to this process's."""
+        if seconds is not None:
+            self.seconds[name] = seconds
+        if compiling is not None:
+            mine = self.compiling.get(name, {key: 0 for key in compiling})
+            self.compiling[name] = {key: mine[key] + compiling[key] for key in compiling}
+
+
+class Beside:
+    """`fn(*args)` in a second process beside this one, started now; `result()` waits for its return value.
+
+    Most of the demo's jobs leave part of the second core idle (Python between XLA's programs, compiles, which use
+    one core): two of Stage I's rows side by side took 105 s where one after the other took 137 (measured). The
+    second process is a fresh interpreter (`spawn`) with this one's environment, so it uses the same compile cache
+    and XLA flags, and each job computes what it computes alone: the same programs on a thread pool of the same
+    size. Its output (prints, warnings; no progress bars) goes to `log`, and `result()` prints it here, so the
+    demo's output keeps its order. `fn` and `args` must pickle; so must what `fn` returns.
+    """
+
+    def __init__(self, fn, args: tuple, log: Path, what: str):
+        self.log, self.what = Path(log), what
+        context = multiprocessing.get_context("spawn")
+        self._receive, send = context.Pipe(duplex=False)
+        self._process = context.Process(target=_second_process, args=(fn, args, str(self.log), send), name=what)
+        self._process.start()
+        send.close()  # this process keeps only the receiving end: a child that dies unheard gives EOFError
+
+    def result(self):
+        """`fn`'s return value and what the second process spent compiling (`compiles.totals`' keys), once its
+        output is printed here. Raises what `fn` raised (a UserError as itself, anything else as RuntimeError with
+        the second process's traceback), or RuntimeError where the process died without a word."""
+        from dreamnav_jax.errors import UserError
+
+        try:
+            outcome, value, spent = self._receive.recv()
+        except EOFError:
+            outcome, value, spent = "died", None, None
+        self._process.join()
+        if self.log.exists():
+            print(self.log.read_text(), end="", flush=True)
+        if outcome == "ok":
+            return value, spent
+        if outcome == "user error":
+            raise UserError(value)
+        detail = value if outcome == "error" else f"its exit code {self._process.exitcode}"
+        raise RuntimeError(f"{self.what}, in a second process beside the demo's, failed ({self.log} has its "
+                           f"output): {detail}")
+
+    def stop(self) -> None:
+        """Ends the second process where it still runs (this one failed, or was interrupted)."""
+        if self._process.is_alive():
+            self._process.terminate()
+        self._process.join()
+
+
+def _second_process(fn, args: tuple, log: str, send) -> None:
+    """`Beside`'s second process: the output to `log` (the file descriptors too, for XLA's and absl's lines),
+    then `fn(*args)`; sends ("ok", its value, compiles spent) or (what went wrong, the message, None)."""
+    from dreamnav_jax.errors import UserError
+
+    with open(log, "w") as output:
+        os.dup2(output.fileno(), 1)
+        os.dup2(output.fileno(), 2)
+    sys.stdout.reconfigure(line_buffering=True)
+    compiles.enable_cache()  # the first process's choice, which its environment carries
+    before = compiles.totals()
+    try:
+        value = fn(*args)
+        after = compiles.totals()
+        message = ("ok", value, {key: after[key] - before[key] for key in after})
+    except UserError as e:
+        message = ("user error", str(e), None)
+    except BaseException:  # noqa: BLE001 - the first process reports it, with this traceback
+        message = ("error", traceback.format_exc(), None)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    send.send(message)
+    send.close()
+
+
+def _stage_two_beside(config: DemoConfig, exps: dict, out: Path):
+    """Stage II's models and their fidelity (`_stage_two_models`), in `Beside`'s process: (fidelity, the phases'
+    seconds, their compiling)."""
+    phases = Phases(dict(config.expected_s))
+    fidelity = _stage_two_models(config, exps, out, phases, progress=False)
+    phases.stop()
+    return fidelity, phases.seconds, phases.compiling
+
+
+def _refine_beside(config, out: Path) -> dict:
+    from dreamnav_jax.refine.refine_eval import refine_eval
+
+    return refine_eval(config, out / config.name, progress=False)
+
+
+def _servo_beside(config, out: Path) -> dict:
+    from dreamnav_jax.servo import servo
+
+    return servo(config, out / config.name, progress=False)
+
+
 def _duration(seconds: float) -> str:
     return f"{seconds:.0f} s" if seconds < 90 else f"{seconds / 60:.0f} min"
 
@@ -341,29 +452,62 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
           f"{camera_fit['pitch']}; distance model: {camera_fit['distance_model']}")
     exps = experiments(config, data_root, camera_fit["hfov_deg"])
 
-    test, gt, source_frame, full = _stage_one(config, exps, out, camera_fit, phases, progress)
-    fidelity = _stage_two_models(config, exps, out, phases, progress)
+    beside = []  # the second process's job, stopped if this one fails
+    try:
+        if config.side_by_side:
+            log = out / "stage-two.log"
+            print(f"\nStage II's models (phases 5 to 9) train in a second process beside Stage I's; their output, "
+                  f"in {log}, is shown after Stage I's evaluation", flush=True)
+            beside.append(Beside(_stage_two_beside, (config, exps, out), log, "Stage II's models"))
+        test, gt, source_frame, full = _stage_one(config, exps, out, camera_fit, phases, progress)
+        if config.side_by_side:
+            phases.stop()
+            (fidelity, seconds, compiling), _ = beside.pop().result()
+            for name in seconds:
+                phases.add(name, seconds[name], compiling[name])
+        else:
+            fidelity = _stage_two_models(config, exps, out, phases, progress)
 
-    refine_config, refine_geometry = exps["refine"], exps["refine_geometry"]
-    phases.start("refine", f"Stage I refined on {refine_config.pairs} seeded pairs of {refine_config.split}: "
-                 f"{len(refine_config.methods)} methods with the paper's world model, "
-                 f"{len(refine_geometry.methods)} with the geometry-aware one or none")
-    refined = refine_eval(refine_config, out / refine_config.name, progress=progress)
-    refined_geometry = refine_eval(refine_geometry, out / refine_geometry.name, progress=progress)
-    refine_posterior = exps["refine_posterior"]
-    refined_posterior = refine_eval(refine_posterior, out / refine_posterior.name, progress=progress)
-    subset, predictions = subset_table(config, exps, out, refined, refined_geometry, refined_posterior)
-    print(f"\nthe demo's table ({refined['pairs']} seeded pairs of {refine_config.split}, the paper's ablation order, "
-          "then the baselines and the rows past the paper):")
-    print(metrics.metrics_table(subset))
+        refine_config, refine_geometry, refine_posterior = (exps[k] for k in ("refine", "refine_geometry",
+                                                                            "refine_posterior"))
+        phases.start("refine", f"Stage I refined on {refine_config.pairs} seeded pairs of {refine_config.split}: "
+                     f"{len(refine_config.methods)} methods with the paper's world model, "
+                     f"{len(refine_geometry.methods)} with the geometry-aware one or none, "
+                     f"{len(refine_posterior.methods)} with the lattice head's prior"
+                     + (" (those in a second process beside the others)" if config.side_by_side else ""))
+        if config.side_by_side:
+            beside.append(Beside(_refine_beside, (refine_posterior, out), out / "refine-posterior.log",
+                                 "the posterior's refine-eval"))
+        refined = refine_eval(refine_config, out / refine_config.name, progress=progress)
+        refined_geometry = refine_eval(refine_geometry, out / refine_geometry.name, progress=progress)
+        if config.side_by_side:
+            refined_posterior, spent = beside.pop().result()
+            phases.add("refine", compiling=spent)
+        else:
+            refined_posterior = refine_eval(refine_posterior, out / refine_posterior.name, progress=progress)
+        subset, predictions = subset_table(config, exps, out, refined, refined_geometry, refined_posterior)
+        print(f"\nthe demo's table ({refined['pairs']} seeded pairs of {refine_config.split}, the paper's ablation "
+              "order, then the baselines and the rows past the paper):")
+        print(metrics.metrics_table(subset))
 
-    servo_config = exps["servo"]
-    phases.start("servo", f"{servo_config.episodes} episodes, at most {servo_config.max_steps} steps, "
-                 f"{len(servo_config.policies)} policies")
-    servoed = servo(servo_config, out / servo_config.name, progress=progress)
-    servo_posterior, servo_choice = servo_choice_config(exps["servo_posterior"], refined_posterior["choices"])
-    exps["servo_posterior"] = servo_posterior
-    servoed_posterior = servo(servo_posterior, out / servo_posterior.name, progress=progress)
+        servo_config = exps["servo"]
+        servo_posterior, servo_choice = servo_choice_config(exps["servo_posterior"], refined_posterior["choices"])
+        exps["servo_posterior"] = servo_posterior
+        phases.start("servo", f"{servo_config.episodes} episodes, at most {servo_config.max_steps} steps, "
+                     f"{len(servo_config.policies)} policies, then {len(servo_posterior.policies)} with the lattice "
+                     "head" + (" (in a second process beside the others)" if config.side_by_side else ""))
+        if config.side_by_side:
+            beside.append(Beside(_servo_beside, (servo_posterior, out), out / "servo-posterior.log",
+                                 "the posterior's servo"))
+        servoed = servo(servo_config, out / servo_config.name, progress=progress)
+        if config.side_by_side:
+            servoed_posterior, spent = beside.pop().result()
+            phases.add("servo", compiling=spent)
+        else:
+            servoed_posterior = servo(servo_posterior, out / servo_posterior.name, progress=progress)
+    finally:
+        for job in beside:
+            job.stop()
 
     phases.start("submission and report")
     stage_i = exps["rows"][STAGE_I]

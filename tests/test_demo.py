@@ -44,11 +44,13 @@ def test_every_phase_runs_and_is_timed(finished):
     _, _, result = finished
     assert set(result["phase_seconds"]) == set(demo.PHASES)
     assert all(s >= 0 for s in result["phase_seconds"].values()) and result["quick"]
-    # each phase's compiling is part of its time, and training compiles its step (from the cache or not)
+    # each phase's compiling is part of its time in each process, and training compiles its step (from the cache
+    # or not); refine and servo run a job in a second process beside the first, whose compiling is added
     compiling = result["phase_compiling"]
     assert set(compiling) == set(demo.PHASES)
-    assert all(0 <= c["seconds"] <= result["phase_seconds"][name] and 0 <= c["cache_hits"] <= c["compiles"]
-               for name, c in compiling.items())
+    processes = {"refine": 2, "servo": 2}
+    assert all(0 <= c["seconds"] <= processes.get(name, 1) * result["phase_seconds"][name]
+               and 0 <= c["cache_hits"] <= c["compiles"] for name, c in compiling.items())
     assert compiling["Stage I training"]["compiles"] > 0 and compiling["Stage I training"]["seconds"] > 0
 
 
@@ -172,6 +174,33 @@ def test_the_report_links_every_figure_and_says_it_is_a_toy(finished):
     for figure in ("curves", "errors", "imagination", "overhead", "servo", "world", "reliability"):
         assert f"(fig-{figure}.png)" in report
         assert (out / f"fig-{figure}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_job_beside_returns_its_value_shows_its_output_and_raises_its_errors(tmp_path, capsys):
+    """`demo.Beside`: the value comes back from the second process, its prints are shown here once it is done, a
+    UserError keeps its message and kind, anything else names the log and carries the second process's traceback."""
+    import functools
+
+    from dreamnav_jax.errors import UserError
+    from dreamnav_jax.fileio import read_json
+
+    jobs = {"value": demo.Beside(divmod, (7, 2), tmp_path / "value.log", "a division"),
+            "printed": demo.Beside(print, ("printed in the second process",), tmp_path / "printed.log", "a print"),
+            "user": demo.Beside(functools.partial(read_json, what="a record"), (tmp_path / "missing.json",), tmp_path / "user.log", "a read"),
+            "crash": demo.Beside(int, ("not a number",), tmp_path / "crash.log", "a parse")}
+    value, spent = jobs["value"].result()
+    assert value == (3, 1) and set(spent) == {"seconds", "compiles", "cache_hits"}
+    capsys.readouterr()
+    assert jobs["printed"].result()[0] is None
+    assert capsys.readouterr().out == "printed in the second process\n"
+    assert (tmp_path / "printed.log").read_text() == "printed in the second process\n"
+    with pytest.raises(UserError, match="missing.json: a record cannot be read"):
+        jobs["user"].result()
+    with pytest.raises(RuntimeError, match="a parse, in a second process") as crash:
+        jobs["crash"].result()
+    assert "crash.log" in str(crash.value) and "ValueError: invalid literal" in str(crash.value)
+    for job in jobs.values():
+        job.stop()  # each has ended: stop only joins
 
 
 def test_a_second_run_reuses_the_data_and_the_finished_runs(finished):
