@@ -6,7 +6,11 @@ and the rows snapped to the protocol's label lattice (`+ snap`, not in the paper
 model's two phases → refine on a seeded subset of the test pairs (the paper's imagine × 3×3 grid, and the scorers and
 candidate sets past the paper) → closed-loop servoing in the synthetic world → a submission from Stage I and the
 report (`<out>/report.md` and its figures). Each step reuses what an earlier run finished (data, caches,
-checkpoints); evaluation, servoing and the report run again. `DemoConfig.quick()` is the same pipeline at toy scale.
+checkpoints); evaluation, servoing and the report run again. `DemoConfig.quick_config()` is the same pipeline at toy scale.
+
+Jobs that need nothing of each other run side by side in two processes (`Beside`): Stage II's models beside Stage
+I's training and evaluation, the posterior's refine-eval beside the other two, its servo run beside the other. Each
+computes what it would alone; `DemoConfig.side_by_side=False` (`dreamnav demo --one-process`) runs one after another.
 """
 
 from __future__ import annotations
@@ -50,12 +54,13 @@ CHOOSE_SETTINGS = (("denoise_space", ("eps", "x0")), ("denoise_t_range", ((0.0, 
 WORLD_MODELS = ("pretrain", "finetune", "geometry")  # the world models the demo trains (DemoConfig.fidelity_models)
 PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE", "world model",
           "geometry-aware world model", "verifier", "fidelity", "refine", "servo", "submission and report")
-# seconds each phase is expected to take on 2 CPU cores, printed at its start: the fresh-clone demo of 55ecd7c (70.0
-# min with the install, every phase measured, nothing else on the cores, three hours after 416e158's took 60.6 min,
-# when this machine ran 1.5x slower: its compiles took 1.6x as long; its speed moves by up to 1.7x within a day)
-EXPECTED_S = {"data": 220, "check-data": 20, "Stage I training": 1150, "Stage I evaluation": 140, "VAE": 145,
-              "world model": 240, "geometry-aware world model": 185, "verifier": 320, "fidelity": 200,
-              "refine": 1115, "servo": 405, "submission and report": 5}
+# seconds each phase is expected to take on 2 CPU cores, printed at its start: the fresh-clone demo of 93cec52 (65.8
+# min with the install, nothing else on the cores, phases 5 to 9 in the second process beside 3 and 4; an hour when
+# 200 steps of a Stage I row took 1.41x as long as on the day 55ecd7c's took 70.0 min in one process: this machine's
+# speed moves by up to 2x within a day)
+EXPECTED_S = {"data": 165, "check-data": 20, "Stage I training": 1500, "Stage I evaluation": 195, "VAE": 235,
+              "world model": 430, "geometry-aware world model": 355, "verifier": 480, "fidelity": 315,
+              "refine": 1515, "servo": 400, "submission and report": 5}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -430,6 +435,12 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     phases = Phases(dict(config.expected_s))
     if config.quick:
         print("QUICK demo: the same pipeline at toy scale; its numbers are not meant to mean anything")
+    import jax
+
+    if config.side_by_side and jax.default_backend() != "cpu":
+        # a second process would claim most of the accelerator's memory again (XLA preallocates it)
+        print(f"one process on {jax.default_backend()}: the jobs run one after another")
+        config = dataclasses.replace(config, side_by_side=False)
     phases.start("data", f"{config.train_buildings} train buildings (campus styles "
                  f"{', '.join(world.styles_for('train', 'mix'))}), {config.test_buildings} masked test building(s) "
                  f"(unseen styles {', '.join(world.styles_for('test', 'mix'))}), {config.size_px} px, in {data_root}; "
@@ -455,6 +466,7 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     beside = []  # the second process's job, stopped if this one fails
     try:
         if config.side_by_side:
+            phases.stop()  # check-data's time printed first
             log = out / "stage-two.log"
             print(f"\nStage II's models (phases 5 to 9) train in a second process beside Stage I's; their output, "
                   f"in {log}, is shown after Stage I's evaluation", flush=True)
