@@ -16,6 +16,7 @@ computes what it would alone; `DemoConfig.side_by_side=False` (`dreamnav demo --
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import multiprocessing
 import os
@@ -237,7 +238,6 @@ class Phases:
                   "cache)", flush=True)
             self._current = None
 
-
     def add(self, name: str, seconds: float | None = None, compiling: dict | None = None) -> None:
         """Records what a second process (`Beside`) spent on phase `name`: its seconds, where the phase ran there
         alone, and its compiling, added to this process's."""
@@ -329,16 +329,21 @@ def _stage_two_beside(config: DemoConfig, exps: dict, out: Path):
     return fidelity, phases.seconds, phases.compiling
 
 
-def _refine_beside(config, out: Path) -> dict:
-    from dreamnav_jax.refine.refine_eval import refine_eval
-
-    return refine_eval(config, out / config.name, progress=False)
-
-
-def _servo_beside(config, out: Path) -> dict:
-    from dreamnav_jax.servo import servo
-
-    return servo(config, out / config.name, progress=False)
+def _with_one_beside(config: DemoConfig, phases: Phases, phase: str, first, second, log: Path, what: str,
+                     progress: bool):
+    """(first(), second(progress=...)): `second` (a picklable callable, e.g. a `functools.partial`) in a `Beside`
+    process while `first` runs here, its compiling added to `phase`'s, when `config.side_by_side`; else after
+    `first`, here."""
+    if not config.side_by_side:
+        return first(), second(progress=progress)
+    job = Beside(functools.partial(second, progress=False), (), log, what)
+    try:
+        mine = first()
+        theirs, spent = job.result()
+    finally:
+        job.stop()
+    phases.add(phase, compiling=spent)
+    return mine, theirs
 
 
 def _duration(seconds: float) -> str:
@@ -463,63 +468,54 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
           f"{camera_fit['pitch']}; distance model: {camera_fit['distance_model']}")
     exps = experiments(config, data_root, camera_fit["hfov_deg"])
 
-    beside = []  # the second process's job, stopped if this one fails
-    try:
-        if config.side_by_side:
-            phases.stop()  # check-data's time printed first
-            log = out / "stage-two.log"
-            print(f"\nStage II's models (phases 5 to 9) train in a second process beside Stage I's; their output, "
-                  f"in {log}, is shown after Stage I's evaluation", flush=True)
-            beside.append(Beside(_stage_two_beside, (config, exps, out), log, "Stage II's models"))
-        test, gt, source_frame, full = _stage_one(config, exps, out, camera_fit, phases, progress)
-        if config.side_by_side:
+    if config.side_by_side:
+        phases.stop()  # check-data's time printed first
+        log = out / "stage-two.log"
+        print(f"\nStage II's models (phases 5 to 9) train in a second process beside Stage I's; their output, "
+              f"in {log}, is shown after Stage I's evaluation", flush=True)
+        job = Beside(_stage_two_beside, (config, exps, out), log, "Stage II's models")
+        try:
+            test, gt, source_frame, full = _stage_one(config, exps, out, camera_fit, phases, progress)
             phases.stop()
-            (fidelity, seconds, compiling), _ = beside.pop().result()
-            for name in seconds:
-                phases.add(name, seconds[name], compiling[name])
-        else:
-            fidelity = _stage_two_models(config, exps, out, phases, progress)
-
-        refine_config, refine_geometry, refine_posterior = (exps[k] for k in ("refine", "refine_geometry",
-                                                                            "refine_posterior"))
-        phases.start("refine", f"Stage I refined on {refine_config.pairs} seeded pairs of {refine_config.split}: "
-                     f"{len(refine_config.methods)} methods with the paper's world model, "
-                     f"{len(refine_geometry.methods)} with the geometry-aware one or none, "
-                     f"{len(refine_posterior.methods)} with the lattice head's prior"
-                     + (" (those in a second process beside the others)" if config.side_by_side else ""))
-        if config.side_by_side:
-            beside.append(Beside(_refine_beside, (refine_posterior, out), out / "refine-posterior.log",
-                                 "the posterior's refine-eval"))
-        refined = refine_eval(refine_config, out / refine_config.name, progress=progress)
-        refined_geometry = refine_eval(refine_geometry, out / refine_geometry.name, progress=progress)
-        if config.side_by_side:
-            refined_posterior, spent = beside.pop().result()
-            phases.add("refine", compiling=spent)
-        else:
-            refined_posterior = refine_eval(refine_posterior, out / refine_posterior.name, progress=progress)
-        subset, predictions = subset_table(config, exps, out, refined, refined_geometry, refined_posterior)
-        print(f"\nthe demo's table ({refined['pairs']} seeded pairs of {refine_config.split}, the paper's ablation "
-              "order, then the baselines and the rows past the paper):")
-        print(metrics.metrics_table(subset))
-
-        servo_config = exps["servo"]
-        servo_posterior, servo_choice = servo_choice_config(exps["servo_posterior"], refined_posterior["choices"])
-        exps["servo_posterior"] = servo_posterior
-        phases.start("servo", f"{servo_config.episodes} episodes, at most {servo_config.max_steps} steps, "
-                     f"{len(servo_config.policies)} policies, then {len(servo_posterior.policies)} with the lattice "
-                     "head" + (" (in a second process beside the others)" if config.side_by_side else ""))
-        if config.side_by_side:
-            beside.append(Beside(_servo_beside, (servo_posterior, out), out / "servo-posterior.log",
-                                 "the posterior's servo"))
-        servoed = servo(servo_config, out / servo_config.name, progress=progress)
-        if config.side_by_side:
-            servoed_posterior, spent = beside.pop().result()
-            phases.add("servo", compiling=spent)
-        else:
-            servoed_posterior = servo(servo_posterior, out / servo_posterior.name, progress=progress)
-    finally:
-        for job in beside:
+            (fidelity, seconds, compiling), _ = job.result()
+        finally:
             job.stop()
+        for name in seconds:
+            phases.add(name, seconds[name], compiling[name])
+    else:
+        test, gt, source_frame, full = _stage_one(config, exps, out, camera_fit, phases, progress)
+        fidelity = _stage_two_models(config, exps, out, phases, progress)
+
+    refine_config, refine_geometry, refine_posterior = (exps[k] for k in ("refine", "refine_geometry",
+                                                                        "refine_posterior"))
+    phases.start("refine", f"Stage I refined on {refine_config.pairs} seeded pairs of {refine_config.split}: "
+                 f"{len(refine_config.methods)} methods with the paper's world model, "
+                 f"{len(refine_geometry.methods)} with the geometry-aware one or none, "
+                 f"{len(refine_posterior.methods)} with the lattice head's prior"
+                 + (" (those in a second process beside the others)" if config.side_by_side else ""))
+
+    def first_refines():
+        return tuple(refine_eval(c, out / c.name, progress=progress) for c in (refine_config, refine_geometry))
+
+    (refined, refined_geometry), refined_posterior = _with_one_beside(
+        config, phases, "refine", first_refines,
+        functools.partial(refine_eval, refine_posterior, out / refine_posterior.name),
+        out / "refine-posterior.log", "the posterior's refine-eval", progress)
+    subset, predictions = subset_table(config, exps, out, refined, refined_geometry, refined_posterior)
+    print(f"\nthe demo's table ({refined['pairs']} seeded pairs of {refine_config.split}, the paper's ablation "
+          "order, then the baselines and the rows past the paper):")
+    print(metrics.metrics_table(subset))
+
+    servo_config = exps["servo"]
+    servo_posterior, servo_choice = servo_choice_config(exps["servo_posterior"], refined_posterior["choices"])
+    exps["servo_posterior"] = servo_posterior
+    phases.start("servo", f"{servo_config.episodes} episodes, at most {servo_config.max_steps} steps, "
+                 f"{len(servo_config.policies)} policies, then {len(servo_posterior.policies)} with the lattice "
+                 "head" + (" (in a second process beside the others)" if config.side_by_side else ""))
+    servoed, servoed_posterior = _with_one_beside(
+        config, phases, "servo", lambda: servo(servo_config, out / servo_config.name, progress=progress),
+        functools.partial(servo, servo_posterior, out / servo_posterior.name),
+        out / "servo-posterior.log", "the posterior's servo", progress)
 
     phases.start("submission and report")
     stage_i = exps["rows"][STAGE_I]

@@ -186,7 +186,8 @@ def test_a_job_beside_returns_its_value_shows_its_output_and_raises_its_errors(t
 
     jobs = {"value": demo.Beside(divmod, (7, 2), tmp_path / "value.log", "a division"),
             "printed": demo.Beside(print, ("printed in the second process",), tmp_path / "printed.log", "a print"),
-            "user": demo.Beside(functools.partial(read_json, what="a record"), (tmp_path / "missing.json",), tmp_path / "user.log", "a read"),
+            "user": demo.Beside(functools.partial(read_json, what="a record"), (tmp_path / "missing.json",),
+                                tmp_path / "user.log", "a read"),
             "crash": demo.Beside(int, ("not a number",), tmp_path / "crash.log", "a parse")}
     value, spent = jobs["value"].result()
     assert value == (3, 1) and set(spent) == {"seconds", "compiles", "cache_hits"}
