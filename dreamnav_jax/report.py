@@ -297,10 +297,10 @@ def write_report(out: Path, config, exps: dict, result: dict, predictions: dict[
                      f"{expected.get(name, float('nan')):.0f} |")
     lines += [f"| **total** (without the install) | **{result['seconds']:.0f}** ({result['seconds'] / 60:.1f} min) | "
               f"{sum(c['seconds'] for c in compiling.values()):.0f} | | {sum(expected.values()):.0f} |", "",
-              *(["Two processes shared the cores (`demo.Beside`): phases 5 to 9 ran in the second beside 3 and 4, "
-                 "whose times they overlap, and the posterior's refine-eval and servo ran there beside the others "
-                 "(their phases' compiling is both processes'). So the phases add up to more than the total, and the seconds "
-                 "per pair and per servo step below were measured with the cores shared.", ""]
+              *(["Two processes ran side by side on half of the cores each (`demo.Beside`): phases 5 to 9 in one "
+                 "beside 3 and 4 in the other, whose times they overlap, and the posterior's refine-eval and servo "
+                 "beside the others (their phases' compiling is both processes'). So the phases add up to more than "
+                 "the total, and the seconds per pair and per servo step below were measured on half the cores.", ""]
                 if config.side_by_side else []),
               f"## The demo's table: {result['subset_pairs']} seeded pairs of `{result['subset_split']}`", "",
               "The paper's ablation order (RGB ResNet, + trig, Stage I, Stage I + II), then the baselines, then the rows "

@@ -45,7 +45,7 @@ def test_every_phase_runs_and_is_timed(finished):
     assert set(result["phase_seconds"]) == set(demo.PHASES)
     assert all(s >= 0 for s in result["phase_seconds"].values()) and result["quick"]
     # each phase's compiling is part of its time in each process, and training compiles its step (from the cache
-    # or not); refine and servo run a job in a second process beside the first, whose compiling is added
+    # or not); refine and servo run two jobs in two processes side by side, whose compiling is added
     compiling = result["phase_compiling"]
     assert set(compiling) == set(demo.PHASES)
     processes = {"refine": 2, "servo": 2}
@@ -176,32 +176,41 @@ def test_the_report_links_every_figure_and_says_it_is_a_toy(finished):
         assert (out / f"fig-{figure}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_a_job_beside_returns_its_value_shows_its_output_and_raises_its_errors(tmp_path, capsys):
-    """`demo.Beside`: the value comes back from the second process, its prints are shown here once it is done, a
-    UserError keeps its message and kind, anything else names the log and carries the second process's traceback."""
+def test_a_job_beside_returns_its_value_shows_its_output_and_raises_its_errors(tmp_path, capfd):
+    """`demo.Beside`: the value comes back from the other process, its prints are shown here once it is done (or as
+    it goes, with no log), it runs on the cores it is given, a UserError keeps its message and kind, anything else
+    names the log and carries the other process's traceback."""
     import functools
+    import os
 
     from dreamnav_jax.errors import UserError
     from dreamnav_jax.fileio import read_json
 
+    one_core = frozenset(sorted(os.sched_getaffinity(0))[-1:])
     jobs = {"value": demo.Beside(divmod, (7, 2), tmp_path / "value.log", "a division"),
             "printed": demo.Beside(print, ("printed in the second process",), tmp_path / "printed.log", "a print"),
+            "live": demo.Beside(print, ("printed as it goes",), None, "a live print"),
+            "pinned": demo.Beside(os.sched_getaffinity, (0,), tmp_path / "pinned.log", "an affinity", one_core),
             "user": demo.Beside(functools.partial(read_json, what="a record"), (tmp_path / "missing.json",),
                                 tmp_path / "user.log", "a read"),
             "crash": demo.Beside(int, ("not a number",), tmp_path / "crash.log", "a parse")}
     value, spent = jobs["value"].result()
     assert value == (3, 1) and set(spent) == {"seconds", "compiles", "cache_hits"}
-    capsys.readouterr()
+    assert jobs["live"].result()[0] is None
+    assert "printed as it goes\n" in capfd.readouterr().out
     assert jobs["printed"].result()[0] is None
-    assert capsys.readouterr().out == "printed in the second process\n"
+    assert capfd.readouterr().out == "printed in the second process\n"
     assert (tmp_path / "printed.log").read_text() == "printed in the second process\n"
+    assert jobs["pinned"].result()[0] == one_core
+    assert os.sched_getaffinity(0) > one_core or len(os.sched_getaffinity(0)) == 1  # this process keeps its cores
     with pytest.raises(UserError, match="missing.json: a record cannot be read"):
         jobs["user"].result()
-    with pytest.raises(RuntimeError, match="a parse, in a second process") as crash:
+    with pytest.raises(RuntimeError, match="a parse, in a process beside the demo's") as crash:
         jobs["crash"].result()
     assert "crash.log" in str(crash.value) and "ValueError: invalid literal" in str(crash.value)
     for job in jobs.values():
         job.stop()  # each has ended: stop only joins
+    assert demo.core_halves() == (None, None) or set().union(*demo.core_halves()) == os.sched_getaffinity(0)
 
 
 def test_a_second_run_reuses_the_data_and_the_finished_runs(finished):
