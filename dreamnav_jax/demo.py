@@ -12,7 +12,8 @@ Jobs that need nothing of each other run side by side in two processes (`Beside`
 II's models beside Stage I's training and evaluation, the posterior's refine-eval beside the other two, its servo run
 beside the other. Each job's thread pools are sized to its half, so its sums split as on that many cores: the tables'
 last digits are those of a run on half the cores, not those of `DemoConfig.side_by_side=False` (`dreamnav demo
---one-process`), which runs one job after another on every core.
+--one-process`), which runs one job after another on every core. QUICK, which compiles more than it computes, keeps
+every core for each process (`DemoConfig.split_cores`).
 """
 
 from __future__ import annotations
@@ -104,6 +105,12 @@ class DemoConfig:
     # Stage I, the posterior's refine-eval and servo beside the others'. False: one process, one job after another,
     # on every core (`dreamnav demo --one-process`; its last digits are a run on every core's)
     side_by_side: bool = True
+    # side by side, each of the two processes on half of the cores: XLA sizes a process's thread pools to its cores,
+    # so two processes do not run four busy threads on two cores (1.22x and 1.19x on two lanes' 200-step jobs). But
+    # XLA's compiles split across the cores too (a compile took 17.8 s on one core, 13.0 on two), so a compile-bound
+    # run (QUICK: 409 s on every core, 581 s on halves) keeps every core: the first job in this process, the second
+    # in another, both on all of them
+    split_cores: bool = True
 
     @classmethod
     def quick_config(cls, **changes) -> DemoConfig:
@@ -122,6 +129,7 @@ class DemoConfig:
             verifier_overrides=(*steps(20), "train_pairs=16", "val_pairs=8", "batch_size=4", "channels=(8, 8, 8)"),
             fidelity_pairs=4, fidelity_ddim_steps=4, fidelity_loss_pairs=16,
             refine_overrides=("pairs=8", "ddim_steps=4", "denoise_draws=2", "bootstrap=200", "pictures=2"),
+            split_cores=False,
             servo_overrides=("episodes=4", "max_steps=2", "ddim_steps=4", "denoise_draws=2", "batch=8",
                              "trajectories=2"),
             expected_s=(("data", 25), ("check-data", 15), ("Stage I training", 90), ("Stage I evaluation", 40),
@@ -220,7 +228,7 @@ class Phases:
 
     def __init__(self, expected_s: dict):
         self.expected_s, self.seconds, self.compiling, self._current, self._started = expected_s, {}, {}, None, 0.0
-        self._compiled = compiles.totals()
+        self._compiled, self._added = compiles.totals(), None  # the current phase's compiling in other processes
 
     def start(self, name: str, detail: str = "") -> None:
         self.stop()
@@ -233,19 +241,21 @@ class Phases:
         if self._current is not None:
             self.seconds[self._current] = time.perf_counter() - self._started
             now = compiles.totals()
-            spent = {key: now[key] - self._compiled[key] for key in now}
+            spent = {key: now[key] - self._compiled[key] + (self._added or {}).get(key, 0) for key in now}
             self.compiling[self._current] = spent
             print(f"  ({self._current}: {_duration(self.seconds[self._current])}, of it compiling "
                   f"{_duration(spent['seconds'])}: {spent['compiles']} programs, {spent['cache_hits']} from the "
                   "cache)", flush=True)
-            self._current = None
+            self._current, self._added = None, None
 
     def add(self, name: str, seconds: float | None = None, compiling: dict | None = None) -> None:
         """Records what another process (`Beside`) spent on phase `name`: its seconds, where the phase ran there
-        alone, and its compiling, added to this process's."""
+        alone, and its compiling, added to this process's (at its end, where it is the current phase)."""
         if seconds is not None:
             self.seconds[name] = seconds
-        if compiling is not None:
+        if compiling is not None and name == self._current:
+            self._added = {key: (self._added or {}).get(key, 0) + compiling[key] for key in compiling}
+        elif compiling is not None:
             mine = self.compiling.get(name, {key: 0 for key in compiling})
             self.compiling[name] = {key: mine[key] + compiling[key] for key in compiling}
 
@@ -352,22 +362,28 @@ def _phased(fn, config: DemoConfig, *args, progress: bool):
 
 
 def _side_by_side(config: DemoConfig, first, second, log: Path, what: str):
-    """(first(), second(), what each spent compiling): two picklable callables (`functools.partial`s), each in a
-    `Beside` process on half of this one's cores when `config.side_by_side`, `first` printing live and `second`'s
-    output in `log`, printed after `first`'s; else one after the other, here."""
+    """(first(), second(), what other processes spent compiling or None): two picklable callables
+    (`functools.partial`s). With `config.side_by_side`, `second` runs in a `Beside` process, its output in `log`,
+    printed after `first`'s; `first` runs in another on the other half of the cores (`config.split_cores`), printing
+    live, or else here. Without, one after the other, here."""
     if not config.side_by_side:
         return first(), second(), None  # this process's compiling is its phases' already
-    first_cores, second_cores = core_halves()
-    one = Beside(first, (), None, f"the job beside {what}", first_cores)
+    first_cores, second_cores = core_halves() if config.split_cores else (None, None)
+    two = Beside(second, (), log, what, second_cores)
     try:
-        two = Beside(second, (), log, what, second_cores)
-        try:
-            (a, spent_a), (b, spent_b) = one.result(), two.result()
-        finally:
-            two.stop()
+        spent = None
+        if config.split_cores:
+            one = Beside(first, (), None, f"the job beside {what}", first_cores)
+            try:
+                a, spent = one.result()
+            finally:
+                one.stop()
+        else:
+            a = first()
+        b, spent_b = two.result()
     finally:
-        one.stop()
-    return a, b, {key: spent_a[key] + spent_b[key] for key in spent_a}
+        two.stop()
+    return a, b, spent_b if spent is None else {key: spent[key] + spent_b[key] for key in spent}
 
 
 def _duration(seconds: float) -> str:
@@ -502,8 +518,9 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     if config.side_by_side:
         phases.stop()  # check-data's time printed first
         log = out / "stage-two.log"
-        print(f"\nStage I (phases 3 and 4) and Stage II's models (5 to 9) train side by side, in two processes on "
-              f"half of the cores each; Stage II's output, in {log}, is shown after Stage I's evaluation", flush=True)
+        cores = "on half of the cores each" if config.split_cores else "on every core"
+        print(f"\nStage I (phases 3 and 4) and Stage II's models (5 to 9) train side by side, in two processes {cores}; "
+              f"Stage II's output, in {log}, is shown after Stage I's evaluation", flush=True)
         (stage_one, seconds, compiling), (fidelity, seconds_two, compiling_two), _ = _side_by_side(
             config, functools.partial(_phased, _stage_one, config, exps, out, camera_fit, progress=progress),
             functools.partial(_phased, _stage_two_models, config, exps, out, progress=False), log,

@@ -213,6 +213,31 @@ def test_a_job_beside_returns_its_value_shows_its_output_and_raises_its_errors(t
     assert demo.core_halves() == (None, None) or set().union(*demo.core_halves()) == os.sched_getaffinity(0)
 
 
+def test_two_jobs_side_by_side_run_on_half_of_the_cores_each_and_their_compiling_joins_the_phase(tmp_path):
+    """`demo._side_by_side`: with `split_cores` each job in a process of its own on one half of the cores, else the
+    first here on every core; what the other processes compiled joins the phase that runs, when it ends."""
+    import functools
+    import os
+
+    affinity = functools.partial(os.sched_getaffinity, 0)
+    halves = demo.core_halves()
+    split = demo._side_by_side(demo.DemoConfig(), affinity, affinity, tmp_path / "split.log", "an affinity")
+    assert split[:2] == ((os.sched_getaffinity(0),) * 2 if halves == (None, None) else halves)
+    assert set(split[2]) == {"seconds", "compiles", "cache_hits"}
+    shared = demo._side_by_side(demo.DemoConfig(split_cores=False), affinity, affinity, tmp_path / "shared.log", "a")
+    assert shared[:2] == (os.sched_getaffinity(0),) * 2
+    one = demo._side_by_side(demo.DemoConfig(side_by_side=False), affinity, affinity, tmp_path / "one.log", "a")
+    assert one == (os.sched_getaffinity(0), os.sched_getaffinity(0), None) and not (tmp_path / "one.log").exists()
+
+    phases = demo.Phases({})
+    phases.start("refine")
+    phases.add("refine", compiling={"seconds": 2.5, "compiles": 7, "cache_hits": 1})
+    phases.add("refine", compiling={"seconds": 1.0, "compiles": 3, "cache_hits": 0})
+    phases.start("servo")  # refine ends: its compiling is this process's and the others'
+    assert phases.compiling["refine"]["compiles"] >= 10 and phases.compiling["refine"]["seconds"] >= 3.5
+    assert phases.compiling["refine"]["cache_hits"] >= 1
+
+
 def test_a_second_run_reuses_the_data_and_the_finished_runs(finished):
     from dreamnav_jax.coarse.train import train
 
