@@ -238,9 +238,8 @@ def _use_commands(add) -> None:
                    "mean nothing)")
     p.add_argument("--data-only", action="store_true", help="only render the demo data set (for make train-coarse)")
     p.add_argument("--one-process", action="store_true", help="run every job in this process, one after another "
-                   "on every core (by default Stage II's models train beside Stage I, and the posterior's refine-eval and servo "
-                   "run beside the others, two processes on half of the cores each: sooner on 2 or more cores, and the "
-                   "last digits of a run on half the cores)")
+                   "(by default Stage II's models train beside Stage I, and the posterior's refine-eval and servo run "
+                   "beside the others, in a second process: the same numbers, sooner on 2 or more cores)")
     p.add_argument("--world-preset", help="the synthetic world: harder (the default: towers and tall trees, another "
                    "camera, auto exposure, pose noise, WebP 75 test images) or protocol (the world the plane's warp "
                    "solves); give it another --out (e.g. runs/demo-protocol): a data set keeps the world it was rendered with")

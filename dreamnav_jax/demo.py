@@ -8,12 +8,9 @@ candidate sets past the paper) â†’ closed-loop servoing in the synthetic world â
 report (`<out>/report.md` and its figures). Each step reuses what an earlier run finished (data, caches,
 checkpoints); evaluation, servoing and the report run again. `DemoConfig.quick_config()` is the same pipeline at toy scale.
 
-Jobs that need nothing of each other run side by side in two processes (`Beside`), each on half of the cores: Stage
-II's models beside Stage I's training and evaluation, the posterior's refine-eval beside the other two, its servo run
-beside the other. Each job's thread pools are sized to its half, so its sums split as on that many cores: the tables'
-last digits are those of a run on half the cores, not those of `DemoConfig.side_by_side=False` (`dreamnav demo
---one-process`), which runs one job after another on every core. QUICK, which compiles more than it computes, keeps
-every core for each process (`DemoConfig.split_cores`).
+Jobs that need nothing of each other run side by side in two processes (`Beside`): Stage II's models beside Stage
+I's training and evaluation, the posterior's refine-eval beside the other two, its servo run beside the other. Each
+computes what it would alone; `DemoConfig.side_by_side=False` (`dreamnav demo --one-process`) runs one after another.
 """
 
 from __future__ import annotations
@@ -101,16 +98,10 @@ class DemoConfig:
     servo_overrides: tuple = ("episodes=24",)
     expected_s: tuple = tuple(EXPECTED_S.items())  # (phase, seconds) printed at each phase's start
     quick: bool = False  # a toy run: the report says its numbers mean nothing
-    # independent jobs side by side in two processes on half of the cores each (`Beside`): Stage II's models beside
-    # Stage I, the posterior's refine-eval and servo beside the others'. False: one process, one job after another,
-    # on every core (`dreamnav demo --one-process`; its last digits are a run on every core's)
+    # independent jobs in a second process beside the first (`Beside`): Stage II's models beside Stage I, the
+    # posterior's refine-eval and servo beside the others'. Each job computes what it computes alone; False: one
+    # process, one job after another (`dreamnav demo --one-process`)
     side_by_side: bool = True
-    # side by side, each of the two processes on half of the cores: XLA sizes a process's thread pools to its cores,
-    # so two processes do not run four busy threads on two cores (1.22x and 1.19x on two lanes' 200-step jobs). But
-    # XLA's compiles split across the cores too (a compile took 17.8 s on one core, 13.0 on two), so a compile-bound
-    # run (QUICK: 409 s on every core, 581 s on halves) keeps every core: the first job in this process, the second
-    # in another, both on all of them
-    split_cores: bool = True
 
     @classmethod
     def quick_config(cls, **changes) -> DemoConfig:
@@ -129,7 +120,6 @@ class DemoConfig:
             verifier_overrides=(*steps(20), "train_pairs=16", "val_pairs=8", "batch_size=4", "channels=(8, 8, 8)"),
             fidelity_pairs=4, fidelity_ddim_steps=4, fidelity_loss_pairs=16,
             refine_overrides=("pairs=8", "ddim_steps=4", "denoise_draws=2", "bootstrap=200", "pictures=2"),
-            split_cores=False,
             servo_overrides=("episodes=4", "max_steps=2", "ddim_steps=4", "denoise_draws=2", "batch=8",
                              "trajectories=2"),
             expected_s=(("data", 25), ("check-data", 15), ("Stage I training", 90), ("Stage I evaluation", 40),
@@ -228,7 +218,7 @@ class Phases:
 
     def __init__(self, expected_s: dict):
         self.expected_s, self.seconds, self.compiling, self._current, self._started = expected_s, {}, {}, None, 0.0
-        self._compiled, self._added = compiles.totals(), None  # the current phase's compiling in other processes
+        self._compiled, self._added = compiles.totals(), None  # the current phase's compiling in a second process
 
     def start(self, name: str, detail: str = "") -> None:
         self.stop()
@@ -249,8 +239,8 @@ class Phases:
             self._current, self._added = None, None
 
     def add(self, name: str, seconds: float | None = None, compiling: dict | None = None) -> None:
-        """Records what another process (`Beside`) spent on phase `name`: its seconds, where the phase ran there
-        alone, and its compiling, added to this process's (at its end, where it is the current phase)."""
+        """Records what a second process (`Beside`) spent on phase `name`: its seconds, where the phase ran there
+        alone, and its compiling, added to this process's (at the phase's end, where it is the current one)."""
         if seconds is not None:
             self.seconds[name] = seconds
         if compiling is not None and name == self._current:
@@ -261,38 +251,28 @@ class Phases:
 
 
 class Beside:
-    """`fn(*args)` in another process, started now; `result()` waits for its return value.
+    """`fn(*args)` in a second process beside this one, started now; `result()` waits for its return value.
 
     Most of the demo's jobs leave part of the second core idle (Python between XLA's programs, compiles, which use
     one core): two of Stage I's rows side by side took 105 s where one after the other took 137 (measured). The
-    process is a fresh interpreter (`spawn`) with this one's environment, so it uses the same compile cache and XLA
-    flags. `cores` (CPU ids; default this process's) are the CPUs it may run on: XLA sizes its thread pools to them,
-    so two jobs on half the cores each do not oversubscribe them (1.19x and 1.22x sooner than two jobs with every
-    core each, measured), and their reductions split and sum as on that many cores. Its output goes to `log`
-    (prints, warnings, XLA's lines; no progress bars), which `result()` prints here, so the demo's output keeps its
-    order; with no `log` it writes to this process's terminal as it goes. `fn` and `args` must pickle; so must what
-    `fn` returns.
+    second process is a fresh interpreter (`spawn`) with this one's environment, so it uses the same compile cache
+    and XLA flags, and each job computes what it computes alone: the same programs on a thread pool of the same
+    size. Its output (prints, warnings; no progress bars) goes to `log`, and `result()` prints it here, so the
+    demo's output keeps its order. `fn` and `args` must pickle; so must what `fn` returns.
     """
 
-    def __init__(self, fn, args: tuple, log: Path | None, what: str, cores: frozenset | None = None):
-        self.log, self.what = None if log is None else Path(log), what
+    def __init__(self, fn, args: tuple, log: Path, what: str):
+        self.log, self.what = Path(log), what
         context = multiprocessing.get_context("spawn")
         self._receive, send = context.Pipe(duplex=False)
-        self._process = context.Process(target=_second_process, args=(fn, args, None if log is None else str(log),
-                                                                      send), name=what)
-        mine = os.sched_getaffinity(0)
-        if cores:  # a child starts with its parent thread's CPUs, before its XLA backend counts them
-            os.sched_setaffinity(0, cores)
-        try:
-            self._process.start()
-        finally:
-            os.sched_setaffinity(0, mine)
+        self._process = context.Process(target=_second_process, args=(fn, args, str(self.log), send), name=what)
+        self._process.start()
         send.close()  # this process keeps only the receiving end: a child that dies unheard gives EOFError
 
     def result(self):
-        """`fn`'s return value and what the process spent compiling (`compiles.totals`' keys), once its output is
-        printed here. Raises what `fn` raised (a UserError as itself, anything else as RuntimeError with the
-        process's traceback), or RuntimeError where the process died without a word."""
+        """`fn`'s return value and what the second process spent compiling (`compiles.totals`' keys), once its
+        output is printed here. Raises what `fn` raised (a UserError as itself, anything else as RuntimeError with
+        the second process's traceback), or RuntimeError where the process died without a word."""
         from dreamnav_jax.errors import UserError
 
         try:
@@ -300,32 +280,31 @@ class Beside:
         except EOFError:
             outcome, value, spent = "died", None, None
         self._process.join()
-        if self.log is not None and self.log.exists():
+        if self.log.exists():
             print(self.log.read_text(), end="", flush=True)
         if outcome == "ok":
             return value, spent
         if outcome == "user error":
             raise UserError(value)
         detail = value if outcome == "error" else f"its exit code {self._process.exitcode}"
-        where = f"{self.log} has its output" if self.log is not None else "its output is above"
-        raise RuntimeError(f"{self.what}, in a process beside the demo's, failed ({where}): {detail}")
+        raise RuntimeError(f"{self.what}, in a second process beside the demo's, failed ({self.log} has its "
+                           f"output): {detail}")
 
     def stop(self) -> None:
-        """Ends the process where it still runs (the demo failed, or was interrupted)."""
+        """Ends the second process where it still runs (this one failed, or was interrupted)."""
         if self._process.is_alive():
             self._process.terminate()
         self._process.join()
 
 
-def _second_process(fn, args: tuple, log: str | None, send) -> None:
-    """`Beside`'s process: the output to `log` where there is one (the file descriptors too, for XLA's and absl's
-    lines), then `fn(*args)`; sends ("ok", its value, compiles spent) or (what went wrong, the message, None)."""
+def _second_process(fn, args: tuple, log: str, send) -> None:
+    """`Beside`'s second process: the output to `log` (the file descriptors too, for XLA's and absl's lines),
+    then `fn(*args)`; sends ("ok", its value, compiles spent) or (what went wrong, the message, None)."""
     from dreamnav_jax.errors import UserError
 
-    if log is not None:
-        with open(log, "w") as output:
-            os.dup2(output.fileno(), 1)
-            os.dup2(output.fileno(), 2)
+    with open(log, "w") as output:
+        os.dup2(output.fileno(), 1)
+        os.dup2(output.fileno(), 2)
     sys.stdout.reconfigure(line_buffering=True)
     compiles.enable_cache()  # the first process's choice, which its environment carries
     before = compiles.totals()
@@ -343,47 +322,30 @@ def _second_process(fn, args: tuple, log: str | None, send) -> None:
     send.close()
 
 
-def core_halves() -> tuple[frozenset | None, frozenset | None]:
-    """This process's CPUs in two halves, one per `side_by_side` lane; (None, None) where it has one CPU."""
-    cores = sorted(os.sched_getaffinity(0))
-    if len(cores) < 2:
-        return None, None
-    half = len(cores) // 2
-    return frozenset(cores[:half]), frozenset(cores[half:])
-
-
-def _phased(fn, config: DemoConfig, *args, progress: bool):
-    """`fn(config, *args, phases, progress)` with phases of its own (in `Beside`'s process): (its value, the
-    phases' seconds, their compiling)."""
+def _stage_two_beside(config: DemoConfig, exps: dict, out: Path):
+    """Stage II's models and their fidelity (`_stage_two_models`), in `Beside`'s process: (fidelity, the phases'
+    seconds, their compiling)."""
     phases = Phases(dict(config.expected_s))
-    value = fn(config, *args, phases, progress)
+    fidelity = _stage_two_models(config, exps, out, phases, progress=False)
     phases.stop()
-    return value, phases.seconds, phases.compiling
+    return fidelity, phases.seconds, phases.compiling
 
 
-def _side_by_side(config: DemoConfig, first, second, log: Path, what: str):
-    """(first(), second(), what other processes spent compiling or None): two picklable callables
-    (`functools.partial`s). With `config.side_by_side`, `second` runs in a `Beside` process, its output in `log`,
-    printed after `first`'s; `first` runs in another on the other half of the cores (`config.split_cores`), printing
-    live, or else here. Without, one after the other, here."""
+def _with_one_beside(config: DemoConfig, phases: Phases, phase: str, first, second, log: Path, what: str,
+                     progress: bool):
+    """(first(), second(progress=...)): `second` (a picklable callable, e.g. a `functools.partial`) in a `Beside`
+    process while `first` runs here, its compiling added to `phase`'s, when `config.side_by_side`; else after
+    `first`, here."""
     if not config.side_by_side:
-        return first(), second(), None  # this process's compiling is its phases' already
-    first_cores, second_cores = core_halves() if config.split_cores else (None, None)
-    two = Beside(second, (), log, what, second_cores)
+        return first(), second(progress=progress)
+    job = Beside(functools.partial(second, progress=False), (), log, what)
     try:
-        spent = None
-        if config.split_cores:
-            one = Beside(first, (), None, f"the job beside {what}", first_cores)
-            try:
-                a, spent = one.result()
-            finally:
-                one.stop()
-        else:
-            a = first()
-        b, spent_b = two.result()
+        mine = first()
+        theirs, spent = job.result()
     finally:
-        two.stop()
-    return a, b, spent_b if spent is None else {key: spent[key] + spent_b[key] for key in spent}
+        job.stop()
+    phases.add(phase, compiling=spent)
+    return mine, theirs
 
 
 def _duration(seconds: float) -> str:
@@ -469,13 +431,6 @@ def _stage_two_models(config: DemoConfig, exps: dict, out: Path, phases: Phases,
     return fidelity
 
 
-def _refine_evals(configs: tuple, out: Path, progress: bool) -> tuple:
-    """refine-eval of each config, one after the other, each in its run folder under `out`."""
-    from dreamnav_jax.refine.refine_eval import refine_eval
-
-    return tuple(refine_eval(c, out / c.name, progress=progress) for c in configs)
-
-
 def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True) -> dict:
     from dreamnav_jax.refine.refine_eval import refine_eval
     from dreamnav_jax.report import write_report
@@ -518,16 +473,17 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     if config.side_by_side:
         phases.stop()  # check-data's time printed first
         log = out / "stage-two.log"
-        cores = "on half of the cores each" if config.split_cores else "on every core"
-        print(f"\nStage I (phases 3 and 4) and Stage II's models (5 to 9) train side by side, in two processes {cores}; "
-              f"Stage II's output, in {log}, is shown after Stage I's evaluation", flush=True)
-        (stage_one, seconds, compiling), (fidelity, seconds_two, compiling_two), _ = _side_by_side(
-            config, functools.partial(_phased, _stage_one, config, exps, out, camera_fit, progress=progress),
-            functools.partial(_phased, _stage_two_models, config, exps, out, progress=False), log,
-            "Stage II's models")
-        test, gt, source_frame, full = stage_one
-        for name in (*seconds, *seconds_two):
-            phases.add(name, {**seconds, **seconds_two}[name], {**compiling, **compiling_two}[name])
+        print(f"\nStage II's models (phases 5 to 9) train in a second process beside Stage I's; their output, "
+              f"in {log}, is shown after Stage I's evaluation", flush=True)
+        job = Beside(_stage_two_beside, (config, exps, out), log, "Stage II's models")
+        try:
+            test, gt, source_frame, full = _stage_one(config, exps, out, camera_fit, phases, progress)
+            phases.stop()
+            (fidelity, seconds, compiling), _ = job.result()
+        finally:
+            job.stop()
+        for name in seconds:
+            phases.add(name, seconds[name], compiling[name])
     else:
         test, gt, source_frame, full = _stage_one(config, exps, out, camera_fit, phases, progress)
         fidelity = _stage_two_models(config, exps, out, phases, progress)
@@ -539,12 +495,14 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
                  f"{len(refine_geometry.methods)} with the geometry-aware one or none, "
                  f"{len(refine_posterior.methods)} with the lattice head's prior"
                  + (" (those in a second process beside the others)" if config.side_by_side else ""))
-    (refined, refined_geometry), refined_posterior, spent = _side_by_side(
-        config, functools.partial(_refine_evals, (refine_config, refine_geometry), out, progress),
-        functools.partial(refine_eval, refine_posterior, out / refine_posterior.name,
-                          progress=progress and not config.side_by_side),
-        out / "refine-posterior.log", "the posterior's refine-eval")
-    phases.add("refine", compiling=spent)
+
+    def first_refines():
+        return tuple(refine_eval(c, out / c.name, progress=progress) for c in (refine_config, refine_geometry))
+
+    (refined, refined_geometry), refined_posterior = _with_one_beside(
+        config, phases, "refine", first_refines,
+        functools.partial(refine_eval, refine_posterior, out / refine_posterior.name),
+        out / "refine-posterior.log", "the posterior's refine-eval", progress)
     subset, predictions = subset_table(config, exps, out, refined, refined_geometry, refined_posterior)
     print(f"\nthe demo's table ({refined['pairs']} seeded pairs of {refine_config.split}, the paper's ablation "
           "order, then the baselines and the rows past the paper):")
@@ -556,12 +514,10 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     phases.start("servo", f"{servo_config.episodes} episodes, at most {servo_config.max_steps} steps, "
                  f"{len(servo_config.policies)} policies, then {len(servo_posterior.policies)} with the lattice "
                  "head" + (" (in a second process beside the others)" if config.side_by_side else ""))
-    servoed, servoed_posterior, spent = _side_by_side(
-        config, functools.partial(servo, servo_config, out / servo_config.name, progress=progress),
-        functools.partial(servo, servo_posterior, out / servo_posterior.name,
-                          progress=progress and not config.side_by_side),
-        out / "servo-posterior.log", "the posterior's servo")
-    phases.add("servo", compiling=spent)
+    servoed, servoed_posterior = _with_one_beside(
+        config, phases, "servo", lambda: servo(servo_config, out / servo_config.name, progress=progress),
+        functools.partial(servo, servo_posterior, out / servo_posterior.name),
+        out / "servo-posterior.log", "the posterior's servo", progress)
 
     phases.start("submission and report")
     stage_i = exps["rows"][STAGE_I]

@@ -291,18 +291,16 @@ def write_report(out: Path, config, exps: dict, result: dict, predictions: dict[
               "| phase | seconds | of it compiling | programs compiled (from the cache) | expected |",
               "|---|---|---|---|---|"]
     expected, compiling = dict(config.expected_s), result.get("phase_compiling", {})
-    cores, shared = (("on half of the cores each", "on half the cores") if config.split_cores else
-                     ("on every core", "with the cores shared"))
     for name, s in seconds.items():
         spent = compiling.get(name, {"seconds": float("nan"), "compiles": 0, "cache_hits": 0})
         lines.append(f"| {name} | {s:.0f} | {spent['seconds']:.0f} | {spent['compiles']} ({spent['cache_hits']}) | "
                      f"{expected.get(name, float('nan')):.0f} |")
     lines += [f"| **total** (without the install) | **{result['seconds']:.0f}** ({result['seconds'] / 60:.1f} min) | "
               f"{sum(c['seconds'] for c in compiling.values()):.0f} | | {sum(expected.values()):.0f} |", "",
-              *([f"Two processes ran side by side {cores} (`demo.Beside`): phases 5 to 9 in one "
-                 "beside 3 and 4 in the other, whose times they overlap, and the posterior's refine-eval and servo "
-                 "beside the others (their phases' compiling is both processes'). So the phases add up to more than "
-                 f"the total, and the seconds per pair and per servo step below were measured {shared}.", ""]
+              *(["Two processes shared the cores (`demo.Beside`): phases 5 to 9 ran in the second beside 3 and 4, "
+                 "whose times they overlap, and the posterior's refine-eval and servo ran there beside the others "
+                 "(their phases' compiling is both processes'). So the phases add up to more than the total, and the seconds "
+                 "per pair and per servo step below were measured with the cores shared.", ""]
                 if config.side_by_side else []),
               f"## The demo's table: {result['subset_pairs']} seeded pairs of `{result['subset_split']}`", "",
               "The paper's ablation order (RGB ResNet, + trig, Stage I, Stage I + II), then the baselines, then the rows "

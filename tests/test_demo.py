@@ -45,7 +45,7 @@ def test_every_phase_runs_and_is_timed(finished):
     assert set(result["phase_seconds"]) == set(demo.PHASES)
     assert all(s >= 0 for s in result["phase_seconds"].values()) and result["quick"]
     # each phase's compiling is part of its time in each process, and training compiles its step (from the cache
-    # or not); refine and servo run two jobs in two processes side by side, whose compiling is added
+    # or not); refine and servo run a job in a second process beside the first, whose compiling is added
     compiling = result["phase_compiling"]
     assert set(compiling) == set(demo.PHASES)
     processes = {"refine": 2, "servo": 2}
@@ -176,66 +176,47 @@ def test_the_report_links_every_figure_and_says_it_is_a_toy(finished):
         assert (out / f"fig-{figure}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_a_job_beside_returns_its_value_shows_its_output_and_raises_its_errors(tmp_path, capfd):
-    """`demo.Beside`: the value comes back from the other process, its prints are shown here once it is done (or as
-    it goes, with no log), it runs on the cores it is given, a UserError keeps its message and kind, anything else
-    names the log and carries the other process's traceback."""
+def test_a_job_beside_returns_its_value_shows_its_output_and_raises_its_errors(tmp_path, capsys):
+    """`demo.Beside`: the value comes back from the second process, its prints are shown here once it is done, a
+    UserError keeps its message and kind, anything else names the log and carries the second process's traceback."""
     import functools
-    import os
 
     from dreamnav_jax.errors import UserError
     from dreamnav_jax.fileio import read_json
 
-    one_core = frozenset(sorted(os.sched_getaffinity(0))[-1:])
     jobs = {"value": demo.Beside(divmod, (7, 2), tmp_path / "value.log", "a division"),
             "printed": demo.Beside(print, ("printed in the second process",), tmp_path / "printed.log", "a print"),
-            "live": demo.Beside(print, ("printed as it goes",), None, "a live print"),
-            "pinned": demo.Beside(os.sched_getaffinity, (0,), tmp_path / "pinned.log", "an affinity", one_core),
             "user": demo.Beside(functools.partial(read_json, what="a record"), (tmp_path / "missing.json",),
                                 tmp_path / "user.log", "a read"),
             "crash": demo.Beside(int, ("not a number",), tmp_path / "crash.log", "a parse")}
     value, spent = jobs["value"].result()
     assert value == (3, 1) and set(spent) == {"seconds", "compiles", "cache_hits"}
-    assert jobs["live"].result()[0] is None
-    assert "printed as it goes\n" in capfd.readouterr().out
+    capsys.readouterr()
     assert jobs["printed"].result()[0] is None
-    assert capfd.readouterr().out == "printed in the second process\n"
+    assert capsys.readouterr().out == "printed in the second process\n"
     assert (tmp_path / "printed.log").read_text() == "printed in the second process\n"
-    assert jobs["pinned"].result()[0] == one_core
-    assert os.sched_getaffinity(0) > one_core or len(os.sched_getaffinity(0)) == 1  # this process keeps its cores
     with pytest.raises(UserError, match="missing.json: a record cannot be read"):
         jobs["user"].result()
-    with pytest.raises(RuntimeError, match="a parse, in a process beside the demo's") as crash:
+    with pytest.raises(RuntimeError, match="a parse, in a second process") as crash:
         jobs["crash"].result()
     assert "crash.log" in str(crash.value) and "ValueError: invalid literal" in str(crash.value)
     for job in jobs.values():
         job.stop()  # each has ended: stop only joins
-    assert demo.core_halves() == (None, None) or set().union(*demo.core_halves()) == os.sched_getaffinity(0)
 
 
-def test_two_jobs_side_by_side_run_on_half_of_the_cores_each_and_their_compiling_joins_the_phase(tmp_path):
-    """`demo._side_by_side`: with `split_cores` each job in a process of its own on one half of the cores, else the
-    first here on every core; what the other processes compiled joins the phase that runs, when it ends."""
-    import functools
-    import os
-
-    affinity = functools.partial(os.sched_getaffinity, 0)
-    halves = demo.core_halves()
-    split = demo._side_by_side(demo.DemoConfig(), affinity, affinity, tmp_path / "split.log", "an affinity")
-    assert split[:2] == ((os.sched_getaffinity(0),) * 2 if halves == (None, None) else halves)
-    assert set(split[2]) == {"seconds", "compiles", "cache_hits"}
-    shared = demo._side_by_side(demo.DemoConfig(split_cores=False), affinity, affinity, tmp_path / "shared.log", "a")
-    assert shared[:2] == (os.sched_getaffinity(0),) * 2
-    one = demo._side_by_side(demo.DemoConfig(side_by_side=False), affinity, affinity, tmp_path / "one.log", "a")
-    assert one == (os.sched_getaffinity(0), os.sched_getaffinity(0), None) and not (tmp_path / "one.log").exists()
-
+def test_a_second_process_compiling_joins_the_phase_that_runs_when_it_ends():
+    """`Phases.add` during a phase (refine's and servo's second process): its compiling is counted with this
+    process's when the phase ends, not overwritten by it."""
     phases = demo.Phases({})
     phases.start("refine")
     phases.add("refine", compiling={"seconds": 2.5, "compiles": 7, "cache_hits": 1})
     phases.add("refine", compiling={"seconds": 1.0, "compiles": 3, "cache_hits": 0})
-    phases.start("servo")  # refine ends: its compiling is this process's and the others'
+    phases.start("servo")
     assert phases.compiling["refine"]["compiles"] >= 10 and phases.compiling["refine"]["seconds"] >= 3.5
     assert phases.compiling["refine"]["cache_hits"] >= 1
+    phases.stop()
+    phases.add("servo", compiling={"seconds": 1.0, "compiles": 2, "cache_hits": 0})  # a phase that has ended
+    assert phases.compiling["servo"]["compiles"] >= 2
 
 
 def test_a_second_run_reuses_the_data_and_the_finished_runs(finished):
