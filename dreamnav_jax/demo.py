@@ -218,7 +218,7 @@ class Phases:
 
     def __init__(self, expected_s: dict):
         self.expected_s, self.seconds, self.compiling, self._current, self._started = expected_s, {}, {}, None, 0.0
-        self._compiled, self._added = compiles.totals(), None  # the current phase's compiling in a second process
+        self._compiled, self._added = compiles.totals(), {}  # the current phase's compiling in a second process
 
     def start(self, name: str, detail: str = "") -> None:
         self.stop()
@@ -231,12 +231,12 @@ class Phases:
         if self._current is not None:
             self.seconds[self._current] = time.perf_counter() - self._started
             now = compiles.totals()
-            spent = {key: now[key] - self._compiled[key] + (self._added or {}).get(key, 0) for key in now}
+            spent = {key: now[key] - self._compiled[key] + self._added.get(key, 0) for key in now}
             self.compiling[self._current] = spent
             print(f"  ({self._current}: {_duration(self.seconds[self._current])}, of it compiling "
                   f"{_duration(spent['seconds'])}: {spent['compiles']} programs, {spent['cache_hits']} from the "
                   "cache)", flush=True)
-            self._current, self._added = None, None
+            self._current, self._added = None, {}
 
     def add(self, name: str, seconds: float | None = None, compiling: dict | None = None) -> None:
         """Records what a second process (`Beside`) spent on phase `name`: its seconds, where the phase ran there
@@ -244,7 +244,7 @@ class Phases:
         if seconds is not None:
             self.seconds[name] = seconds
         if compiling is not None and name == self._current:
-            self._added = {key: (self._added or {}).get(key, 0) + compiling[key] for key in compiling}
+            self._added = {key: self._added.get(key, 0) + compiling[key] for key in compiling}
         elif compiling is not None:
             mine = self.compiling.get(name, {key: 0 for key in compiling})
             self.compiling[name] = {key: mine[key] + compiling[key] for key in compiling}
