@@ -2,10 +2,12 @@
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
-# `make demo QUICK=1`: the same pipeline at toy scale (minutes), in its own folder
+# `make demo QUICK=1`: the same pipeline at toy scale (minutes), in its own folder; `make demo FULL=1`: the larger
+# run (about 66 min) the docs' figures before stop 53 came from, in its own folder
 QUICK ?=
-DEMO_OUT ?= $(if $(QUICK),runs/demo-quick,runs/demo)
-DEMO_FLAGS := $(if $(QUICK),--quick,)
+FULL ?=
+DEMO_OUT ?= $(if $(QUICK),runs/demo-quick,$(if $(FULL),runs/demo-full,runs/demo))
+DEMO_FLAGS := $(if $(QUICK),--quick,$(if $(FULL),--full,))
 
 # glibc's malloc backs the large buffers XLA allocates for each run of a program with transparent huge pages
 # (madvise), so that a buffer freed and allocated again costs one page fault per 2 MiB instead of per 4 KiB. The

@@ -233,9 +233,12 @@ def _use_commands(add) -> None:
             "Stage I and the ablation rows and evaluates them with the baselines on the unseen masked test split, "
             "trains the VAE and the world model (both phases), refines Stage I on a seeded test subset, servos in "
             "closed loop, writes a submission from Stage I and the report (report.md and its figures).")
-    p.add_argument("--out", type=Path, help="output folder (default runs/demo, or runs/demo-quick with --quick)")
+    p.add_argument("--out", type=Path, help="output folder (default runs/demo, runs/demo-quick with --quick, "
+                   "runs/demo-full with --full)")
     p.add_argument("--quick", action="store_true", help="the same pipeline at toy scale, in minutes (its numbers "
                    "mean nothing)")
+    p.add_argument("--full", action="store_true", help="the larger run the docs' figures before stop 53 came from "
+                   "(more steps, pairs and episodes; about 66 min on 2 CPU cores against the default's 45)")
     p.add_argument("--data-only", action="store_true", help="only render the demo data set (for make train-coarse)")
     p.add_argument("--one-process", action="store_true", help="run every job in this process, one after another "
                    "(by default Stage II's models train beside Stage I, and the posterior's refine-eval and servo run "

@@ -369,7 +369,9 @@ def cmd_demo(args) -> int:
 
     from dreamnav_jax.demo import DemoConfig, make_demo_data, run_demo
 
-    config = DemoConfig.quick_config() if args.quick else DemoConfig()
+    if args.quick and args.full:
+        raise UserError("dreamnav demo: --quick and --full are two different runs; give one of them")
+    config = DemoConfig.quick_config() if args.quick else DemoConfig.full_config() if args.full else DemoConfig()
     if args.world_preset is not None or args.world:
         from dreamnav_jax.synth.capture import parse_world_options
 
@@ -378,7 +380,7 @@ def cmd_demo(args) -> int:
         config = dataclasses.replace(config, world=world, world_options=tuple(args.world or ()))
     if args.one_process:
         config = dataclasses.replace(config, side_by_side=False)
-    out = args.out or Path("runs/demo-quick" if args.quick else "runs/demo")
+    out = args.out or Path("runs/demo-quick" if args.quick else "runs/demo-full" if args.full else "runs/demo")
     if args.data_only:
         make_demo_data(out / "data", config, progress=not args.quiet)
         print(f"demo data set in {out / 'data'}")

@@ -59,9 +59,13 @@ PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE",
 # min with the install, nothing else on the cores, phases 5 to 9 in the second process beside 3 and 4; an hour when
 # 200 steps of a Stage I row took 1.41x as long as on the day 55ecd7c's took 70.0 min in one process: this machine's
 # speed moves by up to 2x within a day)
-EXPECTED_S = {"data": 165, "check-data": 20, "Stage I training": 1500, "Stage I evaluation": 195, "VAE": 235,
-              "world model": 430, "geometry-aware world model": 355, "verifier": 480, "fidelity": 315,
-              "refine": 1515, "servo": 400, "submission and report": 5}
+EXPECTED_FULL_S = {"data": 165, "check-data": 20, "Stage I training": 1500, "Stage I evaluation": 195, "VAE": 235,
+                   "world model": 430, "geometry-aware world model": 355, "verifier": 480, "fidelity": 315,
+                   "refine": 1515, "servo": 400, "submission and report": 5}
+# the default demo's (DemoConfig()): PROVISIONAL
+EXPECTED_S = {"data": 165, "check-data": 20, "Stage I training": 1000, "Stage I evaluation": 195, "VAE": 170,
+              "world model": 300, "geometry-aware world model": 240, "verifier": 300, "fidelity": 240,
+              "refine": 950, "servo": 270, "submission and report": 5}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,30 +82,48 @@ class DemoConfig:
     seed: int = 0
     test_seed: int = 1
     rows: tuple = ROWS
-    # dotted-path overrides ("steps=40") of the experiment files. The defaults fit the whole demo in 45 minutes on
-    # 2 CPU cores: fewer steps than the files (which `make train-coarse` / `train-world` run, continuing these runs)
-    coarse_overrides: tuple = ("steps=800", "warmup_steps=80")  # every Stage I row, the same budget for each
-    vae_overrides: tuple = ("steps=300",)
+    # dotted-path overrides ("steps=40") of the experiment files. The defaults are sized for the whole demo in 45
+    # minutes on 2 CPU cores: fewer steps than the files (which `make train-coarse` / `train-world` run, continuing
+    # these runs); `full_config()` (`make demo FULL=1`) is the larger run the docs' figures before stop 53 came from
+    coarse_overrides: tuple = ("steps=500", "warmup_steps=50")  # every Stage I row, the same budget for each
+    vae_overrides: tuple = ("steps=200",)
     world_overrides: tuple = ()  # both phases of the world model
-    pretrain_overrides: tuple = ("steps=800",)
-    finetune_overrides: tuple = ("steps=250", "warmup_steps=25")
-    geometry_overrides: tuple = ("steps=800",)  # the geometry-aware build: the paper's pretraining budget
-    verifier_overrides: tuple = ("train_pairs=400", "steps=1500")  # the learned verifier (synth_verifier.py)
+    pretrain_overrides: tuple = ("steps=500",)
+    finetune_overrides: tuple = ("steps=150", "warmup_steps=15")
+    geometry_overrides: tuple = ("steps=500",)  # the geometry-aware build
+    verifier_overrides: tuple = ("train_pairs=400", "steps=900")  # the learned verifier (synth_verifier.py)
     # the world models given eval-world's fidelity test: the paper's build as it is used (after its finetune) and the
     # geometry-aware one (the pretraining phase too, "pretrain", outside the demo's 45 minutes)
     fidelity_models: tuple = ("finetune", "geometry")
     fidelity_splits: tuple = ("test_labelled", "train_heldout")  # its splits (refine.fidelity.HELDOUT: the latter)
-    fidelity_pairs: int = 16  # eval-world's pairs per split (no self-pair), for each world model
+    fidelity_pairs: int = 12  # eval-world's pairs per split (no self-pair), for each world model
     fidelity_ddim_steps: int = 20
     fidelity_loss_pairs: int = 96  # pairs of the conditioning gains
-    refine_overrides: tuple = ()
-    servo_overrides: tuple = ("episodes=24",)
+    # the oracle's true views rendered at 128 px (the data's 256 px took 4.6 s a pair, 582 s of refine); the
+    # posterior's choices on 32 held-out pairs
+    refine_overrides: tuple = ("oracle_px=128", "val_pairs=32")
+    # the denoising scorer's settings refine_posterior chooses on held-out buildings (`CHOOSE_SETTINGS`, less its
+    # second direction: that doubles every denoising row's cost, and 93cec52's run chose it by one pair in 48)
+    choose_settings: tuple = CHOOSE_SETTINGS[:2]
+    servo_overrides: tuple = ("episodes=16",)
     expected_s: tuple = tuple(EXPECTED_S.items())  # (phase, seconds) printed at each phase's start
     quick: bool = False  # a toy run: the report says its numbers mean nothing
     # independent jobs in a second process beside the first (`Beside`): Stage II's models beside Stage I, the
     # posterior's refine-eval and servo beside the others'. Each job computes what it computes alone; False: one
     # process, one job after another (`dreamnav demo --one-process`)
     side_by_side: bool = True
+
+    @classmethod
+    def full_config(cls, **changes) -> DemoConfig:
+        """`make demo FULL=1`: the demo of 93cec52 (65.8 min on 2 cores), whose tables the docs quote: more steps,
+        every setting chosen, the oracle at the data's size, more pairs held out and more episodes."""
+        config = cls(
+            coarse_overrides=("steps=800", "warmup_steps=80"), vae_overrides=("steps=300",),
+            pretrain_overrides=("steps=800",), finetune_overrides=("steps=250", "warmup_steps=25"),
+            geometry_overrides=("steps=800",), verifier_overrides=("train_pairs=400", "steps=1500"),
+            fidelity_pairs=16, refine_overrides=(), choose_settings=CHOOSE_SETTINGS, servo_overrides=("episodes=24",),
+            expected_s=tuple(EXPECTED_FULL_S.items()))
+        return dataclasses.replace(config, **changes)
 
     @classmethod
     def quick_config(cls, **changes) -> DemoConfig:
@@ -193,7 +215,7 @@ def experiments(config: DemoConfig, data_root: Path, hfov_deg: float | None = No
                                            coarse_workdir=str(data_root.parent / lattice.name), pictures=0,
                                            # the denoising error's space, band and directions, chosen on held-out
                                            # buildings
-                                           choose_settings=CHOOSE_SETTINGS, verifier=verifier,
+                                           choose_settings=config.choose_settings, verifier=verifier,
                                            verifier_workdir=str(data_root.parent / verifier.name),
                                            methods=tuple(m for m, _, w in REFINE_ROWS if w == "posterior"))
     servo = load_experiment(EXPERIMENTS / "synth_servo.py", data_root=root)

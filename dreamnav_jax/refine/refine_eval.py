@@ -104,6 +104,10 @@ class RefineEvalConfig:
     batch_pairs: int = 8
     bootstrap: int = 2000
     pictures: int = 3  # pairs drawn in refine-<split>.png (from the first "imagine/grid" method, if any)
+    # the size the oracle renders its true views at before they are resized to the world model's (0: the data's
+    # own, as its images were made); a smaller one is cheaper (the renderer's time goes as its pixels) and resizes
+    # from fewer samples of the same scene
+    oracle_px: int = 0
     # the learned verifier's run, for the "verify/..." methods (`refine.verifier`); its image size is the world model's
     verifier: VerifierConfig | None = None
     verifier_workdir: str = ""
@@ -131,9 +135,11 @@ class RefineEvalConfig:
                                                                               or not self.verifier_workdir):
             raise UserError("RefineEvalConfig: a 'verify/...' method needs the verifier's run (verifier and "
                             "verifier_workdir)")
-        if self.pairs < 0 or self.batch_pairs < 1 or self.lattice_k < 2 or self.val_pairs < 1:
+        if (self.pairs < 0 or self.batch_pairs < 1 or self.lattice_k < 2 or self.val_pairs < 1
+                or self.oracle_px < 0):
             raise UserError(f"RefineEvalConfig: pairs={self.pairs} must be >= 0, batch_pairs={self.batch_pairs} >= 1, "
-                            f"lattice_k={self.lattice_k} >= 2, val_pairs={self.val_pairs} >= 1")
+                            f"lattice_k={self.lattice_k} >= 2, val_pairs={self.val_pairs} >= 1, "
+                            f"oracle_px={self.oracle_px} >= 0")
 
 
 @dataclasses.dataclass
@@ -202,7 +208,8 @@ def refine_eval(config: RefineEvalConfig, workdir: str | Path, *, progress: bool
     validation = last_validation(config.coarse_workdir)
     sigmas = (float(validation["mae_heading_deg"]), float(validation["mae_range_m"]))
     prior_kind = resolve_prior(config.prior, fns.lattice_logprobs is not None, "RefineEvalConfig")
-    render_px = int(np.asarray(image_files.load_image(index.image_path(int(index.image_a[0])))).shape[0])
+    data_px = int(np.asarray(image_files.load_image(index.image_path(int(index.image_a[0])))).shape[0])
+    render_px = config.oracle_px or data_px
     scenes = _has_scenes(config, index, rows)
 
     def pair_set(name, loaded, data_index, pair_rows, labels, frames):
