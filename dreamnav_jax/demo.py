@@ -55,17 +55,18 @@ CHOOSE_SETTINGS = (("denoise_space", ("eps", "x0")), ("denoise_t_range", ((0.0, 
 WORLD_MODELS = ("pretrain", "finetune", "geometry")  # the world models the demo trains (DemoConfig.fidelity_models)
 PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE", "world model",
           "geometry-aware world model", "verifier", "fidelity", "refine", "servo", "submission and report")
-# seconds each phase is expected to take on 2 CPU cores, printed at its start: the fresh-clone demo of 93cec52 (65.8
-# min with the install, nothing else on the cores, phases 5 to 9 in the second process beside 3 and 4; an hour when
-# 200 steps of a Stage I row took 1.41x as long as on the day 55ecd7c's took 70.0 min in one process: this machine's
-# speed moves by up to 2x within a day)
+BESIDE_STAGE_ONE = PHASES[4:9]  # run in the second process beside Stage I's two phases (`DemoConfig.side_by_side`)
+# seconds each phase is expected to take on 2 CPU cores, printed at its start: the default demo's (DemoConfig()) are
+# the fresh-clone demo of 01aa918 (41.8 min with the install, nothing else on the cores but a 40 s test in its first
+# phase, phases 5 to 9 in the second process beside 3 and 4; an hour when 200 steps of a Stage I row took 51.3 s: this
+# machine's speed moves by up to 2x within a day). `make demo FULL=1`'s: the fresh-clone demo of 93cec52 (65.8 min,
+# in an hour when they took 54.8 s)
+EXPECTED_S = {"data": 195, "check-data": 20, "Stage I training": 955, "Stage I evaluation": 205, "VAE": 165,
+              "world model": 305, "geometry-aware world model": 195, "verifier": 385, "fidelity": 260,
+              "refine": 705, "servo": 220, "submission and report": 5}
 EXPECTED_FULL_S = {"data": 165, "check-data": 20, "Stage I training": 1500, "Stage I evaluation": 195, "VAE": 235,
                    "world model": 430, "geometry-aware world model": 355, "verifier": 480, "fidelity": 315,
                    "refine": 1515, "servo": 400, "submission and report": 5}
-# the default demo's (DemoConfig()): PROVISIONAL
-EXPECTED_S = {"data": 165, "check-data": 20, "Stage I training": 1000, "Stage I evaluation": 195, "VAE": 170,
-              "world model": 300, "geometry-aware world model": 240, "verifier": 300, "fidelity": 240,
-              "refine": 950, "servo": 270, "submission and report": 5}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -149,6 +150,15 @@ class DemoConfig:
                         ("fidelity", 60),
                         ("refine", 120), ("servo", 40), ("submission and report", 10)))
         return dataclasses.replace(config, **changes)
+
+
+def expected_total_s(config: DemoConfig) -> float:
+    """The whole demo's expected seconds (install excluded): its phases', the two side-by-side lanes' the longer."""
+    expected = dict(config.expected_s)
+    stage_one = sum(expected.get(p, 0) for p in PHASES[2:4])
+    stage_two = sum(expected.get(p, 0) for p in BESIDE_STAGE_ONE)
+    rest = sum(expected.get(p, 0) for p in PHASES if p not in PHASES[2:9])
+    return rest + (max(stage_one, stage_two) if config.side_by_side else stage_one + stage_two)
 
 
 def world_options(config: DemoConfig) -> tuple[SceneConfig, object]:
@@ -464,6 +474,8 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     phases = Phases(dict(config.expected_s))
     if config.quick:
         print("QUICK demo: the same pipeline at toy scale; its numbers are not meant to mean anything")
+    print(f"the whole demo: expected ~{_duration(expected_total_s(config))} on 2 CPU cores, install excluded "
+          f"(each phase's below, as measured here; this machine's speed moves by up to 2x within a day)")
     import jax
 
     if config.side_by_side and jax.default_backend() != "cpu":

@@ -100,10 +100,11 @@ def test_every_choice_is_recorded_with_the_held_out_figures_it_was_chosen_by(fin
     from dreamnav_jax.refine.fidelity import HELDOUT
     from dreamnav_jax.servo import parse_policy
 
-    out, _, result = finished
+    out, config, result = finished
     choices = json.loads((out / "metrics.json").read_text())["choices"]
-    expected = {"refine_posterior denoise_space", "refine_posterior denoise_t_range", "refine_posterior bidirectional",
-                "refine_posterior predict_method",
+    chosen = [field for field, _ in config.choose_settings]
+    assert chosen == ["denoise_space", "denoise_t_range"]  # the default's (FULL=1 chooses the direction too)
+    expected = {*(f"refine_posterior {field}" for field in chosen), "refine_posterior predict_method",
                 "refine_posterior K denoise/top<K>", "refine_posterior K warp/top<K>",
                 "refine_posterior likelihood_weight denoise/top54:posterior", "refine predict_method", "servo_policy",
                 "refine_posterior combine_weight denoise+warp-gain/mix54",
@@ -113,7 +114,7 @@ def test_every_choice_is_recorded_with_the_held_out_figures_it_was_chosen_by(fin
         assert choice["chosen_on"] == HELDOUT and choice["figures"], name
     assert choices["refine_posterior denoise_space"]["value"] in ("eps", "x0")
     assert set(choices["refine_posterior denoise_space"]["figures"]) == {'"eps"', '"x0"'}
-    assert set(choices["refine_posterior bidirectional"]["figures"]) == {"false", "true"}
+    assert set(choices["refine_posterior denoise_t_range"]["figures"]) == {"[0.0, 1.0]", "[0.1, 0.7]"}
     assert choices["refine_posterior K warp/top<K>"]["value"] in (27, 54)
     # each choice is the best of its figures: the most held-out successes
     for name in ("refine_posterior predict_method", "servo_policy"):
@@ -126,8 +127,9 @@ def test_every_choice_is_recorded_with_the_held_out_figures_it_was_chosen_by(fin
     servo = result["servo_posterior"]
     assert choices["servo_policy"]["value"] in servo["table"]
     recorded = json.loads((out / "synth_servo_posterior" / "config.json").read_text())
-    for field in ("denoise_space", "bidirectional"):
+    for field in chosen:
         assert recorded[field] == choices[f"refine_posterior {field}"]["value"], field
+    assert recorded["bidirectional"] is False  # not chosen: the scorer's default
 
 
 def test_the_fidelity_test_is_recorded(finished):
@@ -202,6 +204,18 @@ def test_a_job_beside_returns_its_value_shows_its_output_and_raises_its_errors(t
     assert "crash.log" in str(crash.value) and "ValueError: invalid literal" in str(crash.value)
     for job in jobs.values():
         job.stop()  # each has ended: stop only joins
+
+
+def test_the_expected_total_overlaps_the_two_lanes_and_the_report_prints_it(finished):
+    """The two lanes beside each other count once, the longer of them; one process after another, both."""
+    out, config, _ = finished
+    expected = {name: 10 * (i + 1) for i, name in enumerate(demo.PHASES)}  # 10, 20, ... 120 s
+    lanes = dataclasses.replace(config, expected_s=tuple(expected.items()))
+    rest = 10 + 20 + 100 + 110 + 120  # data, check-data, refine, servo, submission and report
+    assert demo.expected_total_s(lanes) == rest + max(30 + 40, 50 + 60 + 70 + 80 + 90)
+    assert demo.expected_total_s(dataclasses.replace(lanes, side_by_side=False)) == rest + sum(range(30, 100, 10))
+    total = next(line for line in (out / "report.md").read_text().splitlines() if line.startswith("| **total**"))
+    assert total.rstrip(" |").endswith(f"{demo.expected_total_s(config):.0f}")
 
 
 def test_a_second_process_compiling_joins_the_phase_that_runs_when_it_ends():

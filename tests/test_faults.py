@@ -738,3 +738,11 @@ def test_a_real_full_disk_is_one_line_without_orbaxs_thread_tracebacks(tmp_path,
         assert not logged, logged  # what a user's terminal would show (pytest holds the log records)
     finally:
         subprocess.run(["umount", "-l", str(disk)], capture_output=True)
+
+
+def test_the_demo_and_refine_eval_refuse_contradictory_sizes_in_words(tmp_path, capsys):
+    assert main(["demo", "--quick", "--full", "--out", str(tmp_path / "d"), "--quiet"]) == 2
+    assert "--quick and --full are two different runs" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
+    with pytest.raises(UserError, match=r"oracle_px=-1 >= 0"):
+        config_lib.load_experiment("experiments/synth_refine.py", overrides=["oracle_px=-1"])

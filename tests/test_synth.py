@@ -332,3 +332,25 @@ def test_the_fit_recovers_a_cameras_field_of_view_from_a_harder_worlds_training_
     true, valid_true = warp.warp_image(source, index.heading_deg[row], index.range_m[row], distance, hfov_deg=50.0)
     both = (np.asarray(valid_fit) * np.asarray(valid_true)) > 0
     assert both.mean() > 0.5 and np.abs(np.asarray(fitted) - np.asarray(true))[both].mean() < 0.02
+
+
+def test_the_oracles_views_rendered_at_a_smaller_size_are_the_datas_view_resized(tmp_path):
+    """refine-eval's `oracle_px`: the true views rendered at another size than the data's and resized to the world
+    model's are the same scene at the same pose (the data's own image, resized), and unlike a turned pose's."""
+    import cv2
+
+    from dreamnav_jax.refine.fidelity import true_views
+
+    world.synth_split(tmp_path, buildings=1, split="test_labelled", size_px=96, config=SMALL, progress=False)
+    index = dataset.load_index(tmp_path, "test_labelled", progress=False)
+    building, frame = index.buildings[0], 20
+    pair = int(np.flatnonzero((index.building == 0) & (index.frame_a == frame))[0])
+    data = cv2.resize(np.asarray(image_files.load_image(index.image_path(int(index.image_a[pair])))), (24, 24),
+                      interpolation=cv2.INTER_AREA).astype(int)
+    actions = np.array([[0.0, 0.0], [30.0, 0.0]], np.float32)
+    at_data_size, smaller = (true_views(tmp_path, "test_labelled", building, frame, actions, size_px, 24).astype(int)
+                             for size_px in (96, 48))
+    assert at_data_size.shape == smaller.shape == (2, 24, 24, 3)
+    assert np.abs(at_data_size[0] - data).mean() < 3  # JPEG's loss only
+    assert np.abs(smaller[0] - data).mean() < 6  # fewer samples of each output pixel
+    assert np.abs(smaller[1] - data).mean() > 3 * np.abs(smaller[0] - data).mean()
