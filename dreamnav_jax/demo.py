@@ -578,6 +578,7 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
                              for name, choice in run.get("choices", {}).items()},
                           **({"servo_policy": servo_choice} if servo_choice else {})},
               "phase_seconds": phases.seconds, "phase_compiling": phases.compiling, "seconds": time.perf_counter() - started,
+              "expected_seconds": expected_total_s(config),
               "data": [{"split": r.split, "buildings": r.buildings, "images": r.images, "pairs": r.pairs,
                         "image_sizes": sorted({f"{w}x{h}" for w, h in r.image_sizes})} for r in reports]}
     write_text_atomic(out / "metrics.json", json.dumps(result, indent=2, default=str))

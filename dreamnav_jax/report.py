@@ -234,7 +234,6 @@ def write_report(out: Path, config, exps: dict, result: dict, predictions: dict[
     """Writes `<out>/report.md` and its figures from a finished demo (`demo.run_demo`'s results); returns its path.
 
     predictions: the subset table's rows {name: (N, 2)} on the refine subset."""
-    from dreamnav_jax.demo import expected_total_s
     from dreamnav_jax.synth import world
 
     out = Path(out)
@@ -297,7 +296,7 @@ def write_report(out: Path, config, exps: dict, result: dict, predictions: dict[
         lines.append(f"| {name} | {s:.0f} | {spent['seconds']:.0f} | {spent['compiles']} ({spent['cache_hits']}) | "
                      f"{expected.get(name, float('nan')):.0f} |")
     lines += [f"| **total** (without the install) | **{result['seconds']:.0f}** ({result['seconds'] / 60:.1f} min) | "
-              f"{sum(c['seconds'] for c in compiling.values()):.0f} | | {expected_total_s(config):.0f} |", "",
+              f"{sum(c['seconds'] for c in compiling.values()):.0f} | | {result.get('expected_seconds', float('nan')):.0f} |", "",
               *(["Two processes shared the cores (`demo.Beside`): phases 5 to 9 ran in the second beside 3 and 4, "
                  "whose times they overlap, and the posterior's refine-eval and servo ran there beside the others "
                  "(their phases' compiling is both processes'). So the phases add up to more than the total, and the seconds "

@@ -214,6 +214,7 @@ def test_the_expected_total_overlaps_the_two_lanes_and_the_report_prints_it(fini
     rest = 10 + 20 + 100 + 110 + 120  # data, check-data, refine, servo, submission and report
     assert demo.expected_total_s(lanes) == rest + max(30 + 40, 50 + 60 + 70 + 80 + 90)
     assert demo.expected_total_s(dataclasses.replace(lanes, side_by_side=False)) == rest + sum(range(30, 100, 10))
+    assert json.loads((out / "metrics.json").read_text())["expected_seconds"] == demo.expected_total_s(config)
     total = next(line for line in (out / "report.md").read_text().splitlines() if line.startswith("| **total**"))
     assert total.rstrip(" |").endswith(f"{demo.expected_total_s(config):.0f}")
 
