@@ -474,14 +474,14 @@ def run_demo(out: Path, config: DemoConfig = DemoConfig(), progress: bool = True
     phases = Phases(dict(config.expected_s))
     if config.quick:
         print("QUICK demo: the same pipeline at toy scale; its numbers are not meant to mean anything")
-    print(f"the whole demo: expected ~{_duration(expected_total_s(config))} on 2 CPU cores, install excluded "
-          f"(each phase's below, as measured here; this machine's speed moves by up to 2x within a day)")
     import jax
 
     if config.side_by_side and jax.default_backend() != "cpu":
         # a second process would claim most of the accelerator's memory again (XLA preallocates it)
         print(f"one process on {jax.default_backend()}: the jobs run one after another")
         config = dataclasses.replace(config, side_by_side=False)
+    print(f"the whole demo: expected ~{_duration(expected_total_s(config))} on 2 CPU cores, install excluded "
+          f"(each phase's below, as measured here; this machine's speed moves by up to 2x within a day)")
     phases.start("data", f"{config.train_buildings} train buildings (campus styles "
                  f"{', '.join(world.styles_for('train', 'mix'))}), {config.test_buildings} masked test building(s) "
                  f"(unseen styles {', '.join(world.styles_for('test', 'mix'))}), {config.size_px} px, in {data_root}; "

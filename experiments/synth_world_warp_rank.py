@@ -1,8 +1,8 @@
 """The ranking fine-tune (past the paper): the demo's geometry-aware world model (`make demo`'s `synth_world_warp`,
-800 steps) fine-tuned in a phase of its own with the ranking term beside L_diff: at each example's (t, ε) draw, the
-true action against its look-alikes a turn away (±90 steps) and its neighbouring frames (±5 steps), the denoising
-error in x₀ space as the energy (`refine.model.RankingConfig`). The paper's finetune phase trains (LoRA, the pose
-path, the ControlNet); 200 steps."""
+500 steps; 800 at `make demo FULL=1`'s size) fine-tuned in a phase of its own with the ranking term beside L_diff: at
+each example's (t, ε) draw, the true action against its look-alikes a turn away (±90 steps) and its neighbouring
+frames (±5 steps), the denoising error in x₀ space as the energy (`refine.model.RankingConfig`). The paper's
+finetune phase trains (LoRA, the pose path, the ControlNet); 200 steps."""
 
 import dataclasses
 from pathlib import Path
