@@ -6,7 +6,8 @@ and the rows snapped to the protocol's label lattice (`+ snap`, not in the paper
 model's two phases → refine on a seeded subset of the test pairs (the paper's imagine × 3×3 grid, and the scorers and
 candidate sets past the paper) → closed-loop servoing in the synthetic world → a submission from Stage I and the
 report (`<out>/report.md` and its figures). Each step reuses what an earlier run finished (data, caches,
-checkpoints); evaluation, servoing and the report run again. `DemoConfig.quick_config()` is the same pipeline at toy scale.
+checkpoints); evaluation, servoing and the report run again. `DemoConfig.quick_config()` is the same pipeline at toy scale,
+`DemoConfig.full_config()` (`make demo FULL=1`) the larger run of 93cec52 (more steps, pairs and episodes).
 
 Jobs that need nothing of each other run side by side in two processes (`Beside`): Stage II's models beside Stage
 I's training and evaluation, the posterior's refine-eval beside the other two, its servo run beside the other. Each
@@ -55,6 +56,7 @@ CHOOSE_SETTINGS = (("denoise_space", ("eps", "x0")), ("denoise_t_range", ((0.0, 
 WORLD_MODELS = ("pretrain", "finetune", "geometry")  # the world models the demo trains (DemoConfig.fidelity_models)
 PHASES = ("data", "check-data", "Stage I training", "Stage I evaluation", "VAE", "world model",
           "geometry-aware world model", "verifier", "fidelity", "refine", "servo", "submission and report")
+STAGE_ONE_LANE = PHASES[2:4]
 BESIDE_STAGE_ONE = PHASES[4:9]  # run in the second process beside Stage I's two phases (`DemoConfig.side_by_side`)
 # seconds each phase is expected to take on 2 CPU cores, printed at its start: the default demo's (DemoConfig()) are
 # the fresh-clone demo of 01aa918 (41.8 min with the install, nothing else on the cores but a 40 s test in its first
@@ -155,9 +157,9 @@ class DemoConfig:
 def expected_total_s(config: DemoConfig) -> float:
     """The whole demo's expected seconds (install excluded): its phases', the two side-by-side lanes' the longer."""
     expected = dict(config.expected_s)
-    stage_one = sum(expected.get(p, 0) for p in PHASES[2:4])
+    stage_one = sum(expected.get(p, 0) for p in STAGE_ONE_LANE)
     stage_two = sum(expected.get(p, 0) for p in BESIDE_STAGE_ONE)
-    rest = sum(expected.get(p, 0) for p in PHASES if p not in PHASES[2:9])
+    rest = sum(expected.get(p, 0) for p in PHASES if p not in STAGE_ONE_LANE + BESIDE_STAGE_ONE)
     return rest + (max(stage_one, stage_two) if config.side_by_side else stage_one + stage_two)
 
 
