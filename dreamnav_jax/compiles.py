@@ -109,15 +109,34 @@ COMPUTE_BOUND = {"xla_backend_optimization_level": 3,
 # A Stage I, VAE or world-model training run of this many steps computes more than its step compiles, so its step
 # compiles as `COMPUTE_BOUND` whatever the process's level. Measured on the suite's VAE (convolutions, 400 steps),
 # one run after the other with the cores to themselves: at level 0 0.41 s a step and a 14 s compile, at
-# `COMPUTE_BOUND` 0.26 s and 26 s; its test's fixture 196 s against 167. The suite's shorter runs through these
-# trainers (2 to 60 steps) keep the process's level. Users' commands compile at XLA's default, which these options
-# are, unless their own XLA_FLAGS say otherwise: for these steps the options then override a user's level and emitters.
+# `COMPUTE_BOUND` 0.26 s and 26 s; its test's fixture 196 s against 167. Users' commands compile at XLA's default,
+# which these options are, unless their own XLA_FLAGS say otherwise: for these steps the options then override a
+# user's level and emitters.
 LONG_RUN_STEPS = 200
+# A run shorter than this compiles far more than it computes, so its step (and the world model's validation loss)
+# compiles as `FAST_COMPILES` whatever the process's level: what the suite's runs (2 to 60 steps) compiled with
+# already, and `make demo QUICK=1`'s (10 to 40 steps), whose world model's steps took 24 to 33 s each to compile at
+# XLA's default. Between the two thresholds a step takes the process's level: the default demo's 150-step finetune
+# keeps the programs (and the last digits) it had.
+SHORT_RUN_STEPS = 100
+# LLVM's level 0 and XLA's older fusion emitters as a top-level jit's options (`fast_compiles` sets them for a
+# whole process)
+FAST_COMPILES = {"xla_backend_optimization_level": 0,
+                 **({"xla_cpu_use_fusion_emitters": False} if KNOWS_EMITTERS else {})}
 
 
 def train_step_options(steps: int) -> dict | None:
-    """The compiler options of a training run's step: `COMPUTE_BOUND` for a run of `LONG_RUN_STEPS` or more."""
-    return COMPUTE_BOUND if steps >= LONG_RUN_STEPS else None
+    """The compiler options of a training run's step: `COMPUTE_BOUND` for a run of `LONG_RUN_STEPS` or more,
+    `FAST_COMPILES` for one shorter than `SHORT_RUN_STEPS`, else None (the process's)."""
+    if steps >= LONG_RUN_STEPS:
+        return COMPUTE_BOUND
+    return short_run_options(steps)
+
+
+def short_run_options(steps: int) -> dict | None:
+    """`FAST_COMPILES` for a run shorter than `SHORT_RUN_STEPS` (its programs other than the step: they run as
+    seldom as it validates), else None (the process's)."""
+    return FAST_COMPILES if steps < SHORT_RUN_STEPS else None
 
 
 def fast_compiles(env: dict | None = None) -> None:

@@ -34,6 +34,7 @@ from dreamnav_jax.demo_rows import (
     LATTICE_ARGMAX_ROW,
     LATTICE_ROW,
     LATTICE_STAGE_I,
+    QUICK_REFINE_ROWS,
     REFINE_ROWS,
     ROWS,
     STAGE_I,
@@ -108,6 +109,9 @@ class DemoConfig:
     # the denoising scorer's settings refine_posterior chooses on held-out buildings (`CHOOSE_SETTINGS`, less its
     # second direction: that doubles every denoising row's cost, and 93cec52's run chose it by one pair in 48)
     choose_settings: tuple = CHOOSE_SETTINGS[:2]
+    # the refine rows run, by their names in `demo_rows.REFINE_ROWS` (None: every one). Each scorer, candidate count
+    # and world model is one more compiled program, so QUICK runs one row of each kind
+    refine_rows: tuple | None = None
     servo_overrides: tuple = ("episodes=16",)
     expected_s: tuple = tuple(EXPECTED_S.items())  # (phase, seconds) printed at each phase's start
     quick: bool = False  # a toy run: the report says its numbers mean nothing
@@ -115,6 +119,13 @@ class DemoConfig:
     # posterior's refine-eval and servo beside the others'. Each job computes what it computes alone; False: one
     # process, one job after another (`dreamnav demo --one-process`)
     side_by_side: bool = True
+
+    def __post_init__(self):
+        from dreamnav_jax.errors import UserError
+
+        unknown = sorted(set(self.refine_rows or ()) - {name for _, name, _ in REFINE_ROWS})
+        if unknown:
+            raise UserError(f"DemoConfig.refine_rows: {unknown} are not rows of demo_rows.REFINE_ROWS")
 
     @classmethod
     def full_config(cls, **changes) -> DemoConfig:
@@ -144,7 +155,11 @@ class DemoConfig:
             pretrain_overrides=steps(30), finetune_overrides=steps(10), geometry_overrides=steps(30),
             verifier_overrides=(*steps(20), "train_pairs=16", "val_pairs=8", "batch_size=4", "channels=(8, 8, 8)"),
             fidelity_pairs=4, fidelity_ddim_steps=4, fidelity_loss_pairs=16,
-            refine_overrides=("pairs=8", "ddim_steps=4", "denoise_draws=2", "bootstrap=200", "pictures=2"),
+            # 8 held-out pairs to choose on (each choice scores them with every row), nothing chosen but K, the
+            # weights and predict's method, and one row of each kind (QUICK_REFINE_ROWS)
+            refine_overrides=("pairs=8", "val_pairs=8", "ddim_steps=4", "denoise_draws=2", "bootstrap=200",
+                              "pictures=2"),
+            choose_settings=(), refine_rows=QUICK_REFINE_ROWS,
             servo_overrides=("episodes=4", "max_steps=2", "ddim_steps=4", "denoise_draws=2", "batch=8",
                              "trajectories=2"),
             expected_s=(("data", 25), ("check-data", 15), ("Stage I training", 90), ("Stage I evaluation", 40),
@@ -213,15 +228,21 @@ def experiments(config: DemoConfig, data_root: Path, hfov_deg: float | None = No
                                + config.verifier_overrides)
     verifier = dataclasses.replace(verifier, image_px=geometry.image_px)  # it scores the world models' pairs
     stage_i = rows[STAGE_I]
+    run = [(method, world_model) for method, name, world_model in REFINE_ROWS
+           if config.refine_rows is None or name in config.refine_rows]
+
+    def methods(world_model: str) -> tuple:
+        return tuple(m for m, w in run if w == world_model)
+
     lattice = load_experiment(EXPERIMENTS / LATTICE_STAGE_I, data_root=root, val_buildings=config.val_buildings,
                               overrides=config.coarse_overrides)
     refine = load_experiment(EXPERIMENTS / "synth_refine.py", data_root=root)
     refine = dataclasses.replace(refine, world=finetune, coarse=stage_i,
-                                 methods=tuple(m for m, _, w in REFINE_ROWS if w == "paper"))
+                                 methods=methods("paper"))
     refine = apply_overrides(refine, config.refine_overrides, source="DemoConfig.refine_overrides")
     refine_geometry = dataclasses.replace(refine, name=f"{refine.name}_geometry", world=geometry,
                                           world_workdir=str(data_root.parent / geometry.name),
-                                          methods=tuple(m for m, _, w in REFINE_ROWS if w == "geometry"))
+                                          methods=methods("geometry"))
     refine_posterior = dataclasses.replace(refine, name=f"{refine.name}_posterior", world=geometry,
                                            world_workdir=str(data_root.parent / geometry.name), coarse=lattice,
                                            coarse_workdir=str(data_root.parent / lattice.name), pictures=0,
@@ -229,7 +250,7 @@ def experiments(config: DemoConfig, data_root: Path, hfov_deg: float | None = No
                                            # buildings
                                            choose_settings=config.choose_settings, verifier=verifier,
                                            verifier_workdir=str(data_root.parent / verifier.name),
-                                           methods=tuple(m for m, _, w in REFINE_ROWS if w == "posterior"))
+                                           methods=methods("posterior"))
     servo = load_experiment(EXPERIMENTS / "synth_servo.py", data_root=root)
     servo = dataclasses.replace(servo, world=finetune, coarse=stage_i,
                                 policies=("geometric", "stage1", "stage1+imagine/grid", "stage1+denoise/grid"))

@@ -75,6 +75,16 @@ REFINE_ROWS = (("imagine/grid", STAGE_II_ROW, "paper"),
                # warp's weight chosen on held-out buildings): whether the warp breaks the world model's wrong picks
                ("denoise+warp-gain/mix54", "(c') + denoise + warp-gain x mix 54", "posterior"),
                ("denoise+warp-gain/mix54:posterior", "(c') + denoise + warp-gain x mix 54, posterior", "posterior"))
+# `make demo QUICK=1`'s rows (`DemoConfig.refine_rows`), one of each kind: the paper's, the geometry-aware world
+# model's denoising, the warp, the oracle, and the posterior's over the mix 54 set with the world model, the verifier
+# and the two scorers summed (predict's default in the default demo). The paper's denoising row shares its compiled
+# scorer with the servo's "stage1+denoise/grid" policy; every row runs in the default demo and the suite's
+QUICK_REFINE_ROWS = (STAGE_II_ROW, "(c) + denoise x lattice & geometric",
+                     "(c) + geometry-aware denoise x lattice & geometric",
+                     "warp-gain over all 211 labels (no learning, no Stage I)",
+                     "(c) + oracle x 3x3 grid (a perfect world model)",
+                     "(c') + geometry-aware denoise x mix 54, posterior", "(c') + verifier x mix 54, posterior",
+                     "(c') + denoise + warp-gain x mix 54, posterior")
 
 
 def baselines(n: int, seed: int) -> dict[str, np.ndarray]:

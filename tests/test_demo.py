@@ -26,6 +26,8 @@ def tiny_config() -> demo.DemoConfig:
         verifier_overrides=(*quick.verifier_overrides, *steps(2), "train_pairs=8", "val_pairs=4"),
         # eval-world compiles DDIM once per world model: the test gives it the geometry-aware one, on one split
         fidelity_models=("geometry",), fidelity_splits=("test_labelled",), fidelity_pairs=2, fidelity_loss_pairs=4,
+        # every refine row and the default's choices (QUICK runs one row of each kind and chooses no setting)
+        refine_rows=None, choose_settings=demo.DemoConfig().choose_settings,
         # 8 held-out pairs to choose on, not 48: each choice scores them with every row (refine took 3.5 min at 48)
         refine_overrides=("pairs=4", "val_pairs=8", "ddim_steps=2", "denoise_draws=2", "bootstrap=50", "pictures=1",
                           "batch_pairs=4", "lattice_k=4"),
@@ -217,6 +219,27 @@ def test_the_expected_total_overlaps_the_two_lanes_and_the_report_prints_it(fini
     assert json.loads((out / "metrics.json").read_text())["expected_seconds"] == demo.expected_total_s(config)
     total = next(line for line in (out / "report.md").read_text().splitlines() if line.startswith("| **total**"))
     assert total.rstrip(" |").endswith(f"{demo.expected_total_s(config):.0f}")
+
+
+def test_quick_runs_one_refine_row_of_each_kind_and_a_name_not_a_row_is_refused(tmp_path):
+    """`refine_rows` picks the rows of `REFINE_ROWS` each refine-eval runs, by name; None (the default demo's) runs
+    every one."""
+    from dreamnav_jax.errors import UserError
+
+    def methods(config):
+        exps = demo.experiments(config, tmp_path / "data")
+        return {k: exps[k].methods for k in ("refine", "refine_geometry", "refine_posterior")}
+
+    quick = methods(demo.DemoConfig.quick_config())
+    assert quick == {"refine": ("imagine/grid", "denoise/hybrid"),
+                     "refine_geometry": ("denoise/hybrid", "warp-gain/all", "oracle/grid"),
+                     "refine_posterior": ("denoise/mix54:posterior", "verify/mix54:posterior",
+                                          "denoise+warp-gain/mix54:posterior")}
+    every = methods(demo.DemoConfig())
+    assert sum(map(len, every.values())) == len(demo_rows.REFINE_ROWS)
+    assert every["refine_posterior"][-1] == "denoise+warp-gain/mix54:posterior"
+    with pytest.raises(UserError, match=r"refine_rows: \['no such row'\]"):
+        demo.DemoConfig(refine_rows=(demo_rows.STAGE_II_ROW, "no such row"))
 
 
 def test_a_second_process_compiling_joins_the_phase_that_runs_when_it_ends():

@@ -81,13 +81,18 @@ def test_a_run_resumes_only_its_own_config(tiny_root, tmp_path):
         train(dataclasses.replace(config, steps=5), tmp_path, progress=False)
 
 
-def test_a_long_run_compiles_its_step_at_xlas_default_level(tiny_root, tmp_path, step_options_asked):
+def test_a_long_run_compiles_its_step_at_xlas_default_level_and_a_short_one_at_level_0(tiny_root, tmp_path,
+                                                                                       step_options_asked):
     """A run of `compiles.LONG_RUN_STEPS` steps or more computes more than it compiles: its step takes
-    `compiles.COMPUTE_BOUND` whatever the process's level (the suite's level 0), a shorter run the process's (the VAE's
-    and the world model's trainers: test_world_training; the options reaching XLA: test_parallel)."""
+    `compiles.COMPUTE_BOUND` whatever the process's level (the suite's level 0); one shorter than
+    `compiles.SHORT_RUN_STEPS` compiles more than it computes: `compiles.FAST_COMPILES` whatever the process's (a
+    user's command's, XLA's default); a run between the two the process's (the VAE's and the world model's trainers:
+    test_world_training; the options reaching XLA: test_parallel)."""
     from dreamnav_jax import compiles
 
-    for steps, options in ((compiles.LONG_RUN_STEPS - 1, None), (compiles.LONG_RUN_STEPS, compiles.COMPUTE_BOUND)):
+    assert compiles.FAST_COMPILES["xla_backend_optimization_level"] == 0 < compiles.SHORT_RUN_STEPS < compiles.LONG_RUN_STEPS
+    for steps, options in ((compiles.SHORT_RUN_STEPS - 1, compiles.FAST_COMPILES), (compiles.SHORT_RUN_STEPS, None),
+                           (compiles.LONG_RUN_STEPS - 1, None), (compiles.LONG_RUN_STEPS, compiles.COMPUTE_BOUND)):
         config = tiny_config(tiny_root, steps=steps, eval_every=steps, checkpoint_every=steps)
         assert step_options_asked(lambda: train(config, tmp_path / str(steps), progress=False)) == options
 

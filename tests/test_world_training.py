@@ -207,7 +207,8 @@ def test_the_latent_cache_is_rebuilt_when_damaged_on_request_and_after_an_image_
 
 def test_long_vae_and_world_model_runs_compile_their_steps_at_xlas_default_level(root, trained_vae, tmp_path,
                                                                                  step_options_asked):
-    """Both trainers ask for `compiles.train_step_options` (a step fewer, the process's: test_train)."""
+    """Both trainers ask for `compiles.train_step_options` (a step fewer, the process's: test_train), and the world
+    model's short run for `compiles.FAST_COMPILES` (and `short_run_options`, its validation loss's, the same)."""
     from dreamnav_jax import compiles
 
     steps = {"steps": compiles.LONG_RUN_STEPS, "eval_every": compiles.LONG_RUN_STEPS,
@@ -216,6 +217,11 @@ def test_long_vae_and_world_model_runs_compile_their_steps_at_xlas_default_level
     assert step_options_asked(lambda: autoencoder.train(vae, tmp_path / "vae", progress=False)) == compiles.COMPUTE_BOUND
     assert step_options_asked(lambda: world_train.train(world, tmp_path / "world", progress=False)) == (
         compiles.COMPUTE_BOUND)
+    short = world_config(root, trained_vae[0], steps=2, eval_every=2, checkpoint_every=2)
+    assert step_options_asked(lambda: world_train.train(short, tmp_path / "short", progress=False)) == (
+        compiles.FAST_COMPILES)
+    assert compiles.short_run_options(short.steps) == compiles.FAST_COMPILES
+    assert compiles.short_run_options(compiles.SHORT_RUN_STEPS) is None
 
 
 def test_checkpoints_restore_params_alone(root, trained_vae):

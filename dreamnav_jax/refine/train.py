@@ -264,11 +264,11 @@ def check_vae(workdir: Path, vae: autoencoder.TrainedVAE, *, write: bool = False
 
 
 def validation_loss(fns, params, source: loader.PairSource, rows, batch_size: int, seed: int,
-                    dp: sharding.DataParallel) -> float:
+                    dp: sharding.DataParallel, compiler_options: dict | None = None) -> float:
     """Mean L_diff over `rows`, each batch at draws fixed by (seed, batch number), split over `dp`'s devices (its
-    state holds `params`)."""
+    state holds `params`), compiled with XLA's `compiler_options` (`compiles.short_run_options`)."""
     total, count = 0.0, 0
-    loss_fn = dp.forward(_loss_with_seed(fns), key=("loss", fns.loss))
+    loss_fn = dp.forward(_loss_with_seed(fns), key=("loss", fns.loss), compiler_options=compiler_options)
     for i, batch in enumerate(loader.eval_batches(source, batch_size, rows)):
         weight = batch["weight"]
         batch = {k: v for k, v in batch.items() if k != "row"}
@@ -335,7 +335,8 @@ def train(config: WorldTrainConfig, workdir: str | Path, *, progress: bool = Tru
 
     def validate_fn(state):
         return {"val_loss": validation_loss(fns, state.get("ema", state["params"]), val_source, val_rows,
-                                            config.batch_size, config.seed + 1, dp)}
+                                            config.batch_size, config.seed + 1, dp,
+                                            compiles.short_run_options(config.steps))}
 
     return training.train_run(run, config, state, start, step_fn, batches, validate_fn, CURVES, progress=progress)[1]
 
