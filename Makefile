@@ -24,7 +24,9 @@ $(VENV)/.installed: pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "dreamnav-jax needs Python >= 3.11; found " + sys.version.split()[0] + " (set PYTHON=...)")'
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	# --no-compile: pip byte-compiles every module of every package (27.6 s of this step against 13.1 s here); Python
+	# compiles the ones a command imports, once, when it first imports them
+	$(PY) -m pip install --quiet --no-compile -e '.[test]'
 	@touch $@
 
 install: $(VENV)/.installed

@@ -145,6 +145,7 @@ class DemoConfig:
         steps = lambda n: (f"steps={n}", f"eval_every={n}", f"checkpoint_every={n}", "warmup_steps=2")  # noqa: E731
         config = cls(
             train_buildings=3, val_buildings=1, test_buildings=1, size_px=128, quick=True,
+            rows=ROWS[1:3],  # one RGB row and Stage I: each row is one more model to compile
             coarse_overrides=(*steps(40), "batch_size=8", "val_pairs=64"),
             vae_overrides=(*steps(40), "batch_size=8", "image_px=32", "vae.block_out_channels=(8, 16, 16)",
                            "vae.norm_num_groups=4", "val_images=16"),
@@ -154,7 +155,8 @@ class DemoConfig:
                              "world.pose.num_tokens=2", "world.lora.rank=2", "world.lora.alpha=2.0"),
             pretrain_overrides=steps(30), finetune_overrides=steps(10), geometry_overrides=steps(30),
             verifier_overrides=(*steps(20), "train_pairs=16", "val_pairs=8", "batch_size=4", "channels=(8, 8, 8)"),
-            fidelity_pairs=4, fidelity_ddim_steps=4, fidelity_loss_pairs=16,
+            # the fidelity test on the model the posterior refines with (the paper's build is one more to compile)
+            fidelity_models=("geometry",), fidelity_pairs=4, fidelity_ddim_steps=4, fidelity_loss_pairs=16,
             # 8 held-out pairs to choose on (each choice scores them with every row), nothing chosen but K, the
             # weights and predict's method, and one row of each kind (QUICK_REFINE_ROWS)
             refine_overrides=("pairs=8", "val_pairs=8", "ddim_steps=4", "denoise_draws=2", "bootstrap=200",
