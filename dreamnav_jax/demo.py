@@ -164,10 +164,10 @@ class DemoConfig:
             choose_settings=(), refine_rows=QUICK_REFINE_ROWS,
             servo_overrides=("episodes=4", "max_steps=2", "ddim_steps=4", "denoise_draws=2", "batch=8",
                              "trajectories=2"),
-            expected_s=(("data", 25), ("check-data", 15), ("Stage I training", 90), ("Stage I evaluation", 40),
-                        ("VAE", 30), ("world model", 90), ("geometry-aware world model", 45), ("verifier", 40),
-                        ("fidelity", 60),
-                        ("refine", 120), ("servo", 40), ("submission and report", 10)))
+            # between two fresh clones of 8f3b759 (4 min 47 s and 5 min 46 s with the install)
+            expected_s=(("data", 25), ("check-data", 7), ("Stage I training", 65), ("Stage I evaluation", 65),
+                        ("VAE", 30), ("world model", 60), ("geometry-aware world model", 25), ("verifier", 10),
+                        ("fidelity", 35), ("refine", 60), ("servo", 27), ("submission and report", 1)))
         return dataclasses.replace(config, **changes)
 
 
