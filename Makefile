@@ -20,12 +20,12 @@ export GLIBC_TUNABLES ?= glibc.malloc.hugetlb=1
         refine-eval servo
 
 # The stamp is remade whenever pyproject.toml changes, so a new dependency installs itself.
+# --no-compile: pip would byte-compile every module of every package (its step 27.6 s against 13.1 s here); Python
+# compiles the modules a command imports, once, when it first imports them.
 $(VENV)/.installed: pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "dreamnav-jax needs Python >= 3.11; found " + sys.version.split()[0] + " (set PYTHON=...)")'
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	# --no-compile: pip byte-compiles every module of every package (27.6 s of this step against 13.1 s here); Python
-	# compiles the ones a command imports, once, when it first imports them
 	$(PY) -m pip install --quiet --no-compile -e '.[test]'
 	@touch $@
 
