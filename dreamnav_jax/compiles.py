@@ -134,8 +134,8 @@ def train_step_options(steps: int) -> dict | None:
 
 
 def short_run_options(steps: int) -> dict | None:
-    """`FAST_COMPILES` for a run shorter than `SHORT_RUN_STEPS` (its programs other than the step: they run as
-    seldom as it validates), else None (the process's)."""
+    """The compiler options of a short run's programs other than its step (the world model's validation loss, run
+    once a validation): `FAST_COMPILES` for a run shorter than `SHORT_RUN_STEPS`, else None (the process's)."""
     return FAST_COMPILES if steps < SHORT_RUN_STEPS else None
 
 

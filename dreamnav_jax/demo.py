@@ -230,11 +230,11 @@ def experiments(config: DemoConfig, data_root: Path, hfov_deg: float | None = No
                                + config.verifier_overrides)
     verifier = dataclasses.replace(verifier, image_px=geometry.image_px)  # it scores the world models' pairs
     stage_i = rows[STAGE_I]
-    run = [(method, world_model) for method, name, world_model in REFINE_ROWS
-           if config.refine_rows is None or name in config.refine_rows]
+    selected = [(method, world_model) for method, name, world_model in REFINE_ROWS
+                if config.refine_rows is None or name in config.refine_rows]
 
-    def methods(world_model: str) -> tuple:
-        return tuple(m for m, w in run if w == world_model)
+    def methods(world_model: str) -> tuple:  # the selected rows' methods with that world model, in their order
+        return tuple(m for m, w in selected if w == world_model)
 
     lattice = load_experiment(EXPERIMENTS / LATTICE_STAGE_I, data_root=root, val_buildings=config.val_buildings,
                               overrides=config.coarse_overrides)
