@@ -64,7 +64,9 @@ def plot_training_curves(runs: list[tuple[str, Path, str, str]], path: Path) -> 
             steps, values = np.array(train).T
             top.plot(steps, values, lw=0.7, alpha=0.5)
             k = max(1, len(values) // 10)
-            top.plot(steps[k - 1:], np.convolve(values, np.ones(k) / k, mode="valid"), lw=1.5)
+            # a run that logged once (QUICK's 10-step finetune) draws a point: one point makes no line
+            top.plot(steps[k - 1:], np.convolve(values, np.ones(k) / k, mode="valid"), lw=1.5,
+                     marker="o" if len(values) == 1 else None, ms=4)
             top.set_yscale("log" if np.all(values > 0) else "linear")
         top.set_title(f"{title}\ntraining {train_key}", fontsize=8)
         if val:

@@ -11,6 +11,8 @@ from dreamnav_jax import demo, demo_rows
 from dreamnav_jax.pairuav import dataset, geometry, metrics, predictions, submit
 from dreamnav_jax.refine.posterior import LIKELIHOOD_WEIGHTS
 
+from oracles import assert_drawn_figure
+
 
 def tiny_config() -> demo.DemoConfig:
     quick = demo.DemoConfig.quick_config()
@@ -206,6 +208,25 @@ def test_a_job_beside_returns_its_value_shows_its_output_and_raises_its_errors(t
     assert "crash.log" in str(crash.value) and "ValueError: invalid literal" in str(crash.value)
     for job in jobs.values():
         job.stop()  # each has ended: stop only joins
+
+
+def test_a_run_that_logged_its_loss_once_draws_a_point_in_the_curves_figure(tmp_path):
+    """QUICK's 10-step finetune and 20-step verifier log their training loss once: one point, which a line alone
+    leaves invisible (its panel was empty)."""
+    from dreamnav_jax.report import plot_training_curves
+    from dreamnav_jax.run_log import append_log
+
+    for name, steps in (("once", (10,)), ("often", (10, 20, 30))):
+        (tmp_path / name).mkdir()
+        for step in steps:
+            append_log(tmp_path / name / "log.jsonl", {"kind": "train", "step": step, "loss": 1.0 / step})
+    plot_training_curves([("once", tmp_path / "once", "loss", "val_loss")], tmp_path / "once.png")
+    plot_training_curves([("often", tmp_path / "often", "loss", "val_loss")], tmp_path / "often.png")
+    for name in ("once", "often"):  # the upper panel (the training loss; no validation was logged)
+        pixels = assert_drawn_figure(tmp_path / f"{name}.png", min_coloured_px=20)
+        upper = pixels[: pixels.shape[0] // 2]
+        chroma = upper.max(axis=2).astype(int) - upper.min(axis=2)
+        assert np.sum(chroma > 40) >= 20, name
 
 
 def test_the_expected_total_overlaps_the_two_lanes_and_the_report_prints_it(finished):
