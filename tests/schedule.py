@@ -1,9 +1,14 @@
-"""Each test file's seconds in a recorded run of the whole suite (`DREAMNAV_FILE_SECONDS=record make test`), read by
-tools/suite_profile.py beside the compile log.
+"""The order the suite's files run in: the slowest first, by each file's seconds in a recorded run of the whole
+suite (`DREAMNAV_FILE_SECONDS=record make test` rewrites tests/file_seconds.json), also read by tools/suite_profile.py.
 
-The suite keeps xdist's own order of files (by test count). Slowest first, by this record, was tried at stop 49 and
-measured no faster: 674 and 717 s, against 668 and 755 s for xdist's order, on one machine within two hours. The list
-schedule predicted 611 against 621 s, less than the runs' spread."""
+The two workers take whole files (`--dist loadfile`) from one queue, each handed its next file once it has two tests
+or fewer left. xdist's own order is by test count (conftest turns it off), which puts the files of few tests and many
+seconds last (test_real_path's one test, test_distributed's two, test_parallel's four), and a worker near its end
+takes one of them and, two tests or fewer left, the next too. Simulated with that rule on the per-test seconds of
+f57bcbe's 848 s run, xdist's order ends the workers at 831 and 658 s, slowest first at 744 and 746; the fresh clone's
+`.ci/run` of abcf808 ran its last 170 s at 52 to 66 % of the two cores (sampled every 5 s), one worker idle. (Stop 49
+tried this order when the demo's fixture took 895 s of one worker and measured 674 and 717 s against 668: on that
+suite the tail was short either way.)"""
 
 from __future__ import annotations
 
@@ -18,6 +23,13 @@ SECONDS_FILE = Path(__file__).with_name("file_seconds.json")
 
 def read_seconds(path: Path = SECONDS_FILE) -> dict[str, float]:
     return {name: float(s) for name, s in json.loads(path.read_text()).items()} if path.exists() else {}
+
+
+def slowest_files_first(items: list, seconds: dict[str, float]) -> None:
+    """Sorts pytest's `items` in place by their file's recorded seconds, the slowest first. A file not in the record
+    (a new one) goes first: it may be slow, and a short file early costs nothing. A file's tests keep their order
+    and stay together (the sort is stable and its key is per file), so a module fixture is still built once."""
+    items.sort(key=lambda item: -seconds.get(item.path.name, float("inf")))
 
 
 def record(measured: dict[str, float], path: Path = SECONDS_FILE) -> None:
