@@ -1,14 +1,15 @@
-"""The order the suite's files run in: the slowest first, by each file's seconds in a recorded run of the whole
-suite (`DREAMNAV_FILE_SECONDS=record make test` rewrites tests/file_seconds.json), also read by tools/suite_profile.py.
+"""Each test file's seconds in a recorded run of the whole suite (`DREAMNAV_FILE_SECONDS=record make test`), read by
+tools/suite_profile.py beside the compile log.
 
-The two workers take whole files (`--dist loadfile`) from one queue, each handed its next file once it has two tests
-or fewer left. xdist's own order is by test count (conftest turns it off), which puts the files of few tests and many
-seconds last (test_real_path's one test, test_distributed's two, test_parallel's four), and a worker near its end
-takes one of them and, two tests or fewer left, the next too. Simulated with that rule on the per-test seconds of
-f57bcbe's 848 s run, xdist's order ends the workers at 831 and 658 s, slowest first at 744 and 746; the fresh clone's
-`.ci/run` of abcf808 ran its last 170 s at 52 to 66 % of the two cores (sampled every 5 s), one worker idle. (Stop 49
-tried this order when the demo's fixture took 895 s of one worker and measured 674 and 717 s against 668: on that
-suite the tail was short either way.)"""
+The suite keeps xdist's own order of files (by test count). Slowest first, by this record, was tried twice and
+measured no faster. Stop 49: 674 and 717 s against 668 s for xdist's order, back to back. Stop 56: xdist's order
+leaves the files of one to four long tests (test_real_path, test_distributed, test_parallel) for last, and a worker
+with two tests or fewer left takes the next file, so one worker can hold two of them while the other has nothing:
+simulated with that rule on f57bcbe's per-test seconds, the workers end at 831 and 658 s (slowest first: 744 and
+746), and abcf808's `.ci/run` ran its last 170 s at 52 to 66 % of the two cores. Slowest first kept the cores 98 %
+busy to the end, but took 926 s against that run's 885 (1,695 user-seconds against 1,448, 17 minutes apart): the
+heavy multi-threaded tests beside each other cost more CPU than the idle tail lost, or that hour was slower; one run
+each does not tell which."""
 
 from __future__ import annotations
 
@@ -23,13 +24,6 @@ SECONDS_FILE = Path(__file__).with_name("file_seconds.json")
 
 def read_seconds(path: Path = SECONDS_FILE) -> dict[str, float]:
     return {name: float(s) for name, s in json.loads(path.read_text()).items()} if path.exists() else {}
-
-
-def slowest_files_first(items: list, seconds: dict[str, float]) -> None:
-    """Sorts pytest's `items` in place by their file's recorded seconds, the slowest first. A file not in the record
-    (a new one) goes first: it may be slow, and a short file early costs nothing. A file's tests keep their order
-    and stay together (the sort is stable and its key is per file), so a module fixture is still built once."""
-    items.sort(key=lambda item: -seconds.get(item.path.name, float("inf")))
 
 
 def record(measured: dict[str, float], path: Path = SECONDS_FILE) -> None:
