@@ -23,8 +23,8 @@ ENV = "DREAMNAV_COMPILE_CACHE"
 # JAX's defaults (cache what took 1 s to compile, at least a file system's block) are made for accelerators; on
 # CPU every program is kept, however short its compile: the eager ops that initialise a model (one per parameter
 # shape) take 0.03 to 0.1 s each at LLVM's level 0 and were compiled again in every process under a 0.1 s floor. A
-# process initialising QUICK's VAE and three world models: 7.3 s with the 0.1 s floor's cache, 3.9 and 4.2 s with
-# every program's (two runs each; 126 entries against 38, 1.4 MB against 1.0)
+# process initialising QUICK's VAE and three world models, its cache filled by another: 7.3 to 7.8 s with the 0.1 s
+# floor, 3.9 to 4.7 s with none (three runs each; 126 entries against 38, 1.4 MB against 1.0)
 SETTINGS = {"jax_persistent_cache_min_compile_time_secs": 0.0, "jax_persistent_cache_min_entry_size_bytes": -1}
 
 
