@@ -1,15 +1,14 @@
 """Each test file's seconds in a recorded run of the whole suite (`DREAMNAV_FILE_SECONDS=record make test`), read by
 tools/suite_profile.py beside the compile log.
 
-The suite keeps xdist's own order of files (by test count). Slowest first, by this record, was tried twice and
-measured no faster. Stop 49: 674 and 717 s against 668 s for xdist's order, back to back. Stop 56: xdist's order
+The suite keeps xdist's own order of files (by test count). Slowest first, by this record, was tried twice, not
+shown faster. Stop 49: 674 and 717 s against 668 s for xdist's order, back to back. Stop 56: xdist's order
 leaves the files of one to four long tests (test_real_path, test_distributed, test_parallel) for last, and a worker
 with two tests or fewer left takes the next file, so one worker can hold two of them while the other has nothing:
 simulated with that rule on f57bcbe's per-test seconds, the workers end at 831 and 658 s (slowest first: 744 and
 746), and abcf808's `.ci/run` ran its last 170 s at 52 to 66 % of the two cores. Slowest first kept the cores 98 %
-busy to the end, but took 926 s against that run's 885 (1,695 user-seconds against 1,448, 17 minutes apart): the
-heavy multi-threaded tests beside each other cost more CPU than the idle tail lost, or that hour was slower; one run
-each does not tell which."""
+busy to the end. Two back-to-back pairs, in opposite orders: xdist's 885 then slowest first 926 s; xdist's 1,141 then
+slowest first 971 s (means 1,013 against 949): not decided, so the order stays xdist's until another pair says."""
 
 from __future__ import annotations
 
