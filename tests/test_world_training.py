@@ -410,10 +410,13 @@ def test_the_moving_average_is_what_a_run_samples_with(root, trained_vae, tmp_pa
 
 
 def test_refine_eval_servo_and_predict_give_one_pair_the_same_candidates_scores_and_pick(root, trained_world, tmp_path):
-    """One refine pipeline: the same pair, method and key through refine-eval (a batch of 2), servo (the policy of a
-    closed loop's step) and predict (the pair's two image files) give the same candidates, scores and pick, with every
-    scorer option refine-eval takes (a noise band, both directions, pruning in two rounds, the posterior) and a sum of
-    two scorers at the second's weight refine-eval chose."""
+    """One refine pipeline: the same pair, method and key through refine-eval, servo (the policy of a closed loop's
+    step) and predict (the pair's two image files) give the same candidates, scores and pick, with every scorer option
+    refine-eval takes (a noise band, both directions, pruning in two rounds, the posterior) and a sum of two scorers at
+    the second's weight refine-eval chose. refine-eval scores a pair at a time, as servo's batch of 1 and predict do,
+    so that the three run one compiled program per scorer (9 compiles at a batch of 4, 5 at 1; 118 s against 75 here):
+    that a batch scores each pair as alone is test_refine's (`test_a_batch_equals_a_loop_over_pairs`, the pipeline's
+    pruning at batches of 1 and 2)."""
     from dreamnav_jax.coarse.cues import CueConfig
     from dreamnav_jax.coarse.model import CoarseConfig
     from dreamnav_jax.coarse.train import TrainConfig, train
@@ -439,7 +442,7 @@ def test_refine_eval_servo_and_predict_give_one_pair_the_same_candidates_scores_
     config = RefineEvalConfig(name="tiny_refine", data_root=str(root), world=world_cfg, world_workdir=str(world_dir),
                               coarse=coarse, coarse_workdir=str(tmp_path / "coarse"), pairs=6, methods=methods,
                               ddim_steps=2, denoise_draws=2, denoise_t_range=(0.1, 0.9), bidirectional=True,
-                              prune_keep=2, prune_draws=1, val_pairs=4, batch_pairs=4, bootstrap=50, pictures=0,
+                              prune_keep=2, prune_draws=1, val_pairs=4, batch_pairs=1, bootstrap=50, pictures=0,
                               seed=3)
     result = refine_eval(config, tmp_path / "refine", progress=False)
     index = dataset.load_index(root, "test_labelled", progress=False)
@@ -481,7 +484,7 @@ def test_refine_eval_servo_and_predict_give_one_pair_the_same_candidates_scores_
 
     for method in methods:
         name = f"Stage I + {method}"
-        # per method, the pair whose pick rounding cannot swap, the padded batch's if it can: one pair for all three
+        # per method, the pair whose pick rounding cannot swap, the last if it can: one pair for all three
         # methods had too small a lead in one of them when the models trained to other last digits (LLVM's level 0)
         i = max(range(len(result["rows"])), key=lambda j: (lead(name, j) > 2, j))
         row = result["rows"][i]
