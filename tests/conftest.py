@@ -53,6 +53,14 @@ if os.environ.get("DREAMNAV_COMPILE_LOG"):
 _file_seconds: defaultdict[str, float] = defaultdict(float)  # this run's, where DREAMNAV_FILE_SECONDS=record
 
 
+def pytest_configure(config):
+    config.option.loadscopereorder = False  # xdist's own order (by test count) off: files go out as sorted below
+
+
+def pytest_collection_modifyitems(config, items):
+    schedule.slowest_files_first(items, schedule.read_seconds())
+
+
 def pytest_runtest_logreport(report):
     if os.environ.get("DREAMNAV_FILE_SECONDS") == "record":  # the controller sees every worker's reports
         _file_seconds[Path(report.nodeid.split("::")[0]).name] += report.duration

@@ -1,14 +1,16 @@
-"""Each test file's seconds in a recorded run of the whole suite (`DREAMNAV_FILE_SECONDS=record make test`), read by
-tools/suite_profile.py beside the compile log.
+"""The order the suite's files run in: the slowest first, by each file's seconds in a recorded run of the whole
+suite (`DREAMNAV_FILE_SECONDS=record make test` rewrites tests/file_seconds.json), also read by tools/suite_profile.py.
 
-The suite keeps xdist's own order of files (by test count). Slowest first, by this record, was tried twice, not
-shown faster. Stop 49: 674 and 717 s against 668 s for xdist's order, back to back. Stop 56: xdist's order
-leaves the files of one to four long tests (test_real_path, test_distributed, test_parallel) for last, and a worker
-with two tests or fewer left takes the next file, so one worker can hold two of them while the other has nothing:
-simulated with that rule on f57bcbe's per-test seconds, the workers end at 831 and 658 s (slowest first: 744 and
-746), and abcf808's `.ci/run` ran its last 170 s at 52 to 66 % of the two cores. Slowest first kept the cores 98 %
-busy to the end. Two back-to-back pairs, in opposite orders: xdist's 885 then slowest first 926 s; xdist's 1,141 then
-slowest first 971 s (means 1,013 against 949): not decided, so the order stays xdist's until another pair says."""
+The two workers take whole files (`--dist loadfile`) from one queue, each handed its next file once it has two tests
+or fewer left. xdist's own order is by test count (conftest turns it off), which puts the files of few tests and many
+seconds last (test_real_path's one test, test_distributed's two, test_parallel's four): a worker near its end takes
+one of them and, two tests or fewer left, the next too, while the other worker runs out. Simulated with that rule on
+f57bcbe's per-test seconds, xdist's order ends the workers at 831 and 658 s, slowest first at 744 and 746. Three
+back-to-back pairs of fresh-clone `.ci/run`s (stops 56 and 57), xdist's order against slowest first: 885 / 926 s,
+1,141 / 971 s, 1,001 / 936 s (means 1,009 against 944 s); in the last pair user time was 1,653 against 1,670 s, and
+xdist's order ran its last 230 s at 52 to 64 % of the two cores (5-s samples) where slowest first kept them 97 %
+busy to its last 15 s. (Stop 49 measured 674 and 717 s against 668 s on a suite whose demo fixture took 895 s of
+one worker: the tail was short either way.)"""
 
 from __future__ import annotations
 
@@ -29,3 +31,10 @@ def record(measured: dict[str, float], path: Path = SECONDS_FILE) -> None:
     """Writes a whole run's seconds per file to `path`, the slowest first, atomically."""
     ordered = dict(sorted(((name, round(s, 1)) for name, s in measured.items()), key=lambda item: -item[1]))
     write_text_atomic(path, json.dumps(ordered, indent=2) + "\n")
+
+
+def slowest_files_first(items: list, seconds: dict[str, float]) -> None:
+    """Sorts pytest's `items` in place by their file's recorded seconds, the slowest first. A file not in the record
+    (a new one) goes first: it may be slow, and a short file early costs nothing. A file's tests keep their order
+    and stay together (the sort is stable and its key is per file), so a module fixture is still built once."""
+    items.sort(key=lambda item: -seconds.get(item.path.name, float("inf")))

@@ -1,13 +1,30 @@
-"""The suite's tooling: the record of each file's seconds (tests/schedule.py) and tools/suite_profile.py's sums and
-schedules."""
+"""The suite's tooling: its file order (tests/schedule.py: the slowest files first, a file's tests together), the
+record of each file's seconds, and tools/suite_profile.py's sums and schedules."""
 
 import json
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
 import schedule
+
+
+def test_the_slowest_files_go_first_a_new_file_before_them_and_a_files_tests_stay_together_in_their_order():
+    nodeids = ("test_a.py::one", "test_a.py::two", "test_b.py::one", "test_c.py::one", "test_c.py::two",
+               "test_new.py::one", "test_d.py::one")
+    items = [SimpleNamespace(path=Path("tests") / n.split("::")[0], nodeid=n) for n in nodeids]
+    schedule.slowest_files_first(items, {"test_a.py": 5.0, "test_c.py": 300.0, "test_d.py": 40.0, "test_b.py": 0.5})
+    assert [i.nodeid for i in items] == ["test_new.py::one", "test_c.py::one", "test_c.py::two", "test_d.py::one",
+                                         "test_a.py::one", "test_a.py::two", "test_b.py::one"]
+
+
+def test_this_sessions_files_run_in_the_recorded_order(request):
+    seconds = schedule.read_seconds()
+    files = list(dict.fromkeys(item.path.name for item in request.session.items))
+    order = [seconds.get(name, float("inf")) for name in files]
+    assert order == sorted(order, reverse=True), list(zip(files, order))
 
 
 def test_a_record_is_written_slowest_first_and_read_back(tmp_path):
