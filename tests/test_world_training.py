@@ -484,7 +484,7 @@ def test_refine_eval_servo_and_predict_give_one_pair_the_same_candidates_scores_
 
     for method in methods:
         name = f"Stage I + {method}"
-        # per method, the pair whose pick rounding cannot swap, the last if it can: one pair for all three
+        # per method, the last pair whose pick rounding cannot swap (the last pair if none): one pair for all three
         # methods had too small a lead in one of them when the models trained to other last digits (LLVM's level 0)
         i = max(range(len(result["rows"])), key=lambda j: (lead(name, j) > 2, j))
         row = result["rows"][i]
