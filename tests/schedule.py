@@ -3,14 +3,9 @@ suite (`DREAMNAV_FILE_SECONDS=record make test` rewrites tests/file_seconds.json
 
 The two workers take whole files (`--dist loadfile`) from one queue, each handed its next file once it has two tests
 or fewer left. xdist's own order is by test count (conftest turns it off), which puts the files of few tests and many
-seconds last (test_real_path's one test, test_distributed's two, test_parallel's four): a worker near its end takes
-one of them and, two tests or fewer left, the next too, while the other worker runs out. Simulated with that rule on
-f57bcbe's per-test seconds, xdist's order ends the workers at 831 and 658 s, slowest first at 744 and 746. Three
-back-to-back pairs of fresh-clone `.ci/run`s (stops 56 and 57), xdist's order against slowest first: 885 / 926 s,
-1,141 / 971 s, 1,001 / 936 s (means 1,009 against 944 s); in the last pair user time was 1,653 against 1,670 s, and
-xdist's order ran its last 230 s at 52 to 64 % of the two cores (5-s samples) where slowest first kept them 97 %
-busy to its last 15 s. (Stop 49 measured 674 and 717 s against 668 s on a suite whose demo fixture took 895 s of
-one worker: the tail was short either way.)"""
+seconds last (test_real_path, test_distributed, test_parallel): a worker near its end takes two of them while the
+other runs out, and one core idled for the suite's last 170 to 230 s. Slowest first keeps both busy to the end; three
+back-to-back pairs of fresh-clone runs, 944 s against 1,009 on average (docs/timings.md, stop 57)."""
 
 from __future__ import annotations
 
